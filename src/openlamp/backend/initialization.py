@@ -1,0 +1,174 @@
+"""Initial values for hard problems: odometry chaining and a chordal relaxation.
+
+The chordal relaxation (Carlone et al. 2015; what ``gtsam.InitializePose3`` and LAGO do) first
+solves for rotations as unconstrained matrices, ``R_j ~ R_i R_ij`` in the least-squares sense,
+projects them onto SO(d), then solves the translations linearly given the rotations. Ours anchors
+every connected component at its current estimate, so a graph that GTSAM's version declares
+indeterminate (cubicle.g2o) still gets a start.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from openlamp.backend.factors import connected_components
+from openlamp.core.geometry import FloatArray
+from openlamp.core.graph import EdgeKind, PoseGraph
+from openlamp.errors import SolverError
+
+log = logging.getLogger(__name__)
+
+_MIN_WEIGHT_RATIO = 1e-6
+
+
+def _rotation_translation(pose: gtsam.Pose2 | gtsam.Pose3) -> tuple[FloatArray, FloatArray]:
+    mat = np.asarray(pose.matrix(), dtype=float)
+    d = mat.shape[0] - 1
+    return mat[:d, :d], mat[:d, d]
+
+
+def _precisions(information: FloatArray, d: int) -> tuple[float, float]:
+    """Isotropic rotation and translation precisions of an information matrix (SE-Sync's kappa, tau)."""
+    if d == 3:
+        rot, trans = information[:3, :3], information[3:, 3:]
+    else:
+        rot, trans = information[2:, 2:], information[:2, :2]
+    def iso(block: FloatArray) -> float:
+        try:
+            return float(block.shape[0] / np.trace(np.linalg.inv(block)))
+        except np.linalg.LinAlgError:
+            return float(np.trace(block) / block.shape[0])
+
+    return max(iso(rot), 0.0), max(iso(trans), 0.0)
+
+
+def chordal_initialization(graph: PoseGraph, edge_ids: Sequence[int] | None = None) -> gtsam.Values:
+    """Return pose estimates from a chordal relaxation of the chosen relative-pose edges."""
+    dim = graph.pose_dim
+    if dim is None:
+        raise SolverError("chordal initialisation needs a graph with pose nodes")
+    ids = list(range(len(graph.edges))) if edge_ids is None else list(edge_ids)
+    pose_keys = [k for k in graph.keys() if isinstance(graph.estimate(k), gtsam.Pose2 | gtsam.Pose3)]
+    index = {k: i for i, k in enumerate(pose_keys)}
+    rel = [
+        graph.edge(i)
+        for i in ids
+        if len(graph.edge(i).keys) == 2
+        and isinstance(graph.edge(i).measurement, gtsam.Pose2 | gtsam.Pose3)
+        and all(k in index for k in graph.edge(i).keys)
+        and graph.edge(i).kind != EdgeKind.PRIOR
+    ]
+    n, m = len(pose_keys), len(rel)
+    d = dim
+    roots = []
+    for component in connected_components(graph, [i for i in ids if graph.edge(i) in rel]):
+        pose_component = [k for k in component if k in index]
+        if pose_component:
+            roots.append(pose_component[0])
+    meas_r = np.empty((m, d, d))
+    meas_t = np.empty((m, d))
+    kappa = np.empty(m)
+    tau = np.empty(m)
+    src = np.empty(m, dtype=np.int64)
+    dst = np.empty(m, dtype=np.int64)
+    for e, edge in enumerate(rel):
+        meas_r[e], meas_t[e] = _rotation_translation(edge.measurement)  # type: ignore[arg-type]
+        kappa[e], tau[e] = _precisions(edge.information, d)
+        src[e], dst[e] = index[edge.keys[0]], index[edge.keys[1]]
+    kappa = np.maximum(kappa, _MIN_WEIGHT_RATIO * max(float(kappa.max(initial=1.0)), 1e-12))
+    tau = np.maximum(tau, _MIN_WEIGHT_RATIO * max(float(tau.max(initial=1.0)), 1e-12))
+
+    # Rotations. Row k of R_j equals row k of R_i times R_ij: one sparse system, d right-hand sides.
+    root_idx = np.array([index[r] for r in roots], dtype=np.int64)
+    root_rot = np.stack([_rotation_translation(graph.estimate(r))[0] for r in roots])  # type: ignore[arg-type]
+    rows, cols, vals = [], [], []
+    for e in range(m):
+        w = np.sqrt(kappa[e])
+        base = e * d
+        for a in range(d):
+            rows.append(base + a)
+            cols.append(dst[e] * d + a)
+            vals.append(w)
+            for b in range(d):
+                rows.append(base + a)
+                cols.append(src[e] * d + b)
+                vals.append(-w * meas_r[e][b, a])
+    big = float(np.sqrt(kappa.max(initial=1.0))) * 1e3
+    n_rows = m * d
+    for r, ridx in enumerate(root_idx):
+        for a in range(d):
+            rows.append(n_rows + r * d + a)
+            cols.append(ridx * d + a)
+            vals.append(big)
+    a_mat = sp.csr_matrix((vals, (rows, cols)), shape=(n_rows + len(roots) * d, n * d))
+    rhs = np.zeros((a_mat.shape[0], d))
+    for r in range(len(roots)):
+        # Row k of the root's rotation, component a, goes into column k.
+        rhs[n_rows + r * d : n_rows + (r + 1) * d, :] = big * root_rot[r].T
+    rot_rows = _least_squares(a_mat, rhs)  # (n*d, d): entry [i*d + a, k] = R_i[k, a]
+    rotations = np.empty((n, d, d))
+    for i in range(n):
+        block = rot_rows[i * d : (i + 1) * d, :].T
+        u, _, vt = np.linalg.svd(block)
+        fix = np.ones(d)
+        fix[-1] = np.sign(np.linalg.det(u @ vt)) or 1.0
+        rotations[i] = (u * fix) @ vt
+
+    # Translations: t_j - t_i = R_i t_ij, the same incidence matrix for every coordinate.
+    w = np.sqrt(tau)
+    inc = sp.csr_matrix(
+        (np.concatenate([w, -w]), (np.concatenate([np.arange(m)] * 2), np.concatenate([dst, src]))),
+        shape=(m, n),
+    )
+    anchor_rows = sp.csr_matrix(
+        (np.full(len(roots), big), (np.arange(len(roots)), root_idx)), shape=(len(roots), n)
+    )
+    t_mat = sp.vstack([inc, anchor_rows]).tocsr()
+    t_rhs = np.zeros((m + len(roots), d))
+    t_rhs[:m] = w[:, None] * np.einsum("eab,eb->ea", rotations[src], meas_t)
+    for r, root in enumerate(roots):
+        t_rhs[m + r] = big * _rotation_translation(graph.estimate(root))[1]  # type: ignore[arg-type]
+    translations = _least_squares(t_mat, t_rhs)
+
+    values = gtsam.Values()
+    for i, key in enumerate(pose_keys):
+        if d == 2:
+            theta = float(np.arctan2(rotations[i][1, 0], rotations[i][0, 0]))
+            values.insert(key, gtsam.Pose2(float(translations[i, 0]), float(translations[i, 1]), theta))
+        else:
+            values.insert(key, gtsam.Pose3(gtsam.Rot3(rotations[i]), translations[i].copy()))
+    for key in graph.keys():
+        if key not in index:
+            values.insert(key, np.asarray(graph.estimate(key), dtype=float))
+    return values
+
+
+def _least_squares(a_mat: sp.csr_matrix, rhs: FloatArray) -> FloatArray:
+    normal = (a_mat.T @ a_mat).tocsc()
+    try:
+        factor = spla.splu(normal)
+    except RuntimeError as err:
+        raise SolverError(f"chordal relaxation is singular: {err}") from None
+    out = factor.solve(np.asarray(a_mat.T @ rhs))
+    if not np.all(np.isfinite(out)):
+        raise SolverError("chordal relaxation produced non-finite values")
+    return np.asarray(out, dtype=float)
+
+
+def gtsam_chordal_initialization(graph: PoseGraph, edge_ids: Sequence[int] | None = None) -> gtsam.Values:
+    """Return GTSAM's own chordal start (``InitializePose3`` in 3D, LAGO in 2D), for comparison."""
+    from openlamp.backend.factors import build_problem
+
+    problem = build_problem(graph, edge_ids)
+    try:
+        if graph.pose_dim == 2:
+            return gtsam.lago.initialize(problem.factors)
+        return gtsam.InitializePose3.initialize(problem.factors)
+    except RuntimeError as err:
+        raise SolverError(f"GTSAM's chordal initialisation failed: {err}") from None

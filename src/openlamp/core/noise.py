@@ -1,0 +1,116 @@
+"""Noise: the one place where covariances and information matrices are built and checked.
+
+GTSAM's Pose3 tangent order is [rotation, translation]; Pose2's is [x, y, theta]. Every 6x6 or 3x3
+matrix in openlamp is in GTSAM order; ``g2o_information_to_gtsam`` converts from g2o's
+[translation, rotation] order for SE(3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike
+
+from openlamp.core.geometry import FloatArray
+from openlamp.errors import DataError
+
+_SE3_G2O_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+
+
+def _sigmas(value: float | Sequence[float], n: int, what: str) -> FloatArray:
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise DataError(f"{what} sigmas must be finite and positive, got {arr.tolist()}")
+    return arr
+
+
+def pose_covariance(
+    dim: int, rotation_sigma_rad: float | Sequence[float], translation_sigma_m: float | Sequence[float]
+) -> FloatArray:
+    """Return the diagonal covariance of a pose in GTSAM tangent order for ``dim`` 2 or 3."""
+    if dim == 3:
+        rot = _sigmas(rotation_sigma_rad, 3, "rotation")
+        trans = _sigmas(translation_sigma_m, 3, "translation")
+        return np.diag(np.concatenate([rot, trans]) ** 2)
+    if dim == 2:
+        rot = _sigmas(rotation_sigma_rad, 1, "rotation")
+        trans = _sigmas(translation_sigma_m, 2, "translation")
+        return np.diag(np.concatenate([trans, rot]) ** 2)
+    raise DataError(f"pose dimension must be 2 or 3, got {dim}")
+
+
+def isotropic_covariance(n: int, sigma: float) -> FloatArray:
+    """Return ``sigma^2 I`` of size ``n`` (points, ranges, directions)."""
+    return np.eye(n) * float(_sigmas(sigma, 1, "isotropic")[0]) ** 2
+
+
+def check_information(information: ArrayLike, size: int, what: str = "information matrix") -> FloatArray:
+    """Return ``information`` as a symmetric ``size x size`` array; raise DataError if not finite or PSD."""
+    info = np.asarray(information, dtype=float)
+    if info.shape != (size, size):
+        raise DataError(f"{what} must be {size}x{size}, got shape {info.shape}")
+    if not np.all(np.isfinite(info)):
+        raise DataError(f"{what} has non-finite entries")
+    info = 0.5 * (info + info.T)
+    if np.linalg.eigvalsh(info)[0] < -1e-9 * max(1.0, float(np.abs(info).max())):
+        raise DataError(f"{what} is not positive semi-definite")
+    return info
+
+
+def information_from_covariance(covariance: ArrayLike) -> FloatArray:
+    """Return the information matrix (inverse) of a positive-definite covariance."""
+    cov = np.asarray(covariance, dtype=float)
+    if cov.ndim != 2 or cov.shape[0] != cov.shape[1] or not np.all(np.isfinite(cov)):
+        raise DataError(f"covariance must be a finite square matrix, got shape {cov.shape}")
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise DataError("covariance is not positive definite") from None
+    info = np.linalg.inv(cov)
+    return np.asarray(0.5 * (info + info.T), dtype=float)
+
+
+def covariance_from_information(information: ArrayLike) -> FloatArray:
+    """Return the covariance of a positive-definite information matrix."""
+    return information_from_covariance(information)
+
+
+def g2o_information_to_gtsam(information: ArrayLike) -> FloatArray:
+    """Reorder a 6x6 SE(3) information matrix from g2o's [t, R] order to GTSAM's [R, t]."""
+    info = np.asarray(information, dtype=float)
+    return np.asarray(info[np.ix_(_SE3_G2O_TO_GTSAM, _SE3_G2O_TO_GTSAM)], dtype=float)
+
+
+def gtsam_information_to_g2o(information: ArrayLike) -> FloatArray:
+    """Reorder a 6x6 SE(3) information matrix from GTSAM's [R, t] order to g2o's [t, R]."""
+    info = np.asarray(information, dtype=float)
+    inverse = np.argsort(_SE3_G2O_TO_GTSAM)
+    return np.asarray(info[np.ix_(inverse, inverse)], dtype=float)
+
+
+def noise_model(information: ArrayLike) -> gtsam.noiseModel.Base:
+    """Return the GTSAM Gaussian noise model of an information matrix."""
+    info = np.asarray(information, dtype=float)
+    return gtsam.noiseModel.Gaussian.Information(info)
+
+
+def is_positive_semidefinite(information: ArrayLike) -> bool:
+    """Return True when a symmetric matrix has no eigenvalue below a small relative tolerance."""
+    info = np.asarray(information, dtype=float)
+    return bool(np.linalg.eigvalsh(info)[0] >= -1e-9 * max(1.0, float(np.abs(info).max())))
+
+
+def effective_information(information: ArrayLike) -> FloatArray:
+    """Return the information GTSAM really optimises with: ``R^T R`` of its Cholesky factor ``R``.
+
+    For a positive-definite matrix this is the matrix itself. For an indefinite one (real files
+    have them, e.g. cubicle.g2o) GTSAM's factorisation quietly repairs it; using the repaired
+    matrix everywhere keeps the solver, the robust back-end and written files in agreement.
+    """
+    info = np.asarray(information, dtype=float)
+    if is_positive_semidefinite(info):
+        return info
+    r = np.asarray(gtsam.noiseModel.Gaussian.Information(info).R(), dtype=float)
+    return np.asarray(r.T @ r, dtype=float)
