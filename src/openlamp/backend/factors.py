@@ -64,7 +64,9 @@ def edge_factor(edge: Edge) -> gtsam.NonlinearFactor:
         return gtsam.RangeFactor3D(keys[0], keys[1], float(vec[0]), model)
     if edge.kind == EdgeKind.ATTITUDE:
         # Measured: the gravity direction ("down" in the world, nZ) as seen in the body frame.
-        return gtsam.AttitudeFactorPose3(keys[0], gtsam.Unit3(vec), model, gtsam.Unit3(np.array([0.0, 0.0, -1.0])))
+        return gtsam.AttitudeFactorPose3(
+            keys[0], gtsam.Unit3(vec), model, gtsam.Unit3(np.array([0.0, 0.0, -1.0]))
+        )
     if edge.kind == EdgeKind.POSITION_FIX:
         if vec.size == 2:
             return gtsam.CustomFactor(model, [keys[0]], partial(_position_error_2d, vec))

@@ -39,6 +39,7 @@ def _precisions(information: FloatArray, d: int) -> tuple[float, float]:
         rot, trans = information[:3, :3], information[3:, 3:]
     else:
         rot, trans = information[2:, 2:], information[:2, :2]
+
     def iso(block: FloatArray) -> float:
         try:
             return float(block.shape[0] / np.trace(np.linalg.inv(block)))

@@ -25,6 +25,8 @@ def sesync_objective(graph: PoseGraph, values: gtsam.Values, edge_ids: Sequence[
         if len(edge.keys) != 2 or not isinstance(meas, gtsam.Pose2 | gtsam.Pose3):
             continue
         info = edge.information
+        xi: gtsam.Pose2 | gtsam.Pose3
+        xj: gtsam.Pose2 | gtsam.Pose3
         if isinstance(meas, gtsam.Pose2):
             xi, xj = values.atPose2(edge.keys[0]), values.atPose2(edge.keys[1])
             tau = 2.0 / float(np.trace(np.linalg.inv(info[:2, :2])))

@@ -56,7 +56,7 @@ def lm_params(config: SolverConfig, progress: Progress | None = None) -> gtsam.L
     params.setRelativeErrorTol(config.relative_error_tol)
     params.setAbsoluteErrorTol(config.absolute_error_tol)
     if progress is not None:
-        params.iterationHook = progress
+        params.iterationHook = progress  # type: ignore[assignment]
     return params
 
 
@@ -75,17 +75,25 @@ def optimize_lm(
     problem = build_problem(graph, edge_ids, initial)
     result = run_lm(problem, config, progress)
     return SolveResult(
-        result.values, result.initial_error, result.final_error, result.iterations,
-        time.perf_counter() - start, problem,
+        result.values,
+        result.initial_error,
+        result.final_error,
+        result.iterations,
+        time.perf_counter() - start,
+        problem,
     )
 
 
-def run_lm(problem: Problem, config: SolverConfig | None = None, progress: Progress | None = None) -> SolveResult:
+def run_lm(
+    problem: Problem, config: SolverConfig | None = None, progress: Progress | None = None
+) -> SolveResult:
     """Run GTSAM's LM on a built problem and check that the result is finite."""
     config = config or SolverConfig()
     start = time.perf_counter()
     initial_error = float(problem.factors.error(problem.initial))
-    optimizer = gtsam.LevenbergMarquardtOptimizer(problem.factors, problem.initial, lm_params(config, progress))
+    optimizer = gtsam.LevenbergMarquardtOptimizer(
+        problem.factors, problem.initial, lm_params(config, progress)
+    )
     try:
         values = optimizer.optimize()
     except RuntimeError as err:
@@ -102,7 +110,9 @@ def run_lm(problem: Problem, config: SolverConfig | None = None, progress: Progr
 class IncrementalSolver:
     """iSAM2 over a PoseGraph: feed it the edges and nodes added since the last update."""
 
-    def __init__(self, graph: PoseGraph, relinearize_threshold: float = 0.01, relinearize_skip: int = 1) -> None:
+    def __init__(
+        self, graph: PoseGraph, relinearize_threshold: float = 0.01, relinearize_skip: int = 1
+    ) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip

@@ -10,6 +10,7 @@ from typing import TypeAlias
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 from openlamp.errors import DataError
 
@@ -30,8 +31,8 @@ def pose3_from_xyz_quat(values: ArrayLike) -> gtsam.Pose3:
 
 def pose3_to_xyz_quat(pose: gtsam.Pose3) -> FloatArray:
     """Return ``(x, y, z, qw, qx, qy, qz)`` of a Pose3, with ``qw >= 0``."""
-    quat = np.asarray(pose.rotation().toQuaternion().coeffs(), dtype=float)  # Eigen order x y z w
-    wxyz = np.array([quat[3], quat[0], quat[1], quat[2]])
+    x, y, z, w = Rotation.from_matrix(np.asarray(pose.rotation().matrix(), dtype=float)).as_quat()
+    wxyz: FloatArray = np.array([w, x, y, z], dtype=np.float64)
     if wxyz[0] < 0:
         wxyz = -wxyz
     return np.concatenate([np.asarray(pose.translation(), dtype=float), wxyz])

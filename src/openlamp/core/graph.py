@@ -230,9 +230,7 @@ class PoseGraph:
             if self._pose_dim is None:
                 self._pose_dim = dim
             elif self._pose_dim != dim:
-                raise GraphError(
-                    f"node {format_key(key)} is SE({dim}) but the graph is SE({self._pose_dim})"
-                )
+                raise GraphError(f"node {format_key(key)} is SE({dim}) but the graph is SE({self._pose_dim})")
         self._version += 1
         self._nodes[key] = _Slot(node, self._version)
         return True
@@ -316,31 +314,40 @@ class PoseGraph:
     # ---- estimates --------------------------------------------------------------------------------
     def update_estimates(self, result: gtsam.Values | Mapping[int, Estimate]) -> int:
         """Take new estimates for known nodes from a solver result; return how many were updated."""
-        items: Iterable[tuple[int, Estimate]]
         if isinstance(result, gtsam.Values):
-            items = ((k, _value_of(result, k, self._nodes[k].node.estimate)) for k in result.keys()
-                     if k in self._nodes)
             unknown = [k for k in result.keys() if k not in self._nodes]
+            if unknown:
+                raise GraphError(f"solver result holds unknown node {format_key(unknown[0])}")
+            try:
+                items = [(k, _value_of(result, k, self._nodes[k].node.estimate)) for k in result.keys()]
+            except RuntimeError as err:
+                raise GraphError(f"solver result does not match the graph's node types: {err}") from None
         else:
-            items = result.items()
             unknown = [k for k in result if k not in self._nodes]
-        if unknown:
-            raise GraphError(f"solver result holds unknown node {format_key(unknown[0])}")
-        count = 0
+            if unknown:
+                raise GraphError(f"solver result holds unknown node {format_key(unknown[0])}")
+            items = list(result.items())
+        checked = []
         for key, value in items:
+            old = self._nodes[key].node.estimate
+            new = _checked_estimate(key, value)
+            if _estimate_kind(new) != _estimate_kind(old):
+                raise GraphError(
+                    f"node {format_key(key)} is a {_estimate_kind(old)}, "
+                    f"the result gives a {_estimate_kind(new)}"
+                )
+            checked.append((key, new))
+        for key, new in checked:  # all or nothing: a bad entry changes no estimate
             slot = self._nodes[key]
-            slot.node = Node(key, _checked_estimate(key, value), slot.node.stamp)
-            count += 1
-        return count
+            slot.node = Node(key, new, slot.node.stamp)
+        return len(checked)
 
     def values(self, keys: Iterable[int] | None = None) -> gtsam.Values:
         """Return the current estimates as gtsam Values (all nodes, or just ``keys``)."""
         out = gtsam.Values()
         for key in self._nodes if keys is None else keys:
             est = self._nodes[key].node.estimate
-            if isinstance(est, gtsam.Pose2):
-                out.insert(key, est)
-            elif isinstance(est, gtsam.Pose3):
+            if isinstance(est, gtsam.Pose2 | gtsam.Pose3):
                 out.insert(key, est)
             else:
                 out.insert(key, np.asarray(est, dtype=float))
@@ -404,8 +411,4 @@ def _value_of(values: gtsam.Values, key: int, like: Estimate) -> Estimate:
 
 def is_consecutive(a: int, b: int) -> bool:
     """Return True for two pose keys of the same trajectory prefix whose indices differ by one."""
-    return (
-        key_prefix(a) == key_prefix(b)
-        and not is_landmark(a)
-        and abs(key_index(a) - key_index(b)) == 1
-    )
+    return key_prefix(a) == key_prefix(b) and not is_landmark(a) and abs(key_index(a) - key_index(b)) == 1

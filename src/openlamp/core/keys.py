@@ -54,7 +54,9 @@ def parse_key(text: str) -> int:
     """Read ``"a12"`` (a Symbol) or ``"17"`` (a plain id) into an integer key."""
     match = _KEY_TEXT.match(text.strip())
     if match is None:
-        raise KeyFormatError(f"cannot read key {text!r}: expected a letter and a number such as 'a12', or a number")
+        raise KeyFormatError(
+            f"cannot read key {text!r}: expected a letter and a number such as 'a12', or a number"
+        )
     prefix, digits = match.groups()
     index = int(digits)
     return make_key(prefix, index) if prefix else _plain(index)
@@ -146,7 +148,9 @@ class RobotRegistry(Mapping[str, Robot]):
         robot = self._by_prefix.get(prefix)
         if robot is None:
             known = ", ".join(sorted(self._by_prefix)) or "none"
-            raise KeyFormatError(f"key {format_key(key)} has prefix {prefix!r} of no known robot (known: {known})")
+            raise KeyFormatError(
+                f"key {format_key(key)} has prefix {prefix!r} of no known robot (known: {known})"
+            )
         return robot
 
     def __getitem__(self, name: str) -> Robot:

@@ -53,10 +53,10 @@ def check_information(information: ArrayLike, size: int, what: str = "informatio
         raise DataError(f"{what} must be {size}x{size}, got shape {info.shape}")
     if not np.all(np.isfinite(info)):
         raise DataError(f"{what} has non-finite entries")
-    info = 0.5 * (info + info.T)
-    if np.linalg.eigvalsh(info)[0] < -1e-9 * max(1.0, float(np.abs(info).max())):
+    sym: FloatArray = np.asarray(0.5 * (info + info.T), dtype=np.float64)
+    if np.linalg.eigvalsh(sym)[0] < -1e-9 * max(1.0, float(np.abs(sym).max())):
         raise DataError(f"{what} is not positive semi-definite")
-    return info
+    return sym
 
 
 def information_from_covariance(covariance: ArrayLike) -> FloatArray:
@@ -112,5 +112,12 @@ def effective_information(information: ArrayLike) -> FloatArray:
     info = np.asarray(information, dtype=float)
     if is_positive_semidefinite(info):
         return info
+    if np.any(np.diag(info) < 0):
+        raise DataError(f"information matrix has a negative diagonal entry: {np.diag(info).tolist()}")
+    if np.count_nonzero(info - np.diag(np.diag(info))) == 0:
+        raise DataError("information matrix is diagonal but not positive semi-definite")
     r = np.asarray(gtsam.noiseModel.Gaussian.Information(info).R(), dtype=float)
-    return np.asarray(r.T @ r, dtype=float)
+    repaired: FloatArray = r.T @ r
+    if not np.all(np.isfinite(repaired)):
+        raise DataError("information matrix is indefinite and cannot be repaired")
+    return np.asarray(repaired, dtype=float)

@@ -20,14 +20,14 @@ import numpy as np
 
 from openlamp.core.geometry import Pose, pose2_from_xyt, pose3_from_xyz_quat, pose3_to_xyz_quat
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph, is_consecutive
-from openlamp.core.keys import format_key, is_landmark
+from openlamp.core.keys import format_key, is_landmark, key_prefix
 from openlamp.core.noise import (
     effective_information,
     g2o_information_to_gtsam,
     gtsam_information_to_g2o,
     is_positive_semidefinite,
 )
-from openlamp.errors import DataError, GraphError
+from openlamp.errors import DataError, GraphError, KeyFormatError
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,10 @@ def _parse_id(token: str, where: str) -> int:
         raise DataError(f"{where}: id {token!r} is not an integer") from None
     if not 0 <= key < 1 << 64:
         raise DataError(f"{where}: id {key} is not a 64-bit unsigned integer")
+    try:
+        key_prefix(key)
+    except KeyFormatError as err:
+        raise DataError(f"{where}: {err}") from None
     return key
 
 
@@ -118,8 +122,9 @@ def read_g2o(*sources: Source) -> PoseGraph:
             if tag.startswith("VERTEX"):
                 key = _parse_id(tokens[1], where)
                 if key in vertices:
-                    raise DataError(f"{where}: vertex {format_key(key)} is defined twice "
-                                    f"(first at {vertex_where[key]})")
+                    raise DataError(
+                        f"{where}: vertex {format_key(key)} is defined twice (first at {vertex_where[key]})"
+                    )
                 values = _floats(tokens[2:], where)
                 vertices[key] = _pose(dim, values, where)
                 vertex_where[key] = where
@@ -136,12 +141,17 @@ def read_g2o(*sources: Source) -> PoseGraph:
                 if not is_positive_semidefinite(info):
                     repaired += 1
                     log.debug("%s: indefinite information matrix, using GTSAM's repaired one", where)
-                    info = effective_information(info)
+                    try:
+                        info = effective_information(info)
+                    except DataError as err:
+                        raise DataError(f"{where}: {err}") from None
                 edges.append(_RawEdge(key_from, key_to, meas, info, where))
     if not vertices and not edges:
         raise DataError(f"{', '.join(_lines_name(s) for s in sources)}: no vertices and no edges")
     if repaired:
-        log.warning("%d edges had an indefinite information matrix; using GTSAM's repaired matrices", repaired)
+        log.warning(
+            "%d edges had an indefinite information matrix; using GTSAM's repaired matrices", repaired
+        )
     estimates = _initialise(vertices, edges)
     graph = PoseGraph()
     for key in sorted(estimates):
@@ -211,7 +221,7 @@ def _initialise(vertices: dict[int, Pose], edges: list[_RawEdge]) -> dict[int, P
             _, _, key, idx = heapq.heappop(heap)
             other, rel, _ = adjacency[key][idx]
             if other not in estimates:
-                estimates[other] = estimates[key].compose(rel)
+                estimates[other] = estimates[key].compose(rel)  # type: ignore[arg-type]
                 push_from(other)
 
     for key in sorted(estimates):
