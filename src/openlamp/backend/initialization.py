@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from openlamp.backend.factors import connected_components
+from openlamp.backend.factors import Problem, build_problem, connected_components
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.errors import SolverError
@@ -164,12 +164,26 @@ def _least_squares(a_mat: sp.csr_matrix, rhs: FloatArray) -> FloatArray:
 
 def gtsam_chordal_initialization(graph: PoseGraph, edge_ids: Sequence[int] | None = None) -> gtsam.Values:
     """Return GTSAM's own chordal start (``InitializePose3`` in 3D, LAGO in 2D), for comparison."""
-    from openlamp.backend.factors import build_problem
-
     problem = build_problem(graph, edge_ids)
     try:
         if graph.pose_dim == 2:
-            return gtsam.lago.initialize(problem.factors)
+            return gtsam.lago.initialize(_diagonal_pose2_factors(graph, problem))
         return gtsam.InitializePose3.initialize(problem.factors)
-    except RuntimeError as err:
+    except (RuntimeError, ValueError) as err:
         raise SolverError(f"GTSAM's chordal initialisation failed: {err}") from None
+
+
+def _diagonal_pose2_factors(graph: PoseGraph, problem: Problem) -> gtsam.NonlinearFactorGraph:
+    """LAGO accepts only diagonal noise: keep each edge's marginal sigmas, drop correlations."""
+    factors = gtsam.NonlinearFactorGraph()
+    for i, owner in enumerate(problem.edge_of_factor):
+        if owner < 0:
+            factors.add(problem.factors.at(i))
+            continue
+        edge = graph.edge(owner)
+        if not isinstance(edge.measurement, gtsam.Pose2) or len(edge.keys) != 2:
+            continue
+        sigmas = np.sqrt(np.diag(np.linalg.pinv(edge.information)))
+        model = gtsam.noiseModel.Diagonal.Sigmas(np.maximum(sigmas, 1e-9))
+        factors.add(gtsam.BetweenFactorPose2(edge.keys[0], edge.keys[1], edge.measurement, model))
+    return factors

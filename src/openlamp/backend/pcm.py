@@ -83,6 +83,20 @@ class _Chain:
     keys: list[int]
     poses: list[FloatArray]  # P_m = T_root_m
     sums: list[FloatArray]  # S_m = sum over edges up to m of Ad(P) cov Ad(P)^T
+    _stacked: tuple[FloatArray, FloatArray] | None = None
+
+    def append(self, key: int, pose: FloatArray, cov_sum: FloatArray) -> None:
+        """Extend the chain by one node."""
+        self.keys.append(key)
+        self.poses.append(pose)
+        self.sums.append(cov_sum)
+        self._stacked = None
+
+    def arrays(self) -> tuple[FloatArray, FloatArray]:
+        """Return poses and sums as stacked arrays (cached until the chain grows)."""
+        if self._stacked is None:
+            self._stacked = (np.stack(self.poses), np.stack(self.sums))
+        return self._stacked
 
 
 @dataclass
@@ -223,9 +237,7 @@ class PairwiseConsistency:
                 continue  # a branch: keep chains simple (its far end starts its own chain later)
             pose = chain.poses[-1] @ z
             ad = lie.adjoint(pose)
-            chain.sums.append(chain.sums[-1] + ad @ cov @ ad.T)
-            chain.poses.append(pose)
-            chain.keys.append(b)
+            chain.append(b, pose, chain.sums[-1] + ad @ cov @ ad.T)
             self._where[b] = (chain_id, len(chain.keys) - 1)
 
     def _locate(self, key: int) -> tuple[int, int]:
@@ -242,8 +254,7 @@ class PairwiseConsistency:
         With P the cumulative poses and S the prefix sums, cov(T_i_j) = Ad(P_j)^-1 (S_hi - S_lo)
         Ad(P_j)^-T, whichever way the chain is walked: O(1) per pair.
         """
-        chain = self._chains[chain_id]
-        poses, sums = np.stack(chain.poses), np.stack(chain.sums)
+        poses, sums = self._chains[chain_id].arrays()
         pj = poses[j]
         rel = lie.inverse(poses[i]) @ pj
         between = sums[np.maximum(i, j)] - sums[np.minimum(i, j)]

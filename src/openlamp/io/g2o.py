@@ -18,7 +18,7 @@ from typing import TextIO
 import gtsam
 import numpy as np
 
-from openlamp.core.geometry import Pose, pose2_from_xyt, pose3_from_xyz_quat, pose3_to_xyz_quat
+from openlamp.core.geometry import FloatArray, Pose, pose2_from_xyt, pose3_from_xyz_quat, pose3_to_xyz_quat
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph, is_consecutive
 from openlamp.core.keys import format_key, is_landmark, key_prefix
 from openlamp.core.noise import (
@@ -169,6 +169,30 @@ def read_g2o(*sources: Source) -> PoseGraph:
         except (GraphError, DataError) as err:
             raise DataError(f"{raw.where}: {err}") from None
     return graph
+
+
+def read_g2o_information(source: Source) -> list[FloatArray]:
+    """Return every edge's information matrix exactly as written (GTSAM order), in file order.
+
+    ``read_g2o`` repairs indefinite matrices the way GTSAM's factorisation does; this returns
+    them untouched, for measures defined on the raw file such as the SE-Sync objective.
+    """
+    name, lines = _lines(source)
+    out = []
+    for number, line in enumerate(lines, start=1):
+        tokens = line.split()
+        if not tokens or tokens[0] not in ("EDGE_SE2", "EDGE_SE3:QUAT"):
+            continue
+        where = f"{name}:{number}"
+        if len(tokens) != _SIZES[tokens[0]]:
+            raise DataError(
+                f"{where}: {tokens[0]} needs {_SIZES[tokens[0]] - 1} fields, got {len(tokens) - 1}"
+            )
+        if tokens[0] == "EDGE_SE2":
+            out.append(_upper_to_full(_floats(tokens[6:], where), 3))
+        else:
+            out.append(g2o_information_to_gtsam(_upper_to_full(_floats(tokens[10:], where), 6)))
+    return out
 
 
 def _lines_name(source: Source) -> str:

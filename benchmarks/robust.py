@@ -1,0 +1,129 @@
+"""Robust back-end benchmark on CSAIL with 250 labelled false loop closures.
+
+For the single graph and the two-robot split, each with its honest information matrices and with a
+copy whose every information matrix is one loose uniform value, it prints precision, recall and
+false accepted closures of every mode (none, PCM with each test, GTSAM's GNC, PCM+GNC), the
+deviation of the trajectory from the clean solution, and times as ratios to the GNC baseline
+measured in the same run. It then times consistency checking plus clique alone for the ~400
+closures, and sweeps the ``auto`` test's ratio to show how sensitive it is.
+
+Run: .venv/bin/python benchmarks/robust.py
+"""
+
+from __future__ import annotations
+
+from common import (
+    precision_recall,
+    require_data,
+    table,
+    timed,
+    trajectory_deviation,
+    true_loop_closures,
+    uniform_information_copy,
+)
+from openlamp.backend.pcm import PcmConfig, run_pcm
+from openlamp.backend.robust import RobustConfig, robust_optimize
+from openlamp.backend.solvers import optimize_lm
+from openlamp.core.graph import EdgeKind
+from openlamp.io.g2o import read_g2o
+
+LOOSE = 1.0  # one information value for every edge: sigma 1 m and 1 rad, far looser than the data
+MODES = [
+    ("none", RobustConfig(mode="none")),
+    ("pcm (chi2)", RobustConfig(mode="pcm", pcm=PcmConfig(test="chi2"))),
+    ("pcm (metric)", RobustConfig(mode="pcm", pcm=PcmConfig(test="metric"))),
+    ("pcm (auto)", RobustConfig(mode="pcm")),
+    ("gnc (GTSAM)", RobustConfig(mode="gnc")),
+    ("pcm+gnc", RobustConfig(mode="pcm+gnc")),
+]
+
+
+def main() -> None:
+    """Print the robust back-end tables."""
+    data = require_data() / "outliers"
+    truth_file = data / "CSAIL_interrobot_loop_closures.g2o"
+    clean = read_g2o(data / "CSAIL.g2o")
+    reference = optimize_lm(clean)
+    keys = clean.keys()
+    cases = {
+        "single": read_g2o(data / "CSAIL_outliers.g2o"),
+        "two robots": read_g2o(
+            data / "CSAIL_robot1.g2o",
+            data / "CSAIL_robot2.g2o",
+            data / "CSAIL_interrobot_loop_closures_outliers.g2o",
+        ),
+    }
+    rows = []
+    timing = []
+    for case, honest in cases.items():
+        for info_name, graph in (("honest", honest), ("loose", uniform_information_copy(honest, LOOSE))):
+            truth = true_loop_closures(graph, truth_file)
+            candidates = graph.edge_ids(EdgeKind.LOOP_CLOSURE)
+            results = {name: timed(robust_optimize, graph, config) for name, config in MODES}
+            base_time = results["gnc (GTSAM)"][1]
+            for name, (result, seconds) in results.items():
+                precision, recall, false = precision_recall(set(result.accepted), candidates, truth)
+                deviation = trajectory_deviation(result.values, reference.values, keys, 2)
+                rows.append(
+                    [
+                        case,
+                        info_name,
+                        name,
+                        f"{precision:.3f}",
+                        f"{recall:.3f}",
+                        str(false),
+                        f"{100 * deviation:.3f} %",
+                        f"{seconds:.2f} s",
+                        f"{seconds / base_time:.2f}",
+                    ]
+                )
+            pcm_only, seconds = timed(run_pcm, graph)
+            timing.append(
+                [
+                    case,
+                    info_name,
+                    str(len(candidates)),
+                    f"{seconds:.3f} s",
+                    f"{pcm_only.threshold:.3g}",
+                    f"{pcm_only.noise_scale:.3g}",
+                ]
+            )
+    table(
+        "Robust back-end on CSAIL + 250 false loop closures (128 true)",
+        [
+            "graph",
+            "information",
+            "mode",
+            "precision",
+            "recall",
+            "false accepted",
+            "vs clean trajectory",
+            "time",
+            "time / GNC",
+        ],
+        rows,
+    )
+    table(
+        "Consistency checking + maximum clique alone (PCM, auto test; target < 1 s for 400 closures)",
+        ["graph", "information", "closures", "time", "threshold", "noise scale"],
+        timing,
+    )
+    sweep = []
+    for ratio in (20.0, 30.0, 50.0, 70.0, 100.0, 200.0):
+        row = [f"{ratio:g}"]
+        for honest in cases.values():
+            for graph in (honest, uniform_information_copy(honest, LOOSE)):
+                truth = true_loop_closures(graph, truth_file)
+                result = run_pcm(graph, PcmConfig(auto_ratio=ratio))
+                p, r, _ = precision_recall(set(result.accepted), graph.edge_ids(EdgeKind.LOOP_CLOSURE), truth)
+                row.append(f"{p:.3f} / {r:.3f}")
+        sweep.append(row)
+    table(
+        "Sensitivity of the auto test to its ratio (precision / recall; default 70)",
+        ["ratio", "single honest", "single loose", "two honest", "two loose"],
+        sweep,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""The ``lamp`` command. The only place that prints, configures logging or exits."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from openlamp import __version__
+from openlamp.errors import OpenLampError
+
+app = typer.Typer(
+    name="lamp",
+    help="openlamp: multi-robot lidar SLAM for GPS-denied places (a pip-installable LAMP).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _fail(err: OpenLampError) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {err}")
+    return typer.Exit(code=1)
+
+
+@app.callback()
+def main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log what the library does.")] = False,
+) -> None:
+    """Configure logging for every command."""
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+@app.command()
+def version() -> None:
+    """Print the openlamp version."""
+    console.print(f"openlamp {__version__}")
+
+
+@app.command()
+def optimize(
+    inputs: Annotated[list[Path], typer.Argument(help="g2o file(s), read as one graph.", show_default=False)],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Where to write the optimised g2o file.")],
+    robust: Annotated[
+        str, typer.Option("--robust", help="Outlier rejection: none, pcm, gnc or pcm+gnc.")
+    ] = "pcm+gnc",
+    test: Annotated[str, typer.Option("--test", help="PCM consistency test: auto, chi2 or metric.")] = "auto",
+    init: Annotated[
+        str, typer.Option("--init", help="Start from a chordal relaxation or from the file's values (given).")
+    ] = "chordal",
+    report: Annotated[Path | None, typer.Option("--report", help="Write a JSON report here.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+) -> None:
+    """Optimise a pose graph with a robust back-end; rejected loop closures are left out of OUTPUT."""
+    from pydantic import ValidationError
+
+    from openlamp.backend.pcm import PcmConfig
+    from openlamp.backend.report import optimize_report
+    from openlamp.backend.robust import RobustConfig, robust_optimize
+    from openlamp.backend.solvers import SolverConfig
+    from openlamp.io.g2o import read_g2o, write_g2o
+
+    try:
+        config = RobustConfig(
+            mode=robust,
+            pcm=PcmConfig(test=test),
+            solver=SolverConfig(init=init),
+        )
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise _fail(OpenLampError(f"bad option {where}: {first['msg']}")) from None
+    try:
+        graph = read_g2o(*inputs)
+        with console.status("optimising") if not quiet else nullcontext() as status:
+
+            def progress(iteration: int, before: float, after: float) -> None:
+                if status is not None:
+                    status.update(f"optimising: iteration {iteration}, error {after:.6g}")
+
+            result = robust_optimize(graph, config, progress)
+        graph.update_estimates(result.values)
+        write_g2o(graph, output, result.accepted)
+        summary = optimize_report(graph, result)
+        if report is not None:
+            report.parent.mkdir(parents=True, exist_ok=True)
+            report.write_text(json.dumps(_finite(summary), indent=2) + "\n")
+    except OpenLampError as err:
+        raise _fail(err) from None
+    if not quiet:
+        _print_summary(inputs, output, summary)
+
+
+def _finite(value: Any) -> Any:
+    """Replace NaN and infinities (not JSON) by None, recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _print_summary(inputs: list[Path], output: Path, summary: dict[str, Any]) -> None:
+    table = Table(title=f"lamp optimize ({summary['mode']})", show_header=False)
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    table.add_row("input", ", ".join(str(p) for p in inputs))
+    table.add_row("nodes / edges", f"{summary['nodes']} / {summary['edges']}")
+    lc = summary["loop_closures"]
+    table.add_row(
+        "loop closures", f"{lc['total']} total, {lc['accepted']} accepted, {lc['rejected']} rejected"
+    )
+    lm = summary["landmark_edges"]
+    if lm["total"]:
+        table.add_row(
+            "landmark edges", f"{lm['total']} total, {lm['accepted']} accepted, {lm['rejected']} rejected"
+        )
+    if "pcm" in summary:
+        pcm = summary["pcm"]
+        scale = pcm["noise_scale"]
+        scale_text = f", noise scale {scale:.3g}" if isinstance(scale, float) and math.isfinite(scale) else ""
+        table.add_row("pcm", f"test {pcm['test']}, threshold {pcm['threshold']:.3g}{scale_text}")
+    table.add_row("error", f"{summary['initial_error']:.6g} -> {summary['final_error']:.6g}")
+    table.add_row("iterations", str(summary["iterations"]))
+    if "sesync_objective" in summary:
+        table.add_row("SE-Sync objective", f"{summary['sesync_objective']:.6g}")
+    table.add_row("time", f"{summary['time_s']:.2f} s")
+    table.add_row("output", str(output))
+    console.print(table)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()
