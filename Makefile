@@ -15,8 +15,16 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# Until the simulator and base station land, the main job is the robust back-end on a real two-robot
+# graph: CSAIL split into two robots plus 378 inter-robot loop closures, 250 of them false.
+DEMO_OUT ?= out/demo
+DEMO_IN := $(DATA)/outliers/CSAIL_robot1.g2o $(DATA)/outliers/CSAIL_robot2.g2o \
+	$(DATA)/outliers/CSAIL_interrobot_loop_closures_outliers.g2o
+
 demo: $(STAMP)
-	$(BIN)/lamp demo --data $(DATA)
+	@test -d $(DATA) || { echo "make demo needs the shared data folder at $(DATA) (set DATA=...)"; exit 2; }
+	$(BIN)/lamp optimize $(DEMO_IN) -o $(DEMO_OUT)/csail_two_robots.g2o \
+		--report $(DEMO_OUT)/report.json --plot $(DEMO_OUT)/csail_two_robots.png
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -63,6 +63,9 @@ def optimize(
         str, typer.Option("--init", help="Start from a chordal relaxation or from the file's values (given).")
     ] = "chordal",
     report: Annotated[Path | None, typer.Option("--report", help="Write a JSON report here.")] = None,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Save a top view with accepted/rejected closures (PNG).")
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
 ) -> None:
     """Optimise a pose graph with a robust back-end; rejected loop closures are left out of OUTPUT."""
@@ -99,10 +102,17 @@ def optimize(
         if report is not None:
             report.parent.mkdir(parents=True, exist_ok=True)
             report.write_text(json.dumps(_finite(summary), indent=2) + "\n")
+        if plot is not None:
+            from openlamp.viz.plot import plot_top_view
+
+            lc = summary["loop_closures"]
+            name = inputs[0].stem + (f" + {len(inputs) - 1} more" if len(inputs) > 1 else "")
+            title = f"{name}: {lc['accepted']} of {lc['total']} loop closures kept ({summary['mode']})"
+            plot_top_view(graph, plot, result.rejected, title)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
-        _print_summary(inputs, output, summary)
+        _print_summary(inputs, output, summary, plot)
 
 
 def _finite(value: Any) -> Any:
@@ -116,7 +126,7 @@ def _finite(value: Any) -> Any:
     return value
 
 
-def _print_summary(inputs: list[Path], output: Path, summary: dict[str, Any]) -> None:
+def _print_summary(inputs: list[Path], output: Path, summary: dict[str, Any], plot: Path | None) -> None:
     table = Table(title=f"lamp optimize ({summary['mode']})", show_header=False)
     table.add_column("what", style="bold")
     table.add_column("value")
@@ -142,6 +152,8 @@ def _print_summary(inputs: list[Path], output: Path, summary: dict[str, Any]) ->
         table.add_row("SE-Sync objective", f"{summary['sesync_objective']:.6g}")
     table.add_row("time", f"{summary['time_s']:.2f} s")
     table.add_row("output", str(output))
+    if plot is not None:
+        table.add_row("plot", str(plot))
     console.print(table)
 
 

@@ -1,0 +1,1 @@
+"""Viewers and report figures (matplotlib is imported only inside the functions that need it)."""

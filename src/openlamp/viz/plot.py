@@ -1,0 +1,89 @@
+"""Report figures of pose graphs with matplotlib."""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from openlamp.core.geometry import translation_of
+from openlamp.core.graph import EdgeKind, PoseGraph
+from openlamp.core.keys import format_key
+
+_CANDIDATES = (EdgeKind.LOOP_CLOSURE, EdgeKind.LANDMARK)
+
+
+def plot_top_view(
+    graph: PoseGraph,
+    path: str | Path,
+    rejected: Collection[int] = (),
+    title: str = "",
+) -> Path:
+    """Save a top view of the graph's trajectories with accepted and rejected loop closures as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
+    trajectories = graph.trajectories()
+    # Landmarks (points) are drawn at their position; trajectories are the pose nodes.
+    position = {
+        n.key: (
+            translation_of(n.estimate) if isinstance(n.estimate, gtsam.Pose2 | gtsam.Pose3) else n.estimate
+        )[:2]
+        for n in graph.nodes()
+    }
+    colours = plt.get_cmap("tab10")
+    members: dict[int, list[int]] = {}
+    for key, label in trajectories.items():
+        members.setdefault(label, []).append(key)
+    for i, (label, keys) in enumerate(sorted(members.items())):
+        xy = np.array([position[k] for k in keys])
+        ax.plot(
+            xy[:, 0], xy[:, 1], "-", lw=1.2, color=colours(i % 10), label=f"trajectory {format_key(label)}"
+        )
+    segments: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    rejected_set = set(rejected)
+    for edge_id in graph.edge_ids(*_CANDIDATES):
+        a, b = graph.edge(edge_id).keys
+        if a in position and b in position:
+            segments[edge_id not in rejected_set].append(np.array([position[a], position[b]]))
+    if segments[False]:
+        ax.add_collection(
+            LineCollection(
+                segments[False],
+                colors="tab:red",
+                linewidths=0.5,
+                alpha=0.35,
+                linestyles="dashed",
+                label=f"rejected ({len(segments[False])})",
+            )
+        )
+    if segments[True]:
+        ax.add_collection(
+            LineCollection(
+                segments[True],
+                colors="tab:green",
+                linewidths=0.8,
+                alpha=0.9,
+                label=f"accepted loop closures ({len(segments[True])})",
+            )
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
