@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 EXACT_MAX_VERTICES = 5000
 EXPANSION_BUDGET = 200_000
@@ -61,14 +62,33 @@ def core_numbers(adj: Sequence[int]) -> list[int]:
 
 
 def greedy_clique(adj: Sequence[int], candidates: int | None = None) -> list[int]:
-    """Return a clique grown greedily, highest-degree vertex first, within ``candidates``."""
+    """Return a clique grown greedily in order of degree within ``candidates`` (one pass)."""
     pool = ((1 << len(adj)) - 1) if candidates is None else candidates
     clique: list[int] = []
-    while pool:
-        v = max(_bits(pool), key=lambda u: (adj[u] & pool).bit_count())
-        clique.append(v)
-        pool &= adj[v]
+    for v in sorted(_bits(pool), key=lambda u: -(adj[u] & pool).bit_count()):
+        if pool >> v & 1:
+            clique.append(v)
+            pool &= adj[v]
     return clique
+
+
+def _colour_order(adj: Sequence[int], p: int) -> tuple[list[int], list[int]]:
+    """Greedy colouring of ``p``: vertices in colour order, with their colour (an upper bound)."""
+    order: list[int] = []
+    colours: list[int] = []
+    colour = 0
+    uncoloured = p
+    while uncoloured:
+        colour += 1
+        q = uncoloured
+        while q:
+            low = q & -q
+            v = low.bit_length() - 1
+            q &= ~adj[v] & ~low
+            uncoloured &= ~low
+            order.append(v)
+            colours.append(colour)
+    return order, colours
 
 
 def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: int = 0) -> CliqueResult:
@@ -87,51 +107,50 @@ def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: i
     best_size = max(len(best), lower_bound)
     if pool.bit_count() > EXACT_MAX_VERTICES:
         return CliqueResult(tuple(sorted(best)), False)
-    core = core_numbers([a & pool for a in adj])
-    pool = sum(1 << v for v in _bits(pool) if core[v] + 1 > best_size)
-    state = {"expansions": 0, "exact": True}
     found: list[list[int]] = [best]
+    order, colours = _colour_order(adj, pool)
+    if colours and colours[-1] <= best_size:
+        return CliqueResult(tuple(sorted(best)), True)  # the greedy clique meets the colour bound
+    core = core_numbers([adj[v] & pool if pool >> v & 1 else 0 for v in range(n)])
+    pool = sum(1 << v for v in _bits(pool) if core[v] + 1 > best_size)
 
-    def colour_order(p: int) -> tuple[list[int], list[int]]:
-        order: list[int] = []
-        colours: list[int] = []
-        colour = 0
-        uncoloured = p
-        while uncoloured:
-            colour += 1
-            q = uncoloured
-            while q:
-                low = q & -q
-                v = low.bit_length() - 1
-                q &= ~adj[v] & ~low
-                uncoloured &= ~low
-                order.append(v)
-                colours.append(colour)
-        return order, colours
-
-    def expand(clique: list[int], p: int) -> None:
-        nonlocal best_size
-        state["expansions"] += 1
-        if state["expansions"] > EXPANSION_BUDGET:
-            state["exact"] = False
-            return
-        order, colours = colour_order(p)
-        for i in range(len(order) - 1, -1, -1):
-            if len(clique) + colours[i] <= best_size or not state["exact"]:
-                return
-            v = order[i]
-            clique.append(v)
-            sub = p & adj[v]
-            if sub:
-                expand(clique, sub)
-            elif len(clique) > best_size:
-                best_size = len(clique)
-                found[0] = list(clique)
-            clique.pop()
-            p &= ~(1 << v)
-
-    expand([], pool)
-    return CliqueResult(tuple(sorted(found[0])), bool(state["exact"]))
+    # Depth-first search with an explicit stack: cliques of thousands of vertices occur (every loop
+    # closure of a clean graph agrees with every other), deeper than Python's recursion allows.
+    # A frame is [candidates, vertex order, colours, next position]; each frame but the root was
+    # entered by adding one vertex to ``clique``.
+    clique: list[int] = []
+    order, colours = _colour_order(adj, pool)
+    stack: list[list[Any]] = [[pool, order, colours, len(order) - 1]]
+    expansions = 0
+    exact = True
+    while stack:
+        frame = stack[-1]
+        p, order, colours, i = frame
+        if i < 0 or len(clique) + colours[i] <= best_size:
+            stack.pop()
+            if stack:
+                v = clique.pop()
+                stack[-1][0] &= ~(1 << v)
+                stack[-1][3] -= 1
+            continue
+        v = order[i]
+        sub = p & adj[v]
+        clique.append(v)
+        if sub:
+            expansions += 1
+            if expansions > EXPANSION_BUDGET:
+                exact = False
+                break
+            sub_order, sub_colours = _colour_order(adj, sub)
+            stack.append([sub, sub_order, sub_colours, len(sub_order) - 1])
+            continue
+        if len(clique) > best_size:
+            best_size = len(clique)
+            found[0] = list(clique)
+        clique.pop()
+        frame[0] &= ~(1 << v)
+        frame[3] -= 1
+    return CliqueResult(tuple(sorted(found[0])), exact)
 
 
 class IncrementalClique:
@@ -146,6 +165,7 @@ class IncrementalClique:
         self.adj: list[int] = []
         self.best: tuple[int, ...] = ()
         self.exact = True
+        self._ineligible = 0  # bitset of vertices that may never join a clique
 
     def __len__(self) -> int:
         return len(self.adj)
@@ -161,12 +181,13 @@ class IncrementalClique:
             if not 0 <= u < v:
                 raise ValueError(f"neighbour {u} of new vertex {v} does not exist")
             mask |= 1 << u
-            self.adj[u] |= 1 << v
+        mask &= ~self._ineligible
         if not eligible:
-            for u in _bits(mask):
-                self.adj[u] &= ~(1 << v)
+            self._ineligible |= 1 << v
             self.adj.append(0)
             return v
+        for u in _bits(mask):
+            self.adj[u] |= 1 << v
         self.adj.append(mask)
         result = (
             max_clique(self.adj, mask, lower_bound=len(self.best) - 1) if mask else CliqueResult((), True)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from functools import partial
 
 import gtsam
 import numpy as np
@@ -19,35 +18,29 @@ from openlamp.errors import GraphError
 ANCHOR_SIGMA = 1e-6
 
 
-def _relative_point_error(
-    measured: FloatArray, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[FloatArray] | None
-) -> FloatArray:
-    """Error of a point seen from a pose: ``T_world_pose^-1 * p_world - measured``."""
-    pose_key, point_key = this.keys()
-    pose = values.atPose3(pose_key)
-    point = values.atPoint3(point_key)
-    h_pose = np.zeros((3, 6), order="F")
-    h_point = np.zeros((3, 3), order="F")
-    local = pose.transformTo(point, h_pose, h_point)
-    if jacobians is not None:
-        jacobians[0] = h_pose
-        jacobians[1] = h_point
-    return np.asarray(local, dtype=float) - measured
+def bearing_range_information(relative: FloatArray, information: FloatArray) -> FloatArray:
+    """Turn the information of a relative position into that of GTSAM's (bearing, range) error.
+
+    A point seen from a pose is written as a native ``BearingRangeFactor3D`` (GNC cannot use
+    Python factors). With bearing ``b``, range ``r`` and ``B`` the tangent basis of ``b``, the
+    first-order map from position to (bearing, range) is ``J = [B^T (I - b b^T) / r; b^T]``.
+    """
+    r = float(np.linalg.norm(relative))
+    if r < 1e-9:
+        raise GraphError("a relative position of zero length has no bearing")
+    b = relative / r
+    basis = np.asarray(gtsam.Unit3(b).basis(), dtype=float)
+    jac = np.vstack([basis.T @ (np.eye(3) - np.outer(b, b)) / r, b[None, :]])
+    jac_inv = np.linalg.inv(jac)
+    out = jac_inv.T @ information @ jac_inv
+    return np.asarray(0.5 * (out + out.T), dtype=float)
 
 
-def _position_error_2d(
-    measured: FloatArray, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[FloatArray] | None
-) -> FloatArray:
-    """Error of a planar position fix: ``t_world_pose - measured``."""
-    pose = values.atPose2(this.keys()[0])
-    if jacobians is not None:
-        c, s = np.cos(pose.theta()), np.sin(pose.theta())
-        jacobians[0] = np.array([[c, -s, 0.0], [s, c, 0.0]])
-    return np.array([pose.x(), pose.y()]) - measured
+def edge_factor(edge: Edge, pose_dim: int = 3) -> gtsam.NonlinearFactor:
+    """Return the GTSAM factor of one edge of a graph of SE(``pose_dim``) poses.
 
-
-def edge_factor(edge: Edge) -> gtsam.NonlinearFactor:
-    """Return the GTSAM factor of one edge."""
+    Every factor is a native GTSAM one, so that GNC can clone it.
+    """
     model = noise_model(edge.information)
     meas = edge.measurement
     keys = edge.keys
@@ -60,20 +53,28 @@ def edge_factor(edge: Edge) -> gtsam.NonlinearFactor:
             return gtsam.PriorFactorPose3(keys[0], meas, model)
         return gtsam.BetweenFactorPose3(keys[0], keys[1], meas, model)
     vec = np.asarray(meas, dtype=float).reshape(-1)
-    if edge.kind == EdgeKind.UWB_RANGE:
-        return gtsam.RangeFactor3D(keys[0], keys[1], float(vec[0]), model)
-    if edge.kind == EdgeKind.ATTITUDE:
-        # Measured: the gravity direction ("down" in the world, nZ) as seen in the body frame.
-        return gtsam.AttitudeFactorPose3(
-            keys[0], gtsam.Unit3(vec), model, gtsam.Unit3(np.array([0.0, 0.0, -1.0]))
-        )
-    if edge.kind == EdgeKind.POSITION_FIX:
-        if vec.size == 2:
-            return gtsam.CustomFactor(model, [keys[0]], partial(_position_error_2d, vec))
+    kind = edge.kind
+    if kind == EdgeKind.POSITION_FIX and vec.size == 2:
+        return gtsam.PoseTranslationPrior2D(keys[0], vec, model)
+    if kind == EdgeKind.POSITION_FIX and vec.size == 3:
         return gtsam.GPSFactor(keys[0], vec, model)
-    if edge.kind in (EdgeKind.LANDMARK, EdgeKind.UWB_DROP) and vec.size == 3:
-        return gtsam.CustomFactor(model, list(keys), partial(_relative_point_error, vec))
-    raise GraphError(f"{edge!r}: no factor for a {edge.kind.value} edge with a {vec.size}-vector measurement")
+    if kind == EdgeKind.UWB_RANGE and vec.size == 1:
+        factory = gtsam.RangeFactor2D if pose_dim == 2 else gtsam.RangeFactor3D
+        return factory(keys[0], keys[1], float(vec[0]), model)
+    if pose_dim == 2:
+        raise GraphError(f"{edge!r}: a {kind.value} edge needs an SE(3) graph, this one is planar")
+    if kind == EdgeKind.ATTITUDE and vec.size == 3:
+        # Measured: the world's "down" as seen in the body frame (an IMU at rest).
+        return gtsam.AttitudeFactorPose3(
+            keys[0], gtsam.Unit3(np.array([0.0, 0.0, -1.0])), model, gtsam.Unit3(vec)
+        )
+    if kind in (EdgeKind.LANDMARK, EdgeKind.UWB_DROP) and vec.size == 3:
+        info = bearing_range_information(vec, edge.information)
+        br_model = gtsam.noiseModel.Gaussian.Information(info)
+        return gtsam.BearingRangeFactor3D(
+            keys[0], keys[1], gtsam.Unit3(vec), float(np.linalg.norm(vec)), br_model
+        )
+    raise GraphError(f"{edge!r}: no factor for a {kind.value} edge with a {vec.size}-vector measurement")
 
 
 @dataclass(frozen=True)
@@ -127,13 +128,18 @@ def build_problem(
     factors = gtsam.NonlinearFactorGraph()
     owners: list[int] = []
     for edge_id in ids:
-        factors.add(edge_factor(graph.edge(edge_id)))
+        factors.add(edge_factor(graph.edge(edge_id), graph.pose_dim or 3))
         owners.append(edge_id)
     values = graph.values() if initial is None else initial
     if anchor:
-        absolute = {graph.edge(i).keys[0] for i in ids if len(graph.edge(i).keys) == 1}
+        # Only a full prior, or position fixes on enough nodes, fixes the gauge; attitude alone
+        # leaves position and heading free.
+        priors = {graph.edge(i).keys[0] for i in ids if graph.edge(i).kind == EdgeKind.PRIOR}
+        fixes = {graph.edge(i).keys[0] for i in ids if graph.edge(i).kind == EdgeKind.POSITION_FIX}
+        needed_fixes = 2 if graph.pose_dim == 2 else 3
         for component in connected_components(graph, ids):
-            if absolute.intersection(component):
+            members = set(component)
+            if priors & members or len(fixes & members) >= needed_fixes:
                 continue
             root = next((k for k in component if _is_pose(graph, k)), None)
             if root is None:

@@ -56,6 +56,7 @@ TestKind = Literal["auto", "chi2", "metric"]
 IndexArray = NDArray[np.intp]
 CANDIDATE_KINDS = frozenset({EdgeKind.LOOP_CLOSURE, EdgeKind.LANDMARK})
 _CHUNK = 20_000
+_MAX_MEASURE_ROUNDS = 6
 
 
 class PcmConfig(BaseModel):
@@ -68,6 +69,8 @@ class PcmConfig(BaseModel):
     """Chi-square quantile of the ``chi2`` test (and of ``auto`` when it cannot measure)."""
     auto_ratio: float = Field(70.0, gt=1.0)
     """``auto`` accepts cycles up to this many times the core's median squared distance."""
+    auto_agreement: float = Field(0.99, gt=0.5, le=1.0)
+    """``auto`` also keeps a chi-square-consistent closure that agrees with this share of its clique."""
     odometry_check: bool = True
     metric_translation_m: float = Field(0.05, gt=0)
     """Kimera-RPGO's bound on the cycle's translation error per node."""
@@ -120,6 +123,21 @@ class _Group:
     metric_ok: FloatArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
     clique: IncrementalClique = field(default_factory=IncrementalClique)
     measured_size: int = 0
+    _arrays: dict[str, Any] | None = None
+
+    def arrays(self) -> dict[str, Any]:
+        """Return the closures' fields as arrays (cached until the group grows)."""
+        if self._arrays is None or len(self._arrays["pos_a"]) != len(self.closures):
+            cl = self.closures
+            self._arrays = {
+                "chain_a": np.array([c.chain_a for c in cl], dtype=np.intp),
+                "chain_b": np.array([c.chain_b for c in cl], dtype=np.intp),
+                "pos_a": np.array([c.pos_a for c in cl], dtype=np.intp),
+                "pos_b": np.array([c.pos_b for c in cl], dtype=np.intp),
+                "z": np.stack([c.z for c in cl]),
+                "cov": np.stack([c.cov for c in cl]),
+            }
+        return self._arrays
 
 
 @dataclass(frozen=True)
@@ -320,39 +338,42 @@ class PairwiseConsistency:
     # ---- statistics ------------------------------------------------------------------------------
     def _cycle(
         self, group: _Group, rows: IndexArray, cols: IndexArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Cycle transforms, covariances, node counts and checkability of pairs (p=rows, q=cols)."""
-        cl = group.closures
-        p_chain_a = np.array([cl[p].chain_a for p in rows])
-        p_chain_b = np.array([cl[p].chain_b for p in rows])
-        checkable = (p_chain_a == np.array([cl[q].chain_a for q in cols])) & (
-            p_chain_b == np.array([cl[q].chain_b for q in cols])
-        )
-        i = np.array([cl[p].pos_a for p in rows])
-        j = np.array([cl[p].pos_b for p in rows])
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Cycle transforms, the odometry and loop-closure parts of their covariances, node counts
+        and checkability, for pairs (p=rows, q=cols)."""
+        arr = group.arrays()
+        p_chain_a: IndexArray = arr["chain_a"][rows]
+        p_chain_b: IndexArray = arr["chain_b"][rows]
+        checkable = (p_chain_a == arr["chain_a"][cols]) & (p_chain_b == arr["chain_b"][cols])
+        i: IndexArray = arr["pos_a"][rows]
+        j: IndexArray = arr["pos_b"][rows]
         # Pairs that share no trajectory (two robots seeing one landmark) close no cycle.
-        k = np.where(checkable, [cl[q].pos_a for q in cols], i)
-        l_ = np.where(checkable, [cl[q].pos_b for q in cols], j)
+        k = np.where(checkable, arr["pos_a"][cols], i).astype(np.intp)
+        l_ = np.where(checkable, arr["pos_b"][cols], j).astype(np.intp)
         x1, s1 = self._along(p_chain_a, i, k)
         x3, s3 = self._along(p_chain_b, l_, j)
-        zq = np.stack([cl[q].z for q in cols])
-        zp = np.stack([cl[p].z for p in rows])
+        zq, zp = arr["z"][cols], arr["z"][rows]
         x4 = lie.inverse(zp)
         tail3 = x3 @ x4
         tail2 = zq @ tail3
         cycle = x1 @ tail2
-        cov = (
-            _sandwich(lie.adjoint(lie.inverse(tail2)), s1)
-            + _sandwich(lie.adjoint(lie.inverse(tail3)), np.stack([cl[q].cov for q in cols]))
-            + _sandwich(lie.adjoint(zp), s3)  # Ad(x4)^-1 = Ad(zp)
-            + _sandwich(lie.adjoint(zp), np.stack([cl[p].cov for p in rows]))
+        ad_zp = lie.adjoint(zp)  # = Ad(x4)^-1
+        odometry = _sandwich(lie.adjoint(lie.inverse(tail2)), s1) + _sandwich(ad_zp, s3)
+        closures = _sandwich(lie.adjoint(lie.inverse(tail3)), arr["cov"][cols]) + _sandwich(
+            ad_zp, arr["cov"][rows]
         )
         nodes = (np.abs(i - k) + np.abs(j - l_) + 2).astype(float)
-        return cycle, cov, nodes, checkable
+        return cycle, odometry, closures, nodes, checkable
 
     def _pair_stats(self, group: _Group, rows: IndexArray, cols: IndexArray) -> tuple[FloatArray, FloatArray]:
-        cycle, cov, nodes, checkable = self._cycle(group, rows, cols)
-        d2 = _mahalanobis(lie.log(cycle), cov)
+        cycle, odometry, closures, nodes, checkable = self._cycle(group, rows, cols)
+        # The first-order distance of a cycle depends a little on where the cycle starts; the
+        # mean of both starts makes the decision independent of the order of the closures.
+        back, odometry_b, closures_b, _, _ = self._cycle(group, cols, rows)
+        d2 = 0.5 * (
+            _mahalanobis(lie.log(cycle), odometry + closures)
+            + _mahalanobis(lie.log(back), odometry_b + closures_b)
+        )
         metric = self._metric(cycle, nodes)
         return np.where(checkable, d2, 0.0), np.where(checkable, metric, True)
 
@@ -385,21 +406,27 @@ class PairwiseConsistency:
             return np.asarray(group.metric_ok[idx], dtype=bool)
         return np.asarray(group.d2[idx] <= self._threshold, dtype=bool)
 
-    def _odometry_ok(self, edge_id: int, metric: bool = False) -> bool:
+    def _odometry_ok(self, edge_id: int, metric: bool = False, threshold: float | None = None) -> bool:
         if not self.config.odometry_check or edge_id not in self._odometry_d2:
             return True
         if metric or self.config.test == "metric":
             return self._odometry_metric[edge_id]
-        return self._odometry_d2[edge_id] <= self._threshold
+        return self._odometry_d2[edge_id] <= (self._threshold if threshold is None else threshold)
 
-    def _usable(self, group: _Group, idx: int, metric: bool = False) -> bool:
+    def _usable(self, group: _Group, idx: int, metric: bool = False, threshold: float | None = None) -> bool:
         edge_id = group.closures[idx].edge_id
-        return edge_id not in self._excluded and self._odometry_ok(edge_id, metric)
+        return edge_id not in self._excluded and self._odometry_ok(edge_id, metric, threshold)
 
-    def _best_clique(self, group: _Group, metric: bool = False) -> IncrementalClique:
+    def _best_clique(
+        self, group: _Group, metric: bool = False, threshold: float | None = None
+    ) -> IncrementalClique:
+        """Maximum clique of a group under the metric test or a squared-distance threshold."""
         n = len(group.closures)
-        usable = np.array([self._usable(group, i, metric) for i in range(n)], dtype=bool)
-        consistent = np.asarray(group.metric_ok, dtype=bool) if metric else self._consistent(group)
+        usable = np.array([self._usable(group, i, metric, threshold) for i in range(n)], dtype=bool)
+        if metric or self.config.test == "metric":
+            consistent = np.asarray(group.metric_ok, dtype=bool)
+        else:
+            consistent = group.d2 <= (self._threshold if threshold is None else threshold)
         consistent = consistent & usable[:, None] & usable[None, :]
         clique = IncrementalClique()
         clique.adj = [_bitset(np.flatnonzero(consistent[i])) for i in range(n)]
@@ -408,6 +435,27 @@ class PairwiseConsistency:
 
     def _rebuild_clique(self, group: _Group) -> None:
         group.clique = self._best_clique(group)
+
+    def _admit_agreeing(self, group: _Group) -> None:
+        """Add to the ``auto`` clique the chi-square members that agree with nearly all of it.
+
+        A graph whose covariances are honest but uneven (odometry far more conservative than the
+        closures, as in intel.g2o) spreads its true cycles over decades of squared distance, wider
+        than one measured scale admits. Such a closure is in the chi-square clique and consistent,
+        at the measured threshold, with at least ``auto_agreement`` of the measured clique. A false
+        closure that only loose covariances let into the chi-square clique agrees with few.
+        """
+        core = np.array(group.clique.best, dtype=np.intp)
+        if core.size < 2:
+            return
+        wide = self._best_clique(group, threshold=max(self._chi2, self._threshold)).best
+        extra = np.array(sorted(set(wide) - set(core.tolist())), dtype=np.intp)
+        if extra.size == 0:
+            return
+        agree = np.mean(group.d2[np.ix_(extra, core)] <= self._threshold, axis=1)
+        admitted = extra[agree >= self.config.auto_agreement]
+        if admitted.size:
+            group.clique.best = tuple(sorted({*core.tolist(), *admitted.tolist()}))
 
     def _reason(self, group: _Group, idx: int, members: set[int]) -> str:
         edge_id = group.closures[idx].edge_id
@@ -429,33 +477,48 @@ class PairwiseConsistency:
 
     # ---- noise scale -----------------------------------------------------------------------------
     def _measure_noise(self) -> None:
-        """Measure the real noise scale on the metric cores and set the ``auto`` threshold."""
-        samples: list[FloatArray] = []
+        """Measure the real noise scale and set the ``auto`` threshold.
+
+        The metric cores give a first, covariance-free sample of consistent cycles. Because the
+        metric bounds are strict, that sample misses the wider half of a graph's true closures, so
+        the measurement is repeated on the cliques it admits until the median stops growing.
+        """
         for group in self._groups.values():
             group.measured_size = len(group.closures)
-            if len(group.closures) < 2:
-                continue
-            core = np.array(self._best_clique(group, metric=True).best, dtype=int)
-            if core.size >= 2:
-                sub = group.d2[np.ix_(core, core)]
-                values = sub[np.triu_indices(core.size, 1)]
-                samples.append(values[values > 0])  # 0 marks pairs that close no cycle
-        values = np.concatenate(samples) if samples else np.zeros(0)
+        cores = {g.name: self._best_clique(g, metric=True).best for g in self._groups.values()}
+        values = self._core_values(cores)
         if values.size < self.config.min_calibration_pairs:
             log.info("pcm auto: %d consistent pairs are too few to measure; using chi2", values.size)
             self._threshold, self._noise_scale = self._chi2, float("nan")
-        else:
-            median = float(np.median(values))
-            self._noise_scale = median / float(chi2_dist.median(self._k))
+            for group in self._groups.values():
+                self._rebuild_clique(group)
+            return
+        median = float(np.median(values))
+        for _ in range(_MAX_MEASURE_ROUNDS):
             self._threshold = self.config.auto_ratio * median
-            log.info(
-                "pcm auto: noise scale %.3g from %d pairs, threshold %.3g",
-                self._noise_scale,
-                values.size,
-                self._threshold,
+            for group in self._groups.values():
+                self._rebuild_clique(group)
+            grown = float(
+                np.median(self._core_values({g.name: g.clique.best for g in self._groups.values()}))
             )
+            if grown <= median * 1.05:
+                break
+            median = grown
         for group in self._groups.values():
-            self._rebuild_clique(group)
+            self._admit_agreeing(group)
+        self._noise_scale = median / float(chi2_dist.median(self._k))
+        log.info("pcm auto: noise scale %.3g, threshold %.3g", self._noise_scale, self._threshold)
+
+    def _core_values(self, cores: dict[str, tuple[int, ...]]) -> FloatArray:
+        """Squared distances of the checkable pairs within each group's core."""
+        samples = [np.zeros(0)]
+        for name, members in cores.items():
+            core = np.array(members, dtype=int)
+            if core.size >= 2:
+                sub = self._groups[name].d2[np.ix_(core, core)]
+                values = sub[np.triu_indices(core.size, 1)]
+                samples.append(values[values > 0])  # 0 marks pairs that close no cycle
+        return np.concatenate(samples)
 
 
 def _edge_cov(information: FloatArray) -> FloatArray:

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.backend.factors import Problem, anchor_factor, build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
-from openlamp.core.graph import PoseGraph
+from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.errors import SolverError
 
 log = logging.getLogger(__name__)
@@ -133,11 +133,11 @@ class IncrementalSolver:
             for key in edge.keys:
                 if key not in self._known:
                     self._insert(values, key)
-            factors.add(edge_factor(edge))
+            factors.add(edge_factor(edge, self._graph.pose_dim or 3))
         self._next_edge = len(edges)
         if not self._anchored and self._known:
             # One anchor on the first pose fixes the gauge unless the data has an absolute factor.
-            if not any(len(e.keys) == 1 for e in edges):
+            if not any(e.kind == EdgeKind.PRIOR for e in edges):
                 first = next(k for k in self._graph.keys() if k in self._known)
                 factors.add(anchor_factor(first, self._graph.estimate(first)))  # type: ignore[arg-type]
             self._anchored = True

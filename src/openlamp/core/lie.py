@@ -80,9 +80,11 @@ def _log3(t: FloatArray) -> FloatArray:
     omega = Rotation.from_matrix(t[:, :3, :3]).as_rotvec()
     theta = np.linalg.norm(omega, axis=-1)
     w = _skew(omega)
-    small = theta < 1e-6
+    # The closed form cancels badly for small angles: below 1e-2 rad its series is exact to 1e-16.
+    small = theta < 1e-2
     safe = np.where(small, 1.0, theta)
-    coef = np.where(small, 1.0 / 12.0, (1.0 - safe * np.sin(safe) / (2.0 * (1.0 - np.cos(safe)))) / safe**2)
+    series = 1.0 / 12.0 + theta**2 / 720.0 + theta**4 / 30240.0
+    coef = np.where(small, series, (1.0 - safe * np.sin(safe) / (2.0 * (1.0 - np.cos(safe)))) / safe**2)
     v_inv = np.eye(3) - 0.5 * w + coef[:, None, None] * (w @ w)
     v = np.einsum("nab,nb->na", v_inv, t[:, :3, 3])
     return np.concatenate([omega, v], axis=-1)
