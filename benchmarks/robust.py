@@ -5,7 +5,8 @@ copy whose every information matrix is one loose uniform value, it prints precis
 false accepted closures of every mode (none, PCM with each test, GTSAM's GNC, PCM+GNC), the
 deviation of the trajectory from the clean solution, and times as ratios to the GNC baseline
 measured in the same run. It then times consistency checking plus clique alone for the ~400
-closures, and sweeps the ``auto`` test's ratio to show how sensitive it is.
+closures, sweeps the ``auto`` test's ratio to show how sensitive it is, and counts what PCM keeps on
+graphs that have no false closures at all (CSAIL, MIT, intel, M3500).
 
 Run: .venv/bin/python benchmarks/robust.py
 """
@@ -122,6 +123,21 @@ def main() -> None:
         "Sensitivity of the auto test to its ratio (precision / recall; default 70)",
         ["ratio", "single honest", "single loose", "two honest", "two loose"],
         sweep,
+    )
+    # What rejection costs on graphs without false closures: every closure should survive.
+    clean_rows = []
+    for name in ("CSAIL", "MIT", "intel", "M3500"):
+        graph = read_g2o(require_data() / "posegraphs" / f"{name}.g2o")
+        row = [name, str(len(graph.edge_ids(EdgeKind.LOOP_CLOSURE)))]
+        for copy in (graph, uniform_information_copy(graph, LOOSE)):
+            for test in ("chi2", "auto"):
+                result, seconds = timed(run_pcm, copy, PcmConfig(test=test))
+                row.append(f"{len(result.accepted)} ({seconds:.1f} s)")
+        clean_rows.append(row)
+    table(
+        "Graphs without false closures: closures kept by PCM",
+        ["graph", "closures", "honest chi2", "honest auto", "loose chi2", "loose auto"],
+        clean_rows,
     )
 
 

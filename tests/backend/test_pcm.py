@@ -338,11 +338,10 @@ def test_pcm_rejects_the_corrupted_sighting_of_a_landmark_and_keeps_the_others(t
     assert result.rejected[sightings[CORRUPTED]].startswith("pcm: not in the largest consistent set")
 
 
-def test_pcm_leaves_point_landmark_sightings_out_of_its_decision() -> None:
-    # Only pose measurements are PCM candidates: a 3-vector sighting is neither accepted nor rejected,
-    # so a 3 m corrupted point sighting passes PCM unchecked (see test_robust.py for what that means).
-    graph, _ = landmark_graph(point=True)
-    result = run_pcm(graph)
-    assert result.accepted == frozenset()
-    assert result.rejected == {}
-    assert result.groups == {}
+def test_pcm_rejects_the_corrupted_sighting_of_a_point_landmark_and_keeps_the_others() -> None:
+    graph, sightings = landmark_graph(point=True)
+    for test in ("auto", "chi2", "metric"):
+        result = run_pcm(graph, PcmConfig(test=test))  # type: ignore[arg-type]
+        assert set(result.groups) == {"landmark u0"}
+        assert result.accepted == {sightings[i] for i in SIGHTINGS if i != CORRUPTED}, test
+        assert set(result.rejected) == {sightings[CORRUPTED]}

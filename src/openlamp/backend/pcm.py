@@ -113,6 +113,7 @@ class _Closure:
     pos_b: int
     z: FloatArray  # homogeneous T_a_b
     cov: FloatArray  # of z, right perturbation, GTSAM tangent order
+    point: bool = False  # a point landmark sighting: only z's translation is measured
 
 
 @dataclass
@@ -197,7 +198,9 @@ class PairwiseConsistency:
         fresh: dict[str, list[_Closure]] = {}
         for edge_id in new:
             edge = edges[edge_id]
-            if edge.kind in CANDIDATE_KINDS and isinstance(edge.measurement, gtsam.Pose2 | gtsam.Pose3):
+            if edge.kind in CANDIDATE_KINDS and (
+                isinstance(edge.measurement, gtsam.Pose2 | gtsam.Pose3) or self._is_point_sighting(edge)
+            ):
                 name, closure = self._prepare(edge_id, edge)
                 fresh.setdefault(name, []).append(closure)
         for name, closures in fresh.items():
@@ -288,8 +291,25 @@ class PairwiseConsistency:
         return rel, cov
 
     # ---- candidates ------------------------------------------------------------------------------
+    def _is_point_sighting(self, edge: Edge) -> bool:
+        return (
+            edge.kind == EdgeKind.LANDMARK
+            and not self._planar
+            and np.asarray(edge.measurement).size == 3
+            and is_landmark(edge.keys[1])
+        )
+
     def _prepare(self, edge_id: int, edge: Edge) -> tuple[str, _Closure]:
         a, b = edge.keys
+        if self._is_point_sighting(edge):
+            # A point seen from a pose: kept as a pose with no rotation and its position
+            # covariance in the translation block; only positions are compared (see _point_stats).
+            z = np.eye(4)
+            z[:3, 3] = np.asarray(edge.measurement, dtype=float)
+            cov = np.zeros((6, 6))
+            cov[3:, 3:] = _edge_cov(edge.information)
+            (ca, pa), (cb, pb) = self._locate(a), self._locate(b)
+            return f"landmark {format_key(b)}", _Closure(edge_id, ca, pa, cb, pb, z, cov, point=True)
         z = np.asarray(edge.measurement.matrix(), dtype=float)  # type: ignore[union-attr]
         cov = _edge_cov(edge.information)
         if edge.kind == EdgeKind.LANDMARK:
@@ -365,7 +385,33 @@ class PairwiseConsistency:
         nodes = (np.abs(i - k) + np.abs(j - l_) + 2).astype(float)
         return cycle, odometry, closures, nodes, checkable
 
+    def _point_stats(
+        self, group: _Group, rows: IndexArray, cols: IndexArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Two sightings of one point from one trajectory: ``T_i_k p_k`` must equal ``p_i``."""
+        arr = group.arrays()
+        chains = arr["chain_a"][rows]
+        checkable = chains == arr["chain_a"][cols]
+        i = arr["pos_a"][rows]
+        k = np.where(checkable, arr["pos_a"][cols], i).astype(np.intp)
+        x, cov_x = self._along(chains, i, k)
+        rot = x[:, :3, :3]
+        p_i, p_k = arr["z"][rows][:, :3, 3], arr["z"][cols][:, :3, 3]
+        seen_k = np.einsum("nab,nb->na", rot, p_k)
+        err = x[:, :3, 3] + seen_k - p_i
+        # Right perturbation [w, v] of T_i_k moves R p + t by R (-[p]x w + v).
+        jac = np.concatenate([-rot @ lie.skew(p_k), rot], axis=2)
+        cov = (
+            _sandwich(jac, cov_x) + _sandwich(rot, arr["cov"][cols][:, 3:, 3:]) + arr["cov"][rows][:, 3:, 3:]
+        )
+        d2 = _mahalanobis(err, cov)
+        nodes = np.abs(i - k) + 2.0
+        metric = np.linalg.norm(err, axis=1) / nodes < self.config.metric_translation_m
+        return np.where(checkable, d2, 0.0), np.where(checkable, metric, True)
+
     def _pair_stats(self, group: _Group, rows: IndexArray, cols: IndexArray) -> tuple[FloatArray, FloatArray]:
+        if group.closures[0].point:
+            return self._point_stats(group, rows, cols)
         cycle, odometry, closures, nodes, checkable = self._cycle(group, rows, cols)
         # The first-order distance of a cycle depends a little on where the cycle starts; the
         # mean of both starts makes the decision independent of the order of the closures.

@@ -30,7 +30,8 @@ def tangent_size(t: FloatArray) -> int:
     return 3 if t.shape[-1] == 3 else 6
 
 
-def _skew(v: FloatArray) -> FloatArray:
+def skew(v: FloatArray) -> FloatArray:
+    """Return the skew-symmetric (cross-product) matrices of a stack of 3-vectors."""
     out = np.zeros((*v.shape[:-1], 3, 3))
     out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
     out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
@@ -51,7 +52,7 @@ def adjoint(t: FloatArray) -> FloatArray:
     out = np.zeros((*t.shape[:-2], 6, 6))
     out[..., :3, :3] = rot
     out[..., 3:, 3:] = rot
-    out[..., 3:, :3] = _skew(t[..., :3, 3]) @ rot
+    out[..., 3:, :3] = skew(t[..., :3, 3]) @ rot
     return out
 
 
@@ -79,7 +80,7 @@ def _log2(t: FloatArray) -> FloatArray:
 def _log3(t: FloatArray) -> FloatArray:
     omega = Rotation.from_matrix(t[:, :3, :3]).as_rotvec()
     theta = np.linalg.norm(omega, axis=-1)
-    w = _skew(omega)
+    w = skew(omega)
     # The closed form cancels badly for small angles: below 1e-2 rad its series is exact to 1e-16.
     small = theta < 1e-2
     safe = np.where(small, 1.0, theta)
