@@ -75,7 +75,11 @@ def main() -> None:
             ratio = f"{t_chordal / (t_ginit + t_glm):.2f}"
             verdict = "ok" if chordal.final_error <= factors.error(g_res) * (1 + 1e-6) else "HIGHER"
         except SolverError as err:
-            g_text, ratio = f"fails: {str(err).splitlines()[-1][:40]}", "-"
+            first = next(
+                (line for line in str(err).splitlines() if "ndeterminant" in line or "ndeterminate" in line),
+                str(err),
+            )
+            g_text, ratio = f"fails: {first.strip()[:50]}", "-"
             verdict = "ok" if chordal.final_error <= e_theirs * (1 + 1e-6) else "HIGHER"
         raw = read_g2o_information(path)
         sesync = sesync_objective(graph, chordal.values, information=raw)
