@@ -13,19 +13,12 @@ Run: .venv/bin/python benchmarks/robust.py
 
 from __future__ import annotations
 
-from common import (
-    precision_recall,
-    require_data,
-    table,
-    timed,
-    trajectory_deviation,
-    true_loop_closures,
-    uniform_information_copy,
-)
+from common import require_data, table, timed, trajectory_deviation, uniform_information_copy
 from openlamp.backend.pcm import PcmConfig, run_pcm
 from openlamp.backend.robust import RobustConfig, robust_optimize
 from openlamp.backend.solvers import optimize_lm
 from openlamp.core.graph import EdgeKind
+from openlamp.eval.outliers import label_loop_closures, precision_recall
 from openlamp.io.g2o import read_g2o
 
 LOOSE = 1.0  # one information value for every edge: sigma 1 m and 1 rad, far looser than the data
@@ -42,7 +35,7 @@ MODES = [
 def main() -> None:
     """Print the robust back-end tables."""
     data = require_data() / "outliers"
-    truth_file = data / "CSAIL_interrobot_loop_closures.g2o"
+    truth = read_g2o(data / "CSAIL_interrobot_loop_closures.g2o")
     clean = read_g2o(data / "CSAIL.g2o")
     reference = optimize_lm(clean)
     keys = clean.keys()
@@ -58,12 +51,13 @@ def main() -> None:
     timing = []
     for case, honest in cases.items():
         for info_name, graph in (("honest", honest), ("loose", uniform_information_copy(honest, LOOSE))):
-            truth = true_loop_closures(graph, truth_file)
+            labels = label_loop_closures(graph, truth)
             candidates = graph.edge_ids(EdgeKind.LOOP_CLOSURE)
             results = {name: timed(robust_optimize, graph, config) for name, config in MODES}
             base_time = results["gnc (GTSAM)"][1]
             for name, (result, seconds) in results.items():
-                precision, recall, false = precision_recall(set(result.accepted), candidates, truth)
+                score = precision_recall(result.accepted, labels)
+                precision, recall, false = score.precision, score.recall, score.false_positives
                 deviation = trajectory_deviation(result.values, reference.values, keys, 2)
                 rows.append(
                     [
@@ -114,10 +108,10 @@ def main() -> None:
         row = [f"{ratio:g}"]
         for honest in cases.values():
             for graph in (honest, uniform_information_copy(honest, LOOSE)):
-                truth = true_loop_closures(graph, truth_file)
+                labels = label_loop_closures(graph, truth)
                 result = run_pcm(graph, PcmConfig(auto_ratio=ratio))
-                p, r, _ = precision_recall(set(result.accepted), graph.edge_ids(EdgeKind.LOOP_CLOSURE), truth)
-                row.append(f"{p:.3f} / {r:.3f}")
+                score = precision_recall(result.accepted, labels)
+                row.append(f"{score.precision:.3f} / {score.recall:.3f}")
         sweep.append(row)
     table(
         "Sensitivity of the auto test to its ratio (precision / recall; default 70)",

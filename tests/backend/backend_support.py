@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from openlamp.backend.factors import anchor_factor
-from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+from openlamp.core.graph import PoseGraph
+from openlamp.eval.alignment import aligned_rms, path_length
+from openlamp.eval.outliers import precision_recall as eval_precision_recall
 
 # file, is3D: every graph of ../shared/data/posegraphs (cubicle runs for more than 10 s).
 POSEGRAPHS = [
@@ -44,74 +46,23 @@ def gtsam_lm_final_error(path: Path, is3d: bool, graph: PoseGraph) -> float:
     return float(factors.error(result))
 
 
-# ---- CSAIL ground truth ---------------------------------------------------------------------------
-
-
-def read_true_closures(path: Path) -> list[tuple[int, int, np.ndarray]]:
-    """Return (from, to, [x, y, theta]) of every EDGE_SE2 line of the file of true loop closures."""
-    closures = []
-    for line in path.read_text().splitlines():
-        tokens = line.split()
-        if tokens and tokens[0] == "EDGE_SE2":
-            closures.append((int(tokens[1]), int(tokens[2]), np.array([float(t) for t in tokens[3:6]])))
-    return closures
-
-
-def closure_labels(graph: PoseGraph, truth: list[tuple[int, int, np.ndarray]]) -> dict[int, bool]:
-    """Label every loop closure of ``graph``: True iff the same ids and measurement are in ``truth``."""
-    by_keys: dict[tuple[int, int], list[np.ndarray]] = {}
-    for a, b, z in truth:
-        by_keys.setdefault((a, b), []).append(z)
-    labels = {}
-    for edge_id in graph.edge_ids(EdgeKind.LOOP_CLOSURE):
-        edge = graph.edge(edge_id)
-        meas = edge.measurement
-        xyt = np.array([meas.x(), meas.y(), meas.theta()])  # type: ignore[union-attr]
-        labels[edge_id] = any(
-            np.allclose(xyt, z, rtol=0.0, atol=1e-6)
-            for z in by_keys.get(edge.keys, [])  # type: ignore[arg-type]
-        )
-    return labels
+# ---- CSAIL ground truth and trajectory metric: thin wrappers of the library's evaluation helpers ---
 
 
 def precision_recall(accepted: Iterable[int], labels: dict[int, bool]) -> tuple[float, float, int, int]:
     """Return precision, recall, true positives and false positives of the accepted loop closures."""
-    kept = set(accepted) & set(labels)
-    tp = sum(1 for i in kept if labels[i])
-    fp = len(kept) - tp
-    positives = sum(labels.values())
-    precision = tp / len(kept) if kept else 1.0
-    return precision, tp / positives, tp, fp
+    score = eval_precision_recall(accepted, labels)
+    return score.precision, score.recall, score.true_positives, score.false_positives
 
 
 def with_information(graph: PoseGraph, change: Callable[[np.ndarray], np.ndarray]) -> PoseGraph:
     """Return a copy of ``graph`` (same nodes, edges and edge ids) with every information matrix changed."""
-    copy = PoseGraph()
-    for node in graph.nodes():
-        copy.add_node(node.key, node.estimate, node.stamp)
-    for edge in graph.edges:
-        copy.add_edge(
-            Edge(edge.kind, edge.keys, edge.measurement, change(edge.information), edge.index, edge.stamp)
-        )
-    return copy
-
-
-# ---- trajectory metric ----------------------------------------------------------------------------
+    return graph.with_information(change)
 
 
 def positions_2d(values: gtsam.Values, keys: list[int]) -> np.ndarray:
+    """Return the planar positions of ``keys``."""
     return np.array([[values.atPose2(k).x(), values.atPose2(k).y()] for k in keys])
 
 
-def path_length(points: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
-
-
-def aligned_rms(points: np.ndarray, reference: np.ndarray) -> float:
-    """Return the RMS position difference after the best rigid 2D alignment (Kabsch, no scale)."""
-    p = points - points.mean(axis=0)
-    q = reference - reference.mean(axis=0)
-    u, _, vt = np.linalg.svd(p.T @ q)
-    fix = np.diag([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
-    rotation = (u @ fix @ vt).T
-    return float(np.sqrt(np.mean(np.sum((p @ rotation.T - q) ** 2, axis=1))))
+__all__ = ["aligned_rms", "path_length", "positions_2d", "precision_recall", "with_information"]

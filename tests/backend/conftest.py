@@ -12,10 +12,10 @@ import pytest
 # tests share plain helpers (and parameter tables needed at collection) from backend_support.py.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from backend_support import closure_labels, read_true_closures
 
 from openlamp.backend.solvers import SolverConfig, SolveResult, optimize_lm
 from openlamp.core.graph import PoseGraph
+from openlamp.eval.outliers import label_loop_closures
 from openlamp.io.g2o import read_g2o
 
 
@@ -74,9 +74,9 @@ def csail_clean(outliers_dir: Path) -> PoseGraph:
 @pytest.fixture(scope="session")
 def label(outliers_dir: Path) -> Callable[[PoseGraph], dict[int, bool]]:
     """Return the labeller: loop closure id -> True iff it is in CSAIL_interrobot_loop_closures.g2o."""
-    truth = read_true_closures(outliers_dir / "CSAIL_interrobot_loop_closures.g2o")
-    assert len(truth) == 128
-    return lambda graph: closure_labels(graph, truth)
+    truth = read_g2o(outliers_dir / "CSAIL_interrobot_loop_closures.g2o")
+    assert len(truth.edges) == 128
+    return lambda graph: label_loop_closures(graph, truth)
 
 
 @pytest.fixture(scope="session")

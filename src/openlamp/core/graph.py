@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import TypeAlias
 
@@ -352,6 +352,15 @@ class PoseGraph:
             else:
                 out.insert(key, np.asarray(est, dtype=float))
         return out
+
+    def with_information(self, change: Callable[[FloatArray], FloatArray]) -> PoseGraph:
+        """Return a copy (same nodes, edges and edge ids) with every information matrix changed."""
+        copy = PoseGraph()
+        for node in self.nodes():
+            copy.add_node(node.key, node.estimate, node.stamp)
+        for edge in self._edges:
+            copy.add_edge(replace(edge, information=change(edge.information)))
+        return copy
 
     # ---- structure --------------------------------------------------------------------------------
     def trajectories(self) -> dict[int, int]:

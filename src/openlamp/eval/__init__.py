@@ -1,0 +1,1 @@
+"""Evaluation: how right a result is (labels, precision and recall, aligned trajectory errors)."""
