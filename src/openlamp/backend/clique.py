@@ -107,12 +107,19 @@ def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: i
     best_size = max(len(best), lower_bound)
     if pool.bit_count() > EXACT_MAX_VERTICES:
         return CliqueResult(tuple(sorted(best)), False)
-    found: list[list[int]] = [best]
     order, colours = _colour_order(adj, pool)
     if colours and colours[-1] <= best_size:
         return CliqueResult(tuple(sorted(best)), True)  # the greedy clique meets the colour bound
     core = core_numbers([adj[v] & pool if pool >> v & 1 else 0 for v in range(n)])
-    pool = sum(1 << v for v in _bits(pool) if core[v] + 1 > best_size)
+    kept = [v for v in _bits(pool) if core[v] + 1 > best_size]
+    # Renumber the survivors by decreasing core number and degree: the colouring then takes dense
+    # vertices first, which tightens its bound enormously on dense consistency graphs (MCQ's order).
+    kept_mask = sum(1 << v for v in kept)
+    members = sorted(kept, key=lambda v: (-core[v], -(adj[v] & kept_mask).bit_count()))
+    new_index = {v: i for i, v in enumerate(members)}
+    adj = [sum(1 << new_index[u] for u in _bits(adj[v] & kept_mask)) for v in members]
+    pool = (1 << len(members)) - 1
+    found: list[list[int]] = [[]]  # a clique (new numbering) that beats ``best_size``, once found
 
     # Depth-first search with an explicit stack: cliques of thousands of vertices occur (every loop
     # closure of a clean graph agrees with every other), deeper than Python's recursion allows.
@@ -150,7 +157,9 @@ def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: i
         clique.pop()
         frame[0] &= ~(1 << v)
         frame[3] -= 1
-    return CliqueResult(tuple(sorted(found[0])), exact)
+    if not found[0]:
+        return CliqueResult(tuple(sorted(best)), exact)
+    return CliqueResult(tuple(sorted(members[i] for i in found[0])), exact)
 
 
 class IncrementalClique:
