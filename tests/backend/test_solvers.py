@@ -16,7 +16,7 @@ from pydantic import ValidationError
 from openlamp.backend.factors import build_problem
 from openlamp.backend.solvers import IncrementalSolver, SolverConfig, SolveResult, optimize_lm, run_lm
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
-from openlamp.errors import SolverError
+from openlamp.errors import DataError, SolverError
 
 
 def two_pose_graph(measurement: gtsam.Pose2, information: np.ndarray) -> PoseGraph:
@@ -95,7 +95,7 @@ def test_progress_hook_reports_errors_that_decrease_from_the_initial_to_the_fina
 # ---- iSAM2 ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["MIT.g2o", "intel.g2o", "smallGrid3D.g2o"])
+@pytest.mark.parametrize("name", ["MIT.g2o", "intel.g2o", "CSAIL.g2o", "smallGrid3D.g2o"])
 def test_isam2_fed_fifty_edges_at_a_time_ends_within_one_percent_of_batch_lm(
     posegraph: Callable[[str], PoseGraph], given_lm: Callable[[str], SolveResult], name: str
 ) -> None:
@@ -134,10 +134,9 @@ def test_isam2_error_is_the_error_of_every_factor_fed_so_far(posegraph: Callable
     )
 
 
-def test_isam2_raises_solver_error_on_an_indeterminate_system() -> None:
-    graph = two_pose_graph(gtsam.Pose2(1.0, 0.0, 0.0), np.zeros((3, 3)))  # node 1 is unconstrained
-    with pytest.raises(SolverError, match="iSAM2 update failed"):
-        IncrementalSolver(graph).update()
+def test_an_edge_with_zero_information_is_rejected_before_it_can_leave_a_node_unconstrained() -> None:
+    with pytest.raises(DataError, match="carries no information"):
+        two_pose_graph(gtsam.Pose2(1.0, 0.0, 0.0), np.zeros((3, 3)))
 
 
 # ---- failures and configuration -------------------------------------------------------------------

@@ -114,6 +114,9 @@ class IncrementalSolver:
         self, graph: PoseGraph, relinearize_threshold: float = 0.01, relinearize_skip: int = 1
     ) -> None:
         params = gtsam.ISAM2Params()
+        # QR is slower than Cholesky but survives the nearly singular information matrices of real
+        # graphs (CSAIL's odometry), where Cholesky declares the system indeterminate.
+        params.setFactorization("QR")
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip
         self._isam = gtsam.ISAM2(params)

@@ -274,7 +274,11 @@ class PoseGraph:
                 raise GraphError(f"{edge!r} is SE({dim}) but the graph is SE({self._pose_dim})")
         elif not np.all(np.isfinite(np.asarray(meas, dtype=float))):
             raise DataError(f"{edge!r} has a non-finite measurement")
-        check_information(edge.information, measurement_dim(edge.kind, meas), f"information of {edge!r}")
+        info = check_information(
+            edge.information, measurement_dim(edge.kind, meas), f"information of {edge!r}"
+        )
+        if not np.any(info):
+            raise DataError(f"information of {edge!r} is zero: the measurement carries no information")
 
     # ---- increments -------------------------------------------------------------------------------
     def diff(self, since: int = 0) -> IncrementalGraph:
