@@ -326,3 +326,39 @@ def test_max_clique_returns_the_maximum_when_it_beats_the_lower_bound() -> None:
             result = max_clique(adj, lower_bound=bound)
             assert len(result.members) == best
             assert is_clique(adj, result.members)
+
+
+def test_beyond_the_documented_size_the_greedy_heuristic_answers_and_says_it_is_not_proven() -> None:
+    from openlamp.backend import clique
+
+    rng = np.random.default_rng(21)
+    n = clique.EXACT_MAX_VERTICES + 1
+    planted = rng.choice(n, size=40, replace=False)
+    adj = [0] * n
+    for a in planted:
+        for b in planted:
+            if a != b:
+                adj[int(a)] |= 1 << int(b)
+    result = clique.max_clique(adj)
+    assert result.exact is False
+    assert len(result.members) == 40
+    assert all(adj[a] >> b & 1 for a in result.members for b in result.members if a != b)
+
+
+def test_an_exhausted_expansion_budget_returns_the_best_clique_so_far_unproven(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from openlamp.backend import clique
+
+    rng = np.random.default_rng(5)
+    n = 120
+    dense = np.triu(rng.random((n, n)) < 0.6, 1)
+    dense = dense | dense.T
+    adj = [sum(1 << int(j) for j in np.flatnonzero(dense[i])) for i in range(n)]
+    exact = clique.max_clique(adj)
+    monkeypatch.setattr(clique, "EXPANSION_BUDGET", 3)
+    limited = clique.max_clique(adj)
+    assert exact.exact is True
+    assert limited.exact is False
+    assert 0 < len(limited.members) <= len(exact.members)
+    assert all(dense[a, b] for a in limited.members for b in limited.members if a != b)
