@@ -442,11 +442,6 @@ class PairwiseConsistency:
         self._odometry_metric[closure.edge_id] = bool(self._metric(err, nodes)[0])
 
     # ---- decisions -------------------------------------------------------------------------------
-    def _consistent(self, group: _Group) -> FloatArray:
-        if self.config.test == "metric":
-            return np.asarray(group.metric_ok, dtype=bool)
-        return np.asarray(group.d2 <= self._threshold, dtype=bool)
-
     def _consistent_row(self, group: _Group, idx: int) -> FloatArray:
         if self.config.test == "metric":
             return np.asarray(group.metric_ok[idx], dtype=bool)
