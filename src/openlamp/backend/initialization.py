@@ -57,18 +57,19 @@ def chordal_initialization(graph: PoseGraph, edge_ids: Sequence[int] | None = No
     ids = list(range(len(graph.edges))) if edge_ids is None else list(edge_ids)
     pose_keys = [k for k in graph.keys() if isinstance(graph.estimate(k), gtsam.Pose2 | gtsam.Pose3)]
     index = {k: i for i, k in enumerate(pose_keys)}
-    rel = [
-        graph.edge(i)
+    rel_ids = [
+        i
         for i in ids
         if len(graph.edge(i).keys) == 2
         and isinstance(graph.edge(i).measurement, gtsam.Pose2 | gtsam.Pose3)
         and all(k in index for k in graph.edge(i).keys)
         and graph.edge(i).kind != EdgeKind.PRIOR
     ]
+    rel = [graph.edge(i) for i in rel_ids]
     n, m = len(pose_keys), len(rel)
     d = dim
     roots = []
-    for component in connected_components(graph, [i for i in ids if graph.edge(i) in rel]):
+    for component in connected_components(graph, rel_ids):
         pose_component = [k for k in component if k in index]
         if pose_component:
             roots.append(pose_component[0])
