@@ -1,0 +1,1 @@
+"""The simulator: worlds, robots and sensors with ground truth (issue 3, in progress)."""

@@ -1,0 +1,238 @@
+"""Worlds the simulated lidar is ray-cast in: procedural tunnel networks or a user's mesh.
+
+A procedural world is a floor plan of corridors (thick line segments between junctions: a spanning
+tree for reach, extra edges for loops, stubs for dead ends, a long straight entrance corridor that
+is featureless on purpose) extruded to the tunnel height, subdivided, bent by a smooth height field
+(slopes, level changes) and roughened along the wall normals everywhere except in the featureless
+corridor. Its faces point inwards, so rays cast from inside hit the walls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from openlamp.core.geometry import FloatArray
+from openlamp.errors import DataError
+
+
+class TunnelConfig(BaseModel):
+    """Settings of a procedural tunnel network (sizes in metres)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    grid: tuple[int, int] = (4, 3)
+    """Junctions on a jittered grid, columns by rows."""
+    spacing_m: float = Field(35.0, gt=5.0)
+    jitter_m: float = Field(6.0, ge=0.0)
+    width_m: tuple[float, float] = (3.0, 5.0)
+    height_m: float = Field(3.5, gt=1.0)
+    loop_probability: float = Field(0.35, ge=0.0, le=1.0)
+    dead_ends: int = Field(3, ge=0)
+    entrance_length_m: float = Field(80.0, ge=10.0)
+    """The straight, smooth corridor from the gate to the network: where lidar odometry slips."""
+    slope: float = Field(0.03, ge=0.0, le=0.2)
+    """Largest grade of the smooth height field (rise over run)."""
+    roughness_m: float = Field(0.15, ge=0.0)
+    resolution_m: float = Field(1.0, gt=0.1)
+    """Largest triangle edge after subdivision (finer walls, finer roughness)."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A corridor between two points of the floor plan."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+    width_m: float
+    featureless: bool = False
+
+
+@dataclass
+class World:
+    """A triangle mesh whose faces point inwards, with what is known of its layout."""
+
+    mesh: Any  # trimesh.Trimesh: imported lazily
+    gate_xy: tuple[float, float] = (0.0, 0.0)
+    segments: tuple[Segment, ...] = ()
+    floor_z: Any = None
+    """For procedural worlds: the height of the (smooth) floor at given (x, y) points."""
+    _intersector: Any = field(default=None, repr=False)
+
+    def raycast(self, origins: FloatArray, directions: FloatArray, max_range_m: float) -> FloatArray:
+        """Return the distance along each unit ray to the first surface, ``inf`` beyond ``max_range_m``."""
+        origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        if origins.shape[0] == 1 and directions.shape[0] > 1:
+            origins = np.broadcast_to(origins, directions.shape).copy()
+        if origins.shape != directions.shape:
+            raise DataError(f"{origins.shape[0]} ray origins for {directions.shape[0]} directions")
+        if self._intersector is None:
+            from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+            self._intersector = RayMeshIntersector(self.mesh)
+        ranges = np.full(directions.shape[0], np.inf)
+        if directions.shape[0] == 0:
+            return ranges
+        hits, ray_ids, _ = self._intersector.intersects_location(origins, directions, multiple_hits=False)
+        if len(ray_ids):
+            dist = np.einsum("ij,ij->i", hits - origins[ray_ids], directions[ray_ids])
+            ranges[ray_ids] = dist
+        ranges[ranges > max_range_m] = np.inf
+        return ranges
+
+
+def _noise_field(rng: np.random.Generator, waves: int, wavelength_m: tuple[float, float]) -> Any:
+    """A smooth random field in [-1, 1] from a sum of seeded plane waves (cheap value noise)."""
+    k = rng.uniform(2 * np.pi / wavelength_m[1], 2 * np.pi / wavelength_m[0], waves)
+    angle = rng.uniform(0, 2 * np.pi, waves)
+    phase = rng.uniform(0, 2 * np.pi, waves)
+    dirs = np.stack([np.cos(angle), np.sin(angle), rng.normal(0, 0.3, waves)], axis=1) * k[:, None]
+
+    def field(points: FloatArray) -> FloatArray:
+        return np.asarray(np.sin(points @ dirs.T + phase).sum(axis=1) / np.sqrt(waves / 2.0), dtype=float)
+
+    return field
+
+
+def tunnel_layout(config: TunnelConfig, seed: int) -> tuple[Segment, ...]:
+    """Return the corridors of a procedural network: entrance, spanning tree, loops and dead ends."""
+    rng = np.random.default_rng(seed)
+    cols, rows = config.grid
+    origin = np.array([config.entrance_length_m, -(rows - 1) * config.spacing_m / 2.0])
+    nodes = {
+        (c, r): origin + np.array([c, r]) * config.spacing_m + rng.uniform(-1, 1, 2) * config.jitter_m
+        for c in range(cols)
+        for r in range(rows)
+    }
+    candidates = []
+    for c, r in nodes:
+        for dc, dr in ((1, 0), (0, 1)):
+            if (c + dc, r + dr) in nodes:
+                candidates.append(((c, r), (c + dc, r + dr)))
+    order = rng.permutation(len(candidates))
+    parent = {n: n for n in nodes}
+
+    def find(n: tuple[int, int]) -> tuple[int, int]:
+        while parent[n] != n:
+            n = parent[n]
+        return n
+
+    chosen = []
+    for i in order:
+        a, b = candidates[i]
+        if find(a) != find(b):
+            parent[find(a)] = find(b)
+            chosen.append((a, b))
+        elif rng.random() < config.loop_probability:
+            chosen.append((a, b))
+
+    def width() -> float:
+        return float(rng.uniform(*config.width_m))
+
+    segments = [Segment(_xy(nodes[a]), _xy(nodes[b]), width()) for a, b in chosen]
+    entry = nodes[(0, rows // 2)]
+    segments.insert(0, Segment((0.0, float(entry[1])), _xy(entry), config.width_m[0], featureless=True))
+    keys = list(nodes)
+    for _ in range(config.dead_ends):
+        start = nodes[keys[rng.integers(len(keys))]]
+        angle = rng.uniform(0, 2 * np.pi)
+        end = start + rng.uniform(8.0, 0.6 * config.spacing_m) * np.array([np.cos(angle), np.sin(angle)])
+        segments.append(Segment(_xy(start), _xy(end), width()))
+    return tuple(segments)
+
+
+def _xy(point: FloatArray) -> tuple[float, float]:
+    return (float(point[0]), float(point[1]))
+
+
+def procedural_tunnels(config: TunnelConfig | None = None, seed: int = 0) -> World:
+    """Build a procedural tunnel world; the same config and seed give the same mesh."""
+    import trimesh
+    from shapely.geometry import LineString
+    from shapely.ops import unary_union
+
+    config = config or TunnelConfig()
+    segments = tunnel_layout(config, seed)
+    plan = unary_union(
+        [
+            LineString([s.start, s.end]).buffer(s.width_m / 2.0, cap_style="round", join_style="round")
+            for s in segments
+        ]
+    )
+    if plan.geom_type != "Polygon":
+        raise DataError(
+            "the tunnel floor plan fell apart into several pieces; use more junctions or less jitter"
+        )
+    mesh = trimesh.creation.extrude_polygon(plan.simplify(0.05), height=config.height_m)
+    vertices, faces = trimesh.remesh.subdivide_to_size(  # type: ignore[no-untyped-call]
+        mesh.vertices, mesh.faces, max_edge=config.resolution_m
+    )
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    rng = np.random.default_rng(seed + 1)
+    height = _noise_field(rng, 6, (60.0, 250.0))
+    rough = _noise_field(rng, 24, (0.8, 6.0))
+    v = mesh.vertices.copy()
+    normals = mesh.vertex_normals.copy()
+    smooth = _near_featureless(v[:, :2], segments)
+    displacement = config.roughness_m * rough(v) * ~smooth
+    v += normals * displacement[:, None]
+    floor = _scaled_height(height, v[:, :2], config.slope)
+    v[:, 2] += floor(v[:, :2])
+    mesh = trimesh.Trimesh(v, mesh.faces, process=False)
+    mesh.invert()  # faces point inwards: the robots are inside
+    gate = segments[0].start
+    return World(mesh, (float(gate[0]), float(gate[1])), segments, floor)
+
+
+def _scaled_height(field: Any, xy: FloatArray, slope: float) -> Any:
+    """Scale a smooth field so that its steepest grade over ``xy`` is ``slope``."""
+    step = 0.5
+
+    def raw(p: FloatArray) -> FloatArray:
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        return np.asarray(field(np.c_[p[:, :2], np.zeros(len(p))]), dtype=float)
+
+    dx, dy = np.array([step, 0.0]), np.array([0.0, step])
+    gx = (raw(xy + dx) - raw(xy - dx)) / (2 * step)
+    gy = (raw(xy + dy) - raw(xy - dy)) / (2 * step)
+    steepest = float(np.max(np.hypot(gx, gy), initial=0.0))
+    scale = slope / steepest if steepest > 0 else 0.0
+
+    def floor_z(p: FloatArray) -> FloatArray:
+        return scale * raw(p)
+
+    return floor_z
+
+
+def _near_featureless(xy: FloatArray, segments: tuple[Segment, ...]) -> NDArray[np.bool_]:
+    mask = np.zeros(len(xy), dtype=bool)
+    for s in segments:
+        if not s.featureless:
+            continue
+        a, b = np.asarray(s.start), np.asarray(s.end)
+        ab = b - a
+        t = np.clip(((xy - a) @ ab) / float(ab @ ab), 0.0, 1.0)
+        # The corridor, not the junction it leads into, stays smooth.
+        mask |= (np.linalg.norm(xy - (a + t[:, None] * ab), axis=1) <= s.width_m) & (t < 0.95)
+    return mask
+
+
+def world_from_mesh(path: str | Path) -> World:
+    """Load a user's PLY/OBJ/STL mesh as a world (normals are turned inwards if they point out)."""
+    import trimesh
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except (OSError, ValueError) as err:
+        raise DataError(f"cannot load mesh {path}: {err}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise DataError(f"{path} holds no triangle mesh")
+    if mesh.is_volume and mesh.volume > 0:
+        mesh.invert()
+    return World(mesh)
