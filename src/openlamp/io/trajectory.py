@@ -1,0 +1,137 @@
+"""Trajectory files: TUM (``stamp x y z qx qy qz qw``) and KITTI (a 3x4 pose matrix per line).
+
+A trajectory is stamps (seconds; KITTI files carry none unless a times file is given) and poses as
+an (N, 4, 4) array of ``T_world_body``. Numbers are written at full precision, as evo reads them.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from openlamp.core.geometry import FloatArray, project_to_rotation
+from openlamp.errors import DataError
+
+Source = str | Path | TextIO
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Time-stamped poses ``T_world_body``: stamps (N,) and poses (N, 4, 4)."""
+
+    stamps: FloatArray
+    poses: FloatArray
+
+    def __post_init__(self) -> None:
+        if self.poses.ndim != 3 or self.poses.shape[1:] != (4, 4) or len(self.stamps) != len(self.poses):
+            raise DataError(
+                f"a trajectory needs N stamps and (N, 4, 4) poses, got {self.stamps.shape}, "
+                f"{self.poses.shape}"
+            )
+        if not (np.all(np.isfinite(self.poses)) and np.all(np.isfinite(self.stamps))):
+            raise DataError("a trajectory has non-finite stamps or poses")
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    @property
+    def positions(self) -> FloatArray:
+        """Return the (N, 3) positions."""
+        return np.asarray(self.poses[:, :3, 3], dtype=float)
+
+
+def _text(source: Source) -> tuple[str, str]:
+    if isinstance(source, str | Path):
+        path = Path(source)
+        try:
+            return str(path), path.read_text()
+        except OSError as err:
+            raise DataError(f"cannot read trajectory {path}: {err.strerror}") from None
+    return getattr(source, "name", "<stream>"), source.read()
+
+
+def _rows(name: str, text: str, width: int) -> FloatArray:
+    rows = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        tokens = stripped.replace(",", " ").split()
+        if len(tokens) != width:
+            raise DataError(f"{name}:{number}: expected {width} numbers, got {len(tokens)}")
+        try:
+            values = [float(t) for t in tokens]
+        except ValueError as err:
+            raise DataError(f"{name}:{number}: {err}") from None
+        if not np.all(np.isfinite(values)):
+            raise DataError(f"{name}:{number}: non-finite number")
+        rows.append(values)
+    if not rows:
+        raise DataError(f"{name}: no poses")
+    return np.array(rows)
+
+
+def read_tum(source: Source) -> Trajectory:
+    """Read a TUM trajectory (``stamp x y z qx qy qz qw`` per line)."""
+    name, text = _text(source)
+    rows = _rows(name, text, 8)
+    if np.any(np.diff(rows[:, 0]) <= 0):
+        bad = int(np.flatnonzero(np.diff(rows[:, 0]) <= 0)[0]) + 2
+        raise DataError(f"{name}: stamps must increase (pose {bad} is not after the one before)")
+    norms = np.linalg.norm(rows[:, 4:8], axis=1)
+    if np.any(norms < 1e-9):
+        raise DataError(f"{name}: a quaternion has zero length")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8] / norms[:, None]).as_matrix()
+    poses[:, :3, 3] = rows[:, 1:4]
+    return Trajectory(rows[:, 0].copy(), poses)
+
+
+def read_kitti(source: Source, times: Source | None = None) -> Trajectory:
+    """Read a KITTI trajectory (12 numbers per line); stamps from ``times`` or 0, 1, 2, ..."""
+    name, text = _text(source)
+    rows = _rows(name, text, 12)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    for i in range(len(poses)):
+        poses[i, :3, :3] = project_to_rotation(poses[i, :3, :3])
+    if times is None:
+        stamps = np.arange(len(poses), dtype=float)
+    else:
+        times_name, times_text = _text(times)
+        stamps = _rows(times_name, times_text, 1)[:, 0]
+        if len(stamps) != len(poses):
+            raise DataError(f"{times_name}: {len(stamps)} stamps for {len(poses)} poses in {name}")
+    return Trajectory(stamps, poses)
+
+
+def write_tum(trajectory: Trajectory, target: str | Path | TextIO) -> None:
+    """Write a TUM trajectory at full precision."""
+    quat = Rotation.from_matrix(trajectory.poses[:, :3, :3]).as_quat()  # x y z w
+    buffer = io.StringIO()
+    for stamp, pose, q in zip(trajectory.stamps, trajectory.poses, quat, strict=True):
+        values = [stamp, *pose[:3, 3], *q]
+        buffer.write(" ".join(repr(float(v)) for v in values) + "\n")
+    _write(target, buffer.getvalue())
+
+
+def write_kitti(trajectory: Trajectory, target: str | Path | TextIO) -> None:
+    """Write a KITTI trajectory (the 3x4 top of each pose, row by row) at full precision."""
+    buffer = io.StringIO()
+    for pose in trajectory.poses:
+        buffer.write(" ".join(repr(float(v)) for v in pose[:3, :].reshape(-1)) + "\n")
+    _write(target, buffer.getvalue())
+
+
+def _write(target: str | Path | TextIO, text: str) -> None:
+    if isinstance(target, str | Path):
+        path = Path(target)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    else:
+        target.write(text)
