@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import gtsam
@@ -11,6 +11,8 @@ import numpy as np
 from openlamp.core.geometry import translation_of
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key
+from openlamp.io.trajectory import Trajectory
+from openlamp.sim.world import World
 
 _CANDIDATES = (EdgeKind.LOOP_CLOSURE, EdgeKind.LANDMARK)
 
@@ -78,6 +80,58 @@ def plot_top_view(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_world_top_view(
+    world: World,
+    path: str | Path,
+    trajectories: Sequence[Trajectory] = (),
+    names: Sequence[str] = (),
+    title: str = "",
+) -> Path:
+    """Save a top view of a procedural world's floor plan with robots' paths as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from shapely.geometry import LineString
+    from shapely.ops import unary_union
+
+    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
+    plan = unary_union([LineString([s.start, s.end]).buffer(s.width_m / 2.0) for s in world.segments])
+    for polygon in getattr(plan, "geoms", [plan]):
+        ax.fill(*polygon.exterior.xy, color="0.85", zorder=0)
+        for hole in polygon.interiors:
+            ax.fill(*hole.xy, color="white", zorder=1)
+    for s in world.segments:
+        if s.featureless:
+            ax.plot(
+                *zip(s.start, s.end, strict=True),
+                color="0.55",
+                lw=6,
+                alpha=0.5,
+                zorder=1,
+                label="featureless corridor",
+            )
+    colours = plt.get_cmap("tab10")
+    for i, trajectory in enumerate(trajectories):
+        label = names[i] if i < len(names) else f"robot {i}"
+        ax.plot(
+            trajectory.positions[:, 0], trajectory.positions[:, 1], lw=1.2, color=colours(i % 10), label=label
+        )
+    ax.plot(*world.gate_xy, marker="s", color="black", ms=8, label="gate", zorder=3)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
