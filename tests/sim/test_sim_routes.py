@@ -81,3 +81,11 @@ def test_routes_need_robots_and_a_procedural_world() -> None:
     box = trimesh.creation.box(extents=[10.0, 10.0, 10.0])
     with pytest.raises(DataError, match="no corridor layout"):
         plan_routes(World(box), 1, CONFIG, seed=0)
+
+
+def test_a_mission_top_view_is_saved_as_a_png(world: World, trajectories: list, tmp_path) -> None:  # type: ignore[no-untyped-def, type-arg]
+    from openlamp.viz.plot import plot_world_top_view
+
+    out = plot_world_top_view(world, tmp_path / "mission.png", trajectories, ["a", "b", "c"], "mission")
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000

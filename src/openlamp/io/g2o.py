@@ -28,6 +28,7 @@ from openlamp.core.noise import (
     is_positive_semidefinite,
 )
 from openlamp.errors import DataError, GraphError, KeyFormatError
+from openlamp.io.files import read_text, source_name, write_text
 
 log = logging.getLogger(__name__)
 
@@ -77,13 +78,8 @@ def _floats(tokens: Sequence[str], where: str) -> list[float]:
 
 
 def _lines(source: Source) -> tuple[str, Iterable[str]]:
-    if isinstance(source, str | Path):
-        path = Path(source)
-        try:
-            return str(path), path.read_text().splitlines()
-        except OSError as err:
-            raise DataError(f"cannot read g2o file {path}: {err.strerror}") from None
-    return getattr(source, "name", "<stream>"), source.read().splitlines()
+    name, text = read_text(source, "g2o file")
+    return name, text.splitlines()
 
 
 def read_g2o(*sources: Source) -> PoseGraph:
@@ -147,7 +143,7 @@ def read_g2o(*sources: Source) -> PoseGraph:
                         raise DataError(f"{where}: {err}") from None
                 edges.append(_RawEdge(key_from, key_to, meas, info, where))
     if not vertices and not edges:
-        raise DataError(f"{', '.join(_lines_name(s) for s in sources)}: no vertices and no edges")
+        raise DataError(f"{', '.join(source_name(s) for s in sources)}: no vertices and no edges")
     if repaired:
         log.warning(
             "%d edges had an indefinite information matrix; using GTSAM's repaired matrices", repaired
@@ -193,10 +189,6 @@ def read_g2o_information(source: Source) -> list[FloatArray]:
         else:
             out.append(g2o_information_to_gtsam(_upper_to_full(_floats(tokens[10:], where), 6)))
     return out
-
-
-def _lines_name(source: Source) -> str:
-    return str(source) if isinstance(source, str | Path) else getattr(source, "name", "<stream>")
 
 
 def _pose(dim: int, values: Sequence[float], where: str) -> Pose:
@@ -297,12 +289,6 @@ def write_g2o(graph: PoseGraph, target: str | Path | TextIO, edge_ids: Iterable[
             values = [x, y, z, qx, qy, qz, qw, *info[np.triu_indices(6)]]
             buffer.write(f"EDGE_SE3:QUAT {a} {b} {' '.join(_fmt(v) for v in values)}\n")
         count += 1
-    text = buffer.getvalue()
-    if isinstance(target, str | Path):
-        path = Path(target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-    else:
-        target.write(text)
+    write_text(target, buffer.getvalue())
     log.debug("wrote %d nodes and %d edges", len(graph), count)
     return count

@@ -16,6 +16,7 @@ import numpy as np
 
 from openlamp.core.geometry import FloatArray
 from openlamp.errors import DataError
+from openlamp.io.files import read_bytes, write_bytes
 
 Cloud = dict[str, np.ndarray]
 Source = str | Path | BinaryIO
@@ -32,16 +33,6 @@ _PLY_TYPES = {
     "float": np.float32, "float32": np.float32, "double": np.float64, "float64": np.float64,
 }  # fmt: skip
 _PLY_NAMES = {np.dtype(v): k for k, v in _PLY_TYPES.items() if not k[-1].isdigit()}
-
-
-def _read_bytes(source: Source) -> tuple[str, bytes]:
-    if isinstance(source, str | Path):
-        path = Path(source)
-        try:
-            return str(path), path.read_bytes()
-        except OSError as err:
-            raise DataError(f"cannot read point cloud {path}: {err.strerror}") from None
-    return getattr(source, "name", "<stream>"), source.read()
 
 
 def lzf_decompress(data: bytes, expected: int) -> bytes:
@@ -79,7 +70,7 @@ def lzf_decompress(data: bytes, expected: int) -> bytes:
 
 def read_pcd(source: Source) -> Cloud:
     """Read a PCD file (ascii, binary or binary_compressed) into named columns."""
-    name, raw = _read_bytes(source)
+    name, raw = read_bytes(source, "point cloud")
     header: dict[str, list[str]] = {}
     offset = 0
     while True:
@@ -198,12 +189,12 @@ def write_pcd(cloud: Mapping[str, np.ndarray], target: str | Path | BinaryIO) ->
     table = np.empty(points, dtype=row)
     for key in names:
         table[key] = cloud[key]
-    _write(target, header.encode("ascii") + table.tobytes())
+    write_bytes(target, header.encode("ascii") + table.tobytes())
 
 
 def read_ply(source: Source) -> Cloud:
     """Read the vertex element of a PLY file (ascii or binary little endian) into named columns."""
-    name, raw = _read_bytes(source)
+    name, raw = read_bytes(source, "point cloud")
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise DataError(f"{name}: not a PLY file (no 'ply' magic or no end_header)")
@@ -266,19 +257,10 @@ def write_ply(cloud: Mapping[str, np.ndarray], target: str | Path | BinaryIO) ->
     table = np.empty(points, dtype=row)
     for key in names:
         table[key] = cloud[key]
-    _write(target, ("\n".join(lines) + "\n").encode("ascii") + table.tobytes())
+    write_bytes(target, ("\n".join(lines) + "\n").encode("ascii") + table.tobytes())
 
 
 def xyz(cloud: Mapping[str, np.ndarray]) -> FloatArray:
     """Return the cloud's points as an (N, 3) float64 array."""
     _check_cloud(cloud)
     return np.stack([np.asarray(cloud[k], dtype=np.float64) for k in ("x", "y", "z")], axis=1)
-
-
-def _write(target: str | Path | BinaryIO, data: bytes) -> None:
-    if isinstance(target, str | Path):
-        path = Path(target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
-    else:
-        target.write(data)

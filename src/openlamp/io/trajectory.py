@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray, project_to_rotation
 from openlamp.errors import DataError
+from openlamp.io.files import read_text, write_text
 
 Source = str | Path | TextIO
 
@@ -45,16 +46,6 @@ class Trajectory:
         return np.asarray(self.poses[:, :3, 3], dtype=float)
 
 
-def _text(source: Source) -> tuple[str, str]:
-    if isinstance(source, str | Path):
-        path = Path(source)
-        try:
-            return str(path), path.read_text()
-        except OSError as err:
-            raise DataError(f"cannot read trajectory {path}: {err.strerror}") from None
-    return getattr(source, "name", "<stream>"), source.read()
-
-
 def _rows(name: str, text: str, width: int) -> FloatArray:
     rows = []
     for number, line in enumerate(text.splitlines(), start=1):
@@ -78,7 +69,7 @@ def _rows(name: str, text: str, width: int) -> FloatArray:
 
 def read_tum(source: Source) -> Trajectory:
     """Read a TUM trajectory (``stamp x y z qx qy qz qw`` per line)."""
-    name, text = _text(source)
+    name, text = read_text(source, "trajectory")
     rows = _rows(name, text, 8)
     if np.any(np.diff(rows[:, 0]) <= 0):
         bad = int(np.flatnonzero(np.diff(rows[:, 0]) <= 0)[0]) + 2
@@ -94,7 +85,7 @@ def read_tum(source: Source) -> Trajectory:
 
 def read_kitti(source: Source, times: Source | None = None) -> Trajectory:
     """Read a KITTI trajectory (12 numbers per line); stamps from ``times`` or 0, 1, 2, ..."""
-    name, text = _text(source)
+    name, text = read_text(source, "trajectory")
     rows = _rows(name, text, 12)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
@@ -103,7 +94,7 @@ def read_kitti(source: Source, times: Source | None = None) -> Trajectory:
     if times is None:
         stamps = np.arange(len(poses), dtype=float)
     else:
-        times_name, times_text = _text(times)
+        times_name, times_text = read_text(times, "trajectory")
         stamps = _rows(times_name, times_text, 1)[:, 0]
         if len(stamps) != len(poses):
             raise DataError(f"{times_name}: {len(stamps)} stamps for {len(poses)} poses in {name}")
@@ -117,7 +108,7 @@ def write_tum(trajectory: Trajectory, target: str | Path | TextIO) -> None:
     for stamp, pose, q in zip(trajectory.stamps, trajectory.poses, quat, strict=True):
         values = [stamp, *pose[:3, 3], *q]
         buffer.write(" ".join(repr(float(v)) for v in values) + "\n")
-    _write(target, buffer.getvalue())
+    write_text(target, buffer.getvalue())
 
 
 def write_kitti(trajectory: Trajectory, target: str | Path | TextIO) -> None:
@@ -125,13 +116,4 @@ def write_kitti(trajectory: Trajectory, target: str | Path | TextIO) -> None:
     buffer = io.StringIO()
     for pose in trajectory.poses:
         buffer.write(" ".join(repr(float(v)) for v in pose[:3, :].reshape(-1)) + "\n")
-    _write(target, buffer.getvalue())
-
-
-def _write(target: str | Path | TextIO, text: str) -> None:
-    if isinstance(target, str | Path):
-        path = Path(target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-    else:
-        target.write(text)
+    write_text(target, buffer.getvalue())

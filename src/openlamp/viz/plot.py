@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Sequence
 from pathlib import Path
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -24,10 +25,7 @@ def plot_top_view(
     title: str = "",
 ) -> Path:
     """Save a top view of the graph's trajectories with accepted and rejected loop closures as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from matplotlib.collections import LineCollection
 
     fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
@@ -83,12 +81,7 @@ def plot_top_view(
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
 
 
 def plot_world_top_view(
@@ -99,10 +92,7 @@ def plot_world_top_view(
     title: str = "",
 ) -> Path:
     """Save a top view of a procedural world's floor plan with robots' paths as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from shapely.geometry import LineString
     from shapely.ops import unary_union
 
@@ -135,9 +125,24 @@ def plot_world_top_view(
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
+    return _save(fig, path)
+
+
+def _pyplot() -> Any:
+    """Import pyplot on the file-only Agg back-end (no screen here, and none needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    """Save a figure as PNG, creating its folder, and free it."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
+    _pyplot().close(fig)
     return out
