@@ -179,7 +179,7 @@ def procedural_tunnels(config: TunnelConfig | None = None, seed: int = 0) -> Wor
     rough = _noise_field(rng, 24, (0.8, 6.0))
     v = mesh.vertices.copy()
     normals = mesh.vertex_normals.copy()
-    smooth = _near_featureless(v[:, :2], segments)
+    smooth = near_featureless(v[:, :2], segments)
     displacement = config.roughness_m * rough(v) * ~smooth
     v += normals * displacement[:, None]
     floor = _scaled_height(height, v[:, :2], config.slope)
@@ -210,7 +210,8 @@ def _scaled_height(field: Any, xy: FloatArray, slope: float) -> Any:
     return floor_z
 
 
-def _near_featureless(xy: FloatArray, segments: tuple[Segment, ...]) -> NDArray[np.bool_]:
+def near_featureless(xy: FloatArray, segments: tuple[Segment, ...]) -> NDArray[np.bool_]:
+    """Return which (x, y) points lie in a featureless corridor (not the junction it leads into)."""
     mask = np.zeros(len(xy), dtype=bool)
     for s in segments:
         if not s.featureless:
