@@ -1,0 +1,111 @@
+"""The fiducial gate and the total station: how robots and the survey learn the world frame.
+
+At the gate each robot calibrates its start pose against fiducials; the calibration is off by a
+small rotation and translation (about 2 deg and 0.1 m by default, 8 deg for the miscalibration test),
+and what the robot is told is the calibrated pose with its covariance. A total station surveyed near
+the entrance measures a prism on each robot while it is in line of sight and in reach.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+from openlamp.core.geometry import FloatArray
+from openlamp.core.noise import pose_covariance
+from openlamp.errors import DataError
+from openlamp.io.trajectory import Trajectory
+from openlamp.sim.world import World
+
+
+class GateConfig(BaseModel):
+    """Error of the fiducial-gate calibration (one standard deviation per axis)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rotation_error_deg: float = Field(2.0, ge=0.0)
+    translation_error_m: float = Field(0.1, ge=0.0)
+
+
+@dataclass(frozen=True)
+class GateCalibration:
+    """A robot's true start pose, the calibrated one it is told, and the calibration's covariance."""
+
+    T_world_start_true: FloatArray
+    T_world_start_reported: FloatArray
+    covariance: FloatArray  # 6x6, GTSAM order
+
+
+def calibrate_at_gate(
+    T_world_start: FloatArray, config: GateConfig, rng: np.random.Generator
+) -> GateCalibration:
+    """Return the fiducial calibration of a robot that starts at ``T_world_start``."""
+    true = np.asarray(T_world_start, dtype=float)
+    if true.shape != (4, 4) or not np.all(np.isfinite(true)):
+        raise DataError("T_world_start must be a finite 4x4 matrix")
+    sigma_r = np.radians(config.rotation_error_deg)
+    error = np.eye(4)
+    error[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, sigma_r, 3)).as_matrix()
+    error[:3, 3] = rng.normal(0.0, config.translation_error_m, 3)
+    reported = true @ error
+    covariance = pose_covariance(3, max(sigma_r, 1e-6), max(config.translation_error_m, 1e-6))
+    return GateCalibration(true, reported, covariance)
+
+
+class TotalStationConfig(BaseModel):
+    """Where the station stands and how well it measures a prism."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    offset_from_gate_m: tuple[float, float] = (0.5, 0.0)
+    """Where it stands, from the gate, inside the entrance (x along the corridor)."""
+    height_m: float = Field(1.5, gt=0.0)
+    max_range_m: float = Field(150.0, gt=0.0)
+    noise_m: float = Field(0.005, ge=0.0)
+    rate_hz: float = Field(1.0, gt=0.0)
+    prism_height_m: float = Field(0.4, ge=0.0)
+    """Prism above the robot's base frame."""
+
+
+def station_position(world: World, config: TotalStationConfig) -> FloatArray:
+    """Return the surveyed position of the total station in the world frame."""
+    if world.floor_z is None:
+        raise DataError("the total station stands in a procedural world (it needs the gate and a floor)")
+    xy = np.asarray(world.gate_xy) + np.asarray(config.offset_from_gate_m)
+    return np.array([xy[0], xy[1], float(world.floor_z(xy[None])[0]) + config.height_m])
+
+
+@dataclass(frozen=True)
+class PrismFix:
+    """A total-station measurement of a robot's prism in the world frame."""
+
+    robot: str
+    stamp: float
+    position: FloatArray
+
+
+def total_station_fixes(
+    world: World, robot: str, route: Trajectory, config: TotalStationConfig, rng: np.random.Generator
+) -> list[PrismFix]:
+    """Return the fixes of ``robot``'s prism while it is in line of sight of the station."""
+    station = station_position(world, config)
+    period = 1.0 / config.rate_hz
+    fixes = []
+    next_time = route.stamps[0]
+    for stamp, pose in zip(route.stamps, route.poses, strict=True):
+        if stamp < next_time:
+            continue
+        next_time = stamp + period
+        prism = pose[:3, 3] + pose[:3, 2] * config.prism_height_m
+        offset = prism - station
+        distance = float(np.linalg.norm(offset))
+        if distance > config.max_range_m or distance < 1e-6:
+            continue
+        wall = float(world.raycast(station[None], (offset / distance)[None], distance + 1.0)[0])
+        if wall < distance - 0.05:
+            continue
+        fixes.append(PrismFix(robot, float(stamp), prism + rng.normal(0.0, config.noise_m, 3)))
+    return fixes
