@@ -132,3 +132,29 @@ def test_a_user_mesh_is_turned_inside_out_so_rays_from_inside_hit_it(tmp_path: P
     world = world_from_mesh(path)
     ranges = world.raycast(np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]), 100.0)
     np.testing.assert_allclose(ranges, [5.0, 5.0])
+
+
+def test_the_real_mine_map_becomes_a_world_whose_surfaces_are_its_points(shared_data: Path) -> None:
+    from scipy.spatial import cKDTree
+
+    from openlamp.io.pointcloud import read_pcd, xyz
+    from openlamp.sim.world import world_from_points
+
+    points = xyz(read_pcd(shared_data / "worlds" / "mine_jinchuan_a.pcd"))
+    voxel = 0.3
+    world = world_from_points(points, voxel)
+    rng = np.random.default_rng(0)
+    targets = points[rng.choice(len(points), 400, replace=False)]
+    centre = points.mean(axis=0)
+    # Rays from far outside towards mapped points stop on the map's outer surface: on a voxel that
+    # holds real points, so every hit lies within a voxel diagonal of one.
+    origins = np.tile(centre + np.array([0.0, 0.0, 400.0]), (400, 1))
+    dirs = targets - origins
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    ranges = world.raycast(origins, dirs, 2000.0)
+    assert np.isfinite(ranges).all()
+    hits = origins + dirs * ranges[:, None]
+    distance, _ = cKDTree(points).query(hits)
+    assert distance.max() <= np.sqrt(3) * voxel + 1e-6
+    with pytest.raises(DataError, match=r"\(N, 3\) points"):
+        world_from_points(np.zeros((0, 3)))

@@ -237,3 +237,30 @@ def world_from_mesh(path: str | Path) -> World:
     if mesh.is_volume and mesh.volume > 0:
         mesh.invert()
     return World(mesh)
+
+
+def world_from_points(points: FloatArray, voxel_m: float = 0.3) -> World:
+    """Make a point-cloud map (such as the real mine's) a world: every occupied voxel becomes a box.
+
+    Rays then stop at the first occupied voxel, which is what a lidar inside the mapped space would
+    see, to within the voxel size.
+    """
+    import trimesh
+    from trimesh.voxel import VoxelGrid
+    from trimesh.voxel.encoding import SparseBinaryEncoding
+
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise DataError(f"a point-cloud world needs (N, 3) points, got shape {pts.shape}")
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0 or voxel_m <= 0:
+        raise DataError("a point-cloud world needs finite points and a positive voxel size")
+    origin = pts.min(axis=0)
+    occupied = np.unique(np.floor((pts - origin) / voxel_m).astype(np.int64), axis=0)
+    # Boxes are centred on their index: shift by half a voxel so each box covers its own points.
+    transform = trimesh.transformations.scale_and_translate(  # type: ignore[no-untyped-call]
+        voxel_m, origin + 0.5 * voxel_m
+    )
+    grid = VoxelGrid(SparseBinaryEncoding(occupied), transform=transform)  # type: ignore[no-untyped-call]
+    mesh = grid.as_boxes()  # type: ignore[no-untyped-call]
+    return World(mesh)
