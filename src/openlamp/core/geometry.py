@@ -66,6 +66,14 @@ def pose_to_matrix(pose: Pose) -> FloatArray:
     return np.asarray(pose.matrix(), dtype=float)
 
 
+def checked_transform(matrix: ArrayLike, name: str) -> FloatArray:
+    """Return ``matrix`` as a float 4x4 array; raise DataError naming ``name`` if it is not finite 4x4."""
+    mat = np.asarray(matrix, dtype=float)
+    if mat.shape != (4, 4) or not np.all(np.isfinite(mat)):
+        raise DataError(f"{name} must be a finite 4x4 matrix")
+    return mat
+
+
 def project_to_rotation(matrix: ArrayLike) -> FloatArray:
     """Return the rotation matrix nearest to ``matrix`` in the Frobenius norm (determinant +1)."""
     mat = np.asarray(matrix, dtype=float)

@@ -38,19 +38,26 @@ def read_bytes(source: str | Path | BinaryIO, what: str) -> tuple[str, bytes]:
 
 def write_text(target: str | Path | TextIO, text: str) -> None:
     """Write text to a path (creating its folder) or to a text stream."""
-    if isinstance(target, str | Path):
-        path = Path(target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
+    path = _output_path(target)
+    if path is None:
+        target.write(text)  # type: ignore[union-attr]
     else:
-        target.write(text)
+        path.write_text(text)
 
 
 def write_bytes(target: str | Path | BinaryIO, data: bytes) -> None:
     """Write bytes to a path (creating its folder) or to a binary stream."""
-    if isinstance(target, str | Path):
-        path = Path(target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+    path = _output_path(target)
+    if path is None:
+        target.write(data)  # type: ignore[union-attr]
     else:
-        target.write(data)
+        path.write_bytes(data)
+
+
+def _output_path(target: object) -> Path | None:
+    """Return the path to write (its folder created), or None when ``target`` is a stream."""
+    if not isinstance(target, str | Path):
+        return None
+    path = Path(target)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path

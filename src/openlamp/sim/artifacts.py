@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from openlamp.core.geometry import FloatArray
+from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.errors import DataError
 from openlamp.sim.world import World
 
@@ -80,9 +80,7 @@ def detect(
     rng: np.random.Generator,
 ) -> list[Detection]:
     """Return the detections of one camera frame taken at ``T_world_sensor``."""
-    pose = np.asarray(T_world_sensor, dtype=float)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-        raise DataError("T_world_sensor must be a finite 4x4 matrix")
+    pose = checked_transform(T_world_sensor, "T_world_sensor")
     rot, origin = pose[:3, :3], pose[:3, 3]
     found = []
     for artifact in artifacts:
@@ -92,9 +90,7 @@ def detect(
             continue
         if abs(np.degrees(np.arctan2(local[1], local[0]))) > config.fov_deg / 2:
             continue
-        direction = (artifact.position - origin) / distance
-        wall = float(world.raycast(origin[None], direction[None], distance + 1.0)[0])
-        if wall < distance - 0.05:
+        if not world.line_of_sight(origin, artifact.position):
             continue  # something is in the way
         found.append(
             Detection(_maybe_confused(artifact.cls, config, rng), _noisy(local, config, rng), artifact.id)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from openlamp.core.geometry import FloatArray
+from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.errors import DataError
 from openlamp.sim.world import World
 
@@ -57,9 +57,7 @@ def simulate_scan(
     world: World, T_world_sensor: FloatArray, config: LidarConfig, rng: np.random.Generator
 ) -> LidarScan:
     """Cast one sweep from ``T_world_sensor`` (4x4) and return the noisy returns in the sensor frame."""
-    pose = np.asarray(T_world_sensor, dtype=float)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-        raise DataError("T_world_sensor must be a finite 4x4 matrix")
+    pose = checked_transform(T_world_sensor, "T_world_sensor")
     dirs, ring, azimuth = beam_directions(config)
     world_dirs = dirs @ pose[:3, :3].T
     ranges = world.raycast(pose[:3, 3][None, :], world_dirs, config.max_range_m)

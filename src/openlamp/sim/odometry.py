@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.noise import pose_covariance
 from openlamp.errors import DataError
@@ -79,7 +80,7 @@ def simulate_odometry(
     step = max(1, round(1.0 / (config.rate_hz * float(np.median(np.diff(truth.stamps))))))
     stamps = truth.stamps[::step]
     poses = truth.poses[::step]
-    rel = np.einsum("nij,njk->nik", _inverse(poses[:-1]), poses[1:])  # true T_k_k+1
+    rel = np.einsum("nij,njk->nik", lie.inverse(poses[:-1]), poses[1:])  # true T_k_k+1
     dist = np.linalg.norm(rel[:, :3, 3], axis=1)
     n = len(rel)
     failing = np.zeros(n, dtype=bool)
@@ -146,15 +147,6 @@ def _episodes(
         stop = int(np.searchsorted(stamps[:-1], stamps[min(start, len(dist) - 1)] + rng.uniform(*duration_s)))
         flags[start : max(stop, start + 1)] = True
     return flags
-
-
-def _inverse(t: FloatArray) -> FloatArray:
-    out = np.zeros_like(t)
-    rt = np.swapaxes(t[:, :3, :3], 1, 2)
-    out[:, :3, :3] = rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", rt, t[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 def _exp(xi: FloatArray) -> FloatArray:

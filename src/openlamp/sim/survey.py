@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
-from openlamp.core.geometry import FloatArray
+from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.core.noise import pose_covariance
 from openlamp.errors import DataError
 from openlamp.io.trajectory import Trajectory
@@ -43,9 +43,7 @@ def calibrate_at_gate(
     T_world_start: FloatArray, config: GateConfig, rng: np.random.Generator
 ) -> GateCalibration:
     """Return the fiducial calibration of a robot that starts at ``T_world_start``."""
-    true = np.asarray(T_world_start, dtype=float)
-    if true.shape != (4, 4) or not np.all(np.isfinite(true)):
-        raise DataError("T_world_start must be a finite 4x4 matrix")
+    true = checked_transform(T_world_start, "T_world_start")
     sigma_r = np.radians(config.rotation_error_deg)
     error = np.eye(4)
     error[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, sigma_r, 3)).as_matrix()
@@ -104,8 +102,7 @@ def total_station_fixes(
         distance = float(np.linalg.norm(offset))
         if distance > config.max_range_m or distance < 1e-6:
             continue
-        wall = float(world.raycast(station[None], (offset / distance)[None], distance + 1.0)[0])
-        if wall < distance - 0.05:
+        if not world.line_of_sight(station, prism):
             continue
         fixes.append(PrismFix(robot, float(stamp), prism + rng.normal(0.0, config.noise_m, 3)))
     return fixes

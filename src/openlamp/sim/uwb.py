@@ -107,8 +107,7 @@ def measure_ranges(
         distance = float(np.linalg.norm(offset))
         if distance > config.radio_range_m or distance < 1e-6:
             continue
-        wall = float(world.raycast(position[None], (offset / distance)[None], distance + 1.0)[0])
-        clear = wall >= distance - 0.05
+        clear = world.line_of_sight(position, beacon.position)
         measured = distance + rng.normal(0.0, config.range_noise_m)
         if not clear:
             if rng.random() < config.nlos_loss:

@@ -86,6 +86,17 @@ class World:
         ranges[ranges > max_range_m] = np.inf
         return ranges
 
+    def line_of_sight(self, origin: FloatArray, target: FloatArray, tolerance_m: float = 0.05) -> bool:
+        """Return True when no surface lies between ``origin`` and ``target`` (one on a surface counts)."""
+        start = np.asarray(origin, dtype=float)
+        offset = np.asarray(target, dtype=float) - start
+        distance = float(np.linalg.norm(offset))
+        if distance < 1e-9:
+            return True
+        wall = float(self.raycast(start[None], (offset / distance)[None], distance + 1.0)[0])
+        return wall >= distance - tolerance_m
+        return wall >= distance - tolerance_m
+
 
 def _noise_field(rng: np.random.Generator, waves: int, wavelength_m: tuple[float, float]) -> Any:
     """A smooth random field in [-1, 1] from a sum of seeded plane waves (cheap value noise)."""
