@@ -14,6 +14,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation, Slerp
 
 from openlamp.core import lie
 
@@ -202,3 +203,130 @@ def test_rotation_angle_of_se2_poses_is_the_absolute_gtsam_theta(angle: float | 
 def test_tangent_size_is_three_for_se2_and_six_for_se3() -> None:
     assert lie.tangent_size(stack(poses2(seed=17, n=2))) == 3
     assert lie.tangent_size(stack(poses3(seed=17, n=2))) == 6
+
+
+# ---- SO(3) log and exp, quaternions --------------------------------------------------------------
+
+
+def random_rotvecs(seed: int, n: int = 500) -> np.ndarray:
+    """Rotation vectors with random axes and angles from 0 to just below pi, many of them tiny."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate(
+        [rng.uniform(0.0, np.pi - 1e-6, n - n // 2), 10.0 ** rng.uniform(-12, -2, n // 2)]
+    )
+    return axes * angles[:, None]
+
+
+def test_so3_log_matches_scipy_rotvec_from_the_identity_to_pi() -> None:
+    rotvecs = random_rotvecs(seed=20)
+    matrices = Rotation.from_rotvec(rotvecs).as_matrix()
+    np.testing.assert_allclose(lie.so3_log(matrices), Rotation.from_matrix(matrices).as_rotvec(), atol=1e-14)
+    np.testing.assert_allclose(lie.so3_log(matrices), rotvecs, atol=1e-12)
+    assert lie.so3_log(np.eye(3)[None]).tolist() == [[0.0, 0.0, 0.0]]
+
+
+@pytest.mark.parametrize("angle", NEAR_PI)
+def test_so3_log_near_pi_matches_scipy(angle: float) -> None:
+    matrices = stack(poses3(seed=21, angle=angle))[:, :3, :3]
+    np.testing.assert_allclose(lie.so3_log(matrices), Rotation.from_matrix(matrices).as_rotvec(), atol=1e-9)
+
+
+def test_so3_log_at_exactly_pi_takes_scipy_sign() -> None:
+    # w == 0 exactly: the axis sign is free, and scipy makes its first non-zero component positive.
+    matrices = np.array(
+        [
+            np.diag([1.0, -1.0, -1.0]),
+            np.diag([-1.0, 1.0, -1.0]),
+            np.diag([-1.0, -1.0, 1.0]),
+            2.0 * np.outer([0.0, 0.6, -0.8], [0.0, 0.6, -0.8]) - np.eye(3),
+        ]
+    )
+    np.testing.assert_allclose(lie.so3_log(matrices), Rotation.from_matrix(matrices).as_rotvec(), atol=1e-15)
+
+
+def test_so3_exp_matches_scipy_and_inverts_so3_log() -> None:
+    rotvecs = np.vstack([random_rotvecs(seed=22), np.zeros((1, 3))])
+    matrices = lie.so3_exp(rotvecs)
+    np.testing.assert_allclose(matrices, Rotation.from_rotvec(rotvecs).as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(lie.so3_log(matrices), rotvecs, atol=1e-12)
+    assert lie.so3_exp(rotvecs.reshape(-1, 1, 3)).shape == (len(rotvecs), 1, 3, 3)
+
+
+def test_quaternions_round_trip_and_match_scipy_up_to_scale_and_sign() -> None:
+    matrices = Rotation.from_rotvec(random_rotvecs(seed=23)).as_matrix()
+    q = lie.rotation_to_quaternion(matrices)
+    unit = q / np.linalg.norm(q, axis=1, keepdims=True)
+    expected = Rotation.from_matrix(matrices).as_quat()
+    np.testing.assert_allclose(np.abs(np.sum(unit * expected, axis=1)), 1.0, atol=1e-14)
+    np.testing.assert_allclose(lie.quaternion_to_rotation(unit), matrices, atol=1e-14)
+
+
+# ---- interpolation --------------------------------------------------------------------------------
+
+
+def _slerp_reference(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """scipy's Slerp for the rotation and np.interp for the translation, both clamped at the ends."""
+    q = np.clip(query, stamps[0], stamps[-1])
+    out = np.tile(np.eye(4), (len(q), 1, 1))
+    out[:, :3, :3] = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))(q).as_matrix()
+    for k in range(3):
+        out[:, k, 3] = np.interp(q, stamps, poses[:, k, 3])
+    return out
+
+
+def random_track(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Increasing stamps and poses whose steps turn by up to 2.5 rad (scipy's Slerp goes the short way)."""
+    rng = np.random.default_rng(seed)
+    stamps = 1.7e9 + np.cumsum(rng.uniform(0.01, 0.2, n))
+    steps = rng.normal(size=(n, 3))
+    steps *= (rng.uniform(0.0, 2.5, n) / np.linalg.norm(steps, axis=1))[:, None]
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(steps).as_matrix()
+    for k in range(1, n):
+        poses[k, :3, :3] = poses[k - 1, :3, :3] @ poses[k, :3, :3]
+    poses[:, :3, 3] = rng.normal(scale=50.0, size=(n, 3))
+    return stamps, poses
+
+
+@pytest.mark.parametrize(("n", "queries"), [(2, 1), (4, 2), (7, 2), (5, 40), (300, 100), (50, 2000)])
+def test_interpolate_matches_scipy_slerp_on_random_poses(n: int, queries: int) -> None:
+    stamps, poses = random_track(seed=24 + n, n=n)
+    rng = np.random.default_rng(n)
+    # Inside, at the stamps themselves, and beyond both ends (clamped).
+    query = np.concatenate(
+        [
+            rng.uniform(stamps[0] - 0.5, stamps[-1] + 0.5, queries),
+            stamps[rng.integers(0, n, 3)],
+            [stamps[0] - 1.0, stamps[-1] + 1.0],
+        ]
+    )
+    got = lie.interpolate(stamps, poses, query)
+    np.testing.assert_allclose(got, _slerp_reference(stamps, poses, query), rtol=0, atol=1e-9)
+    assert got.shape == (len(query), 4, 4) and np.array_equal(
+        got[:, 3], np.tile([0.0, 0, 0, 1], (len(query), 1))
+    )
+
+
+def test_interpolate_takes_the_same_path_for_few_and_many_queries() -> None:
+    # Few queries: a relative rotation per query; many: one per segment, gathered. Same numbers.
+    stamps, poses = random_track(seed=30, n=6)
+    query = np.random.default_rng(30).uniform(stamps[0], stamps[-1], 50)
+    one_by_one = np.concatenate([lie.interpolate(stamps, poses, [t]) for t in query])
+    np.testing.assert_allclose(lie.interpolate(stamps, poses, query), one_by_one, rtol=0, atol=1e-13)
+
+
+def test_interpolate_between_is_interpolate_on_each_pair() -> None:
+    _, poses = random_track(seed=31, n=9)
+    fraction = np.random.default_rng(31).uniform(0.0, 1.0, 8)
+    # Unit segments from 0: the query k + f gives back the fraction f exactly.
+    expected = lie.interpolate(np.arange(9.0), poses, np.arange(8.0) + fraction)
+    np.testing.assert_allclose(lie.interpolate_between(poses[:-1], poses[1:], fraction), expected, atol=1e-13)
+
+
+def test_interpolate_handles_repeated_stamps_and_single_poses() -> None:
+    stamps, poses = random_track(seed=32, n=3)
+    stamps[2] = stamps[1]  # a repeated last stamp: the query there takes the first of the two
+    np.testing.assert_allclose(lie.interpolate(stamps, poses, [stamps[2] + 1.0])[0], poses[1], atol=1e-12)
+    np.testing.assert_array_equal(lie.interpolate(stamps[:1], poses[:1], [0.0, 5.0]), poses[[0, 0]])

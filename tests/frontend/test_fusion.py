@@ -21,6 +21,9 @@ from openlamp.frontend.fusion import (
     FusedIncrement,
     FusionConfig,
     OdometryFusion,
+    _bracket,
+    _median,
+    _median_rows,
     check_ready,
     compose_covariance,
 )
@@ -706,3 +709,112 @@ def test_the_config_is_used(stream: list[Message]) -> None:
     fine = run(piece)
     assert len(fine.ticks) in range(2 * len(coarse.ticks) - 1, 2 * len(coarse.ticks) + 2)
     np.testing.assert_allclose([t.end - t.start for t in coarse.ticks], 0.2, atol=1e-6)
+
+
+# ------------------------------------------------------------ the fast paths against plain versions
+
+
+def test_the_medians_are_numpys_bit_for_bit() -> None:
+    rng = np.random.default_rng(SEED)
+    for n in (1, 2, 3, 4, 5):
+        for _ in range(200):
+            values = rng.normal(size=n).tolist()
+            assert _median(values) == float(np.median(values))
+            rows = rng.normal(size=(n, 3))
+            np.testing.assert_array_equal(_median_rows(rows), np.median(rows, axis=0))
+
+
+def test_bracketing_a_time_locates_it_as_lie_interpolate_does() -> None:
+    rng = np.random.default_rng(SEED)
+    stamps = (1.7e9 + np.cumsum(rng.uniform(0.005, 0.05, 40))).tolist()
+    poses = np.array([_random_pose(rng, 0.3, 1.0) for _ in stamps])
+    for _ in range(300):
+        lo = int(rng.integers(0, 35))
+        hi = lo + int(rng.integers(2, 6))
+        t = float(rng.uniform(stamps[lo] - 0.01, stamps[hi - 1] + 0.01))
+        if rng.random() < 0.2:
+            t = stamps[int(rng.integers(lo, hi))]  # exactly at a stamp
+        k, f = _bracket(stamps, lo, hi, t)
+        expected = lie.interpolate(np.array(stamps[lo:hi]), poses[lo:hi], np.array([t]))
+        np.testing.assert_array_equal(
+            lie.interpolate_between(poses[k : k + 1], poses[k + 1 : k + 2], np.array([f])), expected
+        )
+
+
+def _plain_increment(
+    fusion: OdometryFusion, source: str, start: float, end: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One source's motion over a tick as the fusion computed it before it batched the sources."""
+    h = fusion._history[source]
+    lo = max(0, int(np.searchsorted(h.stamps, start)) - 1)
+    hi = min(len(h.stamps), int(np.searchsorted(h.stamps, end)) + 1)
+    a, b = lie.interpolate(np.array(h.stamps[lo:hi]), np.array(h.poses[lo:hi]), np.array([start, end]))
+    cov = np.zeros((6, 6))
+    for k in range(lo + 1, hi):
+        t0, t1 = h.stamps[k - 1], h.stamps[k]
+        cov += max(0.0, min(t1, end) - max(t0, start)) / max(t1 - t0, 1e-9) * h.covariances[k]
+    return lie.inverse(a[None])[0] @ b, cov
+
+
+def test_the_sources_increments_batched_are_each_sources_own(
+    stream: list[Message], truth: RobotTruth
+) -> None:
+    t0 = truth.trajectory.stamps[0]
+    # 15 s: short enough that the fusion has forgotten none of its history yet.
+    fusion = run([m for m in stream if m.stamp < t0 + 15.0]).fusion
+    rng = np.random.default_rng(SEED)
+    for start in rng.uniform(t0 + 1.0, t0 + 14.0, 100):
+        failures: dict[str, str] = {}
+        got = fusion._increments(float(start), float(start) + 0.1, failures)
+        assert set(got) == set(ODOMETRY_SOURCES) and not failures
+        for source, (T, cov) in got.items():
+            T_plain, cov_plain = _plain_increment(fusion, source, float(start), float(start) + 0.1)
+            np.testing.assert_allclose(T, T_plain, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(cov, cov_plain, rtol=1e-14, atol=0)
+
+
+def test_the_imu_is_kept_and_integrated_as_with_a_plain_queue(stream: list[Message]) -> None:
+    from collections import deque
+
+    from scipy.spatial.transform import Rotation
+
+    fusion = OdometryFusion()
+    config = fusion.config
+    kept: deque[Imu] = deque()  # what the fusion keeps, trimmed as it was before
+    checked = 0
+    for m in stream[:40000]:
+        if isinstance(m, Odometry):
+            fusion.add_odometry(m)
+        elif fusion.add_imu(m):
+            kept.append(m)
+        fusion.advance(m.stamp)
+        while len(kept) > 2 and fusion._next_tick is not None and kept[1].stamp < fusion._next_tick - 2.0:
+            kept.popleft()
+        if isinstance(m, Imu) and int(m.stamp * 10) % 37 == 0:
+            checked += 1
+            now = m.stamp
+            expected = [r.accel for r in kept if now - 1.0 <= r.stamp <= now]
+            got = fusion.accelerations(now - 1.0, now)
+            assert len(got) == len(expected) and all(a is b for a, b in zip(got, expected, strict=True))
+            start, end = now - 0.3, now - 0.2
+            readings = [r for r in kept if start - 0.05 <= r.stamp < end]
+            R, still = fusion._gyro(start, end)
+            if len(readings) < 2 or readings[0].stamp > start + 1e-6:
+                assert R is None and not still
+                continue
+            plain = np.eye(3)
+            for r, t1 in zip(readings, [r.stamp for r in readings[1:]] + [end], strict=True):
+                span = min(t1, end) - max(r.stamp, start)
+                if span > 0:
+                    plain = plain @ Rotation.from_rotvec(r.gyro * span).as_matrix()
+            gyro = np.array([r.gyro for r in readings])
+            accel = np.array([r.accel for r in readings])
+            plain_still = bool(
+                np.all(np.linalg.norm(gyro, axis=1) < config.stationary_gyro_rad_s)
+                and np.all(
+                    np.abs(np.linalg.norm(accel, axis=1) - GRAVITY_M_S2) < config.stationary_accel_m_s2
+                )
+            )
+            assert R is not None and still == plain_still
+            np.testing.assert_allclose(R, plain, rtol=0, atol=1e-14)
+    assert checked > 50

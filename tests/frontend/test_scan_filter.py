@@ -13,7 +13,16 @@ from scipy.spatial import cKDTree
 from openlamp.core import lie
 from openlamp.core.messages import PointCloud
 from openlamp.errors import DataError
-from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan, voxel_downsample
+from openlamp.frontend.scan_filter import (
+    ScanFilterConfig,
+    _surely_supported,
+    _unique_times,
+    _voxel_count,
+    deskew,
+    filter_scan,
+    remove_isolated,
+    voxel_downsample,
+)
 from openlamp.io.pointcloud import read_ply, xyz
 from openlamp.io.trajectory import Trajectory
 from openlamp.sim.lidar import LidarConfig, simulate_scan, sweep_poses
@@ -267,3 +276,181 @@ def test_deskewing_at_rest_changes_nothing_and_bad_poses_are_data_errors() -> No
     short = PointCloud("a", 10.0, pts, np.zeros(50, np.float32), np.zeros(50, np.uint16), times[:10])
     with pytest.raises(DataError, match="firing times"):
         deskew(short, lambda t: np.tile(np.eye(4), (len(t), 1, 1)))
+
+
+# --- equivalence with the straightforward algorithms ---------------------------------------------
+
+
+def _isolated_brute_force(points: np.ndarray, neighbours: int, radius_m: float) -> np.ndarray:
+    """Keep a point when at least ``neighbours`` others are closer than ``radius_m`` (all pairs)."""
+    distance = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+    return points[(distance < radius_m).sum(axis=1) - 1 >= neighbours]
+
+
+def _clustered_cloud(seed: int, n: int) -> np.ndarray:
+    """Dense blobs, thin lines (a lidar ring far away), a plane, lone points and exact duplicates."""
+    rng = np.random.default_rng(seed)
+    blobs = (
+        rng.normal(scale=0.4, size=(n // 3, 3)) + rng.uniform(-8.0, 8.0, (4, 3))[rng.integers(0, 4, n // 3)]
+    )
+    t = rng.uniform(-6.0, 6.0, n // 4)
+    line = np.column_stack([t, 0.35 * t + 1.0, np.full_like(t, 2.0)]) + rng.normal(
+        scale=0.02, size=(len(t), 3)
+    )
+    plane = np.column_stack([rng.uniform(-5.0, 5.0, (n // 4, 2)), np.full(n // 4, -1.5)])
+    lone = rng.uniform(-20.0, 20.0, (n // 10, 3))
+    cloud = np.vstack([blobs, line, plane, lone])
+    return np.vstack([cloud, cloud[rng.integers(0, len(cloud), 20)]])
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize(("neighbours", "radius_m"), [(8, 1.0), (3, 0.3), (1, 2.0), (20, 1.5)])
+def test_isolated_point_removal_keeps_exactly_the_brute_force_set(
+    seed: int, neighbours: int, radius_m: float
+) -> None:
+    cloud = _clustered_cloud(seed, 1500)
+    np.testing.assert_array_equal(
+        remove_isolated(cloud, neighbours, radius_m), _isolated_brute_force(cloud, neighbours, radius_m)
+    )
+
+
+def test_the_grid_only_ever_vouches_for_truly_supported_points() -> None:
+    # The cheap part of remove_isolated may leave a supported point to the exact test, never the
+    # reverse: every point it keeps on its own has the neighbours.
+    cloud = _clustered_cloud(7, 2000)
+    for radius_m in (0.2, 0.7, 1.0, 3.0):
+        sure = _surely_supported(cloud, 9, radius_m)
+        distance = np.linalg.norm(cloud[sure][:, None, :] - cloud[None, :, :], axis=2)
+        assert sure.any() and np.all((distance < radius_m).sum(axis=1) >= 9)
+
+
+def test_isolated_point_removal_far_from_the_origin_and_on_float32_input() -> None:
+    cloud = _clustered_cloud(8, 800)
+    far = cloud + 1e7  # big coordinates for the grid: its margin must still hold
+    np.testing.assert_array_equal(remove_isolated(far, 8, 1.0), _isolated_brute_force(far, 8, 1.0))
+    small = cloud.astype(np.float32)
+    got = remove_isolated(small, 8, 1.0)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, _isolated_brute_force(small.astype(np.float64), 8, 1.0))
+
+
+def _voxel_reference(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Centroids per voxel, in voxel order, with np.unique on the rows of cell indices."""
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k]) for k in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("voxel_m", [0.05, 0.3, 2.0, 1e-4, 3e-6])
+def test_voxel_downsampling_matches_the_unique_rows_reference(voxel_m: float, dtype: type) -> None:
+    # 1e-4 m over a 50 m cloud needs 64-bit voxel keys, 3e-6 m more cells than one integer holds (the
+    # rows path); the others fit 32 bits. float32 points are divided in float32, as in the reference.
+    cloud = _clustered_cloud(9, 3000).astype(dtype)
+    np.testing.assert_array_equal(voxel_downsample(cloud, voxel_m), _voxel_reference(cloud, voxel_m))
+    assert _voxel_count(cloud, np.ascontiguousarray(cloud.T), voxel_m) == len(
+        _voxel_reference(cloud, voxel_m)
+    )
+
+
+def test_voxel_indices_beyond_float32_integers_are_still_exact() -> None:
+    # 5e7 micrometre cells along x: more than float32 counts exactly, fine for 64-bit keys.
+    rng = np.random.default_rng(12)
+    line = np.column_stack([rng.uniform(0.0, 50.0, 2000), rng.uniform(0.0, 1e-5, (2000, 2))]).astype(
+        np.float32
+    )
+    np.testing.assert_array_equal(voxel_downsample(line, 1e-6), _voxel_reference(line, 1e-6))
+
+
+def test_sweep_times_are_made_unique_as_np_unique_does() -> None:
+    rng = np.random.default_rng(10)
+    rings = np.tile(np.sort(rng.uniform(0.0, 0.1, 300)).astype(np.float32), 16).astype(np.float64)
+    for times in (rings, rng.permutation(rings), np.array([0.05]), np.zeros(7)):
+        unique, inverse = _unique_times(times)
+        expected_unique, expected_inverse = np.unique(times, return_inverse=True)
+        np.testing.assert_array_equal(unique, expected_unique)
+        np.testing.assert_array_equal(inverse, expected_inverse)
+
+
+def test_deskewing_moves_each_point_with_the_pose_of_its_firing_time() -> None:
+    rng = np.random.default_rng(11)
+    n = 400
+    pts = rng.normal(scale=10.0, size=(n, 3)).astype(np.float32)
+    times = np.repeat(np.sort(rng.uniform(0.0, 0.1, n // 4)), 4).astype(np.float32)
+    cloud = PointCloud(
+        "a", 10.0, pts, np.zeros(n, np.float32), np.zeros(n, np.uint16), rng.permutation(times)
+    )
+
+    def T_start_at(t: np.ndarray) -> np.ndarray:
+        poses = np.tile(np.eye(4), (len(t), 1, 1))
+        poses[:, :3, :3] = lie.so3_exp(np.outer(t - 10.0, [0.3, -2.0, 1.0]))
+        poses[:, :3, 3] = np.outer(t - 10.0, [2.0, 0.5, -0.1])
+        return poses
+
+    expected = np.array(
+        [
+            T_start_at(np.array([10.0 + float(t)]))[0] @ np.r_[p.astype(np.float64), 1.0]
+            for p, t in zip(pts, cloud.time_s, strict=True)
+        ]
+    )[:, :3]
+    np.testing.assert_allclose(deskew(cloud, T_start_at), expected, rtol=0, atol=1e-12)
+
+
+def _filter_reference(points: np.ndarray, config: ScanFilterConfig) -> np.ndarray:
+    """The filter written plainly: crop, fine grid, k-th neighbour test on every point, voxel search
+    that downsamples at every step (as filter_scan did before it was made faster)."""
+    pts = _cropped(np.asarray(points, dtype=np.float64), config)
+    if len(pts) > 4 * config.target_points:
+        pts = _voxel_reference(pts, 0.5 * config.voxel_m)
+    if len(pts) > config.outlier_neighbours:
+        far, _ = cKDTree(pts).query(
+            pts, k=[config.outlier_neighbours + 1], distance_upper_bound=config.outlier_radius_m
+        )
+        pts = pts[np.isfinite(far[:, 0])]
+    else:
+        pts = pts[:0]
+    target = config.target_points
+    if len(pts) <= target * 1.08:
+        return pts
+    low, high = target * 0.92, target * 1.08
+    too_fine = too_coarse = None
+    best = None
+    voxel = max(config.voxel_m, 1e-3)
+    for _ in range(16):
+        sampled = _voxel_reference(pts, voxel)
+        n, b = len(sampled), None if best is None else len(best)
+        if b is None or abs(n - target) < abs(b - target) or (abs(n - target) == abs(b - target) and n > b):
+            best = sampled
+        if low <= n <= high:
+            return sampled
+        if n > high:
+            too_fine = voxel
+        else:
+            too_coarse = voxel
+        if too_fine is not None and too_coarse is not None:
+            voxel = float(np.sqrt(too_fine * too_coarse))
+        elif too_fine is not None:
+            voxel = too_fine * 2.0
+        else:
+            voxel = too_coarse / 2.0
+            if voxel < 1e-3:
+                break
+    return best
+
+
+def test_filter_scan_gives_the_points_of_the_plain_algorithm_on_simulated_sweeps(room: World) -> None:
+    config = LidarConfig(azimuth_resolution_deg=0.2)
+    trajectory = _trajectory(np.array([1.0, 0.2, 0.0]), yaw_rate=0.4)
+    for seed in range(3):
+        cloud, _ = _sweep(room, trajectory, config, seed=seed)
+        points = cloud.points.astype(np.float64)
+        for filter_config in (ScanFilterConfig(), ScanFilterConfig(target_points=800, outlier_radius_m=0.5)):
+            np.testing.assert_array_equal(
+                filter_scan(points, filter_config), _filter_reference(points, filter_config)
+            )
+
+
+def test_filter_scan_gives_the_points_of_the_plain_algorithm_on_the_real_scan(real_scan: np.ndarray) -> None:
+    np.testing.assert_array_equal(filter_scan(real_scan), _filter_reference(real_scan, ScanFilterConfig()))

@@ -22,12 +22,12 @@ accelerometer at rest) gets a zero-motion increment.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial.transform import Rotation
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
@@ -96,7 +96,13 @@ class OdometryFusion:
         self.config = config or FusionConfig()
         self.sources = sources
         self._history = {s: _History() for s in sources}
-        self._imu: deque[tuple[float, FloatArray, FloatArray]] = deque()
+        # The IMU as parallel lists (bisected, never scanned); readings before ``_imu_first`` are
+        # forgotten, and physically dropped in chunks.
+        self._imu_stamps: list[float] = []
+        self._imu_gyro: list[FloatArray] = []
+        self._imu_accel: list[FloatArray] = []
+        self._imu_still: list[bool] = []  # this reading alone says the robot stands still
+        self._imu_first = 0
         self._next_tick: float | None = None
         self._window: deque[dict[str, FloatArray]] = deque(maxlen=self.config.window_ticks)
         self._degenerate_stamps: list[float] = []
@@ -104,6 +110,12 @@ class OdometryFusion:
         self.rejected: dict[str, int] = {}
         self.failing_ticks: dict[str, int] = dict.fromkeys(sources, 0)
         self.ticks = 0
+        cfg = self.config
+        self._floor = np.diag(np.r_[np.full(3, cfg.min_sigma_rad**2), np.full(3, cfg.min_sigma_m**2)])
+        self._rotation_floor = math.radians(cfg.rotation_floor_deg)
+        self._stationary_cov = np.diag(
+            np.r_[np.full(3, cfg.min_sigma_rad**2), np.full(3, cfg.stationary_sigma_m**2)]
+        )
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -116,10 +128,10 @@ class OdometryFusion:
             return False
         T = np.asarray(message.T_odom_base, dtype=float)
         cov = np.asarray(message.covariance, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.all(np.isfinite(message.stamp)):
+        if T.shape != (4, 4) or not np.isfinite(T).all() or not math.isfinite(message.stamp):
             self._reject(f"{message.source}: non-finite pose")
             return False
-        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+        if cov.shape != (6, 6) or not np.isfinite(cov).all() or (cov.diagonal() < 0).any():
             self._reject(f"{message.source}: bad covariance")
             return False
         if history.stamps and message.stamp <= history.stamps[-1]:
@@ -134,14 +146,20 @@ class OdometryFusion:
 
     def add_imu(self, message: Imu) -> bool:
         """Take one IMU reading; return False (and count why) when it is rejected."""
-        if not (np.all(np.isfinite(message.gyro)) and np.all(np.isfinite(message.accel))):
+        gyro = np.asarray(message.gyro, float)
+        accel = np.asarray(message.accel, float)
+        if not (np.isfinite(gyro).all() and np.isfinite(accel).all()):
             self._reject("imu: non-finite reading")
             return False
-        if self._imu and message.stamp <= self._imu[-1][0]:
+        if len(self._imu_stamps) > self._imu_first and message.stamp <= self._imu_stamps[-1]:
             self._reject("imu: stamp not after the previous one")
             return False
-        self._imu.append(
-            (float(message.stamp), np.asarray(message.gyro, float), np.asarray(message.accel, float))
+        self._imu_stamps.append(float(message.stamp))
+        self._imu_gyro.append(gyro)
+        self._imu_accel.append(accel)
+        self._imu_still.append(
+            _norm(gyro) < self.config.stationary_gyro_rad_s
+            and abs(_norm(accel) - GRAVITY_M_S2) < self.config.stationary_accel_m_s2
         )
         return True
 
@@ -187,53 +205,78 @@ class OdometryFusion:
             cut = max(0, bisect.bisect_left(h.stamps, keep_from) - 2)
             if cut > 1000:
                 del h.stamps[:cut], h.poses[:cut], h.covariances[:cut]
-        while len(self._imu) > 2 and self._imu[1][0] < keep_from:
-            self._imu.popleft()
+        # Keep the last reading before ``keep_from`` (it holds until the next one) and at least two.
+        stamps = self._imu_stamps
+        after = bisect.bisect_left(stamps, keep_from, lo=self._imu_first)
+        self._imu_first = max(self._imu_first, min(after - 1, len(stamps) - 2))
+        if self._imu_first > 1000:
+            cut = self._imu_first
+            del stamps[:cut], self._imu_gyro[:cut], self._imu_accel[:cut], self._imu_still[:cut]
+            self._imu_first = 0
 
-    def _increment(self, source: str, start: float, end: float) -> tuple[FloatArray, FloatArray] | None:
-        """The source's motion over [start, end] and its covariance, or None if it cannot say."""
-        h = self._history[source]
-        if len(h.stamps) < 2 or h.stamps[0] > start or h.stamps[-1] < end:
-            return None
-        # Bisect the list itself: converting the whole history every tick was the fusion's hot spot.
-        lo = max(0, bisect.bisect_left(h.stamps, start) - 1)
-        hi = min(len(h.stamps), bisect.bisect_left(h.stamps, end) + 1)
-        window = np.asarray(h.stamps[lo:hi])
-        poses = np.asarray(h.poses[lo:hi])
-        a, b = lie.interpolate(window, poses, np.array([start, end]))
-        # Sum the reported increment covariances, each weighted by its overlap with the tick.
-        cov = np.zeros((6, 6))
-        for k in range(lo + 1, hi):
-            t0, t1 = h.stamps[k - 1], h.stamps[k]
-            overlap = max(0.0, min(t1, end) - max(t0, start)) / max(t1 - t0, 1e-9)
-            cov += overlap * h.covariances[k]
-        return lie.inverse(a[None])[0] @ b, cov
+    def _increments(
+        self, start: float, end: float, failures: dict[str, str]
+    ) -> dict[str, tuple[FloatArray, FloatArray]]:
+        """Each source's motion over [start, end] and its covariance; a source that has spoken but
+        cannot say is "silent" (into ``failures``)."""
+        ends: list[tuple[int, float]] = []  # (index in the history, fraction to the next pose)
+        found: dict[str, FloatArray] = {}
+        for source in self.sources:
+            h = self._history[source]
+            if len(h.stamps) < 2 or h.stamps[0] > start or h.stamps[-1] < end:
+                if h.stamps:
+                    failures[source] = "silent"
+                continue
+            # The poses just before and after the tick, as lie.interpolate would window them.
+            lo = max(0, bisect.bisect_left(h.stamps, start) - 1)
+            hi = min(len(h.stamps), bisect.bisect_left(h.stamps, end) + 1)
+            ends += [_bracket(h.stamps, lo, hi, start), _bracket(h.stamps, lo, hi, end)]
+            # Sum the reported increment covariances, each weighted by its overlap with the tick.
+            cov: FloatArray | None = None
+            for k in range(lo + 1, hi):
+                t0, t1 = h.stamps[k - 1], h.stamps[k]
+                overlap = max(0.0, min(t1, end) - max(t0, start)) / max(t1 - t0, 1e-9)
+                if overlap > 0.0:  # adding zeros changes nothing but the time it takes
+                    cov = overlap * h.covariances[k] if cov is None else cov + overlap * h.covariances[k]
+            found[source] = np.zeros((6, 6)) if cov is None else cov
+        if not found:
+            return {}
+        # Every source's pose at the start and at the end of the tick in one batch: a handful of
+        # numpy calls for them all instead of a handful per pose.
+        poses = [self._history[s].poses for s in found for _ in range(2)]
+        before = np.array([p[k] for p, (k, _) in zip(poses, ends, strict=True)])
+        after = np.array([p[k + 1] for p, (k, _) in zip(poses, ends, strict=True)])
+        at = lie.interpolate_between(before, after, np.array([f for _, f in ends]))
+        motions = lie.inverse(at[0::2]) @ at[1::2]
+        return {s: (T, cov) for (s, cov), T in zip(found.items(), motions, strict=True)}
 
     def accelerations(self, start: float, end: float) -> list[FloatArray]:
         """The accelerometer readings kept between ``start`` and ``end`` (the last two seconds or so)."""
-        return [a for t, _, a in self._imu if start <= t <= end]
+        lo = bisect.bisect_left(self._imu_stamps, start, lo=self._imu_first)
+        hi = bisect.bisect_right(self._imu_stamps, end, lo=lo)
+        return self._imu_accel[lo:hi]
 
     def _gyro(self, start: float, end: float) -> tuple[FloatArray | None, bool]:
         """Rotation over [start, end] from the gyro, and whether the IMU says the robot stands still."""
-        readings = [(t, g, a) for t, g, a in self._imu if start - 0.05 <= t < end]
-        if len(readings) < 2 or readings[0][0] > start + 1e-6:
+        stamps = self._imu_stamps
+        lo = bisect.bisect_left(stamps, start - 0.05, lo=self._imu_first)
+        hi = bisect.bisect_left(stamps, end, lo=lo)
+        if hi - lo < 2 or stamps[lo] > start + 1e-6:
             return None, False
         # Each reading holds until the next one; integrate exactly the part inside [start, end].
+        spans = [
+            min(t1, end) - max(t0, start)
+            for t0, t1 in zip(stamps[lo:hi], [*stamps[lo + 1 : hi], end], strict=True)
+        ]
+        used = [k for k, span in enumerate(spans) if span > 0]
         R = np.eye(3)
-        bounds = [t for t, _, _ in readings[1:]] + [end]
-        for (t0, g, _), t1 in zip(readings, bounds, strict=True):
-            span = min(t1, end) - max(t0, start)
-            if span > 0:
-                R = R @ Rotation.from_rotvec(g * span).as_matrix()
-        gyro = np.array([g for _, g, _ in readings])
-        accel = np.array([a for _, _, a in readings])
-        still = bool(
-            np.all(np.linalg.norm(gyro, axis=1) < self.config.stationary_gyro_rad_s)
-            and np.all(
-                np.abs(np.linalg.norm(accel, axis=1) - GRAVITY_M_S2) < self.config.stationary_accel_m_s2
-            )
-        )
-        return R, still
+        if used:
+            gyro = np.array([self._imu_gyro[lo + k] for k in used])
+            steps = lie.so3_exp(gyro * np.array([spans[k] for k in used])[:, None])
+            R = steps[0]
+            for step in steps[1:]:
+                R = R @ step
+        return R, all(self._imu_still[lo:hi])
 
     def _weak_directions(self, stamp: float) -> FloatArray:
         i = bisect.bisect_right(self._degenerate_stamps, stamp) - 1
@@ -243,25 +286,17 @@ class OdometryFusion:
         cfg = self.config
         self.ticks += 1
         failures: dict[str, str] = {}
-        increments: dict[str, tuple[FloatArray, FloatArray]] = {}
-        for source in self.sources:
-            got = self._increment(source, start, end)
-            if got is None:
-                if self._history[source].stamps:
-                    failures[source] = "silent"
-                continue
-            increments[source] = got
+        increments = self._increments(start, end, failures)
         gyro, still = self._gyro(start, end)
         # An IMU cannot tell rest from constant velocity: the odometry must agree that nothing moved.
-        moving = [float(np.linalg.norm(T[:3, 3])) for T, _ in increments.values()]
-        still = still and bool(moving) and float(np.median(moving)) < cfg.stationary_motion_m
+        moving = [math.sqrt(T[:3, 3] @ T[:3, 3]) for T, _ in increments.values()]
+        still = still and bool(moving) and _median(moving) < cfg.stationary_motion_m
         if still:
-            cov = np.diag(np.r_[np.full(3, cfg.min_sigma_rad**2), np.full(3, cfg.stationary_sigma_m**2)])
             self._window.append({s: np.zeros(3) for s in increments})
-            return FusedIncrement(start, end, np.eye(4), cov, (), failures, stationary=True)
+            return FusedIncrement(start, end, np.eye(4), self._stationary_cov.copy(), (), failures, True)
         translations = {s: T[:3, 3] for s, (T, _) in increments.items()}
         self._window.append(translations)
-        healthy = self._check(increments, gyro, failures)
+        healthy = self._check(increments, moving, gyro, failures)
         weak = self._weak_directions(start)
         if "lidar" in increments and len(weak):
             # After the checks: a degenerate direction removes the lidar's information along it
@@ -287,61 +322,75 @@ class OdometryFusion:
     def _check(
         self,
         increments: dict[str, tuple[FloatArray, FloatArray]],
+        motions: list[float],
         gyro: FloatArray | None,
         failures: dict[str, str],
     ) -> list[str]:
         """Flag failing sources (into ``failures``) and return the healthy ones, in source order."""
         cfg = self.config
-        for source, (T, cov) in increments.items():
-            motion = float(np.linalg.norm(T[:3, 3]))
-            sigma = float(np.sqrt(max(np.max(np.diag(cov)[3:]), 0.0)))
-            if sigma > max(0.2, cfg.blowup_sigma_m_per_m * motion):
+        angles: list[float] = []
+        if gyro is not None and increments:
+            # One batched log for every source's rotation against the gyro's.
+            rotations = np.array([T[:3, :3] for T, _ in increments.values()])
+            angles = _row_norms(lie.so3_log(gyro.T @ rotations)).tolist()
+        for k, (source, (_, cov)) in enumerate(increments.items()):
+            variances = cov.diagonal().tolist()
+            sigma = math.sqrt(max(*variances[3:], 0.0))
+            if sigma > max(0.2, cfg.blowup_sigma_m_per_m * motions[k]):
                 failures[source] = f"covariance blow-up ({sigma:.2f} m)"
-            elif gyro is not None:
-                angle = float(np.linalg.norm(Rotation.from_matrix(gyro.T @ T[:3, :3]).as_rotvec()))
-                sigma_r = float(np.sqrt(max(np.max(np.diag(cov)[:3]), 0.0)))
-                if angle > np.radians(cfg.rotation_floor_deg) + cfg.gate_sigma * sigma_r:
-                    failures[source] = f"rotation disagrees with the gyro by {np.degrees(angle):.1f} deg"
+            elif angles:
+                sigma_r = math.sqrt(max(*variances[:3], 0.0))
+                if angles[k] > self._rotation_floor + cfg.gate_sigma * sigma_r:
+                    failures[source] = (
+                        f"rotation disagrees with the gyro by {math.degrees(angles[k]):.1f} deg"
+                    )
         candidates = [s for s in increments if s not in failures]
         if len(candidates) >= 3:
-            for source in list(candidates):
-                reason = self._disagrees(source, candidates, increments)
+            # The median and the window sums are those of all candidates: the same for each of them.
+            for source, reason in zip(candidates, self._disagrees(candidates, increments), strict=True):
                 if reason:
                     failures[source] = reason
         return [s for s in candidates if s not in failures]
 
     def _disagrees(
-        self, source: str, candidates: list[str], increments: dict[str, tuple[FloatArray, FloatArray]]
-    ) -> str:
-        """Why ``source``'s translation disagrees with the others' median, over the tick or the window."""
+        self, candidates: list[str], increments: dict[str, tuple[FloatArray, FloatArray]]
+    ) -> list[str]:
+        """Why each candidate's translation disagrees with the candidates' median (over the tick or the
+        window), or "" where it agrees."""
         cfg = self.config
-        T, cov = increments[source]
-        sigma = np.sqrt(np.clip(np.diag(cov)[3:], 0.0, None))
-        tick = np.median([increments[s][0][:3, 3] for s in candidates], axis=0)
-        gap = float(np.linalg.norm(T[:3, 3] - tick))
-        allowed = (
-            cfg.floor_m
-            + cfg.floor_fraction * float(np.linalg.norm(tick))
-            + cfg.gate_sigma * float(np.linalg.norm(sigma))
-        )
-        if gap > allowed:
-            return f"translation off the others' median by {gap:.2f} m in one tick"
-        sums = {s: np.zeros(3) for s in candidates}
-        for entry in self._window:
-            if all(s in entry for s in candidates):
-                for s in candidates:
-                    sums[s] += entry[s]
-        reference = np.median(np.array(list(sums.values())), axis=0)
-        gap = float(np.linalg.norm(sums[source] - reference))
+        translations = np.array([increments[s][0][:3, 3] for s in candidates])
+        variances = np.array([increments[s][1].diagonal()[3:] for s in candidates])
+        sigma = _row_norms(np.sqrt(np.maximum(variances, 0.0)))
+        tick = _median_rows(translations)
+        gaps = _row_norms(translations - tick).tolist()
+        tick_allowed = cfg.floor_m + cfg.floor_fraction * math.sqrt(tick @ tick) + cfg.gate_sigma * sigma
+        rows = [
+            [entry[s] for s in candidates] for entry in self._window if all(s in entry for s in candidates)
+        ]
+        # A running sum adds the window's entries one by one, in order, as a loop would.
+        sums = np.cumsum(np.array(rows), axis=0)[-1] if rows else np.zeros((len(candidates), 3))
+        reference = _median_rows(sums)
+        window_gaps = _row_norms(sums - reference).tolist()
         span = len(self._window)
-        allowed = (
-            cfg.floor_m * np.sqrt(span)
-            + cfg.floor_fraction * float(np.linalg.norm(reference))
-            + cfg.gate_sigma * float(np.linalg.norm(sigma)) * np.sqrt(span)
+        root = math.sqrt(span)
+        window_allowed = (
+            cfg.floor_m * root
+            + cfg.floor_fraction * math.sqrt(reference @ reference)
+            + cfg.gate_sigma * sigma * root
         )
-        if gap > allowed:
-            return f"translation off the others' median by {gap:.2f} m over {span * cfg.tick_s:.1f} s"
-        return ""
+        reasons = []
+        for gap, allowed, window_gap, window_allow in zip(
+            gaps, tick_allowed.tolist(), window_gaps, window_allowed.tolist(), strict=True
+        ):
+            if gap > allowed:
+                reasons.append(f"translation off the others' median by {gap:.2f} m in one tick")
+            elif window_gap > window_allow:
+                reasons.append(
+                    f"translation off the others' median by {window_gap:.2f} m over {span * cfg.tick_s:.1f} s"
+                )
+            else:
+                reasons.append("")
+        return reasons
 
     def _combine(
         self,
@@ -351,38 +400,68 @@ class OdometryFusion:
         failures: dict[str, str],
     ) -> FusedIncrement:
         """Information-weighted mean in the tangent space of the most confident source."""
-        cfg = self.config
-        floor = np.diag(np.r_[np.full(3, cfg.min_sigma_rad**2), np.full(3, cfg.min_sigma_m**2)])
         names = list(increments)
-        reference = min(names, key=lambda s: float(np.trace(increments[s][1])))
-        T_ref = increments[reference][0]
-        inv_ref = lie.inverse(T_ref[None])[0]
-        total = np.zeros((6, 6))
-        weighted = np.zeros(6)
-        xis, infos = [], []
-        for s in names:
-            T, cov = increments[s]
-            info = np.linalg.inv(cov + floor)
-            xi = lie.log((inv_ref @ T)[None])[0]
-            total += info
-            weighted += info @ xi
-            xis.append(xi)
-            infos.append(info)
+        poses = np.array([T for T, _ in increments.values()])
+        covariances = np.array([cov for _, cov in increments.values()])
+        reference = int(covariances.trace(axis1=1, axis2=2).argmin())  # the first of equals
+        T_ref = poses[reference]
+        infos = np.linalg.inv(covariances + self._floor)
+        xis = lie.log(lie.inverse(T_ref[None]) @ poses)
+        total = infos[0]
+        for info in infos[1:]:  # one by one, in source order, as the sums always were
+            total = total + info
         covariance = np.linalg.inv(total)
-        xi = covariance @ weighted
+        xi = covariance @ np.einsum("kij,kj->i", infos, xis)
         if len(names) > 1:
             # Sources that disagree more than their covariances allow make the fused one larger.
-            chi2 = sum(float((x - xi) @ info @ (x - xi)) for x, info in zip(xis, infos, strict=True))
+            d = xis - xi
+            chi2 = sum(np.einsum("ki,kij,kj->k", d, infos, d).tolist())
             covariance = covariance * max(1.0, chi2 / (6.0 * (len(names) - 1)))
         T = T_ref @ _exp(xi)
         return FusedIncrement(start, end, T, 0.5 * (covariance + covariance.T), tuple(names), failures)
+
+
+def _bracket(stamps: list[float], lo: int, hi: int, t: float) -> tuple[int, float]:
+    """The segment of ``stamps[lo:hi]`` holding ``t`` and the fraction of it at ``t``, located exactly
+    as ``lie.interpolate`` locates its query times (clamped to the window)."""
+    q = min(max(t, stamps[lo]), stamps[hi - 1])
+    k = min(bisect.bisect_right(stamps, q, lo, hi) - 1, hi - 2)
+    span = stamps[k + 1] - stamps[k]
+    return k, (q - stamps[k]) / span if span > 0 else 0.0
 
 
 def _exp(xi: FloatArray) -> FloatArray:
     """SE(3) exponential of a GTSAM-order tangent vector (rotation, translation)."""
     import gtsam
 
+    # One pose: GTSAM's own call takes about a microsecond, far less than any batched numpy form.
     return np.asarray(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)).matrix(), dtype=float)
+
+
+def _norm(v: FloatArray) -> float:
+    """The norm of a small vector as np.linalg.norm(stack, axis=1) has it for a row: the same sums in
+    the same order, so the same bits, without building an array."""
+    return math.sqrt(sum(c * c for c in v.ravel().tolist()))
+
+
+def _row_norms(rows: FloatArray) -> FloatArray:
+    """np.linalg.norm(rows, axis=1), without its wrapper's overhead (the same sums)."""
+    return np.asarray(np.sqrt((rows * rows).sum(1)), dtype=float)
+
+
+def _median(values: list[float]) -> float:
+    """np.median of a few floats, without its array machinery (the same value, bit for bit)."""
+    ordered = sorted(values)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else (ordered[mid - 1] + ordered[mid]) / 2
+
+
+def _median_rows(rows: FloatArray) -> FloatArray:
+    """np.median(rows, axis=0) for a few rows, without its array machinery (the same values)."""
+    ordered = np.sort(rows, axis=0)
+    mid = len(ordered) // 2
+    middle: FloatArray = ordered[mid] if len(ordered) % 2 else (ordered[mid - 1] + ordered[mid]) / 2
+    return middle
 
 
 def compose_covariance(cov_a: FloatArray, T_b: FloatArray, cov_b: FloatArray) -> FloatArray:
@@ -393,5 +472,5 @@ def compose_covariance(cov_a: FloatArray, T_b: FloatArray, cov_b: FloatArray) ->
 
 def check_ready(increment: FusedIncrement) -> None:
     """Raise DataError if a fused increment is not finite (a bug upstream, never data)."""
-    if not (np.all(np.isfinite(increment.T)) and np.all(np.isfinite(increment.covariance))):
+    if not (np.isfinite(increment.T).all() and np.isfinite(increment.covariance).all()):
         raise DataError(f"fused increment {increment.start:.3f}-{increment.end:.3f} is not finite")

@@ -12,6 +12,7 @@ far, sparse returns), isolated returns are removed (dust, spray, multipath: a po
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -27,6 +28,10 @@ _TARGET_TOLERANCE = 0.08
 _MAX_VOXEL_STEPS = 16
 # Below a millimetre, voxels no longer merge real lidar returns (and integer cell indices grow large).
 _MIN_VOXEL_M = 1e-3
+# Isolated-point removal sorts points into cubes of this side (in radii), small enough that two
+# points in one cube, or in two cubes sharing a face, are surely within the radius (sqrt(6) cube
+# sides at most), with a margin for the rounding of the cube indices.
+_SUPPORT_CUBE = 0.999 / math.sqrt(6.0)
 
 
 class ScanFilterConfig(BaseModel):
@@ -62,9 +67,15 @@ def filter_scan(points: FloatArray, config: ScanFilterConfig | None = None) -> F
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise DataError(f"a scan must be an (N, 3) array of points, got shape {pts.shape}")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    distance = np.linalg.norm(pts, axis=1)
-    pts = pts[(distance >= config.min_range_m) & (distance <= config.max_range_m)]
+    # Column by column, the same sums in the same order as np.linalg.norm(pts, axis=1), several times
+    # faster. A non-finite point has a NaN or infinite range, which the crop drops.
+    x, y, z = pts.T
+    distance = np.sqrt(x * x + y * y + z * z)
+    keep = (distance >= config.min_range_m) & (distance <= config.max_range_m)
+    if not math.isfinite(config.max_range_m):
+        keep &= np.isfinite(pts).all(axis=1)
+    # take() of the kept rows is several times faster than boolean indexing of a 2-D array.
+    pts = pts.take(np.flatnonzero(keep), axis=0)
     if len(pts) > 4 * config.target_points:
         # A fine voxel grid first: the same surfaces, a third of the points, so the neighbour
         # search that finds isolated returns costs a third (it dominated a robot's step).
@@ -76,17 +87,101 @@ def filter_scan(points: FloatArray, config: ScanFilterConfig | None = None) -> F
 
 
 def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> FloatArray:
-    """Return the points that have at least ``neighbours`` other points within ``radius_m``."""
+    """Return the points that have at least ``neighbours`` other points within ``radius_m``.
+
+    The same points as the k-nearest-neighbour test (the ``neighbours + 1``-th nearest, the point
+    itself being the first, closer than ``radius_m``) on every point, which it runs only where a count
+    in a grid cannot already tell (see ``_surely_supported``).
+    """
     from scipy.spatial import cKDTree
 
     if neighbours <= 0 or len(points) == 0:
         return points
     if len(points) <= neighbours:
         return points[:0]
-    # The k-th nearest neighbour (the point itself is the first hit) tells the same as counting the
-    # whole ball, at a fixed cost per point: near the sensor a 1 m ball holds thousands of returns.
-    far, _ = cKDTree(points).query(points, k=[neighbours + 1], distance_upper_bound=radius_m)
-    return np.asarray(points[np.isfinite(far[:, 0])], dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    keep = _surely_supported(pts, neighbours + 1, radius_m)
+    rest = np.flatnonzero(~keep)
+    if len(rest):
+        # The k-th nearest neighbour (the point itself is the first hit) tells the same as counting the
+        # whole ball, at a fixed cost per point: near the sensor a 1 m ball holds thousands of returns.
+        # The tree's shape changes its speed, never the distances it finds; this one builds fastest.
+        tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+        far, _ = tree.query(pts[rest], k=[neighbours + 1], distance_upper_bound=radius_m)
+        keep[rest] = np.isfinite(far[:, 0])
+    return np.asarray(points.take(np.flatnonzero(keep), axis=0), dtype=np.float64)
+
+
+def _surely_supported(points: FloatArray, count: int, radius_m: float) -> np.ndarray:
+    """Flag points that surely have ``count`` points (themselves included) closer than ``radius_m``.
+
+    Points are sorted into cubes of ``_SUPPORT_CUBE * radius_m``: every point of a cube and of its six
+    face neighbours lies within the radius of each point of the cube, so a cube whose points and its
+    face neighbours' reach ``count`` supports all its points. On a lidar scan that settles about nine
+    points in ten; the others are left (False) for the exact test. The face neighbours are found as
+    neighbours in three sort orders of the cube indices, with no search.
+    """
+    side = _SUPPORT_CUBE * radius_m
+    scaled = np.floor(np.ascontiguousarray(points.T) / side)
+    lo, hi = scaled.min(axis=1), scaled.max(axis=1)
+    span = hi - lo + 3  # a free layer on each side: a neighbour index never wraps into the next row
+    # Far from the origin (in cubes), rounding of the cube indices would eat the margin; and the three
+    # indices must fit one integer. Then (or for non-finite points) let the exact test decide.
+    if not (np.abs(scaled).max() < 2.0**40 and float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62):
+        return np.zeros(len(points), dtype=bool)
+    cx, cy, cz = (scaled - (lo - 1)[:, None]).astype(np.int64)
+    sx, sy, sz = span.astype(np.int64).tolist()
+    key = (cx * sy + cy) * sz + cz
+    order = np.argsort(key)
+    ordered = key[order]
+    first = np.empty(len(key), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    counts = np.diff(starts, append=len(key))
+    cube_of = np.empty(len(key), dtype=np.intp)
+    cube_of[order] = np.cumsum(first) - 1
+    owner = order[starts]
+    ux, uy, uz = cx[owner], cy[owner], cz[owner]
+    support = counts.copy()
+    # Each cube index as one integer with z, y then x last: face neighbours along that axis are
+    # consecutive integers, so consecutive after sorting (the cubes are already sorted for z).
+    for cubes, sort in (
+        (ordered[starts], False),
+        ((ux * sz + uz) * sy + uy, True),
+        ((uy * sz + uz) * sx + ux, True),
+    ):
+        rank = np.argsort(cubes) if sort else np.arange(len(cubes))
+        sorted_cubes = cubes[rank]
+        pairs = np.flatnonzero(sorted_cubes[1:] - sorted_cubes[:-1] == 1)
+        below, above = rank[pairs], rank[pairs + 1]
+        support[below] += counts[above]
+        support[above] += counts[below]
+    supported: np.ndarray = (support >= count)[cube_of]
+    return supported
+
+
+def _cell_keys(points_t: FloatArray, voxel_m: float) -> np.ndarray | None:
+    """One integer per voxel of each point (ordered as the voxels' x, y, z indices), or None when the
+    cloud is too wide for one integer per cell. ``points_t`` is the (3, N) transpose of the points."""
+    # In place where it can: each (3, N) temporary of a whole scan costs a fresh, page-faulted block.
+    cells = points_t / voxel_m
+    np.floor(cells, out=cells)
+    if cells.dtype != np.float64:  # float32 indices are exact, their differences need not be
+        cells = cells.astype(np.float64)
+    lo = cells.min(axis=1)
+    span = cells.max(axis=1) - lo + 1
+    size = float(span[0]) * float(span[1]) * float(span[2])
+    if not size < 2.0**62:
+        return None
+    cells -= lo[:, None]
+    # Smaller integers sort faster; the keys (and so the voxel order) are the same either way.
+    cx, cy, cz = cells.astype(np.int32 if size < 2.0**31 else np.int64)
+    keys: np.ndarray = cx * int(span[1])
+    keys += cy
+    keys *= int(span[2])
+    keys += cz
+    return keys
 
 
 def voxel_downsample(points: FloatArray, voxel_m: float) -> FloatArray:
@@ -95,39 +190,60 @@ def voxel_downsample(points: FloatArray, voxel_m: float) -> FloatArray:
         raise DataError(f"voxel size must be a positive number of metres, got {voxel_m}")
     if len(points) == 0:
         return np.empty((0, 3))
-    cells = np.floor(points / voxel_m).astype(np.int64)
-    cells -= cells.min(axis=0)
-    span = cells.max(axis=0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
-        # One integer per cell, so that np.unique sorts scalars rather than rows (several times faster).
-        flat = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    else:  # a cloud so wide for its voxel that one integer per cell would overflow
+    # In the points' own precision: float32 points are divided in float32, as they always were.
+    points_t = np.ascontiguousarray(np.asarray(points).T)
+    keys = _cell_keys(points_t, voxel_m)
+    if keys is None:  # a cloud so wide for its voxel that one integer per cell would overflow
+        cells = np.floor(points / voxel_m).astype(np.int64)
         _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.stack([np.bincount(inverse, weights=points[:, k]) for k in range(3)], axis=1)
+        inverse = inverse.reshape(-1)
+    else:
+        # np.unique's own steps, without its overhead: sort, mark the first of each run, number them.
+        order = np.argsort(keys)
+        ordered = keys[order]
+        first = np.empty(len(keys), dtype=bool)
+        first[0] = True
+        np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+        counts = np.diff(np.flatnonzero(first), append=len(keys))
+        group = np.cumsum(first)
+        group -= 1
+        inverse = np.empty(len(keys), dtype=np.intp)
+        inverse[order] = group
+    # bincount adds each voxel's points in their input order, whatever the sort did with ties.
+    sums = np.stack([np.bincount(inverse, weights=coordinate) for coordinate in points_t], axis=1)
     return np.asarray(sums / counts[:, None], dtype=np.float64)
+
+
+def _voxel_count(points: FloatArray, points_t: FloatArray, voxel_m: float) -> int:
+    """How many voxels of side ``voxel_m`` the points occupy: len(voxel_downsample(...)), cheaper."""
+    keys = _cell_keys(points_t, voxel_m)
+    if keys is None:
+        return len(voxel_downsample(points, voxel_m))
+    ordered = np.sort(keys)
+    return 1 + int(np.count_nonzero(ordered[1:] != ordered[:-1]))
 
 
 def _adaptive_voxel(points: FloatArray, start_m: float, target: int) -> FloatArray:
     """Search the voxel size whose downsampled count is closest to ``target``.
 
     The count falls as the voxel grows (not strictly: the grid's alignment makes it jitter), so a
-    bracket is grown from ``start_m`` and then halved in log space, keeping the best size seen.
+    bracket is grown from ``start_m`` and then halved in log space, keeping the best size seen. The
+    search only counts voxels; the centroids are computed once, for the size it settles on.
     """
     low, high = target * (1.0 - _TARGET_TOLERANCE), target * (1.0 + _TARGET_TOLERANCE)
+    points_t = np.ascontiguousarray(points.T)
     # too_fine: a voxel size that leaves too many points; too_coarse: one that leaves too few.
     too_fine: float | None = None
     too_coarse: float | None = None
-    best: FloatArray | None = None
+    best: tuple[float, int] | None = None  # (voxel size, count)
     voxel = max(start_m, _MIN_VOXEL_M)
     for _ in range(_MAX_VOXEL_STEPS):
-        sampled = voxel_downsample(points, voxel)
-        if best is None or _closer(len(sampled), len(best), target):
-            best = sampled
-        if low <= len(sampled) <= high:
-            return sampled
-        if len(sampled) > high:
+        count = _voxel_count(points, points_t, voxel)
+        if best is None or _closer(count, best[1], target):
+            best = (voxel, count)
+        if low <= count <= high:
+            return voxel_downsample(points, voxel)
+        if count > high:
             too_fine = voxel
         else:
             too_coarse = voxel
@@ -141,7 +257,7 @@ def _adaptive_voxel(points: FloatArray, start_m: float, target: int) -> FloatArr
             if voxel < _MIN_VOXEL_M:
                 break
     assert best is not None
-    return best
+    return voxel_downsample(points, best[0])
 
 
 def _closer(count: int, best: int, target: int) -> bool:
@@ -149,6 +265,22 @@ def _closer(count: int, best: int, target: int) -> bool:
     return abs(count - target) < abs(best - target) or (
         abs(count - target) == abs(best - target) and count > best
     )
+
+
+def _unique_times(times: FloatArray) -> tuple[FloatArray, np.ndarray]:
+    """np.unique(times, return_inverse=True), the same arrays, faster on a sweep's firing times.
+
+    A sweep lists its points ring by ring (or column by column), so its times are a few ascending
+    runs: a stable sort (a merge of runs) orders them several times faster than np.unique's.
+    """
+    order = np.argsort(times, kind="stable")
+    ordered = times[order]
+    first = np.empty(len(times), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    inverse = np.empty(len(times), dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    return ordered[first], inverse
 
 
 def deskew(cloud: PointCloud, T_start_at: Callable[[FloatArray], FloatArray]) -> FloatArray:
@@ -171,7 +303,7 @@ def deskew(cloud: PointCloud, T_start_at: Callable[[FloatArray], FloatArray]) ->
         return np.empty((0, 3))
     # A sweep has one firing time per azimuth column (about 1800), so the poses (an interpolation in
     # the caller, typically) are asked for once per column rather than once per point.
-    unique, inverse = np.unique(offsets, return_inverse=True)
+    unique, inverse = _unique_times(offsets)
     poses = np.asarray(T_start_at(float(cloud.stamp) + unique), dtype=np.float64)
     if poses.shape != (len(unique), 4, 4):
         raise DataError(
@@ -179,6 +311,9 @@ def deskew(cloud: PointCloud, T_start_at: Callable[[FloatArray], FloatArray]) ->
         )
     if not np.all(np.isfinite(poses)):
         raise DataError("T_start_at returned non-finite poses")
-    rotations = poses[inverse, :3, :3]
-    moved = np.einsum("nij,nj->ni", rotations, pts) + poses[inverse, :3, 3]
+    # take() of contiguous rows is several times cheaper than fancy-indexing slices of the (4, 4)
+    # stack; the products and sums are the same.
+    rotations = poses[:, :3, :3].reshape(-1, 9).take(inverse, axis=0).reshape(-1, 3, 3)
+    moved = np.einsum("nij,nj->ni", rotations, pts)
+    moved += poses[:, :3, 3].take(inverse, axis=0)  # in place: one large array fewer to allocate
     return np.asarray(moved, dtype=np.float64)
