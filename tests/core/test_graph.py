@@ -602,3 +602,85 @@ def test_trajectories_give_every_unconnected_pose_its_own_label() -> None:
         graph.add_node(key, gtsam.Pose3())
     graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (5, 7), gtsam.Pose3(), I6))
     assert graph.trajectories() == {5: 5, 6: 6, 7: 7}
+
+
+# ---- aliasing ------------------------------------------------------------------------------------
+def L(i: int) -> int:
+    return make_key("A", i)
+
+
+def sighted_graph() -> PoseGraph:
+    """Three poses; landmarks A0 (seen from a0, a1) and A1 (seen from a1 twice, a2), a loop closure."""
+    graph = PoseGraph()
+    for i in range(3):
+        graph.add_node(a(i), gtsam.Pose3(gtsam.Rot3(), np.array([float(i), 0.0, 0.0])), stamp=float(i))
+    graph.add_node(L(0), np.array([1.0, 2.0, 0.0]), stamp=0.5)
+    graph.add_node(L(1), np.array([1.1, 2.0, 0.0]), stamp=1.5)
+    for i in range(2):
+        graph.add_edge(Edge(EdgeKind.ODOMETRY, (a(i), a(i + 1)), gtsam.Pose3(), I6))
+    graph.add_edge(
+        Edge(EdgeKind.LANDMARK, (a(0), L(0)), np.array([1.0, 2.0, 0.0]), I3, source="artifact:drill")
+    )
+    graph.add_edge(
+        Edge(EdgeKind.LANDMARK, (a(1), L(0)), np.array([0.0, 2.0, 0.0]), I3, source="artifact:drill")
+    )
+    graph.add_edge(
+        Edge(EdgeKind.LANDMARK, (a(1), L(1)), np.array([0.1, 2.0, 0.0]), I3, 0, source="artifact:drill")
+    )
+    graph.add_edge(
+        Edge(EdgeKind.LANDMARK, (a(1), L(1)), np.array([0.1, 2.1, 0.0]), I3, 1, source="artifact:drill")
+    )
+    graph.add_edge(
+        Edge(EdgeKind.LANDMARK, (a(2), L(1)), np.array([-0.9, 2.0, 0.0]), I3, source="artifact:drill")
+    )
+    graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (a(0), a(2)), gtsam.Pose3(), I6))
+    return graph
+
+
+def test_aliased_replaces_the_aliased_node_and_keeps_every_edge_id() -> None:
+    graph = sighted_graph()
+    copy = graph.aliased({L(1): L(0)})
+    assert L(1) not in copy and L(0) in copy and len(copy) == len(graph) - 1
+    assert len(copy.edges) == len(graph.edges)
+    for edge_id, (old, new) in enumerate(zip(graph.edges, copy.edges, strict=True)):
+        assert new.kind == old.kind and new.measurement is old.measurement and new.source == old.source
+        assert new.keys == tuple(L(0) if k == L(1) else k for k in old.keys), edge_id
+    # a1 saw both: its sightings of A1 take the next free parallel indices after its sighting of A0.
+    assert [e.index for e in copy.edges if e.keys == (a(1), L(0))] == [0, 1, 2]
+    assert len({e.identity for e in copy.edges}) == len(copy.edges)
+    assert graph.edge(4).keys == (a(1), L(1))  # the original is untouched
+    np.testing.assert_allclose(copy.estimate(L(0)), graph.estimate(L(0)))
+
+
+def test_aliased_with_no_aliases_is_an_equal_copy() -> None:
+    graph = sample_graph()
+    assert_same_graph(graph.aliased({}), graph)
+
+
+@pytest.mark.parametrize(
+    ("aliases", "message"),
+    [
+        ({L(1): L(1)}, "cannot stand for itself"),
+        ({L(7): L(0)}, "unknown node A7"),
+        ({L(1): L(7)}, "unknown node A7"),
+        ({L(1): L(0), L(0): a(0)}, "aliased itself"),
+        ({L(1): a(1)}, "cannot stand for"),
+        ({a(2): a(0)}, "itself"),  # the loop closure a0-a2 would join a0 to itself
+    ],
+)
+def test_aliased_refuses_what_cannot_be_one_node(aliases: dict[int, int], message: str) -> None:
+    with pytest.raises(GraphError, match=message):
+        sighted_graph().aliased(aliases)
+
+
+def test_an_aliased_copy_is_a_graph_of_its_own() -> None:
+    graph = sighted_graph()
+    copy = graph.aliased({L(1): L(0)})
+    copy.update_estimates({L(0): np.array([5.0, 5.0, 5.0]), a(1): gtsam.Pose3()})
+    np.testing.assert_allclose(graph.estimate(L(0)), [1.0, 2.0, 0.0])
+    assert copy.pose_dim == 3 and copy.version == len(copy) + len(copy.edges)
+    rebuilt = PoseGraph()
+    assert rebuilt.merge(copy).rejected == []  # every edge of the copy passes the graph's own checks
+    assert_same_graph(rebuilt, copy)
+    with pytest.raises(GraphError):
+        copy.add_edge(Edge(EdgeKind.LANDMARK, (a(0), L(1)), np.zeros(3), I3))  # A1 is gone

@@ -9,7 +9,15 @@ import pytest
 
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import Robot
-from openlamp.core.messages import ArtifactDetection, Odometry, SensorMessage
+from openlamp.core.messages import (
+    ArtifactDetection,
+    FiducialObservation,
+    Odometry,
+    SensorMessage,
+    TotalStationFix,
+    UwbDrop,
+    UwbRange,
+)
 from openlamp.eval.metrics import ate
 from openlamp.io.mission import write_mission
 from openlamp.io.ros import read_bag
@@ -132,9 +140,29 @@ def test_bad_messages_are_counted_and_change_nothing(mission: Mission) -> None:
     bad.insert(
         300, ArtifactDetection("alpha", first.stamp + 7.0, "drill", np.array([np.nan, 0, 0]), np.eye(3))
     )
+    # One bad message for every handler, well after the first node.
+    t = first.stamp + 20.0
+    bad += [
+        ArtifactDetection("alpha", t, "drill", np.ones(3), -np.eye(3)),
+        UwbDrop("alpha", t + 0.1, "beacon_9", np.array([0.0, np.inf, 0.0])),
+        UwbRange("alpha", t + 0.2, "beacon_77", 4.0, 0.1),
+        TotalStationFix("alpha", t + 0.3, np.array([1.0, np.nan, 0.0])),
+        FiducialObservation("alpha", t + 0.4, np.full((4, 4), np.nan), np.eye(6)),
+    ]
+    bad.sort(key=lambda m: m.stamp)
     noisy = run(bad)
     reasons = " ".join(noisy.counters.rejected)
     assert "robot 'bravo'" in reasons and "non-finite" in reasons
+    rejected = noisy.counters.rejected
+    for reason in (
+        "ArtifactDetection: non-finite position or covariance",
+        "ArtifactDetection: covariance is not symmetric positive semi-definite",
+        "UwbDrop: non-finite position",
+        "UwbRange: beacon not dropped (yet) in this graph",
+        "TotalStationFix: non-finite position",
+        "FiducialObservation: non-finite pose or covariance",
+    ):
+        assert rejected[reason] == good.counters.rejected[reason] + 1, reason
     assert len(noisy.graph) == len(good.graph)
     a, b = noisy.node_trajectory()[1], good.node_trajectory()[1]
     np.testing.assert_allclose(a, b, atol=1e-9)

@@ -366,6 +366,53 @@ class PoseGraph:
             copy.add_edge(replace(edge, information=change(edge.information)))
         return copy
 
+    def aliased(self, aliases: Mapping[int, int]) -> PoseGraph:
+        """Return a copy in which every aliased node is replaced by its canonical node.
+
+        ``aliases`` maps a key to the canonical key that stands for it (two landmarks found to be
+        one object). The aliased nodes are left out and every edge's keys are remapped. Edge ids
+        are kept: edge ``i`` of the copy is edge ``i`` of this graph, so what a solver says about
+        an edge of the copy holds for the same id here. Where remapping makes two edges share an
+        identity, the later one takes the next free parallel index. Raises GraphError for an
+        unknown key, a canonical key that is itself aliased, nodes of different kinds, or an edge
+        that would join a node to itself.
+        """
+        for alias, canonical in aliases.items():
+            name = f"alias {format_key(alias)} -> {format_key(canonical)}"
+            if alias == canonical:
+                raise GraphError(f"{name}: a node cannot stand for itself")
+            for key in (alias, canonical):
+                if key not in self._nodes:
+                    raise GraphError(f"{name}: unknown node {format_key(key)}")
+            if canonical in aliases:
+                raise GraphError(f"{name}: the canonical node is aliased itself")
+            kinds = _estimate_kind(self.estimate(alias)), _estimate_kind(self.estimate(canonical))
+            if kinds[0] != kinds[1]:
+                raise GraphError(f"{name}: a {kinds[0]} cannot stand for a {kinds[1]}")
+        # Nodes and edges are immutable and were checked when they came into this graph, and a
+        # canonical node is of its alias's kind, so the copy is filled directly (a solve makes
+        # one every time: the checks would cost a tenth of the solve).
+        copy = PoseGraph()
+        copy._pose_dim = self._pose_dim
+        for key, slot in self._nodes.items():
+            if key not in aliases:
+                copy._version += 1
+                copy._nodes[key] = _Slot(slot.node, copy._version)
+        for edge in self._edges:
+            keys = tuple(aliases.get(k, k) for k in edge.keys)
+            if len(keys) == 2 and keys[0] == keys[1]:
+                raise GraphError(f"{edge!r} would join {format_key(keys[0])} to itself")
+            index = edge.index
+            if (edge.kind, keys, index) in copy._by_identity:
+                index = copy.next_parallel_index(edge.kind, keys)
+            if keys != edge.keys or index != edge.index:
+                edge = replace(edge, keys=keys, index=index)
+            copy._version += 1
+            copy._by_identity[edge.identity] = len(copy._edges)  # a fresh identity: ids stay aligned
+            copy._edges.append(edge)
+            copy._edge_versions.append(copy._version)
+        return copy
+
     # ---- structure --------------------------------------------------------------------------------
     def trajectories(self) -> dict[int, int]:
         """Return a trajectory label for every pose node: connected components of odometry edges.

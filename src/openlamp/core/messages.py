@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.graph import IncrementalGraph
 
 OdometrySource = Literal["lidar", "visual", "wheel"]
 ODOMETRY_SOURCES: tuple[OdometrySource, ...] = ("lidar", "visual", "wheel")
@@ -131,3 +132,65 @@ SensorMessage = (
     | TotalStationFix
     | LoopSeed
 )
+
+
+# ---- out of the robot -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class KeyedScan:
+    """A keyed scan: the filtered sweep of one pose node, in that node's base frame."""
+
+    robot: str
+    key: int
+    stamp: float
+    points: FloatArray  # (N, 3)
+
+
+@dataclass(frozen=True)
+class RobotPose:
+    """The robot's current pose in the map frame, and the map-to-odom correction."""
+
+    robot: str
+    stamp: float
+    T_map_base: FloatArray
+    T_map_odom: FloatArray
+
+
+# ---- into the base station --------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class GraphUpdate:
+    """A robot's incremental graph: what it added between versions ``since`` and ``version``.
+
+    The two versions are the sequence numbers of the link: the base station merges updates in
+    order, ignores repeats, and holds an update that starts past what it has until the gap is filled.
+    """
+
+    robot: str
+    stamp: float
+    increment: IncrementalGraph
+
+
+@dataclass(frozen=True, eq=False)
+class ManualLoopClosure:
+    """An operator's claim that two pose nodes are the same place (optionally with their relative pose)."""
+
+    stamp: float
+    key: int
+    other_key: int
+    T_other_key: FloatArray | None = None  # 4x4; None: registration finds it
+
+
+OperatorAction = Literal["reject", "restore", "ignore_robot", "restore_robot"]
+
+
+@dataclass(frozen=True, eq=False)
+class OperatorCommand:
+    """An operator's override: reject or restore the loop closure between two keys, ignore a robot."""
+
+    stamp: float
+    action: OperatorAction
+    key: int | None = None
+    other_key: int | None = None
+    robot: str | None = None
+
+
+BaseMessage = GraphUpdate | ManualLoopClosure | OperatorCommand

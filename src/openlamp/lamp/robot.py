@@ -8,16 +8,24 @@ exactly on the fused trajectory. The node never sleeps, spawns, prints or touche
 A pose node is made at a lidar scan once the fused odometry has travelled about
 ``node_spacing_m`` (75 % of it counts, because keyed-scan bags carry one sweep per spacing of true
 travel) or turned ``node_rotation_deg``. Its keyed scan is the deskewed, filtered sweep.
+
+Detections, UWB, fiducial and total-station messages (and the IMU at rest) go to their handlers
+in ``openlamp.handlers``: each reads the node through a small read-only context and hands back
+FactorData, which the node applies to its graph or counts as a rejection. The node keeps what
+needs its state: the fusion, node creation, keyed scans, loop closures (radius and seeds) and the
+solves. After every solve it associates its landmarks again (``openlamp.mapping.artifacts``) and
+solves the next time on the aliased graph; the graph it sends (``StepOutput.graph``) stays the
+raw one, so the base station can associate across robots with the same functions.
 """
 
 from __future__ import annotations
 
 import bisect
 import logging
-import re
-import zlib
 from collections import Counter, OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -27,19 +35,22 @@ from openlamp.backend.solvers import SolverConfig
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
-from openlamp.core.keys import Robot, make_key
+from openlamp.core.keys import UWB_PREFIX, Robot, key_prefix
 from openlamp.core.messages import (
     ArtifactDetection,
     FiducialObservation,
     Imu,
+    KeyedScan,
     LoopSeed,
     Odometry,
     PointCloud,
+    RobotPose,
     SensorMessage,
     TotalStationFix,
     UwbDrop,
     UwbRange,
 )
+from openlamp.errors import DataError, GraphError
 from openlamp.frontend.fusion import (
     FusedIncrement,
     FusionConfig,
@@ -48,6 +59,12 @@ from openlamp.frontend.fusion import (
     compose_covariance,
 )
 from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan
+from openlamp.handlers.artifacts import ArtifactHandler
+from openlamp.handlers.base import FactorData, Handler, information
+from openlamp.handlers.fiducial import FiducialHandler, check_fiducial, gate_prior
+from openlamp.handlers.imu import GravityHandler, StandingStill
+from openlamp.handlers.total_station import TotalStationHandler
+from openlamp.handlers.uwb import UwbDropHandler, UwbRangeHandler, beacon_key
 from openlamp.loop_closure.search import CandidateSearch, SearchConfig
 from openlamp.loop_closure.verify import (
     GicpConfig,
@@ -56,10 +73,28 @@ from openlamp.loop_closure.verify import (
     translation_observability,
     verify,
 )
+from openlamp.mapping.artifacts import (
+    Artifact,
+    AssociationConfig,
+    LandmarkEstimate,
+    artifact_label,
+    artifacts,
+    associate,
+    landmark_estimates,
+)
 
 log = logging.getLogger(__name__)
 
-UWB_PREFIX = "u"
+__all__ = [
+    "UWB_PREFIX",
+    "KeyedScan",
+    "LoopClosureRecord",
+    "RobotConfig",
+    "RobotLamp",
+    "RobotPose",
+    "StepOutput",
+    "beacon_key",
+]
 
 
 class RobotConfig(BaseModel):
@@ -73,6 +108,11 @@ class RobotConfig(BaseModel):
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
+    revise_artifacts: bool = True
+    """After every solve, decide again which landmarks are one artifact (``mapping.artifacts``)."""
+    association: AssociationConfig = AssociationConfig()
+    artifact_min_observations: int = Field(2, ge=1)
+    """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
     prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
     """Where the total station's prism sits in the base frame."""
     total_station_sigma_m: float = Field(0.01, gt=0.0)
@@ -88,26 +128,6 @@ class RobotConfig(BaseModel):
     search: SearchConfig = SearchConfig()
     gicp: GicpConfig = GicpConfig()
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
-
-
-@dataclass(frozen=True)
-class KeyedScan:
-    """A keyed scan: the filtered sweep of one pose node, in that node's base frame."""
-
-    robot: str
-    key: int
-    stamp: float
-    points: FloatArray  # (N, 3)
-
-
-@dataclass(frozen=True)
-class RobotPose:
-    """The robot's current pose in the map frame, and the map-to-odom correction."""
-
-    robot: str
-    stamp: float
-    T_map_base: FloatArray
-    T_map_odom: FloatArray
 
 
 @dataclass
@@ -145,13 +165,6 @@ class _Counters:
     messages: Counter[str] = field(default_factory=Counter)
 
 
-def beacon_key(beacon_id: str) -> int:
-    """The key of a UWB beacon, the same on every robot: its id's number, or a hash of the id."""
-    match = re.search(r"(\d+)$", beacon_id)
-    index = int(match.group(1)) if match else zlib.crc32(beacon_id.encode()) % (1 << 24)
-    return make_key(UWB_PREFIX, index)
-
-
 class RobotLamp:
     """One robot's LAMP: data handlers into one pose graph, loop closures, optional on-board solve."""
 
@@ -183,9 +196,23 @@ class RobotLamp:
         self._T_map_odom = np.eye(4)
         self._T_map_odom_initial = np.eye(4)
         self.rejected_edges: dict[int, str] = {}
-        self._landmarks: dict[str, list[int]] = {}
+        self._landmarks: dict[str, list[int]] = {}  # class -> landmark keys, in the order they came
+        self._labels: dict[int, str] = {}
+        self.aliases: dict[int, int] = {}
+        """Landmark key -> canonical key of its artifact, as decided after the last solve."""
         self._landmark_count = 0
-        self._beacons: set[int] = set()
+        self._still_ticks = 0
+        self._context = _Context(self)
+        self._gravity = GravityHandler()
+        self._handlers: dict[type, Handler[Any]] = {
+            ArtifactDetection: ArtifactHandler(self.config.artifact_gate_m),
+            UwbDrop: UwbDropHandler(),
+            UwbRange: UwbRangeHandler(),
+            FiducialObservation: FiducialHandler(),
+            TotalStationFix: TotalStationHandler(
+                self.config.prism_offset_m, self.config.total_station_sigma_m
+            ),
+        }
         self._version = 0
         self._new_scans: list[KeyedScan] = []
         self._needs_solve = False
@@ -223,8 +250,9 @@ class RobotLamp:
         """Process everything the fused odometry has caught up with; return the outputs."""
         for increment in self.fusion.advance(now):
             self._extend(increment)
+            self._still_ticks = self._still_ticks + 1 if increment.stationary else 0
             if self._nodes and increment.stationary:
-                self._gravity(self._nodes[-1].key, increment.end)
+                self._standing_still(increment.end)
         fused_until = self._odom_stamps[-1] if self._odom_stamps else -np.inf
         while self._pending and self._pending[0][0] <= fused_until:
             _, _, message = self._pending.pop(0)
@@ -270,25 +298,27 @@ class RobotLamp:
         return np.asarray(lie.interpolate(window, np.asarray(self._odom_poses[lo:hi]), np.array([stamp]))[0])
 
     def _dispatch(self, message: SensorMessage) -> None:
+        kind = type(message).__name__
         if isinstance(message, PointCloud):
             self._on_scan(message)
-        elif not self._nodes:
-            if isinstance(message, FiducialObservation):
+        elif not self._nodes and isinstance(message, FiducialObservation):
+            # The gate calibration: it puts the first node in the world frame when that node comes.
+            problem = check_fiducial(message)
+            if problem is None:
                 self._fiducial = message
             else:
-                self.counters.rejected[f"{type(message).__name__}: before the first node"] += 1
-        elif isinstance(message, ArtifactDetection):
-            self._on_artifact(message)
-        elif isinstance(message, UwbDrop):
-            self._on_uwb_drop(message)
-        elif isinstance(message, UwbRange):
-            self._on_uwb_range(message)
-        elif isinstance(message, FiducialObservation):
-            self._on_fiducial(message)
-        elif isinstance(message, TotalStationFix):
-            self._on_total_station(message)
+                self.counters.rejected[f"{kind}: {problem}"] += 1
         elif isinstance(message, LoopSeed):
-            self._on_seed(message)
+            if self._nodes:
+                self._on_seed(message)
+            else:
+                self.counters.rejected[f"{kind}: before the first node"] += 1
+        else:
+            handler = self._handlers.get(type(message))
+            if handler is None:
+                self.counters.rejected[f"{kind}: no handler"] += 1
+                return
+            self._apply(kind, handler.handle(message, self._context))
 
     # ----------------------------------------------------------------- nodes
     def _on_scan(self, cloud: PointCloud) -> None:
@@ -347,13 +377,13 @@ class RobotLamp:
                     EdgeKind.ODOMETRY,
                     (last.key, key),
                     pose_from_matrix(rel),
-                    _information(cov),
+                    information(cov),
                     stamp=stamp,
                     source="fusion",
                 )
             )
         elif self._fiducial is not None:
-            self._prior_from_fiducial(key, T_map)
+            self._apply("FiducialObservation", gate_prior(key, T_map, self._fiducial))
         self._nodes.append(_Node(key, stamp, T_odom, self._travelled))
         self._node_stamps.append(stamp)
         self._since_node_cov = np.zeros((6, 6))
@@ -366,27 +396,42 @@ class RobotLamp:
         self.fusion.set_degeneracy(stamp, weak)
         self._radius_search(key, T_map)
 
-    def _gravity(self, key: int, stamp: float) -> None:
-        """An attitude factor on the last node once the robot has stood still there for a second.
+    # ------------------------------------------------------------- handlers
+    def _apply(self, kind: str, data: FactorData) -> None:
+        """Add a handler's nodes and edges to the graph, or count why it refused its message."""
+        if data.rejected is not None:
+            self.counters.rejected[f"{kind}: {data.rejected}"] += 1
+            return
+        try:
+            for node in data.nodes:
+                self.graph.add_node(node.key, node.estimate, node.stamp)
+                if key_prefix(node.key) == self.robot.landmark_prefix:
+                    self._landmark_count += 1
+            for edge in data.edges:
+                self.graph.add_edge(edge)
+                label = artifact_label(edge.source) if edge.kind == EdgeKind.LANDMARK else None
+                if label is not None and edge.keys[1] not in self._labels:
+                    self._labels[edge.keys[1]] = label
+                    self._landmarks.setdefault(label, []).append(edge.keys[1])
+        except (GraphError, DataError) as err:  # a handler's slip must not stop the robot
+            log.warning("%s: %s data refused by the graph: %s", self.robot.name, kind, err)
+            self.counters.rejected[f"{kind}: refused by the pose graph"] += 1
+            return
+        if data.absolute:
+            self._solve_due = True
 
-        Only while it still stands where that node is (no motion since), and once per node.
-        """
-        if self.graph.find_edge(EdgeKind.ATTITUDE, (key,)) is not None:
-            return
-        if float(np.linalg.norm(self._since_node_T[:3, 3])) > 0.01:
-            return
-        recent = self.fused[-10:]
-        if len(recent) < 10 or not all(i.stationary for i in recent):
-            return
-        readings = self.fusion.accelerations(stamp - 1.0, stamp)
-        if len(readings) < 10:
-            return
-        down = -np.mean(readings, axis=0)
-        down /= np.linalg.norm(down)
-        info = np.eye(2) / np.radians(1.0) ** 2
-        self.graph.add_edge(Edge(EdgeKind.ATTITUDE, (key,), down, info, stamp=stamp, source="imu"))
+    def _standing_still(self, stamp: float) -> None:
+        """Hand the IMU's last second to the gravity handler while the robot stands at its last node."""
+        message = StandingStill(
+            self.robot.name,
+            stamp,
+            self._nodes[-1].key,
+            float(np.linalg.norm(self._since_node_T[:3, 3])),
+            self._still_ticks,
+            np.asarray(self.fusion.accelerations(stamp - 1.0, stamp), dtype=float),
+        )
+        self._apply("Imu", self._gravity.handle(message, self._context))
 
-    # ---------------------------------------------------------- landmarks
     def _node_before(self, stamp: float) -> _Node:
         i = max(0, bisect.bisect_right(self._node_stamps, stamp) - 1)
         return self._nodes[i]
@@ -400,158 +445,19 @@ class RobotLamp:
         """T_node_t: where the base is at ``stamp`` seen from ``node`` (fused odometry)."""
         return np.asarray(lie.inverse(node.T_odom[None])[0] @ self.odom_at(stamp))
 
-    def _on_artifact(self, detection: ArtifactDetection) -> None:
-        p = np.asarray(detection.position_base, dtype=float)
-        cov = np.asarray(detection.covariance, dtype=float)
-        if (
-            p.shape != (3,)
-            or not np.all(np.isfinite(p))
-            or cov.shape != (3, 3)
-            or not np.all(np.isfinite(cov))
-        ):
-            self.counters.rejected["ArtifactDetection: non-finite position or covariance"] += 1
-            return
-        node = self._node_before(detection.stamp)
-        T = self._offset(node, detection.stamp)
-        local = T[:3, :3] @ p + T[:3, 3]
-        local_cov = T[:3, :3] @ cov @ T[:3, :3].T + np.eye(3) * (0.02 + 0.02 * np.linalg.norm(T[:3, 3])) ** 2
-        T_map_node = self._pose(node.key)
-        world = T_map_node[:3, :3] @ local + T_map_node[:3, 3]
-        key = self._associate(detection.label, world)
-        if key is None:
-            key = self.robot.landmark_key(self._landmark_count)
-            self._landmark_count += 1
-            self.graph.add_node(key, world, detection.stamp)
-            self._landmarks.setdefault(detection.label, []).append(key)
-        index = self.graph.next_parallel_index(EdgeKind.LANDMARK, (node.key, key))
-        self.graph.add_edge(
-            Edge(
-                EdgeKind.LANDMARK,
-                (node.key, key),
-                local,
-                np.linalg.inv(local_cov),
-                index,
-                detection.stamp,
-                f"artifact:{detection.label}",
-            )
-        )
+    def landmark_estimates(self) -> dict[int, LandmarkEstimate]:
+        """Every landmark's own estimate from its sightings the back-end kept, at the current poses."""
+        return landmark_estimates(self.graph, self.rejected_edges, lambda _: self.robot.name)
 
-    def _associate(self, label: str, world: FloatArray) -> int | None:
-        """The landmark of this class nearest to ``world`` within the gate, in the current estimate."""
-        best, best_d = None, self.config.artifact_gate_m
-        for key in self._landmarks.get(label, []):
-            d = float(np.linalg.norm(np.asarray(self.graph.estimate(key)) - world))
-            if d < best_d:
-                best, best_d = key, d
-        return best
+    def artifact_table(self) -> list[Artifact]:
+        """The artifacts this robot reports: its landmarks merged by the current association."""
+        estimates = self.landmark_estimates()
+        aliases = associate(estimates, self.config.association) if self.config.revise_artifacts else {}
+        return artifacts(self.graph, aliases, estimates, self.config.artifact_min_observations)
 
     def artifacts(self) -> list[tuple[int, str, FloatArray, int]]:
-        """Landmarks as (key, class, map position, sightings)."""
-        sightings = Counter(self.graph.edge(i).keys[1] for i in self.graph.edge_ids(EdgeKind.LANDMARK))
-        out = []
-        for label, keys in self._landmarks.items():
-            for key in keys:
-                out.append((key, label, np.asarray(self.graph.estimate(key), dtype=float), sightings[key]))
-        return sorted(out, key=lambda a: a[0])
-
-    def _on_uwb_drop(self, drop: UwbDrop) -> None:
-        key = beacon_key(drop.beacon_id)
-        if key in self._beacons:
-            self.counters.rejected[f"UwbDrop: beacon {drop.beacon_id} dropped twice"] += 1
-            return
-        node = self._node_before(drop.stamp)
-        T = self._offset(node, drop.stamp)
-        local = T[:3, :3] @ np.asarray(drop.position_base, float) + T[:3, 3]
-        T_map_node = self._pose(node.key)
-        self.graph.add_node(key, T_map_node[:3, :3] @ local + T_map_node[:3, 3], drop.stamp)
-        self._beacons.add(key)
-        info = np.eye(3) / (0.05 + 0.02 * np.linalg.norm(T[:3, 3])) ** 2
-        self.graph.add_edge(
-            Edge(EdgeKind.UWB_DROP, (node.key, key), local, info, stamp=drop.stamp, source="uwb")
-        )
-
-    def _on_uwb_range(self, reading: UwbRange) -> None:
-        key = beacon_key(reading.beacon_id)
-        if key not in self.graph:
-            self.counters.rejected["UwbRange: beacon not dropped (yet) in this graph"] += 1
-            return
-        if not (np.isfinite(reading.range_m) and reading.range_m >= 0 and reading.sigma_m > 0):
-            self.counters.rejected["UwbRange: bad range or sigma"] += 1
-            return
-        node = self._nearest_node(reading.stamp)
-        offset = float(np.linalg.norm(self._offset(node, reading.stamp)[:3, 3]))
-        # The range is from the pose at its stamp, not the node's: the gap between them is noise.
-        sigma = float(np.hypot(reading.sigma_m, offset))
-        index = self.graph.next_parallel_index(EdgeKind.UWB_RANGE, (node.key, key))
-        self.graph.add_edge(
-            Edge(
-                EdgeKind.UWB_RANGE,
-                (node.key, key),
-                np.array([reading.range_m]),
-                np.array([[1 / sigma**2]]),
-                index,
-                reading.stamp,
-                "uwb",
-            )
-        )
-
-    def _prior_from_fiducial(self, key: int, T_map: FloatArray) -> None:
-        assert self._fiducial is not None
-        cov = np.asarray(self._fiducial.covariance, dtype=float)
-        self.graph.add_edge(
-            Edge(
-                EdgeKind.PRIOR,
-                (key,),
-                pose_from_matrix(T_map),
-                _information(cov),
-                stamp=self._fiducial.stamp,
-                source="fiducial",
-            )
-        )
-
-    def _on_fiducial(self, observation: FiducialObservation) -> None:
-        node = self._nearest_node(observation.stamp)
-        T = self._offset(node, observation.stamp)
-        T_world_node = np.asarray(observation.T_world_base) @ lie.inverse(T[None])[0]
-        if self.graph.find_edge(EdgeKind.PRIOR, (node.key,)) is not None:
-            self.counters.rejected["FiducialObservation: node already has a prior"] += 1
-            return
-        self.graph.add_edge(
-            Edge(
-                EdgeKind.PRIOR,
-                (node.key,),
-                pose_from_matrix(T_world_node),
-                _information(observation.covariance),
-                stamp=observation.stamp,
-                source="fiducial",
-            )
-        )
-        self._solve_due = True
-
-    def _on_total_station(self, fix: TotalStationFix) -> None:
-        position = np.asarray(fix.position, dtype=float)
-        if position.shape != (3,) or not np.all(np.isfinite(position)):
-            self.counters.rejected["TotalStationFix: non-finite position"] += 1
-            return
-        node = self._nearest_node(fix.stamp)
-        T = self._offset(node, fix.stamp)
-        prism_in_node = T[:3, :3] @ np.asarray(self.config.prism_offset_m) + T[:3, 3]
-        R_map_node = self._pose(node.key)[:3, :3]
-        base = position - R_map_node @ prism_in_node
-        sigma = float(np.hypot(self.config.total_station_sigma_m, 0.01 + 0.02 * np.linalg.norm(T[:3, 3])))
-        index = self.graph.next_parallel_index(EdgeKind.POSITION_FIX, (node.key,))
-        self.graph.add_edge(
-            Edge(
-                EdgeKind.POSITION_FIX,
-                (node.key,),
-                base,
-                np.eye(3) / sigma**2,
-                index,
-                fix.stamp,
-                "total_station",
-            )
-        )
-        self._solve_due = True
+        """Artifacts as (canonical landmark key, class, map position, sightings)."""
+        return [(a.key, a.label, a.position, a.observations) for a in self.artifact_table()]
 
     # --------------------------------------------------------- loop closures
     def _radius_search(self, key: int, T_map: FloatArray) -> None:
@@ -566,6 +472,9 @@ class RobotLamp:
     def _on_seed(self, seed: LoopSeed) -> None:
         if seed.other_robot != self.robot.name:
             self.counters.rejected["LoopSeed: another robot's place (for the base station)"] += 1
+            return
+        if not np.isfinite(seed.other_stamp):
+            self.counters.rejected["LoopSeed: non-finite stamp of the other place"] += 1
             return
         a, b = self._nearest_node(seed.stamp), self._nearest_node(seed.other_stamp)
         if a.key == b.key or abs(a.travelled_m - b.travelled_m) < self.config.search.skip_recent_m:
@@ -602,7 +511,7 @@ class RobotLamp:
                 EdgeKind.LOOP_CLOSURE,
                 (other, key),
                 pose_from_matrix(result.T_target_source),
-                _information(result.covariance),
+                information(result.covariance),
                 index,
                 self._nodes[-1].stamp,
                 how,
@@ -622,13 +531,17 @@ class RobotLamp:
         if len(self.graph) < 3:
             return
         try:
-            result = robust_optimize(self.graph, self.config.robust)
+            # Edge ids of the aliased copy are this graph's, so the verdicts below need no mapping.
+            graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
+            result = robust_optimize(graph, self.config.robust)
         except Exception as err:  # a failed solve must not stop the robot; the estimate stays
             log.warning("%s: on-board solve failed: %s", self.robot.name, err)
             self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
             return
         self.solves += 1
         self.graph.update_estimates(result.values)
+        merged = {a: c for a, c in self.aliases.items() if result.values.exists(c)}
+        self.graph.update_estimates({a: np.asarray(result.values.atPoint3(c)) for a, c in merged.items()})
         for record in self.loop_closures:
             if record.edge_id is not None and record.edge_id in result.rejected:
                 record.accepted = False
@@ -637,6 +550,12 @@ class RobotLamp:
         self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
         self.search.update_positions({n.key: self._pose(n.key)[:3, 3] for n in self._nodes})
         self.rejected_edges = dict(result.rejected)
+        if self.config.revise_artifacts:
+            aliases = associate(self.landmark_estimates(), self.config.association)
+            if aliases != self.aliases:
+                # The estimate was solved under the old aliases: fold the new ones in soon.
+                self._solve_due = True
+            self.aliases = aliases
 
     def _pose(self, key: int) -> FloatArray:
         """The current estimate of a pose node as a 4x4 matrix."""
@@ -673,20 +592,73 @@ class RobotLamp:
     def describe(self) -> str:
         """A one-line summary for logs."""
         closures = sum(1 for r in self.loop_closures if r.accepted)
+        beacons = sum(1 for k in self.graph.keys() if key_prefix(k) == UWB_PREFIX)
         return (
             f"{self.robot.name}: {len(self._nodes)} nodes, {closures} loop closures, "
-            f"{self._landmark_count} artifacts, {len(self._beacons)} beacons, {self._travelled:.0f} m"
+            f"{self._landmark_count} landmarks, {beacons} beacons, {self._travelled:.0f} m"
         )
-
-
-def _information(covariance: FloatArray) -> FloatArray:
-    """Information of a covariance, symmetrised, with a floor so that it is always invertible."""
-    cov = np.asarray(covariance, dtype=float)
-    cov = 0.5 * (cov + cov.T) + np.eye(cov.shape[0]) * 1e-9
-    return np.asarray(np.linalg.inv(cov), dtype=float)
 
 
 def _weak_directions(normals: FloatArray, threshold: float) -> FloatArray:
     """Unit directions the scan's surfaces do not constrain (empty when it is well conditioned)."""
     values, vectors = translation_observability(normals)
     return np.asarray(vectors[:, values < threshold].T, dtype=float)
+
+
+class _Context:
+    """The read-only view of a RobotLamp that its handlers get (``handlers.base.HandlerContext``)."""
+
+    def __init__(self, lamp: RobotLamp) -> None:
+        self._lamp = lamp
+        self._by_key: dict[int, _Node] = {}
+
+    def _node(self, key: int) -> _Node:
+        nodes = self._lamp._nodes
+        if len(self._by_key) != len(nodes):
+            self._by_key.update((n.key, n) for n in nodes[len(self._by_key) :])
+        return self._by_key[key]
+
+    def node_before(self, stamp: float) -> int | None:
+        """Return the last pose node at or before ``stamp`` (the first node before it all)."""
+        return self._lamp._node_before(stamp).key if self._lamp._nodes else None
+
+    def nearest_node(self, stamp: float) -> int | None:
+        """Return the pose node nearest in time to ``stamp``."""
+        return self._lamp._nearest_node(stamp).key if self._lamp._nodes else None
+
+    def offset(self, key: int, stamp: float) -> FloatArray:
+        """Return T_node_t along the fused odometry."""
+        return self._lamp._offset(self._node(key), stamp)
+
+    def pose(self, key: int) -> FloatArray:
+        """Return the current estimate T_map_node."""
+        return self._lamp._pose(key)
+
+    def has_key(self, key: int) -> bool:
+        """Return True when the graph holds ``key``."""
+        return key in self._lamp.graph
+
+    def has_edge(self, kind: EdgeKind, keys: tuple[int, ...], index: int = 0) -> bool:
+        """Return True when the graph holds this edge."""
+        return self._lamp.graph.find_edge(kind, keys, index) is not None
+
+    def next_parallel_index(self, kind: EdgeKind, keys: tuple[int, ...]) -> int:
+        """Return the first free parallel index between ``keys``."""
+        return self._lamp.graph.next_parallel_index(kind, keys)
+
+    def landmarks(self, label: str) -> Mapping[int, FloatArray]:
+        """Return the current positions of this class's landmarks."""
+        # An aliased landmark stands for its artifact: a new sighting goes to the canonical node,
+        # even one of another class (a misclassification the association absorbed), so that a
+        # repeated misreading does not start a landmark each time.
+        graph, aliases = self._lamp.graph, self._lamp.aliases
+        out: dict[int, FloatArray] = {}
+        for key in self._lamp._landmarks.get(label, []):
+            canonical = aliases.get(key, key)
+            if canonical not in out:
+                out[canonical] = np.asarray(graph.estimate(canonical), dtype=float)
+        return out
+
+    def next_landmark_key(self) -> int:
+        """Return the key of the robot's next landmark."""
+        return self._lamp.robot.landmark_key(self._lamp._landmark_count)

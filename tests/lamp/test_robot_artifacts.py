@@ -1,0 +1,145 @@
+"""Artifacts a robot reports on a 300 s mission with revisits, before and after revisable association.
+
+Before: every landmark node was an artifact (the gate at detection time decided once and for
+all). After: landmarks are associated again after every solve (``mapping.artifacts``): split
+landmarks of one object merge, a misclassified sighting joins the artifact it was taken for, and
+an artifact is reported once seen twice. Measured on this mission (seed 2, one robot, 7 true
+artifacts in view): before 20 reported, 35 % within 5 m of a true artifact of their class; after
+7 reported, all within 5 m.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from openlamp.core import lie
+from openlamp.core.graph import PoseGraph
+from openlamp.core.messages import ArtifactDetection, SensorMessage
+from openlamp.eval.metrics import ate
+from openlamp.io.trajectory import Trajectory
+from openlamp.lamp.robot import RobotConfig, RobotLamp
+from openlamp.runtime.replay import replay_robots
+from openlamp.sim.lidar import LidarConfig
+from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.world import TunnelConfig, procedural_tunnels
+
+CONFIG = MissionConfig(robots=1, duration_s=300, seed=2, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+BEFORE = RobotConfig(revise_artifacts=False, artifact_min_observations=1)
+"""How the robot reported before: each landmark node as it was made, however often it was seen."""
+
+
+@pytest.fixture(scope="module")
+def mission() -> Mission:
+    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+
+
+@pytest.fixture(scope="module")
+def messages(mission: Mission) -> list[SensorMessage]:
+    return list(mission.messages(workers=0))
+
+
+@pytest.fixture(scope="module")
+def sent() -> PoseGraph:
+    """What the robot with revisable association sent out, step by step (as the base station merges it)."""
+    return PoseGraph()
+
+
+@pytest.fixture(scope="module")
+def runs(messages: list[SensorMessage], sent: PoseGraph) -> dict[str, RobotLamp]:
+    before = replay_robots(messages, config=BEFORE)[0]["alpha"]
+    after = replay_robots(messages, listener=lambda _, out: sent.merge(out.graph))[0]["alpha"]
+    return {"before": before, "after": after}
+
+
+@pytest.fixture(scope="module")
+def seen(mission: Mission, messages: list[SensorMessage]) -> set[int]:
+    """The true artifacts the robot saw: a detection of their class within 2 m of them (true pose)."""
+    truth = mission.robots["alpha"].trajectory
+    positions = np.array([a.position for a in mission.artifacts])
+    out = set()
+    for m in messages:
+        if isinstance(m, ArtifactDetection):
+            T = lie.interpolate(truth.stamps, truth.poses, np.array([m.stamp]))[0]
+            d = np.linalg.norm(positions - (T[:3, :3] @ m.position_base + T[:3, 3]), axis=1)
+            j = int(np.argmin(d))
+            if d[j] < 2.0 and mission.artifacts[j].cls == m.label:
+                out.add(j)
+    return out
+
+
+def _scores(robot: RobotLamp, mission: Mission) -> tuple[int, float, set[int]]:
+    """Artifacts reported, the share within 5 m of a true one of their class, and which true ones."""
+    found: set[int] = set()
+    close = []
+    for _, label, position, _ in robot.artifacts():
+        d = [
+            (float(np.linalg.norm(a.position - position)), j)
+            for j, a in enumerate(mission.artifacts)
+            if a.cls == label
+        ]
+        best = min(d, default=(np.inf, -1))
+        close.append(best[0] < 5.0)
+        if best[0] < 5.0:
+            found.add(best[1])
+    return len(close), float(np.mean(close)) if close else 0.0, found
+
+
+def test_revisable_association_reports_each_seen_artifact_once(
+    runs, mission: Mission, seen: set[int]
+) -> None:
+    before, share_before, found_before = _scores(runs["before"], mission)
+    after, share_after, found_after = _scores(runs["after"], mission)
+    print(
+        f"seen {len(seen)}: before {before} ({share_before:.0%} within 5 m), "
+        f"after {after} ({share_after:.0%})"
+    )
+    assert len(seen) >= 5
+    assert before >= 2 * len(seen) and share_before < 0.6  # over-split and confused
+    assert len(seen) - 1 <= after <= len(seen) + 1
+    assert share_after >= 0.9
+    assert len(found_after & seen) >= len(found_before & seen) - 1  # no seen artifact lost
+
+
+def test_the_artifacts_are_where_the_true_ones_are(runs, mission: Mission) -> None:
+    table = runs["after"].artifact_table()
+    assert all(a.observations >= 2 and a.robots == frozenset({"alpha"}) for a in table)
+    errors = []
+    for artifact in table:
+        errors.append(
+            min(
+                np.linalg.norm(a.position - artifact.position)
+                for a in mission.artifacts
+                if a.cls == artifact.label
+            )
+        )
+        assert 0.0 < artifact.sigma_m < 1.0
+    assert max(errors) < 5.0 and np.median(errors) < 2.0
+
+
+def test_association_does_not_spoil_the_trajectory(runs, mission: Mission) -> None:
+    truth = mission.robots["alpha"].trajectory
+    errors = {
+        name: ate(Trajectory(*robot.node_trajectory()), truth, align="none", max_diff_s=0.06).rmse
+        for name, robot in runs.items()
+    }
+    assert errors["after"] <= errors["before"] * 1.1 + 0.05
+
+
+def test_the_robot_sends_its_raw_graph(runs, sent: PoseGraph) -> None:
+    robot = runs["after"]
+    assert sent.keys() == robot.graph.keys() and set(robot.aliases) <= set(sent.keys())
+    assert [e.identity for e in sent.edges] == [e.identity for e in robot.graph.edges]
+
+
+def test_the_raw_graph_keeps_every_landmark_and_the_solve_uses_the_aliases(runs) -> None:
+    # Last in this file: it solves once more.
+    robot = runs["after"]
+    landmarks = [k for k in robot.graph.keys() if k in robot.landmark_estimates()]
+    assert len(robot.aliases) > 0 and set(robot.aliases) <= set(landmarks)
+    assert len(landmarks) > len(robot.artifacts())
+    used = dict(robot.aliases)
+    robot.solve()
+    for alias, canonical in used.items():  # the solve saw one node, both carry its estimate
+        assert canonical not in used
+        np.testing.assert_allclose(robot.graph.estimate(alias), robot.graph.estimate(canonical))
