@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DATA ?= ../shared/data
 
-.PHONY: venv demo test lint typecheck pytest bench clean
+.PHONY: venv demo demo-csail test lint typecheck pytest bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,16 +15,19 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# Until the simulator and base station land, the main job is the robust back-end on a real two-robot
-# graph: CSAIL split into two robots plus 378 inter-robot loop closures, 250 of them false.
+# The main job on the built-in simulated mission: three robots in the real mine joined to procedural
+# tunnels (procedural tunnels alone when the mine map is not found), robots and base station replayed.
 DEMO_OUT ?= out/demo
-DEMO_IN := $(DATA)/outliers/CSAIL_robot1.g2o $(DATA)/outliers/CSAIL_robot2.g2o \
-	$(DATA)/outliers/CSAIL_interrobot_loop_closures_outliers.g2o
 
 demo: $(STAMP)
-	@test -d $(DATA) || { echo "make demo needs the shared data folder at $(DATA) (set DATA=...)"; exit 2; }
-	$(BIN)/lamp optimize $(DEMO_IN) -o $(DEMO_OUT)/csail_two_robots.g2o \
-		--report $(DEMO_OUT)/report.json --plot $(DEMO_OUT)/csail_two_robots.png
+	$(BIN)/lamp demo -o $(DEMO_OUT)
+
+# The robust back-end alone on a real two-robot graph (CSAIL with 378 inter-robot closures, 250 false).
+demo-csail: $(STAMP)
+	@test -d $(DATA) || { echo "make demo-csail needs the shared data folder at $(DATA) (set DATA=...)"; exit 2; }
+	$(BIN)/lamp optimize $(DATA)/outliers/CSAIL_robot1.g2o $(DATA)/outliers/CSAIL_robot2.g2o \
+		$(DATA)/outliers/CSAIL_interrobot_loop_closures_outliers.g2o -o $(DEMO_OUT)/csail_two_robots.g2o \
+		--report $(DEMO_OUT)/csail_report.json --plot $(DEMO_OUT)/csail_two_robots.png
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
@@ -43,6 +46,11 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/robust.py
 	$(BIN)/python benchmarks/simulate.py
 	$(BIN)/python benchmarks/robot.py
+	$(BIN)/python benchmarks/frontend.py
+	$(BIN)/python benchmarks/descriptors.py
+	$(BIN)/python benchmarks/map.py
+	$(BIN)/python benchmarks/base.py --quick
+	$(BIN)/python benchmarks/multirobot.py --quick
 
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache

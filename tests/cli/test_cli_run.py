@@ -1,4 +1,4 @@
-"""`lamp run --robots-only` on a small simulated mission folder."""
+"""`lamp run` (robots and base station) and `lamp run --robots-only` on a small simulated mission."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def mission_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    config = MissionConfig(robots=1, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
+    config = MissionConfig(robots=2, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
     folder = tmp_path_factory.mktemp("mission")
     write_mission(simulate_mission(config, procedural_tunnels(config.tunnels, config.seed)), folder)
     return folder
@@ -47,12 +47,39 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     assert "alpha" in result.output and "real time" in result.output
 
 
-def test_run_without_robots_only_says_what_to_do(mission_folder: Path, tmp_path: Path) -> None:
-    result = runner.invoke(
-        app, ["run", str(mission_folder), "-o", str(tmp_path / "o")], env={"COLUMNS": "200"}
+def test_run_writes_the_base_station_outputs_with_scores(mission_folder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "full"
+    result = runner.invoke(app, ["run", str(mission_folder), "-o", str(out)], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    for name in ("pose_graph.g2o", "map.ply", "artifacts.csv", "loop_closures.csv", "summary.json"):
+        assert (out / name).is_file(), name
+    for name in ("map_top_view.png", "error_over_distance.png"):
+        assert (out / "report" / name).stat().st_size > 10_000, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["robots"]) == {"alpha", "bravo"}
+    for name, entry in summary["robots"].items():
+        assert (out / "trajectories" / f"{name}.tum").is_file()
+        assert entry["distance_m"] > 30
+        assert entry["ate_m"] <= entry["ate_odometry_m"] + 0.05, (name, entry)
+    closures = summary["loop_closures"]
+    assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
+    # 80 s is too short to reach a true artifact; the scores must still be consistent.
+    assert (
+        0 <= summary["artifacts_within_5m"] <= min(summary["artifacts_total"], summary["artifacts_reported"])
     )
-    assert result.exit_code == 1
-    assert "--robots-only" in result.output and "Traceback" not in result.output
+    assert summary["realtime_factor"] > 0 and summary["base_realtime_factor"] > summary["realtime_factor"]
+    header = (out / "artifacts.csv").read_text().splitlines()[0]
+    assert header == "id,class,x,y,z,sigma_m,robots,observations"
+    rows = (out / "loop_closures.csv").read_text().splitlines()
+    assert rows[0].startswith("from,to,type,proposed_by,accepted,reason,true_error_m")
+    assert any(",inter,base:radius,True," in row for row in rows[1:])
+    graph = read_g2o(out / "pose_graph.g2o")
+    assert len(graph.keys()) == summary["nodes"]
+    from openlamp.io.pointcloud import read_ply
+
+    cloud = read_ply(out / "map.ply")
+    assert len(cloud["x"]) == summary["map_points"] and set(cloud["robot"].tolist()) == {0, 1}
+    assert "ATE multi-robot" in result.output and "map.ply" in result.output
 
 
 def test_run_on_something_that_is_not_a_bag_is_one_clear_error(tmp_path: Path) -> None:
@@ -65,3 +92,16 @@ def test_run_on_something_that_is_not_a_bag_is_one_clear_error(tmp_path: Path) -
     assert result.exit_code == 1
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(junk) in lines[0]
+
+
+def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = runner.invoke(
+        app, ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels"], env={"COLUMNS": "200"}
+    )
+    assert result.exit_code == 0, result.output
+    assert (out / "mission" / "bag").is_dir() and (out / "mission" / "ground_truth").is_dir()
+    summary = json.loads((out / "run" / "summary.json").read_text())
+    assert set(summary["robots"]) == {"alpha", "bravo", "charlie"}
+    for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
+        assert column in result.output, column

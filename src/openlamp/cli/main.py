@@ -13,6 +13,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from openlamp import __version__
@@ -38,7 +39,8 @@ def _bad_option(err: Any) -> typer.Exit:
 
 
 def _fail(err: OpenLampError) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {err}", soft_wrap=True)  # one line, however long
+    # Escaped: paths and hints such as openlamp[viz] hold brackets that rich would read as markup.
+    err_console.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)  # one line, however long
     return typer.Exit(code=1)
 
 
@@ -496,64 +498,222 @@ def run(
         bool, typer.Option("--robots-only", help="Run every robot alone (no base station).")
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+    viz: Annotated[
+        bool, typer.Option("--viz", help="Stream to rerun: a viewer, or OUTPUT/live.rrd without a display.")
+    ] = False,
+    viz_save: Annotated[
+        Path | None, typer.Option("--viz-save", help="Stream to this .rrd file instead (implies --viz).")
+    ] = None,
 ) -> None:
-    """Replay a mission through the robots' LAMP and write their graphs, trajectories and summaries."""
-    from rich.progress import BarColumn, Progress, TextColumn
-
-    from openlamp.io.mission import read_ground_truth
-    from openlamp.io.results import write_robot_outputs
-    from openlamp.io.ros import BagReport, bag_topics, read_bag
-    from openlamp.runtime.replay import replay_robots
-
-    if not robots_only:
-        raise _fail(OpenLampError("the base station is not built yet: run with --robots-only"))
-    bag = mission / "bag" if (mission / "bag").is_dir() else mission
+    """Replay a mission through every robot and the base station; write the map, graph and report."""
     try:
-        bag_topics(bag)  # a clear error now for a path that is not a bag
-        truth = None
-        if (mission / "ground_truth").is_dir():
-            truth = read_ground_truth(mission).trajectories
-        report = BagReport()
-        columns = (TextColumn("replaying"), BarColumn(), TextColumn("{task.fields[clock]}"))
-        with Progress(*columns, console=console, disable=quiet) as bar:
-            task = bar.add_task("replay", total=None, clock="")
-            start: list[float] = []
-
-            def progress(stamp: float) -> None:
-                if not start:
-                    start.append(stamp)
-                bar.update(task, clock=f"{stamp - start[0]:6.0f} s of mission")
-
-            nodes, replay = replay_robots(read_bag(bag, report=report), progress=progress)
-        summaries = {}
-        for name, robot in nodes.items():
-            reference = None if truth is None else truth.get(name)
-            summaries[name] = write_robot_outputs(
-                robot, output / "robots" / name, reference, replay.realtime_factor
-            )
+        if robots_only:
+            if viz or viz_save is not None:
+                raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
+            _run_robots_only(mission, output, quiet)
+            return
+        live = _live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
+        with live or nullcontext():
+            summary = _run_full(mission, output, quiet, base_listener=live)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
-        table = Table(title=f"lamp run --robots-only: {mission}")
-        for column in ("robot", "nodes", "distance", "loop closures", "artifacts", "ATE odometry", "ATE"):
-            table.add_column(column)
-        for name, summary in summaries.items():
-            ate_odo = summary.get("ate_odometry_m")
-            ate_opt = summary.get("ate_m")
-            table.add_row(
-                name,
-                str(summary["nodes"]),
-                f"{summary['distance_m']:.0f} m",
-                str(summary["loop_closures"]["accepted"]),
-                str(len(summary["artifacts"])),
-                "-" if ate_odo is None else f"{ate_odo:.2f} m",
-                "-" if ate_opt is None else f"{ate_opt:.2f} m ({summary['ate_percent']:.2f} %)",
-            )
-        console.print(table)
-        skipped = sum(report.skipped.values())
+        console.print(_run_table(summary, f"lamp run: {mission}"))
+        _print_run_footer(summary, output)
+
+
+def _open_mission(mission: Path) -> tuple[Path, Any]:
+    """The bag of a mission folder (or the bag itself) and the ground truth beside it, if any."""
+    from openlamp.io.mission import read_ground_truth
+    from openlamp.io.ros import bag_topics
+
+    bag = mission / "bag" if (mission / "bag").is_dir() else mission
+    bag_topics(bag)  # a clear error now for a path that is not a bag
+    truth = read_ground_truth(mission) if (mission / "ground_truth").is_dir() else None
+    return bag, truth
+
+
+def _replay_progress(quiet: bool, label: str) -> Any:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(label), BarColumn(), TextColumn("{task.fields[clock]}"), TimeElapsedColumn())
+    return Progress(*columns, console=console, disable=quiet)
+
+
+def _run_full(
+    mission: Path, output: Path, quiet: bool, span_s: float | None = None, base_listener: Any = None
+) -> dict[str, Any]:
+    """Replay robots and base station over a mission and write everything; return the summary."""
+    from openlamp.io.results import write_run_outputs
+    from openlamp.io.ros import BagReport, read_bag
+    from openlamp.runtime.replay import replay_mission
+
+    bag, truth = _open_mission(mission)
+    report = BagReport()
+    with _replay_progress(quiet, "replaying") as bar:
+        task = bar.add_task("replay", total=span_s, clock="")
+        start: list[float] = []
+
+        def progress(stamp: float) -> None:
+            if not start:
+                start.append(stamp)
+            done = stamp - start[0]
+            bar.update(task, completed=done, clock=f"{done:6.0f} s of mission")
+
+        replay = replay_mission(read_bag(bag, report=report), progress=progress, base_listener=base_listener)
+    with console.status("writing the map and report") if not quiet else nullcontext():
+        summary = write_run_outputs(replay, output, truth)
+    summary["messages"] = sum(replay.report.messages.values())
+    summary["skipped_messages"] = sum(report.skipped.values())
+    return summary
+
+
+def _run_table(summary: dict[str, Any], title: str) -> Table:
+    """The per-robot table of a full run: ATE without, with single-robot and with all loop closures."""
+    table = Table(title=title)
+    for column in ("robot", "distance", "ATE odometry", "ATE single-robot", "ATE multi-robot", ""):
+        table.add_column(column, justify="right" if column != "robot" else "left")
+
+    def metres(value: Any) -> str:
+        return "-" if value is None else f"{value:.2f} m"
+
+    for name, entry in summary["robots"].items():
+        ate = entry.get("ate_m")
+        table.add_row(
+            name,
+            f"{entry['distance_m']:.0f} m",
+            metres(entry.get("ate_odometry_m")),
+            metres(entry.get("ate_robot_only_m")),
+            metres(ate),
+            "" if ate is None else f"{entry['ate_percent']:.2f} % of distance",
+        )
+    return table
+
+
+def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
+    closures = summary["loop_closures"]
+    line = (
+        f"loop closures: {closures['accepted']} accepted ({closures['accepted_inter']} between robots), "
+        f"{closures['rejected']} rejected"
+    )
+    if "false_accepted" in closures:
+        line += f", {closures['false_accepted']} false accepted"
+    console.print(line)
+    if "artifacts_total" in summary:
         console.print(
-            f"{sum(replay.messages.values()):,} messages in {replay.wall_s:.1f} s "
-            f"({replay.realtime_factor:.1f}x real time); {skipped} skipped; results in {output}/robots/"
+            f"artifacts: {summary['artifacts_within_5m']} of {summary['artifacts_total']} within 5 m "
+            f"(mean error {summary['artifact_error_mean_m']:.2f} m; {summary['artifacts_reported']} reported)"
+        )
+    else:
+        console.print(f"artifacts: {summary['artifacts_reported']} reported")
+    base_rtf = summary.get("base_realtime_factor")
+    console.print(
+        f"{summary['mission_s']:.0f} s of mission in {summary['wall_s']:.0f} s "
+        f"({summary['realtime_factor']:.1f}x real time for every robot and the base on this machine; "
+        f"base station alone {'-' if base_rtf is None else f'{base_rtf:.0f}x'})"
+    )
+    console.print(
+        f"map: {output / 'map.ply'} ({summary['map_points']:,} points); report: {output / 'report'}/; "
+        f"summary: {output / 'summary.json'}"
+    )
+
+
+def _run_robots_only(mission: Path, output: Path, quiet: bool) -> None:
+    from openlamp.io.results import write_robot_outputs
+    from openlamp.io.ros import BagReport, read_bag
+    from openlamp.runtime.replay import replay_robots
+
+    bag, truth = _open_mission(mission)
+    report = BagReport()
+    with _replay_progress(quiet, "replaying") as bar:
+        task = bar.add_task("replay", total=None, clock="")
+        start: list[float] = []
+
+        def progress(stamp: float) -> None:
+            if not start:
+                start.append(stamp)
+            bar.update(task, clock=f"{stamp - start[0]:6.0f} s of mission")
+
+        nodes, replay = replay_robots(read_bag(bag, report=report), progress=progress)
+    summaries = {}
+    for name, robot in nodes.items():
+        reference = None if truth is None else truth.trajectories.get(name)
+        summaries[name] = write_robot_outputs(
+            robot, output / "robots" / name, reference, replay.realtime_factor
+        )
+    if quiet:
+        return
+    table = Table(title=f"lamp run --robots-only: {mission}")
+    for column in ("robot", "nodes", "distance", "loop closures", "artifacts", "ATE odometry", "ATE"):
+        table.add_column(column)
+    for name, summary in summaries.items():
+        ate_odo = summary.get("ate_odometry_m")
+        ate_opt = summary.get("ate_m")
+        table.add_row(
+            name,
+            str(summary["nodes"]),
+            f"{summary['distance_m']:.0f} m",
+            str(summary["loop_closures"]["accepted"]),
+            str(len(summary["artifacts"])),
+            "-" if ate_odo is None else f"{ate_odo:.2f} m",
+            "-" if ate_opt is None else f"{ate_opt:.2f} m ({summary['ate_percent']:.2f} %)",
+        )
+    console.print(table)
+    skipped = sum(report.skipped.values())
+    console.print(
+        f"{sum(replay.messages.values()):,} messages in {replay.wall_s:.1f} s "
+        f"({replay.realtime_factor:.1f}x real time); {skipped} skipped; results in {output}/robots/"
+    )
+
+
+@app.command()
+def demo(
+    output: Annotated[
+        Path, typer.Option("--output", "-o", help="Folder for the mission and results.")
+    ] = Path("out/demo"),
+    duration: Annotated[float, typer.Option("--duration", help="Mission length in seconds.")] = 600.0,
+    world: Annotated[
+        str | None,
+        typer.Option("--world", help="mine (default when the mine map is found) or tunnels."),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+) -> None:
+    """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
+    import time
+
+    from openlamp.io.mission import write_mission
+    from openlamp.io.worlds import find_mine, load_world
+    from openlamp.sim.mission import MissionConfig, simulate_mission
+
+    started = time.perf_counter()
+    try:
+        if world is None:
+            world = "mine" if find_mine() is not None else "tunnels"
+            if world == "tunnels" and not quiet:
+                console.print("the real mine map was not found ($OPENLAMP_MINE): using procedural tunnels")
+        config = MissionConfig(world=world, duration_s=duration)
+        mission_dir, run_dir = output / "mission", output / "run"
+        with console.status(f"building the {world} world") if not quiet else nullcontext():
+            the_world = load_world(config.world, config.tunnels, config.seed)
+            mission = simulate_mission(config, the_world)
+        span = mission.end_s - mission.start_s
+        with _replay_progress(quiet, "simulating") as bar:
+            task = bar.add_task("mission", total=span, clock="")
+
+            def progress(stamp: float) -> None:
+                done = stamp - mission.start_s
+                bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
+
+            write_mission(mission, mission_dir, progress)
+        summary = _run_full(mission_dir, run_dir, quiet, span)
+    except OpenLampError as err:
+        raise _fail(err) from None
+    if not quiet:
+        title = f"lamp demo: {len(summary['robots'])} robots, {world}, {span / 60:.0f} min"
+        console.print(_run_table(summary, title))
+        _print_run_footer(summary, run_dir)
+        console.print(
+            f"mission (bag and ground truth): {mission_dir}; {time.perf_counter() - started:.0f} s in all"
         )
 
 
@@ -588,6 +748,67 @@ def resection(
             f"station at {np.round(result.T_world_station[:3, 3], 4).tolist()} m; "
             f"rms {result.rms_m * 1000:.1f} mm; "
             f"sigma {np.degrees(s[:3]).max():.3f} deg, {s[3:].max() * 1000:.1f} mm; wrote {output}"
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Live view in rerun (the optional extra openlamp[viz]): lamp run --viz and lamp view.
+
+
+def _viz_sink(fallback: Path, save: Path | None) -> tuple[Any, Path | None]:
+    """Where a view goes: the --save file, else a viewer, else ``fallback`` when there is no display."""
+    from openlamp.viz.live import default_sink, require_rerun
+
+    require_rerun()  # the install hint before any work is done
+    return default_sink(save, fallback)
+
+
+def _viz_note(sink: Any, path: Path | None, save: Path | None, done: bool = False) -> None:
+    """Say where the view went (and why, when it fell back to a file)."""
+    if sink == "spawn":
+        console.print(f"live view: {'sent to' if done else 'opening'} the rerun viewer")
+    else:
+        reason = "" if save is not None else "no display: "
+        verb = "saved to" if done else "saving to"
+        line = f"live view: {reason}{verb} {path} (open it with: rerun {path})"
+        console.print(line, soft_wrap=True, markup=False)  # a path may hold brackets
+
+
+def _live_view(fallback: Path, save: Path | None, quiet: bool) -> Any:
+    """A LiveView for lamp run --viz (a base listener that must be closed)."""
+    from openlamp.viz.live import LiveView
+
+    sink, path = _viz_sink(fallback, save)
+    view = LiveView(sink, path)
+    if not quiet:
+        _viz_note(sink, path, save)
+    return view
+
+
+@app.command()
+def view(
+    run_dir: Annotated[Path, typer.Argument(help="A folder written by lamp run.", show_default=False)],
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write a .rrd file instead of opening the viewer.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+) -> None:
+    """Open a finished run (map, trajectories, loop closures, artifacts) in the rerun viewer."""
+    from openlamp.viz.live import view_run
+
+    try:
+        if not run_dir.is_dir():
+            raise OpenLampError(f"{run_dir}: no such run folder")
+        sink, path = _viz_sink(run_dir / "view.rrd", save)
+        counts = view_run(run_dir, sink, path)
+    except OpenLampError as err:
+        raise _fail(err) from None
+    if not quiet:
+        _viz_note(sink, path, save, done=True)
+        console.print(
+            f"{counts['trajectories']} trajectories ({counts['trajectory_poses']:,} poses), "
+            f"{counts['map_points']:,} map points, {counts['artifacts']} artifacts, "
+            f"{counts['accepted_closures']} accepted and {counts['rejected_closures']} rejected loop closures"
         )
 
 

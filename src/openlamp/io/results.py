@@ -5,18 +5,28 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
-from openlamp.core.keys import format_key
+from openlamp.core.keys import format_key, key_prefix
 from openlamp.eval.metrics import ate
+from openlamp.eval.mission import ClosureError, closure_errors, error_along, score_artifacts
 from openlamp.io.files import json_safe, write_text
 from openlamp.io.g2o import write_g2o
+from openlamp.io.mission import GroundTruth
+from openlamp.io.pointcloud import write_ply
 from openlamp.io.trajectory import Trajectory, write_tum
 from openlamp.lamp.robot import RobotLamp
+
+if TYPE_CHECKING:
+    from openlamp.lamp.base import BaseStationLamp
+    from openlamp.mapping.artifacts import Artifact
+    from openlamp.runtime.replay import MissionReplay
 
 
 def pose_part(graph: PoseGraph, rejected: set[int]) -> tuple[PoseGraph, list[int]]:
@@ -97,3 +107,180 @@ def write_robot_outputs(
         summary["true_distance_m"] = true_length
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     return summary
+
+
+def write_run_outputs(
+    run: MissionReplay,
+    folder: str | Path,
+    truth: GroundTruth | None = None,
+    figures: bool = True,
+) -> dict[str, Any]:
+    """Write a full run (robots and base station) into ``folder``; return the summary."""
+    folder = Path(folder)
+    base = run.base
+    rejected_ids = {r.edge_id for r in base.closures if r.edge_id is not None and not r.accepted}
+    graph, kept = pose_part(base.graph, rejected_ids)
+    write_g2o(graph, folder / "pose_graph.g2o", kept)
+    trajectories: dict[str, Trajectory] = {}
+    for name in base.robots():
+        stamps, poses = base.trajectory(name)
+        if len(stamps):
+            trajectories[name] = Trajectory(stamps, poses)
+            write_tum(trajectories[name], folder / "trajectories" / f"{name}.tum")
+    xyz, owner, map_robots = base.map.points()
+    write_ply(
+        {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "robot": owner.astype(np.uint8)}, folder / "map.ply"
+    )
+    artifacts = base.artifacts()
+    rows = io.StringIO()
+    table = csv.writer(rows, lineterminator="\n")
+    table.writerow(["id", "class", "x", "y", "z", "sigma_m", "robots", "observations"])
+    for a in artifacts:
+        x, y, z = (f"{v:.3f}" for v in a.position)
+        table.writerow(
+            [a.id, a.label, x, y, z, f"{a.sigma_m:.3f}", " ".join(sorted(a.robots)), a.observations]
+        )
+    write_text(folder / "artifacts.csv", rows.getvalue())
+
+    errors = _closure_truth(base, truth)
+    rows = io.StringIO()
+    table = csv.writer(rows, lineterminator="\n")
+    header = ["from", "to", "type", "proposed_by", "accepted", "reason"]
+    table.writerow(header + (["true_error_m", "true_error_deg"] if truth is not None else []))
+    for record, error in zip(base.closures, errors, strict=True):
+        row: list[Any] = [
+            format_key(record.other_key),
+            format_key(record.key),
+            record.kind,
+            record.proposed_by,
+            record.accepted,
+            record.reason,
+        ]
+        if truth is not None:
+            row += ["", ""] if error is None else [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}"]
+        table.writerow(row)
+    write_text(folder / "loop_closures.csv", rows.getvalue())
+
+    counts = base.closure_counts()
+    span = run.report.span_s
+    summary: dict[str, Any] = {
+        "robots": {},
+        "nodes": len(base.travel),
+        "loop_closures": {
+            "total": counts.get("total", 0),
+            "accepted": counts.get("accepted", 0),
+            "accepted_inter": counts.get("accepted_inter", 0),
+            "accepted_intra": counts.get("accepted_intra", 0),
+            "rejected": counts.get("rejected", 0),
+            "by_proposer": dict(Counter(r.proposed_by for r in base.closures if r.accepted)),
+            "dropped_for_budget": base.counters.dropped_candidates,
+        },
+        "artifacts_reported": len(artifacts),
+        "map_points": len(xyz),
+        "solves": base.counters.solves,
+        "mission_s": span,
+        "wall_s": run.report.wall_s,
+        "realtime_factor": run.report.realtime_factor,
+        "base_realtime_factor": span / run.base_wall_s if run.base_wall_s > 0 else None,
+        "robots_wall_s": run.robots_wall_s,
+        "base_wall_s": run.base_wall_s,
+        "rejected": dict(base.counters.rejected),
+        "gaps": [g.__dict__ for g in base.handler.gaps()],
+    }
+    curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}
+    for name, robot in run.robots.items():
+        entry: dict[str, Any] = {"distance_m": robot.travelled_m, "nodes": len(robot.node_keys())}
+        reference = None if truth is None else truth.trajectories.get(name)
+        estimate = trajectories.get(name)
+        if reference is not None and estimate is not None:
+            odom = Trajectory(*robot.odometry_trajectory())
+            own = Trajectory(*robot.node_trajectory())
+            entry["ate_m"] = ate(estimate, reference, align="none", max_diff_s=0.06).rmse
+            entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
+            entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
+            entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
+            curves[name] = {
+                "odometry": error_along(odom, reference),
+                "robot": error_along(own, reference),
+                "base station": error_along(estimate, reference),
+            }
+        summary["robots"][name] = entry
+    true_artifacts: list[tuple[str, FloatArray]] = []
+    if truth is not None:
+        true_artifacts = [(label, xyz_) for _, label, xyz_ in truth.artifacts]
+        score = score_artifacts([(a.label, a.position) for a in artifacts], true_artifacts)
+        summary["artifacts_total"] = score.total
+        summary["artifacts_within_5m"] = score.within
+        summary["artifact_error_mean_m"] = score.mean_error_m
+        summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None
+        checked = [(r, e) for r, e in zip(base.closures, errors, strict=True) if r.accepted and e is not None]
+        summary["loop_closures"]["false_accepted"] = sum(1 for _, e in checked if e.is_false())
+        summary["loop_closures"]["checked_against_truth"] = len(checked)
+    write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    if figures:
+        _run_figures(
+            base, folder / "report", trajectories, xyz, owner, map_robots, artifacts, true_artifacts, curves
+        )
+    return summary
+
+
+def _closure_truth(base: BaseStationLamp, truth: GroundTruth | None) -> list[ClosureError | None]:
+    """True error of every recorded closure's measurement (None without truth or edge)."""
+    if truth is None:
+        return [None] * len(base.closures)
+    items, where = [], []
+    for i, record in enumerate(base.closures):
+        if record.edge_id is None:
+            continue
+        edge = base.graph.edge(record.edge_id)
+        items.append((edge.keys[0], edge.keys[1], pose_to_matrix(edge.measurement)))  # type: ignore[arg-type]
+        where.append(i)
+
+    def truth_of(key: int) -> Trajectory | None:
+        return truth.trajectories.get(base.robot_names.get(key_prefix(key), ""))
+
+    def stamp_of(key: int) -> float:
+        return float(base.graph.node(key).stamp or 0.0)
+
+    out: list[ClosureError | None] = [None] * len(base.closures)
+    for i, error in zip(where, closure_errors(items, stamp_of, truth_of), strict=True):
+        out[i] = error
+    return out
+
+
+def _run_figures(
+    base: BaseStationLamp,
+    folder: Path,
+    trajectories: dict[str, Trajectory],
+    xyz: FloatArray,
+    owner: np.ndarray,
+    robots: list[str],
+    artifacts: list[Artifact],
+    true_artifacts: list[tuple[str, FloatArray]],
+    curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]],
+) -> None:
+    from openlamp.viz.plot import plot_error_over_distance, plot_run_map
+
+    accepted: list[tuple[FloatArray, FloatArray]] = []
+    rejected: list[tuple[FloatArray, FloatArray]] = []
+    for record in base.closures:
+        if record.edge_id is None and record.accepted:
+            continue
+        a, b = base.pose_or_none(record.key), base.pose_or_none(record.other_key)
+        if a is None or b is None:
+            continue
+        (accepted if record.accepted else rejected).append((a[:3, 3], b[:3, 3]))
+    plot_run_map(
+        folder / "map_top_view.png",
+        xyz,
+        owner,
+        robots,
+        trajectories,
+        accepted,
+        rejected,
+        [(a.label, a.position) for a in artifacts],
+        true_artifacts,
+        title="base station map (points coloured by robot)",
+    )
+    if curves:
+        plot_error_over_distance(folder / "error_over_distance.png", curves, "position error against truth")

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import bisect
 import logging
-from collections import Counter, OrderedDict
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -66,13 +66,8 @@ from openlamp.handlers.imu import GravityHandler, StandingStill
 from openlamp.handlers.total_station import TotalStationHandler
 from openlamp.handlers.uwb import UwbDropHandler, UwbRangeHandler, beacon_key
 from openlamp.loop_closure.search import CandidateSearch, SearchConfig
-from openlamp.loop_closure.verify import (
-    GicpConfig,
-    PreparedScan,
-    prepare_scan,
-    translation_observability,
-    verify,
-)
+from openlamp.loop_closure.store import ScanStore
+from openlamp.loop_closure.verify import GicpConfig, translation_observability
 from openlamp.mapping.artifacts import (
     Artifact,
     AssociationConfig,
@@ -185,10 +180,7 @@ class RobotLamp:
         self._order = 0
         self._nodes: list[_Node] = []
         self._node_stamps: list[float] = []
-        # Keyed scans are kept as float32 points; their GICP form (covariances, k-d tree) is about
-        # eight times larger, so only the most recently used ones are kept prepared.
-        self._scans: dict[int, np.ndarray] = {}
-        self._prepared: OrderedDict[int, PreparedScan] = OrderedDict()
+        self.scans = ScanStore(self.config.gicp, self.config.prepared_cache)
         self._since_node_cov = np.zeros((6, 6))
         self._since_node_T = np.eye(4)
         self._travelled = 0.0
@@ -389,9 +381,7 @@ class RobotLamp:
         self._since_node_cov = np.zeros((6, 6))
         self._since_node_T = np.eye(4)
         self._new_scans.append(KeyedScan(self.robot.name, key, stamp, points))
-        prepared = prepare_scan(points, self.config.gicp)
-        self._scans[key] = points.astype(np.float32)
-        self._remember(key, prepared)
+        prepared = self.scans.add(key, points)
         weak = _weak_directions(prepared.normals, self.config.degeneracy)
         self.fusion.set_degeneracy(stamp, weak)
         self._radius_search(key, T_map)
@@ -482,25 +472,11 @@ class RobotLamp:
             return
         self._try_closure(a.key, b.key, "seed")
 
-    def _remember(self, key: int, prepared: PreparedScan) -> None:
-        self._prepared[key] = prepared
-        self._prepared.move_to_end(key)
-        while len(self._prepared) > self.config.prepared_cache:
-            self._prepared.popitem(last=False)
-
-    def _prepared_scan(self, key: int) -> PreparedScan:
-        """The GICP form of a keyed scan, prepared again if it fell out of the cache."""
-        prepared = self._prepared.get(key)
-        if prepared is None:
-            prepared = prepare_scan(self._scans[key].astype(np.float64), self.config.gicp)
-        self._remember(key, prepared)
-        return prepared
-
     def _try_closure(self, key: int, other: int, how: str) -> bool:
         T_map_a = self._pose(key)
         T_map_b = self._pose(other)
         guess = lie.inverse(T_map_b[None])[0] @ T_map_a  # T_other_key
-        result = verify(self._prepared_scan(other), self._prepared_scan(key), guess, self.config.gicp)
+        result = self.scans.verify(other, key, guess)
         record = LoopClosureRecord(key, other, how, result.accepted, result.reason)
         self.loop_closures.append(record)
         if not result.accepted:

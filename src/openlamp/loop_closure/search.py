@@ -188,15 +188,22 @@ class CandidateSearch:
                 self._cells[slot] = cell
 
     def query(
-        self, key: int, position: ArrayLike, travelled_m: float, robots: Iterable[str] | None = None
+        self,
+        key: int,
+        position: ArrayLike,
+        travelled_m: float,
+        robots: Iterable[str] | None = None,
+        radius_m: float | None = None,
     ) -> list[Candidate]:
         """Return loop-closure candidates for node ``key`` among the stored nodes of ``robots`` (all).
 
-        Candidates lie within the search radius, are not odometry neighbours, are allowed by
-        ``self.reclosing``, lie apart along the other robot's path, and come nearest first (ties by
-        key). The query node itself need not be stored.
+        Candidates lie within the search radius (``radius_m`` if given, at most the configured
+        one), are not odometry neighbours, are allowed by ``self.reclosing``, lie apart along the
+        other robot's path, and come nearest first (ties by key). The query node itself need not
+        be stored.
         """
         config = self.config
+        radius = config.search_radius_m if radius_m is None else min(float(radius_m), config.search_radius_m)
         robot = key_prefix(key)
         point = _position(position, f"position of node {format_key(key)}")
         travel = _travel(travelled_m, f"travel of node {format_key(key)}")
@@ -217,7 +224,7 @@ class CandidateSearch:
         distance = np.linalg.norm(self._positions[slots] - point, axis=1)
         gap = np.abs(travel - self._travel[slots])
         codes = self._robot[slots]
-        keep = (distance <= config.search_radius_m) & np.isin(codes, list(allowed))
+        keep = (distance <= radius) & np.isin(codes, list(allowed))
         own = self._robot_codes.get(robot)
         if own is not None:
             keep &= ~((codes == own) & (gap < config.skip_recent_m))

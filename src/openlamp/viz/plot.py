@@ -202,3 +202,93 @@ def plot_mission(mission: Mission, path: str | Path, title: str = "") -> Path:
         [b.position for b in mission.beacons],
         mission.station,
     )
+
+
+def plot_run_map(
+    path: str | Path,
+    map_xyz: FloatArray,
+    map_robot: np.ndarray,
+    robots: Sequence[str],
+    trajectories: dict[str, Trajectory],
+    accepted: Sequence[tuple[FloatArray, FloatArray]] = (),
+    rejected: Sequence[tuple[FloatArray, FloatArray]] = (),
+    artifacts: Sequence[tuple[str, FloatArray]] = (),
+    true_artifacts: Sequence[tuple[str, FloatArray]] = (),
+    title: str = "",
+) -> Path:
+    """Save a top view of a run: map points coloured by robot, paths, loop closures, artifacts."""
+    plt = _pyplot()
+    from matplotlib.collections import LineCollection
+
+    fig, ax = plt.subplots(figsize=(10, 7.5), dpi=110)
+    colours = plt.get_cmap("tab10")
+    xyz = np.asarray(map_xyz, dtype=float).reshape(-1, 3)
+    owner = np.asarray(map_robot).reshape(-1)
+    if len(xyz):
+        # The floor and roof hide the walls from above: draw the points between them.
+        z_lo, z_hi = np.percentile(xyz[:, 2], [8, 80])
+        keep = (xyz[:, 2] > z_lo) & (xyz[:, 2] < z_hi)
+        for i in range(len(robots)):
+            sel = keep & (owner == i)
+            ax.scatter(xyz[sel, 0], xyz[sel, 1], s=0.15, color=colours(i % 10), alpha=0.35, lw=0)
+    for i, name in enumerate(robots):
+        trajectory = trajectories.get(name)
+        if trajectory is not None and len(trajectory):
+            p = trajectory.positions
+            ax.plot(p[:, 0], p[:, 1], "-", lw=1.0, color=colours(i % 10), label=name)
+    for segments, colour, style, label in (
+        (rejected, "tab:red", "dashed", "rejected loop closures"),
+        (accepted, "black", "solid", "accepted loop closures"),
+    ):
+        if segments:
+            lines = [np.array([a[:2], b[:2]]) for a, b in segments]
+            ax.add_collection(
+                LineCollection(
+                    lines,
+                    colors=colour,
+                    linewidths=0.7,
+                    linestyles=style,
+                    alpha=0.7,
+                    label=f"{label} ({len(lines)})",
+                )
+            )
+    if true_artifacts:
+        t = np.array([p for _, p in true_artifacts])
+        ax.scatter(
+            t[:, 0], t[:, 1], s=70, facecolors="none", edgecolors="0.2", lw=1.0, label="true artifacts"
+        )
+    if artifacts:
+        a = np.array([p for _, p in artifacts])
+        ax.scatter(
+            a[:, 0], a[:, 1], s=22, marker="*", color="gold", edgecolors="k", lw=0.4, label="artifacts"
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.25)
+    ax.legend(loc="best", fontsize=8, markerscale=1.5)
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_error_over_distance(
+    path: str | Path, curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]], title: str = ""
+) -> Path:
+    """Save per-robot position error against distance travelled, one line per estimate."""
+    plt = _pyplot()
+    robots = list(curves)
+    fig, axes = plt.subplots(len(robots), 1, figsize=(8, 2.4 * max(len(robots), 1)), dpi=110, squeeze=False)
+    styles = {"odometry": ("0.55", "--"), "robot": ("tab:blue", "-"), "base station": ("tab:green", "-")}
+    for ax, robot in zip(axes[:, 0], robots, strict=True):
+        for label, (distance, error) in curves[robot].items():
+            colour, style = styles.get(label, ("tab:purple", "-"))
+            ax.plot(distance, error, style, color=colour, lw=1.1, label=label)
+        ax.set_ylabel(f"{robot}\nerror [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=7)
+    axes[-1, 0].set_xlabel("distance travelled [m]")
+    if title:
+        axes[0, 0].set_title(title)
+    return _save(fig, path)

@@ -1,0 +1,126 @@
+"""Scoring a run against a mission's ground truth: loop closures, artifacts, error along the route.
+
+These need true poses at the nodes' stamps, which a simulated mission has (and a surveyed real one
+has at a few points only; see ``lamp evaluate`` for that case).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from openlamp.core import lie
+from openlamp.core.geometry import FloatArray
+from openlamp.errors import DataError
+from openlamp.io.trajectory import Trajectory
+
+ARTIFACT_RADIUS_M = 5.0
+"""DARPA's scoring radius: a report counts when it lies this close to a true artifact of its class."""
+
+
+def truth_at(truth: Trajectory, stamps: FloatArray, max_gap_s: float = 0.5) -> FloatArray:
+    """True poses at ``stamps`` (interpolated); NaN where the truth does not cover a stamp."""
+    stamps = np.asarray(stamps, dtype=float)
+    out = np.full((len(stamps), 4, 4), np.nan)
+    inside = (stamps >= truth.stamps[0] - max_gap_s) & (stamps <= truth.stamps[-1] + max_gap_s)
+    if inside.any():
+        clipped = np.clip(stamps[inside], truth.stamps[0], truth.stamps[-1])
+        out[inside] = lie.interpolate(truth.stamps, truth.poses, clipped)
+    return out
+
+
+@dataclass(frozen=True)
+class ClosureError:
+    """How far one loop closure's measured relative pose is from the truth."""
+
+    translation_m: float
+    rotation_deg: float
+
+    def is_false(self, max_m: float = 1.0, max_deg: float = 5.0) -> bool:
+        """Whether the closure is wrong by more than ``max_m`` or ``max_deg`` (NaN: unknown, not false)."""
+        return bool(self.translation_m > max_m or self.rotation_deg > max_deg)
+
+
+def closure_error(T_measured: FloatArray, T_true_a: FloatArray, T_true_b: FloatArray) -> ClosureError:
+    """Error of a measured ``T_a_b`` against the true poses of a and b in one frame."""
+    true = lie.inverse(np.asarray(T_true_a)[None])[0] @ np.asarray(T_true_b)
+    error = lie.inverse(true[None])[0] @ np.asarray(T_measured)
+    angle = float(np.degrees(lie.rotation_angle(error[None])[0]))
+    return ClosureError(float(np.linalg.norm(error[:3, 3])), angle)
+
+
+def closure_errors(
+    closures: Sequence[tuple[int, int, FloatArray]],
+    stamp_of: Callable[[int], float],
+    truth_of: Callable[[int], Trajectory | None],
+) -> list[ClosureError | None]:
+    """Errors of (a, b, T_a_b) closures; None where a node's truth is unknown."""
+    out: list[ClosureError | None] = []
+    for a, b, T in closures:
+        ta, tb = truth_of(a), truth_of(b)
+        if ta is None or tb is None:
+            out.append(None)
+            continue
+        pa = truth_at(ta, np.array([stamp_of(a)]))[0]
+        pb = truth_at(tb, np.array([stamp_of(b)]))[0]
+        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pb))):
+            out.append(None)
+            continue
+        out.append(closure_error(T, pa, pb))
+    return out
+
+
+@dataclass(frozen=True)
+class ArtifactScore:
+    """Reported artifacts matched one to one with the true ones of the same class."""
+
+    total: int
+    reported: int
+    within: int
+    """True artifacts with a matched report within the radius."""
+    errors_m: tuple[float, ...]
+    """Error of every matched pair within the radius."""
+    matches: tuple[tuple[int, int, float], ...]
+    """(report index, truth index, error) of every match within the radius."""
+
+    @property
+    def mean_error_m(self) -> float:
+        """Mean error of the matches within the radius (NaN when there is none)."""
+        return float(np.mean(self.errors_m)) if self.errors_m else float("nan")
+
+
+def score_artifacts(
+    reported: Sequence[tuple[str, FloatArray]],
+    truth: Sequence[tuple[str, FloatArray]],
+    radius_m: float = ARTIFACT_RADIUS_M,
+) -> ArtifactScore:
+    """Match reports to true artifacts (same class, one to one, least total error) and count hits."""
+    if radius_m <= 0:
+        raise DataError(f"the scoring radius must be positive, got {radius_m}")
+    big = 1e9
+    cost = np.full((len(reported), len(truth)), big)
+    for i, (label, xyz) in enumerate(reported):
+        for j, (true_label, true_xyz) in enumerate(truth):
+            if label == true_label:
+                cost[i, j] = float(np.linalg.norm(np.asarray(xyz) - np.asarray(true_xyz)))
+    matches = []
+    if cost.size:
+        rows, cols = linear_sum_assignment(cost)
+        pairs = zip(rows, cols, strict=True)
+        matches = [(int(i), int(j), float(cost[i, j])) for i, j in pairs if cost[i, j] <= radius_m]
+    errors = tuple(m[2] for m in matches)
+    return ArtifactScore(len(truth), len(reported), len(matches), errors, tuple(matches))
+
+
+def error_along(estimate: Trajectory, truth: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """Distance travelled (true, metres) and position error at each estimated pose the truth covers."""
+    true = truth_at(truth, estimate.stamps)
+    ok = np.all(np.isfinite(true[:, :3, 3]), axis=1)
+    true_xyz = true[ok, :3, 3]
+    error = np.linalg.norm(estimate.positions[ok] - true_xyz, axis=1)
+    steps = np.linalg.norm(np.diff(true_xyz, axis=0), axis=1)
+    distance = np.concatenate([[0.0], np.cumsum(steps)])
+    return distance, error

@@ -1,0 +1,758 @@
+"""BaseStationLamp: every robot's graph fused into one, with loop closures between robots.
+
+A pure state machine like the robot node: ``handle(message)`` buffers, ``step(now)`` processes
+and returns what changed. It never sleeps, spawns, prints or touches files; the runtime decides
+when it steps.
+
+What a step does, in order:
+
+1. Merge the robots' incremental graphs in version order (``handlers.robot_graph``) and attach
+   keyed scans to their nodes. A new pose node is placed by the base's own estimate of the node
+   before it composed with the odometry edge between them, so robots' on-board re-solves never
+   make the base's map jump.
+2. Search candidates for every new node that has a scan: the radius search in the current
+   estimate, limited per ordered robot pair by the reclosing matrix P (metres of travel), and the
+   place-recognition search on scan descriptors when one is configured (it does not depend on the
+   estimate, so robots whose frames disagree by more than the radius still meet).
+3. Verify a budget of candidates from a priority queue: pairs of robots that have not closed a
+   loop yet come first, then the nearest. When the queue grows past its limit the worst
+   candidates are dropped and counted, so several robots driving one corridor never flood the
+   verifier.
+4. Solve the whole graph with the robust back-end when a closure was accepted or new absolute
+   information arrived (at most every ``min_solve_gap_s``), or every ``solve_period_s``. The
+   robust back-end decides about every candidate edge again at each solve, and loop-closure
+   records follow its latest verdict.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from openlamp.backend.robust import RobustConfig, RobustResult, robust_optimize
+from openlamp.backend.solvers import SolverConfig
+from openlamp.core import lie
+from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
+from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
+from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix
+from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
+from openlamp.core.noise import information_from_covariance
+from openlamp.errors import DataError, OpenLampError
+from openlamp.handlers.robot_graph import Gap, RobotGraphHandler
+from openlamp.loop_closure.descriptors import (
+    DescriptorConfig,
+    DescriptorIndex,
+    PlaceMatch,
+    initial_guess,
+    scan_descriptor,
+)
+from openlamp.loop_closure.search import CandidateSearch, SearchConfig
+from openlamp.loop_closure.store import ScanStore
+from openlamp.loop_closure.verify import GicpConfig, Verification, prepare_scan, verify
+from openlamp.mapping.artifacts import (
+    Artifact,
+    AssociationConfig,
+    LandmarkEstimate,
+    artifacts,
+    associate,
+    landmark_estimates,
+)
+from openlamp.mapping.voxel_map import MapUpdate, VoxelMap, VoxelMapConfig
+
+log = logging.getLogger(__name__)
+
+ClosureKind = Literal["intra", "inter"]
+
+
+class BaseConfig(BaseModel):
+    """Settings of the base station (metres of travel, seconds of mission time)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    search: SearchConfig = SearchConfig(max_candidates=3)
+    intra_robot: bool = True
+    """Also search closures within each robot (the base has every robot's scans)."""
+    gicp: GicpConfig = GicpConfig()
+    prepared_cache: int = Field(400, ge=2)
+    budget_per_step: int = Field(4, ge=1)
+    """Candidates registered per step (inline verification)."""
+    inline_verification: bool = True
+    """Register candidates inside ``step`` (replay); False leaves them to ``verification_jobs``."""
+    queue_limit: int = Field(200, ge=1)
+    """Candidates waiting beyond this are dropped, the lowest priority first."""
+    solve_period_s: float = Field(30.0, gt=0.0)
+    """New data without a closure is folded in at least this often."""
+    min_solve_gap_s: float = Field(10.0, ge=0.0)
+    """Closures found within this much mission time of a solve wait for the next one."""
+    descriptors: DescriptorConfig | None = DescriptorConfig()
+    """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
+    descriptor_candidates: int = Field(2, ge=1)
+    """Best descriptor matches per new node that are queued for registration."""
+    max_translation_sigma_m: float = Field(0.5, gt=0.0)
+    """A registration that leaves a translation direction this uncertain (a featureless corridor)
+    is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
+    robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+    """The full robust back-end, run every ``gnc_period_s`` and at the end of a mission."""
+    gnc_period_s: float = Field(60.0, ge=0.0)
+    """Between full solves the base runs PCM and LM only: GNC costs ~30x an LM solve."""
+    map: VoxelMapConfig = VoxelMapConfig()
+    association: AssociationConfig = AssociationConfig()
+    report_min_observations: int = Field(2, ge=1)
+    """An artifact is reported once seen this often: a single sighting is most often a false detection."""
+
+
+@dataclass
+class ClosureRecord:
+    """One loop closure seen by the base: who proposed it and the latest verdict."""
+
+    key: int
+    other_key: int
+    kind: ClosureKind
+    proposed_by: str  # "robot:radius", "base:radius", "base:descriptor", "manual", ...
+    accepted: bool
+    reason: str
+    edge_id: int | None = None
+    stamp: float = 0.0
+
+
+@dataclass(order=True)
+class _Queued:
+    priority: tuple[int, float]
+    order: int
+    key: int = field(compare=False)
+    other_key: int = field(compare=False)
+    how: str = field(compare=False)
+    match: PlaceMatch | None = field(default=None, compare=False)
+
+
+@dataclass(frozen=True, eq=False)
+class VerificationJob:
+    """One candidate to register: scan ``key`` onto scan ``other_key`` from ``guess`` (T_other_key)."""
+
+    key: int
+    other_key: int
+    how: str
+    guess: FloatArray
+    points: tuple[np.ndarray, np.ndarray] | None = None
+    """(target = other_key's scan, source = key's scan), when the job leaves the process."""
+    match: PlaceMatch | None = None
+    """The descriptor match that proposed it (None: the estimate did)."""
+
+
+def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
+    """Run one registration job on its own points (in a worker process)."""
+    if job.points is None:
+        raise DataError("this verification job carries no scans (take it with with_points=True)")
+    target, source = job.points
+    return verify(
+        prepare_scan(target.astype(np.float64), config),
+        prepare_scan(source.astype(np.float64), config),
+        job.guess,
+        config,
+    )
+
+
+@dataclass
+class BaseOutput:
+    """What one base step produced."""
+
+    merged_nodes: int
+    merged_edges: int
+    verified: int
+    accepted: int
+    solved: bool
+    gaps: list[Gap]
+    moved: dict[int, FloatArray] = field(default_factory=dict)
+    """Pose nodes whose estimate changed in this step's solve (4x4 in the map frame)."""
+
+
+@dataclass
+class BaseCounters:
+    """Counts of what the base station did and rejected."""
+
+    rejected: Counter[str] = field(default_factory=Counter)
+    dropped_candidates: int = 0
+    verified: int = 0
+    solves: int = 0
+    solve_time_s: float = 0.0
+
+
+def closure_kind(a: int, b: int) -> ClosureKind:
+    """Whether a closure between two pose keys joins one robot or two."""
+    return "intra" if key_prefix(a) == key_prefix(b) else "inter"
+
+
+class BaseStationLamp:
+    """The base station: fuses every robot's graph, closes loops within and between robots, solves."""
+
+    def __init__(self, config: BaseConfig | None = None) -> None:
+        """Start with no robots; they appear with their first graph update."""
+        self.config = config or BaseConfig()
+        self.graph = PoseGraph()
+        self.handler = RobotGraphHandler()
+        self.scans = ScanStore(self.config.gicp, self.config.prepared_cache)
+        self.search = CandidateSearch(self.config.search)
+        self.map = VoxelMap(self.config.map)
+        descriptors = self.config.descriptors
+        self.places = None if descriptors is None else DescriptorIndex(descriptors)
+        self.last_map_update: MapUpdate | None = None
+        self.counters = BaseCounters()
+        self.closures: list[ClosureRecord] = []
+        self.robot_names: dict[str, str] = {}
+        """Pose-key prefix -> robot name."""
+        self.travel: dict[int, float] = {}
+        self.operator_rejected: set[int] = set()
+        self.ignored_robots: set[str] = set()
+        self.last_result: RobustResult | None = None
+        self.rejected_edges: dict[int, str] = {}
+        """Edges the last solve rejected, with the reason (ids of ``graph``)."""
+        self.aliases: dict[int, int] = {}
+        """Landmark key -> the landmark that stands for it (one physical artifact)."""
+        self._inbox: list[GraphUpdate | ManualLoopClosure | OperatorCommand] = []
+        self._scan_inbox: list[tuple[str, int, float, np.ndarray]] = []
+        self._last_key: dict[str, int] = {}
+        self._searchable: list[int] = []
+        self._queue: list[_Queued] = []
+        self._order = 0
+        self._attempted: set[tuple[int, int]] = set()
+        self._closures_by_pair: Counter[tuple[str, str]] = Counter()
+        self._record_of_edge: dict[int, ClosureRecord] = {}
+        self._needs_solve = False
+        self._new_data = False
+        self._last_solve = -np.inf
+        self._last_full = -np.inf
+        self._now = -np.inf
+
+    # ----------------------------------------------------------------- input
+    def handle(self, message: GraphUpdate | ManualLoopClosure | OperatorCommand) -> None:
+        """Buffer a graph update or an operator message."""
+        self._inbox.append(message)
+
+    def handle_scan(self, robot: str, key: int, stamp: float, points: FloatArray) -> None:
+        """Buffer one keyed scan (points in its node's base frame)."""
+        self._scan_inbox.append((robot, int(key), float(stamp), np.asarray(points)))
+
+    # ------------------------------------------------------------------ step
+    def step(self, now: float) -> BaseOutput:
+        """Merge what arrived, verify a budget of candidates, and solve when it is due."""
+        self._now = now
+        nodes_before, edges_before = len(self.graph), len(self.graph.edges)
+        inbox, self._inbox = self._inbox, []
+        operator = []
+        for message in inbox:
+            if isinstance(message, GraphUpdate):
+                for increment in self.handler.take(message):
+                    self._merge(message.robot, increment)
+            else:
+                operator.append(message)
+        self._take_scans()
+        for message in operator:
+            if isinstance(message, ManualLoopClosure):
+                self._manual(message)
+            else:
+                self._command(message)
+        self._search_new()
+        verified, accepted = self._verify_budget()
+        solved, moved = False, {}
+        gap_ok = now - self._last_solve >= self.config.min_solve_gap_s
+        periodic = self._new_data and now - self._last_solve >= self.config.solve_period_s
+        if (self._needs_solve and gap_ok) or periodic:
+            moved = self.solve()
+            solved = True
+        return BaseOutput(
+            len(self.graph) - nodes_before,
+            len(self.graph.edges) - edges_before,
+            verified,
+            accepted,
+            solved,
+            self.handler.gaps(),
+            moved,
+        )
+
+    def finish(self, now: float = np.inf) -> BaseOutput:
+        """Verify every waiting candidate and solve once more (the end of a mission)."""
+        out = self.step(now if np.isfinite(now) else self._now)
+        while (self._queue or self._searchable) and self.config.inline_verification:
+            self._search_new()
+            v, a = self._verify_budget()
+            out.verified += v
+            out.accepted += a
+        out.moved = self.solve(full=True)
+        out.solved = True
+        return out
+
+    # ----------------------------------------------------------------- merge
+    def _merge(self, robot: str, increment: IncrementalGraph) -> None:
+        pose_nodes = [n for n in increment.nodes if not is_landmark(n.key) and key_prefix(n.key) != "u"]
+        for node in pose_nodes:
+            prefix = key_prefix(node.key)
+            owner = self.robot_names.setdefault(prefix, robot)
+            if owner != robot:
+                self.counters.rejected[f"{robot}: key {format_key(node.key)} belongs to {owner}"] += 1
+                return
+        report = self.graph.merge(increment)
+        for reason in report.rejected:
+            self.counters.rejected[f"{robot}: {reason}"] += 1
+        if report.nodes_added == 0 and report.edges_added == 0:
+            return
+        self._new_data = True
+        odometry = {e.keys[1]: e for e in increment.edges if e.kind == EdgeKind.ODOMETRY and len(e.keys) == 2}
+        for node in sorted(pose_nodes, key=lambda n: key_index(n.key)):
+            if node.key in self.travel:
+                continue
+            self._place(robot, node.key, odometry.get(node.key))
+        for node in increment.nodes:
+            if is_landmark(node.key) or key_prefix(node.key) == "u":
+                self._place_point(node.key, increment)
+        for edge in increment.edges:
+            eid = self.graph.find_edge(edge.kind, edge.keys, edge.index)
+            if eid is None:
+                continue
+            if edge.kind == EdgeKind.LOOP_CLOSURE and eid not in self._record_of_edge:
+                a, b = edge.keys
+                record = ClosureRecord(
+                    b, a, closure_kind(a, b), f"robot:{edge.source}", True, "accepted", eid, edge.stamp or 0.0
+                )
+                self._add_record(record)
+                if a in self.search and b in self.search:
+                    self.search.record_closure(b, a)
+                self._needs_solve = True
+            elif edge.kind in (EdgeKind.PRIOR, EdgeKind.POSITION_FIX):
+                self._needs_solve = True
+
+    def _place(self, robot: str, key: int, odometry: Edge | None) -> None:
+        """Give a new pose node the base's estimate and its travel."""
+        prev = self._last_key.get(robot)
+        if odometry is not None and odometry.keys[0] in self.travel:
+            before = odometry.keys[0]
+            rel = pose_to_matrix(odometry.measurement)  # type: ignore[arg-type]
+            T = self._pose(before) @ rel
+            self.graph.update_estimates({key: pose_from_matrix(T)})
+            self.travel[key] = self.travel[before] + float(np.linalg.norm(rel[:3, 3]))
+        else:
+            # A robot's first node (or one after a break in its chain) keeps the robot's estimate.
+            self.travel[key] = self.travel[prev] if prev is not None else 0.0
+        if prev is None or key_index(key) > key_index(prev):
+            self._last_key[robot] = key
+        if key in self.scans:
+            self._ready(key)
+
+    def _ready(self, key: int) -> None:
+        """A pose node with its scan: searchable, and drawn in the map."""
+        self._searchable.append(key)
+        robot = self.robot_names[key_prefix(key)]
+        if robot not in self.ignored_robots:
+            self.map.insert(key, robot, self.scans.points(key), self._pose(key))
+
+    def _place_point(self, key: int, increment: IncrementalGraph) -> None:
+        """Place a landmark or beacon by its first observation from a pose the base has placed."""
+        for edge in increment.edges:
+            if edge.kind in (EdgeKind.LANDMARK, EdgeKind.UWB_DROP) and edge.keys[1] == key:
+                pose = edge.keys[0]
+                if pose in self.travel:
+                    T = self._pose(pose)
+                    local = np.asarray(edge.measurement, dtype=float)
+                    self.graph.update_estimates({key: T[:3, :3] @ local + T[:3, 3]})
+                return
+
+    def _take_scans(self) -> None:
+        inbox, self._scan_inbox = self._scan_inbox, []
+        for robot, key, stamp, points in inbox:
+            if key in self.scans:
+                self.counters.rejected["keyed scan repeated"] += 1
+                continue
+            if key not in self.graph:
+                self.handler.hold_scan(robot, key, stamp, points)
+                continue
+            self._store_scan(key, points)
+        arrived = {k for k in self.travel if k not in self.scans}
+        if self.handler.held_scans and arrived:
+            for key, _, _, points in self.handler.release_scans(arrived):
+                self._store_scan(key, points)
+
+    def _store_scan(self, key: int, points: np.ndarray) -> None:
+        try:
+            self.scans.add(key, points)
+        except (DataError, OpenLampError) as err:
+            self.counters.rejected[f"keyed scan: {err}"] += 1
+            return
+        if key in self.travel:
+            self._ready(key)
+
+    # ---------------------------------------------------------------- search
+    def _search_new(self) -> None:
+        keys, self._searchable = self._searchable, []
+        for key in keys:
+            if key in self.search:
+                continue
+            robot = self.robot_names[key_prefix(key)]
+            if robot in self.ignored_robots:
+                continue
+            position = self._pose(key)[:3, 3]
+            travel = self.travel[key]
+            others = [p for p in self.robot_names if p != key_prefix(key)]
+            if self.config.intra_robot:
+                others.append(key_prefix(key))
+            radius = self.search_radius_m()
+            for candidate in self.search.query(key, position, travel, robots=others, radius_m=radius):
+                self._enqueue(key, candidate.other_key, "base:radius", candidate.distance_m)
+            self.search.add_node(key, position, travel)
+            if self.places is not None:
+                self._place_search(key, robot)
+
+    def search_radius_m(self) -> float:
+        """The radius in force: it shrinks as the verification queue fills (at least 40 %).
+
+        Several robots in one corridor propose more candidates than the verifier keeps up with; a
+        smaller radius keeps the nearest (most likely true) ones and lets the backlog drain.
+        """
+        load = len(self._queue) / self.config.queue_limit
+        return self.config.search.search_radius_m * max(0.4, 1.0 - 0.6 * load)
+
+    def _place_search(self, key: int, robot: str) -> None:
+        """Queue the best descriptor matches of a new node among the other robots' scans."""
+        assert self.places is not None
+        try:
+            descriptor = scan_descriptor(self.scans.points(key), self.places.config)
+        except OpenLampError as err:
+            self.counters.rejected[f"descriptor: {err}"] += 1
+            return
+        others = {r for r in self.robot_names.values() if r != robot and r not in self.ignored_robots}
+        if others and len(self.places):
+            matches = self.places.query(descriptor, groups=others)
+            for match in matches[: self.config.descriptor_candidates]:
+                # They do not depend on the estimate, so they queue behind the radius candidates of
+                # a pair that already met, and ahead of everything for a pair that has not.
+                self._enqueue(key, match.key, "base:descriptor", self.config.search.search_radius_m, match)
+        self.places.add(key, descriptor, robot)
+
+    def _enqueue(
+        self, key: int, other: int, how: str, distance: float, match: PlaceMatch | None = None
+    ) -> None:
+        pair = tuple(sorted((key, other)))
+        if pair in self._attempted:
+            return
+        robots = _robot_pair(key, other)
+        # Pairs of robots that have not met yet come first: their first closure is worth most.
+        self._order += 1
+        priority = (min(self._closures_by_pair[robots], 3), float(distance))
+        heapq.heappush(self._queue, _Queued(priority, self._order, key, other, how, match))
+        if len(self._queue) > self.config.queue_limit:
+            worst = max(self._queue)
+            self._queue.remove(worst)
+            heapq.heapify(self._queue)
+            self.counters.dropped_candidates += 1
+
+    def _verify_budget(self) -> tuple[int, int]:
+        """Verify up to the step's budget inline (replay mode), deterministically."""
+        if not self.config.inline_verification:
+            return 0, 0
+        verified = accepted = 0
+        for job in self.verification_jobs(self.config.budget_per_step):
+            verified += 1
+            result = self.scans.verify(job.other_key, job.key, job.guess)
+            if self.take_verification(job, result):
+                accepted += 1
+        return verified, accepted
+
+    def verification_jobs(self, limit: int, with_points: bool = False) -> list[VerificationJob]:
+        """Take up to ``limit`` candidates off the queue as registration jobs, best first.
+
+        With ``with_points`` each job carries both scans, so a worker process can run it; hand
+        every result back through ``take_verification``.
+        """
+        jobs: list[VerificationJob] = []
+        while self._queue and len(jobs) < limit:
+            item = heapq.heappop(self._queue)
+            key, other = item.key, item.other_key
+            pair = (min(key, other), max(key, other))
+            if pair in self._attempted:
+                continue
+            if key not in self.scans or other not in self.scans:
+                self.counters.rejected[f"{item.how}: a node has no keyed scan"] += 1
+                continue
+            if not self.search.reclosing.allows(key_prefix(key), key_prefix(other), self.travel[key]):
+                continue  # a closure found since it was queued makes this one redundant
+            self._attempted.add(pair)
+            if item.match is not None:
+                guess = initial_guess(
+                    item.match, self.scans.points(key), self.scans.points(other), self.places_config
+                )
+            else:
+                guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
+            points = (self.scans.points(other), self.scans.points(key)) if with_points else None
+            jobs.append(VerificationJob(key, other, item.how, guess, points, item.match))
+        self.counters.verified += len(jobs)
+        return jobs
+
+    def take_verification(self, job: VerificationJob, result: Verification) -> bool:
+        """Record a registration's verdict; add the closure edge when it was accepted."""
+        key, other, how = job.key, job.other_key, job.how
+        if key not in self.graph or other not in self.graph:
+            self.counters.rejected[f"{how}: a verified node is no longer in the graph"] += 1
+            return False
+        accepted, reason = result.accepted, result.reason
+        if accepted:
+            # Where the scans leave a direction free (a smooth corridor) GICP keeps the guess along
+            # it, which can be a metre or more off: the closure says nothing there that the
+            # odometry does not say better, so it is not added at all.
+            sigma = float(np.sqrt(np.linalg.eigvalsh(result.covariance[3:, 3:]).max()))
+            if sigma > self.config.max_translation_sigma_m:
+                accepted, reason = False, f"degenerate registration (sigma {sigma:.1f} m along the scene)"
+        record = ClosureRecord(key, other, closure_kind(key, other), how, accepted, reason)
+        record.stamp = self._now if np.isfinite(self._now) else 0.0
+        if not accepted:
+            self.closures.append(record)
+            return False
+        edge = Edge(
+            EdgeKind.LOOP_CLOSURE,
+            (other, key),
+            pose_from_matrix(result.T_target_source),
+            _closure_information(result.covariance),
+            self.graph.next_parallel_index(EdgeKind.LOOP_CLOSURE, (other, key)),
+            record.stamp,
+            how,
+        )
+        record.edge_id = self.graph.add_edge(edge)
+        self._add_record(record)
+        self.search.record_closure(key, other)
+        self._closures_by_pair[_robot_pair(key, other)] += 1
+        self._needs_solve = True
+        return True
+
+    def _add_record(self, record: ClosureRecord) -> None:
+        self.closures.append(record)
+        if record.edge_id is not None:
+            self._record_of_edge[record.edge_id] = record
+
+    # -------------------------------------------------------------- operator
+    def _manual(self, message: ManualLoopClosure) -> None:
+        for key in (message.key, message.other_key):
+            if key not in self.graph or key not in self.travel:
+                self.counters.rejected[f"manual loop closure: unknown pose node {format_key(key)}"] += 1
+                return
+        if message.key == message.other_key:
+            self.counters.rejected["manual loop closure: a node with itself"] += 1
+            return
+        if message.T_other_key is not None:
+            T = np.asarray(message.T_other_key, dtype=float)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                self.counters.rejected["manual loop closure: the relative pose is not a finite 4x4"] += 1
+                return
+            guess = T
+        else:
+            # "Same place": the operator knows the places match, not how the robots were turned.
+            current = lie.inverse(self._pose(message.other_key)[None])[0] @ self._pose(message.key)
+            near = np.linalg.norm(current[:3, 3]) < self.config.gicp.max_correction_m
+            guess = current if near else np.eye(4)
+        if message.key not in self.scans or message.other_key not in self.scans:
+            self.counters.rejected["manual loop closure: a node has no keyed scan"] += 1
+            return
+        job = VerificationJob(message.key, message.other_key, "manual", guess)
+        self._attempted.add((min(job.key, job.other_key), max(job.key, job.other_key)))
+        if not self.take_verification(job, self.scans.verify(job.other_key, job.key, guess)):
+            self.counters.rejected["manual loop closure: registration failed"] += 1
+
+    def _command(self, command: OperatorCommand) -> None:
+        if command.action in ("ignore_robot", "restore_robot"):
+            if command.robot is None or command.robot not in self.robot_names.values():
+                self.counters.rejected[f"operator: unknown robot {command.robot!r}"] += 1
+                return
+            if command.action == "ignore_robot":
+                self.ignored_robots.add(command.robot)
+                self.map.remove_robot(command.robot)
+            elif command.robot in self.ignored_robots:
+                self.ignored_robots.discard(command.robot)
+                for key in self.pose_keys(command.robot):
+                    if key in self.scans and key not in self.map:
+                        self.map.insert(key, command.robot, self.scans.points(key), self._pose(key))
+            self._needs_solve = True
+            return
+        if command.key is None or command.other_key is None:
+            self.counters.rejected[f"operator: {command.action} needs two keys"] += 1
+            return
+        ids = [
+            i
+            for i in self.graph.edge_ids(EdgeKind.LOOP_CLOSURE)
+            if set(self.graph.edge(i).keys) == {command.key, command.other_key}
+        ]
+        if not ids:
+            pair = f"{format_key(command.key)} and {format_key(command.other_key)}"
+            self.counters.rejected[f"operator: no loop closure between {pair}"] += 1
+            return
+        if command.action == "reject":
+            self.operator_rejected.update(ids)
+        else:
+            self.operator_rejected.difference_update(ids)
+        self._needs_solve = True
+
+    # --------------------------------------------------------------- solving
+    def solvable_graph(self) -> tuple[PoseGraph, list[int]]:
+        """The graph the back-end sees (no ignored robot, no operator-rejected edge), and its edge ids."""
+        if not self.ignored_robots and not self.operator_rejected:
+            return self.graph, list(range(len(self.graph.edges)))
+        ignored = {p for p, r in self.robot_names.items() if r in self.ignored_robots}
+        sub = PoseGraph()
+        keep_nodes = set()
+        for node in self.graph.nodes():
+            if key_prefix(node.key) in ignored:
+                continue
+            sub.add_node(node.key, node.estimate, node.stamp)
+            keep_nodes.add(node.key)
+        ids = []
+        for i, edge in enumerate(self.graph.edges):
+            if i in self.operator_rejected or not set(edge.keys) <= keep_nodes:
+                continue
+            sub.add_edge(edge)
+            ids.append(i)
+        return sub, ids
+
+    def solve(self, full: bool | None = None) -> dict[int, FloatArray]:
+        """Run the robust back-end on the whole graph now; return the pose nodes that moved.
+
+        ``full`` runs GNC after PCM (the default when ``gnc_period_s`` has passed since the last
+        full solve); otherwise PCM picks the closures and LM optimises them.
+        """
+        if full is None:
+            full = self._now - self._last_full >= self.config.gnc_period_s
+        self._needs_solve = False
+        self._new_data = False
+        self._last_solve = self._now
+        graph, ids = self.solvable_graph()
+        if len(graph) < 2 or not graph.edges:
+            return {}
+        before = {k: self._pose(k) for k in self.travel if k in graph}
+        # Artifacts are associated again before every solve, from each landmark's own sightings:
+        # across robots as well as within one (the robots send their graphs un-associated).
+        estimates = self._landmark_estimates(graph, ids)
+        aliases = associate(estimates, self.config.association)
+        config = self.config.robust
+        if full:
+            self._last_full = self._now
+        elif config.mode == "pcm+gnc":
+            config = config.model_copy(update={"mode": "pcm"})
+        try:
+            result = robust_optimize(graph.aliased(aliases) if aliases else graph, config)
+        except OpenLampError as err:
+            log.warning("base station solve failed: %s", err)
+            self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
+            return {}
+        self.last_result = result
+        self.aliases = aliases
+        self.counters.solves += 1
+        self.counters.solve_time_s += result.time_s
+        self.graph.update_estimates(result.values)
+        canonical = {a: result.values.atPoint3(c) for a, c in aliases.items() if result.values.exists(c)}
+        if canonical:
+            self.graph.update_estimates({a: np.asarray(p, dtype=float) for a, p in canonical.items()})
+        rejected = {ids[i]: why for i, why in result.rejected.items()}
+        self.rejected_edges = rejected
+        for eid, record in self._record_of_edge.items():
+            if eid in self.operator_rejected:
+                record.accepted, record.reason = False, "rejected by the operator"
+            elif eid in rejected:
+                record.accepted, record.reason = False, f"robust back-end: {rejected[eid]}"
+            elif key_prefix(record.key) in self._ignored_prefixes():
+                record.accepted, record.reason = False, "robot ignored by the operator"
+            else:
+                record.accepted, record.reason = True, "accepted"
+        moved = {}
+        for key, old in before.items():
+            new = self._pose(key)
+            if not np.allclose(new, old, atol=1e-6):
+                moved[key] = new
+        self.search.update_positions({k: T[:3, 3] for k, T in moved.items() if k in self.search})
+        self.last_map_update = self.map.update(moved)
+        return moved
+
+    def _landmark_estimates(self, graph: PoseGraph, ids: list[int]) -> dict[int, LandmarkEstimate]:
+        """Each landmark's own estimate from the sightings the last solve did not reject."""
+        local = {i for i, original in enumerate(ids) if original in self.rejected_edges}
+        return landmark_estimates(graph, local, self._robot_of)
+
+    def _robot_of(self, key: int) -> str:
+        return self.robot_names.get(key_prefix(key), key_prefix(key))
+
+    def artifacts(self) -> list[Artifact]:
+        """The artifacts in the map frame: every robot's landmarks clustered and fused (last solve)."""
+        graph, ids = self.solvable_graph()
+        estimates = self._landmark_estimates(graph, ids)
+        found = artifacts(graph, associate(estimates, self.config.association), estimates)
+        return [a for a in found if a.observations >= self.config.report_min_observations]
+
+    def _ignored_prefixes(self) -> set[str]:
+        return {p for p, r in self.robot_names.items() if r in self.ignored_robots}
+
+    # ---------------------------------------------------------------- output
+    def _pose(self, key: int) -> FloatArray:
+        estimate = self.graph.estimate(key)
+        if isinstance(estimate, np.ndarray):
+            raise TypeError(f"node {format_key(key)} is a point, not a pose")
+        return pose_to_matrix(estimate)
+
+    @property
+    def places_config(self) -> DescriptorConfig | None:
+        """The descriptor settings of the place-recognition search (None when it is off)."""
+        return None if self.places is None else self.places.config
+
+    def pose_or_none(self, key: int) -> FloatArray | None:
+        """The current estimate of a pose node, or None for an unknown key or a point."""
+        if key not in self.graph or isinstance(self.graph.estimate(key), np.ndarray):
+            return None
+        return self._pose(key)
+
+    def robots(self) -> list[str]:
+        """The robots heard from, in the order of their key prefixes."""
+        return [self.robot_names[p] for p in sorted(self.robot_names)]
+
+    def trajectory(self, robot: str) -> tuple[FloatArray, FloatArray]:
+        """One robot's pose nodes: stamps and current estimates T_map_base, in key order."""
+        prefixes = [p for p, r in self.robot_names.items() if r == robot]
+        if not prefixes:
+            raise DataError(f"no robot {robot!r} at the base station")
+        keys = sorted((k for k in self.travel if key_prefix(k) in prefixes), key=key_index)
+        stamps = np.array([self.graph.node(k).stamp or 0.0 for k in keys], dtype=float)
+        poses = np.array([self._pose(k) for k in keys]).reshape(-1, 4, 4)
+        return stamps, poses
+
+    def pose_keys(self, robot: str | None = None) -> list[int]:
+        """Pose keys of one robot (or all), in key order."""
+        keys = [k for k in self.travel if robot is None or self.robot_names[key_prefix(k)] == robot]
+        return sorted(keys, key=lambda k: (key_prefix(k), key_index(k)))
+
+    def closure_counts(self) -> dict[str, int]:
+        """Loop closures by verdict and kind: accepted/rejected, intra/inter."""
+        out: Counter[str] = Counter()
+        for record in self.closures:
+            verdict = "accepted" if record.accepted else "rejected"
+            out[f"{verdict}_{record.kind}"] += 1
+            out[verdict] += 1
+        out["total"] = len(self.closures)
+        return dict(out)
+
+    def describe(self) -> str:
+        """A one-line summary for logs."""
+        counts = self.closure_counts()
+        return (
+            f"base: {len(self.robot_names)} robots, {len(self.travel)} pose nodes, "
+            f"{counts.get('accepted_inter', 0)} inter-robot and {counts.get('accepted_intra', 0)} "
+            f"intra-robot closures accepted, {self.counters.solves} solves"
+        )
+
+
+def _closure_information(covariance: FloatArray) -> FloatArray:
+    """Information of a registration covariance, symmetrised and floored so that it inverts."""
+    cov = np.asarray(covariance, dtype=float)
+    return information_from_covariance(0.5 * (cov + cov.T) + np.eye(cov.shape[0]) * 1e-9)
+
+
+def _robot_pair(a: int, b: int) -> tuple[str, str]:
+    """The two robots' pose prefixes of a closure, sorted."""
+    pa, pb = key_prefix(a), key_prefix(b)
+    return (pa, pb) if pa <= pb else (pb, pa)

@@ -1,0 +1,84 @@
+"""The keyed-scan store shared by the robot and the base station: scans by key, and GICP on them.
+
+Keyed scans are kept as float32 points. Their GICP form (per-point covariances, two k-d trees) is
+about eight times larger, so only the most recently used ones stay prepared; a scan that fell out
+of the cache is prepared again when a candidate needs it.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from openlamp.core.geometry import FloatArray
+from openlamp.core.keys import format_key
+from openlamp.errors import DataError
+from openlamp.loop_closure.verify import GicpConfig, PreparedScan, Verification, prepare_scan, verify
+
+
+class ScanStore:
+    """Keyed scans addressed by key, with an LRU cache of their prepared (GICP) form."""
+
+    def __init__(self, gicp: GicpConfig | None = None, prepared_cache: int = 200) -> None:
+        """Start an empty store; ``prepared_cache`` scans are kept ready for registration."""
+        if prepared_cache < 2:
+            raise DataError(f"the prepared-scan cache must hold at least 2 scans, got {prepared_cache}")
+        self.gicp = gicp or GicpConfig()
+        self.prepared_cache = prepared_cache
+        self._points: dict[int, np.ndarray] = {}
+        self._prepared: OrderedDict[int, PreparedScan] = OrderedDict()
+        self.preparations = 0
+
+    def __contains__(self, key: object) -> bool:
+        """Whether a scan is stored for ``key``."""
+        return key in self._points
+
+    def __len__(self) -> int:
+        """Number of stored scans."""
+        return len(self._points)
+
+    def keys(self) -> list[int]:
+        """The stored keys, in insertion order."""
+        return list(self._points)
+
+    def add(self, key: int, points: FloatArray) -> PreparedScan:
+        """Store the scan of ``key`` (a key is stored once) and return its prepared form."""
+        if key in self._points:
+            raise DataError(f"node {format_key(key)} already has a keyed scan")
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise DataError(f"keyed scan of {format_key(key)} must be finite (N, 3) points, got {pts.shape}")
+        prepared = prepare_scan(pts, self.gicp)
+        self.preparations += 1
+        self._points[key] = pts.astype(np.float32)
+        self._remember(key, prepared)
+        return prepared
+
+    def points(self, key: int) -> np.ndarray:
+        """The stored float32 points of ``key``."""
+        return self._points[key]
+
+    def remove(self, key: int) -> None:
+        """Forget the scan of ``key`` (nothing happens for an unknown key)."""
+        self._points.pop(key, None)
+        self._prepared.pop(key, None)
+
+    def prepared(self, key: int) -> PreparedScan:
+        """The GICP form of a stored scan, prepared again if it fell out of the cache."""
+        prepared = self._prepared.get(key)
+        if prepared is None:
+            prepared = prepare_scan(self._points[key].astype(np.float64), self.gicp)
+            self.preparations += 1
+        self._remember(key, prepared)
+        return prepared
+
+    def verify(self, target: int, source: int, T_target_source_guess: FloatArray) -> Verification:
+        """Register scan ``source`` onto scan ``target`` from a guess and give the verdict."""
+        return verify(self.prepared(target), self.prepared(source), T_target_source_guess, self.gicp)
+
+    def _remember(self, key: int, prepared: PreparedScan) -> None:
+        self._prepared[key] = prepared
+        self._prepared.move_to_end(key)
+        while len(self._prepared) > self.prepared_cache:
+            self._prepared.popitem(last=False)

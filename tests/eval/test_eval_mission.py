@@ -1,0 +1,72 @@
+"""Scoring against a mission's truth: closure errors, artifact matching, error along the route."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from openlamp.core import lie
+from openlamp.errors import DataError
+from openlamp.eval.mission import closure_error, error_along, score_artifacts, truth_at
+from openlamp.io.trajectory import Trajectory
+
+
+def _pose(x: float, y: float, yaw_deg: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = x, y
+    return T
+
+
+def test_a_closure_equal_to_the_truth_has_no_error_and_a_wrong_one_is_false() -> None:
+    a, b = _pose(1, 2, 10), _pose(4, 3, 40)
+    true = lie.inverse(a[None])[0] @ b
+    ok = closure_error(true, a, b)
+    assert ok.translation_m < 1e-9 and ok.rotation_deg < 1e-4 and not ok.is_false()
+    off = closure_error(true @ _pose(0.0, 1.5, 0.0), a, b)
+    assert off.translation_m == pytest.approx(1.5) and off.is_false()
+    turned = closure_error(true @ _pose(0, 0, 6.0), a, b)
+    assert turned.rotation_deg == pytest.approx(6.0) and turned.is_false()
+    assert not turned.is_false(max_deg=7.0)
+
+
+def test_artifacts_are_matched_one_to_one_within_class_and_radius() -> None:
+    truth = [
+        ("drill", np.array([0.0, 0, 0])),
+        ("drill", np.array([3.0, 0, 0])),
+        ("gas", np.array([10.0, 0, 0])),
+    ]
+    reported = [
+        ("drill", np.array([0.5, 0, 0])),
+        ("drill", np.array([0.6, 0, 0])),  # a second report of the first drill: matched to the other
+        ("gas", np.array([10.0, 7.0, 0])),  # right class, too far
+        ("backpack", np.array([3.0, 0, 0])),  # wrong class where a drill is
+    ]
+    score = score_artifacts(reported, truth)
+    assert score.total == 3 and score.reported == 4 and score.within == 2
+    assert sorted(round(e, 3) for e in score.errors_m) == [0.5, 2.4]
+    assert score.mean_error_m == pytest.approx((0.5 + 2.4) / 2)
+    empty = score_artifacts([], truth)
+    assert empty.within == 0 and np.isnan(empty.mean_error_m)
+    with pytest.raises(DataError):
+        score_artifacts(reported, truth, radius_m=0.0)
+
+
+def test_truth_is_interpolated_inside_its_span_and_unknown_outside() -> None:
+    stamps = np.array([0.0, 1.0, 2.0])
+    poses = np.stack([_pose(0, 0, 0), _pose(1, 0, 0), _pose(2, 0, 90)])
+    truth = Trajectory(stamps, poses)
+    out = truth_at(truth, np.array([0.5, 1.5, 10.0]))
+    assert out[0, 0, 3] == pytest.approx(0.5)
+    assert out[1, 0, 3] == pytest.approx(1.5)
+    assert np.all(np.isnan(out[2]))
+
+
+def test_error_along_the_route_grows_with_a_drifting_estimate() -> None:
+    stamps = np.linspace(0, 10, 11)
+    truth = Trajectory(stamps, np.stack([_pose(t, 0, 0) for t in stamps]))
+    drifting = Trajectory(stamps, np.stack([_pose(t, 0.1 * t, 0) for t in stamps]))
+    distance, error = error_along(drifting, truth)
+    np.testing.assert_allclose(distance, stamps)
+    np.testing.assert_allclose(error, 0.1 * stamps, atol=1e-9)

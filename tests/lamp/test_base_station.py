@@ -1,0 +1,256 @@
+"""BaseStationLamp over the robots' outputs of a small simulated two-robot mission."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from openlamp.core.graph import EdgeKind
+from openlamp.core.keys import format_key, key_prefix
+from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
+from openlamp.eval.metrics import ate
+from openlamp.eval.mission import closure_error, truth_at
+from openlamp.io.trajectory import Trajectory
+from openlamp.lamp.base import BaseConfig, BaseStationLamp
+from openlamp.lamp.robot import RobotLamp, StepOutput
+from openlamp.mapping.voxel_map import render_full
+from openlamp.runtime.replay import replay_robots
+from openlamp.sim.lidar import LidarConfig
+from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.world import TunnelConfig, procedural_tunnels
+
+CONFIG = MissionConfig(robots=2, duration_s=120, seed=3, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+
+
+@dataclass
+class Recorded:
+    """The robots and every output they sent, in the order they sent it."""
+
+    robots: dict[str, RobotLamp]
+    outputs: list[tuple[float, str, StepOutput]]
+
+
+@pytest.fixture(scope="module")
+def mission() -> Mission:
+    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+
+
+@pytest.fixture(scope="module")
+def recorded(mission: Mission) -> Recorded:
+    outputs: list[tuple[float, str, StepOutput]] = []
+
+    def listen(name: str, out: StepOutput) -> None:
+        stamp = out.pose.stamp if out.pose is not None else 0.0
+        if len(out.graph) or out.scans:
+            outputs.append((stamp, name, out))
+
+    robots, _ = replay_robots(mission.messages(), listener=listen)
+    return Recorded(robots, outputs)
+
+
+def _feed(base: BaseStationLamp, outputs: list[tuple[float, str, StepOutput]], step_s: float = 1.0) -> None:
+    next_step = outputs[0][0] + step_s
+    for stamp, name, out in outputs:
+        while stamp >= next_step:
+            base.step(next_step)
+            next_step += step_s
+        if len(out.graph):
+            base.handle(GraphUpdate(name, stamp, out.graph))
+        for scan in out.scans:
+            base.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
+    base.finish(next_step)
+
+
+@pytest.fixture(scope="module")
+def base(recorded: Recorded) -> BaseStationLamp:
+    station = BaseStationLamp()
+    _feed(station, recorded.outputs)
+    return station
+
+
+def _truth_pose(mission: Mission, base: BaseStationLamp, key: int) -> np.ndarray:
+    robot = base.robot_names[key_prefix(key)]
+    t = mission.robots[robot].trajectory
+    return truth_at(Trajectory(t.stamps, t.poses), np.array([base.graph.node(key).stamp]))[0]
+
+
+def test_every_robot_node_and_edge_reaches_the_base(base: BaseStationLamp, recorded: Recorded) -> None:
+    for name, robot in recorded.robots.items():
+        keys = set(robot.graph.keys())
+        assert keys <= set(base.graph.keys()), name
+        assert base.pose_keys(name) == robot.node_keys()
+    robot_edges = sum(len(r.graph.edges) for r in recorded.robots.values())
+    base_made = sum(1 for r in base.closures if r.edge_id is not None and r.proposed_by.startswith("base"))
+    assert len(base.graph.edges) == robot_edges + base_made
+    assert len(base.scans) == sum(len(r.node_keys()) for r in recorded.robots.values())
+    assert not base.counters.rejected
+
+
+def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
+    base: BaseStationLamp, mission: Mission
+) -> None:
+    counts = base.closure_counts()
+    assert counts.get("accepted_inter", 0) >= 3, counts
+    for record in base.closures:
+        if not record.accepted or record.edge_id is None:
+            continue
+        edge = base.graph.edge(record.edge_id)
+        a, b = edge.keys
+        error = closure_error(
+            edge.measurement.matrix(),  # type: ignore[union-attr]
+            _truth_pose(mission, base, a),
+            _truth_pose(mission, base, b),
+        )
+        assert not error.is_false(), (format_key(a), format_key(b), error)
+
+
+def test_the_fused_trajectories_are_no_worse_than_odometry(
+    base: BaseStationLamp, recorded: Recorded, mission: Mission
+) -> None:
+    for name, robot in recorded.robots.items():
+        t = mission.robots[name].trajectory
+        truth = Trajectory(t.stamps, t.poses)
+        fused = ate(Trajectory(*base.trajectory(name)), truth, align="none", max_diff_s=0.06).rmse
+        odometry = ate(Trajectory(*robot.odometry_trajectory()), truth, align="none", max_diff_s=0.06).rmse
+        assert fused <= odometry + 0.05, (name, fused, odometry)
+        assert fused < 1.5, (name, fused)
+
+
+def test_the_incremental_map_matches_a_full_render(base: BaseStationLamp) -> None:
+    keys = [k for k in base.pose_keys() if k in base.map]
+    assert len(keys) == len(base.scans)
+    scans = {k: (base.robot_names[key_prefix(k)], base.scans.points(k)) for k in keys}
+    # Nodes that moved less than the threshold stay where they were drawn, as the map documents.
+    drawn = {k: base.map.rendered_pose(k) for k in keys}
+    xyz, owner, names = base.map.points()
+    ref_xyz, ref_owner, ref_names = render_full(scans, drawn, base.map.config)
+    assert len(xyz) == len(ref_xyz) and len(xyz) > 10_000
+    np.testing.assert_allclose(xyz, ref_xyz, atol=1e-5)
+    assert [names[i] for i in owner] == [ref_names[i] for i in ref_owner]
+    for key in keys:  # and every drawn pose is within the threshold of the estimate
+        moved = np.linalg.norm(drawn[key][:3, 3] - base.pose_or_none(key)[:3, 3])  # type: ignore[index]
+        assert moved <= base.map.config.moved_translation_m + 1e-9
+
+
+def test_repeated_shuffled_and_late_updates_give_the_same_graph(
+    base: BaseStationLamp, recorded: Recorded
+) -> None:
+    outputs = list(recorded.outputs)
+    rng = random.Random(5)
+    messy: list[tuple[float, str, StepOutput]] = []
+    for item in outputs:
+        messy.append(item)
+        if rng.random() < 0.2:
+            messy.append(item)  # a repeat over the link
+    # Swap neighbours now and then: an update overtakes the one before it.
+    for i in range(1, len(messy) - 1, 7):
+        messy[i], messy[i + 1] = messy[i + 1], messy[i]
+    other = BaseStationLamp()
+    _feed(other, messy)
+    assert set(other.graph.keys()) == set(base.graph.keys())
+    robot_edges = {e.identity for e in base.graph.edges if not e.source.startswith("base")}
+    assert robot_edges <= {e.identity for e in other.graph.edges}
+    assert other.handler.counters["repeated update"] > 0
+    assert other.handler.gaps() == []
+
+
+def test_operator_rejects_restores_and_ignores(recorded: Recorded) -> None:
+    station = BaseStationLamp()
+    _feed(station, recorded.outputs)
+    inter = [r for r in station.closures if r.accepted and r.kind == "inter" and r.edge_id is not None]
+    assert inter
+    target = inter[0]
+    station.handle(OperatorCommand(0.0, "reject", target.key, target.other_key))
+    station.step(station._now + 100)
+    assert not target.accepted and target.reason == "rejected by the operator"
+    station.handle(OperatorCommand(0.0, "restore", target.key, target.other_key))
+    station.step(station._now + 100)
+    assert target.accepted
+    robot = station.robots()[1]
+    station.handle(OperatorCommand(0.0, "ignore_robot", robot=robot))
+    station.handle(OperatorCommand(0.0, "ignore_robot", robot="nobody"))
+    station.handle(OperatorCommand(0.0, "reject", 1, 2))
+    station.step(station._now + 100)
+    xyz, owner, names = station.map.points()
+    assert robot not in [names[i] for i in np.unique(owner)]
+    assert any("unknown robot" in r for r in station.counters.rejected)
+    assert any("no loop closure" in r for r in station.counters.rejected)
+    graph, _ = station.solvable_graph()
+    assert all(station.robot_names[key_prefix(k)] != robot for k in graph.keys() if k in station.travel)
+    station.handle(OperatorCommand(0.0, "restore_robot", robot=robot))
+    station.step(station._now + 100)
+    assert len(station.map.points()[0]) == len(xyz) or robot in station.map.robots
+
+
+def test_a_manual_closure_is_registered_and_bad_ones_are_counted(
+    recorded: Recorded, mission: Mission
+) -> None:
+    station = BaseStationLamp(
+        BaseConfig(search=BaseConfig().search.model_copy(update={"search_radius_m": 0.1}))
+    )
+    _feed(station, recorded.outputs)
+    a_keys, b_keys = (station.pose_keys(name) for name in station.robots())
+    # Two nodes of the two robots at about the same true place, far into the mission.
+    best = None
+    for a in a_keys[len(a_keys) // 3 :]:
+        ta = _truth_pose(mission, station, a)[:3, 3]
+        for b in b_keys:
+            d = float(np.linalg.norm(_truth_pose(mission, station, b)[:3, 3] - ta))
+            if best is None or d < best[0]:
+                best = (d, a, b)
+    assert best is not None and best[0] < 2.0
+    _, a, b = best
+    station.handle(ManualLoopClosure(0.0, a, b))
+    station.handle(ManualLoopClosure(0.0, a, 12345))
+    station.handle(ManualLoopClosure(0.0, a, a))
+    station.step(station._now + 100)
+    manual = [r for r in station.closures if r.proposed_by == "manual"]
+    assert len(manual) == 1 and manual[0].edge_id is not None
+    edge = station.graph.edge(manual[0].edge_id)
+    assert edge.kind == EdgeKind.LOOP_CLOSURE
+    error = closure_error(
+        edge.measurement.matrix(),  # type: ignore[union-attr]
+        _truth_pose(mission, station, edge.keys[0]),
+        _truth_pose(mission, station, edge.keys[1]),
+    )
+    assert not error.is_false(), error
+    assert any("unknown pose node" in r for r in station.counters.rejected)
+    assert any("with itself" in r for r in station.counters.rejected)
+
+
+def test_worker_processes_verify_the_same_kind_of_closures(
+    base: BaseStationLamp, recorded: Recorded, mission: Mission
+) -> None:
+    from openlamp.runtime.workers import WorkerVerifier
+
+    station = BaseStationLamp(BaseConfig(inline_verification=False))
+    with pytest.raises(ValueError):
+        WorkerVerifier(BaseStationLamp(), 1)
+    with WorkerVerifier(station, workers=2) as executor:
+        outputs = recorded.outputs
+        next_step = outputs[0][0] + 1.0
+        for stamp, name, out in outputs:
+            while stamp >= next_step:
+                executor.step(next_step)
+                next_step += 1.0
+            if len(out.graph):
+                station.handle(GraphUpdate(name, stamp, out.graph))
+            for scan in out.scans:
+                station.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
+        executor.finish(next_step)
+        assert executor.failed == 0 and executor.submitted == station.counters.verified
+    inline = base.closure_counts().get("accepted_inter", 0)
+    workers = station.closure_counts().get("accepted_inter", 0)
+    assert workers >= max(1, inline // 2), (workers, inline)
+    for record in station.closures:
+        if record.accepted and record.edge_id is not None:
+            edge = station.graph.edge(record.edge_id)
+            error = closure_error(
+                edge.measurement.matrix(),  # type: ignore[union-attr]
+                _truth_pose(mission, station, edge.keys[0]),
+                _truth_pose(mission, station, edge.keys[1]),
+            )
+            assert not error.is_false(), error
