@@ -51,8 +51,12 @@ class GicpConfig(BaseModel):
     """A translation direction is degenerate when its share of the surface normals is below this."""
     degenerate_sigma_m: float = Field(5.0, gt=0.0)
     """Extra standard deviation along a fully degenerate direction."""
-    min_sigma_m: float = Field(0.02, gt=0.0)
-    min_sigma_deg: float = Field(0.2, gt=0.0)
+    min_sigma_m: float = Field(0.08, gt=0.0)
+    min_sigma_deg: float = Field(0.5, gt=0.0)
+    """Floors of the closure covariance. The Hessian says about 2 cm, but true errors of accepted
+    closures were 0.1-0.37 m in simulated tunnels; with 2 cm and 0.2 deg the robust back-end rejected
+    true closures as inconsistent (115 accepted of 456 on a 240 s 3-robot mission, against 143 with
+    these floors, none false either way)."""
     threads: int = Field(1, ge=1)
 
 
