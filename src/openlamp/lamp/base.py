@@ -69,6 +69,9 @@ log = logging.getLogger(__name__)
 
 ClosureKind = Literal["intra", "inter"]
 
+BASE_EDGE_INDEX = 1000
+"""Parallel-edge indices of the closures the base station adds (robots number theirs from 0)."""
+
 
 class BaseConfig(BaseModel):
     """Settings of the base station (metres of travel, seconds of mission time)."""
@@ -498,7 +501,8 @@ class BaseStationLamp:
             self.counters.rejected[f"{how}: a verified node is no longer in the graph"] += 1
             return False
         accepted, reason = result.accepted, result.reason
-        if accepted:
+        # The operator's word stands: a manual closure keeps its stretched covariance instead.
+        if accepted and how != "manual":
             # Where the scans leave a direction free (a smooth corridor) GICP keeps the guess along
             # it, which can be a metre or more off: the closure says nothing there that the
             # odometry does not say better, so it is not added at all.
@@ -515,7 +519,9 @@ class BaseStationLamp:
             (other, key),
             pose_from_matrix(result.T_target_source),
             _closure_information(result.covariance),
-            self.graph.next_parallel_index(EdgeKind.LOOP_CLOSURE, (other, key)),
+            # Indices from BASE_EDGE_INDEX on: a robot may later send its own closure of the same
+            # pair with index 0, which must not clash with the base's.
+            self._base_index(other, key),
             record.stamp,
             how,
         )
@@ -525,6 +531,13 @@ class BaseStationLamp:
         self._closures_by_pair[_robot_pair(key, other)] += 1
         self._needs_solve = True
         return True
+
+    def _base_index(self, a: int, b: int) -> int:
+        """The first free parallel index from BASE_EDGE_INDEX on for a base closure of (a, b)."""
+        index = BASE_EDGE_INDEX
+        while self.graph.find_edge(EdgeKind.LOOP_CLOSURE, (a, b), index) is not None:
+            index += 1
+        return index
 
     def _add_record(self, record: ClosureRecord) -> None:
         self.closures.append(record)
