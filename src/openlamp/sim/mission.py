@@ -128,6 +128,9 @@ class MissionConfig(BaseModel):
         ):
             if odometry.kind != name:
                 raise ValueError(f"{name}_odometry has kind {odometry.kind!r}")
+        offsets = max(len(self.gate.yaw_offsets_deg), len(self.gate.translation_offsets_m))
+        if offsets > self.robots:
+            raise ValueError(f"gate calibration offsets for {offsets} robots in a mission of {self.robots}")
         return self
 
 
@@ -303,6 +306,9 @@ def simulate_mission(
         # The speed guess is rough: scale each budget by how much of its time the route used.
         end = config.epoch_s + config.duration_s
         used = [(t.stamps[-1] - t.stamps[0]) / max(end - t.stamps[0], 1.0) for t in moving]
+        if route_cfg.shared:
+            # One route for all: it must fit the robot that leaves last, which has the least time.
+            used = [max(used)] * len(used)
         if all(0.9 <= u <= 1.02 for u in used):
             break
         budgets = [b / max(u, 0.2) for b, u in zip(budgets, used, strict=True)]
@@ -322,7 +328,9 @@ def simulate_mission(
     seeds: list[SeedTruth] = []
     for index, (name, trajectory) in enumerate(trajectories.items()):
         say(f"sensing along {name}'s route")
-        calibration = calibrate_at_gate(trajectory.poses[0], config.gate, _rng(config.seed, index, _GATE))
+        calibration = calibrate_at_gate(
+            trajectory.poses[0], config.gate, _rng(config.seed, index, _GATE), robot=index
+        )
         light.append(
             FiducialObservation(
                 name, float(trajectory.stamps[0]), calibration.T_world_start_reported, calibration.covariance

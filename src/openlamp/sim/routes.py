@@ -4,6 +4,10 @@ Each robot leaves the gate through the shared entrance, visits the junctions of 
 the network (so robots explore different branches but meet in shared corridors and junctions), and
 returns to the gate. The route is smoothed (corner cutting), then timed with a speed that drops in
 turns, and sampled as ground-truth poses: heading along the path, pitch along the slope.
+
+With ``RouteConfig.shared`` every robot drives the first robot's route instead (the thesis' "same
+course driven twice", stitched into one map): one route is planned as for a lone robot, through the
+whole network, within the smallest of the robots' budgets so that every robot can drive all of it.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class RouteConfig(BaseModel):
     sensor_height_m: float = Field(0.8, gt=0.0)
     rate_hz: float = Field(100.0, gt=0.0)
     targets_per_robot: int = Field(3, ge=1)
+    shared: bool = False
+    """Every robot drives the same route (the first robot's), each leaving the gate in its turn."""
 
 
 Adjacency = dict[int, list[tuple[int, float]]]
@@ -100,9 +106,18 @@ def plan_routes(
     Without a budget each robot visits ``config.targets_per_robot`` junctions of its own sector. With
     ``budget_m`` (metres of corridor, one for all robots or one each) it keeps going, first through
     its own sector and then into the others' (where robots meet), while it can still get back in budget.
+    With ``config.shared`` all robots get one route, planned for a lone robot within the smallest budget.
     """
     if robots < 1:
         raise ConfigError(f"need at least one robot, got {robots}")
+    if config.shared:
+        if budget_m is not None and not isinstance(budget_m, int | float):
+            if len(budget_m) != robots:
+                raise ConfigError(f"{len(budget_m)} route budgets for {robots} robots")
+            budget_m = min(float(b) for b in budget_m)
+        alone = config.model_copy(update={"shared": False})
+        route = plan_routes(world, 1, alone, seed, budget_m)[0]
+        return [route.copy() for _ in range(robots)]
     rng = np.random.default_rng(seed)
     points, adjacency = network_graph(world)
     gate = 0  # the entrance corridor's outer end is the first node made

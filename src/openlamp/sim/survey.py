@@ -2,8 +2,11 @@
 
 At the gate each robot calibrates its start pose against fiducials; the calibration is off by a
 small rotation and translation (about 2 deg and 0.1 m by default, 8 deg for the miscalibration test),
-and what the robot is told is the calibrated pose with its covariance. A total station surveyed near
-the entrance measures a prism on each robot while it is in line of sight and in reach.
+and what the robot is told is the calibrated pose with its covariance. A deliberate calibration
+error can be set per robot on top of the random one (``GateConfig.yaw_offsets_deg`` and
+``translation_offsets_m``: "bravo's calibration is 8 deg off in yaw"); the robot is not told, so
+its covariance stays that of the random error. A total station surveyed near the entrance measures
+a prism on each robot while it is in line of sight and in reach.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray, checked_transform
@@ -22,12 +25,39 @@ from openlamp.sim.world import World
 
 
 class GateConfig(BaseModel):
-    """Error of the fiducial-gate calibration (one standard deviation per axis)."""
+    """Error of the fiducial-gate calibration: random (one standard deviation per axis) and per robot."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     rotation_error_deg: float = Field(2.0, ge=0.0)
     translation_error_m: float = Field(0.1, ge=0.0)
+    yaw_offsets_deg: tuple[float, ...] = ()
+    """Robot i's reported heading is turned by entry i (degrees, counter-clockwise about the world's
+    z through its reported start position) on top of the random error; missing entries are 0."""
+    translation_offsets_m: tuple[tuple[float, float, float], ...] = ()
+    """Robot i's reported start position is shifted by entry i (world frame, metres) on top of the
+    random error; missing entries are 0."""
+
+    @model_validator(mode="after")
+    def _finite_offsets(self) -> GateConfig:
+        """Refuse NaN or infinite offsets (they would poison every pose of the robot's map)."""
+        values = [*self.yaw_offsets_deg, *(v for t in self.translation_offsets_m for v in t)]
+        if not np.all(np.isfinite(values)):
+            raise ValueError("gate calibration offsets must be finite")
+        return self
+
+    def offset(self, robot: int) -> FloatArray:
+        """Robot ``robot``'s (0-based) deliberate calibration error: a turn about z and a shift, as a 4x4.
+
+        ``calibrate_at_gate`` turns the reported pose about its own position, so a yaw offset alone
+        never moves the reported start; it turns the robot's whole map about its start.
+        """
+        out = np.eye(4)
+        if robot < len(self.yaw_offsets_deg):
+            out[:3, :3] = Rotation.from_euler("z", self.yaw_offsets_deg[robot], degrees=True).as_matrix()
+        if robot < len(self.translation_offsets_m):
+            out[:3, 3] = self.translation_offsets_m[robot]
+        return out
 
 
 @dataclass(frozen=True)
@@ -40,15 +70,27 @@ class GateCalibration:
 
 
 def calibrate_at_gate(
-    T_world_start: FloatArray, config: GateConfig, rng: np.random.Generator
+    T_world_start: FloatArray, config: GateConfig, rng: np.random.Generator, robot: int = 0
 ) -> GateCalibration:
-    """Return the fiducial calibration of a robot that starts at ``T_world_start``."""
+    """Return the fiducial calibration of robot number ``robot`` (0-based) that starts at ``T_world_start``.
+
+    The reported pose is the true one with the random error, then turned by the robot's yaw offset
+    about its own position and shifted by its translation offset (``GateConfig``). With no random
+    error the reported heading is the true one turned by the offset and the reported position the
+    true one plus the shift. The offsets use no random numbers: the random error is drawn the same.
+    """
     true = checked_transform(T_world_start, "T_world_start")
     sigma_r = np.radians(config.rotation_error_deg)
     error = np.eye(4)
     error[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, sigma_r, 3)).as_matrix()
     error[:3, 3] = rng.normal(0.0, config.translation_error_m, 3)
     reported = true @ error
+    if robot < len(config.yaw_offsets_deg) or robot < len(config.translation_offsets_m):
+        # Only then: without offsets the pose stays bit for bit what it was (x + 0.0 turns -0.0 to 0.0).
+        offset = config.offset(robot)
+        reported = reported.copy()
+        reported[:3, :3] = offset[:3, :3] @ reported[:3, :3]
+        reported[:3, 3] = reported[:3, 3] + offset[:3, 3]
     covariance = pose_covariance(3, max(sigma_r, 1e-6), max(config.translation_error_m, 1e-6))
     return GateCalibration(true, reported, covariance)
 
