@@ -16,18 +16,30 @@ Modes:
     consistent with a whole group.
 
 Every rejected candidate keeps the reason it was rejected.
+
+Incremental solves (``warm=True``) start LM from the graph's current estimates instead of a chordal
+relaxation. In ``pcm+gnc`` mode they skip GNC when that LM leaves every candidate inside GNC's own
+inlier threshold: such an estimate is already a fixed point of truncated least squares with every
+weight one, which is what GNC would return. When some candidates end outside (closures PCM let
+through that the whole graph disagrees with) the one furthest outside is rejected and LM runs
+again, until all fit; only past ``warm_max_prunes`` rejections does the chordal start and GNC run.
+GTSAM's GNC re-runs LM to convergence at every step of its continuation (32 steps, 10 s on a
+425-node base-station graph whose warm LM takes 14 ms), so this is what lets a robot and the base
+station re-solve after every loop closure. A cold solve (``warm=False``) is the full GNC.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
 import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.stats import chi2
 
 from openlamp.backend.factors import build_problem
 from openlamp.backend.initialization import chordal_initialization
@@ -62,6 +74,8 @@ class RobustConfig(BaseModel):
     pcm: PcmConfig = Field(default_factory=PcmConfig)
     gnc: GncConfig = Field(default_factory=GncConfig)
     solver: SolverConfig = Field(default_factory=SolverConfig)
+    warm_max_prunes: int = Field(10, ge=0)
+    """A warm ``pcm+gnc`` solve rejects at most this many candidates by their residual, then runs GNC."""
 
 
 @dataclass(frozen=True)
@@ -85,9 +99,21 @@ class RobustResult:
 
 
 def robust_optimize(
-    graph: PoseGraph, config: RobustConfig | None = None, progress: Progress | None = None
+    graph: PoseGraph,
+    config: RobustConfig | None = None,
+    progress: Progress | None = None,
+    warm: bool = False,
+    held: Mapping[int, str] | None = None,
+    settled: Collection[int] = (),
 ) -> RobustResult:
-    """Reject false loop closures of ``graph`` by the configured mode and optimise the rest."""
+    """Reject false loop closures of ``graph`` by the configured mode and optimise the rest.
+
+    ``warm`` starts from the graph's current estimates and skips GNC when it would change nothing
+    (see the module docstring); the result then says ``mode="<mode>, warm"``. ``held`` are edge ids
+    an earlier GNC rejected, with its reasons: a warm solve keeps them out (and rejected) instead of
+    running GNC again to reject them again; a cold solve judges them afresh. ``settled`` are
+    candidates an earlier solve accepted: a warm solve checks only their residual.
+    """
     config = config or RobustConfig()
     start = time.perf_counter()
     candidates = [i for i, e in enumerate(graph.edges) if e.kind in CANDIDATE_KINDS]
@@ -101,6 +127,23 @@ def robust_optimize(
         kept = [i for i in candidates if i not in pcm_result.rejected]
         log.info("pcm kept %d of %d candidates", len(kept), len(candidates))
     used = sorted(trusted + kept)
+    if warm and config.mode in ("pcm", "pcm+gnc", "none"):
+        held = {i: why for i, why in (held or {}).items() if i in kept}
+        warm_used = [i for i in used if i not in held]
+        shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
+        if shortcut is not None:
+            solve, weights = shortcut
+            rejected.update(held)
+            return RobustResult(
+                solve.values,
+                tuple(i for i in warm_used if i not in rejected),
+                rejected,
+                solve,
+                f"{config.mode}, warm",
+                pcm_result,
+                weights,
+                time.perf_counter() - start,
+            )
     if config.mode in ("gnc", "pcm+gnc"):
         # GNC starts from the trusted edges alone for 'gnc' (the outliers would spoil a chordal
         # start), and from the PCM-accepted set for 'pcm+gnc'.
@@ -126,6 +169,97 @@ def robust_optimize(
     return RobustResult(
         solve.values, accepted, rejected, solve, config.mode, pcm_result, weights, time.perf_counter() - start
     )
+
+
+def _warm_solve(
+    graph: PoseGraph,
+    used: list[int],
+    trusted: list[int],
+    config: RobustConfig,
+    progress: Progress | None,
+    rejected: dict[int, str],
+    settled: Collection[int] = (),
+) -> tuple[SolveResult, dict[int, float]] | None:
+    """LM over ``used`` from the current estimates, pruning candidates GNC would reject.
+
+    In ``pcm+gnc`` mode a candidate is pruned (into ``rejected``) when it ends outside GNC's
+    inlier threshold, or when leaving it out would lower the least-squares cost by more than that
+    threshold (GNC's truncated cost would then rather call it an outlier, even if the rest of the
+    graph bent to make its own residual small). The worst is pruned first and LM runs again from
+    where it stopped, because dropping the worst often brings the rest back; beyond
+    ``warm_max_prunes`` it gives up (None) and the caller runs GNC. Candidates in ``settled``
+    (accepted by an earlier solve) skip the leave-one-out test, which needs marginal covariances.
+    """
+    check = config.mode == "pcm+gnc"
+    trusted_set = set(trusted)
+    kept = list(used)
+    values = graph.values()
+    pruned: dict[int, str] = {}
+    while True:
+        try:
+            solve = run_lm(build_problem(graph, kept, values), config.solver, progress)
+        except SolverError:
+            return None
+        if not check:
+            return solve, {}
+        worst, worst_ratio, why = -1, 1.0, ""
+        fresh: list[tuple[int, int, float]] = []
+        weights: dict[int, float] = {}
+        for index, owner in enumerate(solve.problem.edge_of_factor):
+            if owner < 0 or owner in trusted_set:
+                continue
+            factor = solve.problem.factors.at(index)
+            # GTSAM's factor error is half the squared Mahalanobis distance, hence the 0.5.
+            limit = 0.5 * float(chi2.ppf(config.gnc.inlier_probability, factor.dim()))
+            error = float(factor.error(solve.values))
+            if not np.isfinite(error):
+                return None
+            if error / limit > worst_ratio:
+                worst, worst_ratio = owner, error / limit
+                why = f"gnc threshold: error {error:.1f} above {limit:.1f} after a warm solve"
+            if owner not in settled:
+                fresh.append((index, owner, limit))
+            weights[owner] = 1.0
+        if worst < 0 and fresh:
+            worst, why = _leave_one_out(solve, fresh)
+        if worst < 0:
+            rejected.update(pruned)
+            return solve, weights
+        if len(pruned) >= config.warm_max_prunes:
+            return None
+        pruned[worst] = why
+        kept.remove(worst)
+        values = solve.values
+
+
+def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> tuple[int, str]:
+    """The candidate whose removal would lower the cost most beyond its threshold (-1: none).
+
+    Deleting measurement c from a least-squares problem lowers the cost by 0.5 e'(I - H)^-1 e, with
+    e its whitened residual and H = A P A' its leverage (A its whitened Jacobian, P the joint
+    marginal covariance of its variables): a closure the graph had to bend for has a small e and a
+    leverage near one.
+    """
+    try:
+        marginals = gtsam.Marginals(solve.problem.factors, solve.values)
+    except RuntimeError:
+        return -1, ""
+    worst, worst_ratio, why = -1, 1.0, ""
+    for index, owner, limit in fresh:
+        linear = solve.problem.factors.at(index).linearize(solve.values)
+        A, b = linear.jacobian()
+        keys = list(linear.keys())
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        P = np.block([[joint.at(a, c) for c in keys] for a in keys])
+        H = A @ P @ A.T
+        try:
+            gain = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) - H, b))
+        except np.linalg.LinAlgError:
+            continue
+        if gain / limit > worst_ratio:
+            worst, worst_ratio = owner, gain / limit
+            why = f"gnc threshold: leaving it out lowers the cost by {gain:.1f}, above {limit:.1f}"
+    return worst, why
 
 
 def _initial(graph: PoseGraph, edge_ids: list[int], solver: SolverConfig) -> gtsam.Values:

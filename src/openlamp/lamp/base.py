@@ -101,9 +101,12 @@ class BaseConfig(BaseModel):
     """A registration that leaves a translation direction this uncertain (a featureless corridor)
     is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
-    """The full robust back-end, run every ``gnc_period_s`` and at the end of a mission."""
+    """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
-    """Between full solves the base runs PCM and LM only: GNC costs ~30x an LM solve."""
+    """Every this often a solve judges again the closures earlier solves rejected by their residual."""
+    cold_final_solve: bool = False
+    """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one
+    (the same closures and ATE to 1 mm on a 180 s 3-robot mission, and 4.5 s more)."""
     map: VoxelMapConfig = VoxelMapConfig()
     association: AssociationConfig = AssociationConfig()
     report_min_observations: int = Field(2, ge=1)
@@ -214,6 +217,8 @@ class BaseStationLamp:
         self.ignored_robots: set[str] = set()
         self.last_result: RobustResult | None = None
         self.rejected_edges: dict[int, str] = {}
+        self._settled: set[int] = set()
+        """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
         """Edges the last solve rejected, with the reason (ids of ``graph``)."""
         self.aliases: dict[int, int] = {}
         """Landmark key -> the landmark that stands for it (one physical artifact)."""
@@ -286,7 +291,7 @@ class BaseStationLamp:
             v, a = self._verify_budget()
             out.verified += v
             out.accepted += a
-        out.moved = self.solve(full=True)
+        out.moved = self.solve(full=True, warm=not self.config.cold_final_solve)
         out.solved = True
         return out
 
@@ -626,11 +631,13 @@ class BaseStationLamp:
             ids.append(i)
         return sub, ids
 
-    def solve(self, full: bool | None = None) -> dict[int, FloatArray]:
+    def solve(self, full: bool | None = None, warm: bool = True) -> dict[int, FloatArray]:
         """Run the robust back-end on the whole graph now; return the pose nodes that moved.
 
-        ``full`` runs GNC after PCM (the default when ``gnc_period_s`` has passed since the last
-        full solve); otherwise PCM picks the closures and LM optimises them.
+        ``full`` judges every PCM survivor afresh (the default when ``gnc_period_s`` has passed
+        since the last full solve); otherwise closures the last solves rejected by their residual
+        stay rejected. ``warm`` starts from the current estimates and skips GNC when it would
+        change nothing (``robust_optimize``); otherwise GNC runs from a chordal start.
         """
         if full is None:
             full = self._now - self._last_full >= self.config.gnc_period_s
@@ -648,10 +655,14 @@ class BaseStationLamp:
         config = self.config.robust
         if full:
             self._last_full = self._now
-        elif config.mode == "pcm+gnc":
-            config = config.model_copy(update={"mode": "pcm"})
         try:
-            result = robust_optimize(graph.aliased(aliases) if aliases else graph, config)
+            # Between full solves, closures the last GNC rejected stay out without a new GNC.
+            last = {} if full else self.rejected_edges
+            held = {i: last[g] for i, g in enumerate(ids) if last.get(g, "").startswith("gnc")}
+            settled = () if full else [i for i, g in enumerate(ids) if g in self._settled]
+            result = robust_optimize(
+                graph.aliased(aliases) if aliases else graph, config, warm=warm, held=held, settled=settled
+            )
         except OpenLampError as err:
             log.warning("base station solve failed: %s", err)
             self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
@@ -666,6 +677,7 @@ class BaseStationLamp:
             self.graph.update_estimates({a: np.asarray(p, dtype=float) for a, p in canonical.items()})
         rejected = {ids[i]: why for i, why in result.rejected.items()}
         self.rejected_edges = rejected
+        self._settled = {ids[i] for i in result.accepted}
         for eid, record in self._record_of_edge.items():
             if eid in self.operator_rejected:
                 record.accepted, record.reason = False, "rejected by the operator"

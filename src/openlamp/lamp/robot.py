@@ -188,6 +188,8 @@ class RobotLamp:
         self._T_map_odom = np.eye(4)
         self._T_map_odom_initial = np.eye(4)
         self.rejected_edges: dict[int, str] = {}
+        self._settled: set[int] = set()
+        """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
         self._landmarks: dict[str, list[int]] = {}  # class -> landmark keys, in the order they came
         self._labels: dict[int, str] = {}
         self.aliases: dict[int, int] = {}
@@ -498,10 +500,10 @@ class RobotLamp:
 
     # --------------------------------------------------------------- solving
     def solve(self) -> None:
-        """Optimise the graph now (robust back-end), whatever happened since the last solve."""
-        self._solve()
+        """Optimise the graph now (robust back-end from a cold start), whatever happened since."""
+        self._solve(warm=False)
 
-    def _solve(self) -> None:
+    def _solve(self, warm: bool = True) -> None:
         self._needs_solve = False
         self._solve_due = False
         if len(self.graph) < 3:
@@ -509,7 +511,8 @@ class RobotLamp:
         try:
             # Edge ids of the aliased copy are this graph's, so the verdicts below need no mapping.
             graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
-            result = robust_optimize(graph, self.config.robust)
+            held = {i: why for i, why in self.rejected_edges.items() if why.startswith("gnc")}
+            result = robust_optimize(graph, self.config.robust, warm=warm, held=held, settled=self._settled)
         except Exception as err:  # a failed solve must not stop the robot; the estimate stays
             log.warning("%s: on-board solve failed: %s", self.robot.name, err)
             self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
@@ -526,6 +529,7 @@ class RobotLamp:
         self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
         self.search.update_positions({n.key: self._pose(n.key)[:3, 3] for n in self._nodes})
         self.rejected_edges = dict(result.rejected)
+        self._settled = set(result.accepted)
         if self.config.revise_artifacts:
             aliases = associate(self.landmark_estimates(), self.config.association)
             if aliases != self.aliases:

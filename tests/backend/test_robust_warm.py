@@ -1,0 +1,186 @@
+"""Tests of the warm (incremental) path of openlamp.backend.robust: LM from the current estimates,
+GNC skipped when every candidate fits, worst-first pruning against GNC's threshold, held verdicts,
+and the fall-back to GNC; on CSAIL with 250 labelled false closures and on a small 3D loop."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gtsam
+import numpy as np
+import pytest
+from backend_support import aligned_rms, path_length, positions_2d, precision_recall
+
+from openlamp.backend import robust
+from openlamp.backend.robust import RobustConfig, robust_optimize
+from openlamp.backend.solvers import optimize_lm
+from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+
+
+def copy(graph: PoseGraph) -> PoseGraph:
+    """A copy of ``graph`` whose estimates the test may change."""
+    return graph.with_information(lambda info: info)
+
+
+@pytest.fixture
+def gnc_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the calls of GTSAM's GNC inside robust_optimize (one entry per call)."""
+    calls: list[int] = []
+    real = robust._gnc
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(robust, "_gnc", counting)
+    return calls
+
+
+def two_robots(false_closure: bool = True) -> tuple[PoseGraph, int | None]:
+    """Two 3D robots driving parallel 30 m lines 2 m apart, each put in the world by a gate prior.
+
+    Robot A's odometry has a slight heading bias. Candidates: a true closure between A's first and
+    last node and, with ``false_closure``, a false inter-robot closure 3 m off. As the only closure
+    between the two robots PCM cannot test it against another, but the gate priors disagree with
+    it. Returns the graph and the false closure's edge id.
+    """
+    graph = PoseGraph()
+    information = np.diag([1e4, 1e4, 1e4, 400.0, 400.0, 400.0])  # 0.01 rad, 5 cm
+    bias = gtsam.Pose3(gtsam.Rot3.Rz(0.002), np.zeros(3))
+    truth: dict[int, gtsam.Pose3] = {}
+    for first, y, drift in ((0, 0.0, bias), (100, 2.0, gtsam.Pose3())):
+        poses = [gtsam.Pose3(gtsam.Rot3(), np.array([float(i), y, 0.0])) for i in range(30)]
+        measured = [poses[i].between(poses[i + 1]).compose(drift) for i in range(29)]
+        estimate = poses[0]
+        for i, pose in enumerate(poses):
+            truth[first + i] = pose
+            graph.add_node(first + i, estimate)
+            if i < 29:
+                estimate = estimate.compose(measured[i])
+        for i, m in enumerate(measured):
+            graph.add_edge(Edge(EdgeKind.ODOMETRY, (first + i, first + i + 1), m, information))
+        graph.add_edge(Edge(EdgeKind.PRIOR, (first,), poses[0], np.eye(6) * 1e6))
+    graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (0, 29), truth[0].between(truth[29]), information))
+    if not false_closure:
+        return graph, None
+    off = gtsam.Pose3(gtsam.Rot3(), np.array([3.0, 0.0, 0.0]))
+    graph.add_edge(
+        Edge(EdgeKind.LOOP_CLOSURE, (20, 125), truth[20].between(truth[125]).compose(off), information)
+    )
+    return graph, len(graph.edges) - 1
+
+
+# ---- CSAIL ----------------------------------------------------------------------------------------
+
+
+def test_a_warm_solve_from_the_last_estimate_keeps_the_same_closures_without_running_gnc(
+    csail_single: PoseGraph,
+    csail_clean: PoseGraph,
+    label: Callable[[PoseGraph], dict[int, bool]],
+    gnc_calls: list[int],
+) -> None:
+    cold = robust_optimize(csail_single)
+    assert len(gnc_calls) == 1
+    graph = copy(csail_single)
+    graph.update_estimates(cold.values)
+    warm = robust_optimize(graph, warm=True)
+    assert len(gnc_calls) == 1  # the warm solve found every candidate inside the threshold
+    assert warm.mode == "pcm+gnc, warm"
+    assert set(warm.accepted) == set(cold.accepted)
+    precision, recall, _, _ = precision_recall(warm.accepted, label(csail_single))
+    assert precision == 1.0 and recall >= 0.95
+    keys = sorted(csail_clean.keys())
+    clean = positions_2d(optimize_lm(csail_clean).values, keys)
+    assert aligned_rms(positions_2d(warm.values, keys), clean) / path_length(clean) < 0.01
+    assert all(w == 1.0 for w in warm.gnc_weights.values())
+
+
+# ---- a small 3D loop ------------------------------------------------------------------------------
+
+
+def test_a_closure_the_graph_disagrees_with_is_pruned_by_its_residual_like_gnc_rejects_it(
+    gnc_calls: list[int],
+) -> None:
+    graph, false_id = two_robots()
+    assert false_id is not None
+    warm = robust_optimize(graph, warm=True)
+    assert not gnc_calls
+    assert false_id not in warm.accepted
+    assert warm.rejected[false_id].startswith("gnc threshold: leaving it out lowers the cost by")
+    assert len(graph.edges) - 2 in warm.accepted  # the true closure stays
+    cold = robust_optimize(graph)
+    assert len(gnc_calls) == 1
+    assert cold.rejected[false_id].startswith("gnc: final weight")
+    assert set(cold.accepted) == set(warm.accepted)
+    for key in graph.keys():
+        a, b = warm.values.atPose3(key), cold.values.atPose3(key)
+        assert np.linalg.norm(a.translation() - b.translation()) < 1e-3
+
+
+def test_beyond_the_prune_limit_a_warm_solve_falls_back_to_gnc(gnc_calls: list[int]) -> None:
+    graph, false_id = two_robots()
+    result = robust_optimize(graph, RobustConfig(warm_max_prunes=0), warm=True)
+    assert len(gnc_calls) == 1
+    assert result.mode == "pcm+gnc"
+    assert result.rejected[false_id].startswith("gnc: final weight")  # type: ignore[index]
+
+
+def test_a_held_verdict_stays_in_a_warm_solve_and_is_judged_again_in_a_cold_one(
+    gnc_calls: list[int],
+) -> None:
+    graph, _ = two_robots(false_closure=False)
+    true_id = len(graph.edges) - 1
+    held = {true_id: "gnc: final weight 0.00 (below 0.5)"}
+    warm = robust_optimize(graph, warm=True, held=held)
+    assert warm.rejected == held
+    assert true_id not in warm.accepted
+    # Without the closure the second lap drifts: the held verdict really left it out of the solve.
+    drift = np.linalg.norm(warm.values.atPose3(29).translation() - np.array([29.0, 0.0, 0.0]))
+    assert drift > 0.5
+    cold = robust_optimize(graph, held=held)
+    assert true_id in cold.accepted and cold.rejected == {}
+    assert len(gnc_calls) == 1
+
+
+def test_held_ids_that_are_no_longer_candidates_are_ignored() -> None:
+    graph, _ = two_robots(false_closure=False)
+    result = robust_optimize(graph, warm=True, held={0: "gnc: odometry is never a candidate"})
+    assert result.rejected == {}
+    assert 0 in result.accepted
+
+
+def test_a_warm_pcm_solve_trusts_what_pcm_kept(gnc_calls: list[int]) -> None:
+    graph, false_id = two_robots()
+    result = robust_optimize(graph, RobustConfig(mode="pcm"), warm=True)
+    assert result.mode == "pcm, warm"
+    assert false_id in result.accepted
+    assert not gnc_calls and result.gnc_weights == {}
+
+
+def test_the_leave_one_out_gain_is_what_removing_the_closure_really_saves() -> None:
+    graph, false_id = two_robots()
+    assert false_id is not None
+    every = list(range(len(graph.edges)))
+    config = RobustConfig()
+    with_it = robust._warm_solve(
+        graph, every, every[:-2], config.model_copy(update={"mode": "pcm"}), None, {}
+    )
+    without = robust._warm_solve(
+        graph, every[:-1], every[:-2], config.model_copy(update={"mode": "pcm"}), None, {}
+    )
+    assert with_it is not None and without is not None
+    saved = with_it[0].final_error - without[0].final_error
+    index = with_it[0].problem.edge_of_factor.index(false_id)
+    worst, why = robust._leave_one_out(with_it[0], [(index, false_id, 1e-9)])
+    assert worst == false_id
+    gain = float(why.split("by ")[1].split(",")[0])
+    assert saved > 20.0
+    assert gain == pytest.approx(saved, rel=0.1)  # exact for a linear problem; this one is nearly so
+
+
+def test_a_settled_closure_skips_the_leave_one_out_test(gnc_calls: list[int]) -> None:
+    graph, false_id = two_robots()
+    result = robust_optimize(graph, warm=True, settled={false_id})  # type: ignore[arg-type]
+    assert false_id in result.accepted  # its own residual is small: the graph bent for it
+    assert not gnc_calls
