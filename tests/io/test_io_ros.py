@@ -30,7 +30,10 @@ from openlamp.io.ros import (
     bag_topics,
     covariance_from_ros,
     covariance_to_ros,
+    decode,
     encode,
+    fast_cdr,
+    fast_decode,
     quat_xyzw,
     read_bag,
     stamp_ns,
@@ -545,3 +548,60 @@ def test_a_bag_closed_by_an_error_keeps_what_was_written_and_empty_clouds_surviv
     assert len(back) == 2
     assert_same(back[0], empty)
     assert_same(back[1], imu)
+
+
+# The fast path for the high-rate kinds.
+
+
+def test_fast_decode_gives_what_the_general_path_gives_for_any_frame_names() -> None:
+    store = typestore()
+    rng = np.random.default_rng(11)
+    checked = 0
+    for k in range(40):
+        if k % 2:
+            message: SensorMessage = Imu("alpha", EPOCH + 0.37 * k, rng.normal(size=3), rng.normal(size=3))
+        else:
+            message = Odometry(
+                "bravo", EPOCH + 0.37 * k, "visual", random_pose(rng), random_covariance(rng, 6)
+            )
+        topic, msgtype, msg = encode(store, message)
+        # Frame names of every length move the doubles' alignment: try several.
+        msg.header.frame_id = "f" * (k % 9)
+        if isinstance(message, Odometry):
+            msg.child_frame_id = "c" * (k % 5)
+        raw = bytes(store.serialize_cdr(msg, msgtype))
+        fast = fast_decode(topic, msgtype, raw)
+        slow = decode(topic, msgtype, store.deserialize_cdr(raw, msgtype))
+        assert fast is not None and slow is not None and type(fast) is type(slow) is type(message)
+        assert (fast.robot, fast.stamp) == (slow.robot, slow.stamp)
+        if isinstance(fast, Imu):
+            np.testing.assert_array_equal(fast.gyro, slow.gyro)  # type: ignore[attr-defined]
+            np.testing.assert_array_equal(fast.accel, slow.accel)  # type: ignore[attr-defined]
+        else:
+            assert fast.source == slow.source == "visual"  # type: ignore[attr-defined]
+            np.testing.assert_allclose(fast.T_odom_base, slow.T_odom_base, atol=1e-12)  # type: ignore[attr-defined]
+            np.testing.assert_array_equal(fast.covariance, slow.covariance)  # type: ignore[attr-defined]
+        checked += 1
+    assert checked == 40
+    # The writer's own fast serialiser reads back through it too.
+    imu = Imu("charlie", EPOCH + 1.5, np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.5, 9.8]))
+    topic, msgtype, raw = fast_cdr(imu)  # type: ignore[misc]
+    back = fast_decode(topic, msgtype, raw)
+    assert isinstance(back, Imu) and back.stamp == imu.stamp
+    np.testing.assert_array_equal(back.gyro, imu.gyro)
+
+
+def test_fast_decode_leaves_other_kinds_and_bad_bytes_to_the_general_path() -> None:
+    store = typestore()
+    rng = np.random.default_rng(12)
+    odometry = Odometry("alpha", EPOCH, "lidar", random_pose(rng), random_covariance(rng, 6))
+    topic, msgtype, raw = fast_cdr(odometry)  # type: ignore[misc]
+    assert fast_decode(topic, msgtype, raw[:60]) is None  # cut short
+    assert fast_decode(topic, msgtype, b"\x01\x00" + raw[2:]) is None  # big-endian CDR
+    fix = TotalStationFix("alpha", EPOCH, np.array([1.0, 2.0, 3.0]))
+    topic, msgtype, msg = encode(store, fix)
+    assert fast_decode(topic, msgtype, bytes(store.serialize_cdr(msg, msgtype))) is None
+    topic, msgtype, msg = encode(store, odometry)
+    msg.pose.pose.orientation = store.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=0.0)
+    with pytest.raises(DataError, match="quaternion"):
+        fast_decode(topic, msgtype, bytes(store.serialize_cdr(msg, msgtype)))

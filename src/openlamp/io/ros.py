@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.lie import quaternion_to_rotation
 from openlamp.core.messages import (
     ODOMETRY_SOURCES,
     ArtifactDetection,
@@ -450,6 +451,54 @@ def fast_cdr(message: SensorMessage) -> tuple[str, str, bytes] | None:
     return None
 
 
+def _cdr_skip_string(body: bytes | memoryview, pos: int) -> int:
+    """The offset just past a CDR string that starts (aligned to 4) at or after ``pos``."""
+    pos += -pos % 4
+    length: int = struct.unpack_from("<I", body, pos)[0]
+    return pos + 4 + length
+
+
+def _pose_from(values: FloatArray) -> FloatArray:
+    """A 4x4 pose from ROS's position and quaternion ``[x, y, z, qx, qy, qz, qw]``."""
+    quat = values[3:7]
+    norm = float(np.sqrt(quat @ quat))
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise DataError("a pose has a zero or non-finite quaternion")
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(quat / norm)
+    T[:3, 3] = values[:3]
+    return T
+
+
+def fast_decode(topic: str, msgtype: str, raw: bytes) -> SensorMessage | None:
+    """Decode the two high-rate kinds (IMU, odometry) straight from little-endian CDR, or return None.
+
+    The inverse of ``fast_cdr`` for any ROS 2 writer (frame names of any length): the same message
+    ``decode`` gives from rosbags' objects (tested), at a tenth of the cost. Anything else, or bytes
+    that do not fit the layout, returns None and takes the general path.
+    """
+    if raw[:2] != b"\x00\x01" or msgtype not in (TOPICS["imu"], TOPICS["odometry/lidar"]):
+        return None
+    body = memoryview(raw)[4:]  # CDR alignment counts from after the encapsulation header
+    parts = topic.strip("/").split("/")
+    robot = parts[0] if len(parts) > 1 else ""
+    try:
+        sec, nanosec = struct.unpack_from("<iI", body, 0)
+        pos = _cdr_skip_string(body, 8)
+        if msgtype == TOPICS["odometry/lidar"]:
+            pos = _cdr_skip_string(body, pos)
+        pos += -pos % 8
+        count = 37 if msgtype == TOPICS["imu"] else 43
+        values = np.frombuffer(body, dtype="<f8", count=count, offset=pos)
+    except (struct.error, ValueError):
+        return None
+    stamp = sec + nanosec * 1e-9
+    if msgtype == TOPICS["imu"]:
+        return Imu(robot, stamp, values[13:16].copy(), values[25:28].copy())
+    source = parts[-1] if parts[-1] in ODOMETRY_SOURCES else "lidar"
+    return Odometry(robot, stamp, source, _pose_from(values), covariance_from_ros(values[7:43]))
+
+
 class BagWriter:
     """Write openlamp messages into a ROS 2 bag (rosbag2, MCAP storage), one connection per topic."""
 
@@ -550,6 +599,8 @@ def read_bag(
             c for c in reader.connections if wanted is None or c.topic.strip("/").split("/")[0] in wanted
         ]
         stream = reader.messages(connections=connections)
+        # ROS 1 bags serialise differently: only rosbag2 (CDR) connections take the fast path.
+        cdr = {c.id: type(c.ext).__name__ == "ConnectionExtRosbag2" for c in connections}
         while True:
             try:
                 connection, _, raw = next(stream)
@@ -560,8 +611,12 @@ def read_bag(
                 report.skipped["damaged record"] += 1
                 return
             try:
-                msg = reader.deserialize(raw, connection.msgtype)
-                message = decode(connection.topic, connection.msgtype, msg)
+                message = (
+                    fast_decode(connection.topic, connection.msgtype, raw) if cdr[connection.id] else None
+                )
+                if message is None:
+                    msg = reader.deserialize(raw, connection.msgtype)
+                    message = decode(connection.topic, connection.msgtype, msg)
             except Exception as err:
                 log.warning("%s: cannot decode a message on %s: %s", path, connection.topic, err)
                 report.skipped[f"{connection.topic}: undecodable"] += 1
