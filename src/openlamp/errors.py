@@ -23,3 +23,7 @@ class GraphError(OpenLampError):
 
 class SolverError(OpenLampError):
     """An optimiser failed (indeterminate system, divergence, non-finite result)."""
+
+
+class ReplayError(OpenLampError):
+    """A replay could not go on (a robot process failed or died)."""

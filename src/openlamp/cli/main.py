@@ -504,6 +504,14 @@ def run(
     viz_save: Annotated[
         Path | None, typer.Option("--viz-save", help="Stream to this .rrd file instead (implies --viz).")
     ] = None,
+    processes: Annotated[
+        int,
+        typer.Option(
+            "--processes",
+            min=0,
+            help="Worker processes for the robots, beside the base station (0: all in one process).",
+        ),
+    ] = 2,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     try:
@@ -514,7 +522,7 @@ def run(
             return
         live = _live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
         with live or nullcontext():
-            summary = _run_full(mission, output, quiet, base_listener=live)
+            summary = _run_full(mission, output, quiet, base_listener=live, processes=processes)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
@@ -541,12 +549,17 @@ def _replay_progress(quiet: bool, label: str) -> Any:
 
 
 def _run_full(
-    mission: Path, output: Path, quiet: bool, span_s: float | None = None, base_listener: Any = None
+    mission: Path,
+    output: Path,
+    quiet: bool,
+    span_s: float | None = None,
+    base_listener: Any = None,
+    processes: int = 2,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
     from openlamp.io.results import write_run_outputs
-    from openlamp.io.ros import BagReport, read_bag
-    from openlamp.runtime.replay import replay_mission
+    from openlamp.io.ros import BagReport
+    from openlamp.runtime.replay import replay_bag
 
     bag, truth = _open_mission(mission)
     report = BagReport()
@@ -560,7 +573,7 @@ def _run_full(
             done = stamp - start[0]
             bar.update(task, completed=done, clock=f"{done:6.0f} s of mission")
 
-        replay = replay_mission(read_bag(bag, report=report), progress=progress, base_listener=base_listener)
+        replay = replay_bag(bag, processes, progress=progress, base_listener=base_listener, bag_report=report)
     with console.status("writing the map and report") if not quiet else nullcontext():
         summary = write_run_outputs(replay, output, truth)
     summary["messages"] = sum(replay.report.messages.values())

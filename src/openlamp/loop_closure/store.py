@@ -30,6 +30,12 @@ class ScanStore:
         self._prepared: OrderedDict[int, PreparedScan] = OrderedDict()
         self.preparations = 0
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle the scans without their prepared form (a cache, and small_gicp's types do not pickle)."""
+        state = dict(self.__dict__)
+        state["_prepared"] = OrderedDict()
+        return state
+
     def __contains__(self, key: object) -> bool:
         """Whether a scan is stored for ``key``."""
         return key in self._points

@@ -6,13 +6,22 @@ work (registration, solves) runs inline, so the same bag always gives the same g
 
 from __future__ import annotations
 
+import multiprocessing
+import pickle
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
+from queue import Empty
+from typing import Any
 
-from openlamp.core.keys import RobotRegistry
+import numpy as np
+
+from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
+from openlamp.errors import DataError, KeyFormatError, ReplayError
+from openlamp.io.ros import BagReport, bag_topics, read_bag
 from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
 from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.runtime.workers import WorkerVerifier
@@ -31,6 +40,8 @@ class ReplayReport:
     out_of_order: int = 0
     wall_s: float = 0.0
     span_s: float = 0.0
+    end_s: float = 0.0
+    """The last message's stamp."""
 
     @property
     def realtime_factor(self) -> float:
@@ -45,13 +56,20 @@ def replay_robots(
     step_s: float = 0.1,
     listener: Listener | None = None,
     progress: Callable[[float], None] | None = None,
+    start: float | None = None,
+    registry: RobotRegistry | None = None,
 ) -> tuple[dict[str, RobotLamp], ReplayReport]:
-    """Run one RobotLamp per robot over ``messages``; robots not named are created when first heard."""
-    registry = RobotRegistry()
+    """Run one RobotLamp per robot over ``messages``; robots not named are created when first heard.
+
+    The robots step every ``step_s`` from ``start`` (default: the first message's stamp), so that
+    several replays of parts of one mission step on the same clock. A robot already in ``registry``
+    keeps its key prefix there (so do they across such replays); others get the next free one.
+    """
+    registry = registry if registry is not None else RobotRegistry()
     nodes: dict[str, RobotLamp] = {}
     allowed = None if robots is None else set(robots)
     for name in sorted(allowed or ()):
-        nodes[name] = RobotLamp(registry.add_default(name), config)
+        nodes[name] = RobotLamp(_robot(registry, name), config)
     report = ReplayReport()
     started = time.perf_counter()
     first: float | None = None
@@ -63,13 +81,13 @@ def replay_robots(
             continue
         node = nodes.get(message.robot)
         if node is None:
-            node = nodes[message.robot] = RobotLamp(registry.add_default(message.robot), config)
+            node = nodes[message.robot] = RobotLamp(_robot(registry, message.robot), config)
         if message.stamp < last:
             report.out_of_order += 1  # handled by the node's own checks; counted here
         last = max(last, message.stamp)
         if first is None:
             first = message.stamp
-            next_step = message.stamp + step_s
+            next_step = (message.stamp if start is None else start) + step_s
         assert next_step is not None
         while message.stamp >= next_step:
             for name, robot in nodes.items():
@@ -89,7 +107,16 @@ def replay_robots(
             robot.solve()
     report.wall_s = time.perf_counter() - started
     report.span_s = 0.0 if first is None else last - first
+    report.end_s = 0.0 if first is None else last
     return nodes, report
+
+
+def _robot(registry: RobotRegistry, name: str) -> Robot:
+    """The robot ``name`` of ``registry``, added with the next free prefix if it is not there yet."""
+    try:
+        return registry[name]
+    except KeyFormatError:
+        return registry.add_default(name)
 
 
 @dataclass
@@ -101,6 +128,67 @@ class MissionReplay:
     report: ReplayReport
     robots_wall_s: float = 0.0
     base_wall_s: float = 0.0
+
+
+class _BaseFeed:
+    """The base-station side of a replay: robot outputs in as over the link, steps on the mission clock."""
+
+    def __init__(
+        self,
+        base_config: BaseConfig | None,
+        base_step_s: float,
+        progress: Callable[[float], None] | None,
+        base_listener: BaseListener | None,
+        workers: int,
+    ) -> None:
+        if workers > 0:
+            base_config = (base_config or BaseConfig()).model_copy(update={"inline_verification": False})
+        self.base = BaseStationLamp(base_config)
+        self.executor = WorkerVerifier(self.base, workers) if workers > 0 else None
+        self.base_step_s = base_step_s
+        self.progress = progress
+        self.listener = base_listener
+        self.next_base: float | None = None
+        self.base_s = 0.0
+        self.stamps: dict[str, float] = {}
+
+    def deliver(self, name: str, out: StepOutput) -> None:
+        """Hand one robot step's output to the base station: its graph increment and its scans."""
+        stamp = out.pose.stamp if out.pose is not None else self.stamps.get(name, 0.0)
+        self.stamps[name] = stamp
+        if len(out.graph):
+            self.base.handle(GraphUpdate(name, stamp, out.graph))
+        for scan in out.scans:
+            self.base.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
+
+    def tick(self, stamp: float) -> None:
+        """The robots have stepped to ``stamp``: step the base station for every period passed."""
+        step = self.base.step if self.executor is None else self.executor.step
+        if self.next_base is None:
+            self.next_base = stamp + self.base_step_s
+        while stamp >= self.next_base:
+            started = time.perf_counter()
+            out = step(self.next_base)
+            self.base_s += time.perf_counter() - started
+            if self.listener is not None:
+                self.listener(self.next_base, self.base, out)
+            self.next_base += self.base_step_s
+        if self.progress is not None:
+            self.progress(stamp)
+
+    def finish(self) -> None:
+        """Verify what waits, solve a last time, and tell the listener."""
+        last = max(self.stamps.values(), default=0.0)
+        started = time.perf_counter()
+        out = self.base.finish(last) if self.executor is None else self.executor.finish(last)
+        self.base_s += time.perf_counter() - started
+        if self.listener is not None:
+            self.listener(last, self.base, out)
+
+    def close(self) -> None:
+        """Stop the verification workers, if any."""
+        if self.executor is not None:
+            self.executor.close()
 
 
 def replay_mission(
@@ -121,47 +209,174 @@ def replay_mission(
     With ``workers`` > 0 its registrations run in that many worker processes (real-time mode, not
     deterministic); with 0 they run inline and the same bag always gives the same graph.
     """
-    if workers > 0:
-        base_config = (base_config or BaseConfig()).model_copy(update={"inline_verification": False})
-    base = BaseStationLamp(base_config)
-    executor = WorkerVerifier(base, workers) if workers > 0 else None
-    step = base.step if executor is None else executor.step
-    next_base: list[float] = []
-    base_s = [0.0]
-    stamps: dict[str, float] = {}
-
-    def deliver(name: str, out: StepOutput) -> None:
-        stamp = out.pose.stamp if out.pose is not None else stamps.get(name, 0.0)
-        stamps[name] = stamp
-        if len(out.graph):
-            base.handle(GraphUpdate(name, stamp, out.graph))
-        for scan in out.scans:
-            base.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
-
-    def tick(stamp: float) -> None:
-        if not next_base:
-            next_base.append(stamp + base_step_s)
-        while stamp >= next_base[0]:
-            started = time.perf_counter()
-            out = step(next_base[0])
-            base_s[0] += time.perf_counter() - started
-            if base_listener is not None:
-                base_listener(next_base[0], base, out)
-            next_base[0] += base_step_s
-        if progress is not None:
-            progress(stamp)
-
+    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
     started = time.perf_counter()
     try:
-        nodes, report = replay_robots(messages, robots, config, step_s, deliver, tick)
-        last = max(stamps.values(), default=0.0)
-        base_started = time.perf_counter()
-        out = base.finish(last) if executor is None else executor.finish(last)
+        nodes, report = replay_robots(messages, robots, config, step_s, feed.deliver, feed.tick)
+        feed.finish()
     finally:
-        if executor is not None:
-            executor.close()
-    base_s[0] += time.perf_counter() - base_started
-    if base_listener is not None:
-        base_listener(last, base, out)
+        feed.close()
     report.wall_s = time.perf_counter() - started
-    return MissionReplay(nodes, base, report, report.wall_s - base_s[0], base_s[0])
+    return MissionReplay(nodes, feed.base, report, report.wall_s - feed.base_s, feed.base_s)
+
+
+# --------------------------------------------------------------------------- robots in processes
+# A robot process sends ("tick", stamp, outputs of that step) or ("end", None, its last outputs),
+# the outputs pickled, then ("done", robots, replay report, bag report) or ("failed", why, ...).
+
+
+def _robot_process(
+    path: str,
+    robots: list[str],
+    config: RobotConfig | None,
+    step_s: float,
+    start: float,
+    registry: RobotRegistry,
+    queue: Any,
+) -> None:
+    """Replay some robots of a bag and send their outputs step by step, then the robots themselves."""
+    batch: list[tuple[str, StepOutput]] = []
+    bag_report = BagReport()
+
+    def progress(stamp: float) -> None:
+        # Pickled now: the queue pickles in a thread later, when the robots may have moved on.
+        queue.put(("tick", stamp, pickle.dumps(batch, pickle.HIGHEST_PROTOCOL)))
+        batch.clear()
+
+    try:
+        nodes, report = replay_robots(
+            read_bag(path, robots, bag_report),
+            robots,
+            config,
+            step_s,
+            lambda name, out: batch.append((name, out)),
+            progress,
+            start,
+            registry,
+        )
+        queue.put(("end", None, pickle.dumps(batch, pickle.HIGHEST_PROTOCOL)))
+        queue.put(("done", nodes, report, bag_report))
+    except BaseException as err:  # the parent must hear of it, or it would wait for ever
+        queue.put(("failed", f"{type(err).__name__}: {err}", None, None))
+
+
+def replay_bag(
+    path: str | Path,
+    processes: int = 2,
+    config: RobotConfig | None = None,
+    base_config: BaseConfig | None = None,
+    step_s: float = 0.1,
+    base_step_s: float = 1.0,
+    progress: Callable[[float], None] | None = None,
+    base_listener: BaseListener | None = None,
+    workers: int = 0,
+    bag_report: BagReport | None = None,
+) -> MissionReplay:
+    """Replay a bag with the robots in ``processes`` worker processes and the base station here.
+
+    The bag's robots are split into that many groups (in name order); each process reads only its
+    robots' topics and steps them on the mission's clock, and this process hands their outputs to
+    the base station one step at a time, in robot-name order. So the base station sees what it sees
+    in ``replay_mission`` over the same robots, and the same bag always gives the same graph; on
+    two cores the robots and the base station run side by side. ``processes=0`` is
+    ``replay_mission`` in this process.
+    """
+    path = str(path)
+    bag_report = bag_report if bag_report is not None else BagReport()
+    names = sorted({t.strip("/").split("/")[0] for t in bag_topics(path) if len(t.strip("/").split("/")) > 1})
+    if processes <= 0 or len(names) < 1:
+        return replay_mission(
+            read_bag(path, names or None, bag_report),
+            names or None,
+            config,
+            base_config,
+            step_s,
+            base_step_s,
+            progress,
+            base_listener,
+            workers,
+        )
+    first = next(iter(read_bag(path, names)), None)
+    if first is None:
+        raise DataError(f"{path}: no message of any robot could be read")
+    registry = RobotRegistry()
+    for name in names:  # every process must give a robot the prefix this one would
+        registry.add_default(name)
+    groups = [list(g) for g in np.array_split(np.array(names, dtype=object), min(processes, len(names)))]
+    context = multiprocessing.get_context("spawn")
+    queues = [context.Queue(maxsize=64) for _ in groups]
+    children = [
+        context.Process(
+            target=_robot_process,
+            args=(path, group, config, step_s, first.stamp, registry, queue),
+            daemon=True,
+        )
+        for group, queue in zip(groups, queues, strict=True)
+    ]
+    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
+    started = time.perf_counter()
+    nodes: dict[str, RobotLamp] = {}
+    report = ReplayReport()
+    robots_s = 0.0
+    try:
+        for child in children:
+            child.start()
+        ended = [False] * len(groups)
+        while not all(ended):
+            # Every process steps on the same clock: take step k from each that is still going.
+            stamp: float | None = None
+            for index, queue in enumerate(queues):
+                if ended[index]:
+                    continue
+                kind, when, outputs = _receive(queue, children[index])
+                for name, out in outputs:
+                    feed.deliver(name, out)
+                if kind == "end":
+                    ended[index] = True
+                else:
+                    stamp = when
+            if stamp is not None:
+                feed.tick(stamp)
+        for index, queue in enumerate(queues):
+            kind, part, part_report, part_bag = queue.get()
+            if kind != "done":
+                raise ReplayError(f"robot process {index} failed: {part}")
+            nodes.update(part)
+            _add_report(report, part_report)
+            robots_s = max(robots_s, part_report.wall_s)
+            bag_report.decoded.update(part_bag.decoded)
+            bag_report.skipped.update(part_bag.skipped)
+        feed.finish()
+    finally:
+        feed.close()
+        for child in children:
+            child.join(timeout=5.0)
+            if child.is_alive():
+                child.kill()
+    report.wall_s = time.perf_counter() - started
+    report.span_s = report.end_s - first.stamp
+    # The robot processes ran beside the base station: the robots' time is the slowest process's.
+    return MissionReplay(nodes, feed.base, report, robots_s, feed.base_s)
+
+
+def _receive(queue: Any, child: Any) -> tuple[str, float | None, list[tuple[str, StepOutput]]]:
+    """The next batch of a robot process; a ReplayError if it failed or died."""
+    while True:
+        try:
+            item = queue.get(timeout=1.0)
+        except Empty:
+            if not child.is_alive():
+                raise ReplayError(f"a robot process died (exit code {child.exitcode})") from None
+            continue
+        if item[0] == "failed":
+            raise ReplayError(f"a robot process failed: {item[1]}")
+        outputs: list[tuple[str, StepOutput]] = pickle.loads(item[2])
+        return item[0], item[1], outputs
+
+
+def _add_report(total: ReplayReport, part: ReplayReport) -> None:
+    """Fold one process's replay report into the whole replay's."""
+    total.messages.update(part.messages)
+    total.unknown_robots.update(part.unknown_robots)
+    total.out_of_order += part.out_of_order
+    total.end_s = max(total.end_s, part.end_s)
