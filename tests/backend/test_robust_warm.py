@@ -184,3 +184,18 @@ def test_a_settled_closure_skips_the_leave_one_out_test(gnc_calls: list[int]) ->
     result = robust_optimize(graph, warm=True, settled={false_id})  # type: ignore[arg-type]
     assert false_id in result.accepted  # its own residual is small: the graph bent for it
     assert not gnc_calls
+
+
+def test_a_recheck_takes_back_a_held_closure_that_fits_and_keeps_out_one_that_does_not(
+    gnc_calls: list[int],
+) -> None:
+    graph, false_id = two_robots()
+    assert false_id is not None
+    true_id = false_id - 1
+    held = {true_id: "gnc: final weight 0.00 (below 0.5)", false_id: "gnc: final weight 0.00 (below 0.5)"}
+    result = robust_optimize(graph, warm=True, held=held, recheck=True)
+    assert true_id in result.accepted and true_id not in result.rejected
+    assert false_id not in result.accepted and result.rejected[false_id] == held[false_id]
+    drift = np.linalg.norm(result.values.atPose3(29).translation() - np.array([29.0, 0.0, 0.0]))
+    assert drift < 0.05  # the closure taken back is in the solve
+    assert not gnc_calls

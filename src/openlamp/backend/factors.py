@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -40,11 +41,26 @@ def bearing_range_information(relative: FloatArray, information: FloatArray) -> 
     return np.asarray(0.5 * (out + out.T), dtype=float)
 
 
+_FACTORS: weakref.WeakKeyDictionary[Edge, tuple[int, gtsam.NonlinearFactor]] = weakref.WeakKeyDictionary()
+"""The factor made for each edge: edges are immutable, and a base station re-solving a graph of
+50 000 edges after each loop closure spent a tenth of its time making the same factors again."""
+
+
 def edge_factor(edge: Edge, pose_dim: int = 3) -> gtsam.NonlinearFactor:
     """Return the GTSAM factor of one edge of a graph of SE(``pose_dim``) poses.
 
-    Every factor is a native GTSAM one, so that GNC can clone it.
+    Every factor is a native GTSAM one, so that GNC can clone it. Solvers never change a factor, so
+    the one made for an edge is kept and given again as long as the edge lives.
     """
+    cached = _FACTORS.get(edge)
+    if cached is not None and cached[0] == pose_dim:
+        return cached[1]
+    factor = _make_factor(edge, pose_dim)
+    _FACTORS[edge] = (pose_dim, factor)
+    return factor
+
+
+def _make_factor(edge: Edge, pose_dim: int) -> gtsam.NonlinearFactor:
     model = noise_model(edge.information)
     meas = edge.measurement
     keys = edge.keys

@@ -30,6 +30,7 @@ station re-solve after every loop closure. A cold solve (``warm=False``) is the 
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Collection, Mapping
@@ -41,7 +42,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import chi2
 
-from openlamp.backend.factors import build_problem
+from openlamp.backend.factors import build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
 from openlamp.backend.pcm import CANDIDATE_KINDS, PcmConfig, PcmResult, run_pcm
 from openlamp.backend.solvers import Progress, SolverConfig, SolveResult, lm_params, run_lm
@@ -105,6 +106,7 @@ def robust_optimize(
     warm: bool = False,
     held: Mapping[int, str] | None = None,
     settled: Collection[int] = (),
+    recheck: bool = False,
 ) -> RobustResult:
     """Reject false loop closures of ``graph`` by the configured mode and optimise the rest.
 
@@ -112,7 +114,8 @@ def robust_optimize(
     (see the module docstring); the result then says ``mode="<mode>, warm"``. ``held`` are edge ids
     an earlier GNC rejected, with its reasons: a warm solve keeps them out (and rejected) instead of
     running GNC again to reject them again; a cold solve judges them afresh. ``settled`` are
-    candidates an earlier solve accepted: a warm solve checks only their residual.
+    candidates an earlier solve accepted: a warm solve checks only their residual. ``recheck``
+    lets a warm solve take back the held candidates that fit the estimate it found without them.
     """
     config = config or RobustConfig()
     start = time.perf_counter()
@@ -131,6 +134,14 @@ def robust_optimize(
         held = {i: why for i, why in (held or {}).items() if i in kept}
         warm_used = [i for i in used if i not in held]
         shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
+        if shortcut is not None and recheck and held:
+            # A held closure that would cost less than its threshold in the estimate made without
+            # it is one GNC would keep: those are taken back and the warm solve runs again.
+            back = _fitting(graph, list(held), shortcut[0], config)
+            if back:
+                held = {i: why for i, why in held.items() if i not in back}
+                warm_used = sorted(warm_used + back)
+                shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
         if shortcut is not None:
             solve, weights = shortcut
             rejected.update(held)
@@ -171,6 +182,12 @@ def robust_optimize(
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _tls_limit(probability: float, dim: int) -> float:
+    """GNC's inlier threshold on a factor's error: half the chi-square quantile (GTSAM's 0.5 error)."""
+    return 0.5 * float(chi2.ppf(probability, dim))
+
+
 def _warm_solve(
     graph: PoseGraph,
     used: list[int],
@@ -209,8 +226,7 @@ def _warm_solve(
             if owner < 0 or owner in trusted_set:
                 continue
             factor = solve.problem.factors.at(index)
-            # GTSAM's factor error is half the squared Mahalanobis distance, hence the 0.5.
-            limit = 0.5 * float(chi2.ppf(config.gnc.inlier_probability, factor.dim()))
+            limit = _tls_limit(config.gnc.inlier_probability, factor.dim())
             error = float(factor.error(solve.values))
             if not np.isfinite(error):
                 return None
@@ -230,6 +246,33 @@ def _warm_solve(
         pruned[worst] = why
         kept.remove(worst)
         values = solve.values
+
+
+def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: RobustConfig) -> list[int]:
+    """The edges (not in ``solve``) that adding to it would cost less than GNC's inlier threshold.
+
+    Adding measurement c raises the least-squares cost by 0.5 b'(I + A P A')^-1 b, with b its
+    whitened residual and A its whitened Jacobian at the estimate, and P the joint marginal
+    covariance of its variables: a closure that corrects drift has a large residual, but the drift
+    is uncertain too. TLS keeps a closure whose cost is below its threshold.
+    """
+    try:
+        marginals = gtsam.Marginals(solve.problem.factors, solve.values)
+    except RuntimeError:
+        return []
+    fitting = []
+    for edge_id in edge_ids:
+        factor = edge_factor(graph.edge(edge_id), graph.pose_dim or 3)
+        keys = list(factor.keys())
+        if not all(solve.values.exists(k) for k in keys):
+            continue
+        A, b = factor.linearize(solve.values).jacobian()
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        P = np.block([[joint.at(a, c) for c in keys] for a in keys])
+        cost = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + A @ P @ A.T, b))
+        if cost <= _tls_limit(config.gnc.inlier_probability, factor.dim()):
+            fitting.append(edge_id)
+    return fitting
 
 
 def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> tuple[int, str]:

@@ -104,6 +104,9 @@ class BaseConfig(BaseModel):
     """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
     """Every this often a solve judges again the closures earlier solves rejected by their residual."""
+    warm_solves: bool = True
+    """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
+    the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
     cold_final_solve: bool = False
     """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one
     (the same closures and ATE to 1 mm on a 180 s 3-robot mission, and 4.5 s more)."""
@@ -641,6 +644,7 @@ class BaseStationLamp:
         """
         if full is None:
             full = self._now - self._last_full >= self.config.gnc_period_s
+        warm = warm and self.config.warm_solves
         self._needs_solve = False
         self._new_data = False
         self._last_solve = self._now
@@ -656,12 +660,18 @@ class BaseStationLamp:
         if full:
             self._last_full = self._now
         try:
-            # Between full solves, closures the last GNC rejected stay out without a new GNC.
-            last = {} if full else self.rejected_edges
+            # Closures the last solves rejected by their residual stay out without a new GNC; a
+            # full solve takes back those that fit now, and tests every closure's leverage again.
+            last = self.rejected_edges
             held = {i: last[g] for i, g in enumerate(ids) if last.get(g, "").startswith("gnc")}
             settled = () if full else [i for i, g in enumerate(ids) if g in self._settled]
             result = robust_optimize(
-                graph.aliased(aliases) if aliases else graph, config, warm=warm, held=held, settled=settled
+                graph.aliased(aliases) if aliases else graph,
+                config,
+                warm=warm,
+                held=held,
+                settled=settled,
+                recheck=full,
             )
         except OpenLampError as err:
             log.warning("base station solve failed: %s", err)
