@@ -2,8 +2,9 @@
 
 LAMP's base station re-solved the whole graph (GNC over everything, plus full marginals) and rebuilt
 the whole point-cloud map after every robot update. ``BaseStationLamp`` merges the robots'
-incremental graphs, solves with PCM + LM when a loop closure arrives (a full PCM + GNC solve only
-every ``gnc_period_s``) and re-renders only the map nodes that moved. This script measures both on
+incremental graphs, solves warm when a loop closure arrives (PCM, then LM from its estimate with
+GNC's tests standing in for GNC; a full solve that judges held closures again every
+``gnc_period_s``) and re-renders only the map nodes that moved. This script measures both on
 the same graphs, in the same process.
 
 Synthetic data, made here (ray casting is far too slow at 50k nodes): N robots drive random walks
@@ -33,7 +34,7 @@ its own ``PoseGraph`` as a robot would and sends ``graph.diff(version)``:
 
 The base station runs with its loop-closure search off (``search_radius_m`` 1 mm, ``descriptors``
 None): this measures merging, solving and mapping, not GICP. Its ``gnc_period_s`` is set out of
-reach so that every closure solve is PCM + LM; the full PCM + GNC solve it runs every 60 s of
+reach so that every closure solve is an incremental warm one; the full solve it runs every 60 s of
 mission is timed on its own (``solve(full=True)``). The history up to each size arrives in one
 update per robot and is not measured: its keyed scans are stored without GICP preparation (the base
 keeps only the last 400 prepared anyway) and enter the map once, after the history is solved (and
@@ -42,7 +43,7 @@ of the base's work.
 
 At each size, 24 updates of one second each are measured, ending at that size: 22 without a loop
 closure (merge, keyed scans, map insert) and 2 with one (every 12 s, past ``min_solve_gap_s``), which
-trigger a solve; the solve is split into the robust back-end (PCM + LM), the base's bookkeeping
+trigger a solve; the solve is split into the robust back-end (warm PCM + LM), the base's bookkeeping
 around it, and the map update. Then the LAMP-style update on the same graph: ``robust_optimize``
 mode ``gnc`` (LAMP 2.0) from scratch (chordal start over odometry and priors) and warm (from the
 base's estimate, a lower bound), and ``render_full`` of every keyed scan. Marginals are left out, so
@@ -248,10 +249,12 @@ def timed_robust(meter: Meter) -> Iterator[None]:
     names = vars(base_module)
     original = names["robust_optimize"]
 
-    def wrapped(graph: PoseGraph, config: RobustConfig | None = None, progress: Any = None) -> RobustResult:
+    def wrapped(
+        graph: PoseGraph, config: RobustConfig | None = None, progress: Any = None, **options: Any
+    ) -> RobustResult:
         """``robust_optimize``, timed."""
         start = CLOCK()
-        out: RobustResult = original(graph, config, progress)
+        out: RobustResult = original(graph, config, progress, **options)
         meter.add("robust", CLOCK() - start)
         return out
 
@@ -1078,10 +1081,10 @@ def print_tables(results: list[SizeResult]) -> None:
             "of which keyed scans (GICP prep + map insert)",
             "update with closure",
             "solve",
-            "of which PCM + LM",
+            "of which robust back-end (warm)",
             "of which bookkeeping",
             "map update (nodes re-rendered)",
-            "full PCM + GNC solve (every 60 s)",
+            "full solve (every 60 s)",
         ],
         ours,
     )
