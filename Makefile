@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/descriptors.py
 	$(BIN)/python benchmarks/map.py
 	$(BIN)/python benchmarks/base.py --quick
+	$(BIN)/python benchmarks/multirobot.py --quick
 
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache
