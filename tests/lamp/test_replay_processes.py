@@ -8,6 +8,7 @@ with a clear error instead of hanging it.
 from __future__ import annotations
 
 import multiprocessing
+import os
 from pathlib import Path
 
 import numpy as np
@@ -88,14 +89,11 @@ def test_no_processes_is_the_replay_in_this_process(bag: Path, serial: MissionRe
     ]
 
 
-def _exit(code: int) -> None:
-    raise SystemExit(code)
-
-
 def test_a_robot_process_that_dies_or_fails_stops_the_replay_with_a_reason() -> None:
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
-    dead = context.Process(target=_exit, args=(3,))
+    # A target from the standard library: a spawned child cannot import this test module.
+    dead = context.Process(target=os._exit, args=(3,))
     dead.start()
     dead.join()
     with pytest.raises(ReplayError, match="died \\(exit code 3\\)"):

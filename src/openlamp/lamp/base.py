@@ -389,7 +389,7 @@ class BaseStationLamp:
 
     def _store_scan(self, key: int, points: np.ndarray) -> None:
         try:
-            self.scans.add(key, points)
+            self.scans.add_unprepared(key, points)
         except (DataError, OpenLampError) as err:
             self.counters.rejected[f"keyed scan: {err}"] += 1
             return
@@ -467,7 +467,11 @@ class BaseStationLamp:
         verified = accepted = 0
         for job in self.verification_jobs(self.config.budget_per_step):
             verified += 1
-            result = self.scans.verify(job.other_key, job.key, job.guess)
+            try:
+                result = self.scans.verify(job.other_key, job.key, job.guess)
+            except DataError as err:  # a scan too thin to prepare: the candidate is refused
+                self.counters.rejected[f"{job.how}: {err}"] += 1
+                continue
             if self.take_verification(job, result):
                 accepted += 1
         return verified, accepted
@@ -577,7 +581,12 @@ class BaseStationLamp:
             return
         job = VerificationJob(message.key, message.other_key, "manual", guess)
         self._attempted.add((min(job.key, job.other_key), max(job.key, job.other_key)))
-        if not self.take_verification(job, self.scans.verify(job.other_key, job.key, guess)):
+        try:
+            result = self.scans.verify(job.other_key, job.key, guess)
+        except DataError as err:
+            self.counters.rejected[f"manual loop closure: {err}"] += 1
+            return
+        if not self.take_verification(job, result):
             self.counters.rejected["manual loop closure: registration failed"] += 1
 
     def _command(self, command: OperatorCommand) -> None:

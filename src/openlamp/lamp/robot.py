@@ -499,9 +499,9 @@ class RobotLamp:
         return True
 
     # --------------------------------------------------------------- solving
-    def solve(self) -> None:
-        """Optimise the graph now (robust back-end from a cold start), whatever happened since."""
-        self._solve(warm=False)
+    def solve(self, warm: bool = False) -> None:
+        """Optimise the graph now, whatever happened since: GNC from a cold start, or ``warm``."""
+        self._solve(warm=warm)
 
     def _solve(self, warm: bool = True) -> None:
         self._needs_solve = False

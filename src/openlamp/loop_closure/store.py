@@ -50,16 +50,29 @@ class ScanStore:
 
     def add(self, key: int, points: FloatArray) -> PreparedScan:
         """Store the scan of ``key`` (a key is stored once) and return its prepared form."""
-        if key in self._points:
-            raise DataError(f"node {format_key(key)} already has a keyed scan")
-        pts = np.asarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
-            raise DataError(f"keyed scan of {format_key(key)} must be finite (N, 3) points, got {pts.shape}")
+        pts = self._checked(key, points)
         prepared = prepare_scan(pts, self.gicp)
         self.preparations += 1
         self._points[key] = pts.astype(np.float32)
         self._remember(key, prepared)
         return prepared
+
+    def add_unprepared(self, key: int, points: FloatArray) -> None:
+        """Store the scan of ``key`` and prepare it only when a registration first needs it.
+
+        The base station hears every robot's scans but registers only those a candidate names:
+        preparing each on arrival was a fifth of its time.
+        """
+        self._points[key] = self._checked(key, points).astype(np.float32)
+
+    def _checked(self, key: int, points: FloatArray) -> np.ndarray:
+        """The points of a new scan as float64, or a DataError (a repeated key, bad points)."""
+        if key in self._points:
+            raise DataError(f"node {format_key(key)} already has a keyed scan")
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise DataError(f"keyed scan of {format_key(key)} must be finite (N, 3) points, got {pts.shape}")
+        return pts
 
     def points(self, key: int) -> np.ndarray:
         """The stored float32 points of ``key``."""

@@ -104,7 +104,8 @@ def replay_robots(
         if listener is not None:
             listener(name, out)
         if robot.config.optimize_on_board:
-            robot.solve()
+            # Warm, as every solve before it: a cold GNC was a tenth of a robot's time.
+            robot.solve(warm=True)
     report.wall_s = time.perf_counter() - started
     report.span_s = 0.0 if first is None else last - first
     report.end_s = 0.0 if first is None else last
