@@ -16,6 +16,7 @@ from openlamp.backend import robust
 from openlamp.backend.robust import RobustConfig, robust_optimize
 from openlamp.backend.solvers import optimize_lm
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+from openlamp.core.keys import make_key
 
 
 def copy(graph: PoseGraph) -> PoseGraph:
@@ -198,4 +199,17 @@ def test_a_recheck_takes_back_a_held_closure_that_fits_and_keeps_out_one_that_do
     assert false_id not in result.accepted and result.rejected[false_id] == held[false_id]
     drift = np.linalg.norm(result.values.atPose3(29).translation() - np.array([29.0, 0.0, 0.0]))
     assert drift < 0.05  # the closure taken back is in the solve
+    assert not gnc_calls
+
+
+def test_the_only_sighting_of_a_landmark_is_never_pruned_by_its_leverage(gnc_calls: list[int]) -> None:
+    graph, _ = two_robots(false_closure=False)
+    landmark = make_key("A", 0)
+    seen = np.array([2.0, 1.5, 0.3])
+    graph.add_node(landmark, graph.estimate(10).transformFrom(seen))  # type: ignore[union-attr]
+    graph.add_edge(Edge(EdgeKind.LANDMARK, (10, landmark), seen + 0.2, np.eye(3) * 100.0))
+    sighting = len(graph.edges) - 1
+    result = robust_optimize(graph, warm=True)
+    # Alone it fixes the landmark (leverage one): leaving it out would cost nothing, not 0 / 0.
+    assert sighting in result.accepted and sighting not in result.rejected
     assert not gnc_calls

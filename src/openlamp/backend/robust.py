@@ -182,6 +182,10 @@ def robust_optimize(
     )
 
 
+_SOLE_LEVERAGE = 1.0 - 1e-6
+"""A direction whose leverage is above this is fixed by the one measurement alone."""
+
+
 @functools.lru_cache(maxsize=64)
 def _tls_limit(probability: float, dim: int) -> float:
     """GNC's inlier threshold on a factor's error: half the chi-square quantile (GTSAM's 0.5 error)."""
@@ -294,11 +298,13 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
         keys = list(linear.keys())
         joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
         P = np.block([[joint.at(a, c) for c in keys] for a in keys])
-        H = A @ P @ A.T
-        try:
-            gain = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) - H, b))
-        except np.linalg.LinAlgError:
-            continue
+        leverage, axes = np.linalg.eigh(0.5 * (A @ P @ A.T + (A @ P @ A.T).T))
+        # Where the leverage is one the measurement alone fixes that direction (the only sighting of
+        # a landmark): leaving it out frees the direction and costs nothing there, and the formula's
+        # 0 / 0 would be noise.
+        free = leverage < _SOLE_LEVERAGE
+        projected = axes[:, free].T @ b
+        gain = 0.5 * float(np.sum(projected**2 / (1.0 - leverage[free])))
         if gain / limit > worst_ratio:
             worst, worst_ratio = owner, gain / limit
             why = f"gnc threshold: leaving it out lowers the cost by {gain:.1f}, above {limit:.1f}"

@@ -512,7 +512,10 @@ class RobotLamp:
             # Edge ids of the aliased copy are this graph's, so the verdicts below need no mapping.
             graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
             held = {i: why for i, why in self.rejected_edges.items() if why.startswith("gnc")}
-            result = robust_optimize(graph, self.config.robust, warm=warm, held=held, settled=self._settled)
+            # A robot's graph is small: every solve takes back the held closures that fit now.
+            result = robust_optimize(
+                graph, self.config.robust, warm=warm, held=held, settled=self._settled, recheck=True
+            )
         except Exception as err:  # a failed solve must not stop the robot; the estimate stays
             log.warning("%s: on-board solve failed: %s", self.robot.name, err)
             self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
