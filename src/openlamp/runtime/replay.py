@@ -329,7 +329,8 @@ def replay_bag(
             for index, queue in enumerate(queues):
                 if ended[index]:
                     continue
-                kind, when, outputs = _receive(queue, children[index])
+                kind, when, blob = _receive(queue, children[index])
+                outputs: list[tuple[str, StepOutput]] = pickle.loads(blob)
                 for name, out in outputs:
                     feed.deliver(name, out)
                 if kind == "end":
@@ -339,9 +340,7 @@ def replay_bag(
             if stamp is not None:
                 feed.tick(stamp)
         for index, queue in enumerate(queues):
-            kind, part, part_report, part_bag = queue.get()
-            if kind != "done":
-                raise ReplayError(f"robot process {index} failed: {part}")
+            _, part, part_report, part_bag = _receive(queue, children[index])
             nodes.update(part)
             _add_report(report, part_report)
             robots_s = max(robots_s, part_report.wall_s)
@@ -360,19 +359,18 @@ def replay_bag(
     return MissionReplay(nodes, feed.base, report, robots_s, feed.base_s)
 
 
-def _receive(queue: Any, child: Any) -> tuple[str, float | None, list[tuple[str, StepOutput]]]:
-    """The next batch of a robot process; a ReplayError if it failed or died."""
+def _receive(queue: Any, child: Any) -> tuple[Any, ...]:
+    """The next item a robot process sent; a ReplayError if it failed or died instead."""
     while True:
         try:
-            item = queue.get(timeout=1.0)
+            item: tuple[Any, ...] = queue.get(timeout=1.0)
         except Empty:
             if not child.is_alive():
                 raise ReplayError(f"a robot process died (exit code {child.exitcode})") from None
             continue
         if item[0] == "failed":
             raise ReplayError(f"a robot process failed: {item[1]}")
-        outputs: list[tuple[str, StepOutput]] = pickle.loads(item[2])
-        return item[0], item[1], outputs
+        return item
 
 
 def _add_report(total: ReplayReport, part: ReplayReport) -> None:
