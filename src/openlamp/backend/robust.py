@@ -140,7 +140,8 @@ def robust_optimize(
             back = _fitting(graph, list(held), shortcut[0], config)
             if back:
                 held = {i: why for i, why in held.items() if i not in back}
-                warm_used = sorted(warm_used + back)
+                # What the first warm solve pruned stays out: its verdict is in ``rejected``.
+                warm_used = sorted([i for i in warm_used if i not in rejected] + back)
                 shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
         if shortcut is not None:
             solve, weights = shortcut
