@@ -46,6 +46,7 @@ from openlamp.backend.factors import build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
 from openlamp.backend.pcm import CANDIDATE_KINDS, PcmConfig, PcmResult, run_pcm
 from openlamp.backend.solvers import Progress, SolverConfig, SolveResult, lm_params, run_lm
+from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.errors import SolverError
 
@@ -183,6 +184,14 @@ def robust_optimize(
     )
 
 
+def held_verdicts(rejected: Mapping[int, str]) -> dict[int, str]:
+    """The rejections a later warm solve keeps (``held``): GNC's and the warm tests', not PCM's.
+
+    PCM's verdicts are not held, because PCM runs afresh in every solve anyway.
+    """
+    return {edge_id: why for edge_id, why in rejected.items() if why.startswith("gnc")}
+
+
 _SOLE_LEVERAGE = 1.0 - 1e-6
 """A direction whose leverage is above this is fixed by the one measurement alone."""
 
@@ -271,13 +280,26 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
         keys = list(factor.keys())
         if not all(solve.values.exists(k) for k in keys):
             continue
-        A, b = factor.linearize(solve.values).jacobian()
-        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-        P = np.block([[joint.at(a, c) for c in keys] for a in keys])
-        cost = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + A @ P @ A.T, b))
+        H, b = _leverage(marginals, factor, solve.values)
+        cost = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + H, b))
         if cost <= _tls_limit(config.gnc.inlier_probability, factor.dim()):
             fitting.append(edge_id)
     return fitting
+
+
+def _leverage(
+    marginals: gtsam.Marginals, factor: gtsam.NonlinearFactor, values: gtsam.Values
+) -> tuple[FloatArray, FloatArray]:
+    """A factor's leverage A P A' (symmetric) and whitened residual b at ``values``.
+
+    A is its whitened Jacobian and P the joint marginal covariance of its variables.
+    """
+    A, b = factor.linearize(values).jacobian()
+    keys = list(factor.keys())
+    joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+    P = np.block([[joint.at(a, c) for c in keys] for a in keys])
+    H = A @ P @ A.T
+    return 0.5 * (H + H.T), np.asarray(b, dtype=float)
 
 
 def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> tuple[int, str]:
@@ -294,12 +316,8 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
         return -1, ""
     worst, worst_ratio, why = -1, 1.0, ""
     for index, owner, limit in fresh:
-        linear = solve.problem.factors.at(index).linearize(solve.values)
-        A, b = linear.jacobian()
-        keys = list(linear.keys())
-        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-        P = np.block([[joint.at(a, c) for c in keys] for a in keys])
-        leverage, axes = np.linalg.eigh(0.5 * (A @ P @ A.T + (A @ P @ A.T).T))
+        H, b = _leverage(marginals, solve.problem.factors.at(index), solve.values)
+        leverage, axes = np.linalg.eigh(H)
         # Where the leverage is one the measurement alone fixes that direction (the only sighting of
         # a landmark): leaving it out frees the direction and costs nothing there, and the formula's
         # 0 / 0 would be noise.

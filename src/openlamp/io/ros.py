@@ -34,6 +34,7 @@ from openlamp.core.messages import (
     Imu,
     LoopSeed,
     Odometry,
+    OdometrySource,
     PointCloud,
     SensorMessage,
     TotalStationFix,
@@ -325,10 +326,21 @@ def encode(store: Any, message: SensorMessage) -> tuple[str, str, Any]:
     return topic, msgtype, msg
 
 
+def robot_of_topic(topic: str) -> str:
+    """The robot a topic belongs to: its first name under ``/<robot>/...`` ("" for a bare topic)."""
+    parts = topic.strip("/").split("/")
+    return parts[0] if len(parts) > 1 else ""
+
+
+def _odometry_source(topic: str) -> OdometrySource:
+    """Which odometry source a topic carries: its last name when it is one we know, else lidar."""
+    last = topic.strip("/").split("/")[-1]
+    return next((s for s in ODOMETRY_SOURCES if s == last), "lidar")
+
+
 def decode(topic: str, msgtype: str, msg: Any) -> SensorMessage | None:
     """Return the openlamp message for a decoded ROS message, or None for a type we do not use."""
-    parts = topic.strip("/").split("/")
-    robot = parts[0] if len(parts) > 1 else ""
+    robot = robot_of_topic(topic)
     stamp = _seconds(msg.header.stamp) if hasattr(msg, "header") else 0.0
     if msgtype == "sensor_msgs/msg/PointCloud2":
         return _decode_cloud(robot, stamp, msg)
@@ -336,11 +348,10 @@ def decode(topic: str, msgtype: str, msg: Any) -> SensorMessage | None:
         a, w = msg.linear_acceleration, msg.angular_velocity
         return Imu(robot, stamp, np.array([w.x, w.y, w.z], float), np.array([a.x, a.y, a.z], float))
     if msgtype == "nav_msgs/msg/Odometry":
-        source = parts[-1] if parts[-1] in ODOMETRY_SOURCES else "lidar"
         return Odometry(
             robot,
             stamp,
-            source,
+            _odometry_source(topic),
             _pose_matrix(msg.pose.pose),
             covariance_from_ros(msg.pose.covariance),
         )
@@ -480,8 +491,7 @@ def fast_decode(topic: str, msgtype: str, raw: bytes) -> SensorMessage | None:
     if raw[:2] != b"\x00\x01" or msgtype not in (TOPICS["imu"], TOPICS["odometry/lidar"]):
         return None
     body = memoryview(raw)[4:]  # CDR alignment counts from after the encapsulation header
-    parts = topic.strip("/").split("/")
-    robot = parts[0] if len(parts) > 1 else ""
+    robot = robot_of_topic(topic)
     try:
         sec, nanosec = struct.unpack_from("<iI", body, 0)
         pos = _cdr_skip_string(body, 8)
@@ -495,8 +505,9 @@ def fast_decode(topic: str, msgtype: str, raw: bytes) -> SensorMessage | None:
     stamp = sec + nanosec * 1e-9
     if msgtype == TOPICS["imu"]:
         return Imu(robot, stamp, values[13:16].copy(), values[25:28].copy())
-    source = parts[-1] if parts[-1] in ODOMETRY_SOURCES else "lidar"
-    return Odometry(robot, stamp, source, _pose_from(values), covariance_from_ros(values[7:43]))
+    return Odometry(
+        robot, stamp, _odometry_source(topic), _pose_from(values), covariance_from_ros(values[7:43])
+    )
 
 
 class BagWriter:
@@ -595,9 +606,7 @@ def read_bag(
     wanted = None if robots is None else set(robots)
     report = report if report is not None else BagReport()
     with _open(path) as reader:
-        connections = [
-            c for c in reader.connections if wanted is None or c.topic.strip("/").split("/")[0] in wanted
-        ]
+        connections = [c for c in reader.connections if wanted is None or robot_of_topic(c.topic) in wanted]
         stream = reader.messages(connections=connections)
         # ROS 1 bags serialise differently: only rosbag2 (CDR) connections take the fast path.
         cdr = {c.id: type(c.ext).__name__ == "ConnectionExtRosbag2" for c in connections}

@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from openlamp.backend.robust import RobustConfig, RobustResult, robust_optimize
+from openlamp.backend.robust import RobustConfig, RobustResult, held_verdicts, robust_optimize
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
@@ -671,8 +671,8 @@ class BaseStationLamp:
         try:
             # Closures the last solves rejected by their residual stay out without a new GNC; a
             # full solve takes back those that fit now, and tests every closure's leverage again.
-            last = self.rejected_edges
-            held = {i: last[g] for i, g in enumerate(ids) if last.get(g, "").startswith("gnc")}
+            last = held_verdicts(self.rejected_edges)
+            held = {i: last[g] for i, g in enumerate(ids) if g in last}
             settled = () if full else [i for i, g in enumerate(ids) if g in self._settled]
             result = robust_optimize(
                 graph.aliased(aliases) if aliases else graph,

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from openlamp.backend.robust import RobustConfig, robust_optimize
+from openlamp.backend.robust import RobustConfig, held_verdicts, robust_optimize
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
@@ -511,7 +511,7 @@ class RobotLamp:
         try:
             # Edge ids of the aliased copy are this graph's, so the verdicts below need no mapping.
             graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
-            held = {i: why for i, why in self.rejected_edges.items() if why.startswith("gnc")}
+            held = held_verdicts(self.rejected_edges)
             # A robot's graph is small: every solve takes back the held closures that fit now.
             result = robust_optimize(
                 graph, self.config.robust, warm=warm, held=held, settled=self._settled, recheck=True

@@ -21,7 +21,7 @@ import numpy as np
 from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
-from openlamp.io.ros import BagReport, bag_topics, read_bag
+from openlamp.io.ros import BagReport, bag_topics, read_bag, robot_of_topic
 from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
 from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.runtime.workers import WorkerVerifier
@@ -284,7 +284,7 @@ def replay_bag(
     """
     path = str(path)
     bag_report = bag_report if bag_report is not None else BagReport()
-    names = sorted({t.strip("/").split("/")[0] for t in bag_topics(path) if len(t.strip("/").split("/")) > 1})
+    names = sorted({robot_of_topic(t) for t in bag_topics(path)} - {""})
     if processes <= 0 or len(names) < 1:
         return replay_mission(
             read_bag(path, names or None, bag_report),
