@@ -12,8 +12,15 @@ from typer.testing import CliRunner
 
 from openlamp.cli.main import app
 from openlamp.errors import DataError
-from openlamp.eval.resection import polar_to_xyz, resect
-from openlamp.io.survey import read_prisms
+from openlamp.eval.resection import calibrate_map, convert_measurements, polar_to_xyz, resect
+from openlamp.io.survey import (
+    read_map_tags,
+    read_measurements,
+    read_prisms,
+    read_station,
+    write_converted,
+    write_station,
+)
 
 # Prisms on a fiducial gate: the corners and the top of a 3 m x 2.5 m frame, plus one on the floor.
 GATE = np.array(
@@ -129,3 +136,190 @@ def test_bad_prism_files_are_one_line_errors(tmp_path: Path) -> None:
     bad.write_text("id,x,y,z,sx,sy,sz\np0,1,2,3,1,2,x\n")
     with pytest.raises(DataError, match=":2: a coordinate"):
         read_prisms(bad)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Conversion of later measurements, the map calibration and the saved station.
+
+# Tags of a reference map, spread over a few tens of metres of tunnel (map frame).
+TAGS_MAP = np.array(
+    [[2.0, 3.0, 0.0], [12.0, -4.0, 1.0], [25.0, 5.0, 3.0], [-5.0, 8.0, 2.0], [18.0, 1.0, -1.0]]
+)
+TAGS = tuple(f"tag{i}" for i in range(len(TAGS_MAP)))
+
+
+def map_pose() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [0.7, 0.02, -0.01]).as_matrix()
+    T[:3, 3] = [-3.0, 8.0, 0.5]
+    return T
+
+
+def tags_from_station(T_ws: np.ndarray, T_wm: np.ndarray, noise: float, seed: int) -> np.ndarray:
+    world = TAGS_MAP @ T_wm[:3, :3].T + T_wm[:3, 3]
+    return measure(T_ws, world, noise, seed)
+
+
+def rotation_error_deg(T: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(truth[:3, :3].T @ T[:3, :3]).magnitude()))
+
+
+def test_a_noise_free_station_converts_exactly_and_the_sigma_is_at_least_the_measurement_noise() -> None:
+    T = true_pose(6)
+    station = resect(measure(T, GATE, 0.0), GATE, sigma_m=0.002)
+    points = np.array([[10.0, 2.0, 0.5], [50.0, -3.0, 1.0], [100.0, 5.0, -2.0]])
+    conversion = convert_measurements(station, points)
+    np.testing.assert_allclose(conversion.world, points @ T[:3, :3].T + T[:3, 3], atol=1e-9)
+    assert conversion.covariance.shape == (3, 3, 3)
+    sigmas = conversion.sigma_m
+    assert np.all(sigmas >= 0.002) and np.all(np.diff(sigmas) > 0)  # farther is less certain
+    assert convert_measurements(station, points, sigma_m=0.01).sigma_m[0] > sigmas[0]
+
+
+def test_the_propagated_sigma_of_a_far_point_matches_the_scatter_of_repeated_surveys() -> None:
+    T = true_pose(7)
+    noise = 0.002
+    target = np.array([45.0, -20.0, 3.0])  # about 50 m from the station, in its frame
+    truth = T[:3, :3] @ target + T[:3, 3]
+    rng = np.random.default_rng(11)
+    errors, sigmas = [], []
+    for seed in range(400):
+        station = resect(measure(T, GATE, noise, seed), GATE, sigma_m=noise)
+        conversion = convert_measurements(station, (target + rng.normal(0.0, noise, 3))[None])
+        errors.append(conversion.world[0] - truth)
+        sigmas.append(conversion.sigma_m[0])
+    empirical = float(np.sqrt(np.linalg.eigvalsh(np.cov(np.array(errors).T))[-1]))
+    assert np.mean(sigmas) == pytest.approx(empirical, rel=0.25)
+
+
+def test_conversion_refuses_bad_measurements() -> None:
+    station = resect(measure(true_pose(), GATE, 0.0), GATE)
+    with pytest.raises(DataError, match=r"\(N, 3\)"):
+        convert_measurements(station, np.zeros((2, 2)))
+    with pytest.raises(DataError, match="NaN"):
+        convert_measurements(station, np.array([[1.0, np.nan, 0.0]]))
+    with pytest.raises(DataError, match="positive"):
+        convert_measurements(station, np.zeros((1, 3)), sigma_m=-1.0)
+
+
+def test_calibrate_map_recovers_the_map_to_world_transform() -> None:
+    T_ws, T_wm = true_pose(8), map_pose()
+    station = resect(measure(T_ws, GATE, 0.001, 1), GATE, sigma_m=0.001)
+    result = calibrate_map(station, tags_from_station(T_ws, T_wm, 0.001, 2), TAGS_MAP, TAGS)
+    assert result.ids == TAGS
+    assert rotation_error_deg(result.T_world_map, T_wm) < 0.05
+    np.testing.assert_allclose(result.T_world_map[:3, 3], T_wm[:3, 3], atol=0.02)
+    assert result.rms_m < 0.005 and result.residuals.shape == (len(TAGS), 3)
+    np.testing.assert_allclose(
+        result.to_world(TAGS_MAP[:1]), station.to_world(tags_from_station(T_ws, T_wm, 0.0, 0)[:1]), atol=0.01
+    )
+    # The station's own uncertainty is carried in: a perfect station gives a smaller covariance.
+    perfect = resect(measure(T_ws, GATE, 0.0), GATE, sigma_m=1e-9)
+    alone = calibrate_map(perfect, tags_from_station(T_ws, T_wm, 0.001, 2), TAGS_MAP, TAGS, sigma_m=0.001)
+    assert np.all(result.sigmas > alone.sigmas)
+
+
+def test_the_map_calibration_uncertainty_matches_the_scatter_of_repeated_surveys() -> None:
+    T_ws, T_wm = true_pose(9), map_pose()
+    noise = 0.002
+    errors, covariances = [], []
+    for seed in range(300):
+        station = resect(measure(T_ws, GATE, noise, seed), GATE, sigma_m=noise)
+        result = calibrate_map(station, tags_from_station(T_ws, T_wm, noise, 1000 + seed), TAGS_MAP, TAGS)
+        errors.append(result.T_world_map[:3, 3] - T_wm[:3, 3])
+        covariances.append(result.covariance[3:, 3:])
+    # The translation block is in the map frame; its trace (the mean squared error) does not care.
+    predicted = float(np.sqrt(np.trace(np.mean(covariances, axis=0))))
+    actual = float(np.sqrt(np.mean(np.sum(np.array(errors) ** 2, axis=1))))
+    assert predicted == pytest.approx(actual, rel=0.25)
+
+
+@pytest.mark.parametrize(
+    ("map_xyz", "ids", "spoil", "message"),
+    [
+        (TAGS_MAP[:2], None, None, "at least 3 tags"),
+        (np.array([[0, 0, 0], [5, 0, 0], [10, 0, 0.0]]), None, None, "tags are collinear"),
+        (TAGS_MAP[:3], None, "nan", "NaN"),
+        (TAGS_MAP[:3], ("a", "b", "a"), None, "tag id.* a appear more than once"),
+        (TAGS_MAP[:3], None, "short", r"map calibration needs two \(N, 3\)"),
+    ],
+)
+def test_calibrate_map_refuses_degenerate_or_bad_tags(map_xyz, ids, spoil, message) -> None:
+    T = true_pose()
+    station = resect(measure(T, GATE, 0.0), GATE)
+    station_xyz = measure(T, map_xyz, 0.0)  # the map frame is the world frame here
+    if spoil == "nan":
+        station_xyz[0, 1] = np.nan
+    elif spoil == "short":
+        station_xyz = station_xyz[:2]
+    with pytest.raises(DataError, match=message):
+        calibrate_map(station, station_xyz, map_xyz, ids)
+
+
+def test_tag_files_with_an_unknown_layout_or_bad_rows_are_refused(tmp_path: Path) -> None:
+    tags = tmp_path / "tags.csv"
+    tags.write_text("id,x,y,z,sx,sy,sz\nt0,1,2,3,1,2,3\n")
+    with pytest.raises(DataError, match="expected columns id,mx,my,mz and either sx,sy,sz or range_m"):
+        read_map_tags(tags)
+    tags.write_text("id,mx,my,mz,sx,sy,sz\nt0,1,2,3,1,2,3\nt0,4,5,6,4,5,6\n")
+    with pytest.raises(DataError, match="t0 appear more than once"):
+        read_map_tags(tags)
+    tags.write_text("id,mx,my,mz,range_m,horizontal_deg,vertical_deg\nt0,1,2,3,nan,2,3\n")
+    with pytest.raises(DataError, match=":2: a coordinate or angle is NaN"):
+        read_map_tags(tags)
+    tags.write_text("id,mx,my,mz,sx,sy,sz\n")
+    with pytest.raises(DataError, match="no rows"):
+        read_map_tags(tags)
+
+
+def test_a_saved_station_reads_back_the_same(tmp_path: Path) -> None:
+    station = resect(
+        measure(true_pose(10), GATE, 0.002), GATE, tuple(f"p{i}" for i in range(len(GATE))), 0.002
+    )
+    path = tmp_path / "station.yaml"
+    write_station(station, path)
+    back = read_station(path)
+    np.testing.assert_allclose(back.T_world_station, station.T_world_station, atol=1e-12)
+    np.testing.assert_allclose(back.covariance, station.covariance, rtol=1e-12)
+    np.testing.assert_allclose(back.residuals, station.residuals, atol=1e-15)
+    assert back.ids == station.ids and back.rms_m == station.rms_m and back.sigma_m == 0.002
+    # A file without the full covariance (an older one) falls back on its sigmas.
+    data = yaml.safe_load(path.read_text())
+    del data["covariance"], data["sigma_m"]
+    path.write_text(yaml.safe_dump(data))
+    old = read_station(path)
+    np.testing.assert_allclose(old.sigmas, station.sigmas, rtol=1e-9)
+    assert old.sigma_m == 0.003
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("a: [1, 2", "not a YAML file"),
+        ("rms_m: 0.1\n", "not a station file"),
+        ("T_world_station: {matrix: [[1, 0], [0, 1]]}\n", r"must be 4 x 4 finite numbers"),
+        (
+            "T_world_station: {matrix: [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}\n",
+            "not a rigid transform",
+        ),
+    ],
+)
+def test_bad_station_files_are_clear_errors(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "station.yaml"
+    path.write_text(text)
+    with pytest.raises(DataError, match=message):
+        read_station(path)
+
+
+def test_measurements_carry_their_stamp_and_robot_through(tmp_path: Path) -> None:
+    source = tmp_path / "m.csv"
+    source.write_text("stamp,id,robot,sx,sy,sz\n12.5,a,husky1,1,2,3\n13.0,a,spot2,4,5,6\n")
+    measurements = read_measurements(source)
+    assert measurements.ids == ("a", "a")  # the same point measured again is kept
+    assert measurements.carried == {"stamp": ("12.5", "13.0"), "robot": ("husky1", "spot2")}
+    station = resect(measure(true_pose(), GATE, 0.0), GATE)
+    target = tmp_path / "w.csv"
+    write_converted(measurements, convert_measurements(station, measurements.station_xyz), target)
+    lines = target.read_text().splitlines()
+    assert lines[0] == "id,stamp,robot,x,y,z,sigma_m"
+    assert lines[1].startswith("a,12.5,husky1,") and lines[2].startswith("a,13.0,spot2,")
