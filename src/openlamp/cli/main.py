@@ -730,37 +730,314 @@ def demo(
         )
 
 
+def _resection_plan(
+    prisms: Path | None,
+    output: Path | None,
+    station: Path | None,
+    pairs: list[tuple[Path | None, Path | None, str, str]],
+    sigma: float | None,
+) -> None:
+    """Refuse an inconsistent set of lamp resection options before any file is read."""
+    from openlamp.errors import ConfigError
+
+    if (prisms is None) == (station is None):
+        raise ConfigError("give PRISMS.csv (to resect the station) or --station station.yaml, one of the two")
+    if prisms is not None and output is None:
+        raise ConfigError("PRISMS.csv needs -o station.yaml: where to write the resected station")
+    if station is not None and output is not None:
+        raise ConfigError("-o writes a resected station: it goes with PRISMS.csv, not with --station")
+    for given, target, option, partner in pairs:
+        if (given is None) != (target is None):
+            raise ConfigError(f"{option} and {partner} go together ({option} IN.csv {partner} OUT)")
+    if station is not None and all(given is None for given, *_ in pairs):
+        raise ConfigError(
+            "--station alone does nothing: add --convert m.csv --converted w.csv "
+            "or --map-tags tags.csv --map-output map_to_world.yaml"
+        )
+    if sigma is not None and not (math.isfinite(sigma) and sigma > 0.0):
+        raise ConfigError(f"--sigma must be a positive number of metres, got {sigma}")
+
+
+def _residual_table(title: str, label: str, ids: tuple[str, ...], residuals: Any) -> Table:
+    """A table of each prism's or tag's residual in millimetres."""
+    table = Table(title=title)
+    for column in (label, "residual x", "residual y", "residual z", "|residual|"):
+        table.add_column(column)
+    for name, r in zip(ids, residuals, strict=True):
+        table.add_row(name, *(f"{v * 1000:.1f} mm" for v in r), f"{np.linalg.norm(r) * 1000:.1f} mm")
+    return table
+
+
 @app.command()
-def resection(
-    prisms: Annotated[
-        Path, typer.Argument(help="CSV: id,x,y,z and sx,sy,sz or range_m,horizontal_deg,vertical_deg.")
-    ],
-    output: Annotated[Path, typer.Option("--output", "-o", help="Where to write station.yaml.")],
-    sigma: Annotated[float, typer.Option("--sigma", help="A-priori accuracy of one coordinate (m).")] = 0.003,
+def survey(
+    mission: Annotated[Path, typer.Argument(help="A simulated mission folder (with ground_truth/).")],
+    run_path: Annotated[Path, typer.Argument(metavar="RUN", help="Its lamp run folder (artifacts.csv).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for landmarks.csv and fixes.csv.")],
+    landmarks: Annotated[int, typer.Option("--landmarks", min=0, help="How many artifacts to survey.")] = 4,
+    fixes_every: Annotated[
+        float | None, typer.Option("--fixes-every", min=0.1, help="A fix of every robot every S seconds.")
+    ] = None,
+    noise: Annotated[float, typer.Option("--noise", min=0.0, help="Survey noise per axis (m).")] = 0.005,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the survey noise.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
 ) -> None:
-    """Find the total station's pose in the world frame from three or more surveyed prisms."""
-    from openlamp.eval.resection import resect
-    from openlamp.io.survey import read_prisms, write_station
+    """Make the survey a total station would have measured on a simulated mission (for lamp evaluate)."""
+    from openlamp.eval.survey import survey_fixes, survey_landmarks
+    from openlamp.io.anchors import write_fixes, write_landmarks
+    from openlamp.io.mission import read_ground_truth
+    from openlamp.io.results import read_artifacts
 
     try:
-        ids, station, world = read_prisms(prisms)
-        result = resect(station, world, ids, sigma)
-        write_station(result, output)
+        truth = read_ground_truth(mission)
+        written = []
+        if landmarks:
+            reported = [(i, label, xyz) for i, label, xyz, _ in read_artifacts(run_path / "artifacts.csv")]
+            picked = survey_landmarks(reported, truth, landmarks, noise, seed)
+            write_landmarks(picked, output / "landmarks.csv")
+            written.append(
+                f"{len(picked)} landmarks ({', '.join(p.id for p in picked)}) to {output}/landmarks.csv"
+            )
+        if fixes_every is not None:
+            fixes = survey_fixes(truth, fixes_every, noise, seed)
+            write_fixes(fixes, output / "fixes.csv")
+            written.append(f"{len(fixes)} fixes to {output}/fixes.csv")
+        if not written:
+            raise OpenLampError("nothing to survey: give --landmarks N and/or --fixes-every S")
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
-        table = Table(title=f"lamp resection: {len(ids)} prisms")
-        for column in ("prism", "residual x", "residual y", "residual z", "|residual|"):
-            table.add_column(column)
-        for name, r in zip(result.ids, result.residuals, strict=True):
-            table.add_row(name, *(f"{v * 1000:.1f} mm" for v in r), f"{np.linalg.norm(r) * 1000:.1f} mm")
-        console.print(table)
-        s = result.sigmas
+        for line in written:
+            console.print(f"wrote {line}")
+
+
+@app.command()
+def evaluate(
+    run_path: Annotated[
+        Path,
+        typer.Argument(
+            metavar="RUN", help="A lamp run folder, a session.json.gz or a g2o file.", show_default=False
+        ),
+    ],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the evaluation.")],
+    landmarks: Annotated[
+        Path | None,
+        typer.Option(
+            "--landmarks", help="Surveyed landmarks, CSV id,x,y,z[,sigma_m] (ids as in artifacts.csv)."
+        ),
+    ] = None,
+    fixes: Annotated[
+        Path | None,
+        typer.Option("--fixes", help="Total-station fixes of the robots, CSV robot,stamp,x,y,z[,sigma_m]."),
+    ] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option("--truth", help="Folder of true trajectories <robot>.tum (or a simulated mission)."),
+    ] = None,
+    kfold_k: Annotated[
+        int | None,
+        typer.Option("--kfold", min=2, help="Hold the landmarks out in K folds to estimate the accuracy."),
+    ] = None,
+    sigma: Annotated[
+        float, typer.Option("--sigma", min=1e-6, help="Sigma (m) of a surveyed point that gives none.")
+    ] = 0.01,
+    advice: Annotated[
+        int, typer.Option("--advice", min=0, help="How many places to suggest for more surveyed points.")
+    ] = 3,
+    no_closures: Annotated[
+        bool, typer.Option("--no-closures", help="Evaluate the run with its loop closures left out.")
+    ] = False,
+    odometry_only: Annotated[
+        bool,
+        typer.Option(
+            "--odometry-only",
+            help="Evaluate the run as dead reckoning: odometry, gate priors and landmark sightings only.",
+        ),
+    ] = False,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the PNG figures.")] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+) -> None:
+    """Anchor a run to a few surveyed points and measure its error at every node."""
+    from openlamp.eval.anchoring import AnchorConfig
+    from openlamp.eval.evaluation import evaluate as run_evaluation
+    from openlamp.eval.evaluation import odometry_only as dead_reckoning
+    from openlamp.eval.evaluation import without_closures
+    from openlamp.io.anchors import read_fixes, read_landmarks
+    from openlamp.io.evaluation import load_run, read_truth, write_evaluation
+
+    try:
+        if landmarks is None and fixes is None:
+            raise OpenLampError("nothing to anchor to: give --landmarks and/or --fixes")
+        if no_closures and odometry_only:
+            raise OpenLampError("--odometry-only already leaves the loop closures out: give one of the two")
+        session, map_ply = load_run(run_path)
+        if odometry_only:
+            session, map_ply = dead_reckoning(session), None
+        elif no_closures:
+            session, map_ply = without_closures(session), None
+        result = run_evaluation(
+            session,
+            read_landmarks(landmarks) if landmarks is not None else [],
+            read_fixes(fixes) if fixes is not None else [],
+            read_truth(truth) if truth is not None else None,
+            kfold_k,
+            advice,
+            AnchorConfig(sigma_m=sigma),
+        )
+        summary = write_evaluation(result, output, map_ply, figures)
+    except OpenLampError as err:
+        raise _fail(err) from None
+    if quiet:
+        return
+    table = Table(title=f"lamp evaluate: {run_path}")
+    columns = ["robot", "nodes", "distance", "error rmse", "max", "heading rmse"]
+    with_truth = bool(result.truth)
+    if with_truth:
+        columns += ["original vs truth", "corrected vs truth"]
+    for column in columns:
+        table.add_column(column, justify="left" if column == "robot" else "right")
+
+    def metres(value: Any) -> str:
+        return "-" if value is None or not math.isfinite(value) else f"{value:.3f} m"
+
+    for name, entry in [*summary["robots"].items(), ("all", summary["overall"])]:
+        row = [
+            name,
+            str(entry["nodes"]),
+            f"{entry['distance_m']:.0f} m",
+            metres(entry["raw_error_rmse_m"]),
+            metres(entry["raw_error_m"].get("max")),
+            f"{entry['heading_deg'].get('rmse', float('nan')):.2f} deg",
+        ]
+        if with_truth:
+            row += [metres(entry.get("raw_vs_truth_rmse_m")), metres(entry.get("corrected_vs_truth_rmse_m"))]
+        table.add_row(*row)
+    console.print(table)
+    anchors = summary["anchors"]
+    console.print(
+        f"anchored to {anchors['landmarks']} landmark(s) and {anchors['fixes']} fix(es); "
+        f"residual rms {metres(anchors['residual_rms_m'])}"
+    )
+    for why, count in anchors["rejected"].items():
+        console.print(f"[yellow]not used:[/] {escape(why)} ({count})")
+    if "kfold" in summary:
         console.print(
-            f"station at {np.round(result.T_world_station[:3, 3], 4).tolist()} m; "
-            f"rms {result.rms_m * 1000:.1f} mm; "
-            f"sigma {np.degrees(s[:3]).max():.3f} deg, {s[3:].max() * 1000:.1f} mm; wrote {output}"
+            f"k-fold held-out landmark error: rmse {metres(summary['kfold']['kfold_heldout_rmse_m'])}"
+        )
+    for i, item in enumerate(summary["advice"], start=1):
+        console.print(
+            f"survey next #{i}: near {item['robot']} node {item['key']} at "
+            f"({item['x']:.1f}, {item['y']:.1f}, {item['z']:.1f}): RMS sigma "
+            f"{item['sigma_before_m']:.3f} -> {item['sigma_after_m']:.3f} m"
+        )
+    console.print(f"wrote {output}/summary.json, report.md and the figures")
+
+
+@app.command()
+def resection(
+    prisms: Annotated[
+        Path | None,
+        typer.Argument(
+            help="CSV: id,x,y,z and sx,sy,sz or range_m,horizontal_deg,vertical_deg (or use --station).",
+            show_default=False,
+        ),
+    ] = None,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="Where to write station.yaml (with PRISMS).")
+    ] = None,
+    station: Annotated[
+        Path | None,
+        typer.Option("--station", help="A station.yaml saved by lamp resection -o, instead of PRISMS."),
+    ] = None,
+    convert: Annotated[
+        Path | None,
+        typer.Option("--convert", help="CSV to convert: id, the station columns, optional stamp,robot."),
+    ] = None,
+    converted: Annotated[
+        Path | None, typer.Option("--converted", help="Output CSV: id, stamp/robot if given, x,y,z,sigma_m.")
+    ] = None,
+    map_tags: Annotated[
+        Path | None,
+        typer.Option("--map-tags", help="CSV: id,mx,my,mz (map frame) and the station columns."),
+    ] = None,
+    map_output: Annotated[
+        Path | None, typer.Option("--map-output", help="Where to write map_to_world.yaml (T_world_map).")
+    ] = None,
+    sigma: Annotated[
+        float | None,
+        typer.Option(
+            "--sigma",
+            help="A-priori accuracy of one station coordinate (m): 0.003, or the --station file's value.",
+            show_default=False,
+        ),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+) -> None:
+    """Resect the total station from prisms; convert measurements and calibrate a map with it.
+
+    PRISMS.csv -o station.yaml: fit the station's pose in the world frame (three or more prisms).
+    --station station.yaml: use a saved station instead of PRISMS.csv.
+    --convert m.csv --converted w.csv: measurements into world x,y,z with a propagated sigma_m.
+    --map-tags tags.csv --map-output map_to_world.yaml: the map-to-world transform from tags.
+    """
+    from openlamp.eval.resection import DEFAULT_SIGMA_M, calibrate_map, convert_measurements, resect
+    from openlamp.io.survey import (
+        read_map_tags,
+        read_measurements,
+        read_prisms,
+        read_station,
+        write_converted,
+        write_map_calibration,
+        write_station,
+    )
+
+    pairs = [
+        (convert, converted, "--convert", "--converted"),
+        (map_tags, map_output, "--map-tags", "--map-output"),
+    ]
+    conversion = calibration = None
+    try:
+        _resection_plan(prisms, output, station, pairs, sigma)
+        if prisms is not None and output is not None:
+            ids, measured, world = read_prisms(prisms)
+            result = resect(measured, world, ids, DEFAULT_SIGMA_M if sigma is None else sigma)
+            write_station(result, output)
+        elif station is not None:
+            result = read_station(station)
+        if convert is not None and converted is not None:
+            measurements = read_measurements(convert)
+            conversion = convert_measurements(result, measurements.station_xyz, sigma)
+            write_converted(measurements, conversion, converted)
+        if map_tags is not None and map_output is not None:
+            tag_ids, tag_station, tag_map = read_map_tags(map_tags)
+            calibration = calibrate_map(result, tag_station, tag_map, tag_ids, sigma)
+            write_map_calibration(calibration, map_output)
+    except OpenLampError as err:
+        raise _fail(err) from None
+    if quiet:
+        return
+    s = result.sigmas
+    where = f"station at {np.round(result.T_world_station[:3, 3], 4).tolist()} m"
+    spread = f"sigma {np.degrees(s[:3]).max():.3f} deg, {s[3:].max() * 1000:.1f} mm"
+    if prisms is not None:
+        title = f"lamp resection: {len(result.ids)} prisms"
+        console.print(_residual_table(title, "prism", result.ids, result.residuals))
+        console.print(f"{where}; rms {result.rms_m * 1000:.1f} mm; {spread}; wrote {escape(str(output))}")
+    else:
+        console.print(f"{where} (from {escape(str(station))}); {spread}")
+    if conversion is not None:
+        sigmas = conversion.sigma_m
+        console.print(
+            f"converted {len(sigmas)} measurements into world coordinates: sigma median "
+            f"{np.median(sigmas) * 1000:.1f} mm, max {sigmas.max() * 1000:.1f} mm; "
+            f"wrote {escape(str(converted))}"
+        )
+    if calibration is not None:
+        c = calibration
+        console.print(_residual_table(f"lamp resection: {len(c.ids)} map tags", "tag", c.ids, c.residuals))
+        console.print(
+            f"map origin at {np.round(c.T_world_map[:3, 3], 4).tolist()} m in the world; "
+            f"rms {c.rms_m * 1000:.1f} mm; sigma {np.degrees(c.sigmas[:3]).max():.3f} deg, "
+            f"{c.sigmas[3:].max() * 1000:.1f} mm; wrote {escape(str(map_output))}"
         )
 
 

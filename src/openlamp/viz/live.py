@@ -362,13 +362,12 @@ def view_run(
 
 def _artifacts(table: Path) -> tuple[list[str], list[str], FloatArray, FloatArray]:
     """Ids, classes, positions and sigmas of artifacts.csv."""
-    rows = _csv_rows(table, ("id", "class", "x", "y", "z", "sigma_m"))
-    try:
-        xyz = np.array([[float(r[k]) for k in ("x", "y", "z")] for r in rows]).reshape(-1, 3)
-        sigmas = np.array([float(r["sigma_m"]) for r in rows])
-    except ValueError as err:
-        raise OpenLampError(f"{table}: {err}") from None
-    return [r["id"] for r in rows], [r["class"] for r in rows], xyz, sigmas
+    from openlamp.io.results import read_artifacts
+
+    rows = read_artifacts(table)
+    xyz = np.array([r[2] for r in rows], dtype=float).reshape(-1, 3)
+    sigmas = np.array([r[3] for r in rows], dtype=float)
+    return [r[0] for r in rows], [r[1] for r in rows], xyz, sigmas
 
 
 def _robot_order(folder: Path, names: list[str]) -> list[str]:

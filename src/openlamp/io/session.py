@@ -1,0 +1,212 @@
+"""A run's whole pose graph as one file (``session.json.gz``): what ``lamp evaluate`` re-optimises.
+
+g2o holds pose nodes and relative-pose edges only. An evaluation also needs the node stamps (to
+match a total station's timestamped fixes), the landmark nodes and their sightings (to pin surveyed
+artifacts), the absolute factors (gate priors, attitude, fixes), which robot owns which key prefix,
+which closures the base station rejected, and which landmark keys make up each reported artifact.
+The file is gzipped JSON: readable by anything, about 1 MB per thousand nodes.
+
+Layout (``format: openlamp-session``, ``version: 1``)::
+
+    robots:    {prefix: robot name}
+    nodes:     [[key, stamp or null, [x, y, z, qx, qy, qz, qw] or [x, y, z]], ...]
+    edges:     [{kind, keys, measurement, information (row-major), index, stamp, source, accepted}]
+    artifacts: [{id, class, members: [keys]}]
+
+Sessions hold SE(3) graphs only: a planar graph is refused rather than silently lifted.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from openlamp.core.geometry import pose3_from_xyz_quat, pose3_to_xyz_quat
+from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+from openlamp.errors import DataError, GraphError
+
+FORMAT = "openlamp-session"
+VERSION = 1
+FILENAME = "session.json.gz"
+
+
+@dataclass
+class Session:
+    """A stored run: the graph, who owns which keys, the rejected edges and the artifacts."""
+
+    graph: PoseGraph
+    robots: dict[str, str] = field(default_factory=dict)
+    """Key prefix -> robot name."""
+    rejected: set[int] = field(default_factory=set)
+    """Edge ids (in ``graph``) the run did not accept."""
+    artifacts: dict[str, tuple[str, tuple[int, ...]]] = field(default_factory=dict)
+    """Artifact id -> (class, landmark keys of its cluster)."""
+
+    def accepted_edges(self) -> list[int]:
+        """The ids of the edges the run accepted."""
+        return [i for i in range(len(self.graph.edges)) if i not in self.rejected]
+
+
+def _measurement_json(edge: Edge) -> list[float]:
+    meas = edge.measurement
+    if isinstance(meas, gtsam.Pose3):
+        return [float(v) for v in pose3_to_xyz_quat(meas)]
+    if isinstance(meas, gtsam.Pose2):
+        raise GraphError("a session holds SE(3) graphs only; this one is planar")
+    return [float(v) for v in np.asarray(meas, dtype=float).reshape(-1)]
+
+
+def session_json(
+    graph: PoseGraph,
+    robots: Mapping[str, str],
+    rejected: Iterable[int] = (),
+    artifacts: Iterable[tuple[str, str, Iterable[int]]] = (),
+) -> dict[str, Any]:
+    """The JSON document of a session (see the module docstring)."""
+    if graph.pose_dim == 2:
+        raise GraphError("a session holds SE(3) graphs only; this one is planar")
+    rejected = set(rejected)
+    nodes = []
+    for node in graph.nodes():
+        est = node.estimate
+        values = pose3_to_xyz_quat(est) if isinstance(est, gtsam.Pose3) else np.asarray(est, dtype=float)
+        nodes.append([node.key, node.stamp, [float(v) for v in np.asarray(values).reshape(-1)]])
+    edges = []
+    for edge_id, edge in enumerate(graph.edges):
+        edges.append(
+            {
+                "kind": edge.kind.value,
+                "keys": list(edge.keys),
+                "measurement": _measurement_json(edge),
+                "information": [float(v) for v in np.asarray(edge.information, dtype=float).reshape(-1)],
+                "index": edge.index,
+                "stamp": edge.stamp,
+                "source": edge.source,
+                "accepted": edge_id not in rejected,
+            }
+        )
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "robots": dict(robots),
+        "nodes": nodes,
+        "edges": edges,
+        "artifacts": [
+            {"id": name, "class": label, "members": [int(k) for k in members]}
+            for name, label, members in artifacts
+        ],
+    }
+
+
+def write_session(
+    target: str | Path,
+    graph: PoseGraph,
+    robots: Mapping[str, str],
+    rejected: Iterable[int] = (),
+    artifacts: Iterable[tuple[str, str, Iterable[int]]] = (),
+) -> Path:
+    """Write a session file (gzipped JSON); return its path."""
+    path = Path(target)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(session_json(graph, robots, rejected, artifacts), separators=(",", ":"))
+    # mtime=0: the same run writes the same bytes.
+    with path.open("wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as out:
+        out.write(text.encode())
+    return path
+
+
+def _finite(values: Any, size: int | tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: expected numbers") from None
+    sizes = (size,) if isinstance(size, int) else size
+    if array.ndim != 1 or array.size not in sizes:
+        raise DataError(f"{where}: expected {' or '.join(map(str, sizes))} numbers, got {array.size}")
+    if not np.all(np.isfinite(array)):
+        raise DataError(f"{where}: NaN or infinite value")
+    return array
+
+
+def read_session(source: str | Path) -> Session:
+    """Read a session file; raise DataError on anything malformed."""
+    path = Path(source)
+    try:
+        with gzip.open(path, "rt") as handle:
+            doc = json.load(handle)
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such session file") from None
+    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: not a readable session file ({err})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise DataError(f"{path}: not an openlamp session (format {FORMAT!r} expected)")
+    if doc.get("version") != VERSION:
+        raise DataError(f"{path}: session version {doc.get('version')!r}; this openlamp reads {VERSION}")
+    try:
+        return _session_of(doc, str(path))
+    except (KeyError, TypeError, IndexError, ValueError) as err:
+        if isinstance(err, DataError):
+            raise
+        raise DataError(f"{path}: malformed session ({type(err).__name__}: {err})") from None
+
+
+def _session_of(doc: dict[str, Any], name: str) -> Session:
+    graph = PoseGraph()
+    for i, (key, stamp, values) in enumerate(doc["nodes"]):
+        where = f"{name}: node {i}"
+        vec = _finite(values, (3, 7), where)
+        estimate: Any = pose3_from_xyz_quat(vec) if vec.size == 7 else vec
+        try:
+            added = graph.add_node(int(key), estimate, None if stamp is None else float(stamp))
+        except GraphError as err:
+            raise DataError(f"{where}: {err}") from None
+        if not added:
+            raise DataError(f"{where}: key {key} appears twice")
+    rejected = set()
+    for i, item in enumerate(doc["edges"]):
+        where = f"{name}: edge {i}"
+        try:
+            kind = EdgeKind(item["kind"])
+        except ValueError:
+            raise DataError(f"{where}: unknown edge kind {item['kind']!r}") from None
+        meas_values = _finite(item["measurement"], (1, 2, 3, 7), where + " measurement")
+        measurement: Any = pose3_from_xyz_quat(meas_values) if meas_values.size == 7 else meas_values
+        if kind == EdgeKind.UWB_RANGE:
+            measurement = float(meas_values[0])
+        info = np.asarray(item["information"], dtype=float)
+        n = round(float(np.sqrt(info.size)))
+        if n * n != info.size or not np.all(np.isfinite(info)):
+            raise DataError(f"{where}: the information matrix is not square or not finite")
+        edge = Edge(
+            kind,
+            tuple(int(k) for k in item["keys"]),
+            measurement,
+            info.reshape(n, n),
+            int(item.get("index", 0)),
+            None if item.get("stamp") is None else float(item["stamp"]),
+            str(item.get("source", "")),
+        )
+        try:
+            edge_id = graph.add_edge(edge)
+        except GraphError as err:
+            raise DataError(f"{where}: {err}") from None
+        if edge_id is None:
+            raise DataError(f"{where}: the same edge appears twice")
+        if not item.get("accepted", True):
+            rejected.add(edge_id)
+    artifacts = {}
+    for item in doc.get("artifacts", []):
+        members = tuple(int(k) for k in item["members"])
+        missing = [k for k in members if k not in graph]
+        if missing:
+            raise DataError(f"{name}: artifact {item['id']} names landmark keys not in the graph")
+        artifacts[str(item["id"])] = (str(item["class"]), members)
+    robots = {str(p): str(r) for p, r in doc.get("robots", {}).items()}
+    return Session(graph, robots, rejected, artifacts)
