@@ -4,27 +4,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
 from openlamp.io.g2o import read_g2o
-from openlamp.io.mission import write_mission
 from openlamp.io.trajectory import read_tum
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import MissionConfig, simulate_mission
-from openlamp.sim.world import procedural_tunnels
 
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def mission_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    config = MissionConfig(robots=2, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
-    folder = tmp_path_factory.mktemp("mission")
-    write_mission(simulate_mission(config, procedural_tunnels(config.tunnels, config.seed)), folder)
-    return folder
 
 
 def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path, tmp_path: Path) -> None:
@@ -47,11 +36,17 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     assert "alpha" in result.output and "real time" in result.output
 
 
-def test_run_writes_the_base_station_outputs_with_scores(mission_folder: Path, tmp_path: Path) -> None:
-    out = tmp_path / "full"
-    result = runner.invoke(app, ["run", str(mission_folder), "-o", str(out)], env={"COLUMNS": "200"})
+def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
+    out, result = full_run.folder, full_run
     assert result.exit_code == 0, result.output
-    for name in ("pose_graph.g2o", "map.ply", "artifacts.csv", "loop_closures.csv", "summary.json"):
+    for name in (
+        "pose_graph.g2o",
+        "map.ply",
+        "artifacts.csv",
+        "loop_closures.csv",
+        "summary.json",
+        "session.json.gz",
+    ):
         assert (out / name).is_file(), name
     for name in ("map_top_view.png", "error_over_distance.png"):
         assert (out / "report" / name).stat().st_size > 10_000, name

@@ -107,7 +107,7 @@ def write_evaluation(
         )
         write_tum(Trajectory(stamps, errors.corrected), folder / "corrected" / f"{name}.tum")
         write_kitti(Trajectory(stamps, errors.corrected), folder / "corrected" / f"{name}.kitti")
-        write_text(folder / "corrected" / f"{name}.times.txt", "".join(f"{s!r}\n" for s in stamps))
+        write_text(folder / "corrected" / f"{name}.times.txt", "".join(f"{float(s)!r}\n" for s in stamps))
         write_tum(Trajectory(stamps, errors.original), folder / "original" / f"{name}.tum")
     residuals = evaluation.summary["anchors"]["residual_m"]
     seen: set[str] = set()

@@ -9,7 +9,7 @@ The file is gzipped JSON: readable by anything, about 1 MB per thousand nodes.
 Layout (``format: openlamp-session``, ``version: 1``)::
 
     robots:    {prefix: robot name}
-    nodes:     [[key, stamp or null, [x, y, z, qx, qy, qz, qw] or [x, y, z]], ...]
+    nodes:     [[key, stamp or null, [x, y, z, qw, qx, qy, qz] or [x, y, z]], ...]
     edges:     [{kind, keys, measurement, information (row-major), index, stamp, source, accepted}]
     artifacts: [{id, class, members: [keys]}]
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,11 +31,23 @@ import numpy as np
 
 from openlamp.core.geometry import pose3_from_xyz_quat, pose3_to_xyz_quat
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
-from openlamp.errors import DataError, GraphError
+from openlamp.errors import DataError, GraphError, KeyFormatError
 
 FORMAT = "openlamp-session"
 VERSION = 1
 FILENAME = "session.json.gz"
+
+# The measurement sizes each kind can have in an SE(3) graph (7: a pose; 3: a point or direction).
+_MEASUREMENT_SIZES = {
+    EdgeKind.ODOMETRY: (7,),
+    EdgeKind.PRIOR: (7,),
+    EdgeKind.LOOP_CLOSURE: (7,),
+    EdgeKind.LANDMARK: (3, 7),
+    EdgeKind.UWB_RANGE: (1,),
+    EdgeKind.UWB_DROP: (3,),
+    EdgeKind.ATTITUDE: (3,),
+    EdgeKind.POSITION_FIX: (3,),
+}
 
 
 @dataclass
@@ -143,7 +156,7 @@ def read_session(source: str | Path) -> Session:
             doc = json.load(handle)
     except FileNotFoundError:
         raise DataError(f"{path}: no such session file") from None
-    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as err:
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DataError(f"{path}: not a readable session file ({err})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise DataError(f"{path}: not an openlamp session (format {FORMAT!r} expected)")
@@ -151,7 +164,7 @@ def read_session(source: str | Path) -> Session:
         raise DataError(f"{path}: session version {doc.get('version')!r}; this openlamp reads {VERSION}")
     try:
         return _session_of(doc, str(path))
-    except (KeyError, TypeError, IndexError, ValueError) as err:
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError, KeyFormatError) as err:
         if isinstance(err, DataError):
             raise
         raise DataError(f"{path}: malformed session ({type(err).__name__}: {err})") from None
@@ -162,10 +175,10 @@ def _session_of(doc: dict[str, Any], name: str) -> Session:
     for i, (key, stamp, values) in enumerate(doc["nodes"]):
         where = f"{name}: node {i}"
         vec = _finite(values, (3, 7), where)
-        estimate: Any = pose3_from_xyz_quat(vec) if vec.size == 7 else vec
         try:
+            estimate: Any = pose3_from_xyz_quat(vec) if vec.size == 7 else vec
             added = graph.add_node(int(key), estimate, None if stamp is None else float(stamp))
-        except GraphError as err:
+        except (GraphError, DataError) as err:
             raise DataError(f"{where}: {err}") from None
         if not added:
             raise DataError(f"{where}: key {key} appears twice")
@@ -176,8 +189,12 @@ def _session_of(doc: dict[str, Any], name: str) -> Session:
             kind = EdgeKind(item["kind"])
         except ValueError:
             raise DataError(f"{where}: unknown edge kind {item['kind']!r}") from None
-        meas_values = _finite(item["measurement"], (1, 2, 3, 7), where + " measurement")
-        measurement: Any = pose3_from_xyz_quat(meas_values) if meas_values.size == 7 else meas_values
+        meas_where = f"{where} {kind.value} measurement"
+        meas_values = _finite(item["measurement"], _MEASUREMENT_SIZES[kind], meas_where)
+        try:
+            measurement: Any = pose3_from_xyz_quat(meas_values) if meas_values.size == 7 else meas_values
+        except DataError as err:
+            raise DataError(f"{meas_where}: {err}") from None
         if kind == EdgeKind.UWB_RANGE:
             measurement = float(meas_values[0])
         info = np.asarray(item["information"], dtype=float)
@@ -195,7 +212,7 @@ def _session_of(doc: dict[str, Any], name: str) -> Session:
         )
         try:
             edge_id = graph.add_edge(edge)
-        except GraphError as err:
+        except (GraphError, DataError) as err:
             raise DataError(f"{where}: {err}") from None
         if edge_id is None:
             raise DataError(f"{where}: the same edge appears twice")

@@ -86,9 +86,14 @@ def corridor_slip(
     sigma_m: float = 0.02,
     sigma_rad: float = 0.002,
     stretch_sigma_m: float = 0.3,
+    heading_bias_deg_per_m: float = 0.0,
     seed: int = 0,
 ) -> SlipScenario:
-    """Build the scenario; ``honest`` gives the corridor's odometry its stretchy covariance."""
+    """Build the scenario; ``honest`` gives the corridor's odometry its stretchy covariance.
+
+    ``heading_bias_deg_per_m`` adds a gyro-like heading bias to every odometry step: with
+    ``slip=0`` it is a mission with uniform drift, where anchoring should work.
+    """
     rng = np.random.default_rng(seed)
     truth = _route(step_m)
     n = len(truth)
@@ -116,6 +121,9 @@ def corridor_slip(
         if in_corridor:
             relative[0, 3] *= 1.0 - slip
         relative[:3, 3] += rng.normal(0.0, sigma_m / 2, 3)
+        if heading_bias_deg_per_m:
+            turn = np.radians(heading_bias_deg_per_m) * float(np.linalg.norm(relative[:3, 3]))
+            relative[:3, :3] = relative[:3, :3] @ gtsam.Rot3.Yaw(turn).matrix()
         info = stretchy if (in_corridor and honest) else confident
         graph.add_edge(Edge(EdgeKind.ODOMETRY, (keys[i], keys[i + 1]), pose_from_matrix(relative), info))
     # Home again: the loop closure at the gate (exact, as a good registration would give).
