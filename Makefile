@@ -51,6 +51,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/map.py
 	$(BIN)/python benchmarks/base.py --quick
 	$(BIN)/python benchmarks/multirobot.py --quick
+	$(BIN)/python benchmarks/evaluation.py
+	$(BIN)/python benchmarks/resection.py
 
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache

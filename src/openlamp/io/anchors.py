@@ -37,14 +37,16 @@ def _rows(
     source: str | Path, what: str, required: tuple[str, ...]
 ) -> tuple[str, list[tuple[int, dict[str, str]]]]:
     name, text = read_text(source, what)
-    reader = csv.DictReader(io.StringIO(text))
+    # A spreadsheet's UTF-8 byte-order mark would otherwise be part of the first column's name.
+    reader = csv.DictReader(io.StringIO(text.removeprefix("\ufeff")))
     columns = set(reader.fieldnames or ())
     missing = [c for c in required if c not in columns]
     if missing:
         raise DataError(
             f"{name}: expected columns {','.join(required)}[,sigma_m]; missing {','.join(missing)}"
         )
-    return name, [(line, row) for line, row in enumerate(reader, start=2)]
+    # line_num counts physical lines, so blank lines (which DictReader skips) keep the numbers right.
+    return name, [(reader.line_num, row) for row in reader]
 
 
 def _number(row: dict[str, str], column: str, where: str) -> float:
