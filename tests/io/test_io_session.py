@@ -24,6 +24,9 @@ POSES_PER_ROBOT = 100
 ROBOTS = {"a": "husky1", "A": "husky1", "b": "spot2", "B": "spot2"}
 EPOCH = 1_700_000_000.0
 
+Built = tuple[PoseGraph, set[int], list[tuple[str, str, tuple[int, ...]]]]
+"""A graph, the ids of its rejected edges and its artifacts (id, class, members)."""
+
 
 def spd(rng: np.random.Generator, n: int, scale: float = 1.0) -> np.ndarray:
     """A full (not diagonal) positive-definite information, so that any mix-up of its entries shows."""
@@ -39,7 +42,9 @@ def transform(rng: np.random.Generator, step_m: float, turn_rad: float) -> np.nd
 
 
 def between(ta: np.ndarray, tb: np.ndarray) -> gtsam.Pose3:
-    return pose_from_matrix(np.linalg.inv(ta) @ tb)
+    pose = pose_from_matrix(np.linalg.inv(ta) @ tb)
+    assert isinstance(pose, gtsam.Pose3)
+    return pose
 
 
 def in_body(T: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -54,9 +59,7 @@ def noisy(rng: np.random.Generator, T: np.ndarray, sigma: float = 0.01) -> np.nd
     return np.asarray(T @ delta)
 
 
-def build_graph(
-    poses: int = POSES_PER_ROBOT, seed: int = 7
-) -> tuple[PoseGraph, set[int], list[tuple[str, str, tuple[int, ...]]]]:
+def build_graph(poses: int = POSES_PER_ROBOT, seed: int = 7) -> Built:
     """Two robots of ``poses`` poses, three landmarks, a UWB beacon and every edge kind; two rejected."""
     rng = np.random.default_rng(seed)
     graph = PoseGraph()
@@ -144,12 +147,12 @@ def build_graph(
 
 
 @pytest.fixture(scope="module")
-def built() -> tuple[PoseGraph, set[int], list[tuple[str, str, tuple[int, ...]]]]:
+def built() -> Built:
     return build_graph()
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory: pytest.TempPathFactory, built: tuple) -> Path:
+def good(tmp_path_factory: pytest.TempPathFactory, built: Built) -> Path:
     graph, rejected, artifacts = built
     return write_session(tmp_path_factory.mktemp("good") / FILENAME, graph, ROBOTS, rejected, artifacts)
 
@@ -181,14 +184,14 @@ def mutated(source: Path, tmp_path: Path, change: Callable[[dict[str, Any]], obj
     return path
 
 
-def test_the_graph_covers_every_edge_kind_and_two_robots(built: tuple) -> None:
+def test_the_graph_covers_every_edge_kind_and_two_robots(built: Built) -> None:
     graph, rejected, _ = built
     assert {e.kind for e in graph.edges} == set(EdgeKind)
     assert len([k for k in graph.keys() if isinstance(graph.estimate(k), gtsam.Pose3)]) == 2 * POSES_PER_ROBOT
     assert len(rejected) == 2
 
 
-def test_nodes_come_back_with_the_same_keys_stamps_and_estimates(built: tuple, session: Session) -> None:
+def test_nodes_come_back_with_the_same_keys_stamps_and_estimates(built: Built, session: Session) -> None:
     graph = built[0]
     back = session.graph
     assert back.keys() == graph.keys()
@@ -204,7 +207,7 @@ def test_nodes_come_back_with_the_same_keys_stamps_and_estimates(built: tuple, s
             np.testing.assert_array_equal(other.estimate, node.estimate)
 
 
-def test_edges_come_back_in_order_with_every_field(built: tuple, session: Session) -> None:
+def test_edges_come_back_in_order_with_every_field(built: Built, session: Session) -> None:
     graph = built[0]
     back = session.graph
     assert len(back.edges) == len(graph.edges)
@@ -228,7 +231,7 @@ def test_edges_come_back_in_order_with_every_field(built: tuple, session: Sessio
         assert other.same_as(edge, 1e-12)
 
 
-def test_rejected_edges_artifacts_and_robots_come_back(built: tuple, session: Session) -> None:
+def test_rejected_edges_artifacts_and_robots_come_back(built: Built, session: Session) -> None:
     graph, rejected, artifacts = built
     assert session.rejected == rejected
     assert session.accepted_edges() == [i for i in range(len(graph.edges)) if i not in rejected]
@@ -236,7 +239,7 @@ def test_rejected_edges_artifacts_and_robots_come_back(built: tuple, session: Se
     assert session.robots == ROBOTS
 
 
-def test_the_read_back_graph_optimises_to_the_same_error(built: tuple, session: Session) -> None:
+def test_the_read_back_graph_optimises_to_the_same_error(built: Built, session: Session) -> None:
     graph, rejected, _ = built
     accepted = [i for i in range(len(graph.edges)) if i not in rejected]
     before = optimize_lm(graph, accepted)
@@ -246,7 +249,7 @@ def test_the_read_back_graph_optimises_to_the_same_error(built: tuple, session: 
     assert after.initial_error == pytest.approx(before.initial_error, rel=1e-9)
 
 
-def test_writing_twice_gives_identical_bytes(built: tuple, good: Path, tmp_path: Path) -> None:
+def test_writing_twice_gives_identical_bytes(built: Built, good: Path, tmp_path: Path) -> None:
     graph, rejected, artifacts = built
     again = write_session(tmp_path / "deep" / FILENAME, graph, ROBOTS, rejected, artifacts)
     assert again.read_bytes() == good.read_bytes()
