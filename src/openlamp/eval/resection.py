@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.errors import DataError
 from openlamp.eval.metrics import umeyama
@@ -111,13 +112,8 @@ def _check_sigma(sigma_m: float) -> float:
 
 def _point_jacobians(R: FloatArray, points: FloatArray) -> FloatArray:
     """(N, 3, 6) Jacobians of the world point ``R p + t`` under ``T exp(xi)``: ``[-R [p]x, R]``."""
-    n = len(points)
-    skew = np.zeros((n, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = -points[:, 2], points[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = points[:, 2], -points[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = -points[:, 1], points[:, 0]
-    J = np.zeros((n, 3, 6))
-    J[:, :, :3] = -np.einsum("ij,njk->nik", R, skew)
+    J = np.zeros((len(points), 3, 6))
+    J[:, :, :3] = -np.einsum("ij,njk->nik", R, lie.skew(np.asarray(points, dtype=float)))
     J[:, :, 3:] = R
     return J
 
@@ -182,7 +178,7 @@ def resect(
     the residuals' own spread.
     """
     T, residuals, rms, covariance, names = _rigid_fit(
-        station_xyz, world_xyz, ids, sigma_m, "resection", "prisms"
+        station_xyz, world_xyz, ids, sigma_m, "resection", "prism"
     )
     return Resection(T, residuals, rms, covariance, names, float(sigma_m))
 
@@ -206,17 +202,6 @@ def convert_measurements(
     J = _point_jacobians(station.T_world_station[:3, :3], points)
     covariance = np.einsum("nij,jk,nlk->nil", J, station.covariance, J) + sigma**2 * np.eye(3)
     return Conversion(station.to_world(points), np.asarray(covariance, dtype=float))
-
-
-def _adjoint(T: FloatArray) -> FloatArray:
-    """6x6 adjoint of a rigid transform in GTSAM order: ``T exp(xi) T^-1 = exp(Ad_T xi)``."""
-    R, t = T[:3, :3], T[:3, 3]
-    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    ad = np.zeros((6, 6))
-    ad[:3, :3] = R
-    ad[3:, :3] = skew @ R
-    ad[3:, 3:] = R
-    return ad
 
 
 def calibrate_map(
@@ -244,6 +229,6 @@ def calibrate_map(
     world = station.to_world(measured)
     T, residuals, rms, fit_covariance, names = _rigid_fit(known, world, ids, sigma, "map calibration", "tag")
     map_in_station = np.asarray(np.linalg.inv(T) @ station.T_world_station, dtype=float)  # T_station_map^-1
-    carry = _adjoint(map_in_station)
+    carry = lie.adjoint(map_in_station)
     covariance = fit_covariance + carry @ station.covariance @ carry.T
     return MapCalibration(T, residuals, rms, np.asarray(covariance, dtype=float), names)
