@@ -11,7 +11,11 @@ import pytest
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
+from openlamp.core.keys import format_key
+from openlamp.eval.anchoring import pose_keys
+from openlamp.eval.mission import truth_at
 from openlamp.io.anchors import read_fixes
+from openlamp.io.mission import read_ground_truth
 from openlamp.io.pointcloud import read_ply
 from openlamp.io.session import read_session
 from openlamp.io.trajectory import read_kitti, read_tum
@@ -86,6 +90,29 @@ def test_evaluate_odometry_only_measures_the_drift_and_corrects_most_of_it(
     assert overall["corrected_vs_truth_fraction"] < 0.5
     assert overall["raw_error_rmse_m"] == pytest.approx(overall["raw_vs_truth_rmse_m"], rel=0.5)
     assert not (tmp_path / "dead" / "trajectories.png").exists()
+
+
+def test_evaluate_a_g2o_file_with_pose_nodes_as_surveyed_points(
+    full_run: Any, mission_folder: Path, tmp_path: Path
+) -> None:
+    session = read_session(full_run.folder / "session.json.gz")
+    truth = read_ground_truth(mission_folder)
+    rows = ["id,x,y,z"]
+    for robot, keys in pose_keys(session).items():
+        for key in (keys[len(keys) // 2], keys[-1]):
+            stamp = session.graph.node(key).stamp
+            xyz = truth_at(truth.trajectories[robot], np.array([stamp]))[0][:3, 3]
+            rows.append(f"{format_key(key)},{xyz[0]},{xyz[1]},{xyz[2]}")
+    gt = tmp_path / "gt.csv"
+    gt.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "g2o"
+    args = ["evaluate", str(full_run.folder / "pose_graph.g2o"), "-o", str(out), "--landmarks", str(gt)]
+    result = runner.invoke(app, [*args, "--no-figures"], env=WIDE)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["anchors"]["landmarks"] == 4 and not summary["anchors"]["rejected"]
+    assert set(summary["robots"]) == {"a", "b"}  # a g2o file does not name its robots
+    assert summary["anchors"]["residual_rms_m"] < 0.05
 
 
 def test_evaluate_refuses_bad_input_in_one_line(full_run: Any, survey: Path, tmp_path: Path) -> None:

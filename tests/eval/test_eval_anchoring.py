@@ -168,7 +168,15 @@ def test_fixes_that_cannot_be_placed_are_counted_and_the_rest_is_used() -> None:
     reasons = " | ".join(anchors.rejected)
     assert "unknown robot 'zulu'" in reasons and "no node within 1.0 s" in reasons
     assert sum(anchors.rejected.values()) == 4
-    assert "no artifact or landmark node" in reasons
+    assert "no artifact, landmark or pose node" in reasons
+
+
+def test_a_pose_key_as_landmark_id_anchors_where_the_robot_stood() -> None:
+    session = _straight_line(stamps=False)  # as read from a g2o file
+    anchors = make_anchors(session, [SurveyedLandmark("a29", np.array([29.0, 0.0, 0.0]))])
+    solved = anchor(session, anchors)
+    assert solved.position(make_key("a", 29))[0] == pytest.approx(29.0, abs=0.01)
+    assert solved.position(make_key("a", 10))[0] == pytest.approx(10.0, abs=0.05)
 
 
 def test_fixes_on_a_graph_without_stamps_are_refused_and_nothing_left_is_a_clear_error() -> None:

@@ -9,7 +9,8 @@ original and the corrected estimate is the run's error at every node (thesis cha
 How surveyed points reach the graph:
 
 * A landmark id names an artifact of the run (``artifacts`` of a session: the prior goes on every
-  landmark key of its cluster, since they are one object) or a landmark node key (``A3``).
+  landmark key of its cluster, since they are one object), a landmark node key (``A3``), or a pose
+  node key (``a120``: a point surveyed where the robot stood at that node).
 * A fix ``(robot, stamp, xyz)`` goes on the robot's node nearest in time. The robot moved between
   that node and the fix; the offset is taken from the original trajectory interpolated at the stamp
   (in the node's frame, at most half a node spacing), so the prior is on the node's position plus
@@ -125,13 +126,21 @@ def _pose(session: Session, key: int) -> FloatArray:
 
 
 def _landmark_keys(session: Session, ident: str) -> list[int]:
+    """The nodes a surveyed point's id names: an artifact's landmarks, a landmark node or a pose node.
+
+    A pose node stands for a point surveyed where the robot stood at that node (a tag under it, or
+    its prism measured while it waited), which is how a g2o file without landmarks can be anchored.
+    """
     if ident in session.artifacts:
         return list(session.artifacts[ident][1])
     try:
         key = parse_key(ident)
     except KeyFormatError:
         return []
-    if key in session.graph and isinstance(session.graph.estimate(key), np.ndarray) and is_landmark(key):
+    if key not in session.graph:
+        return []
+    estimate = session.graph.estimate(key)
+    if isinstance(estimate, gtsam.Pose3) or (isinstance(estimate, np.ndarray) and is_landmark(key)):
         return [key]
     return []
 
@@ -149,7 +158,7 @@ def make_anchors(
     for item in landmarks:
         keys = _landmark_keys(session, item.id)
         if not keys:
-            rejected[f"landmark {item.id}: no artifact or landmark node of the run has this id"] += 1
+            rejected[f"landmark {item.id}: no artifact, landmark or pose node of the run has this id"] += 1
             continue
         sigma = item.sigma_m or config.sigma_m
         for key in keys:

@@ -116,8 +116,8 @@ def write_landmarks(landmarks: list[SurveyedLandmark], target: str | Path) -> No
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(["id", "x", "y", "z", "sigma_m"])
     for item in landmarks:
-        sigma = "" if item.sigma_m is None else f"{item.sigma_m:.4f}"
-        writer.writerow([item.id, *(f"{v:.4f}" for v in item.xyz), sigma])
+        sigma = "" if item.sigma_m is None else f"{item.sigma_m:.6g}"
+        writer.writerow([item.id, *(f"{v:.6f}" for v in item.xyz), sigma])
     write_text(target, buffer.getvalue())
 
 
@@ -127,6 +127,6 @@ def write_fixes(fixes: list[RobotFix], target: str | Path) -> None:
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(["robot", "stamp", "x", "y", "z", "sigma_m"])
     for item in fixes:
-        sigma = "" if item.sigma_m is None else f"{item.sigma_m:.4f}"
-        writer.writerow([item.robot, f"{item.stamp:.6f}", *(f"{v:.4f}" for v in item.xyz), sigma])
+        sigma = "" if item.sigma_m is None else f"{item.sigma_m:.6g}"
+        writer.writerow([item.robot, f"{item.stamp:.6f}", *(f"{v:.6f}" for v in item.xyz), sigma])
     write_text(target, buffer.getvalue())

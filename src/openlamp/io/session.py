@@ -129,8 +129,8 @@ def write_session(
     path = Path(target)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(session_json(graph, robots, rejected, artifacts), separators=(",", ":"))
-    # mtime=0: the same run writes the same bytes.
-    with path.open("wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as out:
+    # No name, mtime 0: the same run writes the same bytes wherever it is written.
+    with path.open("wb") as raw, gzip.GzipFile(filename="", fileobj=raw, mode="wb", mtime=0) as out:
         out.write(text.encode())
     return path
 
