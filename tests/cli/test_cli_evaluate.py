@@ -68,7 +68,7 @@ def test_evaluate_writes_every_output_and_the_summary_keys(
     pose_nodes = sum(1 for n in session.graph.nodes() if not isinstance(n.estimate, np.ndarray))
     assert summary["overall"]["nodes"] == pose_nodes
     assert summary["anchors"]["fixes"] >= 6 and summary["anchors"]["residual_rms_m"] < 0.2
-    for name in ("map_overlay.png", "trajectories.png", "error_histogram.png"):
+    for name in ("map_overlay.png", "trajectories.png", "error_histogram.png", "against_truth.png"):
         assert (out / name).stat().st_size > 10_000, name
     report = (out / "report.md").read_text()
     assert "| alpha |" in report and "![" in report and "Where to survey next" in report

@@ -212,6 +212,26 @@ def _figures(
             f"{name}: error of the run against the corrected graph",
         )
         out.append((f"{name}: error per axis over distance, over the elevation profile.", picture))
+    if evaluation.truth:
+        from openlamp.viz.plot import plot_error_over_distance
+
+        curves = {
+            name: {
+                "run (original)": (evaluation.robots[name].distance_m, truth.raw_m),
+                "approximate ground truth (corrected)": (
+                    evaluation.robots[name].distance_m,
+                    truth.corrected_m,
+                ),
+            }
+            for name, truth in evaluation.truth.items()
+        }
+        plot_error_over_distance(folder / "against_truth.png", curves, "error against the real ground truth")
+        out.append(
+            (
+                "Against the real ground truth: the run, and the approximate ground truth from the survey.",
+                "against_truth.png",
+            )
+        )
     plot_error_histogram(
         folder / "error_histogram.png",
         {n: e.total_m for n, e in evaluation.robots.items()},

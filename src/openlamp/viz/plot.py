@@ -280,7 +280,13 @@ def plot_error_over_distance(
     plt = _pyplot()
     robots = list(curves)
     fig, axes = plt.subplots(len(robots), 1, figsize=(8, 2.4 * max(len(robots), 1)), dpi=110, squeeze=False)
-    styles = {"odometry": ("0.55", "--"), "robot": ("tab:blue", "-"), "base station": ("tab:green", "-")}
+    styles = {
+        "odometry": ("0.55", "--"),
+        "robot": ("tab:blue", "-"),
+        "base station": ("tab:green", "-"),
+        "run (original)": ("tab:red", "-"),
+        "approximate ground truth (corrected)": ("tab:green", "-"),
+    }
     for ax, robot in zip(axes[:, 0], robots, strict=True):
         for label, (distance, error) in curves[robot].items():
             colour, style = styles.get(label, ("tab:purple", "-"))
