@@ -213,3 +213,68 @@ def test_the_only_sighting_of_a_landmark_is_never_pruned_by_its_leverage(gnc_cal
     # Alone it fixes the landmark (leverage one): leaving it out would cost nothing, not 0 / 0.
     assert sighting in result.accepted and sighting not in result.rejected
     assert not gnc_calls
+
+
+# ---- doubtful gate priors -------------------------------------------------------------------------
+
+
+def two_robots_met(b_yaw_deg: float, b_shift_m: float) -> tuple[PoseGraph, int, dict[int, gtsam.Pose3]]:
+    """``two_robots`` without the false closure, three true closures between the robots, and robot
+    B's gate prior turned by ``b_yaw_deg`` about its start and shifted by ``b_shift_m`` (its own
+    odometry and estimates follow the wrong prior, as a robot's would). Returns the graph, B's prior
+    id and the true poses."""
+    graph, _ = two_robots(false_closure=False)
+    truth = {
+        k: gtsam.Pose3(gtsam.Rot3(), np.array([float(k % 100), 0.0 if k < 100 else 2.0, 0.0]))
+        for k in graph.keys()
+    }
+    wrong = gtsam.Pose3(gtsam.Rot3.Rz(np.radians(b_yaw_deg)), np.array([b_shift_m, 0.0, 0.0]))
+    out = PoseGraph()
+    for node in graph.nodes():
+        estimate = node.estimate
+        if node.key >= 100:
+            start = truth[100]
+            estimate = start.compose(wrong).compose(start.between(estimate))  # type: ignore[arg-type]
+        out.add_node(node.key, estimate)
+    prior_b = -1
+    for edge in graph.edges:
+        if edge.kind == EdgeKind.PRIOR and edge.keys[0] == 100:
+            edge = Edge(
+                EdgeKind.PRIOR, (100,), truth[100].compose(wrong), edge.information, source="fiducial"
+            )
+            prior_b = out.add_edge(edge) or -1
+        else:
+            out.add_edge(edge)
+    information = np.diag([1e4, 1e4, 1e4, 400.0, 400.0, 400.0])
+    for a in (5, 15, 25):
+        out.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (a, 100 + a), truth[a].between(truth[100 + a]), information))
+    return out, prior_b, truth
+
+
+def b_error(result: Any, truth: dict[int, gtsam.Pose3]) -> float:
+    """Largest position error of robot B's nodes in the world frame."""
+    return max(
+        float(np.linalg.norm(result.values.atPose3(k).translation() - truth[k].translation()))
+        for k in truth
+        if k >= 100
+    )
+
+
+@pytest.mark.parametrize("yaw, shift", [(35.0, 5.0), (20.0, 0.0)])
+def test_a_gate_prior_its_closures_contradict_is_rejected_when_doubtful(yaw: float, shift: float) -> None:
+    graph, prior_b, truth = two_robots_met(yaw, shift)
+    trusted = robust_optimize(copy(graph), warm=True)
+    assert prior_b not in trusted.rejected and b_error(trusted, truth) > 1.0  # the map between the priors
+    doubted = robust_optimize(copy(graph), warm=True, doubtful=[prior_b])
+    assert prior_b in doubted.rejected and "gnc threshold" in doubted.rejected[prior_b]
+    assert b_error(doubted, truth) < 0.2
+    assert doubted.candidate_counts(graph)["accepted"] == 4  # every closure kept
+    # GNC keeps doubtful edges as known inliers (its continuation could drop them and every closure).
+    cold = robust_optimize(copy(graph), doubtful=[prior_b])
+    assert prior_b not in cold.rejected
+
+
+def test_a_right_gate_prior_is_kept_when_doubtful() -> None:
+    graph, prior_b, truth = two_robots_met(0.0, 0.0)
+    result = robust_optimize(copy(graph), warm=True, doubtful=[prior_b])
+    assert prior_b not in result.rejected and b_error(result, truth) < 0.2

@@ -58,6 +58,7 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         assert entry["ate_m"] <= entry["ate_odometry_m"] + 0.05, (name, entry)
     closures = summary["loop_closures"]
     assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
+    assert summary["gate_priors_rejected"] == {}  # both gates are calibrated within 2 deg
     # 80 s is too short to reach a true artifact; the scores must still be consistent.
     assert (
         0 <= summary["artifacts_within_5m"] <= min(summary["artifacts_total"], summary["artifacts_reported"])

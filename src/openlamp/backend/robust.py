@@ -108,6 +108,7 @@ def robust_optimize(
     held: Mapping[int, str] | None = None,
     settled: Collection[int] = (),
     recheck: bool = False,
+    doubtful: Collection[int] = (),
 ) -> RobustResult:
     """Reject false loop closures of ``graph`` by the configured mode and optimise the rest.
 
@@ -117,11 +118,14 @@ def robust_optimize(
     running GNC again to reject them again; a cold solve judges them afresh. ``settled`` are
     candidates an earlier solve accepted: a warm solve checks only their residual. ``recheck``
     lets a warm solve take back the held candidates that fit the estimate it found without them.
+    ``doubtful`` are edge ids of kinds otherwise trusted (a robot's gate prior) that are judged like
+    candidates by GNC and the warm tests (PCM does not test them).
     """
     config = config or RobustConfig()
     start = time.perf_counter()
-    candidates = [i for i, e in enumerate(graph.edges) if e.kind in CANDIDATE_KINDS]
-    trusted = [i for i, e in enumerate(graph.edges) if e.kind not in CANDIDATE_KINDS]
+    doubt = set(doubtful)
+    candidates = [i for i, e in enumerate(graph.edges) if e.kind in CANDIDATE_KINDS or i in doubt]
+    trusted = [i for i, e in enumerate(graph.edges) if e.kind not in CANDIDATE_KINDS and i not in doubt]
     rejected: dict[int, str] = {}
     pcm_result: PcmResult | None = None
     kept = list(candidates)
@@ -162,7 +166,10 @@ def robust_optimize(
         # start), and from the PCM-accepted set for 'pcm+gnc'.
         init_edges = trusted if config.mode == "gnc" else used
         initial = _initial(graph, init_edges, config.solver)
-        solve, weights = _gnc(graph, used, trusted, initial, config, progress)
+        # GNC keeps doubtful edges as known inliers: with a wrong gate prior and the closures that
+        # contradict it, its continuation can give up every one of them (only the warm tests,
+        # which prune one at a time, judge them).
+        solve, weights = _gnc(graph, used, sorted(set(trusted) | doubt), initial, config, progress)
         gnc_initial_error = solve.initial_error
         for edge_id, weight in weights.items():
             if weight < config.gnc.weight_threshold:
@@ -218,7 +225,9 @@ def _warm_solve(
     threshold (GNC's truncated cost would then rather call it an outlier, even if the rest of the
     graph bent to make its own residual small). The worst is pruned first and LM runs again from
     where it stopped, because dropping the worst often brings the rest back; beyond
-    ``warm_max_prunes`` it gives up (None) and the caller runs GNC. Candidates in ``settled``
+    ``warm_max_prunes`` it gives up (None) and the caller runs GNC. Once nothing more is pruned,
+    the pruned candidates that fit the final estimate (``_fitting``) are taken back, once each, and
+    the loop goes on. Candidates in ``settled``
     (accepted by an earlier solve) skip the leave-one-out test, which needs marginal covariances.
     """
     check = config.mode == "pcm+gnc"
@@ -226,6 +235,7 @@ def _warm_solve(
     kept = list(used)
     values = graph.values()
     pruned: dict[int, str] = {}
+    taken_back: set[int] = set()
     while True:
         try:
             solve = run_lm(build_problem(graph, kept, values), config.solver, progress)
@@ -253,8 +263,18 @@ def _warm_solve(
         if worst < 0 and fresh:
             worst, why = _leave_one_out(solve, fresh)
         if worst < 0:
-            rejected.update(pruned)
-            return solve, weights
+            # Worst-first can prune a good candidate that the real outlier had pulled (the closure
+            # nearest a wrong gate prior): those that fit the final estimate are taken back, once.
+            back = _fitting(graph, [i for i in pruned if i not in taken_back], solve, config)
+            if not back:
+                rejected.update(pruned)
+                return solve, weights
+            taken_back.update(back)
+            for edge_id in back:
+                del pruned[edge_id]
+            kept = sorted(kept + back)
+            values = solve.values
+            continue
         if len(pruned) >= config.warm_max_prunes:
             return None
         pruned[worst] = why

@@ -221,6 +221,7 @@ def write_run_outputs(
         "robots_wall_s": run.robots_wall_s,
         "base_wall_s": run.base_wall_s,
         "rejected": dict(base.counters.rejected),
+        "gate_priors_rejected": base.rejected_gate_priors(),
         "gaps": [g.__dict__ for g in base.handler.gaps()],
     }
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}

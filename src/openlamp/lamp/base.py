@@ -104,6 +104,10 @@ class BaseConfig(BaseModel):
     """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
     """Every this often a solve judges again the closures earlier solves rejected by their residual."""
+    doubt_gate_priors: bool = True
+    """Let the robust back-end reject a robot's gate prior that its closures with the others
+    contradict (a calibration far off), as it rejects a false closure. The first robot's (the
+    smallest key prefix) is kept: its gate defines the world frame."""
     warm_solves: bool = True
     """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
     the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
@@ -681,6 +685,7 @@ class BaseStationLamp:
                 held=held,
                 settled=settled,
                 recheck=full,
+                doubtful=self._doubtful_priors(graph) if self.config.doubt_gate_priors else (),
             )
         except OpenLampError as err:
             log.warning("base station solve failed: %s", err)
@@ -714,6 +719,26 @@ class BaseStationLamp:
         self.search.update_positions({k: T[:3, 3] for k, T in moved.items() if k in self.search})
         self.last_map_update = self.map.update(moved)
         return moved
+
+    def _doubtful_priors(self, graph: PoseGraph) -> list[int]:
+        """Edge ids (in ``graph``) of the gate priors the back-end may reject: all but the first robot's."""
+        if len(self.robot_names) < 2:
+            return []
+        reference = min(self.robot_names)
+        return [
+            i
+            for i in graph.edge_ids(EdgeKind.PRIOR)
+            if graph.edge(i).source == "fiducial" and key_prefix(graph.edge(i).keys[0]) != reference
+        ]
+
+    def rejected_gate_priors(self) -> dict[str, str]:
+        """Robots whose gate prior the last solve rejected, with the reason."""
+        out = {}
+        for edge_id, why in self.rejected_edges.items():
+            edge = self.graph.edge(edge_id)
+            if edge.kind == EdgeKind.PRIOR:
+                out[self._robot_of(edge.keys[0])] = why
+        return out
 
     def _landmark_estimates(self, graph: PoseGraph, ids: list[int]) -> dict[int, LandmarkEstimate]:
         """Each landmark's own estimate from the sightings the last solve did not reject."""
