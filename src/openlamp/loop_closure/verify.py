@@ -47,8 +47,11 @@ class GicpConfig(BaseModel):
     max_correction_m: float = Field(10.0, gt=0.0)
     max_correction_deg: float = Field(30.0, gt=0.0)
     """Largest move away from the initial guess (the estimate's drift can be this large, no more)."""
-    degeneracy: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction is degenerate when its share of the surface normals is below this."""
+    degeneracy: float = Field(0.10, gt=0.0, lt=1.0 / 3.0)
+    """A translation direction is degenerate when its share of the surface normals is below this.
+    At 0.05 the false closures of the smooth entrance corridor got through: their share was
+    0.047-0.052, GICP's best fit (inliers 0.91-0.95, RMS 4-5 cm) was the range-limited scene moving
+    with the sensor, 1.7-2.0 m from the truth, and the true pose fitted worse (RMS 12 cm)."""
     degenerate_sigma_m: float = Field(5.0, gt=0.0)
     """Extra standard deviation along a fully degenerate direction."""
     min_sigma_m: float = Field(0.08, gt=0.0)
