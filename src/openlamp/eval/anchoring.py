@@ -164,13 +164,14 @@ def make_anchors(
         for key in keys:
             anchors.append(Anchor(item.id, "landmark", key, np.asarray(item.xyz, float), sigma, item.xyz))
     by_robot = pose_keys(session)
-    stamped: dict[str, tuple[FloatArray, list[int]]] = {}
+    stamped: dict[str, tuple[FloatArray, list[int], FloatArray]] = {}
     for robot, keys in by_robot.items():
         with_stamp = [k for k in keys if session.graph.node(k).stamp is not None]
         if with_stamp:
             stamps = np.array([session.graph.node(k).stamp for k in with_stamp], dtype=float)
             order = np.argsort(stamps, kind="stable")
-            stamped[robot] = (stamps[order], [with_stamp[i] for i in order])
+            ordered = [with_stamp[i] for i in order]
+            stamped[robot] = (stamps[order], ordered, np.stack([_pose(session, k) for k in ordered]))
     for fix in fixes:
         name = f"{fix.robot}@{fix.stamp:.3f}"
         if fix.robot not in by_robot:
@@ -179,12 +180,11 @@ def make_anchors(
         if fix.robot not in stamped:
             rejected[f"fix for {fix.robot}: its nodes carry no stamps (a g2o file has none)"] += 1
             continue
-        stamps, keys = stamped[fix.robot]
+        stamps, keys, poses = stamped[fix.robot]
         nearest = int(np.argmin(np.abs(stamps - fix.stamp)))
         if abs(stamps[nearest] - fix.stamp) > config.fix_max_gap_s:
             rejected[f"fix for {fix.robot}: no node within {config.fix_max_gap_s} s of the stamp"] += 1
             continue
-        poses = np.stack([_pose(session, k) for k in keys])
         at_fix = lie.interpolate(stamps, poses, np.array([fix.stamp]))[0]
         node = poses[nearest]
         offset = node[:3, :3].T @ (at_fix[:3, 3] - node[:3, 3])
