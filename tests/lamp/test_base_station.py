@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import gtsam
 import numpy as np
 import pytest
 
+from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
@@ -256,3 +258,51 @@ def test_worker_processes_verify_the_same_kind_of_closures(
                 _truth_pose(mission, station, edge.keys[1]),
             )
             assert not error.is_false(), error
+
+
+def _turned_gate(
+    outputs: list[tuple[float, str, StepOutput]], robot: str, yaw_deg: float
+) -> list[tuple[float, str, StepOutput]]:
+    """The same outputs with ``robot``'s gate calibration turned by ``yaw_deg`` about its start
+    (its gate prior and every node estimate it sends; relative measurements are unchanged)."""
+    start = next(
+        pose_to_matrix(e.measurement)  # type: ignore[arg-type]
+        for _, name, out in outputs
+        for e in out.graph.edges
+        if name == robot and e.kind == EdgeKind.PRIOR
+    )
+    turn = np.eye(4)
+    turn[:3, :3] = gtsam.Rot3.Rz(np.radians(yaw_deg)).matrix()
+    W = start @ turn @ np.linalg.inv(start)
+
+    def moved(estimate: object) -> object:
+        return (
+            pose_from_matrix(W @ pose_to_matrix(estimate)) if isinstance(estimate, gtsam.Pose3) else estimate
+        )
+
+    changed = []
+    for stamp, name, out in outputs:
+        if name == robot:
+            nodes = tuple(replace(n, estimate=moved(n.estimate)) for n in out.graph.nodes)
+            edges = tuple(
+                replace(e, measurement=moved(e.measurement)) if e.kind == EdgeKind.PRIOR else e
+                for e in out.graph.edges
+            )
+            out = replace(out, graph=replace(out.graph, nodes=nodes, edges=edges))
+        changed.append((stamp, name, out))
+    return changed
+
+
+def test_a_gate_prior_the_other_robot_contradicts_is_rejected_and_reported(
+    base: BaseStationLamp, recorded: Recorded, mission: Mission
+) -> None:
+    assert base.rejected_gate_priors() == {}  # both gates right: both kept
+    station = BaseStationLamp()
+    _feed(station, _turned_gate(recorded.outputs, "bravo", 20.0))
+    rejected = station.rejected_gate_priors()
+    assert set(rejected) == {"bravo"} and "gnc threshold" in rejected["bravo"], rejected
+    t = mission.robots["bravo"].trajectory
+    fused = ate(
+        Trajectory(*station.trajectory("bravo")), Trajectory(t.stamps, t.poses), align="none", max_diff_s=0.06
+    )
+    assert fused.rmse < 0.5  # placed by the closures with alpha and the total station, not the gate
