@@ -53,7 +53,8 @@ take more than 2 minutes it is not measured, and the output says so.
 Times are CPU seconds of this process, so that other jobs on the machine skew them less; GTSAM and
 numpy run single-threaded here. Nothing is asserted.
 
-Run: .venv/bin/python benchmarks/base.py [--quick]   (--quick: 1k and 5k nodes, 4 robots)
+Run: .venv/bin/python benchmarks/base.py [--quick] [--robots 4,8] [--sizes 1000,5000,20000,50000]
+(--quick: 1k and 5k nodes, 4 robots). The tables are printed after each robot count.
 """
 
 from __future__ import annotations
@@ -1126,17 +1127,28 @@ def _ratio(numerator: float | None, denominator: float) -> str:
     return f"{value:.1f}" if value < 10 else f"{value:,.0f}"
 
 
-def main(quick: bool) -> None:
-    """Run every robot count and print the tables."""
-    sizes = [1_000, 5_000, 20_000, 50_000]
-    plan = [(4, [1_000, 5_000])] if quick else [(4, sizes), (8, sizes)]
+def _option(argv: list[str], name: str) -> list[int] | None:
+    """The comma-separated integers after ``name`` in ``argv`` (None when it is absent)."""
+    if name not in argv:
+        return None
+    try:
+        return [int(v) for v in argv[argv.index(name) + 1].split(",")]
+    except (IndexError, ValueError):
+        raise SystemExit(f"{name} needs comma-separated integers, such as {name} 4,8") from None
+
+
+def main(argv: list[str]) -> None:
+    """Run every robot count and print the tables (after each robot count, so a long run reports)."""
+    sizes = _option(argv, "--sizes") or [1_000, 5_000, 20_000, 50_000]
+    robots = _option(argv, "--robots") or [4, 8]
+    plan = [(4, [1_000, 5_000])] if "--quick" in argv else [(n, sizes) for n in robots]
     results: list[SizeResult] = []
     cpu, wall = CLOCK(), time.perf_counter()
-    for robots, sizes in plan:
-        results.extend(run_robots(robots, sizes, seed=robots))
-    print_tables(results)
+    for count, chosen in plan:
+        results.extend(run_robots(count, chosen, seed=count))
+        print_tables(results)
     console.print(f"  run: {CLOCK() - cpu:.0f} s CPU, {time.perf_counter() - wall:.0f} s wall")
 
 
 if __name__ == "__main__":
-    main("--quick" in sys.argv)
+    main(sys.argv[1:])
