@@ -27,8 +27,8 @@ from pathlib import Path
 from common import table, timed
 from openlamp.eval.evaluation import Evaluation, evaluate, odometry_only, without_closures
 from openlamp.eval.survey import survey_landmarks
-from openlamp.io.evaluation import load_run, read_truth, write_evaluation
-from openlamp.io.mission import read_ground_truth
+from openlamp.io.evaluation import load_run, write_evaluation
+from openlamp.io.mission import read_ground_truth, read_true_trajectories
 from openlamp.io.results import read_artifacts
 from openlamp.sim.slip import corridor_slip
 
@@ -105,7 +105,7 @@ def corridor_failure(output: Path | None) -> None:
 def mission(mission_folder: Path, run_folder: Path) -> None:
     """Part 3: a simulated mission's lamp run, SLAM output and dead reckoning."""
     session, _ = load_run(run_folder)
-    truth = read_truth(mission_folder)
+    truth = read_true_trajectories(mission_folder)
     gt = read_ground_truth(mission_folder)
     reported = [(i, label, xyz) for i, label, xyz, _ in read_artifacts(run_folder / "artifacts.csv")]
     dead = odometry_only(session)

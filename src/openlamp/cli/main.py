@@ -862,7 +862,8 @@ def evaluate(
     from openlamp.eval.evaluation import odometry_only as dead_reckoning
     from openlamp.eval.evaluation import without_closures
     from openlamp.io.anchors import read_fixes, read_landmarks
-    from openlamp.io.evaluation import load_run, read_truth, write_evaluation
+    from openlamp.io.evaluation import load_run, write_evaluation
+    from openlamp.io.mission import read_true_trajectories
 
     try:
         if landmarks is None and fixes is None:
@@ -878,7 +879,7 @@ def evaluate(
             session,
             read_landmarks(landmarks) if landmarks is not None else [],
             read_fixes(fixes) if fixes is not None else [],
-            read_truth(truth) if truth is not None else None,
+            read_true_trajectories(truth) if truth is not None else None,
             kfold_k,
             advice,
             AnchorConfig(sigma_m=sigma),

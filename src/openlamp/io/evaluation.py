@@ -30,7 +30,7 @@ from openlamp.io.g2o import read_g2o
 from openlamp.io.pointcloud import read_ply, write_ply
 from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import Session, read_session
-from openlamp.io.trajectory import Trajectory, read_tum, write_kitti, write_tum
+from openlamp.io.trajectory import Trajectory, write_kitti, write_tum
 
 
 def load_run(path: str | Path) -> tuple[Session, Path | None]:
@@ -54,19 +54,6 @@ def load_run(path: str | Path) -> tuple[Session, Path | None]:
             raise DataError(f"{path}: lamp evaluate needs an SE(3) graph")
         return Session(graph), None
     raise DataError(f"{path}: expected a lamp run folder, a {SESSION_FILE} or a .g2o file")
-
-
-def read_truth(folder: str | Path) -> dict[str, Trajectory]:
-    """True trajectories: every ``<robot>.tum`` in ``folder`` (a simulated mission's ground_truth)."""
-    folder = Path(folder)
-    if (folder / "ground_truth").is_dir():
-        folder = folder / "ground_truth"
-    if not folder.is_dir():
-        raise DataError(f"{folder}: no such folder of true trajectories")
-    tums = sorted(folder.glob("*.tum"))
-    if not tums:
-        raise DataError(f"{folder} holds no true trajectories (<robot>.tum)")
-    return {p.stem: read_tum(p) for p in tums}
 
 
 def _csv(header: list[str], rows: list[list[Any]]) -> str:

@@ -170,15 +170,24 @@ class GroundTruth:
     artifacts: list[tuple[str, str, FloatArray]]  # id, class, position
 
 
-def read_ground_truth(folder: str | Path) -> GroundTruth:
-    """Read the trajectories and artifacts of a mission folder's ground truth."""
+def _truth_folder(folder: str | Path) -> Path:
     folder = Path(folder)
-    if (folder / "ground_truth").is_dir():
-        folder = folder / "ground_truth"
+    return folder / "ground_truth" if (folder / "ground_truth").is_dir() else folder
+
+
+def read_true_trajectories(folder: str | Path) -> dict[str, Trajectory]:
+    """Every ``<robot>.tum`` of a ground-truth folder (or of a mission folder's ``ground_truth``)."""
+    folder = _truth_folder(folder)
     tums = sorted(folder.glob("*.tum"))
     if not tums:
         raise DataError(f"{folder} holds no ground-truth trajectories (*.tum)")
-    trajectories = {p.stem: read_tum(p) for p in tums}
+    return {p.stem: read_tum(p) for p in tums}
+
+
+def read_ground_truth(folder: str | Path) -> GroundTruth:
+    """Read the trajectories and artifacts of a mission folder's ground truth."""
+    trajectories = read_true_trajectories(folder)
+    folder = _truth_folder(folder)
     name, text = read_text(folder / "artifacts.csv", "artifact truth")
     artifacts = []
     for line, row in enumerate(csv.DictReader(io.StringIO(text)), start=2):
