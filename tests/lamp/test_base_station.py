@@ -246,8 +246,14 @@ def test_worker_processes_verify_the_same_kind_of_closures(
                 station.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
         executor.finish(next_step)
         assert executor.failed == 0 and executor.submitted == station.counters.verified
-    inline = base.closure_counts().get("accepted_inter", 0)
-    workers = station.closure_counts().get("accepted_inter", 0)
+    # The base's own closures, intra and inter: since the degeneracy test (GicpConfig.degeneracy)
+    # this corridor mission leaves one inter-robot closure, and which candidate the reclosing
+    # matrix lets through depends on when the workers' verdicts arrive.
+    def by_base(station: BaseStationLamp) -> int:
+        return sum(r.accepted and r.proposed_by.startswith("base:") for r in station.closures)
+
+    inline, workers = by_base(base), by_base(station)
+    assert inline >= 2, inline
     assert workers >= max(1, inline // 2), (workers, inline)
     for record in station.closures:
         if record.accepted and record.edge_id is not None:
