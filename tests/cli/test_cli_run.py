@@ -63,6 +63,7 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
     assert (
         0 <= summary["artifacts_within_5m"] <= min(summary["artifacts_total"], summary["artifacts_reported"])
     )
+    assert summary["artifacts_within_5m"] <= summary["artifacts_seen"] <= summary["artifacts_total"]
     assert summary["realtime_factor"] > 0 and summary["base_realtime_factor"] > summary["realtime_factor"]
     header = (out / "artifacts.csv").read_text().splitlines()[0]
     assert header == "id,class,x,y,z,sigma_m,robots,observations"

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 import openlamp.io.mission as mission_io
 from openlamp.core import lie
+from openlamp.core.messages import ArtifactDetection
 from openlamp.errors import ConfigError, DataError
 from openlamp.io.mission import (
     mission_yaml,
@@ -118,6 +119,36 @@ def test_artifact_truth_reads_back_exactly(written: tuple[Path, dict[str, int]],
         np.testing.assert_array_equal(position, artifact.position)
 
 
+def test_artifact_sightings_count_true_detections_and_read_back(rich: Mission, tmp_path: Path) -> None:
+    mission = rich
+    folder = tmp_path / "rich"
+    write_ground_truth(mission, folder / "ground_truth")
+    truth = read_ground_truth(folder)
+    assert truth.sightings == mission.sightings
+    assert set(mission.sightings) == {a.id for a in mission.artifacts}
+    # The light messages only: casting every lidar sweep of the mission would take long.
+    detections = sum(isinstance(m, ArtifactDetection) for m in mission._light)
+    assert 0 < sum(mission.sightings.values()) <= detections  # the rest are false detections
+    reach = mission.config.detector.max_range_m
+    for artifact in mission.artifacts:
+        closest = min(
+            float(np.min(np.linalg.norm(r.trajectory.positions - artifact.position, axis=1)))
+            for r in mission.robots.values()
+        )
+        if closest > reach:  # never in range: a camera cannot have seen it
+            assert mission.sightings[artifact.id] == 0, artifact.id
+    # A file written before the column existed still reads; a bad count is refused with its line.
+    truth_dir = tmp_path / "old" / "ground_truth"
+    truth_dir.mkdir(parents=True)
+    for tum in (folder / "ground_truth").glob("*.tum"):
+        (truth_dir / tum.name).write_bytes(tum.read_bytes())
+    (truth_dir / "artifacts.csv").write_text("id,class,x,y,z\na,drill,1,2,3\n")
+    assert read_ground_truth(tmp_path / "old").sightings is None
+    (truth_dir / "artifacts.csv").write_text("id,class,x,y,z,detections\na,drill,1,2,3,4\nb,gas,1,2,3,-1\n")
+    with pytest.raises(DataError, match="artifacts.csv:3"):
+        read_ground_truth(tmp_path / "old")
+
+
 def _pose(entry: dict[str, list[float]]) -> np.ndarray:
     w, x, y, z = entry["quat_wxyz"]
     T = np.eye(4)
@@ -151,8 +182,13 @@ def _rows(path: Path) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(path.read_text())))
 
 
-def test_the_other_truth_files_hold_the_mission(tmp_path: Path) -> None:
-    mission = make_mission(RICH)
+@pytest.fixture(scope="module")
+def rich() -> Mission:
+    return make_mission(RICH)
+
+
+def test_the_other_truth_files_hold_the_mission(rich: Mission, tmp_path: Path) -> None:
+    mission = rich
     assert mission.beacons and any(s.true for s in mission.seeds) and any(not s.true for s in mission.seeds)
     folder = tmp_path / "ground_truth"
     write_ground_truth(mission, folder)

@@ -613,9 +613,11 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
         line += f", {closures['false_accepted']} false accepted"
     console.print(line)
     if "artifacts_total" in summary:
+        seen = summary.get("artifacts_seen")
         console.print(
-            f"artifacts: {summary['artifacts_within_5m']} of {summary['artifacts_total']} within 5 m "
-            f"(mean error {summary['artifact_error_mean_m']:.2f} m; {summary['artifacts_reported']} reported)"
+            f"artifacts: {summary['artifacts_within_5m']} of {summary['artifacts_total']} within 5 m"
+            + ("" if seen is None else f" ({seen} were ever in a camera's view)")
+            + f" (mean error {summary['artifact_error_mean_m']:.2f} m; {summary['artifacts_reported']} reported)"
         )
     else:
         console.print(f"artifacts: {summary['artifacts_reported']} reported")

@@ -5,7 +5,7 @@ Layout of a mission folder::
     mission.yaml                 every setting; ``simulate_mission`` re-creates the mission from it
     bag/                         ROS 2 bag (rosbag2, MCAP storage), topics /<robot>/...
     ground_truth/<robot>.tum     T_world_base at 20 Hz
-    ground_truth/artifacts.csv   id,class,x,y,z
+    ground_truth/artifacts.csv   id,class,x,y,z,detections (true detections over all cameras)
     ground_truth/beacons.csv     id,robot,stamp,x,y,z
     ground_truth/calibration.yaml  per robot: true and reported start pose, calibration sigmas
     ground_truth/total_station.csv  id,x,y,z of the surveyed station
@@ -105,8 +105,11 @@ def write_ground_truth(mission: Mission, folder: str | Path) -> None:
     write_text(
         folder / "artifacts.csv",
         _csv(
-            [[a.id, a.cls, *(repr(float(v)) for v in a.position)] for a in mission.artifacts],
-            ["id", "class", "x", "y", "z"],
+            [
+                [a.id, a.cls, *(repr(float(v)) for v in a.position), mission.sightings.get(a.id, 0)]
+                for a in mission.artifacts
+            ],
+            ["id", "class", "x", "y", "z", "detections"],
         ),
     )
     write_text(
@@ -168,6 +171,8 @@ class GroundTruth:
 
     trajectories: dict[str, Trajectory]
     artifacts: list[tuple[str, str, FloatArray]]  # id, class, position
+    sightings: dict[str, int] | None = None
+    """True detections per artifact id when the folder says (a simulated mission's does)."""
 
 
 def _truth_folder(folder: str | Path) -> Path:
@@ -190,10 +195,19 @@ def read_ground_truth(folder: str | Path) -> GroundTruth:
     folder = _truth_folder(folder)
     name, text = read_text(folder / "artifacts.csv", "artifact truth")
     artifacts = []
-    for line, row in enumerate(csv.DictReader(io.StringIO(text)), start=2):
+    reader = csv.DictReader(io.StringIO(text))
+    counted = "detections" in (reader.fieldnames or [])
+    sightings: dict[str, int] = {}
+    for line, row in enumerate(reader, start=2):
         try:
             xyz = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
+            if not np.all(np.isfinite(xyz)):
+                raise ValueError
             artifacts.append((row["id"], row["class"], xyz))
+            if counted:
+                sightings[row["id"]] = int(row["detections"])
+                if sightings[row["id"]] < 0:
+                    raise ValueError
         except (KeyError, TypeError, ValueError):
-            raise DataError(f"{name}:{line}: expected id,class,x,y,z") from None
-    return GroundTruth(trajectories, artifacts)
+            raise DataError(f"{name}:{line}: expected id,class,x,y,z[,detections]") from None
+    return GroundTruth(trajectories, artifacts, sightings if counted else None)

@@ -247,6 +247,9 @@ def write_run_outputs(
         true_artifacts = [(label, xyz_) for _, label, xyz_ in truth.artifacts]
         score = score_artifacts([(a.label, a.position) for a in artifacts], true_artifacts)
         summary["artifacts_total"] = score.total
+        if truth.sightings is not None:
+            # An artifact no camera ever had in view cannot be reported by any system.
+            summary["artifacts_seen"] = sum(1 for n in truth.sightings.values() if n > 0)
         summary["artifacts_within_5m"] = score.within
         summary["artifact_error_mean_m"] = score.mean_error_m
         summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None

@@ -167,6 +167,8 @@ class Mission:
     station: FloatArray
     seeds: list[SeedTruth]
     _light: list[SensorMessage] = field(repr=False)
+    sightings: dict[str, int] = field(default_factory=dict)
+    """True detections of each artifact id, over every robot's camera frames (0: never in view)."""
 
     @property
     def start_s(self) -> float:
@@ -326,6 +328,7 @@ def simulate_mission(
     light: list[SensorMessage] = []
     robots: dict[str, RobotTruth] = {}
     seeds: list[SeedTruth] = []
+    sightings = {a.id: 0 for a in artifacts}
     for index, (name, trajectory) in enumerate(trajectories.items()):
         say(f"sensing along {name}'s route")
         calibration = calibrate_at_gate(
@@ -347,7 +350,9 @@ def simulate_mission(
             failures[source_cfg.kind] = _episodes(stream)
             light.extend(_odometry_messages(name, stream))
         light.extend(
-            _detections(world, name, trajectory, artifacts, config, _rng(config.seed, index, _CAMERA))
+            _detections(
+                world, name, trajectory, artifacts, config, _rng(config.seed, index, _CAMERA), sightings
+            )
         )
         light.extend(_uwb(world, name, trajectory, beacons, config, _rng(config.seed, index, _UWB)))
         fixes = total_station_fixes(
@@ -366,7 +371,7 @@ def simulate_mission(
         local = pose[:3, :3].T @ (beacon.position - pose[:3, 3])
         light.append(UwbDrop(beacon.robot, beacon.stamp, beacon.id, local))
     light.sort(key=lambda m: m.stamp)
-    return Mission(config, world, robots, artifacts, beacons, station, seeds, light)
+    return Mission(config, world, robots, artifacts, beacons, station, seeds, light, sightings)
 
 
 def _with_dwell(moving: Trajectory, dwell_s: float, rate_hz: float) -> Trajectory:
@@ -407,12 +412,18 @@ def _detections(
     artifacts: list[Artifact],
     config: MissionConfig,
     rng: np.random.Generator,
+    sightings: dict[str, int],
 ) -> Iterator[ArtifactDetection]:
-    """Camera frames at ``camera_rate_hz``; each detection with the covariance of its noise model."""
+    """Camera frames at ``camera_rate_hz``; each detection with the covariance of its noise model.
+
+    Every true detection is counted in ``sightings`` (by artifact id).
+    """
     stamps = np.arange(trajectory.stamps[0], trajectory.stamps[-1], 1.0 / config.camera_rate_hz)
     poses = lie.interpolate(trajectory.stamps, trajectory.poses, stamps)
     for stamp, pose in zip(stamps, poses, strict=True):
         for found in detect(world, pose, artifacts, config.detector, rng):
+            if found.truth_id is not None:
+                sightings[found.truth_id] = sightings.get(found.truth_id, 0) + 1
             yield ArtifactDetection(
                 robot,
                 float(stamp),
