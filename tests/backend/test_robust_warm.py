@@ -278,3 +278,63 @@ def test_a_right_gate_prior_is_kept_when_doubtful() -> None:
     graph, prior_b, truth = two_robots_met(0.0, 0.0)
     result = robust_optimize(copy(graph), warm=True, doubtful=[prior_b])
     assert prior_b not in result.rejected and b_error(result, truth) < 0.2
+
+
+def robots_met(wrong_robot: int, yaw_deg: float = 25.0, robots: int = 3) -> tuple[PoseGraph, list[int]]:
+    """``robots`` robots on parallel 30 m lines 2 m apart (keys 0.., 100.., 200..), each with a gate
+    prior, three true closures between every two robots, and robot ``wrong_robot``'s prior (and so
+    its dead-reckoned estimates) turned by ``yaw_deg`` about its start. Returns the graph and the
+    priors' edge ids, in robot order."""
+    information = np.diag([1e4, 1e4, 1e4, 400.0, 400.0, 400.0])
+    truth = {
+        100 * r + i: gtsam.Pose3(gtsam.Rot3(), np.array([float(i), 2.0 * r, 0.0]))
+        for r in range(robots)
+        for i in range(30)
+    }
+    wrong = gtsam.Pose3(gtsam.Rot3.Rz(np.radians(yaw_deg)), np.zeros(3))
+    graph = PoseGraph()
+    priors = []
+    for r in range(robots):
+        start = truth[100 * r]
+        reported = start.compose(wrong) if r == wrong_robot else start
+        for i in range(30):
+            graph.add_node(100 * r + i, reported.compose(start.between(truth[100 * r + i])))
+            if i:
+                step = truth[100 * r + i - 1].between(truth[100 * r + i])
+                graph.add_edge(Edge(EdgeKind.ODOMETRY, (100 * r + i - 1, 100 * r + i), step, information))
+        priors.append(graph.add_edge(Edge(EdgeKind.PRIOR, (100 * r,), reported, np.eye(6) * 1e6, source="fiducial")))
+    for r in range(robots):
+        for q in range(r + 1, robots):
+            for i in (5, 15, 25):
+                a, b = 100 * r + i, 100 * q + i
+                graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (a, b), truth[a].between(truth[b]), information))
+    return graph, [p or -1 for p in priors]
+
+
+def worst_error(result: Any, graph: PoseGraph, robot: int) -> float:
+    """Largest position error of one robot's nodes in the world frame of the right gates."""
+    return max(
+        float(np.linalg.norm(result.values.atPose3(k).translation() - [k % 100, 2.0 * (k // 100), 0.0]))
+        for k in graph.keys()
+        if k // 100 == robot
+    )
+
+
+@pytest.mark.parametrize("wrong_robot", [0, 2])
+def test_with_three_robots_the_priors_that_agree_outvote_a_wrong_one_even_the_first(wrong_robot: int) -> None:
+    graph, priors = robots_met(wrong_robot)
+    result = robust_optimize(copy(graph), warm=True, doubtful=priors)
+    assert set(result.rejected) == {priors[wrong_robot]}, result.rejected
+    for robot in range(3):
+        assert worst_error(result, graph, robot) < 0.2, robot
+    assert result.candidate_counts(graph)["accepted"] == 9  # every closure kept
+
+
+def test_the_last_doubtful_prior_is_never_pruned() -> None:
+    # Two robots whose priors are both doubtful and disagree by 25 deg: one goes, and the one left
+    # is the only measurement of the map's frame (leverage one), so leaving it out gains nothing.
+    graph, priors = robots_met(1, robots=2)
+    result = robust_optimize(copy(graph), warm=True, doubtful=priors)
+    assert len(set(priors) & set(result.rejected)) == 1
+    kept = next(p for p in priors if p not in result.rejected)
+    assert np.isfinite(result.values.atPose3(graph.edge(kept).keys[0]).translation()).all()

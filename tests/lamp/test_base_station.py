@@ -312,3 +312,40 @@ def test_a_gate_prior_the_other_robot_contradicts_is_rejected_and_reported(
         Trajectory(*station.trajectory("bravo")), Trajectory(t.stamps, t.poses), align="none", max_diff_s=0.06
     )
     assert fused.rmse < 0.5  # placed by the closures with alpha and the total station, not the gate
+
+
+THREE = MissionConfig(robots=3, duration_s=90, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+
+
+@pytest.fixture(scope="module")
+def three() -> tuple[Mission, Recorded]:
+    """A 90 s mission of three robots and every output they sent."""
+    mission = simulate_mission(THREE, procedural_tunnels(TunnelConfig(), THREE.seed))
+    outputs: list[tuple[float, str, StepOutput]] = []
+
+    def listen(name: str, out: StepOutput) -> None:
+        if len(out.graph) or out.scans:
+            outputs.append((out.pose.stamp if out.pose is not None else 0.0, name, out))
+
+    robots, _ = replay_robots(mission.messages(), listener=listen)
+    return mission, Recorded(robots, outputs)
+
+
+@pytest.mark.parametrize("robot", [None, "alpha", "charlie"])
+def test_with_three_robots_a_wrong_gate_is_outvoted_even_the_first_robots(
+    three: tuple[Mission, Recorded], robot: str | None
+) -> None:
+    mission, recorded = three
+    station = BaseStationLamp()
+    _feed(station, recorded.outputs if robot is None else _turned_gate(recorded.outputs, robot, 20.0))
+    rejected = station.rejected_gate_priors()
+    if robot is None:
+        assert rejected == {}  # every gate right (within 2 deg): all three judged, all kept
+    else:
+        assert set(rejected) == {robot} and "gnc threshold" in rejected[robot], rejected
+    for name in station.robots():
+        t = mission.robots[name].trajectory
+        fused = ate(
+            Trajectory(*station.trajectory(name)), Trajectory(t.stamps, t.poses), align="none", max_diff_s=0.06
+        )
+        assert fused.rmse < 0.5, (name, fused.rmse)

@@ -106,8 +106,11 @@ class BaseConfig(BaseModel):
     """Every this often a solve judges again the closures earlier solves rejected by their residual."""
     doubt_gate_priors: bool = True
     """Let the robust back-end reject a robot's gate prior that its closures with the others
-    contradict (a calibration far off), as it rejects a false closure. The first robot's (the
-    smallest key prefix) is kept: its gate defines the world frame."""
+    contradict (a calibration far off), as it rejects a false closure. With two robots the first
+    robot's (the smallest key prefix) is kept: one prior against one cannot say which is wrong, and
+    its gate defines the world frame. With three or more every prior is judged, so the priors that
+    agree outvote a wrong one, the first robot's too (the last prior left fixes the frame alone, so
+    the leave-one-out test never rejects it)."""
     warm_solves: bool = True
     """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
     the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
@@ -721,15 +724,15 @@ class BaseStationLamp:
         return moved
 
     def _doubtful_priors(self, graph: PoseGraph) -> list[int]:
-        """Edge ids (in ``graph``) of the gate priors the back-end may reject: all but the first robot's."""
-        if len(self.robot_names) < 2:
+        """Edge ids (in ``graph``) of the gate priors the back-end may judge (``doubt_gate_priors``)."""
+        gates = [i for i in graph.edge_ids(EdgeKind.PRIOR) if graph.edge(i).source == "fiducial"]
+        prefixes = {key_prefix(graph.edge(i).keys[0]) for i in gates}
+        if len(prefixes) < 2:
             return []
-        reference = min(self.robot_names)
-        return [
-            i
-            for i in graph.edge_ids(EdgeKind.PRIOR)
-            if graph.edge(i).source == "fiducial" and key_prefix(graph.edge(i).keys[0]) != reference
-        ]
+        if len(prefixes) >= 3:
+            return gates
+        reference = min(prefixes)
+        return [i for i in gates if key_prefix(graph.edge(i).keys[0]) != reference]
 
     def rejected_gate_priors(self) -> dict[str, str]:
         """Robots whose gate prior the last solve rejected, with the reason."""
