@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -44,6 +44,7 @@ from scipy.stats import chi2
 
 from openlamp.backend.factors import build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
+from openlamp.backend.marginals import CliqueMarginals
 from openlamp.backend.pcm import CANDIDATE_KINDS, PcmConfig, PcmResult, run_pcm
 from openlamp.backend.solvers import Progress, SolverConfig, SolveResult, lm_params, run_lm
 from openlamp.core.geometry import FloatArray
@@ -291,8 +292,8 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
     is uncertain too. TLS keeps a closure whose cost is below its threshold.
     """
     try:
-        marginals = gtsam.Marginals(solve.problem.factors, solve.values)
-    except RuntimeError:
+        joint = _joint_covariances(solve, len(edge_ids))
+    except (RuntimeError, SolverError):
         return []
     fitting = []
     for edge_id in edge_ids:
@@ -300,25 +301,46 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
         keys = list(factor.keys())
         if not all(solve.values.exists(k) for k in keys):
             continue
-        H, b = _leverage(marginals, factor, solve.values)
+        H, b = _leverage(joint, factor, solve.values)
         cost = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + H, b))
         if cost <= _tls_limit(config.gnc.inlier_probability, factor.dim()):
             fitting.append(edge_id)
     return fitting
 
 
+JointCovariance = Callable[[list[int]], FloatArray]
+"""The joint marginal covariance of some variables of a solved problem, in the order given."""
+
+_SWEEP_FROM = 64
+"""Questions from which one sweep of the Bayes tree (``CliqueMarginals``) is used instead of asking
+GTSAM's Marginals each time. A question costs from about 1 ms (near keys; the 600 s demo) to 50 ms
+(a long closure at 20 000 nodes); a sweep costs about 0.2-0.8 ms per variable (0.46 s for
+parking-garage, 1.9 s for sphere2500, where 413 questions took 8.4 s). By count, not by time, so
+that a replay stays deterministic; a full solve asks about every candidate and always sweeps."""
+
+
+def _joint_covariances(solve: SolveResult, questions: int) -> JointCovariance:
+    """How to get joint marginal covariances of ``solve``, for about ``questions`` factors."""
+    if questions >= _SWEEP_FROM:
+        return CliqueMarginals(solve.problem.factors, solve.values).joint
+    marginals = gtsam.Marginals(solve.problem.factors, solve.values)
+
+    def joint(keys: list[int]) -> FloatArray:
+        block = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        return np.asarray(np.block([[block.at(a, c) for c in keys] for a in keys]), dtype=float)
+
+    return joint
+
+
 def _leverage(
-    marginals: gtsam.Marginals, factor: gtsam.NonlinearFactor, values: gtsam.Values
+    joint: JointCovariance, factor: gtsam.NonlinearFactor, values: gtsam.Values
 ) -> tuple[FloatArray, FloatArray]:
     """A factor's leverage A P A' (symmetric) and whitened residual b at ``values``.
 
     A is its whitened Jacobian and P the joint marginal covariance of its variables.
     """
     A, b = factor.linearize(values).jacobian()
-    keys = list(factor.keys())
-    joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-    P = np.block([[joint.at(a, c) for c in keys] for a in keys])
-    H = A @ P @ A.T
+    H = A @ joint([int(k) for k in factor.keys()]) @ A.T
     return 0.5 * (H + H.T), np.asarray(b, dtype=float)
 
 
@@ -331,12 +353,12 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
     leverage near one.
     """
     try:
-        marginals = gtsam.Marginals(solve.problem.factors, solve.values)
-    except RuntimeError:
+        joint = _joint_covariances(solve, len(fresh))
+    except (RuntimeError, SolverError):
         return -1, ""
     worst, worst_ratio, why = -1, 1.0, ""
     for index, owner, limit in fresh:
-        H, b = _leverage(marginals, solve.problem.factors.at(index), solve.values)
+        H, b = _leverage(joint, solve.problem.factors.at(index), solve.values)
         leverage, axes = np.linalg.eigh(H)
         # Where the leverage is one the measurement alone fixes that direction (the only sighting of
         # a landmark): leaving it out frees the direction and costs nothing there, and the formula's
