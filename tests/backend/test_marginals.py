@@ -46,7 +46,7 @@ def loop_with_landmarks() -> PoseGraph:
         graph.add_edge(Edge(EdgeKind.ODOMETRY, (i, i + 1), poses[i].between(poses[i + 1]), information))
     graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (39, 0), poses[39].between(poses[0]), information))
     for n, where in enumerate((np.array([5.0, -2.0, 1.0]), np.array([12.0, 6.0, 0.5]))):
-        landmark = make_key("l", n)
+        landmark = make_key("L", n)
         graph.add_node(landmark, where + rng.normal(0, 0.1, 3))
         for i, pose in enumerate(poses):
             if np.linalg.norm(pose.translation() - where) < 7.0:
@@ -68,7 +68,7 @@ def test_every_factors_joint_covariance_matches_gtsam_with_landmarks() -> None:
         np.testing.assert_allclose(mine, theirs, rtol=1e-9, atol=1e-12 * np.abs(theirs).max())
     assert sizes == {6, 9, 12}  # priors, landmark sightings (pose and point), odometry and closures
     # Keys that share no clique (no factor joins them) are answered too, by GTSAM's Marginals.
-    far = [5, make_key("l", 1), 31]
+    far = [5, make_key("L", 1), 31]
     np.testing.assert_allclose(sweep.joint(far), gtsam_joint(reference, far), rtol=1e-9, atol=1e-14)
     with pytest.raises(SolverError, match="not in the problem"):
         sweep.joint([12345])
@@ -105,7 +105,7 @@ def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
     # A false sighting the graph bends for: landmark 0 seen 3 m from where it is.
     pose = graph.node(20).estimate
     graph.add_edge(
-        Edge(EdgeKind.LANDMARK, (20, make_key("l", 0)), pose.transformTo(np.array([8.0, 9.0, 0.0])), np.eye(3) * 100.0)  # type: ignore[union-attr]
+        Edge(EdgeKind.LANDMARK, (20, make_key("L", 0)), pose.transformTo(np.array([8.0, 9.0, 0.0])), np.eye(3) * 100.0)  # type: ignore[union-attr]
     )
     solve = solved(graph)
     fresh = [

@@ -14,9 +14,9 @@ from backend_support import FALSE_CLOSURES, TRUE_CLOSURES, precision_recall, wit
 from pydantic import ValidationError
 from scipy.stats import chi2
 
-from openlamp.backend.pcm import PairwiseConsistency, PcmConfig, PcmResult, run_pcm
+from openlamp.backend.pcm import KeptPcm, PairwiseConsistency, PcmConfig, PcmResult, run_pcm
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
-from openlamp.core.keys import make_key
+from openlamp.core.keys import format_key, make_key
 from openlamp.io.g2o import read_g2o
 
 GRAPHS = ["csail_single", "csail_two_robots"]
@@ -345,3 +345,40 @@ def test_pcm_rejects_the_corrupted_sighting_of_a_point_landmark_and_keeps_the_ot
         assert set(result.groups) == {"landmark u0"}
         assert result.accepted == {sightings[i] for i in SIGHTINGS if i != CORRUPTED}, test
         assert set(result.rejected) == {sightings[CORRUPTED]}
+
+
+# ---- KeptPcm --------------------------------------------------------------------------------------
+
+
+def test_kept_pcm_follows_a_growing_graph_and_starts_afresh_when_a_grouped_landmark_moves() -> None:
+    graph = PoseGraph()
+    rng = np.random.default_rng(3)
+    information = np.diag([2500.0, 2500.0, 2500.0, 100.0, 100.0, 100.0])
+    pose = gtsam.Pose3()
+    graph.add_node(0, pose)
+    landmarks = [make_key("L", 0), make_key("L", 1)]
+    for n, key in enumerate(landmarks):
+        graph.add_node(key, np.array([3.0 + 4.0 * n, 2.0, 0.0]))
+    kept = KeptPcm()
+    decisions = []
+    for i in range(1, 13):
+        step = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([1.0, 0.0, 0.0]))
+        pose = pose.compose(step)
+        graph.add_node(i, pose)
+        graph.add_edge(Edge(EdgeKind.ODOMETRY, (i - 1, i), step, information))
+        key = landmarks[i % 2]
+        seen = pose.transformTo(np.asarray(graph.estimate(key)) + rng.normal(0, 0.05, 3))
+        graph.add_edge(Edge(EdgeKind.LANDMARK, (i, key), seen, np.eye(3) * 100.0))
+        decisions.append(kept.decide(graph, graph, {}))
+    assert kept.builds == 1
+    assert decisions[-1].accepted == run_pcm(graph).accepted
+    # Two landmarks found to be one object: the kept groups cannot follow, so PCM starts afresh.
+    aliases = {landmarks[1]: landmarks[0]}
+    merged = graph.aliased(aliases)
+    decision = kept.decide(graph, merged, aliases)
+    assert kept.builds == 2 and decision.accepted == run_pcm(merged).accepted
+    assert list(decision.groups) == [f"landmark {format_key(landmarks[0])}"]
+    kept.decide(graph, merged, aliases)
+    assert kept.builds == 2  # nothing changed since
+    kept.decide(graph, merged, aliases, afresh=True)
+    assert kept.builds == 3

@@ -9,6 +9,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from openlamp.backend.pcm import run_pcm
 from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import format_key, key_prefix
@@ -349,3 +350,17 @@ def test_with_three_robots_a_wrong_gate_is_outvoted_even_the_first_robots(
             Trajectory(*station.trajectory(name)), Trajectory(t.stamps, t.poses), align="none", max_diff_s=0.06
         )
         assert fused.rmse < 0.5, (name, fused.rmse)
+
+
+def test_the_kept_pcm_decides_as_pcm_from_scratch_and_is_not_rebuilt_every_solve(
+    base: BaseStationLamp, recorded: Recorded
+) -> None:
+    fresh = BaseStationLamp(BaseConfig(incremental_pcm=False))
+    _feed(fresh, recorded.outputs)
+    assert fresh._pcm.builds == 0  # robust_optimize ran PCM afresh (run_pcm) in every solve
+    assert base.counters.solves >= 5 and 1 <= base._pcm.builds < base.counters.solves / 2
+
+    def verdicts(station: BaseStationLamp) -> list[tuple[int, int, bool]]:
+        return [(r.key, r.other_key, r.accepted) for r in station.closures]
+
+    assert verdicts(base) == verdicts(fresh)

@@ -34,6 +34,10 @@ def test_the_real_pair_is_accepted_and_lands_near_small_gicps_own_estimate(real_
         guess[:3, 3] += offset
         result = verify(target, source, guess)
         assert result.accepted, result.reason
+        # The real mine scans hold every direction: the base's refusal of degenerate scenes
+        # registers them all the same.
+        refusing = verify(target, source, guess, refuse_sigma_m=0.5)
+        np.testing.assert_array_equal(refusing.T_target_source, result.T_target_source)
         error = np.linalg.inv(reference) @ result.T_target_source
         assert np.linalg.norm(error[:3, 3]) < 0.01
         assert _angle_deg(error) < 0.2
@@ -91,3 +95,16 @@ def test_bad_scans_are_clear_errors_or_rejections() -> None:
     assert not result.accepted and result.reason == "too few points"
     with pytest.raises(DataError):
         verify(tiny, tiny, np.full((4, 4), np.nan))
+
+
+def test_a_corridor_pair_can_be_refused_without_registering_it() -> None:
+    target, source = prepare_scan(_corridor_scan(0.0)), prepare_scan(_corridor_scan(1.0))
+    guess = np.eye(4)
+    guess[0, 3] = 1.0
+    registered = verify(target, source, guess)
+    along = float(np.sqrt(registered.covariance[3, 3]))
+    refused = verify(target, source, guess, refuse_sigma_m=0.5)
+    assert not refused.accepted and refused.iterations == 0 and "not registered" in refused.reason
+    assert along >= 0.5  # the registration would have been as free along the corridor
+    kept = verify(target, source, guess, refuse_sigma_m=2 * along)  # below the bar: registered
+    assert kept.iterations > 0 and kept.accepted == registered.accepted

@@ -34,7 +34,7 @@ measured again only when a group has doubled since the last measurement.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -596,6 +596,51 @@ def _bitset(indices: NDArray[np.integer[Any]] | Sequence[int]) -> int:
     for i in indices:
         mask |= 1 << int(i)
     return mask
+
+
+class KeptPcm:
+    """One ``PairwiseConsistency`` kept between the solves of a growing graph.
+
+    Each ``decide`` hands it only the edges the graph gained since. It starts afresh when it could
+    not follow: when asked to (a periodic full solve), when the graph has fewer edges than it has
+    seen, or when a landmark whose sightings it has grouped is given another canonical key by the
+    artifact association (its sightings would belong in another group).
+    """
+
+    def __init__(self, config: PcmConfig | None = None) -> None:
+        """Keep PCM with ``config``; nothing is built until the first ``decide``."""
+        self.config = config or PcmConfig()
+        self.builds = 0
+        self._pcm: PairwiseConsistency | None = None
+        self._canonical: dict[int, int] = {}  # landmark key seen -> the key it was grouped under
+        self._edges = 0
+
+    def reset(self) -> None:
+        """Forget everything: the next ``decide`` builds PCM afresh."""
+        self._pcm, self._canonical, self._edges = None, {}, 0
+
+    def decide(
+        self, graph: PoseGraph, solved: PoseGraph, aliases: Mapping[int, int], afresh: bool = False
+    ) -> PcmResult:
+        """PCM's decision over ``solved``: ``graph`` with ``aliases`` applied (the same edge ids)."""
+        if (
+            self._pcm is None
+            or afresh
+            or len(solved.edges) < self._edges
+            or any(aliases.get(k, k) != canonical for k, canonical in self._canonical.items())
+        ):
+            self.reset()
+            self._pcm = PairwiseConsistency(solved, self.config)
+            self.builds += 1
+        # ``solved`` carries the canonical keys; ``graph`` (same ids) the original ones.
+        for edge in graph.edges[self._edges : len(solved.edges)]:
+            if edge.kind == EdgeKind.LANDMARK:
+                for key in edge.keys:
+                    if is_landmark(key):
+                        self._canonical[key] = aliases.get(key, key)
+        self._edges = len(solved.edges)
+        self._pcm.graph = solved
+        return self._pcm.update()
 
 
 def run_pcm(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:

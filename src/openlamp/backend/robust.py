@@ -110,6 +110,7 @@ def robust_optimize(
     settled: Collection[int] = (),
     recheck: bool = False,
     doubtful: Collection[int] = (),
+    pcm: PcmResult | None = None,
 ) -> RobustResult:
     """Reject false loop closures of ``graph`` by the configured mode and optimise the rest.
 
@@ -120,7 +121,9 @@ def robust_optimize(
     candidates an earlier solve accepted: a warm solve checks only their residual. ``recheck``
     lets a warm solve take back the held candidates that fit the estimate it found without them.
     ``doubtful`` are edge ids of kinds otherwise trusted (a robot's gate prior) that are judged like
-    candidates by GNC and the warm tests (PCM does not test them).
+    candidates by GNC and the warm tests (PCM does not test them). ``pcm`` is a PCM decision already
+    made over this graph's candidates (an incremental ``PairwiseConsistency`` the caller keeps);
+    without it PCM runs afresh.
     """
     config = config or RobustConfig()
     start = time.perf_counter()
@@ -131,7 +134,7 @@ def robust_optimize(
     pcm_result: PcmResult | None = None
     kept = list(candidates)
     if config.mode in ("pcm", "pcm+gnc"):
-        pcm_result = run_pcm(graph, config.pcm)
+        pcm_result = pcm if pcm is not None else run_pcm(graph, config.pcm)
         rejected.update(pcm_result.rejected)
         kept = [i for i in candidates if i not in pcm_result.rejected]
         log.info("pcm kept %d of %d candidates", len(kept), len(candidates))

@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from openlamp.backend.pcm import KeptPcm, PcmResult
 from openlamp.backend.robust import RobustConfig, RobustResult, held_verdicts, robust_optimize
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core import lie
@@ -111,6 +112,10 @@ class BaseConfig(BaseModel):
     its gate defines the world frame. With three or more every prior is judged, so the priors that
     agree outvote a wrong one, the first robot's too (the last prior left fixes the frame alone, so
     the leave-one-out test never rejects it)."""
+    incremental_pcm: bool = True
+    """Keep one PCM between solves and give it only the edges that came since (a full solve, and
+    any change of the artifact association of landmarks it has seen, start it afresh); False runs
+    PCM from scratch in every solve."""
     warm_solves: bool = True
     """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
     the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
@@ -159,6 +164,8 @@ class VerificationJob:
     """(target = other_key's scan, source = key's scan), when the job leaves the process."""
     match: PlaceMatch | None = None
     """The descriptor match that proposed it (None: the estimate did)."""
+    refuse_sigma_m: float | None = None
+    """Refuse without registering where the scene leaves a direction this free (``verify``)."""
 
 
 def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
@@ -171,6 +178,7 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
         prepare_scan(source.astype(np.float64), config),
         job.guess,
         config,
+        job.refuse_sigma_m,
     )
 
 
@@ -228,6 +236,7 @@ class BaseStationLamp:
         self.last_result: RobustResult | None = None
         self.rejected_edges: dict[int, str] = {}
         self._settled: set[int] = set()
+        self._pcm = KeptPcm(self.config.robust.pcm)
         """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
         """Edges the last solve rejected, with the reason (ids of ``graph``)."""
         self.aliases: dict[int, int] = {}
@@ -475,7 +484,7 @@ class BaseStationLamp:
         for job in self.verification_jobs(self.config.budget_per_step):
             verified += 1
             try:
-                result = self.scans.verify(job.other_key, job.key, job.guess)
+                result = self.scans.verify(job.other_key, job.key, job.guess, job.refuse_sigma_m)
             except DataError as err:  # a scan too thin to prepare: the candidate is refused
                 self.counters.rejected[f"{job.how}: {err}"] += 1
                 continue
@@ -509,7 +518,9 @@ class BaseStationLamp:
             else:
                 guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
             points = (self.scans.points(other), self.scans.points(key)) if with_points else None
-            jobs.append(VerificationJob(key, other, item.how, guess, points, item.match))
+            # take_verification would refuse a degenerate registration anyway: skip the GICP.
+            refuse = self.config.max_translation_sigma_m
+            jobs.append(VerificationJob(key, other, item.how, guess, points, item.match, refuse))
         self.counters.verified += len(jobs)
         return jobs
 
@@ -681,14 +692,16 @@ class BaseStationLamp:
             last = held_verdicts(self.rejected_edges)
             held = {i: last[g] for i, g in enumerate(ids) if g in last}
             settled = () if full else [i for i, g in enumerate(ids) if g in self._settled]
+            solved = graph.aliased(aliases) if aliases else graph
             result = robust_optimize(
-                graph.aliased(aliases) if aliases else graph,
+                solved,
                 config,
                 warm=warm,
                 held=held,
                 settled=settled,
                 recheck=full,
                 doubtful=self._doubtful_priors(graph) if self.config.doubt_gate_priors else (),
+                pcm=self._pcm_decision(solved, graph is self.graph, aliases, full),
             )
         except OpenLampError as err:
             log.warning("base station solve failed: %s", err)
@@ -722,6 +735,19 @@ class BaseStationLamp:
         self.search.update_positions({k: T[:3, 3] for k, T in moved.items() if k in self.search})
         self.last_map_update = self.map.update(moved)
         return moved
+
+    def _pcm_decision(
+        self, graph: PoseGraph, whole: bool, aliases: dict[int, int], full: bool
+    ) -> PcmResult | None:
+        """The kept PCM's decision over ``graph`` (None: robust_optimize runs PCM afresh).
+
+        Kept only while the solvable graph is the whole graph (no robot ignored, no closure
+        rejected by the operator), so that edge ids stay put; a full solve starts it afresh.
+        """
+        if not self.config.incremental_pcm or self.config.robust.mode not in ("pcm", "pcm+gnc") or not whole:
+            self._pcm.reset()
+            return None
+        return self._pcm.decide(self.graph, graph, aliases, afresh=full)
 
     def _doubtful_priors(self, graph: PoseGraph) -> list[int]:
         """Edge ids (in ``graph``) of the gate priors the back-end may judge (``doubt_gate_priors``)."""

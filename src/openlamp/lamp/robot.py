@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from openlamp.backend.pcm import KeptPcm
 from openlamp.backend.robust import RobustConfig, held_verdicts, robust_optimize
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core import lie
@@ -103,6 +104,8 @@ class RobotConfig(BaseModel):
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
+    incremental_pcm: bool = True
+    """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
     """After every solve, decide again which landmarks are one artifact (``mapping.artifacts``)."""
     association: AssociationConfig = AssociationConfig()
@@ -189,6 +192,7 @@ class RobotLamp:
         self._T_map_odom_initial = np.eye(4)
         self.rejected_edges: dict[int, str] = {}
         self._settled: set[int] = set()
+        self._pcm = KeptPcm(self.config.robust.pcm)
         """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
         self._landmarks: dict[str, list[int]] = {}  # class -> landmark keys, in the order they came
         self._labels: dict[int, str] = {}
@@ -513,8 +517,15 @@ class RobotLamp:
             graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
             held = held_verdicts(self.rejected_edges)
             # A robot's graph is small: every solve takes back the held closures that fit now.
+            kept = self.config.incremental_pcm and self.config.robust.mode in ("pcm", "pcm+gnc")
             result = robust_optimize(
-                graph, self.config.robust, warm=warm, held=held, settled=self._settled, recheck=True
+                graph,
+                self.config.robust,
+                warm=warm,
+                held=held,
+                settled=self._settled,
+                recheck=True,
+                pcm=self._pcm.decide(self.graph, graph, self.aliases) if kept else None,
             )
         except Exception as err:  # a failed solve must not stop the robot; the estimate stays
             log.warning("%s: on-board solve failed: %s", self.robot.name, err)

@@ -92,9 +92,13 @@ class ScanStore:
         self._remember(key, prepared)
         return prepared
 
-    def verify(self, target: int, source: int, T_target_source_guess: FloatArray) -> Verification:
-        """Register scan ``source`` onto scan ``target`` from a guess and give the verdict."""
-        return verify(self.prepared(target), self.prepared(source), T_target_source_guess, self.gicp)
+    def verify(
+        self, target: int, source: int, T_target_source_guess: FloatArray, refuse_sigma_m: float | None = None
+    ) -> Verification:
+        """Register scan ``source`` onto scan ``target`` from a guess and give the verdict (``verify``)."""
+        return verify(
+            self.prepared(target), self.prepared(source), T_target_source_guess, self.gicp, refuse_sigma_m
+        )
 
     def _remember(self, key: int, prepared: PreparedScan) -> None:
         self._prepared[key] = prepared

@@ -120,8 +120,15 @@ def verify(
     source: PreparedScan,
     T_target_source_guess: FloatArray,
     config: GicpConfig | None = None,
+    refuse_sigma_m: float | None = None,
 ) -> Verification:
-    """Register ``source`` onto ``target`` from the guess and decide whether it is a loop closure."""
+    """Register ``source`` onto ``target`` from the guess and decide whether it is a loop closure.
+
+    With ``refuse_sigma_m`` a pair whose surfaces, placed by the guess, already leave a translation
+    direction that uncertain is refused without registering: the share of normals depends on the
+    rotation only, which registration corrects by a few degrees, and the registered covariance
+    could only be larger (the caller would refuse it then).
+    """
     import small_gicp
 
     config = config or GicpConfig()
@@ -129,6 +136,12 @@ def verify(
     unknown = np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e6)])
     if len(target) < config.min_points or len(source) < config.min_points:
         return Verification(False, "too few points", guess, unknown, 0.0, np.inf, 0)
+    if refuse_sigma_m is not None:
+        free = _degenerate_translation(target, source, guess, config)
+        sigma = float(np.sqrt(max(float(np.linalg.eigvalsh(free).max()), 0.0)))
+        if sigma >= refuse_sigma_m:
+            why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
+            return Verification(False, why, guess, unknown, 0.0, np.inf, 0)
     result = small_gicp.align(
         target.cloud,
         source.cloud,
