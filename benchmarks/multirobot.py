@@ -15,8 +15,8 @@ other, the error of the estimated relative translation (p_b - p_a, world axes) a
 one; the RMS over all such pairs, and how many pairs. It is what an operator sees as a doubled wall
 in the fused map.
 Artifacts: the reports scored one to one against the true artifacts of the same class within 5 m
-(DARPA's radius; ``eval.mission.score_artifacts``): mean error of the matches, and matches / true
-artifacts. Without a base station each robot reports its own artifacts; the two robots' reports are
+(DARPA's radius; ``eval.mission.score_artifacts``): mean error of the matches, and matches / the
+true artifacts a camera ever saw (``Mission.sightings``) of all placed. Without a base station each robot reports its own artifacts; the two robots' reports are
 scored together (so the better of two reports of one artifact counts). Odometry-only artifacts are
 the robot's own landmark sightings placed by the odometry at each sighting's node and associated
 as the robot would (``mapping.artifacts``). Loop closures: accepted (after the robust back-end's
@@ -310,7 +310,8 @@ def row(variant: Variant, truth: dict[str, Trajectory], mission: Mission) -> lis
     cells.append(f"{rms:.2f} ({pairs})")
     score = score_artifacts(variant.reports, [(a.cls, a.position) for a in mission.artifacts])
     cells.append(f"{score.mean_error_m:.2f}" if score.within else "-")
-    cells.append(f"{score.within}/{score.total} ({score.reported} reports)")
+    seen = sum(1 for n in mission.sightings.values() if n > 0)
+    cells.append(f"{score.within}/{seen} seen of {score.total} ({score.reported} reports)")
     return cells + variant.closures
 
 

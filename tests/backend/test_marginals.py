@@ -59,6 +59,7 @@ def loop_with_landmarks() -> PoseGraph:
 def test_every_factors_joint_covariance_matches_gtsam_with_landmarks() -> None:
     solve = solved(loop_with_landmarks())
     sweep = CliqueMarginals(solve.problem.factors, solve.values)
+    asking = CliqueMarginals(solve.problem.factors, solve.values, sweep=False)
     reference = gtsam.Marginals(solve.problem.factors, solve.values)
     sizes = set()
     for i in range(solve.problem.factors.size()):
@@ -66,8 +67,9 @@ def test_every_factors_joint_covariance_matches_gtsam_with_landmarks() -> None:
         mine, theirs = sweep.joint(keys), gtsam_joint(reference, keys)
         sizes.add(mine.shape[0])
         np.testing.assert_allclose(mine, theirs, rtol=1e-9, atol=1e-12 * np.abs(theirs).max())
+        np.testing.assert_allclose(asking.joint(keys), theirs, rtol=1e-9, atol=1e-12 * np.abs(theirs).max())
     assert sizes == {6, 9, 12}  # priors, landmark sightings (pose and point), odometry and closures
-    # Keys that share no clique (no factor joins them) are answered too, by GTSAM's Marginals.
+    # Keys that share no clique (no factor joins them) are asked of the tree, as GTSAM would.
     far = [5, make_key("L", 1), 31]
     np.testing.assert_allclose(sweep.joint(far), gtsam_joint(reference, far), rtol=1e-9, atol=1e-14)
     with pytest.raises(SolverError, match="not in the problem"):

@@ -14,7 +14,9 @@ parent (the separator lies in the parent's variables)::
 
 which gives every clique the joint covariance of its frontal and separator variables. Two
 variables joined by a factor always meet in one clique: the one of whichever is eliminated first.
-A set of keys found in no single clique falls back to ``gtsam.Marginals``.
+A set of keys found in no single clique is asked of the tree, as GTSAM's Marginals would. The sweep
+costs about 0.15 ms per variable (3 s at 20 000 poses, where GTSAM took 27 ms per closure: 19 s for
+685); for a few questions on a small graph asking the tree is cheaper (``sweep=False``).
 """
 
 from __future__ import annotations
@@ -23,46 +25,53 @@ from collections.abc import Sequence
 
 import gtsam
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dtrtri
 
 from openlamp.core.geometry import FloatArray
 from openlamp.errors import SolverError
 
 
 class CliqueMarginals:
-    """Joint marginal covariances of the variables of one linearised problem, clique by clique."""
+    """Joint marginal covariances of the variables of one linearised problem, from one Bayes tree."""
 
-    def __init__(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        """Linearise ``factors`` at ``values``, eliminate, and sweep the tree; SolverError if singular."""
-        self._factors, self._values = factors, values
-        self._fallback: gtsam.Marginals | None = None
+    def __init__(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, sweep: bool = True) -> None:
+        """Linearise ``factors`` at ``values`` and eliminate; SolverError if singular.
+
+        With ``sweep`` the tree is swept at the first question and every question after it is a
+        lookup; without, each question walks the tree as GTSAM's Marginals does (cheaper for a few
+        questions).
+        """
         zero = values.zeroVectors()
         self._dim = {int(k): int(np.asarray(zero.at(k)).size) for k in values.keys()}
         try:
-            tree = factors.linearize(values).eliminateMultifrontal()
+            self._tree = factors.linearize(values).eliminateMultifrontal()
         except RuntimeError as err:
             raise SolverError(f"the problem cannot be eliminated: {err}") from None
+        self._swept = not sweep  # nothing to do: every question asks the tree
         self._home: dict[int, int] = {}  # key -> id of the clique where it is frontal
         self._offset: dict[int, dict[int, int]] = {}  # clique id -> key -> row in its joint
         self._joint: dict[int, FloatArray] = {}
-        for cid, clique, parent in self._cliques(tree):
-            self._sweep(cid, clique, parent)
 
     def joint(self, keys: Sequence[int]) -> FloatArray:
         """The joint covariance of ``keys`` in that order (tangent spaces, GTSAM's ordering)."""
         keys = [int(k) for k in keys]
+        missing = [k for k in keys if k not in self._dim]
+        if missing:
+            raise SolverError(f"variable {missing[0]} is not in the problem")
+        if not self._swept:
+            for cid, clique, parent in self._cliques(self._tree):
+                self._sweep(cid, clique, parent)
+            self._swept = True
         for key in keys:
-            cid = self._home.get(key)
-            if cid is None:
-                raise SolverError(f"variable {key} is not in the problem")
-            offsets = self._offset[cid]
+            offsets = self._offset.get(self._home.get(key, -1), {})
             if all(k in offsets for k in keys):
                 rows = np.concatenate([np.arange(offsets[k], offsets[k] + self._dim[k]) for k in keys])
-                return np.asarray(self._joint[cid][np.ix_(rows, rows)], dtype=float)
-        if self._fallback is None:
-            self._fallback = gtsam.Marginals(self._factors, self._values)
-        joint = self._fallback.jointMarginalCovariance(gtsam.KeyVector(keys))
-        return np.asarray(np.block([[joint.at(a, b) for b in keys] for a in keys]), dtype=float)
+                return np.asarray(self._joint[self._home[key]][np.ix_(rows, rows)], dtype=float)
+        try:
+            block = self._tree.jointMarginalCovariance(keys)
+        except RuntimeError as err:
+            raise SolverError(f"no joint marginal of {keys}: {err}") from None
+        return np.asarray(np.block([[block.at(a, b) for b in keys] for a in keys]), dtype=float)
 
     def _cliques(
         self, tree: gtsam.GaussianBayesTree
@@ -100,7 +109,10 @@ class CliqueMarginals:
             offsets[key] = rows
             rows += self._dim[key]
         self._offset[cid] = offsets
-        R_inv = solve_triangular(R, np.eye(frontal_dim), lower=False)
+        # LAPACK's triangular inverse: scipy's solve_triangular costs 40 times more on a 6 x 6.
+        R_inv, info = dtrtri(R, lower=0)
+        if info != 0:
+            raise SolverError(f"a singular conditional on variable {cid} (its information is lost)")
         own = R_inv @ R_inv.T
         if S.shape[1] == 0 or parent is None:
             self._joint[cid] = 0.5 * (own + own.T)

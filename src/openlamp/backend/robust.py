@@ -314,25 +314,18 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
 JointCovariance = Callable[[list[int]], FloatArray]
 """The joint marginal covariance of some variables of a solved problem, in the order given."""
 
-_SWEEP_FROM = 64
-"""Questions from which one sweep of the Bayes tree (``CliqueMarginals``) is used instead of asking
-GTSAM's Marginals each time. A question costs from about 1 ms (near keys; the 600 s demo) to 50 ms
-(a long closure at 20 000 nodes); a sweep costs about 0.2-0.8 ms per variable (0.46 s for
-parking-garage, 1.9 s for sphere2500, where 413 questions took 8.4 s). By count, not by time, so
-that a replay stays deterministic; a full solve asks about every candidate and always sweeps."""
+_SWEEP_FROM = 2.5e6
+"""Questions times variables from which one sweep of the Bayes tree (``CliqueMarginals``) answers
+them all instead of asking the tree each time. Measured on 4-robot grid graphs: at 5000 poses and
+84 closures the sweep took 0.63 s and asking 0.05 s; at 20 000 poses and 685 closures 3.0 s against
+19 s (a question's cost grows faster than the graph). By count, not by time, so that a replay stays
+deterministic; a full solve asks about every candidate."""
 
 
 def _joint_covariances(solve: SolveResult, questions: int) -> JointCovariance:
     """How to get joint marginal covariances of ``solve``, for about ``questions`` factors."""
-    if questions >= _SWEEP_FROM:
-        return CliqueMarginals(solve.problem.factors, solve.values).joint
-    marginals = gtsam.Marginals(solve.problem.factors, solve.values)
-
-    def joint(keys: list[int]) -> FloatArray:
-        block = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-        return np.asarray(np.block([[block.at(a, c) for c in keys] for a in keys]), dtype=float)
-
-    return joint
+    sweep = questions * solve.values.size() >= _SWEEP_FROM
+    return CliqueMarginals(solve.problem.factors, solve.values, sweep=sweep).joint
 
 
 def _leverage(

@@ -165,7 +165,8 @@ class VerificationJob:
     match: PlaceMatch | None = None
     """The descriptor match that proposed it (None: the estimate did)."""
     refuse_sigma_m: float | None = None
-    """Refuse without registering where the scene leaves a direction this free (``verify``)."""
+    """Refuse a registration that leaves a direction this free (``verify``); None for a manual
+    closure, where the operator's word stands and the closure keeps its stretched covariance."""
 
 
 def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
@@ -518,7 +519,6 @@ class BaseStationLamp:
             else:
                 guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
             points = (self.scans.points(other), self.scans.points(key)) if with_points else None
-            # take_verification would refuse a degenerate registration anyway: skip the GICP.
             refuse = self.config.max_translation_sigma_m
             jobs.append(VerificationJob(key, other, item.how, guess, points, item.match, refuse))
         self.counters.verified += len(jobs)
@@ -531,14 +531,6 @@ class BaseStationLamp:
             self.counters.rejected[f"{how}: a verified node is no longer in the graph"] += 1
             return False
         accepted, reason = result.accepted, result.reason
-        # The operator's word stands: a manual closure keeps its stretched covariance instead.
-        if accepted and how != "manual":
-            # Where the scans leave a direction free (a smooth corridor) GICP keeps the guess along
-            # it, which can be a metre or more off: the closure says nothing there that the
-            # odometry does not say better, so it is not added at all.
-            sigma = float(np.sqrt(np.linalg.eigvalsh(result.covariance[3:, 3:]).max()))
-            if sigma > self.config.max_translation_sigma_m:
-                accepted, reason = False, f"degenerate registration (sigma {sigma:.1f} m along the scene)"
         record = ClosureRecord(key, other, closure_kind(key, other), how, accepted, reason)
         record.stamp = self._now if np.isfinite(self._now) else 0.0
         if not accepted:

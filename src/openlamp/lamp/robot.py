@@ -104,6 +104,11 @@ class RobotConfig(BaseModel):
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
+    max_translation_sigma_m: float | None = Field(0.5, gt=0.0)
+    """A registration that leaves a translation direction this uncertain (a featureless corridor)
+    is not a loop closure, as at the base station (``verify(refuse_sigma_m=...)``); None adds it
+    with its stretched covariance. In a 420 s two-robot mission such a closure was 1.9 m off along
+    the corridor (within its own 3.7 m sigma there, but false by the 1 m rule)."""
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
@@ -482,7 +487,7 @@ class RobotLamp:
         T_map_a = self._pose(key)
         T_map_b = self._pose(other)
         guess = lie.inverse(T_map_b[None])[0] @ T_map_a  # T_other_key
-        result = self.scans.verify(other, key, guess)
+        result = self.scans.verify(other, key, guess, self.config.max_translation_sigma_m)
         record = LoopClosureRecord(key, other, how, result.accepted, result.reason)
         self.loop_closures.append(record)
         if not result.accepted:

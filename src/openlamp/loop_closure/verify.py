@@ -124,10 +124,11 @@ def verify(
 ) -> Verification:
     """Register ``source`` onto ``target`` from the guess and decide whether it is a loop closure.
 
-    With ``refuse_sigma_m`` a pair whose surfaces, placed by the guess, already leave a translation
-    direction that uncertain is refused without registering: the share of normals depends on the
-    rotation only, which registration corrects by a few degrees, and the registered covariance
-    could only be larger (the caller would refuse it then).
+    With ``refuse_sigma_m`` a registration that leaves a translation direction more uncertain than
+    that (a smooth corridor, where GICP keeps the guess along it and can be a metre or more off) is
+    refused. A pair whose surfaces, placed by the guess, already leave a direction that free is
+    refused without registering: the share of normals depends on the rotation only, which
+    registration corrects by a few degrees, and the registered covariance could only be larger.
     """
     import small_gicp
 
@@ -137,8 +138,7 @@ def verify(
     if len(target) < config.min_points or len(source) < config.min_points:
         return Verification(False, "too few points", guess, unknown, 0.0, np.inf, 0)
     if refuse_sigma_m is not None:
-        free = _degenerate_translation(target, source, guess, config)
-        sigma = float(np.sqrt(max(float(np.linalg.eigvalsh(free).max()), 0.0)))
+        sigma = _largest_sigma(_degenerate_translation(target, source, guess, config))
         if sigma >= refuse_sigma_m:
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
             return Verification(False, why, guess, unknown, 0.0, np.inf, 0)
@@ -170,9 +170,16 @@ def verify(
         reason = f"inlier RMS {rms:.3f} m > {config.max_rms_m:.3f} m"
     elif moved > config.max_correction_m or turned > config.max_correction_deg:
         reason = f"moved {moved:.1f} m / {turned:.1f} deg from the guess"
+    elif refuse_sigma_m is not None and (sigma := _largest_sigma(covariance[3:, 3:])) > refuse_sigma_m:
+        reason = f"degenerate registration (sigma {sigma:.1f} m along the scene)"
     else:
         reason = "accepted"
     return Verification(reason == "accepted", reason, T, covariance, ratio, rms, int(result.iterations))
+
+
+def _largest_sigma(covariance: FloatArray) -> float:
+    """The standard deviation along the covariance's most uncertain direction."""
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(covariance).max()), 0.0)))
 
 
 def _inliers(target: PreparedScan, source: PreparedScan, T: FloatArray, max_m: float) -> tuple[float, float]:
