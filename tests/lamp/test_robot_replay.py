@@ -22,7 +22,7 @@ from openlamp.eval.metrics import ate
 from openlamp.io.mission import write_mission
 from openlamp.io.ros import read_bag
 from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.robot import RobotLamp
+from openlamp.lamp.robot import RobotConfig, RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
@@ -166,3 +166,21 @@ def test_bad_messages_are_counted_and_change_nothing(mission: Mission) -> None:
     assert len(noisy.graph) == len(good.graph)
     a, b = noisy.node_trajectory()[1], good.node_trajectory()[1]
     np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
+    replayed: RobotLamp, bag: Path
+) -> None:
+    def widest(robot: RobotLamp) -> float:
+        """The largest translation sigma of any accepted closure edge."""
+        sigmas = [0.0]
+        for record in robot.loop_closures:
+            if record.accepted and record.edge_id is not None:
+                covariance = np.linalg.inv(robot.graph.edge(record.edge_id).information)
+                sigmas.append(float(np.sqrt(np.linalg.eigvalsh(covariance[3:, 3:]).max())))
+        return max(sigmas)
+
+    nodes, _ = replay_robots(read_bag(bag), config=RobotConfig(max_translation_sigma_m=0.5))
+    strict = nodes["alpha"]
+    assert widest(strict) <= 0.5 < widest(replayed)  # the default keeps a stretchy corridor closure
+    assert any("degenerate" in r.reason for r in strict.loop_closures if not r.accepted)

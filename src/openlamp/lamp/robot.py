@@ -104,11 +104,14 @@ class RobotConfig(BaseModel):
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
-    max_translation_sigma_m: float | None = Field(0.5, gt=0.0)
-    """A registration that leaves a translation direction this uncertain (a featureless corridor)
-    is not a loop closure, as at the base station (``verify(refuse_sigma_m=...)``); None adds it
-    with its stretched covariance. In a 420 s two-robot mission such a closure was 1.9 m off along
-    the corridor (within its own 3.7 m sigma there, but false by the 1 m rule)."""
+    max_translation_sigma_m: float | None = Field(None, gt=0.0)
+    """Refuse a registration that leaves a translation direction this uncertain (a featureless
+    corridor), as the base station does (``verify(refuse_sigma_m=...)``); None (the default) adds
+    it with its stretched covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
+    such a closure was 1.9 m off along the corridor (false by the 1 m rule, though within its own
+    3.7 m sigma there). Refusing at 0.5 m removed it, but a refused candidate does not hold the next
+    ones back as an accepted one does: the robots tried 636 registrations instead of 156, took 64 %
+    longer, and the base station's ATE grew from 3.3 to 4.4 m."""
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
