@@ -16,10 +16,11 @@ one; the RMS over all such pairs, and how many pairs. It is what an operator see
 in the fused map.
 Artifacts: the reports scored one to one against the true artifacts of the same class within 5 m
 (DARPA's radius; ``eval.mission.score_artifacts``): mean error of the matches, and matches / the
-true artifacts a camera ever saw (``Mission.sightings``) of all placed. Without a base station each robot reports its own artifacts; the two robots' reports are
-scored together (so the better of two reports of one artifact counts). Odometry-only artifacts are
-the robot's own landmark sightings placed by the odometry at each sighting's node and associated
-as the robot would (``mapping.artifacts``). Loop closures: accepted (after the robust back-end's
+true artifacts a camera ever saw (``Mission.sightings``) of all placed. Without a base station each
+robot reports its own artifacts; the two robots' reports are scored together (so the better of two
+reports of one artifact counts). Odometry-only artifacts are the robot's own landmark sightings
+placed by the odometry at each sighting's node and associated as the robot would
+(``mapping.artifacts``). Loop closures: accepted (after the robust back-end's
 latest verdict) / verified, inter-robot by proposer, and the accepted ones that are false against
 the truth (off by more than 1 m or 5 deg): how many join two robots, and how many join a node that
 lies in the featureless entrance corridor (where a registration can slide along the walls).

@@ -12,7 +12,7 @@ import pytest
 from openlamp.backend import robust
 from openlamp.backend.factors import build_problem
 from openlamp.backend.marginals import CliqueMarginals
-from openlamp.backend.solvers import SolveResult, SolverConfig, run_lm
+from openlamp.backend.solvers import SolverConfig, SolveResult, run_lm
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import make_key
 from openlamp.errors import SolverError
@@ -107,7 +107,12 @@ def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
     # A false sighting the graph bends for: landmark 0 seen 3 m from where it is.
     pose = graph.node(20).estimate
     graph.add_edge(
-        Edge(EdgeKind.LANDMARK, (20, make_key("L", 0)), pose.transformTo(np.array([8.0, 9.0, 0.0])), np.eye(3) * 100.0)  # type: ignore[union-attr]
+        Edge(
+            EdgeKind.LANDMARK,
+            (20, make_key("L", 0)),
+            pose.transformTo(np.array([8.0, 9.0, 0.0])),
+            np.eye(3) * 100.0,
+        )  # type: ignore[union-attr]
     )
     solve = solved(graph)
     fresh = [

@@ -302,7 +302,9 @@ def robots_met(wrong_robot: int, yaw_deg: float = 25.0, robots: int = 3) -> tupl
             if i:
                 step = truth[100 * r + i - 1].between(truth[100 * r + i])
                 graph.add_edge(Edge(EdgeKind.ODOMETRY, (100 * r + i - 1, 100 * r + i), step, information))
-        priors.append(graph.add_edge(Edge(EdgeKind.PRIOR, (100 * r,), reported, np.eye(6) * 1e6, source="fiducial")))
+        priors.append(
+            graph.add_edge(Edge(EdgeKind.PRIOR, (100 * r,), reported, np.eye(6) * 1e6, source="fiducial"))
+        )
     for r in range(robots):
         for q in range(r + 1, robots):
             for i in (5, 15, 25):

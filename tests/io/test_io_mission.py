@@ -144,8 +144,9 @@ def test_artifact_sightings_count_true_detections_and_read_back(rich: Mission, t
         (truth_dir / tum.name).write_bytes(tum.read_bytes())
     (truth_dir / "artifacts.csv").write_text("id,class,x,y,z\na,drill,1,2,3\n")
     assert read_ground_truth(tmp_path / "old").sightings is None
-    (truth_dir / "artifacts.csv").write_text("id,class,x,y,z,detections\na,drill,1,2,3,4\nb,gas,1,2,3,-1\n")
-    with pytest.raises(DataError, match="artifacts.csv:3"):
+    bad = "id,class,x,y,z,detections\na,drill,1,2,3,4\nb,gas,1,2,3,-1\n"
+    (truth_dir / "artifacts.csv").write_text(bad)
+    with pytest.raises(DataError, match=r"artifacts\.csv:3"):
         read_ground_truth(tmp_path / "old")
 
 

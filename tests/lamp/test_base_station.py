@@ -9,7 +9,6 @@ import gtsam
 import numpy as np
 import pytest
 
-from openlamp.backend.pcm import run_pcm
 from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import format_key, key_prefix
@@ -247,6 +246,7 @@ def test_worker_processes_verify_the_same_kind_of_closures(
                 station.handle_scan(scan.robot, scan.key, scan.stamp, scan.points)
         executor.finish(next_step)
         assert executor.failed == 0 and executor.submitted == station.counters.verified
+
     # The base's own closures, intra and inter: since the degeneracy test (GicpConfig.degeneracy)
     # this corridor mission leaves one inter-robot closure, and which candidate the reclosing
     # matrix lets through depends on when the workers' verdicts arrive.
@@ -347,7 +347,10 @@ def test_with_three_robots_a_wrong_gate_is_outvoted_even_the_first_robots(
     for name in station.robots():
         t = mission.robots[name].trajectory
         fused = ate(
-            Trajectory(*station.trajectory(name)), Trajectory(t.stamps, t.poses), align="none", max_diff_s=0.06
+            Trajectory(*station.trajectory(name)),
+            Trajectory(t.stamps, t.poses),
+            align="none",
+            max_diff_s=0.06,
         )
         assert fused.rmse < 0.5, (name, fused.rmse)
 

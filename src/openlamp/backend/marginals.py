@@ -86,7 +86,9 @@ class CliqueMarginals:
             if cid not in cliques:
                 cliques[cid] = clique
                 up = clique.parent()
-                parent[cid] = None if clique.isRoot() or up is None else int(up.conditional().firstFrontalKey())
+                parent[cid] = (
+                    None if clique.isRoot() or up is None else int(up.conditional().firstFrontalKey())
+                )
         depth: dict[int, int] = {}
         for cid in cliques:
             path = []

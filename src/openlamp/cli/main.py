@@ -617,7 +617,8 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
         console.print(
             f"artifacts: {summary['artifacts_within_5m']} of {summary['artifacts_total']} within 5 m"
             + ("" if seen is None else f", of the {seen} a camera ever saw")
-            + f"; mean error {summary['artifact_error_mean_m']:.2f} m; {summary['artifacts_reported']} reported"
+            + f"; mean error {summary['artifact_error_mean_m']:.2f} m"
+            + f"; {summary['artifacts_reported']} reported"
         )
     else:
         console.print(f"artifacts: {summary['artifacts_reported']} reported")
