@@ -47,7 +47,7 @@ class CliqueMarginals:
             self._tree = factors.linearize(values).eliminateMultifrontal()
         except RuntimeError as err:
             raise SolverError(f"the problem cannot be eliminated: {err}") from None
-        self._swept = not sweep  # nothing to do: every question asks the tree
+        self._sweep_due = sweep  # False: every question is asked of the tree
         self._home: dict[int, int] = {}  # key -> id of the clique where it is frontal
         self._offset: dict[int, dict[int, int]] = {}  # clique id -> key -> row in its joint
         self._joint: dict[int, FloatArray] = {}
@@ -58,10 +58,10 @@ class CliqueMarginals:
         missing = [k for k in keys if k not in self._dim]
         if missing:
             raise SolverError(f"variable {missing[0]} is not in the problem")
-        if not self._swept:
+        if self._sweep_due:
             for cid, clique, parent in self._cliques(self._tree):
                 self._sweep(cid, clique, parent)
-            self._swept = True
+            self._sweep_due = False
         for key in keys:
             offsets = self._offset.get(self._home.get(key, -1), {})
             if all(k in offsets for k in keys):

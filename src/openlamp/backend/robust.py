@@ -80,6 +80,11 @@ class RobustConfig(BaseModel):
     warm_max_prunes: int = Field(10, ge=0)
     """A warm ``pcm+gnc`` solve rejects at most this many candidates by their residual, then runs GNC."""
 
+    @property
+    def uses_pcm(self) -> bool:
+        """Whether the mode runs PCM (and so can take a decision made by a kept one)."""
+        return self.mode in ("pcm", "pcm+gnc")
+
 
 @dataclass(frozen=True)
 class RobustResult:
@@ -133,7 +138,7 @@ def robust_optimize(
     rejected: dict[int, str] = {}
     pcm_result: PcmResult | None = None
     kept = list(candidates)
-    if config.mode in ("pcm", "pcm+gnc"):
+    if config.uses_pcm:
         pcm_result = pcm if pcm is not None else run_pcm(graph, config.pcm)
         rejected.update(pcm_result.rejected)
         kept = [i for i in candidates if i not in pcm_result.rejected]
@@ -296,7 +301,7 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
     """
     try:
         joint = _joint_covariances(solve, len(edge_ids))
-    except (RuntimeError, SolverError):
+    except SolverError:
         return []
     fitting = []
     for edge_id in edge_ids:
@@ -351,7 +356,7 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
     """
     try:
         joint = _joint_covariances(solve, len(fresh))
-    except (RuntimeError, SolverError):
+    except SolverError:
         return -1, ""
     worst, worst_ratio, why = -1, 1.0, ""
     for index, owner, limit in fresh:

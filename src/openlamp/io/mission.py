@@ -205,9 +205,10 @@ def read_ground_truth(folder: str | Path) -> GroundTruth:
                 raise ValueError
             artifacts.append((row["id"], row["class"], xyz))
             if counted:
-                sightings[row["id"]] = int(row["detections"])
-                if sightings[row["id"]] < 0:
+                count = int(row["detections"])
+                if count < 0:
                     raise ValueError
+                sightings[row["id"]] = count
         except (KeyError, TypeError, ValueError):
             raise DataError(f"{name}:{line}: expected id,class,x,y,z[,detections]") from None
     return GroundTruth(trajectories, artifacts, sightings if counted else None)

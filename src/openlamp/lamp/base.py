@@ -739,7 +739,7 @@ class BaseStationLamp:
         Kept only while the solvable graph is the whole graph (no robot ignored, no closure
         rejected by the operator), so that edge ids stay put; a full solve starts it afresh.
         """
-        if not self.config.incremental_pcm or self.config.robust.mode not in ("pcm", "pcm+gnc") or not whole:
+        if not (self.config.incremental_pcm and self.config.robust.uses_pcm and whole):
             self._pcm.reset()
             return None
         return self._pcm.decide(self.graph, graph, aliases, afresh=full)

@@ -525,7 +525,7 @@ class RobotLamp:
             graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
             held = held_verdicts(self.rejected_edges)
             # A robot's graph is small: every solve takes back the held closures that fit now.
-            kept = self.config.incremental_pcm and self.config.robust.mode in ("pcm", "pcm+gnc")
+            kept = self.config.incremental_pcm and self.config.robust.uses_pcm
             result = robust_optimize(
                 graph,
                 self.config.robust,

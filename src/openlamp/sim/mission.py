@@ -416,14 +416,14 @@ def _detections(
 ) -> Iterator[ArtifactDetection]:
     """Camera frames at ``camera_rate_hz``; each detection with the covariance of its noise model.
 
-    Every true detection is counted in ``sightings`` (by artifact id).
+    Every true detection is counted in ``sightings``, which holds every artifact id.
     """
     stamps = np.arange(trajectory.stamps[0], trajectory.stamps[-1], 1.0 / config.camera_rate_hz)
     poses = lie.interpolate(trajectory.stamps, trajectory.poses, stamps)
     for stamp, pose in zip(stamps, poses, strict=True):
         for found in detect(world, pose, artifacts, config.detector, rng):
             if found.truth_id is not None:
-                sightings[found.truth_id] = sightings.get(found.truth_id, 0) + 1
+                sightings[found.truth_id] += 1
             yield ArtifactDetection(
                 robot,
                 float(stamp),
