@@ -232,13 +232,14 @@ class TimedBase(BaseStationLamp):
         super().__init__(config)
         self.meter = meter
         self.scans = self.timed_scans = TimedStore(meter, self.config.gicp, self.config.prepared_cache)
-        self.map = self.timed_map = TimedMap(meter, self.config.map)
+        self._map = self.timed_map = TimedMap(meter, self.config.map)
         self.search = TimedSearch(meter, self.config.search)
 
     def solve(self, full: bool | None = None) -> dict[int, FloatArray]:
-        """Solve and time it (the map update inside is timed on its own too)."""
+        """Solve and publish the map, as LAMP does after every solve; time both (and the map update alone)."""
         start = CLOCK()
         out = super().solve(full)
+        self.map  # noqa: B018 -- reading the map brings it up to the solve's poses
         self.meter.add("solve", CLOCK() - start)
         return out
 

@@ -16,7 +16,7 @@ from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorComma
 from openlamp.eval.metrics import ate
 from openlamp.eval.mission import closure_error, truth_at
 from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.base import BaseConfig, BaseStationLamp
+from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
 from openlamp.lamp.robot import RobotLamp, StepOutput
 from openlamp.mapping.voxel_map import render_full
 from openlamp.runtime.replay import replay_robots
@@ -121,6 +121,43 @@ def test_the_fused_trajectories_are_no_worse_than_odometry(
         odometry = ate(Trajectory(*robot.odometry_trajectory()), truth, align="none", max_diff_s=0.06).rmse
         assert fused <= odometry + 0.05, (name, fused, odometry)
         assert fused < 1.5, (name, fused)
+
+
+def test_the_map_follows_the_solves_when_read_and_costs_less_read_once(recorded: Recorded) -> None:
+    eager = BaseStationLamp()
+    rendered = 0
+
+    def publish() -> None:
+        """Read the map, as a publisher would, and count what that re-rendered."""
+        nonlocal rendered
+        before = eager.last_map_update
+        eager.map  # noqa: B018 -- reading brings the map up to the last solve
+        if eager.last_map_update is not None and eager.last_map_update is not before:
+            rendered += eager.last_map_update.rendered
+
+    step = eager.step
+
+    def step_and_publish(now: float) -> BaseOutput:
+        out = step(now)
+        publish()
+        return out
+
+    eager.step = step_and_publish  # type: ignore[method-assign]
+    _feed(eager, recorded.outputs)
+    publish()  # after the last solve, in ``finish``
+    lazy = BaseStationLamp()
+    _feed(lazy, recorded.outputs)
+    assert lazy.last_map_update is None  # nobody read the map: no solve re-rendered anything
+    xyz, _, _ = lazy.map.points()
+    assert lazy.last_map_update is not None
+    # Each node re-rendered at most once, however many solves moved it.
+    assert 0 < lazy.last_map_update.rendered <= len(lazy.pose_keys()) < rendered
+    assert len(lazy.graph.edges) == len(eager.graph.edges)
+    for key in lazy.pose_keys():  # every node drawn within the re-render threshold of its estimate
+        shift = lazy.map.rendered_pose(key)[:3, 3] - lazy.pose_or_none(key)[:3, 3]  # type: ignore[index]
+        assert np.linalg.norm(shift) <= lazy.map.config.moved_translation_m + 1e-9
+    reference, _, _ = eager.map.points()
+    assert abs(len(xyz) - len(reference)) < 0.02 * len(reference)
 
 
 def test_the_incremental_map_matches_a_full_render(base: BaseStationLamp) -> None:

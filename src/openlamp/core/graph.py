@@ -7,6 +7,7 @@ the update of estimates from a solver result. It does no optimisation and no I/O
 
 from __future__ import annotations
 
+import bisect
 import logging
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -148,6 +149,9 @@ class PoseGraph:
         self._nodes: dict[int, _Slot] = {}
         self._edges: list[Edge] = []
         self._edge_versions: list[int] = []
+        self._node_versions: list[int] = []
+        self._node_order: list[int] = []
+        """Node keys in the order they came (their versions ascend), so a diff reads a suffix."""
         self._by_identity: dict[tuple[EdgeKind, tuple[int, ...], int], int] = {}
         self._version = 0
         self._pose_dim: int | None = None
@@ -233,6 +237,8 @@ class PoseGraph:
                 raise GraphError(f"node {format_key(key)} is SE({dim}) but the graph is SE({self._pose_dim})")
         self._version += 1
         self._nodes[key] = _Slot(node, self._version)
+        self._node_versions.append(self._version)
+        self._node_order.append(key)
         return True
 
     def add_edge(self, edge: Edge) -> int | None:
@@ -283,9 +289,11 @@ class PoseGraph:
     # ---- increments -------------------------------------------------------------------------------
     def diff(self, since: int = 0) -> IncrementalGraph:
         """Return the nodes and edges added after version ``since`` (all of them for 0)."""
-        nodes = tuple(slot.node for slot in self._nodes.values() if slot.version > since)
-        # Edge versions increase with position, so the new ones form a suffix.
-        start = int(np.searchsorted(np.asarray(self._edge_versions, dtype=np.int64), since, side="right"))
+        # Versions increase with position, so the new nodes and edges are suffixes: a robot asks for
+        # its diff every step, and a scan of every node had cost 5 % of its time.
+        first = bisect.bisect_right(self._node_versions, since)
+        nodes = tuple(self._nodes[key].node for key in self._node_order[first:])
+        start = bisect.bisect_right(self._edge_versions, since)
         return IncrementalGraph(since, self._version, nodes, tuple(self._edges[start:]))
 
     def merge(self, increment: IncrementalGraph | PoseGraph) -> MergeReport:
@@ -398,6 +406,8 @@ class PoseGraph:
             if key not in aliases:
                 copy._version += 1
                 copy._nodes[key] = _Slot(slot.node, copy._version)
+                copy._node_versions.append(copy._version)
+                copy._node_order.append(key)
         for edge in self._edges:
             keys = tuple(aliases.get(k, k) for k in edge.keys)
             if len(keys) == 2 and keys[0] == keys[1]:

@@ -14,6 +14,7 @@ drift it adds), not of the absolute pose, which grows without bound and says not
 from __future__ import annotations
 
 import logging
+import math
 import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -26,7 +27,6 @@ from typing import Any
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
-from openlamp.core.lie import quaternion_to_rotation
 from openlamp.core.messages import (
     ODOMETRY_SOURCES,
     ArtifactDetection,
@@ -471,14 +471,24 @@ def _cdr_skip_string(body: bytes | memoryview, pos: int) -> int:
 
 def _pose_from(values: FloatArray) -> FloatArray:
     """A 4x4 pose from ROS's position and quaternion ``[x, y, z, qx, qy, qz, qw]``."""
-    quat = values[3:7]
-    norm = float(np.sqrt(quat @ quat))
-    if not np.isfinite(norm) or norm < 1e-9:
+    # Scalar arithmetic on one quaternion: numpy's per-call overhead on 4 numbers made this a tenth
+    # of reading a bag (134 000 odometry messages on the demo mission).
+    px, py, pz, x, y, z, w = values[:7].tolist()
+    norm2 = x * x + y * y + z * z + w * w
+    if not math.isfinite(norm2) or norm2 < 1e-18:
         raise DataError("a pose has a zero or non-finite quaternion")
-    T = np.eye(4)
-    T[:3, :3] = quaternion_to_rotation(quat / norm)
-    T[:3, 3] = values[:3]
-    return T
+    s = 2.0 / norm2  # the rotation of q / |q|, without normalising first
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz = s * x * y, s * x * z, s * y * z
+    wx, wy, wz = s * w * x, s * w * y, s * w * z
+    return np.array(
+        [
+            [1.0 - yy - zz, xy - wz, xz + wy, px],
+            [xy + wz, 1.0 - xx - zz, yz - wx, py],
+            [xz - wy, yz + wx, 1.0 - xx - yy, pz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def fast_decode(topic: str, msgtype: str, raw: bytes) -> SensorMessage | None:
