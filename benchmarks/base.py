@@ -958,7 +958,7 @@ def run_robots(robots: int, sizes: list[int], seed: int) -> list[SizeResult]:
             nodes = len(base.graph)
             meter.reset()
             _, full_total = cpu_timed(base.solve, True)
-            full_map = meter.seconds["map update"]
+            full_map = meter.seconds.get("map update", 0.0)  # nothing to re-render: no update
             found: dict[str, Any] = {"notes": [], "verdicts": {}, "cold": None, "warm": None, "rebuild": None}
             found["verdicts"]["ours"] = verdicts(base.graph, base.rejected_edges, mission.false)
             lamp_style(base, budget, mission.false, found)
