@@ -800,7 +800,7 @@ class BaseStationLamp:
         A solve only notes which nodes moved; the map re-renders them when somebody reads it (the
         publisher, the live view, the end of a run). Read after every solve, that is LAMP's published
         map; read once at the end, each node is re-rendered at most once instead of after every solve
-        (13 700 re-renders in 60 solves of the demo mission, a fifth of the base station's time).
+        (on the demo mission 60 solves had re-rendered 13 700 nodes: 23 s of the base's 94 s of CPU).
         """
         if self._map_moves:
             moves, self._map_moves = self._map_moves, {}
