@@ -290,7 +290,7 @@ class PoseGraph:
     def diff(self, since: int = 0) -> IncrementalGraph:
         """Return the nodes and edges added after version ``since`` (all of them for 0)."""
         # Versions increase with position, so the new nodes and edges are suffixes: a robot asks for
-        # its diff every step, and a scan of every node had cost 5 % of its time.
+        # its diff every step, and a scan of every node had cost 4 % of its time.
         first = bisect.bisect_right(self._node_versions, since)
         nodes = tuple(self._nodes[key].node for key in self._node_order[first:])
         start = bisect.bisect_right(self._edge_versions, since)
