@@ -378,8 +378,12 @@ class BaseStationLamp:
         self._searchable.append(key)
         robot = self.robot_names[key_prefix(key)]
         if robot not in self.ignored_robots:
-            self._map_moves.pop(key, None)  # drawn at its current pose already
-            self._map.insert(key, robot, self.scans.points(key), self._pose(key))
+            self._draw(key, robot)
+
+    def _draw(self, key: int, robot: str) -> None:
+        """Put a node's keyed scan in the map at its current pose (so no move of it is pending)."""
+        self._map_moves.pop(key, None)
+        self._map.insert(key, robot, self.scans.points(key), self._pose(key))
 
     def _place_point(self, key: int, increment: IncrementalGraph) -> None:
         """Place a landmark or beacon by its first observation from a pose the base has placed."""
@@ -614,8 +618,7 @@ class BaseStationLamp:
                 self.ignored_robots.discard(command.robot)
                 for key in self.pose_keys(command.robot):
                     if key in self.scans and key not in self.map:
-                        self._map_moves.pop(key, None)
-                        self._map.insert(key, command.robot, self.scans.points(key), self._pose(key))
+                        self._draw(key, command.robot)
             self._needs_solve = True
             return
         if command.key is None or command.other_key is None:
