@@ -138,8 +138,7 @@ class MergeReport:
 
 @dataclass
 class _Slot:
-    node: Node
-    version: int
+    node: Node  # replaced when an estimate is updated; the version is in PoseGraph._node_versions
 
 
 class PoseGraph:
@@ -236,7 +235,7 @@ class PoseGraph:
             elif self._pose_dim != dim:
                 raise GraphError(f"node {format_key(key)} is SE({dim}) but the graph is SE({self._pose_dim})")
         self._version += 1
-        self._nodes[key] = _Slot(node, self._version)
+        self._nodes[key] = _Slot(node)
         self._node_versions.append(self._version)
         self._node_order.append(key)
         return True
@@ -405,7 +404,7 @@ class PoseGraph:
         for key, slot in self._nodes.items():
             if key not in aliases:
                 copy._version += 1
-                copy._nodes[key] = _Slot(slot.node, copy._version)
+                copy._nodes[key] = _Slot(slot.node)
                 copy._node_versions.append(copy._version)
                 copy._node_order.append(key)
         for edge in self._edges:

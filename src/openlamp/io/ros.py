@@ -471,8 +471,8 @@ def _cdr_skip_string(body: bytes | memoryview, pos: int) -> int:
 
 def _pose_from(values: FloatArray) -> FloatArray:
     """A 4x4 pose from ROS's position and quaternion ``[x, y, z, qx, qy, qz, qw]``."""
-    # Scalar arithmetic on one quaternion: numpy's per-call overhead on 4 numbers made this a tenth
-    # of reading a bag (134 000 odometry messages on the demo mission).
+    # Scalar arithmetic on one quaternion: numpy's per-call overhead on 4 numbers was 4 of the 10 s
+    # one robot of the demo mission took to read its 110 000 messages.
     px, py, pz, x, y, z, w = values[:7].tolist()
     norm2 = x * x + y * y + z * z + w * w
     if not math.isfinite(norm2) or norm2 < 1e-18:
