@@ -1,4 +1,4 @@
-"""CliqueMarginals: every factor's joint marginal covariance from one sweep of the Bayes tree,
+"""CliqueMarginals: factors' joint marginal covariances swept from the Bayes tree where asked,
 checked against GTSAM's Marginals on real pose graphs and on a graph with landmarks."""
 
 from __future__ import annotations
@@ -59,15 +59,14 @@ def loop_with_landmarks() -> PoseGraph:
 def test_every_factors_joint_covariance_matches_gtsam_with_landmarks() -> None:
     solve = solved(loop_with_landmarks())
     sweep = CliqueMarginals(solve.problem.factors, solve.values)
-    asking = CliqueMarginals(solve.problem.factors, solve.values, sweep=False)
     reference = gtsam.Marginals(solve.problem.factors, solve.values)
     sizes = set()
-    for i in range(solve.problem.factors.size()):
+    # Backwards, so that early questions start from unswept leaves and later ones meet swept parts.
+    for i in reversed(range(solve.problem.factors.size())):
         keys = [int(k) for k in solve.problem.factors.at(i).keys()]
         mine, theirs = sweep.joint(keys), gtsam_joint(reference, keys)
         sizes.add(mine.shape[0])
         np.testing.assert_allclose(mine, theirs, rtol=1e-9, atol=1e-12 * np.abs(theirs).max())
-        np.testing.assert_allclose(asking.joint(keys), theirs, rtol=1e-9, atol=1e-12 * np.abs(theirs).max())
     assert sizes == {6, 9, 12}  # priors, landmark sightings (pose and point), odometry and closures
     # Keys that share no clique (no factor joins them) are asked of the tree, as GTSAM would.
     far = [5, make_key("L", 1), 31]
@@ -100,6 +99,25 @@ def test_a_singular_problem_is_a_solver_error() -> None:
         CliqueMarginals(factors, values)
 
 
+def test_a_question_sweeps_only_the_cliques_on_its_path_to_the_root() -> None:
+    solve = solved(loop_with_landmarks())
+    marginals = CliqueMarginals(solve.problem.factors, solve.values)
+    tree = marginals._tree
+    total = len({int(tree[k].conditional().firstFrontalKey()) for k in range(40)} | {
+        int(tree[make_key("L", n)].conditional().firstFrontalKey()) for n in range(2)
+    })
+    clique, depth = tree[39], 1
+    while not clique.isRoot():
+        clique, depth = clique.parent(), depth + 1
+    marginals.joint([39])
+    assert marginals.cliques_swept == depth < total
+    marginals.joint([39])  # kept: asking again sweeps nothing
+    assert marginals.cliques_swept == depth
+    for key in range(40):
+        marginals.joint([key])
+    assert marginals.cliques_swept <= total
+
+
 def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -120,8 +138,10 @@ def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
         for i, owner in enumerate(solve.problem.edge_of_factor)
         if owner >= 0 and graph.edge(owner).kind in (EdgeKind.LANDMARK, EdgeKind.LOOP_CLOSURE)
     ]
-    monkeypatch.setattr(robust, "_SWEEP_FROM", 1)
     swept = robust._leave_one_out(solve, fresh)
-    monkeypatch.setattr(robust, "_SWEEP_FROM", 10**9)
+    reference = gtsam.Marginals(solve.problem.factors, solve.values)
+    monkeypatch.setattr(
+        robust, "_joint_covariances", lambda solve: lambda keys: gtsam_joint(reference, list(keys))
+    )
     asked = robust._leave_one_out(solve, fresh)
     assert swept == asked and swept[0] != -1  # the same candidate, by the same gain to 0.1

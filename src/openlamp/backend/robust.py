@@ -300,7 +300,7 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
     is uncertain too. TLS keeps a closure whose cost is below its threshold.
     """
     try:
-        joint = _joint_covariances(solve, len(edge_ids))
+        joint = _joint_covariances(solve)
     except SolverError:
         return []
     fitting = []
@@ -319,19 +319,9 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
 JointCovariance = Callable[[list[int]], FloatArray]
 """The joint marginal covariance of some variables of a solved problem, in the order given."""
 
-_SWEEP_FROM = 1.5e6
-"""Questions times variables from which one sweep of the Bayes tree (``CliqueMarginals``) answers
-them all instead of asking the tree each time. Measured on 4-robot grid graphs: at 5000 poses and
-84 closures the sweep took 0.63 s and asking 0.05 s; at 20 000 poses and 685 closures 3.0 s against
-19 s (a question's cost grows faster than the graph). On the demo mission's base graph (2400
-variables) a question took 0.7 ms and the sweep about 0.35 s. By count, not by time, so that a
-replay stays deterministic; a full solve asks about every candidate."""
-
-
-def _joint_covariances(solve: SolveResult, questions: int) -> JointCovariance:
-    """How to get joint marginal covariances of ``solve``, for about ``questions`` factors."""
-    sweep = questions * solve.values.size() >= _SWEEP_FROM
-    return CliqueMarginals(solve.problem.factors, solve.values, sweep=sweep).joint
+def _joint_covariances(solve: SolveResult) -> JointCovariance:
+    """Joint marginal covariances of ``solve``'s variables, swept from its Bayes tree where asked."""
+    return CliqueMarginals(solve.problem.factors, solve.values).joint
 
 
 def _leverage(
@@ -355,7 +345,7 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
     leverage near one.
     """
     try:
-        joint = _joint_covariances(solve, len(fresh))
+        joint = _joint_covariances(solve)
     except SolverError:
         return -1, ""
     worst, worst_ratio, why = -1, 1.0, ""
