@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/descriptors.py
 	$(BIN)/python benchmarks/map.py
 	$(BIN)/python benchmarks/base.py --quick
+	$(BIN)/python benchmarks/marginals.py --quick
 	$(BIN)/python benchmarks/multirobot.py --quick
 	$(BIN)/python benchmarks/evaluation.py
 	$(BIN)/python benchmarks/resection.py

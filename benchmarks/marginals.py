@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import gtsam
 import numpy as np
@@ -31,6 +33,9 @@ from openlamp.backend.factors import build_problem
 from openlamp.backend.marginals import CliqueMarginals
 from openlamp.backend.solvers import SolverConfig, run_lm
 from openlamp.core.graph import EdgeKind, PoseGraph
+
+T = TypeVar("T")
+Answers = tuple[list[np.ndarray], int]
 
 
 def grid_graph(poses: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
@@ -69,46 +74,49 @@ def gtsam_joint(marginals: gtsam.Marginals, keys: list[int]) -> np.ndarray:
     return np.block([[block.at(a, b) for b in keys] for a in keys])
 
 
-def cpu(fn: object) -> tuple[object, float]:
-    """Call ``fn()`` and return its result and the CPU seconds it took."""
+def cpu(fn: Callable[..., T], *args: Any) -> tuple[T, float]:
+    """Call ``fn(*args)`` and return its result and the CPU seconds it took."""
     start = time.process_time()
-    out = fn()  # type: ignore[operator]
+    out = fn(*args)
     return out, time.process_time() - start
+
+
+def ask_gtsam(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, asked: list[list[int]]) -> Answers:
+    """GTSAM's Marginals, one question at a time."""
+    reference = gtsam.Marginals(factors, values)
+    return [gtsam_joint(reference, keys) for keys in asked], 0
+
+
+def ask_ours(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, asked: list[list[int]]) -> Answers:
+    """CliqueMarginals, swept where the questions need it; also how many cliques it swept."""
+    marginals = CliqueMarginals(factors, values)
+    answers = [marginals.joint(keys) for keys in asked]
+    return answers, marginals.cliques_swept
+
+
+def ask_whole(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, asked: list[list[int]]) -> Answers:
+    """CliqueMarginals after a sweep of the whole tree (every variable asked about first)."""
+    marginals = CliqueMarginals(factors, values)
+    for key in values.keys():
+        marginals.joint([int(key)])
+    return [marginals.joint(keys) for keys in asked], marginals.cliques_swept
 
 
 def main() -> None:
     """Print the table of question times for each graph size and question count."""
-    quick = "--quick" in sys.argv
-    sizes = [5000, 20000] if quick else [5000, 20000, 50000]
+    sizes = [5000, 20000] if "--quick" in sys.argv else [5000, 20000, 50000]
     rows = []
     rng = np.random.default_rng(0)
     for size in sizes:
         factors, values, closures = grid_graph(size)
         for count in (10, 100):
-            asked = [list(closures[i]) for i in rng.choice(len(closures), min(count, len(closures)), False)]
-
-            def gtsams(asked: list[list[int]] = asked) -> list[np.ndarray]:
-                reference = gtsam.Marginals(factors, values)
-                return [gtsam_joint(reference, k) for k in asked]
-
-            theirs, t_gtsam = cpu(gtsams)
-
-            def ours(asked: list[list[int]] = asked) -> tuple[list[np.ndarray], int]:
-                marginals = CliqueMarginals(factors, values)
-                answers = [marginals.joint(k) for k in asked]
-                return answers, marginals.cliques_swept
-
-            def whole(asked: list[list[int]] = asked) -> list[np.ndarray]:
-                marginals = CliqueMarginals(factors, values)
-                for key in values.keys():
-                    marginals.joint([int(key)])
-                return [marginals.joint(k) for k in asked]
-
-            (mine, swept), t_ours = cpu(ours)
-            _, t_whole = cpu(whole)
+            picked = rng.choice(len(closures), min(count, len(closures)), replace=False)
+            asked = [list(closures[i]) for i in picked]
+            (theirs, _), t_gtsam = cpu(ask_gtsam, factors, values, asked)
+            (mine, swept), t_ours = cpu(ask_ours, factors, values, asked)
+            _, t_whole = cpu(ask_whole, factors, values, asked)
             worst = max(
-                float(np.abs(a - b).max() / np.abs(b).max())
-                for a, b in zip(mine, theirs, strict=True)  # type: ignore[call-overload]
+                float(np.abs(a - b).max() / np.abs(b).max()) for a, b in zip(mine, theirs, strict=True)
             )
             rows.append(
                 [

@@ -103,9 +103,10 @@ def test_a_question_sweeps_only_the_cliques_on_its_path_to_the_root() -> None:
     solve = solved(loop_with_landmarks())
     marginals = CliqueMarginals(solve.problem.factors, solve.values)
     tree = marginals._tree
-    total = len({int(tree[k].conditional().firstFrontalKey()) for k in range(40)} | {
-        int(tree[make_key("L", n)].conditional().firstFrontalKey()) for n in range(2)
-    })
+    total = len(
+        {int(tree[k].conditional().firstFrontalKey()) for k in range(40)}
+        | {int(tree[make_key("L", n)].conditional().firstFrontalKey()) for n in range(2)}
+    )
     clique, depth = tree[39], 1
     while not clique.isRoot():
         clique, depth = clique.parent(), depth + 1
@@ -144,4 +145,6 @@ def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
         robust, "_joint_covariances", lambda solve: lambda keys: gtsam_joint(reference, list(keys))
     )
     asked = robust._leave_one_out(solve, fresh)
-    assert swept == asked and swept[0] != -1  # the same candidate, by the same gain to 0.1
+    # The same candidates, worst first, by the same gains to 0.1.
+    assert [(owner, why) for _, owner, why in swept] == [(owner, why) for _, owner, why in asked]
+    assert swept

@@ -4,6 +4,7 @@ and the fall-back to GNC; on CSAIL with 250 labelled false closures and on a sma
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from typing import Any
 
@@ -173,7 +174,7 @@ def test_the_leave_one_out_gain_is_what_removing_the_closure_really_saves() -> N
     assert with_it is not None and without is not None
     saved = with_it[0].final_error - without[0].final_error
     index = with_it[0].problem.edge_of_factor.index(false_id)
-    worst, why = robust._leave_one_out(with_it[0], [(index, false_id, 1e-9)])
+    [(_, worst, why)] = robust._leave_one_out(with_it[0], [(index, false_id, 1e-9)])
     assert worst == false_id
     gain = float(why.split("by ")[1].split(",")[0])
     assert saved > 20.0
@@ -213,6 +214,125 @@ def test_the_only_sighting_of_a_landmark_is_never_pruned_by_its_leverage(gnc_cal
     # Alone it fixes the landmark (leverage one): leaving it out would cost nothing, not 0 / 0.
     assert sighting in result.accepted and sighting not in result.rejected
     assert not gnc_calls
+
+
+def laps(false_closures: int, seed: int = 3) -> tuple[PoseGraph, list[int], set[int]]:
+    """Three laps of a 20 x 10 m loop (a pose a metre, noisy odometry, a gate prior), a true closure
+    to the first lap every third pose of the later ones, and ``false_closures`` closures 2.5 m off
+    spread over them. Returns the graph, its trusted edge ids and the false closures' ids."""
+    rng = np.random.default_rng(seed)
+    corners = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 10.0], [0.0, 10.0], [0.0, 0.0]])
+    lap = []
+    for a, b in itertools.pairwise(corners):
+        steps = int(np.linalg.norm(b - a))
+        yaw = float(np.arctan2(*(b - a)[::-1]))
+        lap += [
+            gtsam.Pose3(gtsam.Rot3.Rz(yaw), np.array([*(a + (b - a) * k / steps), 0.0])) for k in range(steps)
+        ]
+    truth = lap * 3
+    graph = PoseGraph()
+    odometry = np.diag([1e4, 1e4, 1e4, 2500.0, 2500.0, 2500.0])  # 0.01 rad, 2 cm per metre
+    steps = [
+        truth[i].between(truth[i + 1]).compose(gtsam.Pose3.Expmap(rng.normal(0, [0.01] * 3 + [0.02] * 3)))
+        for i in range(len(truth) - 1)
+    ]
+    estimate = truth[0]
+    for i in range(len(truth)):
+        graph.add_node(i, estimate)
+        if i < len(steps):
+            estimate = estimate.compose(steps[i])
+    trusted = []
+    for i, step in enumerate(steps):
+        graph.add_edge(Edge(EdgeKind.ODOMETRY, (i, i + 1), step, odometry))
+        trusted.append(len(graph.edges) - 1)
+    graph.add_edge(Edge(EdgeKind.PRIOR, (0,), truth[0], np.eye(6) * 1e6))
+    trusted.append(len(graph.edges) - 1)
+    closure = np.diag([2500.0] * 3 + [400.0] * 3)  # 0.02 rad, 5 cm
+    later = list(range(len(lap) + 1, len(truth), 3))
+    wrong = set(later[:: max(1, len(later) // max(false_closures, 1))][:false_closures])
+    false = set()
+    off = gtsam.Pose3(gtsam.Rot3(), np.array([2.5, 0.0, 0.0]))
+    for i in later:
+        z = truth[i % len(lap)].between(truth[i])
+        graph.add_edge(
+            Edge(EdgeKind.LOOP_CLOSURE, (i % len(lap), i), z.compose(off) if i in wrong else z, closure)
+        )
+        if i in wrong:
+            false.add(len(graph.edges) - 1)
+    return graph, trusted, false
+
+
+@pytest.mark.parametrize("false_closures", [2, 7])
+def test_many_failures_at_once_are_pruned_together_and_few_one_at_a_time(
+    false_closures: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    graph, trusted, false = laps(false_closures)
+    every = list(range(len(graph.edges)))
+    runs: list[int] = []
+    real = robust.run_lm
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        runs.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(robust, "run_lm", counting)
+    verdicts = {}
+    for batch_from in (5, 1000):  # the default, and never together
+        runs.clear()
+        rejected: dict[int, str] = {}
+        config = RobustConfig(warm_batch_from=batch_from)
+        assert robust._warm_solve(copy(graph), every, trusted, config, None, rejected) is not None
+        verdicts[batch_from] = (set(rejected), len(runs))
+    assert verdicts[5][0] == verdicts[1000][0] == false  # the same verdicts either way: every false one
+    if false_closures >= 5:
+        assert verdicts[5][1] <= 3 < false_closures <= verdicts[1000][1]  # one LM for the batch
+    else:
+        assert verdicts[5][1] == verdicts[1000][1] == false_closures + 1  # one at a time
+
+
+def test_the_batch_prune_takes_back_the_true_closures_it_pruned_with_the_false_ones(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    graph, trusted, false = laps(7)
+    # A tight threshold: with the false ones in, the true closures around them are bent out of it in
+    # the first round and pruned together with them.
+    every = list(range(len(graph.edges)))
+    taken_back: list[int] = []
+    real = robust._fitting
+
+    def recording(*args: Any, **kwargs: Any) -> list[int]:
+        back = real(*args, **kwargs)
+        taken_back.extend(back)
+        return back
+
+    monkeypatch.setattr(robust, "_fitting", recording)
+    rejected: dict[int, str] = {}
+    strict = RobustConfig(gnc=robust.GncConfig(inlier_probability=0.6))
+    assert robust._warm_solve(copy(graph), every, trusted, strict, None, rejected) is not None
+    assert false <= set(rejected)
+    assert taken_back and not set(taken_back) & false  # true closures came back, no false one
+
+
+def test_addition_costs_match_gtsams_marginals_for_edges_whose_ends_share_no_clique() -> None:
+    graph, _, false = laps(3)
+    kept = [i for i in range(len(graph.edges)) if i not in false]
+    solve = robust.run_lm(robust.build_problem(graph, kept), robust.SolverConfig())
+    costs = robust.addition_costs(graph, sorted(false), solve)
+    reference = gtsam.Marginals(solve.problem.factors, solve.values)
+    tree = solve.problem.factors.linearize(solve.values).eliminateMultifrontal()
+    apart = 0
+    for edge_id in sorted(false):
+        factor = robust.edge_factor(graph.edge(edge_id), 3)
+        keys = [int(k) for k in factor.keys()]
+        apart += not any(set(keys) <= {int(j) for j in tree[k].conditional().keys()} for k in keys)
+        block = reference.jointMarginalCovariance(gtsam.KeyVector(keys))
+        P = np.block([[block.at(a, b) for b in keys] for a in keys])
+        A, b = factor.linearize(solve.values).jacobian()
+        expected = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + A @ P @ A.T, b))
+        assert costs[edge_id][0] == pytest.approx(expected, rel=1e-6)
+        assert costs[edge_id][1] == 6
+        assert expected > 100.0  # 2.5 m off: far above any threshold
+    assert apart  # the case GTSAM would have walked the tree for
 
 
 # ---- doubtful gate priors -------------------------------------------------------------------------

@@ -64,8 +64,8 @@ class CliqueMarginals:
             cid = self._reach(key)
             offsets = self._offset[cid]
             if all(k in offsets for k in keys):
-                rows = np.concatenate([np.arange(offsets[k], offsets[k] + self._dim[k]) for k in keys])
-                return np.asarray(self._joint[cid][np.ix_(rows, rows)], dtype=float)
+                rows = [row for k in keys for row in range(offsets[k], offsets[k] + self._dim[k])]
+                return np.asarray(self._joint[cid].take(rows, axis=0).take(rows, axis=1), dtype=float)
         try:
             block = self._tree.jointMarginalCovariance(keys)
         except RuntimeError as err:
@@ -92,7 +92,6 @@ class CliqueMarginals:
         conditional = clique.conditional()
         keys = [int(k) for k in conditional.keys()]
         R = np.asarray(conditional.R(), dtype=float)
-        S = np.asarray(conditional.S(), dtype=float)
         frontal_dim, rows, offsets = R.shape[0], 0, {}
         for key in keys:
             offsets[key] = rows
@@ -103,15 +102,23 @@ class CliqueMarginals:
         if info != 0:
             raise SolverError(f"a singular conditional on variable {cid} (its information is lost)")
         own = R_inv @ R_inv.T
-        if S.shape[1] == 0 or parent is None:
+        if rows == frontal_dim or parent is None:
             self._joint[cid] = 0.5 * (own + own.T)
             return
+        S = np.asarray(conditional.S(), dtype=float)
         # Running intersection: the separator lies in the parent's variables.
-        separator = [k for k in keys if offsets[k] >= frontal_dim]
         p_off = self._offset[parent]
-        index = np.concatenate([np.arange(p_off[k], p_off[k] + self._dim[k]) for k in separator])
-        sigma_ss = self._joint[parent][np.ix_(index, index)]
+        index = [
+            row for k in keys if offsets[k] >= frontal_dim for row in range(p_off[k], p_off[k] + self._dim[k])
+        ]
+        # take() twice: np.ix_ cost more than the rest of a small clique's sweep.
+        sigma_ss = self._joint[parent].take(index, axis=0).take(index, axis=1)
         sigma_fs = -R_inv @ (S @ sigma_ss)
         sigma_ff = own - sigma_fs @ S.T @ R_inv.T
-        joint = np.block([[sigma_ff, sigma_fs], [sigma_fs.T, sigma_ss]])
-        self._joint[cid] = 0.5 * (joint + joint.T)
+        # Filled in place: np.block was most of a small clique's cost (49 550 cliques at 50 000 poses).
+        joint = np.empty((rows, rows))
+        joint[:frontal_dim, :frontal_dim] = 0.5 * (sigma_ff + sigma_ff.T)
+        joint[:frontal_dim, frontal_dim:] = sigma_fs
+        joint[frontal_dim:, :frontal_dim] = sigma_fs.T
+        joint[frontal_dim:, frontal_dim:] = sigma_ss
+        self._joint[cid] = joint

@@ -22,7 +22,9 @@ relaxation. In ``pcm+gnc`` mode they skip GNC when that LM leaves every candidat
 inlier threshold: such an estimate is already a fixed point of truncated least squares with every
 weight one, which is what GNC would return. When some candidates end outside (closures PCM let
 through that the whole graph disagrees with) the one furthest outside is rejected and LM runs
-again, until all fit; only past ``warm_max_prunes`` rejections does the chordal start and GNC run.
+again, until all fit; when ``warm_batch_from`` or more are outside at once they are rejected
+together, and those that fit the final estimate are taken back. Only past ``warm_max_prunes``
+rounds of rejection does the chordal start and GNC run.
 GTSAM's GNC re-runs LM to convergence at every step of its continuation (32 steps, 10 s on a
 425-node base-station graph whose warm LM takes 14 ms), so this is what lets a robot and the base
 station re-solve after every loop closure. A cold solve (``warm=False``) is the full GNC.
@@ -33,8 +35,8 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Collection, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import gtsam
@@ -78,7 +80,9 @@ class RobustConfig(BaseModel):
     gnc: GncConfig = Field(default_factory=GncConfig)
     solver: SolverConfig = Field(default_factory=SolverConfig)
     warm_max_prunes: int = Field(10, ge=0)
-    """A warm ``pcm+gnc`` solve rejects at most this many candidates by their residual, then runs GNC."""
+    """A warm ``pcm+gnc`` solve prunes at most this many times (then runs GNC instead)."""
+    warm_batch_from: int = Field(5, ge=2)
+    """When this many candidates fail a warm solve's tests at once, they are pruned together."""
 
     @property
     def uses_pcm(self) -> bool:
@@ -233,8 +237,9 @@ def _warm_solve(
     inlier threshold, or when leaving it out would lower the least-squares cost by more than that
     threshold (GNC's truncated cost would then rather call it an outlier, even if the rest of the
     graph bent to make its own residual small). The worst is pruned first and LM runs again from
-    where it stopped, because dropping the worst often brings the rest back; beyond
-    ``warm_max_prunes`` it gives up (None) and the caller runs GNC. Once nothing more is pruned,
+    where it stopped, because dropping the worst often brings the rest back; when
+    ``warm_batch_from`` or more fail at once they are pruned together. Beyond ``warm_max_prunes``
+    rounds of pruning it gives up (None) and the caller runs GNC. Once nothing more is pruned,
     the pruned candidates that fit the final estimate (``_fitting``) are taken back, once each, and
     the loop goes on. Candidates in ``settled``
     (accepted by an earlier solve) skip the leave-one-out test, which needs marginal covariances.
@@ -245,6 +250,7 @@ def _warm_solve(
     values = graph.values()
     pruned: dict[int, str] = {}
     taken_back: set[int] = set()
+    rounds = 0
     while True:
         try:
             solve = run_lm(build_problem(graph, kept, values), config.solver, progress)
@@ -252,7 +258,7 @@ def _warm_solve(
             return None
         if not check:
             return solve, {}
-        worst, worst_ratio, why = -1, 1.0, ""
+        outside: list[tuple[float, int, str]] = []
         fresh: list[tuple[int, int, float]] = []
         weights: dict[int, float] = {}
         for index, owner in enumerate(solve.problem.edge_of_factor):
@@ -263,15 +269,16 @@ def _warm_solve(
             error = float(factor.error(solve.values))
             if not np.isfinite(error):
                 return None
-            if error / limit > worst_ratio:
-                worst, worst_ratio = owner, error / limit
+            if error > limit:
                 why = f"gnc threshold: error {error:.1f} above {limit:.1f} after a warm solve"
+                outside.append((error / limit, owner, why))
             if owner not in settled:
                 fresh.append((index, owner, limit))
             weights[owner] = 1.0
-        if worst < 0 and fresh:
-            worst, why = _leave_one_out(solve, fresh)
-        if worst < 0:
+        failing = sorted(outside, key=lambda f: (-f[0], f[1]))
+        if not failing and fresh:
+            failing = _leave_one_out(solve, fresh)
+        if not failing:
             # Worst-first can prune a good candidate that the real outlier had pulled (the closure
             # nearest a wrong gate prior): those that fit the final estimate are taken back, once.
             back = _fitting(graph, [i for i in pruned if i not in taken_back], solve, config)
@@ -284,40 +291,75 @@ def _warm_solve(
             kept = sorted(kept + back)
             values = solve.values
             continue
-        if len(pruned) >= config.warm_max_prunes:
+        if rounds >= config.warm_max_prunes:
             return None
-        pruned[worst] = why
-        kept.remove(worst)
+        rounds += 1
+        # One outlier drags its neighbours out with it, so a few failures go one at a time. Many at
+        # once (a full solve of a large graph, where 1 % of true closures fall outside a 99 %
+        # threshold by chance) go together: one LM per candidate there was a minute at 50 000
+        # poses, and the take-back above returns those that fit once the rest is gone.
+        for _, owner, why in failing if len(failing) >= config.warm_batch_from else failing[:1]:
+            pruned[owner] = why
+            kept.remove(owner)
         values = solve.values
 
 
 def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: RobustConfig) -> list[int]:
     """The edges (not in ``solve``) that adding to it would cost less than GNC's inlier threshold.
 
-    Adding measurement c raises the least-squares cost by 0.5 b'(I + A P A')^-1 b, with b its
-    whitened residual and A its whitened Jacobian at the estimate, and P the joint marginal
-    covariance of its variables: a closure that corrects drift has a large residual, but the drift
-    is uncertain too. TLS keeps a closure whose cost is below its threshold.
+    A closure that corrects drift has a large residual, but the drift is uncertain too
+    (``addition_costs``). TLS keeps a closure whose cost is below its threshold.
     """
+    limit = config.gnc.inlier_probability
+    costs = addition_costs(graph, edge_ids, solve)
+    return [i for i, (cost, dim) in costs.items() if cost <= _tls_limit(limit, dim)]
+
+
+def addition_costs(
+    graph: PoseGraph, edge_ids: Sequence[int], solve: SolveResult
+) -> dict[int, tuple[float, int]]:
+    """What adding each edge (not in ``solve``) would raise its least-squares cost by, with its dimension.
+
+    Adding measurement c raises the cost by 0.5 b'(I + A P A')^-1 b, with b its whitened residual
+    and A its whitened Jacobian at the estimate, and P the joint marginal covariance of its
+    variables. Edges with a variable the solve does not have are left out.
+
+    The problem is eliminated with each asked edge in it at a negligible weight (``_FAINT``), so
+    that its variables meet in one clique (``CliqueMarginals`` answers at once); otherwise GTSAM
+    walks the tree between them, which took about a second per edge at 50 000 poses.
+    """
+    dim = graph.pose_dim or 3
+    asked = [
+        (edge_id, factor)
+        for edge_id, factor in ((i, edge_factor(graph.edge(i), dim)) for i in edge_ids)
+        if all(solve.values.exists(k) for k in factor.keys())
+    ]
+    if not asked:
+        return {}
+    augmented = gtsam.NonlinearFactorGraph()
+    augmented.push_back(solve.problem.factors)
+    for edge_id, _ in asked:
+        edge = graph.edge(edge_id)
+        augmented.add(edge_factor(replace(edge, information=np.asarray(edge.information) * _FAINT), dim))
     try:
-        joint = _joint_covariances(solve)
+        joint = CliqueMarginals(augmented, solve.values).joint
     except SolverError:
-        return []
-    fitting = []
-    for edge_id in edge_ids:
-        factor = edge_factor(graph.edge(edge_id), graph.pose_dim or 3)
-        keys = list(factor.keys())
-        if not all(solve.values.exists(k) for k in keys):
-            continue
+        return {}
+    costs = {}
+    for edge_id, factor in asked:
         H, b = _leverage(joint, factor, solve.values)
-        cost = 0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + H, b))
-        if cost <= _tls_limit(config.gnc.inlier_probability, factor.dim()):
-            fitting.append(edge_id)
-    return fitting
+        costs[edge_id] = (0.5 * float(b @ np.linalg.solve(np.eye(len(b)) + H, b)), int(factor.dim()))
+    return costs
+
+
+_FAINT = 1e-12
+"""The weight of an asked edge in ``_fitting``'s elimination: it joins its variables in one clique
+and moves their covariance by about this share, far below what the test can tell."""
 
 
 JointCovariance = Callable[[list[int]], FloatArray]
 """The joint marginal covariance of some variables of a solved problem, in the order given."""
+
 
 def _joint_covariances(solve: SolveResult) -> JointCovariance:
     """Joint marginal covariances of ``solve``'s variables, swept from its Bayes tree where asked."""
@@ -336,8 +378,10 @@ def _leverage(
     return 0.5 * (H + H.T), np.asarray(b, dtype=float)
 
 
-def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> tuple[int, str]:
-    """The candidate whose removal would lower the cost most beyond its threshold (-1: none).
+def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> list[tuple[float, int, str]]:
+    """The candidates whose removal would lower the cost beyond their threshold, worst first.
+
+    Each comes as (gain over its threshold, edge id, why).
 
     Deleting measurement c from a least-squares problem lowers the cost by 0.5 e'(I - H)^-1 e, with
     e its whitened residual and H = A P A' its leverage (A its whitened Jacobian, P the joint
@@ -347,8 +391,8 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
     try:
         joint = _joint_covariances(solve)
     except SolverError:
-        return -1, ""
-    worst, worst_ratio, why = -1, 1.0, ""
+        return []
+    failing: list[tuple[float, int, str]] = []
     for index, owner, limit in fresh:
         H, b = _leverage(joint, solve.problem.factors.at(index), solve.values)
         leverage, axes = np.linalg.eigh(H)
@@ -358,10 +402,10 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> t
         free = leverage < _SOLE_LEVERAGE
         projected = axes[:, free].T @ b
         gain = 0.5 * float(np.sum(projected**2 / (1.0 - leverage[free])))
-        if gain / limit > worst_ratio:
-            worst, worst_ratio = owner, gain / limit
+        if gain > limit:
             why = f"gnc threshold: leaving it out lowers the cost by {gain:.1f}, above {limit:.1f}"
-    return worst, why
+            failing.append((gain / limit, owner, why))
+    return sorted(failing, key=lambda f: (-f[0], f[1]))
 
 
 def _initial(graph: PoseGraph, edge_ids: list[int], solver: SolverConfig) -> gtsam.Values:
