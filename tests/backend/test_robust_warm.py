@@ -25,18 +25,23 @@ def copy(graph: PoseGraph) -> PoseGraph:
     return graph.with_information(lambda info: info)
 
 
-@pytest.fixture
-def gnc_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Count the calls of GTSAM's GNC inside robust_optimize (one entry per call)."""
+def count_calls(monkeypatch: pytest.MonkeyPatch, name: str) -> list[int]:
+    """Count the calls of ``robust.<name>`` from now on (one entry per call)."""
     calls: list[int] = []
-    real = robust._gnc
+    real = getattr(robust, name)
 
     def counting(*args: Any, **kwargs: Any) -> Any:
         calls.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(robust, "_gnc", counting)
+    monkeypatch.setattr(robust, name, counting)
     return calls
+
+
+@pytest.fixture
+def gnc_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the calls of GTSAM's GNC inside robust_optimize (one entry per call)."""
+    return count_calls(monkeypatch, "_gnc")
 
 
 def two_robots(false_closure: bool = True) -> tuple[PoseGraph, int | None]:
@@ -268,14 +273,7 @@ def test_many_failures_at_once_are_pruned_together_and_few_one_at_a_time(
 ) -> None:
     graph, trusted, false = laps(false_closures)
     every = list(range(len(graph.edges)))
-    runs: list[int] = []
-    real = robust.run_lm
-
-    def counting(*args: Any, **kwargs: Any) -> Any:
-        runs.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(robust, "run_lm", counting)
+    runs = count_calls(monkeypatch, "run_lm")
     verdicts = {}
     for batch_from in (5, 1000):  # the default, and never together
         runs.clear()
