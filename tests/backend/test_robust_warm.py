@@ -315,7 +315,7 @@ def test_addition_costs_match_gtsams_marginals_for_edges_whose_ends_share_no_cli
     graph, _, false = laps(3)
     kept = [i for i in range(len(graph.edges)) if i not in false]
     solve = robust.run_lm(robust.build_problem(graph, kept), robust.SolverConfig())
-    costs = robust.addition_costs(graph, sorted(false), solve)
+    costs = robust._addition_costs(graph, sorted(false), solve)
     reference = gtsam.Marginals(solve.problem.factors, solve.values)
     tree = solve.problem.factors.linearize(solve.values).eliminateMultifrontal()
     apart = 0

@@ -16,11 +16,10 @@ in the parent's variables)::
 which gives a clique the joint covariance of its frontal and separator variables once its
 ancestors have theirs. Two variables joined by a factor always meet in one clique: the one of
 whichever is eliminated first. The first question pays for the root's region (the large cliques);
-later ones only for the cliques below it not yet visited. Measured on the synthetic 4-robot grid
-graphs of ``benchmarks/base.py`` (``/work/prof/lazy50k.py`` in the session notes): 11 closures at
-50 000 poses took 0.8 s here and 4.3 s asking GTSAM; 98 closures at 5 000 poses 70 ms, against
-84 ms asking GTSAM and 384 ms sweeping the whole tree. A set of keys found in no single clique is
-asked of the tree, as GTSAM's Marginals would.
+later ones only for the cliques below it not yet visited. ``benchmarks/marginals.py`` measures it
+on the synthetic 4-robot grid graphs of ``benchmarks/base.py``: for 10 closures of a 50 000-pose
+graph 1.9 s against 4.6 s for GTSAM, for 100 closures 2.5 s against 35 s, elimination included.
+A set of keys found in no single clique is asked of the tree, as GTSAM's Marginals would.
 """
 
 from __future__ import annotations

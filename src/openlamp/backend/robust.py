@@ -308,14 +308,14 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
     """The edges (not in ``solve``) that adding to it would cost less than GNC's inlier threshold.
 
     A closure that corrects drift has a large residual, but the drift is uncertain too
-    (``addition_costs``). TLS keeps a closure whose cost is below its threshold.
+    (``_addition_costs``). TLS keeps a closure whose cost is below its threshold.
     """
     limit = config.gnc.inlier_probability
-    costs = addition_costs(graph, edge_ids, solve)
+    costs = _addition_costs(graph, edge_ids, solve)
     return [i for i, (cost, dim) in costs.items() if cost <= _tls_limit(limit, dim)]
 
 
-def addition_costs(
+def _addition_costs(
     graph: PoseGraph, edge_ids: Sequence[int], solve: SolveResult
 ) -> dict[int, tuple[float, int]]:
     """What adding each edge (not in ``solve``) would raise its least-squares cost by, with its dimension.
