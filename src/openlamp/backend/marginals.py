@@ -18,7 +18,7 @@ ancestors have theirs. Two variables joined by a factor always meet in one cliqu
 whichever is eliminated first. The first question pays for the root's region (the large cliques);
 later ones only for the cliques below it not yet visited. ``benchmarks/marginals.py`` measures it
 on the synthetic 4-robot grid graphs of ``benchmarks/base.py``: for 10 closures of a 50 000-pose
-graph 1.9 s against 4.6 s for GTSAM, for 100 closures 2.5 s against 35 s, elimination included.
+graph 2.2 s against 4.5 s for GTSAM, for 100 closures 2.1 s against 34 s, elimination included.
 A set of keys found in no single clique is asked of the tree, as GTSAM's Marginals would.
 """
 
