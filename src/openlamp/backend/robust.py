@@ -310,9 +310,9 @@ def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: 
     A closure that corrects drift has a large residual, but the drift is uncertain too
     (``_addition_costs``). TLS keeps a closure whose cost is below its threshold.
     """
-    limit = config.gnc.inlier_probability
+    probability = config.gnc.inlier_probability
     costs = _addition_costs(graph, edge_ids, solve)
-    return [i for i, (cost, dim) in costs.items() if cost <= _tls_limit(limit, dim)]
+    return [i for i, (cost, dim) in costs.items() if cost <= _tls_limit(probability, dim)]
 
 
 def _addition_costs(

@@ -136,16 +136,11 @@ class MergeReport:
     rejected: list[str] = field(default_factory=list)
 
 
-@dataclass
-class _Slot:
-    node: Node  # replaced when an estimate is updated; the version is in PoseGraph._node_versions
-
-
 class PoseGraph:
     """Nodes and typed edges of one robot or of the base station, with versions, diffs and merge."""
 
     def __init__(self) -> None:
-        self._nodes: dict[int, _Slot] = {}
+        self._nodes: dict[int, Node] = {}  # replaced whole when an estimate is updated
         self._edges: list[Edge] = []
         self._edge_versions: list[int] = []
         self._node_versions: list[int] = []
@@ -179,14 +174,14 @@ class PoseGraph:
 
     def nodes(self) -> Iterator[Node]:
         """Iterate over the nodes in insertion order."""
-        return (slot.node for slot in self._nodes.values())
+        return iter(self._nodes.values())
 
     def node(self, key: int) -> Node:
         """Return the node of ``key``; raise GraphError if it is unknown."""
-        slot = self._nodes.get(key)
-        if slot is None:
+        node = self._nodes.get(key)
+        if node is None:
             raise GraphError(f"unknown node {format_key(key)}")
-        return slot.node
+        return node
 
     def estimate(self, key: int) -> Estimate:
         """Return the current estimate of ``key``."""
@@ -218,9 +213,8 @@ class PoseGraph:
         node = Node(key, _checked_estimate(key, estimate), None if stamp is None else float(stamp))
         if stamp is not None and not np.isfinite(node.stamp):  # type: ignore[arg-type]
             raise DataError(f"node {format_key(key)} has a non-finite stamp {stamp}")
-        slot = self._nodes.get(key)
-        if slot is not None:
-            old = slot.node
+        old = self._nodes.get(key)
+        if old is not None:
             if old.stamp != node.stamp or _estimate_kind(old.estimate) != _estimate_kind(node.estimate):
                 raise GraphError(
                     f"node {format_key(key)} conflicts with the existing one "
@@ -235,7 +229,7 @@ class PoseGraph:
             elif self._pose_dim != dim:
                 raise GraphError(f"node {format_key(key)} is SE({dim}) but the graph is SE({self._pose_dim})")
         self._version += 1
-        self._nodes[key] = _Slot(node)
+        self._nodes[key] = node
         self._node_versions.append(self._version)
         self._node_order.append(key)
         return True
@@ -291,7 +285,7 @@ class PoseGraph:
         # Versions increase with position, so the new nodes and edges are suffixes: a robot asks for
         # its diff every step, and a scan of every node had cost 4 % of its time.
         first = bisect.bisect_right(self._node_versions, since)
-        nodes = tuple(self._nodes[key].node for key in self._node_order[first:])
+        nodes = tuple(self._nodes[key] for key in self._node_order[first:])
         start = bisect.bisect_right(self._edge_versions, since)
         return IncrementalGraph(since, self._version, nodes, tuple(self._edges[start:]))
 
@@ -330,7 +324,7 @@ class PoseGraph:
             if unknown:
                 raise GraphError(f"solver result holds unknown node {format_key(unknown[0])}")
             try:
-                items = [(k, _value_of(result, k, self._nodes[k].node.estimate)) for k in result.keys()]
+                items = [(k, _value_of(result, k, self._nodes[k].estimate)) for k in result.keys()]
             except RuntimeError as err:
                 raise GraphError(f"solver result does not match the graph's node types: {err}") from None
         else:
@@ -340,7 +334,7 @@ class PoseGraph:
             items = list(result.items())
         checked = []
         for key, value in items:
-            old = self._nodes[key].node.estimate
+            old = self._nodes[key].estimate
             new = _checked_estimate(key, value)
             if _estimate_kind(new) != _estimate_kind(old):
                 raise GraphError(
@@ -349,15 +343,14 @@ class PoseGraph:
                 )
             checked.append((key, new))
         for key, new in checked:  # all or nothing: a bad entry changes no estimate
-            slot = self._nodes[key]
-            slot.node = Node(key, new, slot.node.stamp)
+            self._nodes[key] = Node(key, new, self._nodes[key].stamp)
         return len(checked)
 
     def values(self, keys: Iterable[int] | None = None) -> gtsam.Values:
         """Return the current estimates as gtsam Values (all nodes, or just ``keys``)."""
         out = gtsam.Values()
         for key in self._nodes if keys is None else keys:
-            est = self._nodes[key].node.estimate
+            est = self._nodes[key].estimate
             if isinstance(est, gtsam.Pose2 | gtsam.Pose3):
                 out.insert(key, est)
             else:
@@ -401,10 +394,10 @@ class PoseGraph:
         # one every time: the checks would cost a tenth of the solve).
         copy = PoseGraph()
         copy._pose_dim = self._pose_dim
-        for key, slot in self._nodes.items():
+        for key, node in self._nodes.items():
             if key not in aliases:
                 copy._version += 1
-                copy._nodes[key] = _Slot(slot.node)
+                copy._nodes[key] = node
                 copy._node_versions.append(copy._version)
                 copy._node_order.append(key)
         for edge in self._edges:
@@ -431,8 +424,8 @@ class PoseGraph:
         """
         parent = {
             k: k
-            for k, slot in self._nodes.items()
-            if isinstance(slot.node.estimate, gtsam.Pose2 | gtsam.Pose3) and not is_landmark(k)
+            for k, node in self._nodes.items()
+            if isinstance(node.estimate, gtsam.Pose2 | gtsam.Pose3) and not is_landmark(k)
         }
 
         def find(k: int) -> int:
