@@ -54,6 +54,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/multirobot.py --quick
 	$(BIN)/python benchmarks/evaluation.py
 	$(BIN)/python benchmarks/resection.py
+	$(BIN)/python benchmarks/replay.py --quick
 
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache
