@@ -77,3 +77,37 @@ def test_artifacts_need_a_procedural_world_and_detection_a_finite_pose() -> None
         place_artifacts(corridor(), 3, seed=0)
     with pytest.raises(DataError, match="finite 4x4"):
         detect(corridor(), np.full((4, 4), np.nan), [], EXACT, np.random.default_rng(0))
+
+
+def test_artifacts_near_routes_lie_in_a_driven_corridor_within_reach_of_the_route() -> None:
+    world = procedural_tunnels(TunnelConfig(resolution_m=2.0), seed=6)
+    corridor_driven = max((s for s in world.segments if not s.featureless), key=lambda s: s.width_m)
+    a, b = np.asarray(corridor_driven.start), np.asarray(corridor_driven.end)
+    route = a + np.linspace(0.0, 1.0, 200)[:, None] * (b - a)  # along the corridor's centre line
+    near = place_artifacts(world, 12, seed=6, routes=[route], reach_m=4.0)
+    anywhere = place_artifacts(world, 12, seed=6)
+    gaps = [float(np.min(np.linalg.norm(route - art.position[:2], axis=1))) for art in near]
+    assert max(gaps) <= 4.0
+    # Only the driven corridor holds them (its half-width plus a margin off its centre line) ...
+    axis = (b - a) / np.linalg.norm(b - a)
+    across = [abs(float((art.position[:2] - a) @ np.array([-axis[1], axis[0]]))) for art in near]
+    assert max(across) <= 0.5 * corridor_driven.width_m
+    # ... where, placed anywhere, most would be far from it.
+    far = [float(np.min(np.linalg.norm(route - art.position[:2], axis=1))) > 4.0 for art in anywhere]
+    assert sum(far) >= 6
+    assert [x.position.tolist() for x in near] == [
+        x.position.tolist() for x in place_artifacts(world, 12, seed=6, routes=[route], reach_m=4.0)
+    ]
+
+
+def test_a_route_along_no_corridor_places_artifacts_anywhere_and_says_so(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    world = procedural_tunnels(TunnelConfig(resolution_m=2.0), seed=6)
+    outside = np.array([[1e4, 1e4], [1e4 + 1.0, 1e4]])
+    with caplog.at_level("WARNING", logger="openlamp.sim.artifacts"):
+        placed = place_artifacts(world, 3, seed=0, routes=[outside])
+    assert "no route drives along a corridor" in caplog.text
+    assert [a.position.tolist() for a in placed] == [
+        a.position.tolist() for a in place_artifacts(world, 3, seed=0)
+    ]

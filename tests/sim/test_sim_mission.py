@@ -260,14 +260,21 @@ def test_artifact_detections_need_line_of_sight_and_false_ones_are_rare(
         for detection, pose in zip(detections, poses, strict=True):
             seen = pose[:3, :3] @ detection.position_base + pose[:3, 3]
             gaps = np.linalg.norm(positions - seen, axis=1)
-            nearest = int(np.argmin(gaps))
-            if gaps[nearest] > 1.5:
+            close = np.flatnonzero(gaps <= 1.5)
+            if len(close) == 0:
                 unmatched += 1
                 continue
             matched += 1
-            artifact = mission.artifacts[nearest]
-            assert world.line_of_sight(pose[:3, 3], artifact.position), (name, detection.stamp, artifact.id)
-            assert np.linalg.norm(artifact.position - pose[:3, 3]) <= CONFIG.detector.max_range_m
+            # Artifacts near the routes can lie close together: the noisy position may be nearer to
+            # another one than to the artifact seen, but one of those close by must be seeable.
+            seeable = [
+                int(i)
+                for i in close
+                if world.line_of_sight(pose[:3, 3], positions[i])
+                and np.linalg.norm(positions[i] - pose[:3, 3]) <= CONFIG.detector.max_range_m
+            ]
+            assert seeable, (name, detection.stamp, [mission.artifacts[i].id for i in close])
+            artifact = mission.artifacts[min(seeable, key=lambda i: gaps[i])]
             right_class += detection.label == artifact.cls
             np.testing.assert_allclose(detection.covariance, detection.covariance.T)
             assert np.all(np.linalg.eigvalsh(detection.covariance) > 0)
@@ -434,3 +441,12 @@ def test_distance_mode_gives_routes_of_about_that_length(world: World) -> None:
         # At 0.5 to 2 m/s plus the dwell.
         span = truth.trajectory.stamps[-1] - truth.trajectory.stamps[0]
         assert length / 2.0 < span - config.dwell_s < length / 0.5
+
+
+def test_every_artifact_lies_near_a_route_and_is_seen(mission: Mission) -> None:
+    # The default places artifacts where the robots drive: each one is seen by some camera.
+    route = np.vstack([truth.trajectory.poses[:, :2, 3] for truth in mission.robots.values()])
+    assert CONFIG.artifact_reach_m is not None
+    for artifact in mission.artifacts:
+        assert np.min(np.linalg.norm(route - artifact.position[:2], axis=1)) <= CONFIG.artifact_reach_m
+    assert mission.sightings and min(mission.sightings.values()) > 0, mission.sightings

@@ -8,6 +8,8 @@ and there are occasional false detections of things that are not there.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +17,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.errors import DataError
-from openlamp.sim.world import World, length_weights
+from openlamp.sim.world import Segment, World, length_weights
+
+log = logging.getLogger(__name__)
 
 CLASSES = ("survivor", "cell_phone", "backpack", "fire_extinguisher", "drill", "gas", "vent")
 
@@ -54,24 +58,70 @@ class DetectorConfig(BaseModel):
     """Expected false detections per call (per camera frame)."""
 
 
-def place_artifacts(world: World, count: int, seed: int, height_m: float = 0.3) -> list[Artifact]:
-    """Put ``count`` artifacts near the walls of random corridors (not in the entrance corridor)."""
+# Draws per artifact before placement near the routes gives up (a corridor a route drives along
+# always has a place near it, so only a route that drives along no corridor runs out).
+_PLACEMENT_ATTEMPTS = 1000
+
+
+def place_artifacts(
+    world: World,
+    count: int,
+    seed: int,
+    height_m: float = 0.3,
+    routes: Sequence[FloatArray] | None = None,
+    reach_m: float = 6.0,
+) -> list[Artifact]:
+    """Put ``count`` artifacts near the walls of random corridors (not in the entrance corridor).
+
+    With ``routes`` (each an (N, 2) or wider array of a robot's positions, x and y first), every
+    artifact goes into a corridor that a route drives along, within ``reach_m`` of a position of that
+    route inside the corridor. Without them (or when no route leaves the entrance corridor) an
+    artifact can lie where no robot goes, and no map can place it.
+    """
     corridors = [s for s in world.segments if not s.featureless]
     if not corridors or world.floor_z is None:
         raise DataError("artifacts are placed in procedural worlds (with corridors and a floor)")
     rng = np.random.default_rng(seed)
     # Long corridors get more artifacts: spread them per metre, not per corridor.
     lengths = length_weights(corridors)
+    driven: list[FloatArray] | None = None
+    if routes is not None:
+        positions = np.vstack([np.asarray(r, dtype=float).reshape(len(r), -1)[:, :2] for r in routes])
+        driven = [_inside(s, positions) for s in corridors]
+        used = np.array([len(d) > 0 for d in driven], dtype=float)
+        if used.any():
+            lengths = lengths * used / float((lengths * used).sum())
+        else:  # a mission too short to leave the entrance corridor
+            log.warning("no route drives along a corridor: artifacts are placed anywhere in the world")
+            driven = None
     out = []
     for i in range(count):
-        s = corridors[int(rng.choice(len(corridors), p=lengths))]
-        a, b = np.asarray(s.start), np.asarray(s.end)
-        along = a + rng.uniform(0.15, 0.85) * (b - a)
-        normal = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
-        xy = along + normal * rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 0.35) * s.width_m
+        for _ in range(_PLACEMENT_ATTEMPTS):
+            k = int(rng.choice(len(corridors), p=lengths))
+            s = corridors[k]
+            a, b = np.asarray(s.start), np.asarray(s.end)
+            along = a + rng.uniform(0.15, 0.85) * (b - a)
+            normal = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
+            xy = along + normal * rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 0.35) * s.width_m
+            if driven is None or float(np.min(np.hypot(*(driven[k] - xy).T))) <= reach_m:
+                break
+        else:
+            raise DataError(f"found no place within {reach_m} m of a route for artifact {i}")
         z = float(world.floor_z(xy[None])[0]) + height_m
         out.append(Artifact(f"artifact_{i}", CLASSES[int(rng.integers(len(CLASSES)))], np.array([*xy, z])))
     return out
+
+
+def _inside(corridor: Segment, positions: FloatArray) -> FloatArray:
+    """The positions (x, y) that lie inside the corridor's rectangle."""
+    a, b = np.asarray(corridor.start, dtype=float), np.asarray(corridor.end, dtype=float)
+    length = float(np.linalg.norm(b - a))
+    axis = (b - a) / length
+    relative = positions - a
+    along = relative @ axis
+    across = np.abs(relative @ np.array([-axis[1], axis[0]]))
+    keep = (along >= 0.0) & (along <= length) & (across <= 0.5 * corridor.width_m)
+    return np.asarray(positions[keep], dtype=float)
 
 
 def detect(

@@ -103,6 +103,9 @@ class MissionConfig(BaseModel):
     """Each robot stands still at the gate this long before it leaves (gate calibration, IMU at rest)."""
     epoch_s: float = EPOCH_S
     artifacts: int = Field(20, ge=0)
+    artifact_reach_m: float | None = Field(6.0, gt=0.0)
+    """Each artifact lies in a corridor a robot drives along, within this distance of its route
+    (None: anywhere in the world's corridors, also where no robot goes)."""
     camera_rate_hz: float = Field(2.0, gt=0.0)
     uwb_rate_hz: float = Field(1.0, gt=0.0)
     route: RouteConfig = RouteConfig()
@@ -322,7 +325,13 @@ def simulate_mission(
             trajectory = Trajectory(trajectory.stamps[keep], trajectory.poses[keep])
         trajectories[name] = trajectory
     say("placing artifacts, beacons and the total station")
-    artifacts = place_artifacts(world, config.artifacts, config.seed)
+    if config.artifact_reach_m is None:
+        artifacts = place_artifacts(world, config.artifacts, config.seed)
+    else:
+        routes = [t.poses[:, :2, 3] for t in trajectories.values()]
+        artifacts = place_artifacts(
+            world, config.artifacts, config.seed, routes=routes, reach_m=config.artifact_reach_m
+        )
     beacons = drop_beacons(world, trajectories, config.uwb)
     station = station_position(world, config.total_station)
     light: list[SensorMessage] = []
