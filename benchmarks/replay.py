@@ -23,6 +23,7 @@ Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick]
 
 from __future__ import annotations
 
+import gc
 import sys
 import tempfile
 import time
@@ -182,15 +183,22 @@ def base_alone(events: list[tuple[str, Any, Any]], clock: Clock) -> float:
         (BaseStationLamp, "solve", timer(clock, "solves: the rest")),
     ]
     feed = replay_module._BaseFeed(None, 1.0, None, None, 0)
+    # The recording holds every robot's outputs, millions of objects that lamp run's base station
+    # never holds: frozen, the garbage collector does not walk them (they cost it 10 s here).
+    gc.collect()
+    gc.freeze()
     started = time.process_time()
-    with patched(parts + library_patches(clock)):
-        for kind, a, b in events:
-            if kind == "out":
-                feed.deliver(a, b)
-            else:
-                feed.tick(a)
-        feed.finish()
-        _ = feed.base.map  # lamp run reads the map once, at the end
+    try:
+        with patched(parts + library_patches(clock)):
+            for kind, a, b in events:
+                if kind == "out":
+                    feed.deliver(a, b)
+                else:
+                    feed.tick(a)
+            feed.finish()
+            _ = feed.base.map  # lamp run reads the map once, at the end
+    finally:
+        gc.unfreeze()
     spent = time.process_time() - started
     # "solves: the rest" timed the whole solve: take out what the finer timers counted inside it.
     own = clock.seconds["base station"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
-from openlamp.core.graph import Edge, EdgeKind
+from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
 from openlamp.eval.metrics import ate
@@ -404,48 +404,3 @@ def test_the_kept_pcm_decides_as_pcm_from_scratch_and_is_not_rebuilt_every_solve
         return [(r.key, r.other_key, r.accepted) for r in station.closures]
 
     assert verdicts(base) == verdicts(fresh)
-
-
-def test_a_robots_degenerate_closure_is_refused_as_the_base_refuses_its_own(recorded: Recorded) -> None:
-    # A robot may add a corridor registration with its covariance stretched along the corridor. Metres
-    # off along it, such a closure still fits that covariance, so the base refuses it on arrival, as
-    # it refuses such a registration of its own, and records why.
-    alpha = recorded.robots["alpha"]
-    keys = alpha.node_keys()
-    a, b = keys[5], keys[-5]
-    relative = np.linalg.inv(pose_to_matrix(alpha.graph.estimate(a))) @ pose_to_matrix(
-        alpha.graph.estimate(b)
-    )
-    relative[0, 3] += 1.5  # off along the "corridor", as the two false closures of the demo mission were
-    loose = np.diag([np.radians(0.5) ** 2] * 3 + [0.08**2, 0.08**2, 4.0**2])
-    tight = np.diag([np.radians(0.5) ** 2] * 3 + [0.08**2] * 3)
-
-    def closure(covariance: np.ndarray, index: int) -> Edge:
-        return Edge(
-            EdgeKind.LOOP_CLOSURE,
-            (a, b),
-            pose_from_matrix(relative),
-            np.linalg.inv(covariance),
-            index,
-            0.0,
-            "radius",
-        )
-
-    last = max(i for i, (_, name, out) in enumerate(recorded.outputs) if name == "alpha" and len(out.graph))
-    stamp, name, out = recorded.outputs[last]
-    edges = (*out.graph.edges, closure(loose, 7), closure(tight, 8))
-    outputs = list(recorded.outputs)
-    outputs[last] = (stamp, name, replace(out, graph=replace(out.graph, edges=edges)))
-    station = BaseStationLamp()
-    _feed(station, outputs)
-    assert station.graph.find_edge(EdgeKind.LOOP_CLOSURE, (a, b), 7) is None
-    assert station.graph.find_edge(EdgeKind.LOOP_CLOSURE, (a, b), 8) is not None
-    refused = [r for r in station.closures if r.reason.startswith("degenerate registration")]
-    mine = [r for r in refused if (r.key, r.other_key) == (b, a)]
-    assert len(mine) == 1 and not mine[0].accepted and mine[0].edge_id is None
-    assert mine[0].proposed_by == "robot:radius" and "sigma 4.0 m" in mine[0].reason
-    assert station.counters.rejected["alpha: loop closure refused: degenerate registration"] == sum(
-        1 for r in refused if key_prefix(r.key) == key_prefix(a)
-    )
-    # The closure the tight one stands for has a record of its own, from the robot.
-    assert any((r.key, r.other_key) == (b, a) and r.edge_id is not None for r in station.closures)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import heapq
 import logging
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -100,8 +100,7 @@ class BaseConfig(BaseModel):
     """Best descriptor matches per new node that are queued for registration."""
     max_translation_sigma_m: float = Field(0.5, gt=0.0)
     """A registration that leaves a translation direction this uncertain (a featureless corridor)
-    is refused: a closure whose true error was 1.3 m along a corridor passed every other check.
-    A robot's loop closure as uncertain is refused the same way when its graph arrives."""
+    is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
     """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
@@ -254,7 +253,6 @@ class BaseStationLamp:
         self._attempted: set[tuple[int, int]] = set()
         self._closures_by_pair: Counter[tuple[str, str]] = Counter()
         self._record_of_edge: dict[int, ClosureRecord] = {}
-        self._refused: set[tuple[EdgeKind, tuple[int, ...], int]] = set()  # robots' degenerate closures
         self._needs_solve = False
         self._new_data = False
         self._last_solve = -np.inf
@@ -328,7 +326,7 @@ class BaseStationLamp:
             if owner != robot:
                 self.counters.rejected[f"{robot}: key {format_key(node.key)} belongs to {owner}"] += 1
                 return
-        report = self.graph.merge(self._without_degenerate(robot, increment))
+        report = self.graph.merge(increment)
         for reason in report.rejected:
             self.counters.rejected[f"{robot}: {reason}"] += 1
         if report.nodes_added == 0 and report.edges_added == 0:
@@ -357,35 +355,6 @@ class BaseStationLamp:
                 self._needs_solve = True
             elif edge.kind in (EdgeKind.PRIOR, EdgeKind.POSITION_FIX):
                 self._needs_solve = True
-
-    def _without_degenerate(self, robot: str, increment: IncrementalGraph) -> IncrementalGraph:
-        """The increment without the robot's loop closures that leave a direction free, which are
-        recorded as refused and counted.
-
-        The base refuses its own registrations that leave a translation direction more uncertain than
-        ``max_translation_sigma_m`` (a featureless corridor). A robot may add them with that stretched
-        covariance, and one metres off along the corridor then fits its covariance, so no robust test
-        can find it out (the demo mission had two, 1.5 m off where they said 4 m).
-        """
-        kept = []
-        for edge in increment.edges:
-            sigma = _translation_sigma(edge) if edge.kind == EdgeKind.LOOP_CLOSURE else 0.0
-            if sigma <= self.config.max_translation_sigma_m:
-                kept.append(edge)
-                continue
-            if edge.identity in self._refused:
-                continue
-            self._refused.add(edge.identity)
-            a, b = edge.keys
-            self._attempted.add((min(a, b), max(a, b)))  # the base would refuse it too: no registration
-            why = f"degenerate registration (sigma {sigma:.1f} m along the scene), refused as the base's own"
-            self._add_record(
-                ClosureRecord(
-                    b, a, closure_kind(a, b), f"robot:{edge.source}", False, why, None, edge.stamp or 0.0
-                )
-            )
-            self.counters.rejected[f"{robot}: loop closure refused: degenerate registration"] += 1
-        return increment if len(kept) == len(increment.edges) else replace(increment, edges=tuple(kept))
 
     def _place(self, robot: str, key: int, odometry: Edge | None) -> None:
         """Give a new pose node the base's estimate and its travel."""
@@ -901,13 +870,3 @@ def _robot_pair(a: int, b: int) -> tuple[str, str]:
     """The two robots' pose prefixes of a closure, sorted."""
     pa, pb = key_prefix(a), key_prefix(b)
     return (pa, pb) if pa <= pb else (pb, pa)
-
-
-def _translation_sigma(edge: Edge) -> float:
-    """The standard deviation of a relative-pose edge along its most uncertain translation direction."""
-    try:
-        covariance = np.linalg.inv(edge.information)
-    except np.linalg.LinAlgError:
-        return float("inf")
-    values = np.linalg.eigvalsh(0.5 * (covariance[3:, 3:] + covariance[3:, 3:].T))
-    return float(np.sqrt(max(float(values.max()), 0.0))) if np.all(np.isfinite(values)) else float("inf")
