@@ -6,10 +6,10 @@ busy all the time. This script measures, on one mission and in one process:
 
 1. ``replay_bag`` as ``lamp run`` calls it (robots in 2 processes beside the base station): the
    wall time and the real-time factor a user gets.
-2. Every robot, then the base station alone on the robots' recorded outputs, in this process: the
-   CPU seconds of each part, and within them the CPU spent inside the compiled libraries that do
-   the heavy lifting (small_gicp's scan preparation and registration, GTSAM's optimisers and
-   eliminations; timed at their Python entry points).
+2. Every robot in this process, then the base station alone on the robots' recorded outputs, in
+   a fresh process as in lamp run: the CPU seconds of each part, and within them the CPU spent
+   inside the compiled libraries that do the heavy lifting (small_gicp's scan preparation and
+   registration, GTSAM's optimisers and eliminations; timed at their Python entry points).
 
 It prints the CPU per part and robot, the bound on the real-time factor from all the CPU, and the
 bound from the library calls alone, as if every line of Python cost nothing. The ratio of the
@@ -23,7 +23,8 @@ Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick]
 
 from __future__ import annotations
 
-import gc
+import pickle
+import subprocess
 import sys
 import tempfile
 import time
@@ -170,8 +171,13 @@ def _owning(clock: Clock, owner: Callable[..., str], part: str) -> Callable[...,
     return make
 
 
-def base_alone(events: list[tuple[str, Any, Any]], clock: Clock) -> float:
-    """Feed the recorded robot outputs to a base station in this process; return its CPU seconds."""
+def base_alone(blobs: list[bytes], clock: Clock) -> float:
+    """Feed the recorded robot outputs (one pickled event each) to a base station; return its CPU.
+
+    Each event is unpickled when it is due, as lamp run's base station takes it off a queue: a
+    process that held every robot's outputs as objects made its garbage collector walk them all
+    (the demo mission's base station took 69 s of CPU that way, 61 s this way).
+    """
     clock.owner = "base station"
     parts = [
         (base_module, "robust_optimize", timer(clock, "solves: robust back-end")),
@@ -183,27 +189,31 @@ def base_alone(events: list[tuple[str, Any, Any]], clock: Clock) -> float:
         (BaseStationLamp, "solve", timer(clock, "solves: the rest")),
     ]
     feed = replay_module._BaseFeed(None, 1.0, None, None, 0)
-    # The recording holds every robot's outputs, millions of objects that lamp run's base station
-    # never holds: frozen, the garbage collector does not walk them (they cost it 10 s here).
-    gc.collect()
-    gc.freeze()
     started = time.process_time()
-    try:
-        with patched(parts + library_patches(clock)):
-            for kind, a, b in events:
-                if kind == "out":
-                    feed.deliver(a, b)
-                else:
-                    feed.tick(a)
-            feed.finish()
-            _ = feed.base.map  # lamp run reads the map once, at the end
-    finally:
-        gc.unfreeze()
+    with patched(parts + library_patches(clock)):
+        for blob in blobs:
+            kind, a, b = pickle.loads(blob)
+            if kind == "out":
+                feed.deliver(a, b)
+            else:
+                feed.tick(a)
+        feed.finish()
+        _ = feed.base.map  # lamp run reads the map once, at the end
     spent = time.process_time() - started
     # "solves: the rest" timed the whole solve: take out what the finer timers counted inside it.
     own = clock.seconds["base station"]
     own["solves: the rest"] -= own["solves: robust back-end"] + own["solves: PCM"]
     return spent
+
+
+def base_process(events: Path, result: Path) -> None:
+    """The base-station part in a process of its own: events from one file, CPU per part to another."""
+    with events.open("rb") as f:
+        blobs = pickle.load(f)
+    clock = Clock()
+    spent = base_alone(blobs, clock)
+    with result.open("wb") as f:
+        pickle.dump((spent, {k: dict(v) for k, v in clock.seconds.items()}), f)
 
 
 def mission_bag(argument: str | None, quick: bool, folder: Path) -> Path:
@@ -248,6 +258,10 @@ def robot_rows(clock: Clock, robots: list[str]) -> dict[str, dict[str, float]]:
 
 def main() -> None:
     """Measure one mission as lamp run replays it and part by part; print where its CPU goes."""
+    if "--base-process" in sys.argv:
+        at = sys.argv.index("--base-process")
+        base_process(Path(sys.argv[at + 1]), Path(sys.argv[at + 2]))
+        return
     quick = "--quick" in sys.argv
     given = [a for a in sys.argv[1:] if not a.startswith("--")]
     with tempfile.TemporaryDirectory(prefix="openlamp-replay-") as temporary:
@@ -260,7 +274,15 @@ def main() -> None:
         print("the same, every part alone in this process", flush=True)
         clock = Clock()
         events, span, robots_cpu = robots_alone(bag, clock)
-        base_cpu = base_alone(events, clock)
+        recording, result = Path(temporary) / "events.pkl", Path(temporary) / "base.pkl"
+        with recording.open("wb") as f:
+            pickle.dump([pickle.dumps(e, pickle.HIGHEST_PROTOCOL) for e in events], f)
+        del events
+        # The base station runs in a fresh process, as in lamp run, where it holds no robot's objects.
+        subprocess.run([sys.executable, __file__, "--base-process", str(recording), str(result)], check=True)
+        with result.open("rb") as f:
+            base_cpu, seconds = pickle.load(f)
+        clock.seconds["base station"].update(seconds["base station"])
     robots = sorted(o for o in clock.seconds if o not in ("base station", "?"))
     columns = {**robot_rows(clock, robots), "base station": dict(clock.seconds["base station"])}
     base = columns["base station"]
