@@ -88,7 +88,7 @@ def test_artifacts_near_routes_lie_in_a_driven_corridor_within_reach_of_the_rout
     anywhere = place_artifacts(world, 12, seed=6)
     gaps = [float(np.min(np.linalg.norm(route - art.position[:2], axis=1))) for art in near]
     assert max(gaps) <= 4.0
-    # Only the driven corridor holds them (its half-width plus a margin off its centre line) ...
+    # Only the driven corridor holds them (within its half-width of its centre line) ...
     axis = (b - a) / np.linalg.norm(b - a)
     across = [abs(float((art.position[:2] - a) @ np.array([-axis[1], axis[0]]))) for art in near]
     assert max(across) <= 0.5 * corridor_driven.width_m

@@ -58,8 +58,8 @@ class DetectorConfig(BaseModel):
     """Expected false detections per call (per camera frame)."""
 
 
-# Draws per artifact before placement near the routes gives up (a corridor a route drives along
-# always has a place near it, so only a route that drives along no corridor runs out).
+# Draws per artifact before placement near the routes gives up: a corridor a route drives along has
+# places within a few metres of it, so only a reach far below the corridors' widths runs out.
 _PLACEMENT_ATTEMPTS = 1000
 
 
