@@ -2,7 +2,7 @@
 
 ``lamp run`` on a 2-core machine runs every robot and the base station side by side, so its
 real-time factor can never beat ``span / (CPU of all parts / 2)``: that bound assumes both cores
-busy all the time. This script measures, on one mission and in one process:
+busy all the time. This script measures, on one mission:
 
 1. ``replay_bag`` as ``lamp run`` calls it (robots in 2 processes beside the base station): the
    wall time and the real-time factor a user gets.
@@ -80,16 +80,24 @@ def patched(
             setattr(owner, name, original)
 
 
-def timer(clock: Clock, part: str, owner_of: Callable[..., str] | None = None) -> Callable[..., Any]:
-    """A patch maker that counts the CPU of every call in ``part`` (of the owner ``owner_of`` names)."""
+def timer(
+    clock: Clock, part: str, owner_of: Callable[..., str] | None = None, owns: bool = False
+) -> Callable[..., Any]:
+    """A patch maker that counts the CPU of every call in ``part`` of the owner ``owner_of`` names;
+    with ``owns``, that owner is also the clock's current one during the call (for the calls inside)."""
 
     def make(original: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
+            owner = owner_of(*args) if owner_of else None
+            before = clock.owner
+            if owns and owner is not None:
+                clock.owner = owner
             started = time.process_time()
             try:
                 return original(*args, **kwargs)
             finally:
-                clock.add(part, time.process_time() - started, owner_of(*args) if owner_of else None)
+                clock.add(part, time.process_time() - started, owner)
+                clock.owner = before
 
         return timed
 
@@ -124,7 +132,7 @@ def robots_alone(path: Path, clock: Clock) -> tuple[list[tuple[str, Any, Any]], 
         (robot_module, "filter_scan", timer(clock, "keyed scans: filter")),
         (ScanStore, "add", timer(clock, "keyed scans: GICP preparation")),
         (robot_module.OdometryFusion, "advance", timer(clock, "odometry fusion (ticks)")),
-        (RobotLamp, "step", _owning(clock, owner, "steps in all")),
+        (RobotLamp, "step", timer(clock, "steps in all", owner, owns=True)),
     ]
 
     def messages() -> Iterator[SensorMessage]:
@@ -153,30 +161,12 @@ def robots_alone(path: Path, clock: Clock) -> tuple[list[tuple[str, Any, Any]], 
     return events, report.end_s - min(first or [report.end_s]), time.process_time() - started
 
 
-def _owning(clock: Clock, owner: Callable[..., str], part: str) -> Callable[..., Any]:
-    """A patch maker that times each call as ``part`` and makes its owner the clock's current one."""
-
-    def make(original: Callable[..., Any]) -> Callable[..., Any]:
-        def owned(*args: Any, **kwargs: Any) -> Any:
-            before, clock.owner = clock.owner, owner(*args)
-            started = time.process_time()
-            try:
-                return original(*args, **kwargs)
-            finally:
-                clock.add(part, time.process_time() - started)
-                clock.owner = before
-
-        return owned
-
-    return make
-
-
 def base_alone(blobs: list[bytes], clock: Clock) -> float:
     """Feed the recorded robot outputs (one pickled event each) to a base station; return its CPU.
 
     Each event is unpickled when it is due, as lamp run's base station takes it off a queue: a
     process that held every robot's outputs as objects made its garbage collector walk them all
-    (the demo mission's base station took 69 s of CPU that way, 61 s this way).
+    (in two runs on the demo mission the base station took 69 s of CPU that way, 61 s this way).
     """
     clock.owner = "base station"
     parts = [
@@ -271,7 +261,7 @@ def main() -> None:
         wall, measured = replay.report.wall_s, replay.report.realtime_factor
         accepted = sum(1 for r in replay.base.closures if r.accepted)
         del replay
-        print("the same, every part alone in this process", flush=True)
+        print("the same, part by part: the robots here, the base station in a fresh process", flush=True)
         clock = Clock()
         events, span, robots_cpu = robots_alone(bag, clock)
         recording, result = Path(temporary) / "events.pkl", Path(temporary) / "base.pkl"
