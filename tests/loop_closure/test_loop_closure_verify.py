@@ -38,6 +38,9 @@ def test_the_real_pair_is_accepted_and_lands_near_small_gicps_own_estimate(real_
         # registers them all the same.
         refusing = verify(target, source, guess, refuse_sigma_m=0.5)
         np.testing.assert_array_equal(refusing.T_target_source, result.T_target_source)
+        # Nor does any direction lie free, so GICP's result is kept as it is.
+        unkept = verify(target, source, guess, GicpConfig(slide_m=None))
+        np.testing.assert_array_equal(unkept.T_target_source, result.T_target_source)
         error = np.linalg.inv(reference) @ result.T_target_source
         assert np.linalg.norm(error[:3, 3]) < 0.01
         assert _angle_deg(error) < 0.2
@@ -108,3 +111,19 @@ def test_a_corridor_pair_can_be_refused_without_registering_it() -> None:
     assert along >= 0.5  # the registration would have been as free along the corridor
     kept = verify(target, source, guess, refuse_sigma_m=2 * along)  # below the bar: registered
     assert kept.iterations > 0 and kept.accepted == registered.accepted
+
+
+def test_along_a_free_corridor_the_guess_is_kept_where_gicp_slides_onto_itself() -> None:
+    # The nodes are truly 1 m apart along a corridor whose ends lie beyond the lidar's range.
+    target, source = prepare_scan(_corridor_scan(0.0)), prepare_scan(_corridor_scan(1.0))
+    guess = np.eye(4)
+    guess[:3, 3] = [1.4, 0.15, 0.0]  # 0.4 m off along the corridor, 0.15 m across it
+    slid = verify(target, source, guess, GicpConfig(slide_m=None))
+    # Unchecked, GICP lays the range-limited scene onto itself: a perfect fit at zero offset.
+    assert slid.accepted and abs(slid.T_target_source[0, 3]) < 0.05 and slid.rms_m < 0.03
+    kept = verify(target, source, guess)
+    assert kept.accepted, kept.reason
+    x, y, z = kept.T_target_source[:3, 3]
+    assert abs(x - 1.4) < 0.01  # the guess's, where the truth is 1.0 m: the scans cannot tell
+    assert abs(y) < 0.02 and abs(z) < 0.02  # across the corridor the surfaces still decide
+    np.testing.assert_allclose(kept.covariance, slid.covariance, atol=1e-3 * slid.covariance.max())

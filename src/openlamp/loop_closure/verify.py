@@ -11,7 +11,9 @@ GICP locks onto the range-limited ends, which move with the sensor, and reports 
 the corridor while it has slipped a metre. So the translation directions that the surfaces
 themselves do not constrain (the weak eigenvectors of the sum of normal outer products) get a large
 extra variance: such a closure still fixes the other directions but stays stretchy along the
-corridor.
+corridor. Where GICP has slid along such a direction until the two sensors meet (the scene laid
+onto itself), the closure keeps the guess's translation there: the scans say nothing about it, and
+the guess is the estimate's.
 """
 
 from __future__ import annotations
@@ -60,6 +62,12 @@ class GicpConfig(BaseModel):
     closures were 0.1-0.37 m in simulated tunnels; with 2 cm and 0.2 deg the robust back-end rejected
     true closures as inconsistent (115 accepted of 456 on a 240 s 3-robot mission, against 143 with
     these floors, none false either way)."""
+    slide_m: float | None = Field(0.1, gt=0.0)
+    """Along a direction the surfaces leave free, GICP's result is taken as a slide when it puts the
+    two sensors within this of each other along it, and the guess is kept there instead. The robots'
+    eight accepted closures on the demo mission with 3.8 m or more of sigma along a corridor all
+    came out within 2 cm of zero offset, where the nodes truly were 0.17 to 1.5 m apart. None keeps
+    GICP's result as it is."""
     threads: int = Field(1, ge=1)
 
 
@@ -156,9 +164,16 @@ def verify(
         translation_epsilon=1e-4,
     )
     T = np.asarray(result.T_target_source, dtype=float)
+    values, vectors = _free_directions(target, source, T)
+    weakness = _weakness(values, config)
+    if config.slide_m is not None and weakness.any():
+        apart = np.abs(vectors.T @ (T[:3, :3].T @ T[:3, 3]))  # the sensors' offset along each direction
+        slid = (weakness > 0) & (apart < config.slide_m)
+        if slid.any():
+            T = _keep_guess_along(T, guess, vectors, slid.astype(float))
     ratio, rms = _inliers(target, source, T, config.inlier_m)
     covariance = _covariance(np.asarray(result.H, dtype=float), config)
-    covariance[3:, 3:] += _degenerate_translation(target, source, T, config)
+    covariance[3:, 3:] += _stretch(vectors, weakness, config)
     correction = np.linalg.inv(guess) @ T
     moved = float(np.linalg.norm(correction[:3, 3]))
     turned = float(np.degrees(np.arccos(np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1.0, 1.0))))
@@ -202,17 +217,41 @@ def translation_observability(normals: FloatArray) -> tuple[FloatArray, FloatArr
     return values / max(float(values.sum()), 1e-12), vectors
 
 
+def _free_directions(
+    target: PreparedScan, source: PreparedScan, T: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Translation observability of the two scans' surfaces placed by ``T``, in the source frame.
+
+    The source frame because GTSAM perturbs a Pose3 on the right, so its translation tangent is there.
+    """
+    return translation_observability(np.vstack([target.normals @ T[:3, :3], source.normals]))
+
+
 def _degenerate_translation(
     target: PreparedScan, source: PreparedScan, T: FloatArray, config: GicpConfig
 ) -> FloatArray:
-    """Extra translation covariance along directions the two scans' surfaces leave free.
+    """Extra translation covariance along directions the two scans' surfaces leave free."""
+    values, vectors = _free_directions(target, source, T)
+    return _stretch(vectors, _weakness(values, config), config)
 
-    In the source frame: GTSAM perturbs a Pose3 on the right, so its translation tangent is there.
-    """
-    normals = np.vstack([target.normals @ T[:3, :3], source.normals])
-    values, vectors = translation_observability(normals)
-    weakness = np.clip((config.degeneracy - values) / config.degeneracy, 0.0, 1.0)
+
+def _weakness(values: FloatArray, config: GicpConfig) -> FloatArray:
+    """How free each direction is, from 0 (its share of normals at ``degeneracy`` or more) to 1 (none)."""
+    return np.asarray(np.clip((config.degeneracy - values) / config.degeneracy, 0.0, 1.0), dtype=float)
+
+
+def _stretch(vectors: FloatArray, weakness: FloatArray, config: GicpConfig) -> FloatArray:
+    """The extra translation covariance of directions as free as ``weakness`` says."""
     return np.asarray((vectors * (config.degenerate_sigma_m * weakness) ** 2) @ vectors.T, dtype=float)
+
+
+def _keep_guess_along(T: FloatArray, guess: FloatArray, vectors: FloatArray, share: FloatArray) -> FloatArray:
+    """``T_target_source`` moved towards ``guess`` along source-frame ``vectors``, by ``share`` of each."""
+    R = T[:3, :3]
+    moved = vectors.T @ (R.T @ (T[:3, 3] - guess[:3, 3]))
+    out = np.array(T, dtype=float)
+    out[:3, 3] -= R @ (vectors @ (np.asarray(share, dtype=float) * moved))
+    return out
 
 
 def _covariance(H: FloatArray, config: GicpConfig) -> FloatArray:
