@@ -9,10 +9,11 @@ import pytest
 import trimesh
 
 from openlamp.errors import DataError
+from openlamp.frontend.scan_filter import filter_scan
 from openlamp.io.pointcloud import read_ply, xyz
 from openlamp.loop_closure.verify import GicpConfig, PreparedScan, prepare_scan, verify
 from openlamp.sim.lidar import LidarConfig, simulate_scan
-from openlamp.sim.world import World
+from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 
 
 def _angle_deg(T: np.ndarray) -> float:
@@ -127,3 +128,34 @@ def test_along_a_free_corridor_the_guess_is_kept_where_gicp_slides_onto_itself()
     assert abs(x - 1.4) < 0.01  # the guess's, where the truth is 1.0 m: the scans cannot tell
     assert abs(y) < 0.02 and abs(z) < 0.02  # across the corridor the surfaces still decide
     np.testing.assert_allclose(kept.covariance, slid.covariance, atol=1e-3 * slid.covariance.max())
+
+
+def test_where_gicp_finds_the_offset_along_a_smooth_corridor_it_is_kept() -> None:
+    # The procedural world's featureless entrance: smooth walls, but its ends lie within the 60 m
+    # crop, so GICP finds the offset along it although its share of normals makes it look free.
+    world = procedural_tunnels(TunnelConfig(), 1)
+    corridor = next(s for s in world.segments if s.featureless)
+    start, end = np.asarray(corridor.start), np.asarray(corridor.end)
+    along = (end - start) / np.linalg.norm(end - start)
+
+    def pose(distance: float) -> np.ndarray:
+        out = np.eye(4)
+        out[:2, :2] = [[along[0], -along[1]], [along[1], along[0]]]
+        out[:2, 3] = start + distance * along
+        out[2, 3] = 1.0
+        return out
+
+    target_pose, source_pose = pose(40.0), pose(41.2)
+    scans = [
+        prepare_scan(filter_scan(simulate_scan(world, p, LidarConfig(), np.random.default_rng(i)).points))
+        for i, p in enumerate((target_pose, source_pose))
+    ]
+    true = np.linalg.inv(target_pose) @ source_pose
+    guess = true.copy()
+    guess[:3, 3] += [0.5, 0.1, 0.0]
+    result = verify(*scans, guess)
+    assert result.accepted, result.reason
+    assert np.sqrt(result.covariance[3, 3]) > 2.0  # stretched along the corridor all the same
+    assert np.linalg.norm(result.T_target_source[:3, 3] - true[:3, 3]) < 0.05
+    unchecked = verify(*scans, guess, GicpConfig(slide_m=None))
+    np.testing.assert_array_equal(unchecked.T_target_source, result.T_target_source)
