@@ -109,9 +109,10 @@ class RobotConfig(BaseModel):
     corridor), as the base station does (``verify(refuse_sigma_m=...)``); None (the default) adds
     it with its stretched covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
     such a closure was 1.9 m off along the corridor (false by the 1 m rule, though within its own
-    3.7 m sigma there). Refusing at 0.5 m removed it, but a refused candidate does not hold the next
-    ones back as an accepted one does: the robots tried 636 registrations instead of 156, took 64 %
-    longer, and the base station's ATE grew from 3.3 to 4.4 m."""
+    3.7 m sigma there; 1.5 m since GICP's slide is taken back, ``GicpConfig.slide_m``). Refusing
+    at 0.5 m removed it, but a refused candidate does not hold the next ones back as an accepted one
+    does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
+    station's ATE grew from 3.3 to 4.4 m."""
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
