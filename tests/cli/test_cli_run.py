@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,7 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         assert entry["ate_m"] <= entry["ate_odometry_m"] + 0.05, (name, entry)
     closures = summary["loop_closures"]
     assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
+    assert closures["false_accepted_beyond_3_sigma"] == 0
     assert summary["gate_priors_rejected"] == {}  # both gates are calibrated within 2 deg
     # 80 s is too short to reach a true artifact; the scores must still be consistent.
     assert (
@@ -68,8 +70,16 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
     header = (out / "artifacts.csv").read_text().splitlines()[0]
     assert header == "id,class,x,y,z,sigma_m,robots,observations"
     rows = (out / "loop_closures.csv").read_text().splitlines()
-    assert rows[0].startswith("from,to,type,proposed_by,accepted,reason,true_error_m")
+    assert (
+        rows[0]
+        == "from,to,type,proposed_by,accepted,reason,true_error_m,true_error_deg,true_error_sigmas,sigma_m"
+    )
     assert any(",inter,base:radius,True," in row for row in rows[1:])
+    table = list(csv.DictReader(rows))
+    accepted = [r for r in table if r["accepted"] == "True"]
+    # Every accepted closure has an edge, so a covariance: at least the verifier's 8 cm floor.
+    assert accepted and all(float(r["sigma_m"]) >= 0.08 - 1e-6 for r in accepted)
+    assert all(float(r["true_error_sigmas"]) >= 0.0 for r in accepted)
     graph = read_g2o(out / "pose_graph.g2o")
     assert len(graph.keys()) == summary["nodes"]
     from openlamp.io.pointcloud import read_ply

@@ -31,6 +31,18 @@ def test_a_closure_equal_to_the_truth_has_no_error_and_a_wrong_one_is_false() ->
     assert not turned.is_false(max_deg=7.0)
 
 
+def test_a_closure_error_is_measured_in_sigmas_of_its_own_covariance() -> None:
+    a, b = _pose(1, 2, 10), _pose(4, 3, 40)
+    true = lie.inverse(a[None])[0] @ b
+    # Stretched along b's x (a corridor), tight across it; GTSAM order, rotation first.
+    covariance = np.diag([1e-4, 1e-4, 1e-4, 4.0**2, 0.08**2, 0.08**2])
+    along = closure_error(true @ _pose(1.5, 0.0, 0.0), a, b)
+    assert along.is_false() and along.within_sigmas(covariance) == pytest.approx(1.5 / 4.0)
+    across = closure_error(true @ _pose(0.0, 0.3, 0.0), a, b)
+    assert not across.is_false() and across.within_sigmas(covariance) == pytest.approx(0.3 / 0.08)
+    assert np.isnan(across.within_sigmas(np.zeros((6, 6))))  # a singular covariance says nothing
+
+
 def test_artifacts_are_matched_one_to_one_within_class_and_radius() -> None:
     truth = [
         ("drill", np.array([0.0, 0, 0])),

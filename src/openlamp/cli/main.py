@@ -611,6 +611,8 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
     )
     if "false_accepted" in closures:
         line += f", {closures['false_accepted']} false accepted"
+        if closures["false_accepted"]:
+            line += f" ({closures['false_accepted_beyond_3_sigma']} beyond 3 sigma of their own covariance)"
     console.print(line)
     if "artifacts_total" in summary:
         seen = summary.get("artifacts_seen")

@@ -94,6 +94,12 @@ def covariance_from_information(information: ArrayLike) -> FloatArray:
     return information_from_covariance(information)
 
 
+def largest_sigma(covariance: ArrayLike) -> float:
+    """The standard deviation along a covariance's most uncertain direction."""
+    cov = np.asarray(covariance, dtype=float)
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T)).max()), 0.0)))
+
+
 def g2o_information_to_gtsam(information: ArrayLike) -> FloatArray:
     """Reorder a 6x6 SE(3) information matrix from g2o's [t, R] order to GTSAM's [R, t]."""
     info = np.asarray(information, dtype=float)

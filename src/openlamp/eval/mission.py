@@ -38,6 +38,19 @@ class ClosureError:
 
     translation_m: float
     rotation_deg: float
+    translation: tuple[float, float, float] | None = None
+    """The translation error in the second node's frame, where the closure's covariance lives."""
+
+    def within_sigmas(self, covariance: FloatArray) -> float:
+        """How many standard deviations of ``covariance`` (6x6, rotation first) the translation error is."""
+        if self.translation is None:
+            return float("nan")
+        block = np.asarray(covariance, dtype=float)[3:, 3:]
+        t = np.asarray(self.translation)
+        try:
+            return float(np.sqrt(max(float(t @ np.linalg.solve(block, t)), 0.0)))
+        except np.linalg.LinAlgError:
+            return float("nan")
 
     def is_false(self, max_m: float = 1.0, max_deg: float = 5.0) -> bool:
         """Whether the closure is wrong by more than ``max_m`` or ``max_deg`` (NaN: unknown, not false)."""
@@ -49,7 +62,8 @@ def closure_error(T_measured: FloatArray, T_true_a: FloatArray, T_true_b: FloatA
     true = lie.inverse(np.asarray(T_true_a)[None])[0] @ np.asarray(T_true_b)
     error = lie.inverse(true[None])[0] @ np.asarray(T_measured)
     angle = float(np.degrees(lie.rotation_angle(error[None])[0]))
-    return ClosureError(float(np.linalg.norm(error[:3, 3])), angle)
+    t = error[:3, 3]
+    return ClosureError(float(np.linalg.norm(t)), angle, (float(t[0]), float(t[1]), float(t[2])))
 
 
 def closure_errors(

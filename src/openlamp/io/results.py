@@ -14,6 +14,7 @@ import numpy as np
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix
+from openlamp.core.noise import largest_sigma
 from openlamp.errors import DataError
 from openlamp.eval.metrics import ate
 from openlamp.eval.mission import ClosureError, closure_errors, error_along, score_artifacts
@@ -182,8 +183,14 @@ def write_run_outputs(
     rows = io.StringIO()
     table = csv.writer(rows, lineterminator="\n")
     header = ["from", "to", "type", "proposed_by", "accepted", "reason"]
-    table.writerow(header + (["true_error_m", "true_error_deg"] if truth is not None else []))
+    table.writerow(
+        header
+        + (["true_error_m", "true_error_deg", "true_error_sigmas"] if truth is not None else [])
+        + ["sigma_m"]
+    )
+    beyond = 0  # false accepted closures whose own covariance does not cover the error either
     for record, error in zip(base.closures, errors, strict=True):
+        covariance = _closure_covariance(base, record.edge_id)
         row: list[Any] = [
             format_key(record.other_key),
             format_key(record.key),
@@ -193,7 +200,14 @@ def write_run_outputs(
             record.reason,
         ]
         if truth is not None:
-            row += ["", ""] if error is None else [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}"]
+            if error is None:
+                row += ["", "", ""]
+            else:
+                sigmas = error.within_sigmas(covariance) if covariance is not None else float("nan")
+                row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", f"{sigmas:.1f}"]
+                covered = sigmas <= 3.0 and error.rotation_deg <= 5.0
+                beyond += bool(record.accepted and error.is_false() and not covered)
+        row.append("" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}")
         table.writerow(row)
     write_text(folder / "loop_closures.csv", rows.getvalue())
 
@@ -255,6 +269,7 @@ def write_run_outputs(
         summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None
         checked = [(r, e) for r, e in zip(base.closures, errors, strict=True) if r.accepted and e is not None]
         summary["loop_closures"]["false_accepted"] = sum(1 for _, e in checked if e.is_false())
+        summary["loop_closures"]["false_accepted_beyond_3_sigma"] = beyond
         summary["loop_closures"]["checked_against_truth"] = len(checked)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     if figures:
@@ -262,6 +277,16 @@ def write_run_outputs(
             base, folder / "report", trajectories, xyz, owner, map_robots, artifacts, true_artifacts, curves
         )
     return summary
+
+
+def _closure_covariance(base: BaseStationLamp, edge_id: int | None) -> FloatArray | None:
+    """The covariance (6x6, rotation first) of a closure's edge; None without an edge."""
+    if edge_id is None:
+        return None
+    try:
+        return np.asarray(np.linalg.inv(base.graph.edge(edge_id).information), dtype=float)
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _closure_truth(base: BaseStationLamp, truth: GroundTruth | None) -> list[ClosureError | None]:

@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray, checked_transform
+from openlamp.core.noise import largest_sigma
 from openlamp.errors import DataError
 
 
@@ -146,7 +147,7 @@ def verify(
     if len(target) < config.min_points or len(source) < config.min_points:
         return Verification(False, "too few points", guess, unknown, 0.0, np.inf, 0)
     if refuse_sigma_m is not None:
-        sigma = _largest_sigma(_degenerate_translation(target, source, guess, config))
+        sigma = largest_sigma(_degenerate_translation(target, source, guess, config))
         if sigma >= refuse_sigma_m:
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
             return Verification(False, why, guess, unknown, 0.0, np.inf, 0)
@@ -185,16 +186,11 @@ def verify(
         reason = f"inlier RMS {rms:.3f} m > {config.max_rms_m:.3f} m"
     elif moved > config.max_correction_m or turned > config.max_correction_deg:
         reason = f"moved {moved:.1f} m / {turned:.1f} deg from the guess"
-    elif refuse_sigma_m is not None and (sigma := _largest_sigma(covariance[3:, 3:])) > refuse_sigma_m:
+    elif refuse_sigma_m is not None and (sigma := largest_sigma(covariance[3:, 3:])) > refuse_sigma_m:
         reason = f"degenerate registration (sigma {sigma:.1f} m along the scene)"
     else:
         reason = "accepted"
     return Verification(reason == "accepted", reason, T, covariance, ratio, rms, int(result.iterations))
-
-
-def _largest_sigma(covariance: FloatArray) -> float:
-    """The standard deviation along the covariance's most uncertain direction."""
-    return float(np.sqrt(max(float(np.linalg.eigvalsh(covariance).max()), 0.0)))
 
 
 def _inliers(target: PreparedScan, source: PreparedScan, T: FloatArray, max_m: float) -> tuple[float, float]:
