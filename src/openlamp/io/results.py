@@ -14,7 +14,7 @@ import numpy as np
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix
-from openlamp.core.noise import largest_sigma
+from openlamp.core.noise import covariance_from_information, largest_sigma
 from openlamp.errors import DataError
 from openlamp.eval.metrics import ate
 from openlamp.eval.mission import ClosureError, closure_errors, error_along, score_artifacts
@@ -284,8 +284,8 @@ def _closure_covariance(base: BaseStationLamp, edge_id: int | None) -> FloatArra
     if edge_id is None:
         return None
     try:
-        return np.asarray(np.linalg.inv(base.graph.edge(edge_id).information), dtype=float)
-    except np.linalg.LinAlgError:
+        return covariance_from_information(base.graph.edge(edge_id).information)
+    except DataError:  # not positive definite: it has no covariance to speak of
         return None
 
 
