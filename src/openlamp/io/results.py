@@ -188,9 +188,8 @@ def write_run_outputs(
         + (["true_error_m", "true_error_deg", "true_error_sigmas"] if truth is not None else [])
         + ["sigma_m"]
     )
-    beyond = 0  # false accepted closures whose own covariance does not cover the error either
-    for record, error in zip(base.closures, errors, strict=True):
-        covariance = _closure_covariance(base, record.edge_id)
+    covariances = [_closure_covariance(base, record.edge_id) for record in base.closures]
+    for record, error, covariance in zip(base.closures, errors, covariances, strict=True):
         row: list[Any] = [
             format_key(record.other_key),
             format_key(record.key),
@@ -205,8 +204,6 @@ def write_run_outputs(
             else:
                 sigmas = error.within_sigmas(covariance) if covariance is not None else float("nan")
                 row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", f"{sigmas:.1f}"]
-                covered = sigmas <= 3.0 and error.rotation_deg <= 5.0
-                beyond += bool(record.accepted and error.is_false() and not covered)
         row.append("" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}")
         table.writerow(row)
     write_text(folder / "loop_closures.csv", rows.getvalue())
@@ -267,9 +264,15 @@ def write_run_outputs(
         summary["artifacts_within_5m"] = score.within
         summary["artifact_error_mean_m"] = score.mean_error_m
         summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None
-        checked = [(r, e) for r, e in zip(base.closures, errors, strict=True) if r.accepted and e is not None]
-        summary["loop_closures"]["false_accepted"] = sum(1 for _, e in checked if e.is_false())
-        summary["loop_closures"]["false_accepted_beyond_3_sigma"] = beyond
+        checked = [
+            (e, c)
+            for r, e, c in zip(base.closures, errors, covariances, strict=True)
+            if r.accepted and e is not None
+        ]
+        false = [(e, c) for e, c in checked if e.is_false()]
+        summary["loop_closures"]["false_accepted"] = len(false)
+        # False ones whose own covariance does not cover the error either.
+        summary["loop_closures"]["false_accepted_beyond_3_sigma"] = sum(not _covered(e, c) for e, c in false)
         summary["loop_closures"]["checked_against_truth"] = len(checked)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     if figures:
@@ -287,6 +290,11 @@ def _closure_covariance(base: BaseStationLamp, edge_id: int | None) -> FloatArra
         return covariance_from_information(base.graph.edge(edge_id).information)
     except DataError:  # not positive definite: it has no covariance to speak of
         return None
+
+
+def _covered(error: ClosureError, covariance: FloatArray | None) -> bool:
+    """Whether a closure's covariance covers its true error: within 3 sigma, and 5 deg at most."""
+    return covariance is not None and error.within_sigmas(covariance) <= 3.0 and error.rotation_deg <= 5.0
 
 
 def _closure_truth(base: BaseStationLamp, truth: GroundTruth | None) -> list[ClosureError | None]:
