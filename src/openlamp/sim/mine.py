@@ -113,7 +113,7 @@ def _finite_points(points: FloatArray) -> FloatArray:
         raise DataError(f"a mine map needs (N, 3) numeric points: {err}") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise DataError(f"a mine map needs (N, 3) points, got shape {pts.shape}")
-    finite = pts[np.all(np.isfinite(pts), axis=1)]
+    finite: FloatArray = pts[np.all(np.isfinite(pts), axis=1)]
     if len(finite) < 10:
         raise DataError(f"a mine map needs at least 10 finite points, got {len(finite)} of {len(pts)}")
     return finite
