@@ -33,7 +33,11 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     graph = read_g2o(robot / "pose_graph.g2o")
     assert len(graph.keys()) == summary["nodes"]
     assert len(read_tum(robot / "trajectory.tum")) == summary["nodes"]
-    assert (robot / "loop_closures.csv").read_text().startswith("from,to,type,proposed_by,accepted,reason")
+    with (robot / "loop_closures.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["from", "to", "type", "proposed_by", "accepted", "reason", "sigma_m"]
+    accepted = [r for r in rows if r["accepted"] == "True"]
+    assert accepted and all(float(r["sigma_m"]) >= 0.08 for r in accepted)  # at least the closures' floor
     assert "alpha" in result.output and "real time" in result.output
 
 

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
 from openlamp.core import lie
+from openlamp.core.geometry import pose_from_matrix
+from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+from openlamp.core.keys import key_index, make_key
 from openlamp.errors import DataError
-from openlamp.eval.mission import closure_error, error_along, score_artifacts, truth_at
+from openlamp.eval.mission import (
+    closure_error,
+    error_along,
+    odometry_consistency,
+    score_artifacts,
+    truth_at,
+)
 from openlamp.io.trajectory import Trajectory
 
 
@@ -82,3 +92,55 @@ def test_error_along_the_route_grows_with_a_drifting_estimate() -> None:
     distance, error = error_along(drifting, truth)
     np.testing.assert_allclose(distance, stamps)
     np.testing.assert_allclose(error, 0.1 * stamps, atol=1e-9)
+
+
+# ---- odometry consistency ---------------------------------------------------------------------------
+
+
+STEP_COV = np.diag([1e-6, 1e-6, 4e-6, 0.01**2, 0.004**2, 0.002**2])  # per 1 m step: rotation, then xyz
+
+
+def _odometry_chain(
+    noise_scale: float, steps: int = 2000, seed: int = 0, gap_at: int | None = None
+) -> tuple[PoseGraph, list[int], Trajectory]:
+    """A winding route of 1 m steps and its odometry, truly ``noise_scale`` x as noisy as it claims."""
+    rng = np.random.default_rng(seed)
+    truth = [np.eye(4)]
+    for i in range(steps):
+        truth.append(truth[-1] @ _pose(1.0, 0.0, 8.0 * np.sin(i / 15.0)))
+    graph = PoseGraph()
+    keys = [make_key("a", i) for i in range(steps + 1)]
+    for key, T in zip(keys, truth, strict=True):
+        graph.add_node(key, pose_from_matrix(T), stamp=float(key_index(key)))
+    chol = np.linalg.cholesky(STEP_COV)
+    for i in range(steps):
+        if i == gap_at:
+            continue
+        true_step = lie.inverse(truth[i][None])[0] @ truth[i + 1]
+        xi = noise_scale * (chol @ rng.normal(size=6))
+        measured = true_step @ gtsam.Pose3.Expmap(xi).matrix()
+        info = np.linalg.inv(STEP_COV)
+        graph.add_edge(Edge(EdgeKind.ODOMETRY, (keys[i], keys[i + 1]), pose_from_matrix(measured), info))
+    return graph, keys, Trajectory(np.arange(steps + 1, dtype=float), np.array(truth))
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.0, 0.5])
+def test_odometry_consistency_finds_how_far_off_the_odometry_covariance_is(scale: float) -> None:
+    graph, keys, truth = _odometry_chain(scale)
+    result = odometry_consistency(graph, keys, truth, window_m=20.0)
+    assert 90 <= result.windows <= 100  # 20 m windows of about 1 m steps
+    assert result.sigma_scale == pytest.approx(scale, rel=0.2)
+    if scale == 1.0:
+        assert 0.0 <= result.share_beyond_95 <= 0.12
+
+
+def test_odometry_consistency_restarts_its_window_at_a_gap_and_where_the_truth_ends() -> None:
+    graph, keys, truth = _odometry_chain(1.0, steps=100, gap_at=30)
+    # 0-30 holds one window of 20 m; 31-100 holds three; the last partial one is left out.
+    assert odometry_consistency(graph, keys, truth).windows == 4
+    short = Trajectory(truth.stamps[:50], truth.poses[:50])
+    assert odometry_consistency(graph, keys, short).windows == 1  # 31-49 is under 20 m
+    none = odometry_consistency(graph, keys[:10], truth)
+    assert none.windows == 0 and np.isnan(none.sigma_scale) and np.isnan(none.share_beyond_95)
+    with pytest.raises(DataError, match="positive"):
+        odometry_consistency(graph, keys, truth, window_m=0.0)

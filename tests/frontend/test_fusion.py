@@ -16,6 +16,7 @@ import pytest
 
 from openlamp.core import lie
 from openlamp.core.messages import ODOMETRY_SOURCES, Imu, Odometry
+from openlamp.core.noise import compose_covariance
 from openlamp.frontend.fusion import (
     GRAVITY_M_S2,
     FusedIncrement,
@@ -25,7 +26,6 @@ from openlamp.frontend.fusion import (
     _median,
     _median_rows,
     check_ready,
-    compose_covariance,
 )
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, RobotTruth, simulate_mission

@@ -603,6 +603,22 @@ def _run_table(summary: dict[str, Any], title: str) -> Table:
     return table
 
 
+def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
+    """Say how the robots' odometry errors compare with the sigmas their odometry claims."""
+    known = {
+        name: entry["odometry_consistency"]
+        for name, entry in sorted(robots.items())
+        if entry.get("odometry_consistency", {}).get("windows")
+    }
+    if known:
+        scales = ", ".join(f"{name} {c['sigma_scale']:.1f}x" for name, c in known.items())
+        window = next(iter(known.values()))["window_m"]
+        console.print(
+            f"odometry: its true error over {window:.0f} m windows is {scales} the sigma it claims "
+            "(1.0 is honest)"
+        )
+
+
 def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
     closures = summary["loop_closures"]
     line = (
@@ -614,6 +630,7 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
         if closures["false_accepted"]:
             line += f" ({closures['false_accepted_beyond_3_sigma']} beyond 3 sigma of their own covariance)"
     console.print(line)
+    _print_odometry_consistency(summary["robots"])
     if "artifacts_total" in summary:
         seen = summary.get("artifacts_seen")
         console.print(
@@ -677,6 +694,7 @@ def _run_robots_only(mission: Path, output: Path, quiet: bool) -> None:
             "-" if ate_opt is None else f"{ate_opt:.2f} m ({summary['ate_percent']:.2f} %)",
         )
     console.print(table)
+    _print_odometry_consistency(summaries)
     skipped = sum(report.skipped.values())
     console.print(
         f"{sum(replay.messages.values()):,} messages in {replay.wall_s:.1f} s "

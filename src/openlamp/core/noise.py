@@ -13,6 +13,7 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.errors import DataError
 
@@ -144,3 +145,10 @@ def effective_information(information: ArrayLike) -> FloatArray:
     if not np.all(np.isfinite(repaired)):
         raise DataError("information matrix is indefinite and cannot be repaired")
     return np.asarray(repaired, dtype=float)
+
+
+def compose_covariance(cov_a: ArrayLike, T_b: ArrayLike, cov_b: ArrayLike) -> FloatArray:
+    """Covariance of ``T_a @ T_b`` from theirs (right perturbations, first order)."""
+    ad = lie.adjoint(lie.inverse(np.asarray(T_b, dtype=float)[None]))[0]
+    a = np.asarray(cov_a, dtype=float)
+    return np.asarray(ad @ a @ ad.T + np.asarray(cov_b, dtype=float), dtype=float)

@@ -13,7 +13,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from openlamp.core import lie
-from openlamp.core.geometry import FloatArray
+from openlamp.core.geometry import FloatArray, pose_to_matrix
+from openlamp.core.graph import EdgeKind, PoseGraph
+from openlamp.core.noise import compose_covariance, covariance_from_information
 from openlamp.errors import DataError
 from openlamp.io.trajectory import Trajectory
 
@@ -85,6 +87,82 @@ def closure_errors(
             continue
         out.append(closure_error(T, pa, pb))
     return out
+
+
+CHI2_3_MEDIAN = 2.366
+"""Median of a chi-square variable with 3 degrees of freedom (a 3D error in its own covariance)."""
+CHI2_3_95 = 7.815
+"""Its 95th percentile."""
+
+
+@dataclass(frozen=True)
+class OdometryConsistency:
+    """How a robot's odometry edges' covariance compares with their true error over windows of travel.
+
+    Each window composes consecutive odometry edges over ``window_m`` of travel; its NEES is the
+    true translation error squared in units of the composed covariance. An honest covariance gives
+    a median near ``CHI2_3_MEDIAN``; ``sigma_scale`` is the factor its sigmas would need.
+    """
+
+    window_m: float
+    nees: tuple[float, ...]
+
+    @property
+    def windows(self) -> int:
+        """How many windows the truth covered."""
+        return len(self.nees)
+
+    @property
+    def nees_median(self) -> float:
+        """The median NEES (NaN without a window)."""
+        return float(np.median(self.nees)) if self.nees else float("nan")
+
+    @property
+    def sigma_scale(self) -> float:
+        """By how much the odometry sigmas are too small (above 1) or too large (below 1)."""
+        return float(np.sqrt(self.nees_median / CHI2_3_MEDIAN)) if self.nees else float("nan")
+
+    @property
+    def share_beyond_95(self) -> float:
+        """Share of windows beyond the 95th percentile of an honest covariance (0.05 expected)."""
+        return float(np.mean(np.asarray(self.nees) > CHI2_3_95)) if self.nees else float("nan")
+
+
+def odometry_consistency(
+    graph: PoseGraph, keys: Sequence[int], truth: Trajectory, window_m: float = 20.0
+) -> OdometryConsistency:
+    """Compare the odometry edges along ``keys`` (one robot's pose nodes, in order) with the truth.
+
+    Windows end where an odometry edge is missing (a gap in the chain) or the truth does not cover
+    a node; a window shorter than ``window_m`` at the end is left out.
+    """
+    if not window_m > 0.0:
+        raise DataError(f"the window must be positive, got {window_m} m")
+    if graph.pose_dim == 2:
+        raise DataError("odometry consistency needs an SE(3) graph, this one is planar")
+    keys = list(keys)
+    stamps = np.array([graph.node(k).stamp if graph.node(k).stamp is not None else np.nan for k in keys])
+    true = truth_at(truth, stamps)
+    nees: list[float] = []
+    start, T, cov, travelled = 0, np.eye(4), np.zeros((6, 6)), 0.0
+    for i in range(len(keys) - 1):
+        eid = graph.find_edge(EdgeKind.ODOMETRY, (keys[i], keys[i + 1]))
+        if eid is None or not np.all(np.isfinite(true[i + 1])) or not np.all(np.isfinite(true[start])):
+            start, T, cov, travelled = i + 1, np.eye(4), np.zeros((6, 6)), 0.0
+            continue
+        edge = graph.edge(eid)
+        step = pose_to_matrix(edge.measurement)  # type: ignore[arg-type]
+        cov = compose_covariance(cov, step, covariance_from_information(edge.information))
+        T = T @ step
+        travelled += float(np.linalg.norm(step[:3, 3]))
+        if travelled < window_m:
+            continue
+        reference = lie.inverse(true[start][None])[0] @ true[i + 1]
+        error = (lie.inverse(reference[None])[0] @ T)[:3, 3]  # in the window's last frame, as ``cov``
+        block = cov[3:, 3:]
+        nees.append(float(error @ np.linalg.solve(block, error)))
+        start, T, cov, travelled = i + 1, np.eye(4), np.zeros((6, 6)), 0.0
+    return OdometryConsistency(float(window_m), tuple(nees))
 
 
 @dataclass(frozen=True)

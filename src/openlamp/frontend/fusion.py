@@ -464,12 +464,6 @@ def _median_rows(rows: FloatArray) -> FloatArray:
     return middle
 
 
-def compose_covariance(cov_a: FloatArray, T_b: FloatArray, cov_b: FloatArray) -> FloatArray:
-    """Covariance of ``T_a @ T_b`` from theirs (right perturbations, first order)."""
-    ad = lie.adjoint(lie.inverse(np.asarray(T_b, dtype=float)[None]))[0]
-    return np.asarray(ad @ cov_a @ ad.T + cov_b, dtype=float)
-
-
 def check_ready(increment: FusedIncrement) -> None:
     """Raise DataError if a fused increment is not finite (a bug upstream, never data)."""
     if not (np.isfinite(increment.T).all() and np.isfinite(increment.covariance).all()):

@@ -17,7 +17,13 @@ from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.noise import covariance_from_information, largest_sigma
 from openlamp.errors import DataError
 from openlamp.eval.metrics import ate
-from openlamp.eval.mission import ClosureError, closure_errors, error_along, score_artifacts
+from openlamp.eval.mission import (
+    ClosureError,
+    closure_errors,
+    error_along,
+    odometry_consistency,
+    score_artifacts,
+)
 from openlamp.io.files import json_safe, read_text, write_text
 from openlamp.io.g2o import write_g2o
 from openlamp.io.mission import GroundTruth
@@ -91,8 +97,9 @@ def write_robot_outputs(
         write_tum(odometry, folder / "odometry.tum")
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["from", "to", "type", "proposed_by", "accepted", "reason"])
+    writer.writerow(["from", "to", "type", "proposed_by", "accepted", "reason", "sigma_m"])
     for record in robot.loop_closures:
+        covariance = _closure_covariance(robot.graph, record.edge_id)
         writer.writerow(
             [
                 format_key(record.other_key),
@@ -101,6 +108,7 @@ def write_robot_outputs(
                 record.proposed_by,
                 record.accepted,
                 record.reason,
+                "" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}",
             ]
         )
     write_text(folder / "loop_closures.csv", buffer.getvalue())
@@ -132,6 +140,7 @@ def write_robot_outputs(
         summary["ate_odometry_m"] = fused
         summary["ate_se3_m"] = ate(trajectory, truth, align="se3", max_diff_s=0.06).rmse
         summary["true_distance_m"] = true_length
+        summary["odometry_consistency"] = _odometry_consistency(robot, truth)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     return summary
 
@@ -188,7 +197,7 @@ def write_run_outputs(
         + (["true_error_m", "true_error_deg", "true_error_sigmas"] if truth is not None else [])
         + ["sigma_m"]
     )
-    covariances = [_closure_covariance(base, record.edge_id) for record in base.closures]
+    covariances = [_closure_covariance(base.graph, record.edge_id) for record in base.closures]
     for record, error, covariance in zip(base.closures, errors, covariances, strict=True):
         row: list[Any] = [
             format_key(record.other_key),
@@ -247,6 +256,7 @@ def write_run_outputs(
             entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
             entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
             entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
+            entry["odometry_consistency"] = _odometry_consistency(robot, reference)
             curves[name] = {
                 "odometry": error_along(odom, reference),
                 "robot": error_along(own, reference),
@@ -282,14 +292,26 @@ def write_run_outputs(
     return summary
 
 
-def _closure_covariance(base: BaseStationLamp, edge_id: int | None) -> FloatArray | None:
-    """The covariance (6x6, rotation first) of a closure's edge; None without an edge."""
+def _closure_covariance(graph: PoseGraph, edge_id: int | None) -> FloatArray | None:
+    """The covariance (6x6, rotation first) of a closure's edge in ``graph``; None without an edge."""
     if edge_id is None:
         return None
     try:
-        return covariance_from_information(base.graph.edge(edge_id).information)
+        return covariance_from_information(graph.edge(edge_id).information)
     except DataError:  # not positive definite: it has no covariance to speak of
         return None
+
+
+def _odometry_consistency(robot: RobotLamp, truth: Trajectory) -> dict[str, Any]:
+    """The robot's odometry edges against the truth over 20 m windows (``odometry_consistency``)."""
+    result = odometry_consistency(robot.graph, robot.node_keys(), truth)
+    return {
+        "window_m": result.window_m,
+        "windows": result.windows,
+        "nees_median": result.nees_median,
+        "sigma_scale": result.sigma_scale,
+        "share_beyond_95": result.share_beyond_95,
+    }
 
 
 def _covered(error: ClosureError, covariance: FloatArray | None) -> bool:

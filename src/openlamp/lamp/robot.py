@@ -51,13 +51,13 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
+from openlamp.core.noise import compose_covariance
 from openlamp.errors import DataError, GraphError
 from openlamp.frontend.fusion import (
     FusedIncrement,
     FusionConfig,
     OdometryFusion,
     check_ready,
-    compose_covariance,
 )
 from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan
 from openlamp.handlers.artifacts import ArtifactHandler
