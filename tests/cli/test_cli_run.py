@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -28,6 +29,8 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
         assert (robot / name).is_file(), name
     summary = json.loads((robot / "summary.json").read_text())
     assert summary["nodes"] > 50
+    consistency = summary["odometry_consistency"]
+    assert consistency["windows"] >= 2 and consistency["sigma_scale"] > 0
     assert 0.0 <= summary["ate_m"] < 3.0
     assert summary["ate_percent"] == pytest.approx(100 * summary["ate_m"] / summary["true_distance_m"])
     graph = read_g2o(robot / "pose_graph.g2o")
@@ -61,6 +64,12 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         assert (out / "trajectories" / f"{name}.tum").is_file()
         assert entry["distance_m"] > 30
         assert entry["ate_m"] <= entry["ate_odometry_m"] + 0.05, (name, entry)
+        # The simulated odometry is checked against the truth over 20 m windows of its own edges.
+        consistency = entry["odometry_consistency"]
+        assert consistency["window_m"] == 20.0 and consistency["windows"] >= 2
+        assert consistency["sigma_scale"] == pytest.approx(np.sqrt(consistency["nees_median"] / 2.366))
+        assert 0.0 <= consistency["share_beyond_95"] <= 1.0
+    assert "odometry: its true error over 20 m windows is alpha" in result.output
     closures = summary["loop_closures"]
     assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
     assert closures["false_accepted_beyond_3_sigma"] == 0
