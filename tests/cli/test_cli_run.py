@@ -56,7 +56,7 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         "session.json.gz",
     ):
         assert (out / name).is_file(), name
-    for name in ("map_top_view.png", "error_over_distance.png"):
+    for name in ("map_top_view.png", "error_over_distance.png", "odometry_consistency.png"):
         assert (out / "report" / name).stat().st_size > 10_000, name
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["robots"]) == {"alpha", "bravo"}

@@ -129,6 +129,8 @@ def test_odometry_consistency_finds_how_far_off_the_odometry_covariance_is(scale
     graph, keys, truth = _odometry_chain(scale)
     result = odometry_consistency(graph, keys, truth, window_m=20.0)
     assert 90 <= result.windows <= 100  # 20 m windows of about 1 m steps
+    assert len(result.at_m) == result.windows and np.all(np.diff(result.at_m) >= 20.0)
+    assert result.at_m[-1] <= 2000.0 * 1.01
     assert result.sigma_scale == pytest.approx(scale, rel=0.2)
     if scale == 1.0:
         assert 0.0 <= result.share_beyond_95 <= 0.12
@@ -137,7 +139,9 @@ def test_odometry_consistency_finds_how_far_off_the_odometry_covariance_is(scale
 def test_odometry_consistency_restarts_its_window_at_a_gap_and_where_the_truth_ends() -> None:
     graph, keys, truth = _odometry_chain(1.0, steps=100, gap_at=30)
     # 0-30 holds one window of 20 m; 31-100 holds three; the last partial one is left out.
-    assert odometry_consistency(graph, keys, truth).windows == 4
+    split = odometry_consistency(graph, keys, truth)
+    assert split.windows == 4
+    assert split.at_m[1] - split.at_m[0] > 20.0  # the distance goes on across the gap
     short = Trajectory(truth.stamps[:50], truth.poses[:50])
     assert odometry_consistency(graph, keys, short).windows == 1  # 31-49 is under 20 m
     none = odometry_consistency(graph, keys[:10], truth)

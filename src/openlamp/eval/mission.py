@@ -106,6 +106,8 @@ class OdometryConsistency:
 
     window_m: float
     nees: tuple[float, ...]
+    at_m: tuple[float, ...] = ()
+    """Odometry travel from the first node to the end of each window (for a plot along the route)."""
 
     @property
     def windows(self) -> int:
@@ -144,7 +146,8 @@ def odometry_consistency(
     stamps = np.array([graph.node(k).stamp if graph.node(k).stamp is not None else np.nan for k in keys])
     true = truth_at(truth, stamps)
     nees: list[float] = []
-    start, T, cov, travelled = 0, np.eye(4), np.zeros((6, 6)), 0.0
+    at: list[float] = []
+    start, T, cov, travelled, along = 0, np.eye(4), np.zeros((6, 6)), 0.0, 0.0
     for i in range(len(keys) - 1):
         eid = graph.find_edge(EdgeKind.ODOMETRY, (keys[i], keys[i + 1]))
         if eid is None or not np.all(np.isfinite(true[i + 1])) or not np.all(np.isfinite(true[start])):
@@ -154,15 +157,18 @@ def odometry_consistency(
         step = pose_to_matrix(edge.measurement)  # type: ignore[arg-type]
         cov = compose_covariance(cov, step, covariance_from_information(edge.information))
         T = T @ step
-        travelled += float(np.linalg.norm(step[:3, 3]))
+        length = float(np.linalg.norm(step[:3, 3]))
+        travelled += length
+        along += length
         if travelled < window_m:
             continue
         reference = lie.inverse(true[start][None])[0] @ true[i + 1]
         error = (lie.inverse(reference[None])[0] @ T)[:3, 3]  # in the window's last frame, as ``cov``
         block = cov[3:, 3:]
         nees.append(float(error @ np.linalg.solve(block, error)))
+        at.append(along)
         start, T, cov, travelled = i + 1, np.eye(4), np.zeros((6, 6)), 0.0
-    return OdometryConsistency(float(window_m), tuple(nees))
+    return OdometryConsistency(float(window_m), tuple(nees), tuple(at))
 
 
 @dataclass(frozen=True)

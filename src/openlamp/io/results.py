@@ -19,6 +19,7 @@ from openlamp.errors import DataError
 from openlamp.eval.metrics import ate
 from openlamp.eval.mission import (
     ClosureError,
+    OdometryConsistency,
     closure_errors,
     error_along,
     odometry_consistency,
@@ -245,6 +246,7 @@ def write_run_outputs(
         "gaps": [g.__dict__ for g in base.handler.gaps()],
     }
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}
+    consistency: dict[str, OdometryConsistency] = {}
     for name, robot in run.robots.items():
         entry: dict[str, Any] = {"distance_m": robot.travelled_m, "nodes": len(robot.node_keys())}
         reference = None if truth is None else truth.trajectories.get(name)
@@ -256,7 +258,8 @@ def write_run_outputs(
             entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
             entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
             entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
-            entry["odometry_consistency"] = _odometry_consistency(robot, reference)
+            consistency[name] = odometry_consistency(robot.graph, robot.node_keys(), reference)
+            entry["odometry_consistency"] = _consistency_summary(consistency[name])
             curves[name] = {
                 "odometry": error_along(odom, reference),
                 "robot": error_along(own, reference),
@@ -287,7 +290,16 @@ def write_run_outputs(
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     if figures:
         _run_figures(
-            base, folder / "report", trajectories, xyz, owner, map_robots, artifacts, true_artifacts, curves
+            base,
+            folder / "report",
+            trajectories,
+            xyz,
+            owner,
+            map_robots,
+            artifacts,
+            true_artifacts,
+            curves,
+            consistency,
         )
     return summary
 
@@ -304,7 +316,11 @@ def _closure_covariance(graph: PoseGraph, edge_id: int | None) -> FloatArray | N
 
 def _odometry_consistency(robot: RobotLamp, truth: Trajectory) -> dict[str, Any]:
     """The robot's odometry edges against the truth over 20 m windows (``odometry_consistency``)."""
-    result = odometry_consistency(robot.graph, robot.node_keys(), truth)
+    return _consistency_summary(odometry_consistency(robot.graph, robot.node_keys(), truth))
+
+
+def _consistency_summary(result: OdometryConsistency) -> dict[str, Any]:
+    """The summary.json entry of one robot's odometry consistency."""
     return {
         "window_m": result.window_m,
         "windows": result.windows,
@@ -353,8 +369,9 @@ def _run_figures(
     artifacts: list[Artifact],
     true_artifacts: list[tuple[str, FloatArray]],
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]],
+    consistency: dict[str, OdometryConsistency],
 ) -> None:
-    from openlamp.viz.plot import plot_error_over_distance, plot_run_map
+    from openlamp.viz.plot import plot_error_over_distance, plot_odometry_consistency, plot_run_map
 
     accepted: list[tuple[FloatArray, FloatArray]] = []
     rejected: list[tuple[FloatArray, FloatArray]] = []
@@ -379,3 +396,7 @@ def _run_figures(
     )
     if curves:
         plot_error_over_distance(folder / "error_over_distance.png", curves, "position error against truth")
+    windows = {name: (np.asarray(c.at_m), np.asarray(c.nees)) for name, c in consistency.items() if c.windows}
+    if windows:
+        window_m = next(iter(consistency.values())).window_m
+        plot_odometry_consistency(folder / "odometry_consistency.png", windows, window_m)
