@@ -66,7 +66,7 @@ from openlamp.eval.metrics import ate
 from openlamp.eval.mission import ClosureError, closure_errors, score_artifacts, truth_at
 from openlamp.io.trajectory import Trajectory
 from openlamp.lamp.base import BaseConfig, BaseStationLamp
-from openlamp.lamp.robot import RobotLamp
+from openlamp.lamp.robot import RobotConfig, RobotLamp
 from openlamp.mapping.artifacts import artifacts, associate, landmark_estimates
 from openlamp.runtime.replay import MissionReplay, replay_mission
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
@@ -316,7 +316,7 @@ def row(variant: Variant, truth: dict[str, Trajectory], mission: Mission) -> lis
     return cells + variant.closures
 
 
-def run(experiment: Experiment) -> None:
+def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None:
     """Simulate one mission, replay it with each of its base stations, print its table."""
     started = time.perf_counter()
     config = experiment.config
@@ -326,7 +326,7 @@ def run(experiment: Experiment) -> None:
     variants: list[Variant] = []
     notes = []
     for label, base_config in experiment.bases:
-        replay = replay_mission(mission.messages(workers=1), base_config=base_config)
+        replay = replay_mission(mission.messages(workers=1), config=robot_config, base_config=base_config)
         if not variants:
             variants = robot_variants(replay, mission)  # the robots do not depend on the base station
         variants.append(base_variant(label, replay, mission))
@@ -360,14 +360,22 @@ def run(experiment: Experiment) -> None:
 
 
 def main(argv: list[str]) -> None:
-    """Run the experiments (all, or those given as ``--only 1,4``) and print one table each."""
+    """Run the experiments (all, or those given as ``--only 1,4``) and print one table each.
+
+    ``--odometry-sigma-scale S`` runs the robots with ``RobotConfig(odometry_sigma_scale=S)``.
+    """
     started = time.perf_counter()
     chosen = None
     if "--only" in argv:
         chosen = {int(n) for n in argv[argv.index("--only") + 1].split(",")}
+    robot_config = None
+    if "--odometry-sigma-scale" in argv:
+        scale = float(argv[argv.index("--odometry-sigma-scale") + 1])
+        robot_config = RobotConfig(odometry_sigma_scale=scale)
+        console.print(f"the robots' odometry sigmas times {scale:g}")
     for number, experiment in enumerate(experiments("--quick" in argv, "--survey" in argv), start=1):
         if chosen is None or number in chosen:
-            run(experiment)
+            run(experiment, robot_config)
     console.print(f"all experiments: {time.perf_counter() - started:.0f} s wall")
 
 

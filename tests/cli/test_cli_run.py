@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from openlamp.cli.main import app
+from openlamp.cli.main import SIMULATED_ODOMETRY_SIGMA_SCALE, app
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
 
@@ -42,6 +42,37 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     accepted = [r for r in rows if r["accepted"] == "True"]
     assert accepted and all(float(r["sigma_m"]) >= 0.08 for r in accepted)  # at least the closures' floor
     assert "alpha" in result.output and "real time" in result.output
+
+
+def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
+    mission_folder: Path, tmp_path: Path
+) -> None:
+    runs = {}
+    for scale in ("1", "2.5"):
+        out = tmp_path / scale
+        args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--odometry-sigma-scale", scale]
+        result = runner.invoke(app, args, env={"COLUMNS": "200"})
+        assert result.exit_code == 0, result.output
+        summary = json.loads((out / "robots" / "alpha" / "summary.json").read_text())
+        assert summary["odometry_sigma_scale"] == float(scale)
+        runs[scale] = (read_g2o(out / "robots" / "alpha" / "pose_graph.g2o"), summary, result.output)
+    (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
+    assert "times" not in plain_out and "the sigma in its graph (the sources' times 2.5)" in wide_out
+
+    def odometry(graph: Any) -> dict[tuple[int, int], Any]:
+        return {e.keys: e for e in graph.edges if e.kind.name == "ODOMETRY"}
+
+    before, after = odometry(plain), odometry(wide)
+    assert len(before) > 50 and before.keys() == after.keys()
+    for keys, edge in before.items():
+        # the same motion, with 2.5 times the sigmas (6.25 times the covariance)
+        np.testing.assert_allclose(after[keys].measurement.matrix(), edge.measurement.matrix(), atol=1e-9)
+        cov_before = np.linalg.inv(edge.information)
+        cov_after = np.linalg.inv(after[keys].information)
+        np.testing.assert_allclose(cov_after, 6.25 * cov_before, rtol=1e-3, atol=1e-5)
+    # the consistency is measured against the widened sigmas: 2.5 times smaller
+    scales = [s["odometry_consistency"]["sigma_scale"] for s in (plain_summary, wide_summary)]
+    assert scales[0] / scales[1] == pytest.approx(2.5, rel=0.02)
 
 
 def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
@@ -123,5 +154,6 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     assert (out / "mission" / "bag").is_dir() and (out / "mission" / "ground_truth").is_dir()
     summary = json.loads((out / "run" / "summary.json").read_text())
     assert set(summary["robots"]) == {"alpha", "bravo", "charlie"}
+    assert {e["odometry_sigma_scale"] for e in summary["robots"].values()} == {SIMULATED_ODOMETRY_SIGMA_SCALE}
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column

@@ -30,6 +30,14 @@ app = typer.Typer(
 console = Console()
 err_console = Console(stderr=True)
 
+SIMULATED_ODOMETRY_SIGMA_SCALE = 4.0
+"""``lamp demo``'s odometry sigma factor. The simulated sources report white noise, but their
+errors are slow (lidar slip along corridors, a visual scale drift, undetected wheel slip). At 1.0
+the robots' odometry measured 1.2-2.9x on the demo mission, 3.7-6.2x on seed 7 of the mine mission
+and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) and seed 7 has 4
+(7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
+0.48-0.50 m instead of 0.38-0.43 (4 is too wide there)."""
+
 
 def _bad_option(err: Any) -> typer.Exit:
     """Turn a pydantic ValidationError of the options into one line and exit code 1."""
@@ -512,17 +520,30 @@ def run(
             help="Worker processes for the robots, beside the base station (0: all in one process).",
         ),
     ] = 2,
+    odometry_sigma_scale: Annotated[
+        float,
+        typer.Option(
+            "--odometry-sigma-scale",
+            min=0.01,
+            help="Multiply the fused odometry's sigmas by this (a run with ground truth measures it).",
+        ),
+    ] = 1.0,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
+    from openlamp.lamp.robot import RobotConfig
+
+    config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale)
     try:
         if robots_only:
             if viz or viz_save is not None:
                 raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
-            _run_robots_only(mission, output, quiet)
+            _run_robots_only(mission, output, quiet, config)
             return
         live = _live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
         with live or nullcontext():
-            summary = _run_full(mission, output, quiet, base_listener=live, processes=processes)
+            summary = _run_full(
+                mission, output, quiet, base_listener=live, processes=processes, config=config
+            )
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
@@ -555,6 +576,7 @@ def _run_full(
     span_s: float | None = None,
     base_listener: Any = None,
     processes: int = 2,
+    config: Any = None,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
     from openlamp.io.results import write_run_outputs
@@ -573,7 +595,9 @@ def _run_full(
             done = stamp - start[0]
             bar.update(task, completed=done, clock=f"{done:6.0f} s of mission")
 
-        replay = replay_bag(bag, processes, progress=progress, base_listener=base_listener, bag_report=report)
+        replay = replay_bag(
+            bag, processes, config, progress=progress, base_listener=base_listener, bag_report=report
+        )
     with console.status("writing the map and report") if not quiet else nullcontext():
         summary = write_run_outputs(replay, output, truth)
     summary["messages"] = sum(replay.report.messages.values())
@@ -613,9 +637,13 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
     if known:
         scales = ", ".join(f"{name} {c['sigma_scale']:.1f}x" for name, c in known.items())
         window = next(iter(known.values()))["window_m"]
+        applied = {robots[name].get("odometry_sigma_scale", 1.0) for name in known}
+        claims = "the sigma it claims"
+        if applied != {1.0}:
+            factors = ", ".join(f"{a:g}" for a in sorted(applied))
+            claims = f"the sigma in its graph (the sources' times {factors})"
         console.print(
-            f"odometry: its true error over {window:.0f} m windows is {scales} the sigma it claims "
-            "(1.0 is honest)"
+            f"odometry: its true error over {window:.0f} m windows is {scales} {claims} (1.0 is honest)"
         )
 
 
@@ -653,7 +681,8 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
     )
 
 
-def _run_robots_only(mission: Path, output: Path, quiet: bool) -> None:
+def _run_robots_only(mission: Path, output: Path, quiet: bool, config: Any = None) -> None:
+    """Replay every robot alone over a mission and write each one's results."""
     from openlamp.io.results import write_robot_outputs
     from openlamp.io.ros import BagReport, read_bag
     from openlamp.runtime.replay import replay_robots
@@ -669,7 +698,7 @@ def _run_robots_only(mission: Path, output: Path, quiet: bool) -> None:
                 start.append(stamp)
             bar.update(task, clock=f"{stamp - start[0]:6.0f} s of mission")
 
-        nodes, replay = replay_robots(read_bag(bag, report=report), progress=progress)
+        nodes, replay = replay_robots(read_bag(bag, report=report), config=config, progress=progress)
     summaries = {}
     for name, robot in nodes.items():
         reference = None if truth is None else truth.trajectories.get(name)
@@ -713,12 +742,21 @@ def demo(
         typer.Option("--world", help="mine (default when the mine map is found) or tunnels."),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
+    odometry_sigma_scale: Annotated[
+        float,
+        typer.Option(
+            "--odometry-sigma-scale",
+            min=0.01,
+            help="Multiply the fused odometry's sigmas by this (the simulated sources' own are too small).",
+        ),
+    ] = SIMULATED_ODOMETRY_SIGMA_SCALE,
 ) -> None:
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
     import time
 
     from openlamp.io.mission import write_mission
     from openlamp.io.worlds import find_mine, load_world
+    from openlamp.lamp.robot import RobotConfig
     from openlamp.sim.mission import MissionConfig, simulate_mission
 
     started = time.perf_counter()
@@ -741,7 +779,8 @@ def demo(
                 bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
 
             write_mission(mission, mission_dir, progress)
-        summary = _run_full(mission_dir, run_dir, quiet, span)
+        robot_config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale)
+        summary = _run_full(mission_dir, run_dir, quiet, span, config=robot_config)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:

@@ -129,6 +129,7 @@ def write_robot_outputs(
         "solves": robot.solves,
         "odometry_failing_ticks": dict(robot.fusion.failing_ticks),
         "rejected_messages": dict(robot.counters.rejected),
+        "odometry_sigma_scale": robot.config.odometry_sigma_scale,
     }
     if realtime_factor is not None:
         summary["realtime_factor"] = realtime_factor
@@ -248,7 +249,11 @@ def write_run_outputs(
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}
     consistency: dict[str, OdometryConsistency] = {}
     for name, robot in run.robots.items():
-        entry: dict[str, Any] = {"distance_m": robot.travelled_m, "nodes": len(robot.node_keys())}
+        entry: dict[str, Any] = {
+            "distance_m": robot.travelled_m,
+            "nodes": len(robot.node_keys()),
+            "odometry_sigma_scale": robot.config.odometry_sigma_scale,
+        }
         reference = None if truth is None else truth.trajectories.get(name)
         estimate = trajectories.get(name)
         if reference is not None and estimate is not None:

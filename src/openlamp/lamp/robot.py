@@ -113,6 +113,11 @@ class RobotConfig(BaseModel):
     at 0.5 m removed it, but a refused candidate does not hold the next ones back as an accepted one
     does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
     station's ATE grew from 3.3 to 4.4 m."""
+    odometry_sigma_scale: float = Field(1.0, gt=0.0)
+    """The fused odometry's sigmas are multiplied by this in the pose graph. The sources' covariances
+    assume white noise; slow errors (a visual scale drift, a wheel slip the fusion does not catch)
+    make the true error larger. ``lamp run`` on a mission with ground truth measures the factor
+    (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
@@ -378,7 +383,8 @@ class RobotLamp:
         if self._nodes:
             last = self._nodes[-1]
             rel = lie.inverse(last.T_odom[None])[0] @ T_odom
-            cov = self._since_node_cov + np.eye(6) * 1e-6  # the fused covariance since ``last``
+            # the fused covariance since ``last``
+            cov = self._since_node_cov * self.config.odometry_sigma_scale**2 + np.eye(6) * 1e-6
             self.graph.add_edge(
                 Edge(
                     EdgeKind.ODOMETRY,
