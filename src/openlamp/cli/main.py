@@ -641,7 +641,7 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
         claims = "the sigma it claims"
         if applied != {1.0}:
             factors = ", ".join(f"{a:g}" for a in sorted(applied))
-            claims = f"the sigma in its graph (the sources' times {factors})"
+            claims = f"the sigma in its graph, the sources' times {factors}"
         console.print(
             f"odometry: its true error over {window:.0f} m windows is {scales} {claims} (1.0 is honest)"
         )
