@@ -57,7 +57,8 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
         assert summary["odometry_sigma_scale"] == float(scale)
         runs[scale] = (read_g2o(out / "robots" / "alpha" / "pose_graph.g2o"), summary, result.output)
     (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
-    assert "times" not in plain_out and "the sigma in its graph, the sources' times 2.5 (1.0 is honest)" in wide_out
+    assert "times" not in plain_out
+    assert "the sigma in its graph, the sources' times 2.5 (1.0 is honest)" in wide_out
 
     def odometry(graph: Any) -> dict[tuple[int, int], Any]:
         return {e.keys: e for e in graph.edges if e.kind.name == "ODOMETRY"}
