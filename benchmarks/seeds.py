@@ -1,0 +1,122 @@
+"""The demo mission's targets on other seeds: is the demo's result the system's or the seed's?
+
+``lamp demo`` simulates one mission (seed 0). This simulates the same mission with other seeds (the
+robots' routes, the odometry's errors, the artifacts and the place recogniser's seeds all change),
+writes each as a bag with ground truth, and runs it as ``lamp run`` does (robots in two worker
+processes beside the base station) at each odometry sigma factor given. One row per seed and factor:
+the base station's ATE per robot, false closures accepted (how many of them their own covariance
+does not cover, and how many are stretched along a corridor: sigma over 1 m), artifacts within 5 m
+and their mean error, and the real-time factor.
+
+    .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,7,11] [--scales 1,4]
+                                         [--duration 600] [--keep DIR] [--quick]
+
+``--quick``: seeds 0 and 7, factor 4, 240 s missions. Missions and runs are written under a
+temporary folder and removed afterwards, or kept in ``--keep DIR``.
+"""
+
+from __future__ import annotations
+
+import csv
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from common import console, table
+from openlamp.io.mission import read_ground_truth, write_mission
+from openlamp.io.results import write_run_outputs
+from openlamp.io.worlds import find_mine, load_world
+from openlamp.lamp.robot import RobotConfig
+from openlamp.runtime.replay import replay_bag
+from openlamp.sim.mission import MissionConfig, simulate_mission
+
+
+def option(argv: list[str], name: str, default: str) -> str:
+    """The value after ``name`` in ``argv``, or ``default``."""
+    return argv[argv.index(name) + 1] if name in argv else default
+
+
+def run_one(folder: Path, scale: float) -> dict[str, Any]:
+    """Replay one written mission at one odometry sigma factor; return its summary."""
+    replay = replay_bag(folder / "bag", 2, RobotConfig(odometry_sigma_scale=scale))
+    out = folder / f"run_x{scale:g}"
+    summary = write_run_outputs(replay, out, read_ground_truth(folder), figures=False)
+    summary["false_stretched"] = stretched_false(out / "loop_closures.csv")
+    return summary
+
+
+def stretched_false(path: Path) -> int:
+    """How many false accepted closures are stretched along a free direction (sigma over 1 m)."""
+    with path.open() as handle:
+        rows = [r for r in csv.DictReader(handle) if r["accepted"] == "True" and r["true_error_m"]]
+    false = [r for r in rows if float(r["true_error_m"]) > 1.0 or float(r["true_error_deg"]) > 5.0]
+    return sum(1 for r in false if r["sigma_m"] and float(r["sigma_m"]) > 1.0)
+
+
+def row(seed: int, scale: float, summary: dict[str, Any]) -> list[str]:
+    """One table row of a run's summary."""
+    closures = summary["loop_closures"]
+    ates = " / ".join(f"{e['ate_m']:.2f}" for _, e in sorted(summary["robots"].items()))
+    scales = " / ".join(
+        f"{e['odometry_consistency']['sigma_scale']:.1f}" for _, e in sorted(summary["robots"].items())
+    )
+    return [
+        str(seed),
+        f"x{scale:g}",
+        ates,
+        scales,
+        f"{closures['accepted']} ({closures['accepted_inter']} inter)",
+        f"{closures['false_accepted']} ({closures['false_accepted_beyond_3_sigma']}, "
+        f"{summary['false_stretched']})",
+        f"{summary['artifacts_within_5m']} of {summary['artifacts_seen']} seen "
+        f"({summary['artifacts_total']})",
+        f"{summary['artifact_error_mean_m']:.2f}",
+        f"{summary['realtime_factor']:.1f}x",
+    ]
+
+
+def main(argv: list[str]) -> None:
+    """Simulate every seed, run it at every factor, and print one table."""
+    quick = "--quick" in argv
+    world = option(argv, "--world", "mine" if find_mine() is not None else "tunnels")
+    seeds = [int(s) for s in option(argv, "--seeds", "0,7" if quick else "0,7,11").split(",")]
+    scales = [float(s) for s in option(argv, "--scales", "4" if quick else "1,4").split(",")]
+    duration = float(option(argv, "--duration", "240" if quick else "600"))
+    started = time.perf_counter()
+    rows: list[list[str]] = []
+    failures: dict[float, list[int]] = {s: [] for s in scales}
+    keep = option(argv, "--keep", "")
+    with tempfile.TemporaryDirectory(prefix="openlamp-seeds-") as temporary:
+        scratch = keep or temporary
+        for seed in seeds:
+            config = MissionConfig(world=world, duration_s=duration, seed=seed)
+            mission = simulate_mission(config, load_world(config.world, config.tunnels, config.seed))
+            folder = Path(scratch) / f"seed{seed}"
+            write_mission(mission, folder)
+            for scale in scales:
+                summary = run_one(folder, scale)
+                rows.append(row(seed, scale, summary))
+                failures[scale].append(summary["loop_closures"]["false_accepted"])
+                console.print(f"seed {seed}, x{scale:g}: done ({time.perf_counter() - started:.0f} s)")
+    columns = [
+        "seed",
+        "odometry sigmas",
+        "ATE m per robot",
+        "odometry error / sigma",
+        "closures accepted",
+        "false (beyond 3 sigma, stretched)",
+        "artifacts within 5 m (placed)",
+        "artifact error m",
+        "real time",
+    ]
+    table(f"the demo mission ({world}, {duration:.0f} s) on {len(seeds)} seeds", columns, rows)
+    for scale, false in failures.items():
+        console.print(f"x{scale:g}: median {statistics.median(false):g} false closures per mission, {false}")
+    console.print(f"{time.perf_counter() - started:.0f} s wall")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
