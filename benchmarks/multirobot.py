@@ -362,17 +362,21 @@ def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None
 def main(argv: list[str]) -> None:
     """Run the experiments (all, or those given as ``--only 1,4``) and print one table each.
 
-    ``--odometry-sigma-scale S`` runs the robots with ``RobotConfig(odometry_sigma_scale=S)``.
+    ``--odometry-sigma-scale S`` and ``--max-closure-sigma M`` run the robots with
+    ``RobotConfig(odometry_sigma_scale=S, max_translation_sigma_m=M)``.
     """
     started = time.perf_counter()
     chosen = None
     if "--only" in argv:
         chosen = {int(n) for n in argv[argv.index("--only") + 1].split(",")}
     robot_config = None
-    if "--odometry-sigma-scale" in argv:
-        scale = float(argv[argv.index("--odometry-sigma-scale") + 1])
-        robot_config = RobotConfig(odometry_sigma_scale=scale)
-        console.print(f"the robots' odometry sigmas times {scale:g}")
+    if "--odometry-sigma-scale" in argv or "--max-closure-sigma" in argv:
+        scale = (
+            float(argv[argv.index("--odometry-sigma-scale") + 1]) if "--odometry-sigma-scale" in argv else 1.0
+        )
+        refuse = float(argv[argv.index("--max-closure-sigma") + 1]) if "--max-closure-sigma" in argv else None
+        robot_config = RobotConfig(odometry_sigma_scale=scale, max_translation_sigma_m=refuse)
+        console.print(f"the robots' odometry sigmas times {scale:g}; closures refused beyond {refuse} m")
     for number, experiment in enumerate(experiments("--quick" in argv, "--survey" in argv), start=1):
         if chosen is None or number in chosen:
             run(experiment, robot_config)

@@ -9,9 +9,11 @@ does not cover, and how many are stretched along a corridor: sigma over 1 m), ar
 and their mean error, and the real-time factor.
 
     .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,7,11] [--scales 1,4]
-                                         [--duration 600] [--keep DIR] [--quick]
+                                         [--duration 600] [--max-closure-sigma M] [--keep DIR] [--quick]
 
-``--quick``: seeds 0 and 7, factor 4, 240 s missions. Missions and runs are written under a
+``--max-closure-sigma M``: the robots refuse a closure more uncertain than M metres along a
+direction (``RobotConfig.max_translation_sigma_m``, as ``lamp demo`` does at 1). ``--quick``: seeds
+0 and 7, factor 4, 240 s missions. Missions and runs are written under a
 temporary folder and removed afterwards, or kept in ``--keep DIR``.
 """
 
@@ -39,9 +41,10 @@ def option(argv: list[str], name: str, default: str) -> str:
     return argv[argv.index(name) + 1] if name in argv else default
 
 
-def run_one(folder: Path, scale: float) -> dict[str, Any]:
+def run_one(folder: Path, scale: float, refuse_m: float | None) -> dict[str, Any]:
     """Replay one written mission at one odometry sigma factor; return its summary."""
-    replay = replay_bag(folder / "bag", 2, RobotConfig(odometry_sigma_scale=scale))
+    config = RobotConfig(odometry_sigma_scale=scale, max_translation_sigma_m=refuse_m)
+    replay = replay_bag(folder / "bag", 2, config)
     out = folder / f"run_x{scale:g}"
     summary = write_run_outputs(replay, out, read_ground_truth(folder), figures=False)
     summary["false_stretched"] = stretched_false(out / "loop_closures.csv")
@@ -89,6 +92,8 @@ def main(argv: list[str]) -> None:
     rows: list[list[str]] = []
     failures: dict[float, list[int]] = {s: [] for s in scales}
     keep = option(argv, "--keep", "")
+    refuse = option(argv, "--max-closure-sigma", "")
+    refuse_m = float(refuse) if refuse else None
     with tempfile.TemporaryDirectory(prefix="openlamp-seeds-") as temporary:
         scratch = keep or temporary
         for seed in seeds:
@@ -97,7 +102,7 @@ def main(argv: list[str]) -> None:
             folder = Path(scratch) / f"seed{seed}"
             write_mission(mission, folder)
             for scale in scales:
-                summary = run_one(folder, scale)
+                summary = run_one(folder, scale, refuse_m)
                 rows.append(row(seed, scale, summary))
                 failures[scale].append(summary["loop_closures"]["false_accepted"])
                 console.print(f"seed {seed}, x{scale:g}: done ({time.perf_counter() - started:.0f} s)")
@@ -112,7 +117,8 @@ def main(argv: list[str]) -> None:
         "artifact error m",
         "real time",
     ]
-    table(f"the demo mission ({world}, {duration:.0f} s) on {len(seeds)} seeds", columns, rows)
+    refusing = "" if refuse_m is None else f", robots refuse closures beyond {refuse_m:g} m"
+    table(f"the demo mission ({world}, {duration:.0f} s) on {len(seeds)} seeds{refusing}", columns, rows)
     for scale, false in failures.items():
         console.print(f"x{scale:g}: median {statistics.median(false):g} false closures per mission, {false}")
     console.print(f"{time.perf_counter() - started:.0f} s wall")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from openlamp.cli.main import SIMULATED_ODOMETRY_SIGMA_SCALE, app
+from openlamp.cli.main import DEMO_MAX_CLOSURE_SIGMA_M, SIMULATED_ODOMETRY_SIGMA_SCALE, app
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
 
@@ -51,11 +51,26 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
     for scale in ("1", "2.5"):
         out = tmp_path / scale
         args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--odometry-sigma-scale", scale]
+        if scale != "1":
+            args += ["--max-closure-sigma", "0.3"]
         result = runner.invoke(app, args, env={"COLUMNS": "200"})
         assert result.exit_code == 0, result.output
         summary = json.loads((out / "robots" / "alpha" / "summary.json").read_text())
         assert summary["odometry_sigma_scale"] == float(scale)
         runs[scale] = (read_g2o(out / "robots" / "alpha" / "pose_graph.g2o"), summary, result.output)
+        closures = []
+        for folder in (out / "robots").iterdir():
+            with (folder / "loop_closures.csv").open() as handle:
+                closures += [r for r in csv.DictReader(handle) if r["accepted"] == "True"]
+        sigmas = [float(r["sigma_m"]) for r in closures]
+        if scale == "1":
+            assert summary["max_closure_sigma_m"] is None
+            stretched = sum(1 for s in sigmas if s > 0.3)
+        else:
+            # every robot refuses a registration that leaves a direction more uncertain than 0.3 m
+            assert summary["max_closure_sigma_m"] == 0.3
+            assert sigmas and max(sigmas) <= 0.3
+    assert stretched > 0, "the mission has no corridor closure: the refusal is not exercised"
     (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
     assert "times" not in plain_out
     assert "the sigma in its graph, the sources' times 2.5 (1.0 is honest)" in wide_out
@@ -156,5 +171,6 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     summary = json.loads((out / "run" / "summary.json").read_text())
     assert set(summary["robots"]) == {"alpha", "bravo", "charlie"}
     assert {e["odometry_sigma_scale"] for e in summary["robots"].values()} == {SIMULATED_ODOMETRY_SIGMA_SCALE}
+    assert {e["max_closure_sigma_m"] for e in summary["robots"].values()} == {DEMO_MAX_CLOSURE_SIGMA_M}
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column

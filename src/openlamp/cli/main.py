@@ -38,6 +38,11 @@ and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) 
 (7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
 0.48-0.50 m instead of 0.38-0.43 (4 is too wide there)."""
 
+DEMO_MAX_CLOSURE_SIGMA_M = 1.0
+"""``lamp demo``'s robots refuse a loop closure that leaves a direction more uncertain than this (a
+smooth corridor, where the closure keeps the robot's guess along it). With the sigmas times 4, each
+of the four mine seeds measured (0, 3, 7, 11) had 0 such closures false instead of 0, 4, 4, 4."""
+
 
 def _bad_option(err: Any) -> typer.Exit:
     """Turn a pydantic ValidationError of the options into one line and exit code 1."""
@@ -528,11 +533,19 @@ def run(
             help="Multiply the fused odometry's sigmas by this (a run with ground truth measures it).",
         ),
     ] = 1.0,
+    max_closure_sigma: Annotated[
+        float | None,
+        typer.Option(
+            "--max-closure-sigma",
+            min=0.01,
+            help="Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor).",
+        ),
+    ] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.lamp.robot import RobotConfig
 
-    config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale)
+    config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale, max_translation_sigma_m=max_closure_sigma)
     try:
         if robots_only:
             if viz or viz_save is not None:
@@ -750,6 +763,14 @@ def demo(
             help="Multiply the fused odometry's sigmas by this (the simulated sources' own are too small).",
         ),
     ] = SIMULATED_ODOMETRY_SIGMA_SCALE,
+    max_closure_sigma: Annotated[
+        float,
+        typer.Option(
+            "--max-closure-sigma",
+            min=0.01,
+            help="Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor).",
+        ),
+    ] = DEMO_MAX_CLOSURE_SIGMA_M,
 ) -> None:
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
     import time
@@ -779,7 +800,9 @@ def demo(
                 bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
 
             write_mission(mission, mission_dir, progress)
-        robot_config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale)
+        robot_config = RobotConfig(
+            odometry_sigma_scale=odometry_sigma_scale, max_translation_sigma_m=max_closure_sigma
+        )
         summary = _run_full(mission_dir, run_dir, quiet, span, config=robot_config)
     except OpenLampError as err:
         raise _fail(err) from None

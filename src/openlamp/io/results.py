@@ -130,6 +130,7 @@ def write_robot_outputs(
         "odometry_failing_ticks": dict(robot.fusion.failing_ticks),
         "rejected_messages": dict(robot.counters.rejected),
         "odometry_sigma_scale": robot.config.odometry_sigma_scale,
+        "max_closure_sigma_m": robot.config.max_translation_sigma_m,
     }
     if realtime_factor is not None:
         summary["realtime_factor"] = realtime_factor
@@ -253,6 +254,7 @@ def write_run_outputs(
             "distance_m": robot.travelled_m,
             "nodes": len(robot.node_keys()),
             "odometry_sigma_scale": robot.config.odometry_sigma_scale,
+            "max_closure_sigma_m": robot.config.max_translation_sigma_m,
         }
         reference = None if truth is None else truth.trajectories.get(name)
         estimate = trajectories.get(name)
