@@ -8,7 +8,7 @@ import math
 import sys
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
@@ -19,6 +19,9 @@ from rich.table import Table
 from openlamp import __version__
 from openlamp.errors import OpenLampError
 from openlamp.io.files import json_safe
+
+if TYPE_CHECKING:
+    from openlamp.lamp.robot import RobotConfig
 
 app = typer.Typer(
     name="lamp",
@@ -37,6 +40,10 @@ the robots' odometry measured 1.2-2.9x on the demo mission, 3.7-6.2x on seed 7 o
 and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) and seed 7 has 4
 (7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
 0.48-0.50 m instead of 0.38-0.43 (4 is too wide there)."""
+
+_CLOSURE_SIGMA_HELP = (
+    "Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor)."
+)
 
 DEMO_MAX_CLOSURE_SIGMA_M = 1.0
 """``lamp demo``'s robots refuse a loop closure that leaves a direction more uncertain than this (a
@@ -538,7 +545,7 @@ def run(
         typer.Option(
             "--max-closure-sigma",
             min=0.01,
-            help="Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor).",
+            help=_CLOSURE_SIGMA_HELP,
         ),
     ] = None,
 ) -> None:
@@ -589,7 +596,7 @@ def _run_full(
     span_s: float | None = None,
     base_listener: Any = None,
     processes: int = 2,
-    config: Any = None,
+    config: RobotConfig | None = None,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
     from openlamp.io.results import write_run_outputs
@@ -694,7 +701,7 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
     )
 
 
-def _run_robots_only(mission: Path, output: Path, quiet: bool, config: Any = None) -> None:
+def _run_robots_only(mission: Path, output: Path, quiet: bool, config: RobotConfig | None = None) -> None:
     """Replay every robot alone over a mission and write each one's results."""
     from openlamp.io.results import write_robot_outputs
     from openlamp.io.ros import BagReport, read_bag
@@ -768,7 +775,7 @@ def demo(
         typer.Option(
             "--max-closure-sigma",
             min=0.01,
-            help="Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor).",
+            help=_CLOSURE_SIGMA_HELP,
         ),
     ] = DEMO_MAX_CLOSURE_SIGMA_M,
 ) -> None:
