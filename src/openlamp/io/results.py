@@ -129,8 +129,7 @@ def write_robot_outputs(
         "solves": robot.solves,
         "odometry_failing_ticks": dict(robot.fusion.failing_ticks),
         "rejected_messages": dict(robot.counters.rejected),
-        "odometry_sigma_scale": robot.config.odometry_sigma_scale,
-        "max_closure_sigma_m": robot.config.max_translation_sigma_m,
+        **_robot_settings(robot),
     }
     if realtime_factor is not None:
         summary["realtime_factor"] = realtime_factor
@@ -253,8 +252,7 @@ def write_run_outputs(
         entry: dict[str, Any] = {
             "distance_m": robot.travelled_m,
             "nodes": len(robot.node_keys()),
-            "odometry_sigma_scale": robot.config.odometry_sigma_scale,
-            "max_closure_sigma_m": robot.config.max_translation_sigma_m,
+            **_robot_settings(robot),
         }
         reference = None if truth is None else truth.trajectories.get(name)
         estimate = trajectories.get(name)
@@ -319,6 +317,14 @@ def _closure_covariance(graph: PoseGraph, edge_id: int | None) -> FloatArray | N
         return covariance_from_information(graph.edge(edge_id).information)
     except DataError:  # not positive definite: it has no covariance to speak of
         return None
+
+
+def _robot_settings(robot: RobotLamp) -> dict[str, Any]:
+    """The robot settings a run's accuracy depends on, for summary.json."""
+    return {
+        "odometry_sigma_scale": robot.config.odometry_sigma_scale,
+        "max_closure_sigma_m": robot.config.max_translation_sigma_m,
+    }
 
 
 def _odometry_consistency(robot: RobotLamp, truth: Trajectory) -> dict[str, Any]:
