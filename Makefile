@@ -52,7 +52,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/base.py --quick
 	$(BIN)/python benchmarks/marginals.py --quick
 	$(BIN)/python benchmarks/multirobot.py --quick
-	$(BIN)/python benchmarks/seeds.py --quick
+	$(BIN)/python benchmarks/seeds.py --quick --max-closure-sigma 1 --rotation-scale 1
 	$(BIN)/python benchmarks/evaluation.py
 	$(BIN)/python benchmarks/resection.py
 	$(BIN)/python benchmarks/replay.py --quick

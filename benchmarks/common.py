@@ -62,3 +62,53 @@ def trajectory_deviation(values_a: gtsam.Values, values_b: gtsam.Values, keys: l
     """RMS position difference after a rigid alignment, as a fraction of the path length of ``b``."""
     a, b = positions(values_a, keys, dim), positions(values_b, keys, dim)
     return aligned_rms(a, b) / path_length(b)
+
+
+def option(argv: list[str], name: str, default: str) -> str:
+    """The value after ``name`` in ``argv``, or ``default``."""
+    return argv[argv.index(name) + 1] if name in argv else default
+
+
+ROBOT_OPTIONS = (
+    "--odometry-sigma-scale S [--odometry-rotation-sigma-scale R] [--max-closure-sigma M] [--settle]"
+)
+"""The robot settings every mission benchmark takes (``robot_config``)."""
+
+
+def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any:
+    """The RobotConfig the options in ``argv`` name (``ROBOT_OPTIONS``), or None when none is given.
+
+    ``--max-closure-sigma none`` refuses nothing; ``--settle`` lets a closure refused as degenerate
+    count for the reclosing matrix (``SearchConfig.degenerate_settles``). ``defaults`` gives values
+    for options that are not in ``argv``.
+    """
+    from openlamp.lamp.robot import RobotConfig
+    from openlamp.loop_closure.search import SearchConfig
+
+    given = dict(defaults or {})
+    for name in ("--odometry-sigma-scale", "--odometry-rotation-sigma-scale", "--max-closure-sigma"):
+        if name in argv:
+            given[name] = option(argv, name, "")
+    settle = "--settle" in argv
+    if not given and not settle:
+        return None
+    refuse = given.get("--max-closure-sigma", "none")
+    rotation = given.get("--odometry-rotation-sigma-scale")
+    return RobotConfig(
+        odometry_sigma_scale=float(given.get("--odometry-sigma-scale", "1")),
+        odometry_rotation_sigma_scale=None if rotation is None else float(rotation),
+        max_translation_sigma_m=None if refuse == "none" else float(refuse),
+        search=SearchConfig(degenerate_settles=settle),
+    )
+
+
+def describe_robot_config(config: Any) -> str:
+    """One line saying which robot settings a benchmark runs with."""
+    if config is None:
+        return "the robots: lamp run's defaults"
+    return (
+        f"the robots: odometry sigmas x{config.odometry_sigma_scale:g} "
+        f"(rotation x{config.rotation_sigma_scale:g}), "
+        f"closures refused past {config.max_translation_sigma_m} m, "
+        f"degenerate refusals {'settle' if config.search.degenerate_settles else 'do not settle'} a place"
+    )

@@ -42,7 +42,9 @@ The total station and the UWB beacons are off unless ``--survey`` is given: the 
 had neither, and the total station's fixes in the entrance would correct the calibration offsets
 before any loop closure.
 
-Run: .venv/bin/python benchmarks/multirobot.py [--quick] [--survey] [--only 1,4]
+Run: .venv/bin/python benchmarks/multirobot.py [--quick] [--survey] [--only 1,4] [robot options]
+  robot options (``common.ROBOT_OPTIONS``): --odometry-sigma-scale S, --odometry-rotation-sigma-scale R,
+  --max-closure-sigma M, --settle; without them the robots run with lamp run's defaults.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common import console, table
+from common import console, describe_robot_config, table
+from common import robot_config as common_robot_config
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import PoseGraph
@@ -362,21 +365,14 @@ def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None
 def main(argv: list[str]) -> None:
     """Run the experiments (all, or those given as ``--only 1,4``) and print one table each.
 
-    ``--odometry-sigma-scale S`` and ``--max-closure-sigma M`` run the robots with
-    ``RobotConfig(odometry_sigma_scale=S, max_translation_sigma_m=M)``.
+    The robot options (``common.ROBOT_OPTIONS``) set the robots' ``RobotConfig``.
     """
     started = time.perf_counter()
     chosen = None
     if "--only" in argv:
         chosen = {int(n) for n in argv[argv.index("--only") + 1].split(",")}
-    robot_config = None
-    if "--odometry-sigma-scale" in argv or "--max-closure-sigma" in argv:
-        scale = (
-            float(argv[argv.index("--odometry-sigma-scale") + 1]) if "--odometry-sigma-scale" in argv else 1.0
-        )
-        refuse = float(argv[argv.index("--max-closure-sigma") + 1]) if "--max-closure-sigma" in argv else None
-        robot_config = RobotConfig(odometry_sigma_scale=scale, max_translation_sigma_m=refuse)
-        console.print(f"the robots' odometry sigmas times {scale:g}; closures refused beyond {refuse} m")
+    robot_config = common_robot_config(argv)
+    console.print(describe_robot_config(robot_config))
     for number, experiment in enumerate(experiments("--quick" in argv, "--survey" in argv), start=1):
         if chosen is None or number in chosen:
             run(experiment, robot_config)

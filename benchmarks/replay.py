@@ -15,10 +15,12 @@ It prints the CPU per part and robot, the bound on the real-time factor from all
 bound from the library calls alone, as if every line of Python cost nothing. The ratio of the
 measured factor to the first bound is how well the processes share the two cores.
 
-Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick]
+Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick] [robot options]
   MISSION: a mission folder (with bag/) or a bag; without it the demo's mission is simulated
   (the mine world when its map is found, else procedural tunnels) into a temporary folder.
   --quick: a 120 s mission instead of the demo's 600 s.
+  robot options (``common.ROBOT_OPTIONS``): by default lamp demo's settings; give
+  --odometry-sigma-scale 1 --max-closure-sigma none for lamp run's defaults.
 """
 
 from __future__ import annotations
@@ -37,19 +39,31 @@ from typing import Any
 import gtsam
 import small_gicp
 
-from common import table
+from common import describe_robot_config, robot_config, table
+from openlamp.cli.main import (
+    DEMO_MAX_CLOSURE_SIGMA_M,
+    SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
+    SIMULATED_ODOMETRY_SIGMA_SCALE,
+)
 from openlamp.core.messages import SensorMessage
 from openlamp.io.ros import read_bag
 from openlamp.lamp import base as base_module
 from openlamp.lamp import robot as robot_module
 from openlamp.lamp.base import BaseStationLamp
-from openlamp.lamp.robot import RobotLamp, StepOutput
+from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.loop_closure.store import ScanStore
 from openlamp.mapping.voxel_map import VoxelMap
 from openlamp.runtime import replay as replay_module
 from openlamp.runtime.replay import replay_bag, replay_robots
 
 CORES = 2
+DEMO_SETTINGS = {
+    "--odometry-sigma-scale": str(SIMULATED_ODOMETRY_SIGMA_SCALE),
+    "--odometry-rotation-sigma-scale": str(SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE),
+    "--max-closure-sigma": str(DEMO_MAX_CLOSURE_SIGMA_M),
+}
+"""The robot settings measured unless the options say otherwise: lamp demo's."""
+VALUED = ("--odometry-sigma-scale", "--odometry-rotation-sigma-scale", "--max-closure-sigma")
 """The machine's cores: the bound assumes all of them busy for the whole replay."""
 
 
@@ -116,7 +130,9 @@ def library_patches(clock: Clock) -> list[tuple[Any, str, Callable[..., Any]]]:
     ]
 
 
-def robots_alone(path: Path, clock: Clock) -> tuple[list[tuple[str, Any, Any]], float, float]:
+def robots_alone(
+    path: Path, clock: Clock, config: RobotConfig | None = None
+) -> tuple[list[tuple[str, Any, Any]], float, float]:
     """Replay every robot in this process; return their outputs as the base station gets them,
     the mission span and the CPU seconds in all."""
     events: list[tuple[str, Any, Any]] = []
@@ -157,7 +173,7 @@ def robots_alone(path: Path, clock: Clock) -> tuple[list[tuple[str, Any, Any]], 
 
     started = time.process_time()
     with patched(parts + library_patches(clock)):
-        _, report = replay_robots(messages(), None, None, 0.1, deliver, tick)
+        _, report = replay_robots(messages(), None, config, 0.1, deliver, tick)
     return events, report.end_s - min(first or [report.end_s]), time.process_time() - started
 
 
@@ -252,18 +268,22 @@ def main() -> None:
         at = sys.argv.index("--base-process")
         base_process(Path(sys.argv[at + 1]), Path(sys.argv[at + 2]))
         return
-    quick = "--quick" in sys.argv
-    given = [a for a in sys.argv[1:] if not a.startswith("--")]
+    argv = sys.argv[1:]
+    quick = "--quick" in argv
+    config = robot_config(argv, DEMO_SETTINGS)
+    valued = {i + 1 for i, a in enumerate(argv) if a in VALUED}
+    given = [a for i, a in enumerate(argv) if not a.startswith("--") and i not in valued]
     with tempfile.TemporaryDirectory(prefix="openlamp-replay-") as temporary:
         bag = mission_bag(given[0] if given else None, quick, Path(temporary) / "mission")
         print(f"replaying {bag} as lamp run does (robots in 2 processes)", flush=True)
-        replay = replay_bag(bag, 2)
+        print(describe_robot_config(config), flush=True)
+        replay = replay_bag(bag, 2, config)
         wall, measured = replay.report.wall_s, replay.report.realtime_factor
         accepted = sum(1 for r in replay.base.closures if r.accepted)
         del replay
         print("the same, part by part: the robots here, the base station in a fresh process", flush=True)
         clock = Clock()
-        events, span, robots_cpu = robots_alone(bag, clock)
+        events, span, robots_cpu = robots_alone(bag, clock, config)
         recording, result = Path(temporary) / "events.pkl", Path(temporary) / "base.pkl"
         with recording.open("wb") as f:
             pickle.dump([pickle.dumps(e, pickle.HIGHEST_PROTOCOL) for e in events], f)

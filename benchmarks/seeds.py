@@ -9,8 +9,11 @@ does not cover, and how many are stretched along a corridor: sigma over 1 m), ar
 and their mean error, and the real-time factor.
 
     .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,7,11] [--scales 1,4]
-                                         [--duration 600] [--max-closure-sigma M] [--keep DIR] [--quick]
+                                         [--duration 600] [--max-closure-sigma M] [--rotation-scale R]
+                                         [--keep DIR] [--quick]
 
+``--rotation-scale R``: the rotation sigmas are multiplied by R instead of the factor
+(``RobotConfig.odometry_rotation_sigma_scale``; ``lamp demo`` keeps them, R = 1).
 ``--max-closure-sigma M``: the robots refuse a closure more uncertain than M metres along a
 direction (``RobotConfig.max_translation_sigma_m``, as ``lamp demo`` does at 1). ``--quick``: seeds
 0 and 7, factor 4, 240 s missions. Missions and runs are written under a
@@ -27,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import console, table
+from common import console, option, table
 from openlamp.io.mission import read_ground_truth, write_mission
 from openlamp.io.results import write_run_outputs
 from openlamp.io.worlds import find_mine, load_world
@@ -36,14 +39,13 @@ from openlamp.runtime.replay import replay_bag
 from openlamp.sim.mission import MissionConfig, simulate_mission
 
 
-def option(argv: list[str], name: str, default: str) -> str:
-    """The value after ``name`` in ``argv``, or ``default``."""
-    return argv[argv.index(name) + 1] if name in argv else default
-
-
-def run_one(folder: Path, scale: float, refuse_m: float | None) -> dict[str, Any]:
+def run_one(
+    folder: Path, scale: float, refuse_m: float | None, rotation: float | None = None
+) -> dict[str, Any]:
     """Replay one written mission at one odometry sigma factor; return its summary."""
-    config = RobotConfig(odometry_sigma_scale=scale, max_translation_sigma_m=refuse_m)
+    config = RobotConfig(
+        odometry_sigma_scale=scale, odometry_rotation_sigma_scale=rotation, max_translation_sigma_m=refuse_m
+    )
     replay = replay_bag(folder / "bag", 2, config)
     out = folder / f"run_x{scale:g}"
     summary = write_run_outputs(replay, out, read_ground_truth(folder), figures=False)
@@ -94,6 +96,8 @@ def main(argv: list[str]) -> None:
     keep = option(argv, "--keep", "")
     refuse = option(argv, "--max-closure-sigma", "")
     refuse_m = float(refuse) if refuse else None
+    turn = option(argv, "--rotation-scale", "")
+    rotation = float(turn) if turn else None
     with tempfile.TemporaryDirectory(prefix="openlamp-seeds-") as temporary:
         scratch = keep or temporary
         for seed in seeds:
@@ -102,7 +106,7 @@ def main(argv: list[str]) -> None:
             folder = Path(scratch) / f"seed{seed}"
             write_mission(mission, folder)
             for scale in scales:
-                summary = run_one(folder, scale, refuse_m)
+                summary = run_one(folder, scale, refuse_m, rotation)
                 rows.append(row(seed, scale, summary))
                 failures[scale].append(summary["loop_closures"]["false_accepted"])
                 console.print(f"seed {seed}, x{scale:g}: done ({time.perf_counter() - started:.0f} s)")
@@ -118,6 +122,8 @@ def main(argv: list[str]) -> None:
         "real time",
     ]
     refusing = "" if refuse_m is None else f", robots refuse closures beyond {refuse_m:g} m"
+    if rotation is not None:
+        refusing += f", rotation sigmas x{rotation:g}"
     table(f"the demo mission ({world}, {duration:.0f} s) on {len(seeds)} seeds{refusing}", columns, rows)
     for scale, false in failures.items():
         console.print(f"x{scale:g}: median {statistics.median(false):g} false closures per mission, {false}")

@@ -7,11 +7,17 @@ import json
 from pathlib import Path
 from typing import Any
 
+import matplotlib.image as mpimg
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from openlamp.cli.main import DEMO_MAX_CLOSURE_SIGMA_M, SIMULATED_ODOMETRY_SIGMA_SCALE, app
+from openlamp.cli.main import (
+    DEMO_MAX_CLOSURE_SIGMA_M,
+    SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
+    SIMULATED_ODOMETRY_SIGMA_SCALE,
+    app,
+)
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
 
@@ -52,11 +58,12 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
         out = tmp_path / scale
         args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--odometry-sigma-scale", scale]
         if scale != "1":
-            args += ["--max-closure-sigma", "0.3"]
+            args += ["--max-closure-sigma", "0.3", "--odometry-rotation-sigma-scale", "0.5"]
         result = runner.invoke(app, args, env={"COLUMNS": "200"})
         assert result.exit_code == 0, result.output
         summary = json.loads((out / "robots" / "alpha" / "summary.json").read_text())
         assert summary["odometry_sigma_scale"] == float(scale)
+        assert summary["odometry_rotation_sigma_scale"] == (1.0 if scale == "1" else 0.5)
         runs[scale] = (read_g2o(out / "robots" / "alpha" / "pose_graph.g2o"), summary, result.output)
         closures = []
         for folder in (out / "robots").iterdir():
@@ -72,8 +79,9 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
             assert sigmas and max(sigmas) <= 0.3
     assert stretched > 0, "the mission has no corridor closure: the refusal is not exercised"
     (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
-    assert "times" not in plain_out
-    assert "the sigma in its graph, the sources' times 2.5 (1.0 is honest)" in wide_out
+    plain_out, wide_out = " ".join(plain_out.split()), " ".join(wide_out.split())  # undo rich's wrapping
+    assert "the graph has" not in plain_out and "the translation sigma it claims" in plain_out
+    assert "the graph has the sources' sigmas x2.5, rotation x0.5)" in wide_out
 
     def odometry(graph: Any) -> dict[tuple[int, int], Any]:
         return {e.keys: e for e in graph.edges if e.kind.name == "ODOMETRY"}
@@ -81,14 +89,18 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
     before, after = odometry(plain), odometry(wide)
     assert len(before) > 50 and before.keys() == after.keys()
     for keys, edge in before.items():
-        # the same motion, with 2.5 times the sigmas (6.25 times the covariance)
+        # the same motion, with 2.5 times the translation sigmas and half the rotation sigmas
         np.testing.assert_allclose(after[keys].measurement.matrix(), edge.measurement.matrix(), atol=1e-9)
         cov_before = np.linalg.inv(edge.information)
         cov_after = np.linalg.inv(after[keys].information)
-        np.testing.assert_allclose(cov_after, 6.25 * cov_before, rtol=1e-3, atol=1e-5)
-    # the consistency is measured against the widened sigmas: 2.5 times smaller
-    scales = [s["odometry_consistency"]["sigma_scale"] for s in (plain_summary, wide_summary)]
-    assert scales[0] / scales[1] == pytest.approx(2.5, rel=0.02)
+        widen = np.r_[np.full(3, 0.5), np.full(3, 2.5)]
+        np.testing.assert_allclose(cov_after, np.outer(widen, widen) * cov_before, rtol=1e-3, atol=1e-5)
+    # The consistency is measured against the scaled sigmas: the rotation's twice as large (its composed
+    # covariance holds rotations only), the translation's smaller, though by less than 2.5: over 20 m
+    # part of the composed translation sigma is the heading's lever arm, which was halved.
+    plain_c, wide_c = plain_summary["odometry_consistency"], wide_summary["odometry_consistency"]
+    assert wide_c["rotation_sigma_scale"] / plain_c["rotation_sigma_scale"] == pytest.approx(2.0, rel=0.01)
+    assert 1.5 < plain_c["sigma_scale"] / wide_c["sigma_scale"] < 2.5
 
 
 def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
@@ -105,6 +117,9 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         assert (out / name).is_file(), name
     for name in ("map_top_view.png", "error_over_distance.png", "odometry_consistency.png"):
         assert (out / "report" / name).stat().st_size > 10_000, name
+    # the consistency figure has a translation and a rotation panel, 3.2 inches each at 110 dpi (one
+    # panel would be 352 pixels high)
+    assert mpimg.imread(out / "report" / "odometry_consistency.png").shape[0] > 1.5 * 3.2 * 110
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["robots"]) == {"alpha", "bravo"}
     for name, entry in summary["robots"].items():
@@ -115,8 +130,9 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
         consistency = entry["odometry_consistency"]
         assert consistency["window_m"] == 20.0 and consistency["windows"] >= 2
         assert consistency["sigma_scale"] == pytest.approx(np.sqrt(consistency["nees_median"] / 2.366))
+        assert consistency["rotation_sigma_scale"] > 0.0
         assert 0.0 <= consistency["share_beyond_95"] <= 1.0
-    assert "odometry: its true error over 20 m windows is alpha" in result.output
+    assert "odometry: over 20 m windows the true error is alpha" in result.output
     closures = summary["loop_closures"]
     assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
     assert closures["false_accepted_beyond_3_sigma"] == 0
@@ -172,5 +188,7 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     assert set(summary["robots"]) == {"alpha", "bravo", "charlie"}
     assert {e["odometry_sigma_scale"] for e in summary["robots"].values()} == {SIMULATED_ODOMETRY_SIGMA_SCALE}
     assert {e["max_closure_sigma_m"] for e in summary["robots"].values()} == {DEMO_MAX_CLOSURE_SIGMA_M}
+    rotation = {e["odometry_rotation_sigma_scale"] for e in summary["robots"].values()}
+    assert rotation == {SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE}
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column

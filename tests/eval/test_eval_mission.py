@@ -101,9 +101,14 @@ STEP_COV = np.diag([1e-6, 1e-6, 4e-6, 0.01**2, 0.004**2, 0.002**2])  # per 1 m s
 
 
 def _odometry_chain(
-    noise_scale: float, steps: int = 2000, seed: int = 0, gap_at: int | None = None
+    noise_scale: float,
+    steps: int = 2000,
+    seed: int = 0,
+    gap_at: int | None = None,
+    rotation_scale: float | None = None,
 ) -> tuple[PoseGraph, list[int], Trajectory]:
-    """A winding route of 1 m steps and its odometry, truly ``noise_scale`` x as noisy as it claims."""
+    """A winding route of 1 m steps and its odometry, truly ``noise_scale`` x as noisy as it claims
+    (its rotation ``rotation_scale`` x, the same by default)."""
     rng = np.random.default_rng(seed)
     truth = [np.eye(4)]
     for i in range(steps):
@@ -117,7 +122,8 @@ def _odometry_chain(
         if i == gap_at:
             continue
         true_step = lie.inverse(truth[i][None])[0] @ truth[i + 1]
-        xi = noise_scale * (chol @ rng.normal(size=6))
+        turn = noise_scale if rotation_scale is None else rotation_scale
+        xi = np.r_[np.full(3, turn), np.full(3, noise_scale)] * (chol @ rng.normal(size=6))
         measured = true_step @ gtsam.Pose3.Expmap(xi).matrix()
         info = np.linalg.inv(STEP_COV)
         graph.add_edge(Edge(EdgeKind.ODOMETRY, (keys[i], keys[i + 1]), pose_from_matrix(measured), info))
@@ -132,8 +138,20 @@ def test_odometry_consistency_finds_how_far_off_the_odometry_covariance_is(scale
     assert len(result.at_m) == result.windows and np.all(np.diff(result.at_m) >= 20.0)
     assert result.at_m[-1] <= 2000.0 * 1.01
     assert result.sigma_scale == pytest.approx(scale, rel=0.2)
+    assert result.rotation_sigma_scale == pytest.approx(scale, rel=0.2)
     if scale == 1.0:
         assert 0.0 <= result.share_beyond_95 <= 0.12
+
+
+def test_odometry_consistency_tells_a_rotation_sigma_too_large_from_a_translation_sigma_too_small() -> None:
+    # The simulated sources' pattern: the translation error 2.5 times its sigma, the rotation's 0.5.
+    graph, keys, truth = _odometry_chain(2.5, rotation_scale=0.5)
+    result = odometry_consistency(graph, keys, truth, window_m=20.0)
+    assert len(result.rotation_nees) == result.windows
+    assert result.rotation_sigma_scale == pytest.approx(0.5, rel=0.2)
+    # Over 20 m most of the composed translation sigma is the heading's lever arm, which is too wide
+    # here: the translation measures overconfident, though by less than its own 2.5.
+    assert 1.1 < result.sigma_scale < 2.5
 
 
 def test_odometry_consistency_restarts_its_window_at_a_gap_and_where_the_truth_ends() -> None:

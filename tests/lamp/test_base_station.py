@@ -18,6 +18,7 @@ from openlamp.eval.mission import closure_error, truth_at
 from openlamp.io.trajectory import Trajectory
 from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
 from openlamp.lamp.robot import RobotLamp, StepOutput
+from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
@@ -109,6 +110,36 @@ def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
             _truth_pose(mission, base, b),
         )
         assert not error.is_false(), (format_key(a), format_key(b), error)
+
+
+def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
+    base: BaseStationLamp, recorded: Recorded, mission: Mission
+) -> None:
+    settling = BaseStationLamp(BaseConfig(search=SearchConfig(max_candidates=3, degenerate_settles=True)))
+    _feed(settling, recorded.outputs)
+    refused = [r for r in base.closures if not r.accepted and "degenerate" in r.reason]
+    assert refused, "the mission has no corridor refusal: the option is not exercised"
+    # Each refusal now advances the reclosing matrix, so fewer candidates reach the verifier ...
+    assert settling.counters.verified < base.counters.verified
+    reclosing = settling.search.reclosing
+    first = next(r for r in settling.closures if not r.accepted and "degenerate" in r.reason)
+    a, b = key_prefix(first.key), key_prefix(first.other_key)
+    assert not reclosing.allows(a, b, settling.travel[first.key])
+    # ... and the closures it accepts are still true. It costs closures: in these smooth tunnels the
+    # places the robots share are mostly corridors, and the next 15 m after a refusal may hold the
+    # junction where a registration would have held (on this mission it finds no inter-robot one).
+    counts, default = settling.closure_counts(), base.closure_counts()
+    assert counts.get("accepted_inter", 0) <= default["accepted_inter"]
+    for record in settling.closures:
+        if record.accepted and record.edge_id is not None:
+            edge = settling.graph.edge(record.edge_id)
+            x, y = edge.keys
+            error = closure_error(
+                edge.measurement.matrix(),  # type: ignore[union-attr]
+                _truth_pose(mission, settling, x),
+                _truth_pose(mission, settling, y),
+            )
+            assert not error.is_false(), (format_key(x), format_key(y), error)
 
 
 def test_the_fused_trajectories_are_no_worse_than_odometry(

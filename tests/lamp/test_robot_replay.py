@@ -23,6 +23,7 @@ from openlamp.io.mission import write_mission
 from openlamp.io.ros import read_bag
 from openlamp.io.trajectory import Trajectory
 from openlamp.lamp.robot import RobotConfig, RobotLamp
+from openlamp.loop_closure.search import SearchConfig
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
@@ -184,3 +185,18 @@ def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
     strict = nodes["alpha"]
     assert widest(strict) <= 0.5 < widest(replayed)  # the default keeps a stretchy corridor closure
     assert any("degenerate" in r.reason for r in strict.loop_closures if not r.accepted)
+
+    # With degenerate refusals settling the place, the robot waits as after a closure.
+    config = RobotConfig(max_translation_sigma_m=0.5, search=SearchConfig(degenerate_settles=True))
+    settled = replay_robots(read_bag(bag), config=config)[0]["alpha"]
+    assert widest(settled) <= 0.5
+    travel = {n.key: n.travelled_m for n in settled._nodes}
+    radius = [r for r in settled.loop_closures if r.proposed_by == "radius"]
+    settling = [r for r in radius if r.accepted or "degenerate" in r.reason]
+    assert any("degenerate" in r.reason for r in settling)
+    for record in settling:
+        wait = [
+            r for r in radius if 0.0 < travel[r.key] - travel[record.key] <= config.search.reclose_distance_m
+        ]
+        assert not wait, (record, wait[:3])
+    assert len(radius) < len([r for r in strict.loop_closures if r.proposed_by == "radius"])

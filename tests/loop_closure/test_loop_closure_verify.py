@@ -109,6 +109,7 @@ def test_a_corridor_pair_can_be_refused_without_registering_it() -> None:
     along = float(np.sqrt(registered.covariance[3, 3]))
     refused = verify(target, source, guess, refuse_sigma_m=0.5)
     assert not refused.accepted and refused.iterations == 0 and "not registered" in refused.reason
+    assert refused.degenerate and not registered.degenerate
     assert along >= 0.5  # the registration would have been as free along the corridor
     kept = verify(target, source, guess, refuse_sigma_m=2 * along)  # below the bar: registered
     assert kept.iterations > 0 and kept.accepted == registered.accepted

@@ -41,6 +41,18 @@ and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) 
 (7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
 0.48-0.50 m instead of 0.38-0.43 (4 is too wide there)."""
 
+SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = 1.0
+"""``lamp demo``'s factor on the odometry's rotation sigmas: the simulated sources' own, for only
+their translation sigmas are too small. Over 20 m windows of the demo mission the rotation error is
+0.6x the rotation sigma they claim, the translation error 1.2-2.9x the translation sigma. With the
+refusal below, widening the rotation by 4 as well gave the four mine seeds (0, 3, 7, 11) artifact
+errors of 0.70, 0.55, 1.62 and 1.21 m (77 of their 78 seen artifacts within 5 m); by 1, 0.73, 0.65,
+1.32 and 0.48 m (all 78), with no false closure either way."""
+
+_ROTATION_SCALE_HELP = (
+    "Multiply the fused odometry's rotation sigmas by this instead (default: the same factor)."
+)
+
 _CLOSURE_SIGMA_HELP = (
     "Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor)."
 )
@@ -537,9 +549,14 @@ def run(
         typer.Option(
             "--odometry-sigma-scale",
             min=0.01,
-            help="Multiply the fused odometry's sigmas by this (a run with ground truth measures it).",
+            help="Multiply the fused odometry's translation sigmas (and its rotation sigmas unless "
+            "--odometry-rotation-sigma-scale) by this; a run with ground truth measures both.",
         ),
     ] = 1.0,
+    odometry_rotation_sigma_scale: Annotated[
+        float | None,
+        typer.Option("--odometry-rotation-sigma-scale", min=0.01, help=_ROTATION_SCALE_HELP),
+    ] = None,
     max_closure_sigma: Annotated[
         float | None,
         typer.Option(
@@ -552,7 +569,11 @@ def run(
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.lamp.robot import RobotConfig
 
-    config = RobotConfig(odometry_sigma_scale=odometry_sigma_scale, max_translation_sigma_m=max_closure_sigma)
+    config = RobotConfig(
+        odometry_sigma_scale=odometry_sigma_scale,
+        odometry_rotation_sigma_scale=odometry_rotation_sigma_scale,
+        max_translation_sigma_m=max_closure_sigma,
+    )
     try:
         if robots_only:
             if viz or viz_save is not None:
@@ -656,14 +677,22 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
     }
     if known:
         scales = ", ".join(f"{name} {c['sigma_scale']:.1f}x" for name, c in known.items())
+        turns = ", ".join(f"{c.get('rotation_sigma_scale', float('nan')):.1f}x" for c in known.values())
         window = next(iter(known.values()))["window_m"]
-        applied = {robots[name].get("odometry_sigma_scale", 1.0) for name in known}
-        claims = "the sigma it claims"
-        if applied != {1.0}:
-            factors = ", ".join(f"{a:g}" for a in sorted(applied))
-            claims = f"the sigma in its graph, the sources' times {factors}"
+        applied = set()
+        for name in known:
+            translation = robots[name].get("odometry_sigma_scale", 1.0)
+            # a summary written before the rotation had its own factor scaled both alike
+            applied.add((translation, robots[name].get("odometry_rotation_sigma_scale", translation)))
+        where, note = "it claims", ""
+        if applied != {(1.0, 1.0)}:
+            factors = ", ".join(
+                f"x{t:g}" + ("" if r == t else f", rotation x{r:g}") for t, r in sorted(applied)
+            )
+            where, note = "in the graph", f"; the graph has the sources' sigmas {factors}"
         console.print(
-            f"odometry: its true error over {window:.0f} m windows is {scales} {claims} (1.0 is honest)"
+            f"odometry: over {window:.0f} m windows the true error is {scales} the translation sigma "
+            f"{where}, {turns} the rotation sigma (1.0 is honest{note})"
         )
 
 
@@ -767,9 +796,16 @@ def demo(
         typer.Option(
             "--odometry-sigma-scale",
             min=0.01,
-            help="Multiply the fused odometry's sigmas by this (the simulated sources' own are too small).",
+            help="Multiply the fused odometry's translation sigmas by this (the simulated sources' are "
+            "too small).",
         ),
     ] = SIMULATED_ODOMETRY_SIGMA_SCALE,
+    odometry_rotation_sigma_scale: Annotated[
+        float,
+        typer.Option(
+            "--odometry-rotation-sigma-scale", min=0.01, help="Multiply its rotation sigmas by this."
+        ),
+    ] = SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
     max_closure_sigma: Annotated[
         float,
         typer.Option(
@@ -808,7 +844,9 @@ def demo(
 
             write_mission(mission, mission_dir, progress)
         robot_config = RobotConfig(
-            odometry_sigma_scale=odometry_sigma_scale, max_translation_sigma_m=max_closure_sigma
+            odometry_sigma_scale=odometry_sigma_scale,
+            odometry_rotation_sigma_scale=odometry_rotation_sigma_scale,
+            max_translation_sigma_m=max_closure_sigma,
         )
         summary = _run_full(mission_dir, run_dir, quiet, span, config=robot_config)
     except OpenLampError as err:

@@ -147,6 +147,14 @@ def effective_information(information: ArrayLike) -> FloatArray:
     return np.asarray(repaired, dtype=float)
 
 
+def scale_sigmas(covariance: ArrayLike, rotation: float, translation: float) -> FloatArray:
+    """A 6x6 GTSAM-order covariance with its rotation sigmas times ``rotation`` and its translation
+    sigmas times ``translation`` (the correlations kept)."""
+    widen = np.r_[np.full(3, float(rotation)), np.full(3, float(translation))]
+    scaled: FloatArray = np.asarray(covariance, dtype=float) * np.outer(widen, widen)
+    return scaled
+
+
 def compose_covariance(cov_a: ArrayLike, T_b: ArrayLike, cov_b: ArrayLike) -> FloatArray:
     """Covariance of ``T_a @ T_b`` from theirs (right perturbations, first order)."""
     ad = lie.adjoint(lie.inverse(np.asarray(T_b, dtype=float)[None]))[0]

@@ -102,12 +102,16 @@ class OdometryConsistency:
     Each window composes consecutive odometry edges over ``window_m`` of travel; its NEES is the
     true translation error squared in units of the composed covariance. An honest covariance gives
     a median near ``CHI2_3_MEDIAN``; ``sigma_scale`` is the factor its sigmas would need.
+    ``rotation_nees`` and ``rotation_sigma_scale`` are the same for the rotation: the two can be
+    wrong by different factors (the simulated sources' rotation sigmas are too large, their
+    translation sigmas too small).
     """
 
     window_m: float
     nees: tuple[float, ...]
     at_m: tuple[float, ...] = ()
     """Odometry travel from the first node to the end of each window (for a plot along the route)."""
+    rotation_nees: tuple[float, ...] = ()
 
     @property
     def windows(self) -> int:
@@ -123,6 +127,13 @@ class OdometryConsistency:
     def sigma_scale(self) -> float:
         """By how much the odometry sigmas are too small (above 1) or too large (below 1)."""
         return float(np.sqrt(self.nees_median / CHI2_3_MEDIAN)) if self.nees else float("nan")
+
+    @property
+    def rotation_sigma_scale(self) -> float:
+        """By how much the odometry's rotation sigmas are too small (above 1) or too large (below 1)."""
+        if not self.rotation_nees:
+            return float("nan")
+        return float(np.sqrt(np.median(self.rotation_nees) / CHI2_3_MEDIAN))
 
     @property
     def share_beyond_95(self) -> float:
@@ -146,6 +157,7 @@ def odometry_consistency(
     stamps = np.array([graph.node(k).stamp if graph.node(k).stamp is not None else np.nan for k in keys])
     true = truth_at(truth, stamps)
     nees: list[float] = []
+    rotation_nees: list[float] = []
     at: list[float] = []
     start, T, cov, travelled, along = 0, np.eye(4), np.zeros((6, 6)), 0.0, 0.0
     for i in range(len(keys) - 1):
@@ -163,12 +175,14 @@ def odometry_consistency(
         if travelled < window_m:
             continue
         reference = lie.inverse(true[start][None])[0] @ true[i + 1]
-        error = (lie.inverse(reference[None])[0] @ T)[:3, 3]  # in the window's last frame, as ``cov``
-        block = cov[3:, 3:]
-        nees.append(float(error @ np.linalg.solve(block, error)))
+        off = lie.inverse(reference[None])[0] @ T  # in the window's last frame, as ``cov``
+        error = off[:3, 3]
+        nees.append(float(error @ np.linalg.solve(cov[3:, 3:], error)))
+        turn = lie.log(off[None])[0, :3]
+        rotation_nees.append(float(turn @ np.linalg.solve(cov[:3, :3], turn)))
         at.append(along)
         start, T, cov, travelled = i + 1, np.eye(4), np.zeros((6, 6)), 0.0
-    return OdometryConsistency(float(window_m), tuple(nees), tuple(at))
+    return OdometryConsistency(float(window_m), tuple(nees), tuple(at), tuple(rotation_nees))
 
 
 @dataclass(frozen=True)

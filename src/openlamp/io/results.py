@@ -323,6 +323,7 @@ def _robot_settings(robot: RobotLamp) -> dict[str, Any]:
     """The robot settings a run's accuracy depends on, for summary.json."""
     return {
         "odometry_sigma_scale": robot.config.odometry_sigma_scale,
+        "odometry_rotation_sigma_scale": robot.config.rotation_sigma_scale,
         "max_closure_sigma_m": robot.config.max_translation_sigma_m,
     }
 
@@ -339,6 +340,7 @@ def _consistency_summary(result: OdometryConsistency) -> dict[str, Any]:
         "windows": result.windows,
         "nees_median": result.nees_median,
         "sigma_scale": result.sigma_scale,
+        "rotation_sigma_scale": result.rotation_sigma_scale,
         "share_beyond_95": result.share_beyond_95,
     }
 
@@ -412,4 +414,5 @@ def _run_figures(
     windows = {name: (np.asarray(c.at_m), np.asarray(c.nees)) for name, c in consistency.items() if c.windows}
     if windows:
         window_m = next(iter(consistency.values())).window_m
-        plot_odometry_consistency(folder / "odometry_consistency.png", windows, window_m)
+        rotation = {name: np.asarray(consistency[name].rotation_nees) for name in windows}
+        plot_odometry_consistency(folder / "odometry_consistency.png", windows, window_m, rotation=rotation)

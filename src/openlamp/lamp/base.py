@@ -542,6 +542,8 @@ class BaseStationLamp:
         record.stamp = self._now if np.isfinite(self._now) else 0.0
         if not accepted:
             self.closures.append(record)
+            if self.search.settles(False, result.degenerate) and key in self.search and other in self.search:
+                self.search.record_closure(key, other)
             return False
         edge = Edge(
             EdgeKind.LOOP_CLOSURE,

@@ -51,7 +51,7 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
-from openlamp.core.noise import compose_covariance
+from openlamp.core.noise import compose_covariance, scale_sigmas
 from openlamp.errors import DataError, GraphError
 from openlamp.frontend.fusion import (
     FusedIncrement,
@@ -114,10 +114,15 @@ class RobotConfig(BaseModel):
     does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
     station's ATE grew from 3.3 to 4.4 m."""
     odometry_sigma_scale: float = Field(1.0, gt=0.0)
-    """The fused odometry's sigmas are multiplied by this in the pose graph. The sources' covariances
-    assume white noise; slow errors (a visual scale drift, a wheel slip the fusion does not catch)
-    make the true error larger. ``lamp run`` on a mission with ground truth measures the factor
-    (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
+    """The fused odometry's translation sigmas (and its rotation sigmas, unless
+    ``odometry_rotation_sigma_scale`` says otherwise) are multiplied by this in the pose graph. The
+    sources' covariances assume white noise; slow errors (a visual scale drift, a wheel slip the
+    fusion does not catch) make the true error larger. ``lamp run`` on a mission with ground truth
+    measures the factor (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
+    odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
+    """The fused odometry's rotation sigmas are multiplied by this instead (None: by
+    ``odometry_sigma_scale`` too). The simulated sources claim too much rotation noise and too
+    little translation noise (``odometry_consistency.rotation_sigma_scale``)."""
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
@@ -140,6 +145,11 @@ class RobotConfig(BaseModel):
     search: SearchConfig = SearchConfig()
     gicp: GicpConfig = GicpConfig()
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+
+    @property
+    def rotation_sigma_scale(self) -> float:
+        """The factor the rotation sigmas are multiplied by (``odometry_rotation_sigma_scale``)."""
+        return self.odometry_rotation_sigma_scale or self.odometry_sigma_scale
 
 
 @dataclass
@@ -384,7 +394,9 @@ class RobotLamp:
             last = self._nodes[-1]
             rel = lie.inverse(last.T_odom[None])[0] @ T_odom
             # the fused covariance since ``last``
-            cov = self._since_node_cov * self.config.odometry_sigma_scale**2 + np.eye(6) * 1e-6
+            cfg = self.config
+            since = self._since_node_cov + np.eye(6) * 1e-6
+            cov = scale_sigmas(since, cfg.rotation_sigma_scale, cfg.odometry_sigma_scale)
             self.graph.add_edge(
                 Edge(
                     EdgeKind.ODOMETRY,
@@ -476,7 +488,8 @@ class RobotLamp:
         candidates = self.search.query(key, T_map[:3, 3], node.travelled_m, robots=[self.robot.pose_prefix])
         self.search.add_node(key, T_map[:3, 3], node.travelled_m)
         for candidate in candidates:
-            if self._try_closure(key, candidate.other_key, "radius"):
+            accepted, degenerate = self._try_closure(key, candidate.other_key, "radius")
+            if self.search.settles(accepted, degenerate):
                 self.search.record_closure(key, candidate.other_key)
                 break
 
@@ -493,7 +506,8 @@ class RobotLamp:
             return
         self._try_closure(a.key, b.key, "seed")
 
-    def _try_closure(self, key: int, other: int, how: str) -> bool:
+    def _try_closure(self, key: int, other: int, how: str) -> tuple[bool, bool]:
+        """Verify a candidate and add it when accepted; return (accepted, refused as degenerate)."""
         T_map_a = self._pose(key)
         T_map_b = self._pose(other)
         guess = lie.inverse(T_map_b[None])[0] @ T_map_a  # T_other_key
@@ -501,7 +515,7 @@ class RobotLamp:
         record = LoopClosureRecord(key, other, how, result.accepted, result.reason)
         self.loop_closures.append(record)
         if not result.accepted:
-            return False
+            return False, result.degenerate
         index = self.graph.next_parallel_index(EdgeKind.LOOP_CLOSURE, (other, key))
         record.edge_id = self.graph.add_edge(
             Edge(
@@ -515,7 +529,7 @@ class RobotLamp:
             )
         )
         self._needs_solve = True
-        return True
+        return True, False
 
     # --------------------------------------------------------------- solving
     def solve(self, warm: bool = False) -> None:

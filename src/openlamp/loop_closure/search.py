@@ -51,6 +51,10 @@ class SearchConfig(BaseModel):
     """Candidates returned per new node, nearest first."""
     min_separation_m: float = Field(3.0, ge=0.0)
     """Candidates of one query lie farther apart than this in travel along the other robot's path."""
+    degenerate_settles: bool = False
+    """A candidate refused because its scene leaves a direction free (a corridor) counts as a
+    closure for the reclosing matrix: the next metres of the same corridor would be refused too,
+    and without it every new node there registers its candidates again."""
 
 
 @dataclass(frozen=True)
@@ -248,6 +252,10 @@ class CandidateSearch:
             if len(chosen) == config.max_candidates:
                 break
         return chosen
+
+    def settles(self, accepted: bool, degenerate: bool) -> bool:
+        """Whether a verdict on a candidate counts as a closure for the reclosing matrix."""
+        return accepted or (degenerate and self.config.degenerate_settles)
 
     def record_closure(self, key: int, other_key: int) -> None:
         """Record in ``self.reclosing`` a closure between two stored nodes (their stored travel)."""

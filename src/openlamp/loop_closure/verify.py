@@ -98,6 +98,8 @@ class Verification:
     inlier_ratio: float
     rms_m: float
     iterations: int
+    degenerate: bool = False
+    """Refused because the pair's surfaces leave a translation direction free (a smooth corridor)."""
 
 
 def prepare_scan(points: FloatArray, config: GicpConfig | None = None) -> PreparedScan:
@@ -150,7 +152,7 @@ def verify(
         sigma = largest_sigma(_degenerate_translation(target, source, guess, config))
         if sigma >= refuse_sigma_m:
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
-            return Verification(False, why, guess, unknown, 0.0, np.inf, 0)
+            return Verification(False, why, guess, unknown, 0.0, np.inf, 0, degenerate=True)
     result = small_gicp.align(
         target.cloud,
         source.cloud,
@@ -190,7 +192,10 @@ def verify(
         reason = f"degenerate registration (sigma {sigma:.1f} m along the scene)"
     else:
         reason = "accepted"
-    return Verification(reason == "accepted", reason, T, covariance, ratio, rms, int(result.iterations))
+    degenerate = reason.startswith("degenerate")
+    return Verification(
+        reason == "accepted", reason, T, covariance, ratio, rms, int(result.iterations), degenerate
+    )
 
 
 def _inliers(target: PreparedScan, source: PreparedScan, T: FloatArray, max_m: float) -> tuple[float, float]:

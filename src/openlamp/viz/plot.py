@@ -301,24 +301,34 @@ def plot_error_over_distance(
 
 
 def plot_odometry_consistency(
-    path: str | Path, windows: dict[str, tuple[FloatArray, FloatArray]], window_m: float, title: str = ""
+    path: str | Path,
+    windows: dict[str, tuple[FloatArray, FloatArray]],
+    window_m: float,
+    title: str = "",
+    rotation: dict[str, FloatArray] | None = None,
 ) -> Path:
     """Save each robot's odometry NEES per window against distance, with an honest covariance's bounds.
 
-    ``windows`` maps a robot to (distance at each window's end, NEES of the window).
+    ``windows`` maps a robot to (distance at each window's end, translation NEES of the window);
+    ``rotation`` to the rotation NEES of the same windows, drawn in a second panel below.
     """
     from openlamp.eval.mission import CHI2_3_95, CHI2_3_MEDIAN
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 3.2), dpi=110)
-    for robot, (distance, nees) in windows.items():
-        ax.plot(distance, nees, "o-", ms=3, lw=0.9, label=robot)
-    ax.axhline(CHI2_3_MEDIAN, color="0.3", lw=0.9, ls="--", label="median of an honest covariance")
-    ax.axhline(CHI2_3_95, color="tab:red", lw=0.9, ls=":", label="95 % of an honest covariance")
-    ax.set_yscale("log")
-    ax.set_xlabel("distance travelled [m]")
-    ax.set_ylabel(f"NEES over {window_m:.0f} m")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper left", fontsize=7, ncols=2)
-    ax.set_title(title or "odometry: true error in units of its own covariance")
+    panels = [("translation", {r: n for r, (_, n) in windows.items()})]
+    if rotation:
+        panels.append(("rotation", rotation))
+    size = (8, 3.2 * len(panels))
+    fig, axes = plt.subplots(len(panels), 1, figsize=size, dpi=110, sharex=True, squeeze=False)
+    for ax, (part, values) in zip(axes[:, 0], panels, strict=True):
+        for robot, nees in values.items():
+            ax.plot(windows[robot][0], nees, "o-", ms=3, lw=0.9, label=robot)
+        ax.axhline(CHI2_3_MEDIAN, color="0.3", lw=0.9, ls="--", label="median of an honest covariance")
+        ax.axhline(CHI2_3_95, color="tab:red", lw=0.9, ls=":", label="95 % of an honest covariance")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{part} NEES over {window_m:.0f} m")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper left", fontsize=7, ncols=2)
+    axes[-1, 0].set_xlabel("distance travelled [m]")
+    axes[0, 0].set_title(title or "odometry: true error in units of its own covariance")
     return _save(fig, path)
