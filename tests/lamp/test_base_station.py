@@ -80,6 +80,24 @@ def _truth_pose(mission: Mission, base: BaseStationLamp, key: int) -> np.ndarray
     return truth_at(Trajectory(t.stamps, t.poses), np.array([base.graph.node(key).stamp]))[0]
 
 
+def _false_closures(station: BaseStationLamp, mission: Mission) -> list[tuple[str, str, object]]:
+    """The accepted closure edges of ``station`` that the truth calls false, with their errors."""
+    false = []
+    for record in station.closures:
+        if not record.accepted or record.edge_id is None:
+            continue
+        edge = station.graph.edge(record.edge_id)
+        a, b = edge.keys
+        error = closure_error(
+            edge.measurement.matrix(),  # type: ignore[union-attr]
+            _truth_pose(mission, station, a),
+            _truth_pose(mission, station, b),
+        )
+        if error.is_false():
+            false.append((format_key(a), format_key(b), error))
+    return false
+
+
 def test_every_robot_node_and_edge_reaches_the_base(base: BaseStationLamp, recorded: Recorded) -> None:
     for name, robot in recorded.robots.items():
         keys = set(robot.graph.keys())
@@ -99,17 +117,7 @@ def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
     # 120 s of smooth procedural tunnels: most places the two robots share are corridors, where a
     # registration is refused as degenerate (GicpConfig.degeneracy) rather than risked.
     assert counts.get("accepted_inter", 0) >= 1, counts
-    for record in base.closures:
-        if not record.accepted or record.edge_id is None:
-            continue
-        edge = base.graph.edge(record.edge_id)
-        a, b = edge.keys
-        error = closure_error(
-            edge.measurement.matrix(),  # type: ignore[union-attr]
-            _truth_pose(mission, base, a),
-            _truth_pose(mission, base, b),
-        )
-        assert not error.is_false(), (format_key(a), format_key(b), error)
+    assert not _false_closures(base, mission)
 
 
 def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
@@ -130,16 +138,7 @@ def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     # junction where a registration would have held (on this mission it finds no inter-robot one).
     counts, default = settling.closure_counts(), base.closure_counts()
     assert counts.get("accepted_inter", 0) <= default["accepted_inter"]
-    for record in settling.closures:
-        if record.accepted and record.edge_id is not None:
-            edge = settling.graph.edge(record.edge_id)
-            x, y = edge.keys
-            error = closure_error(
-                edge.measurement.matrix(),  # type: ignore[union-attr]
-                _truth_pose(mission, settling, x),
-                _truth_pose(mission, settling, y),
-            )
-            assert not error.is_false(), (format_key(x), format_key(y), error)
+    assert not _false_closures(settling, mission)
 
 
 def test_the_fused_trajectories_are_no_worse_than_odometry(
