@@ -39,7 +39,8 @@ errors are slow (lidar slip along corridors, a visual scale drift, undetected wh
 the robots' odometry measured 1.2-2.9x on the demo mission, 3.7-6.2x on seed 7 of the mine mission
 and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) and seed 7 has 4
 (7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
-0.48-0.50 m instead of 0.38-0.43 (4 is too wide there)."""
+0.48-0.50 m instead of 0.38-0.43 when the rotation is widened by 4 too (it is not since the rotation
+has its own factor, below)."""
 
 SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = 1.0
 """``lamp demo``'s factor on the odometry's rotation sigmas: the simulated sources' own, for only
@@ -47,7 +48,8 @@ their translation sigmas are too small. Over 20 m windows of the demo mission th
 0.6x the rotation sigma they claim, the translation error 1.2-2.9x the translation sigma. With the
 refusal below, widening the rotation by 4 as well gave the four mine seeds (0, 3, 7, 11) artifact
 errors of 0.70, 0.55, 1.62 and 1.21 m (77 of their 78 seen artifacts within 5 m); by 1, 0.73, 0.65,
-1.32 and 0.48 m (all 78), with no false closure either way."""
+1.32 and 0.47 m (all 78), with no false closure either way. The tunnels demo then has an ATE of
+0.25-0.29 m (0.47-0.49 with the rotation x4, 0.38-0.43 with the sources' sigmas)."""
 
 _ROTATION_SCALE_HELP = (
     "Multiply the fused odometry's rotation sigmas by this instead (default: the same factor)."
