@@ -69,14 +69,15 @@ def option(argv: list[str], name: str, default: str) -> str:
     return argv[argv.index(name) + 1] if name in argv else default
 
 
-ROBOT_OPTIONS = (
-    "--odometry-sigma-scale S [--odometry-rotation-sigma-scale R] [--max-closure-sigma M] [--settle]"
-)
-"""The robot settings every mission benchmark takes (``robot_config``)."""
+VALUED_ROBOT_OPTIONS = ("--odometry-sigma-scale", "--odometry-rotation-sigma-scale", "--max-closure-sigma")
+"""The robot options of the mission benchmarks that take a value; ``--settle`` is the other one."""
 
 
 def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any:
-    """The RobotConfig the options in ``argv`` name (``ROBOT_OPTIONS``), or None when none is given.
+    """The RobotConfig the robot options in ``argv`` name, or None when none is given.
+
+    The options: ``--odometry-sigma-scale S``, ``--odometry-rotation-sigma-scale R``,
+    ``--max-closure-sigma M`` (``VALUED_ROBOT_OPTIONS``) and ``--settle``.
 
     ``--max-closure-sigma none`` refuses nothing; ``--settle`` lets a closure refused as degenerate
     count for the reclosing matrix (``SearchConfig.degenerate_settles``). ``defaults`` gives values
@@ -86,7 +87,7 @@ def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any
     from openlamp.loop_closure.search import SearchConfig
 
     given = dict(defaults or {})
-    for name in ("--odometry-sigma-scale", "--odometry-rotation-sigma-scale", "--max-closure-sigma"):
+    for name in VALUED_ROBOT_OPTIONS:
         if name in argv:
             given[name] = option(argv, name, "")
     settle = "--settle" in argv
@@ -106,9 +107,12 @@ def describe_robot_config(config: Any) -> str:
     """One line saying which robot settings a benchmark runs with."""
     if config is None:
         return "the robots: lamp run's defaults"
+    refuse = config.max_translation_sigma_m
+    refusal = "no closure refused" if refuse is None else f"closures refused past {refuse:g} m"
+    settle = "settle" if config.search.degenerate_settles else "do not settle"
     return (
         f"the robots: odometry sigmas x{config.odometry_sigma_scale:g} "
-        f"(rotation x{config.rotation_sigma_scale:g}), "
-        f"closures refused past {config.max_translation_sigma_m} m, "
-        f"degenerate refusals {'settle' if config.search.degenerate_settles else 'do not settle'} a place"
+        f"(rotation x{config.rotation_sigma_scale:g}), {refusal}, degenerate refusals {settle} a place"
+    )
+        + f"degenerate refusals {'settle' if config.search.degenerate_settles else 'do not settle'} a place"
     )

@@ -43,7 +43,7 @@ had neither, and the total station's fixes in the entrance would correct the cal
 before any loop closure.
 
 Run: .venv/bin/python benchmarks/multirobot.py [--quick] [--survey] [--only 1,4] [robot options]
-  robot options (``common.ROBOT_OPTIONS``): --odometry-sigma-scale S, --odometry-rotation-sigma-scale R,
+  robot options (``common.robot_config``): --odometry-sigma-scale S, --odometry-rotation-sigma-scale R,
   --max-closure-sigma M, --settle; without them the robots run with lamp run's defaults.
 """
 
@@ -365,7 +365,7 @@ def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None
 def main(argv: list[str]) -> None:
     """Run the experiments (all, or those given as ``--only 1,4``) and print one table each.
 
-    The robot options (``common.ROBOT_OPTIONS``) set the robots' ``RobotConfig``.
+    The robot options (``common.robot_config``) set the robots' ``RobotConfig``.
     """
     started = time.perf_counter()
     chosen = None

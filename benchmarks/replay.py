@@ -19,7 +19,7 @@ Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick] [robot options]
   MISSION: a mission folder (with bag/) or a bag; without it the demo's mission is simulated
   (the mine world when its map is found, else procedural tunnels) into a temporary folder.
   --quick: a 120 s mission instead of the demo's 600 s.
-  robot options (``common.ROBOT_OPTIONS``): by default lamp demo's settings; give
+  robot options (``common.robot_config``): by default lamp demo's settings; give
   --odometry-sigma-scale 1 --max-closure-sigma none for lamp run's defaults.
 """
 
@@ -39,7 +39,7 @@ from typing import Any
 import gtsam
 import small_gicp
 
-from common import describe_robot_config, robot_config, table
+from common import VALUED_ROBOT_OPTIONS, describe_robot_config, robot_config, table
 from openlamp.cli.main import (
     DEMO_MAX_CLOSURE_SIGMA_M,
     SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
@@ -57,14 +57,13 @@ from openlamp.runtime import replay as replay_module
 from openlamp.runtime.replay import replay_bag, replay_robots
 
 CORES = 2
+"""The machine's cores: the bound assumes all of them busy for the whole replay."""
 DEMO_SETTINGS = {
     "--odometry-sigma-scale": str(SIMULATED_ODOMETRY_SIGMA_SCALE),
     "--odometry-rotation-sigma-scale": str(SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE),
     "--max-closure-sigma": str(DEMO_MAX_CLOSURE_SIGMA_M),
 }
 """The robot settings measured unless the options say otherwise: lamp demo's."""
-VALUED = ("--odometry-sigma-scale", "--odometry-rotation-sigma-scale", "--max-closure-sigma")
-"""The machine's cores: the bound assumes all of them busy for the whole replay."""
 
 
 class Clock:
@@ -271,7 +270,7 @@ def main() -> None:
     argv = sys.argv[1:]
     quick = "--quick" in argv
     config = robot_config(argv, DEMO_SETTINGS)
-    valued = {i + 1 for i, a in enumerate(argv) if a in VALUED}
+    valued = {i + 1 for i, a in enumerate(argv) if a in VALUED_ROBOT_OPTIONS}
     given = [a for i, a in enumerate(argv) if not a.startswith("--") and i not in valued]
     with tempfile.TemporaryDirectory(prefix="openlamp-replay-") as temporary:
         bag = mission_bag(given[0] if given else None, quick, Path(temporary) / "mission")
