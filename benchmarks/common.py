@@ -114,5 +114,3 @@ def describe_robot_config(config: Any) -> str:
         f"the robots: odometry sigmas x{config.odometry_sigma_scale:g} "
         f"(rotation x{config.rotation_sigma_scale:g}), {refusal}, degenerate refusals {settle} a place"
     )
-        + f"degenerate refusals {'settle' if config.search.degenerate_settles else 'do not settle'} a place"
-    )
