@@ -54,6 +54,7 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
     mission_folder: Path, tmp_path: Path
 ) -> None:
     runs = {}
+    hinted: list[bool] = []
     for scale in ("1", "2.5"):
         out = tmp_path / scale
         args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--odometry-sigma-scale", scale]
@@ -65,6 +66,20 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
         assert summary["odometry_sigma_scale"] == float(scale)
         assert summary["odometry_rotation_sigma_scale"] == (1.0 if scale == "1" else 0.5)
         runs[scale] = (read_g2o(out / "robots" / "alpha" / "pose_graph.g2o"), summary, result.output)
+        # The line after the odometry line: the factors that would make the median robot honest.
+        entries = [json.loads((f / "summary.json").read_text()) for f in sorted((out / "robots").iterdir())]
+        honest = [
+            np.median([e[applied] * e["odometry_consistency"][measured] for e in entries])
+            for applied, measured in (
+                ("odometry_sigma_scale", "sigma_scale"),
+                ("odometry_rotation_sigma_scale", "rotation_sigma_scale"),
+            )
+        ]
+        applied = (float(scale), 1.0 if scale == "1" else 0.5)
+        shown = any(abs(h / a - 1.0) > 0.25 for h, a in zip(honest, applied, strict=True))
+        hint = f"--odometry-sigma-scale {honest[0]:.2g} --odometry-rotation-sigma-scale {honest[1]:.2g}"
+        assert (hint in " ".join(result.output.split())) == shown
+        hinted.append(shown)
         closures = []
         for folder in (out / "robots").iterdir():
             with (folder / "loop_closures.csv").open() as handle:
@@ -78,6 +93,7 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
             assert summary["max_closure_sigma_m"] == 0.3
             assert sigmas and max(sigmas) <= 0.3
     assert stretched > 0, "the mission has no corridor closure: the refusal is not exercised"
+    assert any(hinted), "neither run's sigmas were off by a quarter: the hint is not exercised"
     (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
     plain_out, wide_out = " ".join(plain_out.split()), " ".join(wide_out.split())  # undo rich's wrapping
     assert "the graph has" not in plain_out and "the translation sigma it claims" in plain_out

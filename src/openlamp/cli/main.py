@@ -696,6 +696,30 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
             f"odometry: over {window:.0f} m windows the true error is {scales} the translation sigma "
             f"{where}, {turns} the rotation sigma (1.0 is honest{note})"
         )
+        honest = _honest_factors(robots, known)
+        if honest is not None:
+            console.print(
+                f"  honest sigmas for these robots: --odometry-sigma-scale {honest[0]:.2g} "
+                f"--odometry-rotation-sigma-scale {honest[1]:.2g} (the median over the robots)"
+            )
+
+
+def _honest_factors(
+    robots: dict[str, dict[str, Any]], known: dict[str, dict[str, Any]]
+) -> tuple[float, float] | None:
+    """The factors on the sources' sigmas that would make the robots' median error honest, or None
+    when the ones applied are within 25 % of them already (or the rotation was not measured)."""
+    applied, honest = [], []
+    for name, consistency in known.items():
+        translation = robots[name].get("odometry_sigma_scale", 1.0)
+        rotation = robots[name].get("odometry_rotation_sigma_scale", translation)
+        applied.append((translation, rotation))
+        measured = (consistency["sigma_scale"], consistency.get("rotation_sigma_scale", float("nan")))
+        honest.append((translation * measured[0], rotation * measured[1]))
+    now, wanted = np.median(applied, axis=0), np.median(honest, axis=0)
+    if not np.all(np.isfinite(wanted)) or np.all(np.abs(wanted / now - 1.0) <= 0.25):
+        return None
+    return float(wanted[0]), float(wanted[1])
 
 
 def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
