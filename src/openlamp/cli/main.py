@@ -681,11 +681,7 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
         scales = ", ".join(f"{name} {c['sigma_scale']:.1f}x" for name, c in known.items())
         turns = ", ".join(f"{c.get('rotation_sigma_scale', float('nan')):.1f}x" for c in known.values())
         window = next(iter(known.values()))["window_m"]
-        applied = set()
-        for name in known:
-            translation = robots[name].get("odometry_sigma_scale", 1.0)
-            # a summary written before the rotation had its own factor scaled both alike
-            applied.add((translation, robots[name].get("odometry_rotation_sigma_scale", translation)))
+        applied = {_applied_factors(robots[name]) for name in known}
         where, note = "it claims", ""
         if applied != {(1.0, 1.0)}:
             factors = ", ".join(
@@ -704,6 +700,13 @@ def _print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
             )
 
 
+def _applied_factors(entry: dict[str, Any]) -> tuple[float, float]:
+    """The (translation, rotation) factors a robot's summary says its odometry sigmas had."""
+    translation = float(entry.get("odometry_sigma_scale", 1.0))
+    # a summary written before the rotation had its own factor scaled both alike
+    return translation, float(entry.get("odometry_rotation_sigma_scale", translation))
+
+
 def _honest_factors(
     robots: dict[str, dict[str, Any]], known: dict[str, dict[str, Any]]
 ) -> tuple[float, float] | None:
@@ -711,8 +714,7 @@ def _honest_factors(
     when the ones applied are within 25 % of them already (or the rotation was not measured)."""
     applied, honest = [], []
     for name, consistency in known.items():
-        translation = robots[name].get("odometry_sigma_scale", 1.0)
-        rotation = robots[name].get("odometry_rotation_sigma_scale", translation)
+        translation, rotation = _applied_factors(robots[name])
         applied.append((translation, rotation))
         measured = (consistency["sigma_scale"], consistency.get("rotation_sigma_scale", float("nan")))
         honest.append((translation * measured[0], rotation * measured[1]))

@@ -95,6 +95,11 @@ CHI2_3_95 = 7.815
 """Its 95th percentile."""
 
 
+def _sigma_scale(nees: tuple[float, ...]) -> float:
+    """The factor on the sigmas that would bring the median NEES to an honest one's (NaN without any)."""
+    return float(np.sqrt(np.median(nees) / CHI2_3_MEDIAN)) if nees else float("nan")
+
+
 @dataclass(frozen=True)
 class OdometryConsistency:
     """How a robot's odometry edges' covariance compares with their true error over windows of travel.
@@ -126,14 +131,12 @@ class OdometryConsistency:
     @property
     def sigma_scale(self) -> float:
         """By how much the odometry sigmas are too small (above 1) or too large (below 1)."""
-        return float(np.sqrt(self.nees_median / CHI2_3_MEDIAN)) if self.nees else float("nan")
+        return _sigma_scale(self.nees)
 
     @property
     def rotation_sigma_scale(self) -> float:
         """By how much the odometry's rotation sigmas are too small (above 1) or too large (below 1)."""
-        if not self.rotation_nees:
-            return float("nan")
-        return float(np.sqrt(np.median(self.rotation_nees) / CHI2_3_MEDIAN))
+        return _sigma_scale(self.rotation_nees)
 
     @property
     def share_beyond_95(self) -> float:
