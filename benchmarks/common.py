@@ -103,6 +103,29 @@ def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any
     )
 
 
+def base_config(argv: list[str], base: Any = None) -> Any:
+    """``base`` (a BaseConfig, by default lamp run's) with the base options in ``argv`` applied.
+
+    The one option: ``--second-opinion M`` re-registers every passing base closure from its result
+    shifted M metres both ways and refuses it when a second fit passes too
+    (``GicpConfig.ambiguity_shift_m``); ``--second-opinion none`` turns that off.
+    """
+    from openlamp.lamp.base import BaseConfig
+
+    base = base if base is not None else BaseConfig()
+    if "--second-opinion" not in argv:
+        return base
+    value = option(argv, "--second-opinion", "none")
+    return base.with_second_opinion(None if value == "none" else float(value))
+
+
+def describe_base_config(config: Any) -> str:
+    """One line saying which base-station settings a benchmark runs with."""
+    shift = config.gicp.ambiguity_shift_m
+    opinion = "no second opinion" if shift is None else f"a second opinion from {shift:g} m both ways"
+    return f"the base station: {opinion} on each closure"
+
+
 def describe_robot_config(config: Any) -> str:
     """One line saying which robot settings a benchmark runs with."""
     if config is None:

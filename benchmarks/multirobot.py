@@ -43,8 +43,10 @@ had neither, and the total station's fixes in the entrance would correct the cal
 before any loop closure.
 
 Run: .venv/bin/python benchmarks/multirobot.py [--quick] [--survey] [--only 1,4] [robot options]
+                                             [--second-opinion M|none]
   robot options (``common.robot_config``): --odometry-sigma-scale S, --odometry-rotation-sigma-scale R,
   --max-closure-sigma M, --settle; without them the robots run with lamp run's defaults.
+  ``--second-opinion`` sets every base station's second opinion (``common.base_config``).
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common import console, describe_robot_config, table
+from common import base_config as common_base_config
+from common import console, describe_base_config, describe_robot_config, table
 from common import robot_config as common_robot_config
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
@@ -319,8 +322,11 @@ def row(variant: Variant, truth: dict[str, Trajectory], mission: Mission) -> lis
     return cells + variant.closures
 
 
-def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None:
-    """Simulate one mission, replay it with each of its base stations, print its table."""
+def run(experiment: Experiment, robot_config: RobotConfig | None = None, argv: Sequence[str] = ()) -> None:
+    """Simulate one mission, replay it with each of its base stations, print its table.
+
+    The base options in ``argv`` (``common.base_config``) apply to every base station.
+    """
     started = time.perf_counter()
     config = experiment.config
     world = procedural_tunnels(config.tunnels, config.seed)
@@ -328,7 +334,8 @@ def run(experiment: Experiment, robot_config: RobotConfig | None = None) -> None
     truth = {name: r.trajectory for name, r in mission.robots.items()}
     variants: list[Variant] = []
     notes = []
-    for label, base_config in experiment.bases:
+    for label, given in experiment.bases:
+        base_config = common_base_config(list(argv), given)
         replay = replay_mission(mission.messages(workers=1), config=robot_config, base_config=base_config)
         if not variants:
             variants = robot_variants(replay, mission)  # the robots do not depend on the base station
@@ -373,9 +380,10 @@ def main(argv: list[str]) -> None:
         chosen = {int(n) for n in argv[argv.index("--only") + 1].split(",")}
     robot_config = common_robot_config(argv)
     console.print(describe_robot_config(robot_config))
+    console.print(describe_base_config(common_base_config(argv)))
     for number, experiment in enumerate(experiments("--quick" in argv, "--survey" in argv), start=1):
         if chosen is None or number in chosen:
-            run(experiment, robot_config)
+            run(experiment, robot_config, argv)
     console.print(f"all experiments: {time.perf_counter() - started:.0f} s wall")
 
 

@@ -15,12 +15,13 @@ It prints the CPU per part and robot, the bound on the real-time factor from all
 bound from the library calls alone, as if every line of Python cost nothing. The ratio of the
 measured factor to the first bound is how well the processes share the two cores.
 
-Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick] [robot options]
+Run: .venv/bin/python benchmarks/replay.py [MISSION] [--quick] [robot options] [--second-opinion M|none]
   MISSION: a mission folder (with bag/) or a bag; without it the demo's mission is simulated
   (the mine world when its map is found, else procedural tunnels) into a temporary folder.
   --quick: a 120 s mission instead of the demo's 600 s.
   robot options (``common.robot_config``): by default lamp demo's settings; give
   --odometry-sigma-scale 1 --max-closure-sigma none for lamp run's defaults.
+  --second-opinion: the base station's (``common.base_config``; by default lamp run's).
 """
 
 from __future__ import annotations
@@ -39,7 +40,14 @@ from typing import Any
 import gtsam
 import small_gicp
 
-from common import VALUED_ROBOT_OPTIONS, describe_robot_config, robot_config, table
+from common import (
+    VALUED_ROBOT_OPTIONS,
+    base_config,
+    describe_base_config,
+    describe_robot_config,
+    robot_config,
+    table,
+)
 from openlamp.cli.main import (
     DEMO_MAX_CLOSURE_SIGMA_M,
     SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
@@ -49,7 +57,7 @@ from openlamp.core.messages import SensorMessage
 from openlamp.io.ros import read_bag
 from openlamp.lamp import base as base_module
 from openlamp.lamp import robot as robot_module
-from openlamp.lamp.base import BaseStationLamp
+from openlamp.lamp.base import BaseConfig, BaseStationLamp
 from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.loop_closure.store import ScanStore
 from openlamp.mapping.voxel_map import VoxelMap
@@ -176,7 +184,7 @@ def robots_alone(
     return events, report.end_s - min(first or [report.end_s]), time.process_time() - started
 
 
-def base_alone(blobs: list[bytes], clock: Clock) -> float:
+def base_alone(blobs: list[bytes], clock: Clock, config: BaseConfig | None = None) -> float:
     """Feed the recorded robot outputs (one pickled event each) to a base station; return its CPU.
 
     Each event is unpickled when it is due, as lamp run's base station takes it off a queue: a
@@ -193,7 +201,7 @@ def base_alone(blobs: list[bytes], clock: Clock) -> float:
         (VoxelMap, "update", timer(clock, "map re-render")),
         (BaseStationLamp, "solve", timer(clock, "solves: the rest")),
     ]
-    feed = replay_module._BaseFeed(None, 1.0, None, None, 0)
+    feed = replay_module._BaseFeed(config, 1.0, None, None, 0)
     started = time.process_time()
     with patched(parts + library_patches(clock)):
         for blob in blobs:
@@ -211,12 +219,12 @@ def base_alone(blobs: list[bytes], clock: Clock) -> float:
     return spent
 
 
-def base_process(events: Path, result: Path) -> None:
+def base_process(events: Path, result: Path, argv: list[str]) -> None:
     """The base-station part in a process of its own: events from one file, CPU per part to another."""
     with events.open("rb") as f:
         blobs = pickle.load(f)
     clock = Clock()
-    spent = base_alone(blobs, clock)
+    spent = base_alone(blobs, clock, base_config(argv))
     with result.open("wb") as f:
         pickle.dump((spent, {k: dict(v) for k, v in clock.seconds.items()}), f)
 
@@ -265,18 +273,21 @@ def main() -> None:
     """Measure one mission as lamp run replays it and part by part; print where its CPU goes."""
     if "--base-process" in sys.argv:
         at = sys.argv.index("--base-process")
-        base_process(Path(sys.argv[at + 1]), Path(sys.argv[at + 2]))
+        base_process(Path(sys.argv[at + 1]), Path(sys.argv[at + 2]), sys.argv[at + 3 :])
         return
     argv = sys.argv[1:]
     quick = "--quick" in argv
     config = robot_config(argv, DEMO_SETTINGS)
-    valued = {i + 1 for i, a in enumerate(argv) if a in VALUED_ROBOT_OPTIONS}
+    base = base_config(argv)
+    opinion = argv[argv.index("--second-opinion") :][:2] if "--second-opinion" in argv else []
+    valued = {i + 1 for i, a in enumerate(argv) if a in (*VALUED_ROBOT_OPTIONS, "--second-opinion")}
     given = [a for i, a in enumerate(argv) if not a.startswith("--") and i not in valued]
     with tempfile.TemporaryDirectory(prefix="openlamp-replay-") as temporary:
         bag = mission_bag(given[0] if given else None, quick, Path(temporary) / "mission")
         print(f"replaying {bag} as lamp run does (robots in 2 processes)", flush=True)
         print(describe_robot_config(config), flush=True)
-        replay = replay_bag(bag, 2, config)
+        print(describe_base_config(base), flush=True)
+        replay = replay_bag(bag, 2, config, base)
         wall, measured = replay.report.wall_s, replay.report.realtime_factor
         accepted = sum(1 for r in replay.base.closures if r.accepted)
         del replay
@@ -288,7 +299,9 @@ def main() -> None:
             pickle.dump([pickle.dumps(e, pickle.HIGHEST_PROTOCOL) for e in events], f)
         del events
         # The base station runs in a fresh process, as in lamp run, where it holds no robot's objects.
-        subprocess.run([sys.executable, __file__, "--base-process", str(recording), str(result)], check=True)
+        subprocess.run(
+            [sys.executable, __file__, "--base-process", str(recording), str(result), *opinion], check=True
+        )
         with result.open("rb") as f:
             base_cpu, seconds = pickle.load(f)
         clock.seconds["base station"].update(seconds["base station"])

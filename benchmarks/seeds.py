@@ -10,12 +10,14 @@ and their mean error, and the real-time factor.
 
     .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,7,11] [--scales 1,4]
                                          [--duration 600] [--max-closure-sigma M] [--rotation-scale R]
-                                         [--keep DIR] [--quick]
+                                         [--second-opinion M|none] [--keep DIR] [--quick]
 
 ``--rotation-scale R``: the rotation sigmas are multiplied by R instead of the factor
 (``RobotConfig.odometry_rotation_sigma_scale``; ``lamp demo`` keeps them, R = 1).
 ``--max-closure-sigma M``: the robots refuse a closure more uncertain than M metres along a
-direction (``RobotConfig.max_translation_sigma_m``, as ``lamp demo`` does at 1). ``--quick``: seeds
+direction (``RobotConfig.max_translation_sigma_m``, as ``lamp demo`` does at 1).
+``--second-opinion M|none``: the base station's second opinion on its closures (``common.base_config``).
+``--quick``: seeds
 0 and 7, factor 4, 240 s missions. Missions and runs are written under a
 temporary folder and removed afterwards, or kept in ``--keep DIR``.
 """
@@ -30,23 +32,28 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import console, option, table
+from common import base_config, console, describe_base_config, option, table
 from openlamp.io.mission import read_ground_truth, write_mission
 from openlamp.io.results import write_run_outputs
 from openlamp.io.worlds import find_mine, load_world
+from openlamp.lamp.base import BaseConfig
 from openlamp.lamp.robot import RobotConfig
 from openlamp.runtime.replay import replay_bag
 from openlamp.sim.mission import MissionConfig, simulate_mission
 
 
 def run_one(
-    folder: Path, scale: float, refuse_m: float | None, rotation: float | None = None
+    folder: Path,
+    scale: float,
+    refuse_m: float | None,
+    rotation: float | None = None,
+    base: BaseConfig | None = None,
 ) -> dict[str, Any]:
     """Replay one written mission at one odometry sigma factor; return its summary."""
     config = RobotConfig(
         odometry_sigma_scale=scale, odometry_rotation_sigma_scale=rotation, max_translation_sigma_m=refuse_m
     )
-    replay = replay_bag(folder / "bag", 2, config)
+    replay = replay_bag(folder / "bag", 2, config, base)
     out = folder / f"run_x{scale:g}"
     summary = write_run_outputs(replay, out, read_ground_truth(folder), figures=False)
     summary["false_stretched"] = stretched_false(out / "loop_closures.csv")
@@ -74,6 +81,7 @@ def row(seed: int, scale: float, summary: dict[str, Any]) -> list[str]:
         ates,
         scales,
         f"{closures['accepted']} ({closures['accepted_inter']} inter)",
+        str(closures["rejected_by_reason"].get("ambiguous", 0)),
         f"{closures['false_accepted']} ({closures['false_accepted_beyond_3_sigma']}, "
         f"{summary['false_stretched']})",
         f"{summary['artifacts_within_5m']} of {summary['artifacts_seen']} seen "
@@ -98,6 +106,8 @@ def main(argv: list[str]) -> None:
     refuse_m = float(refuse) if refuse else None
     turn = option(argv, "--rotation-scale", "")
     rotation = float(turn) if turn else None
+    base = base_config(argv)
+    console.print(describe_base_config(base))
     with tempfile.TemporaryDirectory(prefix="openlamp-seeds-") as temporary:
         scratch = keep or temporary
         for seed in seeds:
@@ -106,7 +116,7 @@ def main(argv: list[str]) -> None:
             folder = Path(scratch) / f"seed{seed}"
             write_mission(mission, folder)
             for scale in scales:
-                summary = run_one(folder, scale, refuse_m, rotation)
+                summary = run_one(folder, scale, refuse_m, rotation, base)
                 rows.append(row(seed, scale, summary))
                 failures[scale].append(summary["loop_closures"]["false_accepted"])
                 console.print(f"seed {seed}, x{scale:g}: done ({time.perf_counter() - started:.0f} s)")
@@ -116,6 +126,7 @@ def main(argv: list[str]) -> None:
         "ATE m per robot",
         "odometry error / sigma",
         "closures accepted",
+        "refused as ambiguous",
         "false (beyond 3 sigma, stretched)",
         "artifacts within 5 m (placed)",
         "artifact error m",

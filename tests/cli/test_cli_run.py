@@ -19,7 +19,9 @@ from openlamp.cli.main import (
     app,
 )
 from openlamp.io.g2o import read_g2o
+from openlamp.io.results import reason_kind
 from openlamp.io.trajectory import read_tum
+from openlamp.lamp.base import SECOND_OPINION_SHIFT_M
 
 runner = CliRunner()
 
@@ -151,6 +153,10 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
     assert "odometry: over 20 m windows the true error is alpha" in result.output
     closures = summary["loop_closures"]
     assert closures["accepted_inter"] >= 1 and closures["false_accepted"] == 0
+    assert closures["second_opinion_shift_m"] == SECOND_OPINION_SHIFT_M  # lamp run's default
+    # Every rejection is counted once, under its reason without the numbers.
+    assert sum(closures["rejected_by_reason"].values()) == closures["rejected"] > 0
+    assert not any(ch.isdigit() for reason in closures["rejected_by_reason"] for ch in reason)
     assert closures["false_accepted_beyond_3_sigma"] == 0
     assert summary["gate_priors_rejected"] == {}  # both gates are calibrated within 2 deg
     # 80 s is too short to reach a true artifact; the scores must still be consistent.
@@ -181,6 +187,20 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
     assert "ATE multi-robot" in result.output and "map.ply" in result.output
 
 
+@pytest.mark.parametrize(
+    ("reason", "kind"),
+    [
+        ("inlier RMS 0.212 m > 0.150 m", "inlier RMS"),
+        ("degenerate scene (sigma 1.3 m along it), not registered", "degenerate scene"),
+        ("ambiguous: a second fit 3.0 m away passes too", "ambiguous"),
+        ("robust back-end: gnc threshold: error 4.1 above 3.3 after a warm solve", "robust back-end"),
+        ("did not converge", "did not converge"),
+    ],
+)
+def test_a_rejection_is_counted_under_its_reason_without_numbers(reason: str, kind: str) -> None:
+    assert reason_kind(reason) == kind
+
+
 def test_run_on_something_that_is_not_a_bag_is_one_clear_error(tmp_path: Path) -> None:
     junk = tmp_path / "junk"
     junk.mkdir()
@@ -196,7 +216,9 @@ def test_run_on_something_that_is_not_a_bag_is_one_clear_error(tmp_path: Path) -
 def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     result = runner.invoke(
-        app, ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels"], env={"COLUMNS": "200"}
+        app,
+        ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels", "--second-opinion", "0"],
+        env={"COLUMNS": "200"},
     )
     assert result.exit_code == 0, result.output
     assert (out / "mission" / "bag").is_dir() and (out / "mission" / "ground_truth").is_dir()
@@ -206,5 +228,8 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     assert {e["max_closure_sigma_m"] for e in summary["robots"].values()} == {DEMO_MAX_CLOSURE_SIGMA_M}
     rotation = {e["odometry_rotation_sigma_scale"] for e in summary["robots"].values()}
     assert rotation == {SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE}
+    closures = summary["loop_closures"]
+    assert closures["second_opinion_shift_m"] is None  # --second-opinion 0 turns it off
+    assert "ambiguous" not in closures["rejected_by_reason"]
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column

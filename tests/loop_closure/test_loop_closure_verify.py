@@ -78,6 +78,97 @@ def _corridor_scan(x: float) -> np.ndarray:
     return simulate_scan(World(box), pose, config, np.random.default_rng(int(x * 10))).points
 
 
+def _ribbed_corridor_scan(x: float, period_m: float = 3.0) -> np.ndarray:
+    """A scan in a corridor lined with pillars every ``period_m``: it fits itself a period off too."""
+    box = trimesh.creation.box(extents=[300.0, 4.0, 3.0])
+    box.apply_translation([0.0, 0.0, 1.5])
+    box.invert()
+    pillars = []
+    for along in np.arange(-50, 51) * period_m:
+        for side in (-1.0, 1.0):
+            pillar = trimesh.creation.box(extents=[0.4, 0.5, 3.0])
+            pillar.apply_translation([along, side * 1.75, 1.5])
+            pillars.append(pillar)
+    pose = np.eye(4)
+    pose[:3, 3] = [x, 0.3, 1.2]
+    config = LidarConfig(azimuth_resolution_deg=0.4, range_noise_m=0.005, dropout=0.0, max_range_m=30.0)
+    world = World(trimesh.util.concatenate([box, *pillars]))
+    return simulate_scan(world, pose, config, np.random.default_rng(int(x * 10))).points
+
+
+def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() -> None:
+    # Pillars every 3 m: from a guess 2.6 m off, GICP settles a whole period away and every test
+    # passes, as in the seed-7 mine mission's group of inter-robot closures 3 m off.
+    target, source = prepare_scan(_ribbed_corridor_scan(0.0)), prepare_scan(_ribbed_corridor_scan(1.0))
+    doubting = GicpConfig(ambiguity_shift_m=2.0)
+    for guess_x, lands_x in ((3.6, 4.0), (1.3, 1.0)):
+        guess = np.eye(4)
+        guess[0, 3] = guess_x
+        plain = verify(target, source, guess, refuse_sigma_m=0.5)
+        assert plain.accepted, plain.reason
+        assert abs(plain.T_target_source[0, 3] - lands_x) < 0.05
+        doubted = verify(target, source, guess, doubting, refuse_sigma_m=0.5)
+        # The scans cannot tell the true fit from one a period off, so neither is a closure.
+        assert not doubted.accepted
+        assert doubted.reason == "ambiguous: a second fit 3.0 m away passes too"
+        np.testing.assert_array_equal(doubted.T_target_source, plain.T_target_source)
+        assert not doubted.degenerate
+    # A second fit closer than ``ambiguity_m`` is the same minimum.
+    lenient = GicpConfig(ambiguity_shift_m=2.0, ambiguity_m=3.5)
+    assert verify(target, source, guess, lenient, refuse_sigma_m=0.5).accepted
+
+
+def test_a_second_opinion_keeps_the_real_mine_pair(real_pair) -> None:
+    target, source, reference = real_pair
+    guess = reference.copy()
+    guess[:3, 3] += [0.8, -0.4, 0.1]
+    plain = verify(target, source, guess, refuse_sigma_m=0.5)
+    for shift in (1.0, 2.0, 3.0):
+        doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=shift), refuse_sigma_m=0.5)
+        assert doubted.accepted, doubted.reason
+        np.testing.assert_array_equal(doubted.T_target_source, plain.T_target_source)
+    with pytest.raises(ValueError):
+        GicpConfig(ambiguity_shift_m=0.0)
+
+
+def _pose(xyz: list[float], roll_pitch_yaw_deg: list[float]) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", roll_pitch_yaw_deg, degrees=True).as_matrix()
+    pose[:3, 3] = xyz
+    return pose
+
+
+def test_a_second_opinion_refuses_the_mine_stretch_that_fits_itself_3_m_off(shared_data: Path) -> None:
+    # Charlie's node c232 and alpha's a327 on the seed-7 mine mission: truly 3.2 m apart in the real
+    # Jinchuan stretch near (152, -20.7), but the base's estimate there had drifted and put them
+    # 0.28 m apart. From that guess GICP settles 3 m off with every test passed (the base accepted
+    # it and five more like it, a mutually consistent group PCM kept).
+    from openlamp.io.worlds import load_world
+    from openlamp.sim.world import TunnelConfig
+
+    world = load_world("mine", TunnelConfig(), 7)
+    target_pose = _pose([153.697, -20.853, -2.730], [0.0, -0.37, -6.01])
+    source_pose = _pose([150.485, -20.515, -2.760], [0.0, -0.63, -6.01])
+    scans = [
+        prepare_scan(filter_scan(simulate_scan(world, p, LidarConfig(), np.random.default_rng(i)).points))
+        for i, p in enumerate((target_pose, source_pose))
+    ]
+    true = np.linalg.inv(target_pose) @ source_pose
+    drifted = _pose([-0.284, 0.041, -0.003], [-0.66, -0.03, 0.36])
+    plain = verify(*scans, drifted, refuse_sigma_m=0.5)
+    assert plain.accepted, plain.reason
+    assert abs(np.linalg.norm(plain.T_target_source[:3, 3] - true[:3, 3]) - 3.0) < 0.2
+    doubted = verify(*scans, drifted, GicpConfig(ambiguity_shift_m=2.0), refuse_sigma_m=0.5)
+    assert not doubted.accepted and doubted.reason.startswith("ambiguous: a second fit")
+    second = float(doubted.reason.split()[4])
+    assert 2.5 < second < 3.5  # the other fit is about where the truth is
+    # From the truth GICP stays there: the scans alone hold both fits.
+    truthful = verify(*scans, true, refuse_sigma_m=0.5)
+    assert truthful.accepted and np.linalg.norm(truthful.T_target_source[:3, 3] - true[:3, 3]) < 0.05
+
+
 def test_a_featureless_corridor_leaves_the_axis_along_it_uncertain() -> None:
     target, source = prepare_scan(_corridor_scan(0.0)), prepare_scan(_corridor_scan(1.0))
     guess = np.eye(4)
@@ -129,6 +220,11 @@ def test_along_a_free_corridor_the_guess_is_kept_where_gicp_slides_onto_itself()
     assert abs(x - 1.4) < 0.01  # the guess's, where the truth is 1.0 m: the scans cannot tell
     assert abs(y) < 0.02 and abs(z) < 0.02  # across the corridor the surfaces still decide
     np.testing.assert_allclose(kept.covariance, slid.covariance, atol=1e-3 * slid.covariance.max())
+    # A second opinion from 2 m along the corridor keeps the guess there too: a second fit that
+    # the stretched covariance already admits is not an ambiguity.
+    doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=2.0))
+    assert doubted.accepted, doubted.reason
+    np.testing.assert_array_equal(doubted.T_target_source, kept.T_target_source)
 
 
 def test_where_gicp_finds_the_offset_along_a_smooth_corridor_it_is_kept() -> None:

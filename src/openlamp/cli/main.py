@@ -21,6 +21,7 @@ from openlamp.errors import OpenLampError
 from openlamp.io.files import json_safe
 
 if TYPE_CHECKING:
+    from openlamp.lamp.base import BaseConfig
     from openlamp.lamp.robot import RobotConfig
 
 app = typer.Typer(
@@ -57,6 +58,12 @@ _ROTATION_SCALE_HELP = (
 
 _CLOSURE_SIGMA_HELP = (
     "Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor)."
+)
+
+_SECOND_OPINION_HELP = (
+    "The base station registers every closure it would accept again from its result shifted this far "
+    "(m) both ways, and refuses it when a second fit passes too (a tunnel that repeats itself); "
+    "0 turns that off. Default: the base station's own setting."
 )
 
 DEMO_MAX_CLOSURE_SIGMA_M = 1.0
@@ -567,6 +574,9 @@ def run(
             help=_CLOSURE_SIGMA_HELP,
         ),
     ] = None,
+    second_opinion: Annotated[
+        float | None, typer.Option("--second-opinion", min=0.0, help=_SECOND_OPINION_HELP)
+    ] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.lamp.robot import RobotConfig
@@ -585,7 +595,13 @@ def run(
         live = _live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
         with live or nullcontext():
             summary = _run_full(
-                mission, output, quiet, base_listener=live, processes=processes, config=config
+                mission,
+                output,
+                quiet,
+                base_listener=live,
+                processes=processes,
+                config=config,
+                base_config=_base_config(second_opinion),
             )
     except OpenLampError as err:
         raise _fail(err) from None
@@ -612,6 +628,15 @@ def _replay_progress(quiet: bool, label: str) -> Any:
     return Progress(*columns, console=console, disable=quiet)
 
 
+def _base_config(second_opinion: float | None) -> BaseConfig | None:
+    """The base station's settings for ``--second-opinion`` (None: its defaults; 0: no second opinion)."""
+    if second_opinion is None:
+        return None
+    from openlamp.lamp.base import BaseConfig
+
+    return BaseConfig().with_second_opinion(second_opinion if second_opinion > 0 else None)
+
+
 def _run_full(
     mission: Path,
     output: Path,
@@ -620,6 +645,7 @@ def _run_full(
     base_listener: Any = None,
     processes: int = 2,
     config: RobotConfig | None = None,
+    base_config: BaseConfig | None = None,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
     from openlamp.io.results import write_run_outputs
@@ -639,7 +665,13 @@ def _run_full(
             bar.update(task, completed=done, clock=f"{done:6.0f} s of mission")
 
         replay = replay_bag(
-            bag, processes, config, progress=progress, base_listener=base_listener, bag_report=report
+            bag,
+            processes,
+            config,
+            base_config,
+            progress=progress,
+            base_listener=base_listener,
+            bag_report=report,
         )
     with console.status("writing the map and report") if not quiet else nullcontext():
         summary = write_run_outputs(replay, output, truth)
@@ -842,6 +874,9 @@ def demo(
             help=_CLOSURE_SIGMA_HELP,
         ),
     ] = DEMO_MAX_CLOSURE_SIGMA_M,
+    second_opinion: Annotated[
+        float | None, typer.Option("--second-opinion", min=0.0, help=_SECOND_OPINION_HELP)
+    ] = None,
 ) -> None:
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
     import time
@@ -876,7 +911,9 @@ def demo(
             odometry_rotation_sigma_scale=odometry_rotation_sigma_scale,
             max_translation_sigma_m=max_closure_sigma,
         )
-        summary = _run_full(mission_dir, run_dir, quiet, span, config=robot_config)
+        summary = _run_full(
+            mission_dir, run_dir, quiet, span, config=robot_config, base_config=_base_config(second_opinion)
+        )
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,6 +39,11 @@ if TYPE_CHECKING:
     from openlamp.lamp.base import BaseStationLamp
     from openlamp.mapping.artifacts import Artifact
     from openlamp.runtime.replay import MissionReplay
+
+
+def reason_kind(reason: str) -> str:
+    """A verdict's reason without its numbers: "inlier RMS 0.2 m > 0.15 m" is "inlier RMS"."""
+    return re.split(r"[:(\d]", reason, maxsplit=1)[0].strip() or reason
 
 
 def pose_part(graph: PoseGraph, rejected: set[int]) -> tuple[PoseGraph, list[int]]:
@@ -231,7 +237,11 @@ def write_run_outputs(
             "accepted_intra": counts.get("accepted_intra", 0),
             "rejected": counts.get("rejected", 0),
             "by_proposer": dict(Counter(r.proposed_by for r in base.closures if r.accepted)),
+            "rejected_by_reason": dict(
+                Counter(reason_kind(r.reason) for r in base.closures if not r.accepted).most_common()
+            ),
             "dropped_for_budget": base.counters.dropped_candidates,
+            "second_opinion_shift_m": base.config.gicp.ambiguity_shift_m,
         },
         "artifacts_reported": len(artifacts),
         "map_points": len(xyz),

@@ -70,6 +70,10 @@ log = logging.getLogger(__name__)
 
 ClosureKind = Literal["intra", "inter"]
 
+SECOND_OPINION_SHIFT_M = 2.0
+"""How far the base shifts a passing registration's result to register it again
+(``GicpConfig.ambiguity_shift_m``)."""
+
 BASE_EDGE_INDEX = 1000
 """Parallel-edge indices of the closures the base station adds (robots number theirs from 0)."""
 
@@ -82,7 +86,12 @@ class BaseConfig(BaseModel):
     search: SearchConfig = SearchConfig(max_candidates=3)
     intra_robot: bool = True
     """Also search closures within each robot (the base has every robot's scans)."""
-    gicp: GicpConfig = GicpConfig()
+    gicp: GicpConfig = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
+    """The verifier's settings; the base asks for a second opinion on every closure it would accept.
+    On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
+    consistent group of six inter-robot closures 2.6-3.1 m off, each claiming 8 cm, got through
+    PCM; registered again from 2 m along their weakest direction, each found a second passing fit
+    about 3 m away, and none of 283 true closures did (the farthest came back 3 cm away)."""
     prepared_cache: int = Field(400, ge=2)
     budget_per_step: int = Field(4, ge=1)
     """Candidates registered per step (inline verification)."""
@@ -126,6 +135,10 @@ class BaseConfig(BaseModel):
     association: AssociationConfig = AssociationConfig()
     report_min_observations: int = Field(2, ge=1)
     """An artifact is reported once seen this often: a single sighting is most often a false detection."""
+
+    def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
+        """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
+        return self.model_copy(update={"gicp": self.gicp.model_copy(update={"ambiguity_shift_m": shift_m})})
 
 
 @dataclass

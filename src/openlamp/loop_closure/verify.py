@@ -18,7 +18,7 @@ the guess is the estimate's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.core.noise import largest_sigma
 from openlamp.errors import DataError
+
+COVERED_SIGMAS = 3.0
+"""A second fit this many sigmas of the first's covariance away or less is one the first admits."""
 
 
 class GicpConfig(BaseModel):
@@ -69,6 +72,14 @@ class GicpConfig(BaseModel):
     eight accepted closures on the demo mission with 3.8 m or more of sigma along a corridor all
     came out within 2 cm of zero offset, where the nodes truly were 0.17 to 1.5 m apart. None keeps
     GICP's result as it is."""
+    ambiguity_shift_m: float | None = Field(None, gt=0.0)
+    """A second opinion on every registration that passes: it is run again from its own result
+    shifted this far both ways along its least certain translation direction, and refused when
+    either run also passes but ends more than ``ambiguity_m`` away and outside three sigma of the
+    first fit's covariance (two minima, and nothing to say which is right; a closure stretched along
+    a corridor already admits the second). None: no second opinion, and no extra registrations."""
+    ambiguity_m: float = Field(1.0, gt=0.0)
+    """How far apart two passing fits must be for the pair to count as ambiguous."""
     threads: int = Field(1, ge=1)
 
 
@@ -141,8 +152,6 @@ def verify(
     refused without registering: the share of normals depends on the rotation only, which
     registration corrects by a few degrees, and the registered covariance could only be larger.
     """
-    import small_gicp
-
     config = config or GicpConfig()
     guess = checked_transform(T_target_source_guess, "T_target_source_guess")
     unknown = np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e6)])
@@ -153,6 +162,54 @@ def verify(
         if sigma >= refuse_sigma_m:
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
             return Verification(False, why, guess, unknown, 0.0, np.inf, 0, degenerate=True)
+    verdict = _register(target, source, guess, config, refuse_sigma_m)
+    if verdict.accepted and config.ambiguity_shift_m is not None:
+        other = _second_minimum(target, source, verdict, config, refuse_sigma_m)
+        if other is not None:
+            reason = f"ambiguous: a second fit {other:.1f} m away passes too"
+            return replace(verdict, accepted=False, reason=reason)
+    return verdict
+
+
+def _second_minimum(
+    target: PreparedScan,
+    source: PreparedScan,
+    verdict: Verification,
+    config: GicpConfig,
+    refuse_sigma_m: float | None,
+) -> float | None:
+    """How far a passing fit from a shifted start lies from ``verdict``'s, when the verdict is ambiguous.
+
+    The shift goes along the verdict's least certain translation direction: where a stretch of
+    tunnel repeats itself, that is the way a wrong minimum lies. A second fit counts when it is
+    beyond ``ambiguity_m`` and beyond ``COVERED_SIGMAS`` of the verdict's own covariance.
+    """
+    assert config.ambiguity_shift_m is not None
+    T = verdict.T_target_source
+    _, vectors = np.linalg.eigh(verdict.covariance[3:, 3:])
+    along = T[:3, :3] @ vectors[:, -1]  # the source-frame direction, in the target frame
+    for sign in (1.0, -1.0):
+        start = np.array(T, dtype=float)
+        start[:3, 3] += sign * config.ambiguity_shift_m * along
+        other = _register(target, source, start, config, refuse_sigma_m)
+        offset = T[:3, :3].T @ (other.T_target_source[:3, 3] - T[:3, 3])  # in the source frame
+        apart = float(np.linalg.norm(offset))
+        sigmas = float(np.sqrt(offset @ np.linalg.solve(verdict.covariance[3:, 3:], offset)))
+        if other.accepted and apart > config.ambiguity_m and sigmas > COVERED_SIGMAS:
+            return apart
+    return None
+
+
+def _register(
+    target: PreparedScan,
+    source: PreparedScan,
+    guess: FloatArray,
+    config: GicpConfig,
+    refuse_sigma_m: float | None,
+) -> Verification:
+    """One GICP registration from ``guess`` and its verdict by the acceptance tests."""
+    import small_gicp
+
     result = small_gicp.align(
         target.cloud,
         source.cloud,
