@@ -7,6 +7,8 @@ core the robot needs; the issue asks for a large margin.
 Table 2 times ``loop_closure.verify`` (prepare both scans, register, judge) against the bare
 ``small_gicp.align`` call on the same scans (the real scan pair of ../shared/data/scans when it is
 there, else two simulated sweeps), measured in the same run: the overhead is what the verdict costs.
+Its last row is the base station's case: scans prepared, and the second opinion on the pair
+(``GicpConfig.ambiguity_shift_m``, two more registrations from shifted starts).
 
 Run: .venv/bin/python benchmarks/robot.py
 """
@@ -21,6 +23,7 @@ import small_gicp
 from common import DATA, table, timed
 from openlamp.core.keys import Robot
 from openlamp.io.pointcloud import read_ply, xyz
+from openlamp.lamp.base import SECOND_OPINION_SHIFT_M
 from openlamp.lamp.robot import RobotLamp
 from openlamp.loop_closure.verify import GicpConfig, prepare_scan, verify
 from openlamp.sim.lidar import LidarConfig, simulate_scan
@@ -107,6 +110,8 @@ def verification_cost() -> None:
     )
     prepared_t, prepared_s = prepare_scan(target, config), prepare_scan(source, config)
     _, warm = timed(lambda: [verify(prepared_t, prepared_s, guess, config) for _ in range(REPEATS)])
+    doubting = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
+    _, doubted = timed(lambda: [verify(prepared_t, prepared_s, guess, doubting) for _ in range(REPEATS)])
     rows = [
         ["small_gicp.align (preprocess + register)", f"{raw / REPEATS * 1000:.1f} ms", "1.00"],
         ["verify, scans prepared each time", f"{full / REPEATS * 1000:.1f} ms", f"{full / raw:.2f}"],
@@ -114,6 +119,11 @@ def verification_cost() -> None:
             "verify, scans already prepared (the robot's case)",
             f"{warm / REPEATS * 1000:.1f} ms",
             f"{warm / raw:.2f}",
+        ],
+        [
+            "verify with the second opinion, prepared (the base station's case)",
+            f"{doubted / REPEATS * 1000:.1f} ms",
+            f"{doubted / raw:.2f}",
         ],
     ]
     table(f"loop-closure verification on the {what}, {REPEATS} runs", ["call", "time", "vs small_gicp"], rows)

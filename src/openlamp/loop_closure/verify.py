@@ -32,6 +32,13 @@ COVERED_SIGMAS = 3.0
 """A second fit this many sigmas of the first's covariance away or less is one the first admits."""
 
 
+PEEK_ITERATIONS = 8
+"""A second opinion's run is looked at after this many iterations, and stopped when it is already
+back within ``ambiguity_m`` of the first fit. On the seed-7 mine stretch the runs that went back
+were 0 to 1.6 m from it by then, the ones that found the other fit 2.3 to 3.1 m; a full run takes
+10 to 30 iterations."""
+
+
 class GicpConfig(BaseModel):
     """Registration and acceptance settings of the loop-closure verifier (metres, degrees)."""
 
@@ -191,6 +198,9 @@ def _second_minimum(
     for sign in (1.0, -1.0):
         start = np.array(T, dtype=float)
         start[:3, 3] += sign * config.ambiguity_shift_m * along
+        peek = np.asarray(_align(target, source, start, config, PEEK_ITERATIONS).T_target_source)
+        if np.linalg.norm(peek[:3, 3] - T[:3, 3]) < config.ambiguity_m:
+            continue  # already on its way back to the first fit
         other = _register(target, source, start, config, refuse_sigma_m)
         offset = T[:3, :3].T @ (other.T_target_source[:3, 3] - T[:3, 3])  # in the source frame
         apart = float(np.linalg.norm(offset))
@@ -208,21 +218,7 @@ def _register(
     refuse_sigma_m: float | None,
 ) -> Verification:
     """One GICP registration from ``guess`` and its verdict by the acceptance tests."""
-    import small_gicp
-
-    result = small_gicp.align(
-        target.cloud,
-        source.cloud,
-        target.tree,
-        init_T_target_source=guess,
-        registration_type="GICP",
-        max_correspondence_distance=config.max_correspondence_m,
-        num_threads=config.threads,
-        max_iterations=config.max_iterations,
-        # small_gicp's default stop (0.1 deg) leaves a third of a degree on real scans.
-        rotation_epsilon=1e-4,
-        translation_epsilon=1e-4,
-    )
+    result = _align(target, source, guess, config, config.max_iterations)
     T = np.asarray(result.T_target_source, dtype=float)
     values, vectors = _free_directions(target, source, T)
     weakness = _weakness(values, config)
@@ -252,6 +248,27 @@ def _register(
     degenerate = reason.startswith("degenerate")
     return Verification(
         reason == "accepted", reason, T, covariance, ratio, rms, int(result.iterations), degenerate
+    )
+
+
+def _align(
+    target: PreparedScan, source: PreparedScan, guess: FloatArray, config: GicpConfig, iterations: int
+) -> Any:
+    """small_gicp's GICP from ``guess`` for at most ``iterations``; its result as it returns it."""
+    import small_gicp
+
+    return small_gicp.align(
+        target.cloud,
+        source.cloud,
+        target.tree,
+        init_T_target_source=guess,
+        registration_type="GICP",
+        max_correspondence_distance=config.max_correspondence_m,
+        num_threads=config.threads,
+        max_iterations=iterations,
+        # small_gicp's default stop (0.1 deg) leaves a third of a degree on real scans.
+        rotation_epsilon=1e-4,
+        translation_epsilon=1e-4,
     )
 
 
