@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 from pathlib import Path
@@ -178,6 +179,19 @@ def test_run_writes_the_base_station_outputs_with_scores(full_run: Any) -> None:
     # Every accepted closure has an edge, so a covariance: at least the verifier's 8 cm floor.
     assert accepted and all(float(r["sigma_m"]) >= 0.08 - 1e-6 for r in accepted)
     assert all(float(r["true_error_sigmas"]) >= 0.0 for r in accepted)
+    # A refused registration is measured against the truth where it ended; a pair refused before
+    # registering (a degenerate scene) has nothing to measure.
+    refused = [r for r in table if r["accepted"] == "False"]
+    unregistered = [r for r in refused if r["reason"].endswith("not registered")]
+    registered = [r for r in refused if r not in unregistered and not r["sigma_m"]]  # no edge
+    assert registered and all(r["true_error_m"] and not r["true_error_sigmas"] for r in registered)
+    assert all(not r["true_error_m"] for r in unregistered)
+    true_refusals = collections.Counter(
+        reason_kind(r["reason"])
+        for r in refused
+        if r["true_error_m"] and float(r["true_error_m"]) <= 1.0 and float(r["true_error_deg"]) <= 5.0
+    )
+    assert closures["rejected_true_by_reason"] == dict(true_refusals)
     graph = read_g2o(out / "pose_graph.g2o")
     assert len(graph.keys()) == summary["nodes"]
     from openlamp.io.pointcloud import read_ply

@@ -219,8 +219,9 @@ def write_run_outputs(
             if error is None:
                 row += ["", "", ""]
             else:
-                sigmas = error.within_sigmas(covariance) if covariance is not None else float("nan")
-                row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", f"{sigmas:.1f}"]
+                # A refused registration has no covariance in the graph to measure its error in.
+                sigmas = "" if covariance is None else f"{error.within_sigmas(covariance):.1f}"
+                row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", sigmas]
         row.append("" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}")
         table.writerow(row)
     write_text(folder / "loop_closures.csv", rows.getvalue())
@@ -302,6 +303,14 @@ def write_run_outputs(
         # False ones whose own covariance does not cover the error either.
         summary["loop_closures"]["false_accepted_beyond_3_sigma"] = sum(not _covered(e, c) for e, c in false)
         summary["loop_closures"]["checked_against_truth"] = len(checked)
+        # Refused registrations that had found the true relative pose: what the refusals cost.
+        summary["loop_closures"]["rejected_true_by_reason"] = dict(
+            Counter(
+                reason_kind(r.reason)
+                for r, e in zip(base.closures, errors, strict=True)
+                if not r.accepted and e is not None and not e.is_false()
+            ).most_common()
+        )
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     if figures:
         _run_figures(
@@ -361,15 +370,19 @@ def _covered(error: ClosureError, covariance: FloatArray | None) -> bool:
 
 
 def _closure_truth(base: BaseStationLamp, truth: GroundTruth | None) -> list[ClosureError | None]:
-    """True error of every recorded closure's measurement (None without truth or edge)."""
+    """True error of every recorded closure's measurement, or of the pose a refused registration
+    ended at (None without truth, or for a candidate never registered)."""
     if truth is None:
         return [None] * len(base.closures)
     items, where = [], []
     for i, record in enumerate(base.closures):
-        if record.edge_id is None:
+        if record.edge_id is not None:
+            edge = base.graph.edge(record.edge_id)
+            items.append((edge.keys[0], edge.keys[1], pose_to_matrix(edge.measurement)))  # type: ignore[arg-type]
+        elif record.refused_pose is not None:
+            items.append((record.other_key, record.key, record.refused_pose))
+        else:
             continue
-        edge = base.graph.edge(record.edge_id)
-        items.append((edge.keys[0], edge.keys[1], pose_to_matrix(edge.measurement)))  # type: ignore[arg-type]
         where.append(i)
 
     def truth_of(key: int) -> Trajectory | None:

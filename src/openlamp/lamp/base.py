@@ -153,6 +153,9 @@ class ClosureRecord:
     reason: str
     edge_id: int | None = None
     stamp: float = 0.0
+    refused_pose: FloatArray | None = None
+    """T_other_key that a refused registration ended at (None: accepted, whose edge has it, or never
+    registered): with ground truth it tells a refused true closure from a refused false one."""
 
 
 @dataclass(order=True)
@@ -554,6 +557,8 @@ class BaseStationLamp:
         record = ClosureRecord(key, other, closure_kind(key, other), how, accepted, reason)
         record.stamp = self._now if np.isfinite(self._now) else 0.0
         if not accepted:
+            if result.iterations > 0:
+                record.refused_pose = np.array(result.T_target_source, dtype=float)
             self.closures.append(record)
             if self.search.settles(False, result.degenerate) and key in self.search and other in self.search:
                 self.search.record_closure(key, other)
