@@ -90,8 +90,9 @@ class BaseConfig(BaseModel):
     """The verifier's settings; the base asks for a second opinion on every closure it would accept.
     On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
     consistent group of six inter-robot closures 2.6-3.1 m off, each claiming 8 cm, got through
-    PCM; registered again from 2 m along their weakest direction, each found a second passing fit
-    about 3 m away, and none of 283 true closures did (the farthest came back 3 cm away)."""
+    PCM. Registered again from 2 m either way along x and y, each found a second passing fit about
+    3 m away, and none of 283 true closures did (the farthest came back 3 cm away); with this
+    second opinion the same replay refuses eight as ambiguous and accepts no false closure."""
     prepared_cache: int = Field(400, ge=2)
     budget_per_step: int = Field(4, ge=1)
     """Candidates registered per step (inline verification)."""

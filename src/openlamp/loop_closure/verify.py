@@ -14,6 +14,12 @@ extra variance: such a closure still fixes the other directions but stays stretc
 corridor. Where GICP has slid along such a direction until the two sensors meet (the scene laid
 onto itself), the closure keeps the guess's translation there: the scans say nothing about it, and
 the guess is the estimate's.
+
+Nor does one registration see a scene that fits itself twice: in a stretch of mine that repeats
+every few metres, GICP started from a drifted estimate settles a period off and passes every test
+as well as the true fit would. The second opinion (``GicpConfig.ambiguity_shift_m``) registers a
+passing pair again from its own result shifted both ways, and refuses it when a second fit passes
+too, away from the first by more than the first's covariance admits.
 """
 
 from __future__ import annotations
