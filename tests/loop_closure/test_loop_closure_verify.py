@@ -68,38 +68,29 @@ def test_the_correction_limit_rejects_a_registration_that_moved_too_far(real_pai
     assert not result.accepted and "from the guess" in result.reason
 
 
-def _corridor_scan(x: float) -> np.ndarray:
+def _corridor_scan(x: float, pillars_every_m: float | None = None) -> np.ndarray:
+    """A scan in a smooth box corridor, lined with pillars every ``pillars_every_m`` when given."""
     box = trimesh.creation.box(extents=[300.0, 4.0, 3.0])
     box.apply_translation([0.0, 0.0, 1.5])
     box.invert()
+    parts = [box]
+    if pillars_every_m is not None:
+        for along in np.arange(-50, 51) * pillars_every_m:
+            for side in (-1.0, 1.0):
+                pillar = trimesh.creation.box(extents=[0.4, 0.5, 3.0])
+                pillar.apply_translation([along, side * 1.75, 1.5])
+                parts.append(pillar)
     pose = np.eye(4)
     pose[:3, 3] = [x, 0.3, 1.2]
     config = LidarConfig(azimuth_resolution_deg=0.4, range_noise_m=0.005, dropout=0.0, max_range_m=30.0)
-    return simulate_scan(World(box), pose, config, np.random.default_rng(int(x * 10))).points
-
-
-def _ribbed_corridor_scan(x: float, period_m: float = 3.0) -> np.ndarray:
-    """A scan in a corridor lined with pillars every ``period_m``: it fits itself a period off too."""
-    box = trimesh.creation.box(extents=[300.0, 4.0, 3.0])
-    box.apply_translation([0.0, 0.0, 1.5])
-    box.invert()
-    pillars = []
-    for along in np.arange(-50, 51) * period_m:
-        for side in (-1.0, 1.0):
-            pillar = trimesh.creation.box(extents=[0.4, 0.5, 3.0])
-            pillar.apply_translation([along, side * 1.75, 1.5])
-            pillars.append(pillar)
-    pose = np.eye(4)
-    pose[:3, 3] = [x, 0.3, 1.2]
-    config = LidarConfig(azimuth_resolution_deg=0.4, range_noise_m=0.005, dropout=0.0, max_range_m=30.0)
-    world = World(trimesh.util.concatenate([box, *pillars]))
+    world = World(trimesh.util.concatenate(parts) if len(parts) > 1 else box)
     return simulate_scan(world, pose, config, np.random.default_rng(int(x * 10))).points
 
 
 def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() -> None:
     # Pillars every 3 m: from a guess 2.6 m off, GICP settles a whole period away and every test
     # passes, as in the seed-7 mine mission's group of inter-robot closures 3 m off.
-    target, source = prepare_scan(_ribbed_corridor_scan(0.0)), prepare_scan(_ribbed_corridor_scan(1.0))
+    target, source = prepare_scan(_corridor_scan(0.0, 3.0)), prepare_scan(_corridor_scan(1.0, 3.0))
     doubting = GicpConfig(ambiguity_shift_m=2.0)
     for guess_x, lands_x in ((3.6, 4.0), (1.3, 1.0)):
         guess = np.eye(4)
