@@ -38,6 +38,7 @@ from openlamp.io.results import write_run_outputs
 from openlamp.io.worlds import find_mine, load_world
 from openlamp.lamp.base import BaseConfig
 from openlamp.lamp.robot import RobotConfig
+from openlamp.loop_closure.verify import AMBIGUOUS
 from openlamp.runtime.replay import replay_bag
 from openlamp.sim.mission import MissionConfig, simulate_mission
 
@@ -81,7 +82,7 @@ def row(seed: int, scale: float, summary: dict[str, Any]) -> list[str]:
         ates,
         scales,
         f"{closures['accepted']} ({closures['accepted_inter']} inter)",
-        str(closures["rejected_by_reason"].get("ambiguous", 0)),
+        str(closures["rejected_by_reason"].get(AMBIGUOUS, 0)),
         f"{closures['false_accepted']} ({closures['false_accepted_beyond_3_sigma']}, "
         f"{summary['false_stretched']})",
         f"{summary['artifacts_within_5m']} of {summary['artifacts_seen']} seen "

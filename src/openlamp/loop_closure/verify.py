@@ -34,6 +34,9 @@ from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.core.noise import largest_sigma
 from openlamp.errors import DataError
 
+AMBIGUOUS = "ambiguous"
+"""How the reason of a pair refused by the second opinion begins (and its kind in a run's summary)."""
+
 COVERED_SIGMAS = 3.0
 """A second fit this many sigmas of the first's covariance away or less is one the first admits."""
 
@@ -179,7 +182,7 @@ def verify(
     if verdict.accepted and config.ambiguity_shift_m is not None:
         other = _second_minimum(target, source, verdict, config, refuse_sigma_m)
         if other is not None:
-            reason = f"ambiguous: a second fit {other:.1f} m away passes too"
+            reason = f"{AMBIGUOUS}: a second fit {other:.1f} m away passes too"
             return replace(verdict, accepted=False, reason=reason)
     return verdict
 
