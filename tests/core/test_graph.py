@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from openlamp.backend.factors import edge_factor
 from openlamp.core.geometry import poses_equal
 from openlamp.core.graph import (
     Edge,
@@ -684,3 +685,18 @@ def test_an_aliased_copy_is_a_graph_of_its_own() -> None:
     assert_same_graph(rebuilt, copy)
     with pytest.raises(GraphError):
         copy.add_edge(Edge(EdgeKind.LANDMARK, (a(0), L(1)), np.zeros(3), I3))  # A1 is gone
+
+
+def test_aliasing_again_gives_the_same_remapped_edges_and_their_factors() -> None:
+    graph = sighted_graph()
+    first = graph.aliased({L(1): L(0)})
+    again = graph.aliased({L(1): L(0)})
+    remapped = [i for i, e in enumerate(graph.edges) if first.edge(i) is not e]
+    assert remapped == [4, 5, 6]  # the sightings of A1
+    for edge_id in remapped:
+        assert again.edge(edge_id) is first.edge(edge_id)  # the same object: its GTSAM factor is kept
+        assert edge_factor(again.edge(edge_id)) is edge_factor(first.edge(edge_id))
+    # Other aliases make other edges, and the first aliasing's copy is not changed by them.
+    other = graph.aliased({L(0): L(1)})
+    assert other.edge(2).keys == (a(0), L(1)) and first.edge(2).keys == (a(0), L(0))
+    assert graph.aliased({L(1): L(0)}).edge(4).keys == (a(1), L(0))

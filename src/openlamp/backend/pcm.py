@@ -470,8 +470,8 @@ class PairwiseConsistency:
             consistent = group.d2 <= (self._threshold if threshold is None else threshold)
         consistent = consistent & usable[:, None] & usable[None, :]
         clique = IncrementalClique()
-        clique.adj = [_bitset(np.flatnonzero(consistent[i])) for i in range(n)]
-        clique.recompute(_bitset(np.flatnonzero(usable)))
+        clique.adj = _bitset_rows(consistent)
+        clique.recompute(_bitset_rows(usable[None, :])[0])
         return clique
 
     def _rebuild_clique(self, group: _Group) -> None:
@@ -591,11 +591,12 @@ def _mahalanobis(err: FloatArray, cov: FloatArray) -> FloatArray:
     return np.asarray(np.sum(err * sol, axis=-1), dtype=float)
 
 
-def _bitset(indices: NDArray[np.integer[Any]] | Sequence[int]) -> int:
-    mask = 0
-    for i in indices:
-        mask |= 1 << int(i)
-    return mask
+def _bitset_rows(flags: NDArray[np.bool_]) -> list[int]:
+    """Each row of a boolean matrix as an integer whose bit j is the row's column j."""
+    # Packed eight columns to a byte, least significant first: one bytes-to-int per row instead
+    # of one shift per set bit (a PCM of a few hundred closures made 75 000 such masks).
+    packed = np.packbits(np.asarray(flags, dtype=bool), axis=1, bitorder="little")
+    return [int.from_bytes(row.tobytes(), "little") for row in packed]
 
 
 class KeptPcm:

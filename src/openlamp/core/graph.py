@@ -150,6 +150,9 @@ class PoseGraph:
         self._version = 0
         self._pose_dim: int | None = None
         self.rejections: Counter[str] = Counter()
+        self._remapped: dict[int, Edge] = {}
+        """The remapped copy ``aliased`` last made of edge i: edges never change, and a copy that is
+        the same object keeps its GTSAM factor (``backend.factors``) from one solve to the next."""
 
     # ---- inspection -------------------------------------------------------------------------------
     @property
@@ -400,7 +403,7 @@ class PoseGraph:
                 copy._nodes[key] = node
                 copy._node_versions.append(copy._version)
                 copy._node_order.append(key)
-        for edge in self._edges:
+        for edge_id, edge in enumerate(self._edges):
             keys = tuple(aliases.get(k, k) for k in edge.keys)
             if len(keys) == 2 and keys[0] == keys[1]:
                 raise GraphError(f"{edge!r} would join {format_key(keys[0])} to itself")
@@ -408,7 +411,10 @@ class PoseGraph:
             if (edge.kind, keys, index) in copy._by_identity:
                 index = copy.next_parallel_index(edge.kind, keys)
             if keys != edge.keys or index != edge.index:
-                edge = replace(edge, keys=keys, index=index)
+                last = self._remapped.get(edge_id)
+                if last is None or last.keys != keys or last.index != index:
+                    last = self._remapped[edge_id] = replace(edge, keys=keys, index=index)
+                edge = last
             copy._version += 1
             copy._by_identity[edge.identity] = len(copy._edges)  # a fresh identity: ids stay aligned
             copy._edges.append(edge)
