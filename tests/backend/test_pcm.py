@@ -242,6 +242,21 @@ def test_exclude_removes_an_accepted_closure_and_restoring_brings_it_back(
     assert restored.rejected == before.rejected
 
 
+def test_the_kept_metric_core_is_the_fresh_one_and_follows_exclusions(csail_two_robots: PoseGraph) -> None:
+    pcm = PairwiseConsistency(csail_two_robots)
+    pcm.update()
+    group = max(pcm._groups.values(), key=lambda g: len(g.closures))
+    core = pcm._metric_core(group)
+    assert core == pcm._best_clique(group, metric=True).best and len(core) >= 2
+    assert pcm._metric_core(group) is core  # nothing changed: the same core, not searched again
+    victim = group.closures[core[0]].edge_id
+    pcm.exclude(victim)
+    without = pcm._metric_core(group)
+    assert without == pcm._best_clique(group, metric=True).best and core[0] not in without
+    pcm.exclude(victim, excluded=False)
+    assert pcm._metric_core(group) == core
+
+
 def test_pcm_of_a_graph_without_loop_closures_is_empty(outliers_dir: Path) -> None:
     graph = read_g2o(outliers_dir / "CSAIL_robot1.g2o", outliers_dir / "CSAIL_robot2.g2o")
     assert not graph.edge_ids(EdgeKind.LOOP_CLOSURE)

@@ -151,18 +151,24 @@ def build_problem(
     """
     ids = list(range(len(graph.edges))) if edge_ids is None else list(edge_ids)
     factors = gtsam.NonlinearFactorGraph()
-    owners: list[int] = []
+    owners: list[int] = list(ids)
+    pose_dim = graph.pose_dim or 3
+    # Only a full prior, or position fixes on enough nodes, fixes the gauge; attitude alone leaves
+    # position and heading free. One pass over the edges gathers what the anchors need too.
+    priors: set[int] = set()
+    fixes: set[int] = set()
+    touched: set[int] = set()
     for edge_id in ids:
-        factors.add(edge_factor(graph.edge(edge_id), graph.pose_dim or 3))
-        owners.append(edge_id)
+        edge = graph.edge(edge_id)
+        factors.add(edge_factor(edge, pose_dim))
+        touched.update(edge.keys)
+        if edge.kind == EdgeKind.PRIOR:
+            priors.add(edge.keys[0])
+        elif edge.kind == EdgeKind.POSITION_FIX:
+            fixes.add(edge.keys[0])
     values = graph.values() if initial is None else initial
     if anchor:
-        # Only a full prior, or position fixes on enough nodes, fixes the gauge; attitude alone
-        # leaves position and heading free.
-        priors = {graph.edge(i).keys[0] for i in ids if graph.edge(i).kind == EdgeKind.PRIOR}
-        fixes = {graph.edge(i).keys[0] for i in ids if graph.edge(i).kind == EdgeKind.POSITION_FIX}
         needed_fixes = 2 if graph.pose_dim == 2 else 3
-        touched = {k for i in ids for k in graph.edge(i).keys}
         for component in connected_components(graph, ids):
             if len(component) == 1 and component[0] not in touched and not _is_pose(graph, component[0]):
                 # A landmark whose every sighting was rejected: nothing constrains it, so it is

@@ -124,6 +124,8 @@ class _Group:
     metric_ok: FloatArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
     clique: IncrementalClique = field(default_factory=IncrementalClique)
     measured_size: int = 0
+    metric_core: tuple[tuple[int, frozenset[int]], tuple[int, ...]] | None = None
+    """The last metric core and what it was found for (closure count, excluded edges)."""
     _arrays: dict[str, Any] | None = None
 
     def arrays(self) -> dict[str, Any]:
@@ -526,7 +528,7 @@ class PairwiseConsistency:
         """
         for group in self._groups.values():
             group.measured_size = len(group.closures)
-        cores = {g.name: self._best_clique(g, metric=True).best for g in self._groups.values()}
+        cores = {g.name: self._metric_core(g) for g in self._groups.values()}
         values = self._core_values(cores)
         if values.size < self.config.min_calibration_pairs:
             log.info("pcm auto: %d consistent pairs are too few to measure; using chi2", values.size)
@@ -549,6 +551,17 @@ class PairwiseConsistency:
             self._admit_agreeing(group)
         self._noise_scale = median / float(chi2_dist.median(self._k))
         log.info("pcm auto: noise scale %.3g, threshold %.3g", self._noise_scale, self._threshold)
+
+    def _metric_core(self, group: _Group) -> tuple[int, ...]:
+        """The group's largest metrically consistent set, found again only when the group changed.
+
+        The metric test of a pair never changes once made, so the core depends only on the group's
+        closures (which only grow) and the excluded ones; most measurements follow one group's growth.
+        """
+        key = (len(group.closures), frozenset(self._excluded))
+        if group.metric_core is None or group.metric_core[0] != key:
+            group.metric_core = (key, self._best_clique(group, metric=True).best)
+        return group.metric_core[1]
 
     def _core_values(self, cores: dict[str, tuple[int, ...]]) -> FloatArray:
         """Squared distances of the checkable pairs within each group's core."""
