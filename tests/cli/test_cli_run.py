@@ -17,12 +17,15 @@ from openlamp.cli.main import (
     DEMO_MAX_CLOSURE_SIGMA_M,
     SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
     SIMULATED_ODOMETRY_SIGMA_SCALE,
+    _run_settings,
     app,
+    demo_settings,
 )
 from openlamp.io.g2o import read_g2o
 from openlamp.io.results import reason_kind
+from openlamp.io.settings import RunSettings, parse_settings, read_settings
 from openlamp.io.trajectory import read_tum
-from openlamp.lamp.base import SECOND_OPINION_SHIFT_M
+from openlamp.lamp.base import SECOND_OPINION_SHIFT_M, BaseConfig
 
 runner = CliRunner()
 
@@ -229,12 +232,19 @@ def test_run_on_something_that_is_not_a_bag_is_one_clear_error(tmp_path: Path) -
 
 def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     out = tmp_path / "demo"
+    # A settings file reaches the robots (keyed scans 1.5 m apart) and the base station (its second
+    # opinion from 1.5 m), over the demo's own robot settings, which it leaves alone.
+    settings_file = tmp_path / "mine.yaml"
+    settings_file.write_text("robot:\n  node_spacing_m: 1.5\nbase:\n  gicp:\n    ambiguity_shift_m: 1.5\n")
     result = runner.invoke(
         app,
-        ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels", "--second-opinion", "0"],
+        ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels", "--settings", str(settings_file)],
         env={"COLUMNS": "200"},
     )
     assert result.exit_code == 0, result.output
+    used = read_settings(out / "run" / "settings.yaml")
+    robot = demo_settings().robot.model_copy(update={"node_spacing_m": 1.5})
+    assert used == RunSettings(robot=robot, base=BaseConfig().with_second_opinion(1.5))
     assert (out / "mission" / "bag").is_dir() and (out / "mission" / "ground_truth").is_dir()
     summary = json.loads((out / "run" / "summary.json").read_text())
     assert set(summary["robots"]) == {"alpha", "bravo", "charlie"}
@@ -242,8 +252,73 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     assert {e["max_closure_sigma_m"] for e in summary["robots"].values()} == {DEMO_MAX_CLOSURE_SIGMA_M}
     rotation = {e["odometry_rotation_sigma_scale"] for e in summary["robots"].values()}
     assert rotation == {SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE}
-    closures = summary["loop_closures"]
-    assert closures["second_opinion_shift_m"] is None  # --second-opinion 0 turns it off
-    assert "ambiguous" not in closures["rejected_by_reason"]
+    for entry in summary["robots"].values():
+        # the simulated bag has a sweep every metre: at 1.5 m (a node from 0.75 of it) every other one
+        assert entry["nodes"] < 0.7 * entry["distance_m"], entry
+    assert summary["loop_closures"]["second_opinion_shift_m"] == 1.5
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column
+
+
+def test_the_run_writes_the_settings_it_used(full_run: Any) -> None:
+    assert full_run.exit_code == 0, full_run.output
+    assert read_settings(full_run.folder / "settings.yaml") == RunSettings()  # lamp run's defaults
+
+
+def test_robots_only_takes_a_settings_file_and_an_option_overrides_it(
+    mission_folder: Path, full_run: Any, tmp_path: Path
+) -> None:
+    settings_file = tmp_path / "robots.yaml"
+    settings_file.write_text("robot:\n  node_spacing_m: 2.0\n  odometry_sigma_scale: 2.0\n")
+    out = tmp_path / "out"
+    args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--settings", str(settings_file)]
+    result = runner.invoke(app, [*args, "--odometry-sigma-scale", "3"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    used = read_settings(out / "settings.yaml")
+    assert used.robot.node_spacing_m == 2.0 and used.robot.odometry_sigma_scale == 3.0
+    default_nodes = json.loads((full_run.folder / "summary.json").read_text())["robots"]
+    for name in ("alpha", "bravo"):
+        summary = json.loads((out / "robots" / name / "summary.json").read_text())
+        assert summary["odometry_sigma_scale"] == 3.0
+        # keyed scans every 2 m instead of every metre: about half the nodes of lamp run's default
+        assert 0.3 < summary["nodes"] / default_nodes[name]["nodes"] < 0.7, (name, summary["nodes"])
+
+
+def test_a_bad_settings_file_is_one_error_before_anything_runs(mission_folder: Path, tmp_path: Path) -> None:
+    settings_file = tmp_path / "bad.yaml"
+    settings_file.write_text("robot:\n  node_spacing: 2.0\n")
+    out = tmp_path / "never"
+    for extra in ([], ["--robots-only"]):
+        args = ["run", str(mission_folder), "-o", str(out), "--settings", str(settings_file), *extra]
+        result = runner.invoke(app, args, env={"COLUMNS": "200"})
+        assert result.exit_code == 1
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+        assert "bad.yaml: robot.node_spacing: Extra inputs are not permitted" in lines[0]
+    assert not out.exists()
+
+
+def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp_path: Path) -> None:
+    settings_file = tmp_path / "s.yaml"
+    settings_file.write_text(
+        "robot:\n  odometry_sigma_scale: 2\n  max_translation_sigma_m: 0.7\n"
+        "base:\n  gicp:\n    ambiguity_shift_m: 1.5\n"
+    )
+    from_file = _run_settings(settings_file, RunSettings(), None, None, None, None)
+    assert from_file == parse_settings(settings_file.read_text())
+    over = _run_settings(settings_file, RunSettings(), 3.0, 0.5, 0.4, 0.0)
+    assert over.robot.odometry_sigma_scale == 3.0 and over.robot.odometry_rotation_sigma_scale == 0.5
+    assert over.robot.max_translation_sigma_m == 0.4
+    assert over.base.gicp.ambiguity_shift_m is None  # 0: no second opinion, whatever the file says
+    assert _run_settings(None, RunSettings(), None, None, None, 2.5).base.gicp.ambiguity_shift_m == 2.5
+    # without a file, the defaults given (lamp demo's) are the start
+    assert _run_settings(None, demo_settings(), None, None, None, None) == demo_settings()
+
+
+def test_lamp_settings_prints_a_file_that_reads_back_as_the_defaults(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["settings"])
+    assert result.exit_code == 0, result.output
+    assert parse_settings(result.output) == RunSettings()
+    result = runner.invoke(app, ["settings", "--demo", "-o", str(tmp_path / "demo.yaml")])
+    assert result.exit_code == 0 and result.output == ""
+    assert read_settings(tmp_path / "demo.yaml") == demo_settings()

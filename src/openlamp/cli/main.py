@@ -21,8 +21,7 @@ from openlamp.errors import OpenLampError
 from openlamp.io.files import json_safe
 
 if TYPE_CHECKING:
-    from openlamp.lamp.base import BaseConfig
-    from openlamp.lamp.robot import RobotConfig
+    from openlamp.io.settings import RunSettings
 
 app = typer.Typer(
     name="lamp",
@@ -66,10 +65,29 @@ _SECOND_OPINION_HELP = (
     "0 turns that off. Default: the base station's own setting."
 )
 
+_SETTINGS_HELP = (
+    "A settings file (YAML: robot and base sections, only what it changes; `lamp settings` prints "
+    "them all). The options above override it. The run writes the settings it used to "
+    "OUTPUT/settings.yaml."
+)
+
 DEMO_MAX_CLOSURE_SIGMA_M = 1.0
 """``lamp demo``'s robots refuse a loop closure that leaves a direction more uncertain than this (a
 smooth corridor, where the closure keeps the robot's guess along it). With the sigmas times 4, each
 of the four mine seeds measured (0, 3, 7, 11) had 0 such closures false instead of 0, 4, 4, 4."""
+
+
+def demo_settings() -> RunSettings:
+    """``lamp demo``'s settings: openlamp's defaults with the three robot settings above."""
+    from openlamp.io.settings import RunSettings
+
+    return RunSettings().changed(
+        robot={
+            "odometry_sigma_scale": SIMULATED_ODOMETRY_SIGMA_SCALE,
+            "odometry_rotation_sigma_scale": SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
+            "max_translation_sigma_m": DEMO_MAX_CLOSURE_SIGMA_M,
+        }
+    )
 
 
 def _bad_option(err: Any) -> typer.Exit:
@@ -554,14 +572,15 @@ def run(
         ),
     ] = 2,
     odometry_sigma_scale: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--odometry-sigma-scale",
             min=0.01,
             help="Multiply the fused odometry's translation sigmas (and its rotation sigmas unless "
-            "--odometry-rotation-sigma-scale) by this; a run with ground truth measures both.",
+            "--odometry-rotation-sigma-scale) by this; a run with ground truth measures both. "
+            "Default: the settings' (1).",
         ),
-    ] = 1.0,
+    ] = None,
     odometry_rotation_sigma_scale: Annotated[
         float | None,
         typer.Option("--odometry-rotation-sigma-scale", min=0.01, help=_ROTATION_SCALE_HELP),
@@ -571,38 +590,34 @@ def run(
         typer.Option(
             "--max-closure-sigma",
             min=0.01,
-            help=_CLOSURE_SIGMA_HELP,
+            help=_CLOSURE_SIGMA_HELP + " Default: the settings' (none).",
         ),
     ] = None,
     second_opinion: Annotated[
         float | None, typer.Option("--second-opinion", min=0.0, help=_SECOND_OPINION_HELP)
     ] = None,
+    settings_file: Annotated[Path | None, typer.Option("--settings", help=_SETTINGS_HELP)] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
-    from openlamp.lamp.robot import RobotConfig
+    from openlamp.io.settings import RunSettings
 
-    config = RobotConfig(
-        odometry_sigma_scale=odometry_sigma_scale,
-        odometry_rotation_sigma_scale=odometry_rotation_sigma_scale,
-        max_translation_sigma_m=max_closure_sigma,
-    )
     try:
+        settings = _run_settings(
+            settings_file,
+            RunSettings(),
+            odometry_sigma_scale,
+            odometry_rotation_sigma_scale,
+            max_closure_sigma,
+            second_opinion,
+        )
         if robots_only:
             if viz or viz_save is not None:
                 raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
-            _run_robots_only(mission, output, quiet, config)
+            _run_robots_only(mission, output, quiet, settings)
             return
         live = _live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
         with live or nullcontext():
-            summary = _run_full(
-                mission,
-                output,
-                quiet,
-                base_listener=live,
-                processes=processes,
-                config=config,
-                base_config=_base_config(second_opinion),
-            )
+            summary = _run_full(mission, output, quiet, settings, base_listener=live, processes=processes)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
@@ -628,28 +643,46 @@ def _replay_progress(quiet: bool, label: str) -> Any:
     return Progress(*columns, console=console, disable=quiet)
 
 
-def _base_config(second_opinion: float | None) -> BaseConfig | None:
-    """The base station's settings for ``--second-opinion`` (None: its defaults; 0: no second opinion)."""
-    if second_opinion is None:
-        return None
-    from openlamp.lamp.base import BaseConfig
+def _run_settings(
+    path: Path | None,
+    defaults: RunSettings,
+    odometry_sigma_scale: float | None,
+    odometry_rotation_sigma_scale: float | None,
+    max_closure_sigma: float | None,
+    second_opinion: float | None,
+) -> RunSettings:
+    """A run's settings: ``defaults``, the settings file over them, and the options given over both.
 
-    return BaseConfig().with_second_opinion(second_opinion if second_opinion > 0 else None)
+    An option left out (None) keeps the file's value; ``second_opinion`` 0 turns the second opinion off.
+    """
+    from openlamp.io.settings import RunSettings, read_settings
+
+    settings = read_settings(path, defaults) if path is not None else defaults
+    robot = {
+        "odometry_sigma_scale": odometry_sigma_scale,
+        "odometry_rotation_sigma_scale": odometry_rotation_sigma_scale,
+        "max_translation_sigma_m": max_closure_sigma,
+    }
+    settings = settings.changed(robot={k: v for k, v in robot.items() if v is not None})
+    if second_opinion is None:
+        return settings
+    base = settings.base.with_second_opinion(second_opinion if second_opinion > 0 else None)
+    return RunSettings(robot=settings.robot, base=base)
 
 
 def _run_full(
     mission: Path,
     output: Path,
     quiet: bool,
+    settings: RunSettings,
     span_s: float | None = None,
     base_listener: Any = None,
     processes: int = 2,
-    config: RobotConfig | None = None,
-    base_config: BaseConfig | None = None,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
     from openlamp.io.results import write_run_outputs
     from openlamp.io.ros import BagReport
+    from openlamp.io.settings import FILENAME, write_settings
     from openlamp.runtime.replay import replay_bag
 
     bag, truth = _open_mission(mission)
@@ -667,14 +700,15 @@ def _run_full(
         replay = replay_bag(
             bag,
             processes,
-            config,
-            base_config,
+            settings.robot,
+            settings.base,
             progress=progress,
             base_listener=base_listener,
             bag_report=report,
         )
     with console.status("writing the map and report") if not quiet else nullcontext():
         summary = write_run_outputs(replay, output, truth)
+        write_settings(settings, output / FILENAME)
     summary["messages"] = sum(replay.report.messages.values())
     summary["skipped_messages"] = sum(report.skipped.values())
     return summary
@@ -790,10 +824,11 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
     )
 
 
-def _run_robots_only(mission: Path, output: Path, quiet: bool, config: RobotConfig | None = None) -> None:
+def _run_robots_only(mission: Path, output: Path, quiet: bool, settings: RunSettings) -> None:
     """Replay every robot alone over a mission and write each one's results."""
     from openlamp.io.results import write_robot_outputs
     from openlamp.io.ros import BagReport, read_bag
+    from openlamp.io.settings import FILENAME, write_settings
     from openlamp.runtime.replay import replay_robots
 
     bag, truth = _open_mission(mission)
@@ -807,13 +842,14 @@ def _run_robots_only(mission: Path, output: Path, quiet: bool, config: RobotConf
                 start.append(stamp)
             bar.update(task, clock=f"{stamp - start[0]:6.0f} s of mission")
 
-        nodes, replay = replay_robots(read_bag(bag, report=report), config=config, progress=progress)
+        nodes, replay = replay_robots(read_bag(bag, report=report), config=settings.robot, progress=progress)
     summaries = {}
     for name, robot in nodes.items():
         reference = None if truth is None else truth.trajectories.get(name)
         summaries[name] = write_robot_outputs(
             robot, output / "robots" / name, reference, replay.realtime_factor
         )
+    write_settings(settings, output / FILENAME)
     if quiet:
         return
     table = Table(title=f"lamp run --robots-only: {mission}")
@@ -852,30 +888,37 @@ def demo(
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
     odometry_sigma_scale: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--odometry-sigma-scale",
             min=0.01,
             help="Multiply the fused odometry's translation sigmas by this (the simulated sources' are "
-            "too small).",
+            f"too small). Default: {SIMULATED_ODOMETRY_SIGMA_SCALE:g}.",
         ),
-    ] = SIMULATED_ODOMETRY_SIGMA_SCALE,
+    ] = None,
     odometry_rotation_sigma_scale: Annotated[
-        float,
+        float | None,
         typer.Option(
-            "--odometry-rotation-sigma-scale", min=0.01, help="Multiply its rotation sigmas by this."
+            "--odometry-rotation-sigma-scale",
+            min=0.01,
+            help="Multiply its rotation sigmas by this. "
+            f"Default: {SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE:g}.",
         ),
-    ] = SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
+    ] = None,
     max_closure_sigma: Annotated[
-        float,
+        float | None,
         typer.Option(
             "--max-closure-sigma",
             min=0.01,
-            help=_CLOSURE_SIGMA_HELP,
+            help=_CLOSURE_SIGMA_HELP + f" Default: {DEMO_MAX_CLOSURE_SIGMA_M:g}.",
         ),
-    ] = DEMO_MAX_CLOSURE_SIGMA_M,
+    ] = None,
     second_opinion: Annotated[
         float | None, typer.Option("--second-opinion", min=0.0, help=_SECOND_OPINION_HELP)
+    ] = None,
+    settings_file: Annotated[
+        Path | None,
+        typer.Option("--settings", help=_SETTINGS_HELP.replace("OUTPUT/", "OUTPUT/run/")),
     ] = None,
 ) -> None:
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
@@ -883,11 +926,18 @@ def demo(
 
     from openlamp.io.mission import write_mission
     from openlamp.io.worlds import find_mine, load_world
-    from openlamp.lamp.robot import RobotConfig
     from openlamp.sim.mission import MissionConfig, simulate_mission
 
     started = time.perf_counter()
     try:
+        settings = _run_settings(
+            settings_file,
+            demo_settings(),
+            odometry_sigma_scale,
+            odometry_rotation_sigma_scale,
+            max_closure_sigma,
+            second_opinion,
+        )
         if world is None:
             world = "mine" if find_mine() is not None else "tunnels"
             if world == "tunnels" and not quiet:
@@ -906,14 +956,7 @@ def demo(
                 bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
 
             write_mission(mission, mission_dir, progress)
-        robot_config = RobotConfig(
-            odometry_sigma_scale=odometry_sigma_scale,
-            odometry_rotation_sigma_scale=odometry_rotation_sigma_scale,
-            max_translation_sigma_m=max_closure_sigma,
-        )
-        summary = _run_full(
-            mission_dir, run_dir, quiet, span, config=robot_config, base_config=_base_config(second_opinion)
-        )
+        summary = _run_full(mission_dir, run_dir, quiet, settings, span)
     except OpenLampError as err:
         raise _fail(err) from None
     if not quiet:
@@ -923,6 +966,26 @@ def demo(
         console.print(
             f"mission (bag and ground truth): {mission_dir}; {time.perf_counter() - started:.0f} s in all"
         )
+
+
+@app.command("settings")
+def settings_command(
+    demo: Annotated[bool, typer.Option("--demo", help="lamp demo's settings instead of lamp run's.")] = False,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="Write them to this file instead of printing.")
+    ] = None,
+) -> None:
+    """Print every robot and base-station setting with its default, as a file for --settings."""
+    from openlamp.io.settings import RunSettings, settings_yaml, write_settings
+
+    chosen = demo_settings() if demo else RunSettings()
+    if output is None:
+        sys.stdout.write(settings_yaml(chosen))  # plain text: rich would wrap and colour the YAML
+        return
+    try:
+        write_settings(chosen, output)
+    except OSError as err:
+        raise _fail(OpenLampError(f"cannot write {output}: {err.strerror}")) from None
 
 
 def _resection_plan(

@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, BinaryIO, TextIO
+from typing import Any, BinaryIO, TextIO, TypeVar
 
-from openlamp.errors import DataError
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from openlamp.errors import ConfigError, DataError
+
+Model = TypeVar("Model", bound=BaseModel)
 
 
 def source_name(source: str | Path | TextIO | BinaryIO) -> str:
@@ -73,3 +78,27 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, list):
         return [json_safe(v) for v in value]
     return value
+
+
+def load_yaml(name: str, text: str) -> Any:
+    """Parse YAML ``text`` read from ``name``; a syntax error is a DataError with the line."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        problem = getattr(err, "problem", None) or type(err).__name__
+        raise DataError(f"{name} is not valid YAML{where}: {problem}") from None
+
+
+def validated(model: type[Model], data: Any, name: str) -> Model:
+    """``model`` validated from ``data`` read from ``name``; a bad value is a ConfigError naming its key."""
+    if not isinstance(data, dict):
+        raise DataError(f"{name} does not hold a mapping of settings")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "settings"
+        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+        raise ConfigError(f"{name}: {where}: {first['msg']}{more}") from None

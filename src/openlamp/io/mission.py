@@ -24,11 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from pydantic import ValidationError
 
 from openlamp.core.geometry import FloatArray, pose_yaml
-from openlamp.errors import ConfigError, DataError
-from openlamp.io.files import read_text, write_bytes, write_text
+from openlamp.errors import DataError
+from openlamp.io.files import load_yaml, read_text, validated, write_bytes, write_text
 from openlamp.io.ros import BagWriter
 from openlamp.io.trajectory import Trajectory, read_tum, write_tum
 from openlamp.sim.mission import Mission, MissionConfig
@@ -69,22 +68,7 @@ def read_mission_config(source: str | Path) -> MissionConfig:
     if path.is_dir():
         path = path / "mission.yaml"
     name, text = read_text(path, "mission settings")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark is not None else ""
-        problem = getattr(err, "problem", None) or type(err).__name__
-        raise DataError(f"{name} is not valid YAML{where}: {problem}") from None
-    if not isinstance(data, dict):
-        raise DataError(f"{name} does not hold a mapping of settings")
-    try:
-        return MissionConfig.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "settings"
-        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-        raise ConfigError(f"{name}: {where}: {first['msg']}{more}") from None
+    return validated(MissionConfig, load_yaml(name, text), name)
 
 
 def _csv(rows: list[list[object]], header: list[str]) -> str:
