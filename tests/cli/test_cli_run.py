@@ -11,6 +11,7 @@ from typing import Any
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from openlamp.cli.main import (
@@ -322,3 +323,48 @@ def test_lamp_settings_prints_a_file_that_reads_back_as_the_defaults(tmp_path: P
     result = runner.invoke(app, ["settings", "--demo", "-o", str(tmp_path / "demo.yaml")])
     assert result.exit_code == 0 and result.output == ""
     assert read_settings(tmp_path / "demo.yaml") == demo_settings()
+
+
+def test_a_bag_of_its_own_topic_names_runs_through_the_settings_topics(
+    mission_folder: Path, full_run: Any, tmp_path: Path, renamed_copy: Any, own_topic_names: Any
+) -> None:
+    # alpha's topics under a driver's bare names, as a robot's own bag has them; bravo's as they were
+    own = tmp_path / "own"
+    own.mkdir()
+    names = own_topic_names("alpha")
+    renamed_copy(mission_folder / "bag", own / "bag", names)
+    (own / "ground_truth").symlink_to(mission_folder / "ground_truth")
+    out = tmp_path / "out"
+    args = ["run", str(own), "-o", str(out), "--robots-only"]
+    unmapped = runner.invoke(app, args, env={"COLUMNS": "200"})
+    assert unmapped.exit_code == 0, unmapped.output
+    text = " ".join(unmapped.output.split())
+    # Unmapped, alpha's bare topics are skipped (and said so), and /imu/data's namespace is taken for
+    # a robot "imu" that makes no node (and is warned of).
+    assert not (out / "robots" / "alpha").exists()
+    assert "/velodyne_points: no robot (map it to /<robot>/... in the settings' topics)" in text
+    assert "warning: imu made no node" in text and "map the bag's topics to robots" in text
+    settings_file = tmp_path / "topics.yaml"
+    settings_file.write_text(yaml.safe_dump({"topics": {theirs: ours for ours, theirs in names.items()}}))
+    out = tmp_path / "mapped"
+    args = ["run", str(own), "-o", str(out), "--robots-only", "--settings", str(settings_file)]
+    mapped = runner.invoke(app, args, env={"COLUMNS": "200"})
+    assert mapped.exit_code == 0, mapped.output
+    assert "warning" not in mapped.output and "; 0 skipped;" in " ".join(mapped.output.split())
+    assert sorted(p.name for p in (out / "robots").iterdir()) == ["alpha", "bravo"]
+    # The same robot as from the mission's own bag (lamp run there, the robots' half of it)
+    default = json.loads((full_run.folder / "summary.json").read_text())
+    summary = json.loads((out / "robots" / "alpha" / "summary.json").read_text())
+    assert summary["nodes"] == default["robots"]["alpha"]["nodes"]
+    assert summary["ate_m"] == pytest.approx(default["robots"]["alpha"]["ate_robot_only_m"], abs=1e-6)
+    assert read_settings(out / "settings.yaml").topics == {t: o for o, t in names.items()}
+    # And the whole run, robots in their processes (each told the map) and the base station: the
+    # same as lamp run on the mission's own bag.
+    out = tmp_path / "full"
+    full = runner.invoke(app, ["run", str(own), "-o", str(out), "--settings", str(settings_file)])
+    assert full.exit_code == 0, full.output
+    fused = json.loads((out / "summary.json").read_text())
+    assert fused["loop_closures"]["accepted"] == default["loop_closures"]["accepted"]
+    for name in ("alpha", "bravo"):
+        assert fused["robots"][name]["nodes"] == default["robots"][name]["nodes"]
+        assert fused["robots"][name]["ate_m"] == pytest.approx(default["robots"][name]["ate_m"], abs=1e-6)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -23,11 +24,13 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
-from openlamp.errors import DataError
+from openlamp.errors import ConfigError, DataError
 from openlamp.io.ros import (
     BagReport,
     BagWriter,
+    bag_robots,
     bag_topics,
+    bare_topics,
     covariance_from_ros,
     covariance_to_ros,
     decode,
@@ -37,6 +40,7 @@ from openlamp.io.ros import (
     quat_xyzw,
     read_bag,
     stamp_ns,
+    topic_map,
     typestore,
 )
 
@@ -407,9 +411,11 @@ def test_the_nav2_turtlebot_mcap_odometry_decodes_to_finite_poses(shared_data: P
     topics = bag_topics(path)
     assert topics["/odom"] == ("nav_msgs/msg/Odometry", 2639)
     report = BagReport()
-    messages = list(read_bag(path, report=report))
+    # Its topics are bare (/odom, not /<robot>/odometry/...): the settings' topics name the robot.
+    messages = list(read_bag(path, report=report, topics={"odom": "turtlebot/odometry/wheel"}))
     odometry = [m for m in messages if isinstance(m, Odometry)]
     assert len(odometry) == topics["/odom"][1] == report.decoded["/odom"]
+    assert {(m.robot, m.source) for m in odometry} == {("turtlebot", "wheel")}
     poses = np.array([m.T_odom_base for m in odometry])
     assert np.all(np.isfinite(poses))
     rot = poses[:, :3, :3]
@@ -425,9 +431,23 @@ def test_the_nav2_turtlebot_mcap_odometry_decodes_to_finite_poses(shared_data: P
     # tf is not a type openlamp uses: skipped, counted, never yielded.
     assert report.skipped["/tf: type tf2_msgs/msg/TFMessage not used"] == topics["/tf"][1]
     assert report.skipped["/tf_static: type tf2_msgs/msg/TFMessage not used"] == topics["/tf_static"][1]
+    # amcl's pose is a type openlamp reads (a gate calibration's), but of no robot: skipped, not
+    # taken for a calibration
+    amcl = "/amcl_pose: no robot (map it to /<robot>/... in the settings' topics)"
+    assert topics["/amcl_pose"][0] == "geometry_msgs/msg/PoseWithCovarianceStamped"
+    assert report.skipped[amcl] == topics["/amcl_pose"][1] > 100
     total = sum(count for _, count in topics.values())
     assert sum(report.decoded.values()) + sum(report.skipped.values()) == total
     assert sum(report.decoded.values()) == len(messages)
+    # Without the map nothing is read, and the bag's robots are an error that says what to do.
+    bare = BagReport()
+    assert list(read_bag(path, report=bare)) == []
+    assert bare.skipped["/odom: no robot (map it to /<robot>/... in the settings' topics)"] == 2639
+    assert sum(bare.skipped.values()) == total and not bare.decoded
+    assert bare.skipped == bare_topics(path)
+    with pytest.raises(DataError, match=r"no topic belongs to a robot.*topics section"):
+        bag_robots(path)
+    assert bag_robots(path, {"/odom": "/turtlebot/odometry/wheel"}) == ["turtlebot"]
 
 
 def test_the_ros2_sqlite_tf_bag_yields_nothing_and_counts_what_it_skipped(shared_data: Path) -> None:
@@ -605,3 +625,50 @@ def test_fast_decode_leaves_other_kinds_and_bad_bytes_to_the_general_path() -> N
     msg.pose.pose.orientation = store.types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=0.0)
     with pytest.raises(DataError, match="quaternion"):
         fast_decode(topic, msgtype, bytes(store.serialize_cdr(msg, msgtype)))
+
+
+def test_a_bag_of_its_own_topic_names_reads_through_a_topic_map_as_the_mission_bag(
+    bag: Path, messages: list[SensorMessage], tmp_path: Path, renamed_copy: Any, own_topic_names: Any
+) -> None:
+    # alpha's topics bare, bravo's under another namespace with names openlamp would not know
+    own = own_topic_names("alpha")
+    bravo = [t for t in bag_topics(bag) if t.startswith("/bravo/")]
+    own.update({t: "/robot2/" + t.removeprefix("/bravo/").replace("/", "_") for t in bravo})
+    copy = renamed_copy(bag, tmp_path / "own", own)
+    assert set(bag_topics(copy)) == set(own.values())
+    back = list(read_bag(copy, topics={theirs: ours for ours, theirs in own.items()}))
+    assert len(back) == len(messages)
+    for got, want in zip(back, messages, strict=True):
+        assert_same(got, want)
+    # Unmapped, the bare topics are skipped and counted (never read as a robot ""), and a namespace
+    # is a robot of its own name, /imu/data's too: only the map can tell.
+    report = BagReport()
+    unmapped = list(read_bag(copy, report=report))
+    namespaces = {"robot2", "imu", "lio", "vins", "gate", "prism", "uwb"}
+    assert {m.robot for m in unmapped} == namespaces
+    bare = ["/velodyne_points", "/odom", "/detections", "/place_recognition"]
+    reason = "{}: no robot (map it to /<robot>/... in the settings' topics)"
+    assert report.skipped == {reason.format(t): bag_topics(copy)[t][1] for t in bare}
+    assert len(unmapped) + sum(report.skipped.values()) == len(messages)
+    assert bag_robots(copy) == sorted(namespaces)
+    assert "alpha" in bag_robots(copy, {"/odom": "/alpha/odometry/wheel"})
+
+
+def test_topic_map_adds_the_slashes_and_refuses_what_it_cannot_read() -> None:
+    assert topic_map({"velodyne_points": "husky/points"}) == {"/velodyne_points": "/husky/points"}
+    assert topic_map(None) == {}
+    bad: list[tuple[dict[Any, Any], str]] = [
+        ({"/odom": "/odometry"}, "must be /<robot>/<kind>"),
+        ({"/odom": "/my-robot/odometry/wheel"}, "the robot an identifier"),
+        ({"/a": "/x/imu", "/b": "x/imu"}, "more than one topic is mapped to /x/imu"),
+        ({"": "/x/imu"}, "must be named by a topic"),
+        ({"/a": 3}, "must be named by a topic"),
+    ]
+    for mapping, expected in bad:
+        with pytest.raises(ConfigError, match=re.escape(expected)):
+            topic_map(mapping)
+
+
+def test_robots_that_own_no_topic_of_the_bag_read_nothing(bag: Path) -> None:
+    # rosbags reads every connection when given none: asking for no known robot must not do that
+    assert list(read_bag(bag, robots=["zulu"])) == []

@@ -39,6 +39,13 @@ base:
     assert settings.robot.model_dump() == expected_robot
 
 
+def test_topics_are_read_with_their_slashes_and_written_back() -> None:
+    settings = parse_settings("topics:\n  velodyne_points: husky/points\n  /odom: /husky/odometry/wheel\n")
+    assert settings.topics == {"/velodyne_points": "/husky/points", "/odom": "/husky/odometry/wheel"}
+    assert parse_settings(settings_yaml(settings)) == settings
+    assert RunSettings().topics == {} and parse_settings("topics:\n") == RunSettings()
+
+
 def test_an_empty_file_or_a_missing_section_keeps_the_defaults() -> None:
     assert parse_settings("", "empty.yaml") == RunSettings()
     assert parse_settings("# nothing but a comment\n", "c.yaml") == RunSettings()
@@ -67,7 +74,7 @@ def test_written_settings_read_back_equal_every_field(tmp_path: Path) -> None:
         assert text.startswith("# openlamp run settings")
         # every field is written out, so the file documents the run by itself
         data = yaml.safe_load(text)
-        assert set(data) == {"robot", "base"}
+        assert set(data) == {"robot", "base", "topics"}
         assert set(data["robot"]) == set(RobotConfig.model_fields)
         assert set(data["base"]) == set(BaseConfig.model_fields)
     assert settings_yaml(changed) != settings_yaml(RunSettings())
@@ -82,6 +89,8 @@ def test_written_settings_read_back_equal_every_field(tmp_path: Path) -> None:
         ("base:\n  gicp:\n    max_iterations: 0\n", ConfigError, "bad.yaml: base.gicp.max_iterations:"),
         ("robots:\n  node_spacing_m: 2\n", ConfigError, "bad.yaml: robots: Extra inputs"),
         ("robot: 3\n", ConfigError, "bad.yaml: robot: Input should be a valid dictionary"),
+        ("topics:\n  /odom: /odometry\n", ConfigError, "bad.yaml: topics: Value error, topic /odom"),
+        ("topics:\n  - /odom\n", ConfigError, "bad.yaml: topics: Value error, topics must map"),
         ("- robot\n- base\n", DataError, "bad.yaml does not hold a mapping"),
         ("robot: [\n", DataError, "bad.yaml is not valid YAML (line 2)"),
     ],

@@ -705,13 +705,32 @@ def _run_full(
             progress=progress,
             base_listener=base_listener,
             bag_report=report,
+            topics=settings.topics,
         )
     with console.status("writing the map and report") if not quiet else nullcontext():
         summary = write_run_outputs(replay, output, truth)
         write_settings(settings, output / FILENAME)
     summary["messages"] = sum(replay.report.messages.values())
     summary["skipped_messages"] = sum(report.skipped.values())
+    summary["skipped_by_reason"] = dict(report.skipped)
     return summary
+
+
+def _print_input_warnings(robots: dict[str, Any], skipped: dict[str, int]) -> None:
+    """Say which robots made no node, and what of the bag was skipped (a user's own bag, mostly)."""
+    for name, entry in robots.items():
+        if entry.get("nodes") == 0:
+            console.print(
+                f"[yellow]warning:[/] {escape(name)} made no node: a node needs a keyed scan, and no point "
+                f"cloud (sensor_msgs/PointCloud2 on /{escape(name)}/points) was read for it. If "
+                f"{escape(name)} is a topic namespace (/imu/data), not a robot, map the bag's topics to "
+                "robots in a settings file's topics section"
+            )
+    if skipped:
+        worst = sorted(skipped.items(), key=lambda item: -item[1])
+        listed = "; ".join(f"{escape(reason)} ({count:,})" for reason, count in worst[:4])
+        more = f"; and {len(worst) - 4} more" if len(worst) > 4 else ""
+        console.print(f"bag: {sum(skipped.values()):,} messages skipped: {listed}{more}")
 
 
 def _run_table(summary: dict[str, Any], title: str) -> Table:
@@ -801,6 +820,7 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
         if closures["false_accepted"]:
             line += f" ({closures['false_accepted_beyond_3_sigma']} beyond 3 sigma of their own covariance)"
     console.print(line)
+    _print_input_warnings(summary["robots"], summary.get("skipped_by_reason", {}))
     _print_odometry_consistency(summary["robots"])
     if "artifacts_total" in summary:
         seen = summary.get("artifacts_seen")
@@ -827,11 +847,12 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
 def _run_robots_only(mission: Path, output: Path, quiet: bool, settings: RunSettings) -> None:
     """Replay every robot alone over a mission and write each one's results."""
     from openlamp.io.results import write_robot_outputs
-    from openlamp.io.ros import BagReport, read_bag
+    from openlamp.io.ros import BagReport, bag_robots, read_bag
     from openlamp.io.settings import FILENAME, write_settings
     from openlamp.runtime.replay import replay_robots
 
     bag, truth = _open_mission(mission)
+    bag_robots(bag, settings.topics)  # a clear error now for a bag whose topics name no robot
     report = BagReport()
     with _replay_progress(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=None, clock="")
@@ -842,7 +863,8 @@ def _run_robots_only(mission: Path, output: Path, quiet: bool, settings: RunSett
                 start.append(stamp)
             bar.update(task, clock=f"{stamp - start[0]:6.0f} s of mission")
 
-        nodes, replay = replay_robots(read_bag(bag, report=report), config=settings.robot, progress=progress)
+        messages = read_bag(bag, report=report, topics=settings.topics)
+        nodes, replay = replay_robots(messages, config=settings.robot, progress=progress)
     summaries = {}
     for name, robot in nodes.items():
         reference = None if truth is None else truth.trajectories.get(name)
@@ -868,6 +890,7 @@ def _run_robots_only(mission: Path, output: Path, quiet: bool, settings: RunSett
             "-" if ate_opt is None else f"{ate_opt:.2f} m ({summary['ate_percent']:.2f} %)",
         )
     console.print(table)
+    _print_input_warnings(summaries, dict(report.skipped))
     _print_odometry_consistency(summaries)
     skipped = sum(report.skipped.values())
     console.print(

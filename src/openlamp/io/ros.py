@@ -17,7 +17,7 @@ import logging
 import math
 import struct
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +41,7 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
-from openlamp.errors import DataError
+from openlamp.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +90,7 @@ TOPICS = {
     "loop_seeds": "openlamp_msgs/msg/LoopSeed",
 }
 """Topic names under ``/<robot>/`` and their message types."""
+_USED_TYPES = frozenset(TOPICS.values())
 
 # ROS (x, y, z, rx, ry, rz) index of each GTSAM (rx, ry, rz, x, y, z) index; the permutation is its
 # own inverse, so one flat index reorders a 6x6 matrix either way.
@@ -330,6 +331,67 @@ def robot_of_topic(topic: str) -> str:
     """The robot a topic belongs to: its first name under ``/<robot>/...`` ("" for a bare topic)."""
     parts = topic.strip("/").split("/")
     return parts[0] if len(parts) > 1 else ""
+
+
+def topic_map(topics: Mapping[str, str] | None) -> dict[str, str]:
+    """A checked map from a bag's topics to the openlamp topics they are read as.
+
+    A robot's own bag seldom follows ``/<robot>/<kind>`` (``/velodyne_points``, ``/imu/data``,
+    ``/odom``), so each of its topics can be given the name it would have in a mission bag
+    (``/husky/points``, ``/husky/imu``, ``/husky/odometry/wheel``). A leading slash is added where it
+    is missing. Raise ConfigError for a name without a robot, a robot name that is not an
+    identifier, or two topics read as one.
+    """
+    out: dict[str, str] = {}
+    for source, target in (topics or {}).items():
+        if not isinstance(source, str) or not isinstance(target, str) or not source.strip("/"):
+            raise ConfigError(f"a topic must be named by a topic, got {source!r}: {target!r}")
+        source, target = "/" + source.lstrip("/"), "/" + target.lstrip("/")
+        robot = robot_of_topic(target)
+        if not robot.isidentifier():
+            raise ConfigError(
+                f"topic {source} is mapped to {target}: it must be /<robot>/<kind>, the robot an identifier"
+            )
+        out[source] = target
+    repeated = sorted({t for t in out.values() if list(out.values()).count(t) > 1})
+    if repeated:
+        raise ConfigError(f"more than one topic is mapped to {', '.join(repeated)}")
+    return out
+
+
+def bare_topics(path: str | Path, topics: Mapping[str, str] | None = None) -> Counter[str]:
+    """The messages of a bag's topics that belong to no robot (after ``topics``), counted by reason.
+
+    ``read_bag`` skips them (it counts them itself when it reads every robot).
+    """
+    rename = topic_map(topics)
+    out: Counter[str] = Counter()
+    for topic, (msgtype, count) in bag_topics(path).items():
+        if not robot_of_topic(rename.get(topic, topic)):
+            out[_bare_topic_reason(topic, msgtype)] += count
+    return out
+
+
+def _bare_topic_reason(topic: str, msgtype: str) -> str:
+    """Why a topic of no robot is skipped: mapping it to a robot would help only for a type we read."""
+    if msgtype in _USED_TYPES:
+        return f"{topic}: no robot (map it to /<robot>/... in the settings' topics)"
+    return f"{topic}: type {msgtype} not used"
+
+
+def bag_robots(path: str | Path, topics: Mapping[str, str] | None = None) -> list[str]:
+    """The robots of a bag's topics (after ``topics``, see ``topic_map``), in name order.
+
+    Raise DataError when no topic belongs to a robot: a bag of bare topics needs ``topics``.
+    """
+    rename = topic_map(topics)
+    names = sorted({robot_of_topic(rename.get(t, t)) for t in bag_topics(path)} - {""})
+    if not names:
+        raise DataError(
+            f"{path}: no topic belongs to a robot (/<robot>/...): map its topics to robots in a settings "
+            "file's topics section (lamp run --settings; lamp settings shows it)"
+        )
+    return names
 
 
 def _odometry_source(topic: str) -> OdometrySource:
@@ -605,18 +667,32 @@ def _open(path: str | Path) -> Iterator[Any]:
 
 
 def read_bag(
-    path: str | Path, robots: Iterable[str] | None = None, report: BagReport | None = None
+    path: str | Path,
+    robots: Iterable[str] | None = None,
+    report: BagReport | None = None,
+    topics: Mapping[str, str] | None = None,
 ) -> Iterator[SensorMessage]:
     """Yield the openlamp messages of a ROS 1 or ROS 2 bag in time order.
 
-    Topics of unknown types are skipped and counted in ``report``; a message that cannot be decoded
-    is skipped, counted and logged, and reading goes on. A bag cut short ends at its last readable
-    message.
+    ``topics`` renames the bag's topics first (``topic_map``). Topics of unknown types are skipped
+    and counted in ``report``, and so, when every robot is read, are topics of no robot; a message
+    that cannot be decoded is skipped, counted and logged, and reading goes on. A bag cut short ends
+    at its last readable message.
     """
     wanted = None if robots is None else set(robots)
     report = report if report is not None else BagReport()
+    rename = topic_map(topics)
     with _open(path) as reader:
-        connections = [c for c in reader.connections if wanted is None or robot_of_topic(c.topic) in wanted]
+        named = {c.id: rename.get(c.topic, c.topic) for c in reader.connections}
+        connections = []
+        for c in reader.connections:
+            robot = robot_of_topic(named[c.id])
+            if robot and (wanted is None or robot in wanted):
+                connections.append(c)
+            elif not robot and wanted is None:
+                report.skipped[_bare_topic_reason(c.topic, c.msgtype)] += c.msgcount
+        if not connections:
+            return  # rosbags reads every connection when given none
         stream = reader.messages(connections=connections)
         # ROS 1 bags serialise differently: only rosbag2 (CDR) connections take the fast path.
         cdr = {c.id: type(c.ext).__name__ == "ConnectionExtRosbag2" for c in connections}
@@ -629,13 +705,12 @@ def read_bag(
                 log.warning("%s: stopped reading at a damaged record: %s", path, err)
                 report.skipped["damaged record"] += 1
                 return
+            topic = named[connection.id]
             try:
-                message = (
-                    fast_decode(connection.topic, connection.msgtype, raw) if cdr[connection.id] else None
-                )
+                message = fast_decode(topic, connection.msgtype, raw) if cdr[connection.id] else None
                 if message is None:
                     msg = reader.deserialize(raw, connection.msgtype)
-                    message = decode(connection.topic, connection.msgtype, msg)
+                    message = decode(topic, connection.msgtype, msg)
             except Exception as err:
                 log.warning("%s: cannot decode a message on %s: %s", path, connection.topic, err)
                 report.skipped[f"{connection.topic}: undecodable"] += 1

@@ -10,7 +10,7 @@ import multiprocessing
 import pickle
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from queue import Empty
@@ -21,7 +21,7 @@ import numpy as np
 from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
-from openlamp.io.ros import BagReport, bag_topics, read_bag, robot_of_topic
+from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
 from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
 from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.runtime.workers import WorkerVerifier
@@ -234,6 +234,7 @@ def _robot_process(
     start: float,
     registry: RobotRegistry,
     queue: Any,
+    topics: dict[str, str],
 ) -> None:
     """Replay some robots of a bag and send their outputs step by step, then the robots themselves."""
     batch: list[tuple[str, StepOutput]] = []
@@ -246,7 +247,7 @@ def _robot_process(
 
     try:
         nodes, report = replay_robots(
-            read_bag(path, robots, bag_report),
+            read_bag(path, robots, bag_report, topics),
             robots,
             config,
             step_s,
@@ -272,6 +273,7 @@ def replay_bag(
     base_listener: BaseListener | None = None,
     workers: int = 0,
     bag_report: BagReport | None = None,
+    topics: Mapping[str, str] | None = None,
 ) -> MissionReplay:
     """Replay a bag with the robots in ``processes`` worker processes and the base station here.
 
@@ -280,15 +282,16 @@ def replay_bag(
     the base station one step at a time, in robot-name order. So the base station sees what it sees
     in ``replay_mission`` over the same robots, and the same bag always gives the same graph; on
     two cores the robots and the base station run side by side. ``processes=0`` is
-    ``replay_mission`` in this process.
+    ``replay_mission`` in this process. ``topics`` renames the bag's topics (``io.ros.topic_map``).
     """
     path = str(path)
     bag_report = bag_report if bag_report is not None else BagReport()
-    names = sorted({robot_of_topic(t) for t in bag_topics(path)} - {""})
-    if processes <= 0 or len(names) < 1:
+    rename = topic_map(topics)
+    names = bag_robots(path, rename)
+    if processes <= 0:
         return replay_mission(
-            read_bag(path, names or None, bag_report),
-            names or None,
+            read_bag(path, None, bag_report, rename),
+            names,
             config,
             base_config,
             step_s,
@@ -297,9 +300,11 @@ def replay_bag(
             base_listener,
             workers,
         )
-    first = next(iter(read_bag(path, names)), None)
+    first = next(iter(read_bag(path, names, None, rename)), None)
     if first is None:
         raise DataError(f"{path}: no message of any robot could be read")
+    # The processes read their robots' topics only: the topics of no robot are counted here, once.
+    bag_report.skipped.update(bare_topics(path, rename))
     registry = RobotRegistry()
     for name in names:  # every process must give a robot the prefix this one would
         registry.add_default(name)
@@ -309,7 +314,7 @@ def replay_bag(
     children = [
         context.Process(
             target=_robot_process,
-            args=(path, group, config, step_s, first.stamp, registry, queue),
+            args=(path, group, config, step_s, first.stamp, registry, queue, rename),
             daemon=True,
         )
         for group, queue in zip(groups, queues, strict=True)

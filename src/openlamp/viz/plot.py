@@ -79,7 +79,7 @@ def plot_top_view(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     if title:
         ax.set_title(title)
     return _save(fig, path)
@@ -178,6 +178,12 @@ def _pyplot() -> Any:
     return plt
 
 
+def _legend(ax: Any, **options: Any) -> None:
+    """Draw the axes' legend, unless nothing in them has a label (an empty run: matplotlib warns)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**options)
+
+
 def _save(fig: Any, path: str | Path) -> Path:
     """Save a figure as PNG, creating its folder, and free it."""
     out = Path(path)
@@ -267,7 +273,7 @@ def plot_run_map(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.25)
-    ax.legend(loc="best", fontsize=8, markerscale=1.5)
+    _legend(ax, loc="best", fontsize=8, markerscale=1.5)
     if title:
         ax.set_title(title)
     return _save(fig, path)
