@@ -368,3 +368,28 @@ def test_a_bag_of_its_own_topic_names_runs_through_the_settings_topics(
     for name in ("alpha", "bravo"):
         assert fused["robots"][name]["nodes"] == default["robots"][name]["nodes"]
         assert fused["robots"][name]["ate_m"] == pytest.approx(default["robots"][name]["ate_m"], abs=1e-6)
+
+
+def test_the_real_turtlebot_bag_runs_through_a_topic_map_and_says_what_it_lacks(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    bag = shared_data / "trajectories" / "bags" / "nav2_turtlebot.mcap"
+    if not bag.is_file():
+        pytest.skip(f"{bag} is absent")
+    out = tmp_path / "tb"
+    bare = runner.invoke(app, ["run", str(bag), "-o", str(out), "--robots-only"], env={"COLUMNS": "200"})
+    assert bare.exit_code == 1 and "no topic belongs to a robot" in bare.output and not out.exists()
+    settings_file = tmp_path / "tb.yaml"
+    settings_file.write_text("topics:\n  /odom: /turtlebot/odometry/wheel\n")
+    args = ["run", str(bag), "-o", str(out), "--robots-only", "--settings", str(settings_file)]
+    result = runner.invoke(app, args, env={"COLUMNS": "250"})
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    summary = json.loads((out / "robots" / "turtlebot" / "summary.json").read_text())
+    # Its wheel odometry carries all-zero covariances: every message gets the motion model's, and
+    # the run says so. It has no lidar, so no node: the run says that too.
+    assert summary["odometry_covariance_modelled"] == {"wheel": 2639}
+    assert "odometry: 2,639 wheel messages of turtlebot carry no covariance" in text
+    assert summary["nodes"] == 0 and "warning: turtlebot made no node" in text
+    assert 30.0 < summary["distance_m"] < 40.0
+    assert "/amcl_pose: no robot" in text and "/tf: type tf2_msgs/msg/TFMessage not used" in text

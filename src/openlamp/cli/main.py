@@ -717,8 +717,14 @@ def _run_full(
 
 
 def _print_input_warnings(robots: dict[str, Any], skipped: dict[str, int]) -> None:
-    """Say which robots made no node, and what of the bag was skipped (a user's own bag, mostly)."""
+    """Say which robots made no node or had odometry without covariance, and what of the bag was
+    skipped (a user's own bag, mostly)."""
     for name, entry in robots.items():
+        for source, count in entry.get("odometry_covariance_modelled", {}).items():
+            console.print(
+                f"odometry: {count:,} {source} messages of {escape(name)} carry no covariance; their sigmas "
+                "are the fusion's motion model's (settings: robot.fusion.motion_noise)"
+            )
         if entry.get("nodes") == 0:
             console.print(
                 f"[yellow]warning:[/] {escape(name)} made no node: a node needs a keyed scan, and no point "

@@ -37,6 +37,49 @@ from openlamp.errors import DataError
 GRAVITY_M_S2 = 9.80665
 
 
+class MotionNoise(BaseModel):
+    """An odometry source's increment covariance from its own motion, for messages that carry none.
+
+    Many drivers publish ``nav_msgs/Odometry`` with an all-zero covariance (nav2's turtlebot does);
+    taken at its word, such a source would be trusted to a floor of millimetres. The model treats
+    the error as a random walk in the distance driven and the angle turned: an increment's variance
+    is ``floor**2 + sigma**2 * metres`` (and ``... + sigma**2 * radians`` for the turn), so the
+    sigmas below are those after one metre or one radian, over D metres they are sqrt(D) times
+    that, and they do not depend on the message rate (but for the small floor per message).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    translation_sigma_m: float = Field(0.05, gt=0.0)
+    """Translation sigma on each axis after one metre of travel."""
+    rotation_sigma_rad_per_m: float = Field(0.005, ge=0.0)
+    """Rotation sigma on each axis after one metre of travel."""
+    rotation_sigma_rad_per_rad: float = Field(0.05, ge=0.0)
+    """Rotation sigma on each axis after turning one radian."""
+    floor_m: float = Field(0.001, gt=0.0)
+    floor_rad: float = Field(0.0002, gt=0.0)
+    always: bool = False
+    """Use the model for every message of the source, not only for those whose covariance is zero."""
+
+    def covariance(self, T_previous_current: FloatArray) -> FloatArray:
+        """The 6x6 covariance (GTSAM order: rotation, translation) of one increment."""
+        moved = float(np.linalg.norm(T_previous_current[:3, 3]))
+        turned = float(lie.rotation_angle(T_previous_current[None])[0])
+        translation = self.floor_m**2 + self.translation_sigma_m**2 * moved
+        rotation = self.floor_rad**2 + self.rotation_sigma_rad_per_m**2 * moved
+        rotation += self.rotation_sigma_rad_per_rad**2 * turned
+        return np.diag(np.r_[np.full(3, rotation), np.full(3, translation)])
+
+
+def _default_motion_noise() -> dict[str, MotionNoise]:
+    """Per source, what a covariance-less message of it is given: wheels drift fastest."""
+    return {
+        "lidar": MotionNoise(translation_sigma_m=0.02, rotation_sigma_rad_per_m=0.002),
+        "visual": MotionNoise(translation_sigma_m=0.03, rotation_sigma_rad_per_m=0.003),
+        "wheel": MotionNoise(translation_sigma_m=0.05, rotation_sigma_rad_per_m=0.01),
+    }
+
+
 class FusionConfig(BaseModel):
     """Settings of the odometry fusion (seconds, metres, radians unless named otherwise)."""
 
@@ -64,6 +107,8 @@ class FusionConfig(BaseModel):
     stationary_sigma_m: float = Field(0.001, gt=0.0)
     min_sigma_m: float = Field(0.002, gt=0.0)
     min_sigma_rad: float = Field(0.0005, gt=0.0)
+    motion_noise: dict[str, MotionNoise] = Field(default_factory=_default_motion_noise)
+    """Per source, the covariance model of messages that carry none (or of all, with ``always``)."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +153,8 @@ class OdometryFusion:
         self._degenerate_stamps: list[float] = []
         self._degenerate: list[FloatArray] = []  # weak unit directions (k, 3) from each stamp on
         self.rejected: dict[str, int] = {}
+        self.modelled: dict[str, int] = {}
+        """Per source, the messages whose covariance came from ``FusionConfig.motion_noise``."""
         self.failing_ticks: dict[str, int] = dict.fromkeys(sources, 0)
         self.ticks = 0
         cfg = self.config
@@ -137,6 +184,12 @@ class OdometryFusion:
         if history.stamps and message.stamp <= history.stamps[-1]:
             self._reject(f"{message.source}: stamp not after the previous one")
             return False
+        model = self.config.motion_noise.get(message.source)
+        if model is not None and (model.always or not cov.any()):
+            # The first message's increment is from nothing: the model's floor.
+            previous = history.poses[-1] if history.poses else T
+            cov = model.covariance(lie.inverse(previous[None])[0] @ T)
+            self.modelled[message.source] = self.modelled.get(message.source, 0) + 1
         history.stamps.append(float(message.stamp))
         history.poses.append(T)
         history.covariances.append(cov)
