@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import Robot
@@ -13,6 +15,7 @@ from openlamp.core.messages import (
     ArtifactDetection,
     FiducialObservation,
     Odometry,
+    PointCloud,
     SensorMessage,
     TotalStationFix,
     UwbDrop,
@@ -20,7 +23,7 @@ from openlamp.core.messages import (
 )
 from openlamp.eval.metrics import ate
 from openlamp.io.mission import write_mission
-from openlamp.io.ros import read_bag
+from openlamp.io.ros import BagWriter, read_bag
 from openlamp.io.trajectory import Trajectory
 from openlamp.lamp.robot import RobotConfig, RobotLamp
 from openlamp.loop_closure.search import SearchConfig
@@ -200,3 +203,57 @@ def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
         ]
         assert not wait, (record, wait[:3])
     assert len(radius) < len([r for r in strict.loop_closures if r.proposed_by == "radius"])
+
+
+MOUNT = (0.35, -0.12, 0.45, 2.0, -3.0, 90.0)
+"""A lidar mounted 35 cm ahead, 45 cm up and turned a quarter turn (a slight roll and pitch too)."""
+
+
+@pytest.fixture(scope="module")
+def mounted_bag(bag: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The mission's bag with every sweep in the frame of a lidar at ``MOUNT`` (as a real robot's)."""
+    T = RobotConfig(lidar_mount=MOUNT).T_base_lidar()
+    R, t = T[:3, :3], T[:3, 3]
+    out = tmp_path_factory.mktemp("mounted") / "bag"
+    with BagWriter(out) as writer:
+        for message in read_bag(bag):
+            if isinstance(message, PointCloud):
+                lidar = (np.asarray(message.points, dtype=np.float64) - t) @ R  # R.T @ (p - t), row-wise
+                message = dataclasses.replace(message, points=lidar.astype(np.float32))
+            writer.write(message)
+    return out
+
+
+def test_a_mounted_lidar_gives_the_same_robot_once_its_mount_is_set(
+    replayed: RobotLamp, mounted_bag: Path, mission: Mission
+) -> None:
+    nodes, _ = replay_robots(read_bag(mounted_bag), config=RobotConfig(lidar_mount=MOUNT))
+    mounted = nodes["alpha"]
+    assert mounted.node_keys() == replayed.node_keys()
+    # The keyed scans are in the base frame again (to float32 rounding and the voxel grid's choices)
+    # and the trajectory is the same to the centimetre.
+    for key in replayed.node_keys()[:: max(1, len(replayed.node_keys()) // 10)]:
+        want, got = replayed.scans.points(key), mounted.scans.points(key)
+        distance, _ = cKDTree(want).query(got)
+        assert np.median(distance) < 0.01, key
+    _, want = replayed.node_trajectory()
+    _, got = mounted.node_trajectory()
+    assert np.max(np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=1)) < 0.05
+    # Without the mount the scans stay turned a quarter turn from the base: the map and the
+    # registrations would be in the wrong frame.
+    nodes, _ = replay_robots(read_bag(mounted_bag))
+    unmounted = nodes["alpha"]
+    key = unmounted.node_keys()[len(unmounted.node_keys()) // 2]
+    distance, _ = cKDTree(replayed.scans.points(key)).query(unmounted.scans.points(key))
+    assert np.median(distance) > 0.2
+
+
+def test_the_lidar_mount_is_a_rigid_transform_of_finite_numbers() -> None:
+    T = RobotConfig(lidar_mount=(1.0, 2.0, 3.0, 0.0, 0.0, 90.0)).T_base_lidar()
+    np.testing.assert_allclose(T[:3, 3], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(T[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)  # yaw: x to y
+    pitch = RobotConfig(lidar_mount=(0, 0, 0, 0, 90, 0)).T_base_lidar()
+    np.testing.assert_allclose(pitch[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 0.0, -1.0], atol=1e-12)
+    np.testing.assert_array_equal(RobotConfig().T_base_lidar(), np.eye(4))
+    with pytest.raises(ValueError, match="lidar_mount"):
+        RobotConfig(lidar_mount=(0, 0, float("nan"), 0, 0, 0))

@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from openlamp.backend.pcm import KeptPcm
 from openlamp.backend.robust import RobustConfig, held_verdicts, robust_optimize
@@ -132,6 +133,12 @@ class RobotConfig(BaseModel):
     """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
     prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
     """Where the total station's prism sits in the base frame."""
+    lidar_mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    """The lidar's pose in the base frame (``T_base_lidar``, a URDF joint's origin): x, y, z in
+    metres, then roll, pitch, yaw in degrees (about the base's fixed x, y and z axes, in that
+    order). Each sweep is moved into the base frame before it is deskewed, so keyed scans,
+    registrations and the map are in the frame the odometry tracks; the range crop of
+    ``scan_filter`` then counts from the base's origin."""
     total_station_sigma_m: float = Field(0.01, gt=0.0)
     degeneracy: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
     """A translation direction whose share of the keyed scan's normals is below this is degenerate."""
@@ -145,6 +152,22 @@ class RobotConfig(BaseModel):
     search: SearchConfig = SearchConfig()
     gicp: GicpConfig = GicpConfig()
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+
+    @field_validator("lidar_mount")
+    @classmethod
+    def _finite_mount(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError(f"lidar_mount must be six finite numbers, got {value}")
+        return value
+
+    def T_base_lidar(self) -> FloatArray:
+        """The lidar's pose in the base frame as a 4x4 matrix (``lidar_mount``)."""
+        from scipy.spatial.transform import Rotation
+
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", self.lidar_mount[3:], degrees=True).as_matrix()
+        T[:3, 3] = self.lidar_mount[:3]
+        return T
 
     @property
     def rotation_sigma_scale(self) -> float:
@@ -208,6 +231,8 @@ class RobotLamp:
         self._nodes: list[_Node] = []
         self._node_stamps: list[float] = []
         self.scans = ScanStore(self.config.gicp, self.config.prepared_cache)
+        mount = self.config.T_base_lidar()
+        self._T_base_lidar = None if np.array_equal(mount, np.eye(4)) else mount
         self._since_node_cov = np.zeros((6, 6))
         self._since_node_T = np.eye(4)
         self._travelled = 0.0
@@ -354,6 +379,9 @@ class RobotLamp:
             if moved < cfg.scan_tolerance * cfg.node_spacing_m and turned < cfg.node_rotation_deg:
                 return
         try:
+            if self._T_base_lidar is not None:  # into the base frame, which the odometry tracks
+                R, t = self._T_base_lidar[:3, :3], self._T_base_lidar[:3, 3]
+                cloud = replace(cloud, points=np.asarray(cloud.points, dtype=np.float64) @ R.T + t)
             start = T_odom
             inverse_start = lie.inverse(start[None])[0]
 
