@@ -14,6 +14,7 @@ from openlamp.core.keys import Robot
 from openlamp.core.messages import (
     ArtifactDetection,
     FiducialObservation,
+    Imu,
     Odometry,
     PointCloud,
     SensorMessage,
@@ -257,3 +258,31 @@ def test_the_lidar_mount_is_a_rigid_transform_of_finite_numbers() -> None:
     np.testing.assert_array_equal(RobotConfig().T_base_lidar(), np.eye(4))
     with pytest.raises(ValueError, match="lidar_mount"):
         RobotConfig(lidar_mount=(0, 0, float("nan"), 0, 0, 0))
+
+
+IMU_MOUNT = (180.0, 0.0, 30.0)
+"""An IMU mounted upside down and turned 30 deg."""
+
+
+def test_an_imu_mounted_upside_down_gives_the_same_robot_once_its_mount_is_set(
+    replayed: RobotLamp, bag: Path, tmp_path: Path
+) -> None:
+    R = RobotConfig(imu_mount=IMU_MOUNT).R_base_imu()
+    upside_down = tmp_path / "bag"
+    with BagWriter(upside_down) as writer:
+        for message in read_bag(bag):
+            if isinstance(message, Imu):  # the readings in the IMU's frame: R.T @ v, row-wise
+                message = dataclasses.replace(message, gyro=message.gyro @ R, accel=message.accel @ R)
+            writer.write(message)
+    nodes, _ = replay_robots(read_bag(upside_down), config=RobotConfig(imu_mount=IMU_MOUNT))
+    mounted = nodes["alpha"]
+    _, want = replayed.node_trajectory()
+    _, got = mounted.node_trajectory()
+    assert mounted.node_keys() == replayed.node_keys()
+    assert np.max(np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=1)) < 1e-3  # rounding only
+    assert mounted.fusion.failing_ticks == replayed.fusion.failing_ticks
+    # Unmounted, the gyro turns the wrong way and gravity points up: the fusion flags the healthy
+    # sources in every turn, and the robot's graph is another one.
+    nodes, _ = replay_robots(read_bag(upside_down))
+    wrong = nodes["alpha"]
+    assert sum(wrong.fusion.failing_ticks.values()) > 2 * sum(replayed.fusion.failing_ticks.values())

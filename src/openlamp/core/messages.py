@@ -34,7 +34,8 @@ class Odometry:
 
 @dataclass(frozen=True, eq=False)
 class Imu:
-    """One IMU reading in the base frame: angular rate (rad/s) and specific force (m/s^2)."""
+    """One IMU reading: angular rate (rad/s) and specific force (m/s^2), in the base frame (or in the
+    IMU's, which ``RobotConfig.imu_mount`` turns into the base frame)."""
 
     robot: str
     stamp: float

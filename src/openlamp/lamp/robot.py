@@ -153,26 +153,41 @@ class RobotConfig(BaseModel):
     gicp: GicpConfig = GicpConfig()
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
 
-    @field_validator("lidar_mount")
+    imu_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees, as in
+    ``lidar_mount``. Each reading's angular rate and specific force are turned into the base frame
+    (its position does not matter to the gyro, and the robot uses the accelerometer only standing
+    still)."""
+
+    @field_validator("lidar_mount", "imu_mount")
     @classmethod
     def _finite_mount(cls, value: tuple[float, ...]) -> tuple[float, ...]:
         if not all(math.isfinite(v) for v in value):
-            raise ValueError(f"lidar_mount must be six finite numbers, got {value}")
+            raise ValueError(f"a sensor mount must be finite numbers, got {value}")
         return value
 
     def T_base_lidar(self) -> FloatArray:
         """The lidar's pose in the base frame as a 4x4 matrix (``lidar_mount``)."""
-        from scipy.spatial.transform import Rotation
-
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("xyz", self.lidar_mount[3:], degrees=True).as_matrix()
+        T[:3, :3] = _rotation(self.lidar_mount[3:])
         T[:3, 3] = self.lidar_mount[:3]
         return T
+
+    def R_base_imu(self) -> FloatArray:
+        """The IMU's orientation in the base frame as a 3x3 matrix (``imu_mount``)."""
+        return _rotation(self.imu_mount)
 
     @property
     def rotation_sigma_scale(self) -> float:
         """The factor the rotation sigmas are multiplied by (``odometry_rotation_sigma_scale``)."""
         return self.odometry_rotation_sigma_scale or self.odometry_sigma_scale
+
+
+def _rotation(rpy_deg: tuple[float, ...]) -> FloatArray:
+    """Roll, pitch, yaw in degrees about fixed x, y, z axes (a URDF origin's rpy) as a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix(), dtype=float)
 
 
 @dataclass
@@ -233,6 +248,8 @@ class RobotLamp:
         self.scans = ScanStore(self.config.gicp, self.config.prepared_cache)
         mount = self.config.T_base_lidar()
         self._T_base_lidar = None if np.array_equal(mount, np.eye(4)) else mount
+        imu = self.config.R_base_imu()
+        self._R_base_imu = None if np.array_equal(imu, np.eye(3)) else imu
         self._since_node_cov = np.zeros((6, 6))
         self._since_node_T = np.eye(4)
         self._travelled = 0.0
@@ -283,6 +300,10 @@ class RobotLamp:
                 self.counters.rejected[f"{kind}: rejected by the fusion"] += 1
             return
         if isinstance(message, Imu):
+            if self._R_base_imu is not None:  # into the base frame
+                R = self._R_base_imu
+                gyro, accel = R @ np.asarray(message.gyro), R @ np.asarray(message.accel)
+                message = replace(message, gyro=gyro, accel=accel)
             if not self.fusion.add_imu(message):
                 self.counters.rejected[f"{kind}: rejected by the fusion"] += 1
             return
