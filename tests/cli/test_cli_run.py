@@ -379,8 +379,13 @@ def test_the_real_turtlebot_bag_runs_through_a_topic_map_and_says_what_it_lacks(
     out = tmp_path / "tb"
     bare = runner.invoke(app, ["run", str(bag), "-o", str(out), "--robots-only"], env={"COLUMNS": "200"})
     assert bare.exit_code == 1 and "no topic belongs to a robot" in bare.output and not out.exists()
+    # lamp settings proposes the map from the bag's topics: its /odom as the robot's wheel odometry
     settings_file = tmp_path / "tb.yaml"
-    settings_file.write_text("topics:\n  /odom: /turtlebot/odometry/wheel\n")
+    propose = ["settings", "--bag", str(bag), "--robot", "turtlebot", "-o", str(settings_file)]
+    proposed = runner.invoke(app, propose)
+    assert proposed.exit_code == 0, proposed.output
+    assert read_settings(settings_file).topics == {"/odom": "/turtlebot/odometry/wheel"}
+    assert "# note: no point cloud: the robot will make no node" in settings_file.read_text()
     args = ["run", str(bag), "-o", str(out), "--robots-only", "--settings", str(settings_file)]
     result = runner.invoke(app, args, env={"COLUMNS": "250"})
     assert result.exit_code == 0, result.output

@@ -43,6 +43,7 @@ from openlamp.io.ros import (
     topic_map,
     typestore,
 )
+from openlamp.io.settings import suggest_topics
 
 EPOCH = 1_700_000_000.0
 POSE_FIELDS = {"T_odom_base", "T_world_base"}
@@ -672,3 +673,26 @@ def test_topic_map_adds_the_slashes_and_refuses_what_it_cannot_read() -> None:
 def test_robots_that_own_no_topic_of_the_bag_read_nothing(bag: Path) -> None:
     # rosbags reads every connection when given none: asking for no known robot must not do that
     assert list(read_bag(bag, robots=["zulu"])) == []
+
+
+def test_the_proposed_topics_map_of_a_drivers_bag_reads_it_as_the_mission_bag(
+    bag: Path, messages: list[SensorMessage], tmp_path: Path, renamed_copy: Any, own_topic_names: Any
+) -> None:
+    own = own_topic_names("alpha")
+    copy = renamed_copy(bag, tmp_path / "own", own)
+    topics, notes = suggest_topics(copy, "alpha")
+    # Its clouds, IMU and three odometries by type and name (lio: lidar, vins: visual, odom: wheel);
+    # bravo's topics already follow /<robot>/<kind> and are left alone, as are alpha's gate pose,
+    # prism fix and openlamp's own message kinds.
+    kinds = ("points", "imu", "odometry/lidar", "odometry/visual", "odometry/wheel")
+    assert topics == {own[f"/alpha/{kind}"]: f"/alpha/{kind}" for kind in kinds}
+    assert notes == ["already named /<robot>/<kind>, and left as they are: bravo"]
+    back = [m for m in read_bag(copy, topics=topics) if m.robot == "alpha"]
+    want = [m for m in messages if m.robot == "alpha" and isinstance(m, PointCloud | Imu | Odometry)]
+    assert len(back) == len(want)
+    for got, expected in zip(back, want, strict=True):
+        assert_same(got, expected)
+    # A mission bag needs no map; a bad robot name is refused.
+    assert suggest_topics(bag) == ({}, ["already named /<robot>/<kind>, and left as they are: alpha, bravo"])
+    with pytest.raises(ConfigError, match="identifier"):
+        suggest_topics(copy, "my-robot")

@@ -1003,16 +1003,33 @@ def settings_command(
     output: Annotated[
         Path | None, typer.Option("--output", "-o", help="Write them to this file instead of printing.")
     ] = None,
+    bag: Annotated[
+        Path | None,
+        typer.Option(
+            "--bag",
+            help="Propose the topics map for this one-robot bag of your own (its point-cloud, IMU and "
+            "odometry topics, by type and name); check it before a run.",
+        ),
+    ] = None,
+    robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
     """Print every robot and base-station setting with its default, as a file for --settings."""
-    from openlamp.io.settings import RunSettings, settings_yaml, write_settings
+    from openlamp.io.files import write_text
+    from openlamp.io.settings import RunSettings, settings_yaml, suggest_topics
 
     chosen = demo_settings() if demo else RunSettings()
-    if output is None:
-        sys.stdout.write(settings_yaml(chosen))  # plain text: rich would wrap and colour the YAML
-        return
+    notes: list[str] = []
     try:
-        write_settings(chosen, output)
+        if bag is not None:
+            topics, notes = suggest_topics(bag, robot)
+            chosen = RunSettings(robot=chosen.robot, base=chosen.base, topics=topics)
+        text = settings_yaml(chosen, notes)
+        if output is None:
+            sys.stdout.write(text)  # plain text: rich would wrap and colour the YAML
+            return
+        write_text(output, text)
+    except OpenLampError as err:
+        raise _fail(err) from None
     except OSError as err:
         raise _fail(OpenLampError(f"cannot write {output}: {err.strerror}")) from None
 

@@ -11,6 +11,7 @@ is a ConfigError that names it (``settings.yaml: robot.node_spacing_m: ...``).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -75,14 +76,15 @@ def read_settings(source: str | Path, defaults: RunSettings | None = None) -> Ru
     return parse_settings(text, name, defaults)
 
 
-def settings_yaml(settings: RunSettings) -> str:
-    """Every setting written out as YAML, with a header that says how to use the file."""
+def settings_yaml(settings: RunSettings, notes: Iterable[str] = ()) -> str:
+    """Every setting written out as YAML, with a header that says how to use the file (and ``notes``)."""
     header = (
         "# openlamp run settings: `lamp run MISSION -o OUT --settings settings.yaml` runs with them.\n"
         "# Keep only what you change; a missing key keeps its default. topics maps a bag's own topics\n"
         "# to the names openlamp reads, /<robot>/<kind>: {/velodyne_points: /husky/points, /imu/data:\n"
         "# /husky/imu, /odom: /husky/odometry/wheel} (kinds: points, imu, odometry/lidar|visual|wheel).\n"
     )
+    header += "".join(f"# note: {note}\n" for note in notes)
     return header + str(yaml.safe_dump(settings.model_dump(mode="json"), sort_keys=False))
 
 
@@ -98,3 +100,61 @@ def _merged(defaults: dict[str, Any], changes: dict[Any, Any]) -> dict[Any, Any]
         inner = out.get(key)
         out[key] = _merged(inner, value) if isinstance(inner, dict) and isinstance(value, dict) else value
     return out
+
+
+# Words in a driver's odometry topic that say which source it is (checked in this order).
+_SOURCE_WORDS = (
+    ("visual", ("visual", "vio", "vins", "orb", "camera", "stereo", "t265", "zed")),
+    ("lidar", ("lidar", "laser", "lio", "loam", "locus", "kiss", "icp", "fast_lio", "point_lio")),
+    ("wheel", ("wheel", "encoder", "odom")),
+)
+# The kinds a topic of each type is read as; odometry is named by ``_SOURCE_WORDS``. Poses with a
+# covariance and points are not proposed: in a robot's own bag they are seldom a gate calibration or
+# a total-station fix (amcl's pose, a clicked point).
+_KIND_OF_TYPE = {"sensor_msgs/msg/PointCloud2": "points", "sensor_msgs/msg/Imu": "imu"}
+
+
+def suggest_topics(path: str | Path, robot: str = "robot") -> tuple[dict[str, str], list[str]]:
+    """A ``topics`` map for a one-robot bag, from its topics' types and names, and notes on it.
+
+    Each point-cloud, IMU and odometry topic is proposed as ``/<robot>/<kind>``; where two topics
+    would be read as one kind, the one with more messages is, and a note names the other. The
+    proposal is a start: check it (``lamp settings --bag``) before a run.
+    """
+    from openlamp.io.ros import TOPICS, bag_topics, robot_of_topic
+
+    if not robot.isidentifier():
+        raise ConfigError(f"a robot name must be an identifier, got {robot!r}")
+    found = bag_topics(path)
+    # Robots whose topics already follow /<robot>/<kind> need no map (a mission bag's).
+    named = sorted(
+        {
+            robot_of_topic(t)
+            for t, (msgtype, _) in found.items()
+            if TOPICS.get(t.strip("/").partition("/")[2]) == msgtype
+        }
+    )
+    chosen: dict[str, tuple[str, int]] = {}  # kind -> (topic, messages)
+    notes: list[str] = []
+    if named:
+        notes.append(f"already named /<robot>/<kind>, and left as they are: {', '.join(named)}")
+    for topic, (msgtype, count) in sorted(found.items()):
+        if robot_of_topic(topic) in named:
+            continue
+        kind = _KIND_OF_TYPE.get(msgtype)
+        if msgtype == "nav_msgs/msg/Odometry":
+            name = topic.lower()
+            source = next((s for s, words in _SOURCE_WORDS if any(w in name for w in words)), "wheel")
+            kind = f"odometry/{source}"
+        if kind is None:
+            continue
+        if kind in chosen:
+            keep, drop = sorted([chosen[kind], (topic, count)], key=lambda c: -c[1])
+            notes.append(f"{drop[0]} ({drop[1]} messages) is also {kind}: {keep[0]} ({keep[1]}) is read")
+            chosen[kind] = keep
+        else:
+            chosen[kind] = (topic, count)
+    topics = {topic: f"/{robot}/{kind}" for kind, (topic, _) in sorted(chosen.items())}
+    if "points" not in chosen and (chosen or not named):
+        notes.append("no point cloud: the robot will make no node (a node needs a keyed scan)")
+    return topics, notes
