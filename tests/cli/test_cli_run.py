@@ -303,7 +303,7 @@ def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp
     settings_file = tmp_path / "s.yaml"
     settings_file.write_text(
         "robot:\n  odometry_sigma_scale: 2\n  max_translation_sigma_m: 0.7\n"
-        "base:\n  gicp:\n    ambiguity_shift_m: 1.5\n"
+        "base:\n  gicp:\n    ambiguity_shift_m: 1.5\ntopics:\n  /odom: /husky/odometry/wheel\n"
     )
     from_file = _run_settings(settings_file, RunSettings(), None, None, None, None)
     assert from_file == parse_settings(settings_file.read_text())
@@ -311,6 +311,7 @@ def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp
     assert over.robot.odometry_sigma_scale == 3.0 and over.robot.odometry_rotation_sigma_scale == 0.5
     assert over.robot.max_translation_sigma_m == 0.4
     assert over.base.gicp.ambiguity_shift_m is None  # 0: no second opinion, whatever the file says
+    assert over.topics == {"/odom": "/husky/odometry/wheel"}  # the rest of the file stays
     assert _run_settings(None, RunSettings(), None, None, None, 2.5).base.gicp.ambiguity_shift_m == 2.5
     # without a file, the defaults given (lamp demo's) are the start
     assert _run_settings(None, demo_settings(), None, None, None, None) == demo_settings()

@@ -66,8 +66,8 @@ _SECOND_OPINION_HELP = (
 )
 
 _SETTINGS_HELP = (
-    "A settings file (YAML: robot and base sections, only what it changes; `lamp settings` prints "
-    "them all). The options above override it. The run writes the settings it used to "
+    "A settings file (YAML: robot, base and topics sections, only what it changes; `lamp settings` "
+    "prints them all). The options above override it. The run writes the settings it used to "
     "OUTPUT/settings.yaml."
 )
 
@@ -667,7 +667,7 @@ def _run_settings(
     if second_opinion is None:
         return settings
     base = settings.base.with_second_opinion(second_opinion if second_opinion > 0 else None)
-    return RunSettings(robot=settings.robot, base=base)
+    return RunSettings(robot=settings.robot, base=base, topics=settings.topics)
 
 
 def _run_full(
@@ -1014,8 +1014,7 @@ def settings_command(
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
     """Print every robot and base-station setting with its default, as a file for --settings."""
-    from openlamp.io.files import write_text
-    from openlamp.io.settings import RunSettings, settings_yaml, suggest_topics
+    from openlamp.io.settings import RunSettings, settings_yaml, suggest_topics, write_settings
 
     chosen = demo_settings() if demo else RunSettings()
     notes: list[str] = []
@@ -1023,11 +1022,10 @@ def settings_command(
         if bag is not None:
             topics, notes = suggest_topics(bag, robot)
             chosen = RunSettings(robot=chosen.robot, base=chosen.base, topics=topics)
-        text = settings_yaml(chosen, notes)
         if output is None:
-            sys.stdout.write(text)  # plain text: rich would wrap and colour the YAML
+            sys.stdout.write(settings_yaml(chosen, notes))  # plain text: rich would wrap and colour it
             return
-        write_text(output, text)
+        write_settings(chosen, output, notes)
     except OpenLampError as err:
         raise _fail(err) from None
     except OSError as err:

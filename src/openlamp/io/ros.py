@@ -353,7 +353,7 @@ def topic_map(topics: Mapping[str, str] | None) -> dict[str, str]:
                 f"topic {source} is mapped to {target}: it must be /<robot>/<kind>, the robot an identifier"
             )
         out[source] = target
-    repeated = sorted({t for t in out.values() if list(out.values()).count(t) > 1})
+    repeated = sorted(t for t, n in Counter(out.values()).items() if n > 1)
     if repeated:
         raise ConfigError(f"more than one topic is mapped to {', '.join(repeated)}")
     return out

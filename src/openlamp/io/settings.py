@@ -88,9 +88,9 @@ def settings_yaml(settings: RunSettings, notes: Iterable[str] = ()) -> str:
     return header + str(yaml.safe_dump(settings.model_dump(mode="json"), sort_keys=False))
 
 
-def write_settings(settings: RunSettings, target: str | Path) -> None:
-    """Write ``settings_yaml(settings)`` to a file (its folder created)."""
-    write_text(target, settings_yaml(settings))
+def write_settings(settings: RunSettings, target: str | Path, notes: Iterable[str] = ()) -> None:
+    """Write ``settings_yaml(settings, notes)`` to a file (its folder created)."""
+    write_text(target, settings_yaml(settings, notes))
 
 
 def _merged(defaults: dict[str, Any], changes: dict[Any, Any]) -> dict[Any, Any]:
