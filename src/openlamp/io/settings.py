@@ -102,11 +102,11 @@ def _merged(defaults: dict[str, Any], changes: dict[Any, Any]) -> dict[Any, Any]
     return out
 
 
-# Words in a driver's odometry topic that say which source it is (checked in this order).
+# Words in a driver's odometry topic that say which source it is (checked in this order); any other
+# odometry (``/odom``, ``/wheel_odom``, ``/encoder``) is taken for the wheels'.
 _SOURCE_WORDS = (
     ("visual", ("visual", "vio", "vins", "orb", "camera", "stereo", "t265", "zed")),
-    ("lidar", ("lidar", "laser", "lio", "loam", "locus", "kiss", "icp", "fast_lio", "point_lio")),
-    ("wheel", ("wheel", "encoder", "odom")),
+    ("lidar", ("lidar", "laser", "lio", "loam", "locus", "kiss", "icp")),
 )
 # The kinds a topic of each type is read as; odometry is named by ``_SOURCE_WORDS``. Poses with a
 # covariance and points are not proposed: in a robot's own bag they are seldom a gate calibration or
