@@ -19,8 +19,11 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-def _renamed_copy(source: Path, target: Path, names: dict[str, str]) -> Path:
-    """A copy of a bag, byte for byte in each message, with some topics under other names."""
+def _renamed_copy(
+    source: Path, target: Path, names: dict[str, str], extra: tuple[tuple[str, str, int, bytes], ...] = ()
+) -> Path:
+    """A copy of a bag, byte for byte in each message, with some topics under other names, and the
+    ``extra`` messages (topic, type, stamp in ns, CDR bytes) added."""
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -37,12 +40,17 @@ def _renamed_copy(source: Path, target: Path, names: dict[str, str]) -> Path:
         }
         for connection, stamp, raw in reader.messages():
             writer.write(out[connection.id], stamp, raw)
+        added: dict[str, object] = {}
+        for topic, msgtype, stamp, raw in extra:
+            if topic not in added:
+                added[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(added[topic], stamp, raw)
     return target
 
 
 @pytest.fixture(scope="session")
-def renamed_copy() -> Callable[[Path, Path, dict[str, str]], Path]:
-    """Copy a bag with some topics renamed: ``renamed_copy(source, target, {old: new})``."""
+def renamed_copy() -> Callable[..., Path]:
+    """Copy a bag with some topics renamed: ``renamed_copy(source, target, {old: new}[, extra])``."""
     return _renamed_copy
 
 

@@ -37,13 +37,17 @@ from openlamp.io.ros import (
     encode,
     fast_cdr,
     fast_decode,
+    frame_ids,
     quat_xyzw,
     read_bag,
     stamp_ns,
+    static_transforms,
     topic_map,
+    transform_between,
     typestore,
 )
-from openlamp.io.settings import suggest_topics
+from openlamp.io.settings import suggest_settings, suggest_topics
+from openlamp.lamp.robot import RobotConfig
 
 EPOCH = 1_700_000_000.0
 POSE_FIELDS = {"T_odom_base", "T_world_base"}
@@ -696,3 +700,59 @@ def test_the_proposed_topics_map_of_a_drivers_bag_reads_it_as_the_mission_bag(
     assert suggest_topics(bag) == ({}, ["already named /<robot>/<kind>, and left as they are: alpha, bravo"])
     with pytest.raises(ConfigError, match="identifier"):
         suggest_topics(copy, "my-robot")
+
+
+def test_the_real_turtlebot_static_tree_gives_where_its_lidar_and_imu_sit(shared_data: Path) -> None:
+    path = real_bags(shared_data) / "nav2_turtlebot.mcap"
+    tree = static_transforms(path)
+    assert len(tree) == 29 and tree["shell_link"][0] == "base_link"
+    # base_link to shell_link (9.42 cm up), then to the rplidar (4 cm back, 9.87 cm up, turned 90 deg)
+    lidar = transform_between(tree, "base_link", "rplidar_link")
+    assert lidar is not None
+    np.testing.assert_allclose(lidar[:3, 3], [-0.04, 0.0, 0.0942 + 0.098715], atol=1e-12)
+    np.testing.assert_allclose(lidar[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+    imu = transform_between(tree, "base_link", "imu_link")
+    assert imu is not None
+    np.testing.assert_allclose(imu, np.r_[np.c_[np.eye(3), [0.050613, 0.043673, 0.0844]], [[0, 0, 0, 1]]])
+    # a frame below another branch: the camera's IMU, four links down
+    camera_imu = transform_between(tree, "imu_link", "oakd_imu_frame")
+    assert camera_imu is not None and np.allclose(camera_imu[:3, :3] @ camera_imu[:3, :3].T, np.eye(3))
+    assert transform_between(tree, "base_link", "nowhere") is None
+    assert frame_ids(path, ["/odom", "/missing"]) == {"/odom": ("odom", "base_link")}
+
+
+def test_proposed_settings_take_the_lidar_mount_from_the_static_tree(
+    bag: Path, tmp_path: Path, renamed_copy: Any, own_topic_names: Any
+) -> None:
+    mount = (0.2, -0.1, 0.5, 0.0, 10.0, 90.0)
+    T = RobotConfig(lidar_mount=mount).T_base_lidar()
+    store = typestore()
+    types = store.types
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
+    transform = types["geometry_msgs/msg/TransformStamped"](
+        header=types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec=1_700_000_000, nanosec=0),
+            frame_id="alpha/base_link",
+        ),
+        child_frame_id="alpha/lidar",
+        transform=types["geometry_msgs/msg/Transform"](
+            translation=types["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+        ),
+    )
+    tf_type = "tf2_msgs/msg/TFMessage"
+    raw = bytes(store.serialize_cdr(types[tf_type](transforms=[transform]), tf_type))
+    own = own_topic_names("alpha")
+    extra = (("/tf_static", tf_type, stamp_ns(EPOCH), raw),)
+    with_tree = renamed_copy(bag, tmp_path / "tree", own, extra)
+    settings, notes = suggest_settings(with_tree, "alpha")
+    np.testing.assert_allclose(settings.robot.lidar_mount, mount, atol=1e-6)
+    assert settings.robot.imu_mount == (0.0, 0.0, 0.0)  # its IMU reads in the base frame already
+    assert "robot.lidar_mount from /tf_static: alpha/base_link to alpha/lidar" in notes
+    assert settings.topics == suggest_topics(with_tree, "alpha")[0]
+    # Without the tree the mount is left as it was, and a note says to set it.
+    settings, notes = suggest_settings(renamed_copy(bag, tmp_path / "bare", own), "alpha")
+    assert settings.robot.lidar_mount == RobotConfig().lidar_mount
+    missing = "no static transform from alpha/base_link to alpha/lidar (/velodyne_points): set robot."
+    missing += "lidar_mount"
+    assert missing in notes

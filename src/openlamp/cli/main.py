@@ -1008,20 +1008,20 @@ def settings_command(
         typer.Option(
             "--bag",
             help="Propose the topics map for this one-robot bag of your own (its point-cloud, IMU and "
-            "odometry topics, by type and name); check it before a run.",
+            "odometry topics, by type and name) and the lidar's and IMU's mounts (from its "
+            "/tf_static); check them before a run.",
         ),
     ] = None,
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
     """Print every robot and base-station setting with its default, as a file for --settings."""
-    from openlamp.io.settings import RunSettings, settings_yaml, suggest_topics, write_settings
+    from openlamp.io.settings import RunSettings, settings_yaml, suggest_settings, write_settings
 
     chosen = demo_settings() if demo else RunSettings()
     notes: list[str] = []
     try:
         if bag is not None:
-            topics, notes = suggest_topics(bag, robot)
-            chosen = RunSettings(robot=chosen.robot, base=chosen.base, topics=topics)
+            chosen, notes = suggest_settings(bag, robot, chosen)
         if output is None:
             sys.stdout.write(settings_yaml(chosen, notes))  # plain text: rich would wrap and colour it
             return

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.messages import (
     ODOMETRY_SOURCES,
@@ -189,15 +190,19 @@ def _pose_msg(store: Any, T: FloatArray) -> Any:
 
 
 def _pose_matrix(pose: Any) -> FloatArray:
+    return _matrix(pose.position, pose.orientation)
+
+
+def _matrix(position: Any, q: Any) -> FloatArray:
+    """The 4x4 of a ROS position (or translation) and quaternion; a zero quaternion is a DataError."""
     from scipy.spatial.transform import Rotation
 
-    q = pose.orientation
     quat = np.array([q.x, q.y, q.z, q.w], dtype=float)
     if not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
         raise DataError("a pose has a zero or non-finite quaternion")
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+    T[:3, 3] = [position.x, position.y, position.z]
     return T
 
 
@@ -377,6 +382,63 @@ def _bare_topic_reason(topic: str, msgtype: str) -> str:
     if msgtype in _USED_TYPES:
         return f"{topic}: no robot (map it to /<robot>/... in the settings' topics)"
     return f"{topic}: type {msgtype} not used"
+
+
+def static_transforms(path: str | Path) -> dict[str, tuple[str, FloatArray]]:
+    """A bag's static transform tree (``/tf_static``): each child frame's parent and ``T_parent_child``."""
+    out: dict[str, tuple[str, FloatArray]] = {}
+    with _open(path) as reader:
+        wanted = [
+            c
+            for c in reader.connections
+            if c.msgtype == "tf2_msgs/msg/TFMessage" and c.topic.rstrip("/").endswith("tf_static")
+        ]
+        if not wanted:
+            return out
+        for connection, _, raw in reader.messages(connections=wanted):
+            for transform in reader.deserialize(raw, connection.msgtype).transforms:
+                T = _matrix(transform.transform.translation, transform.transform.rotation)
+                if not np.all(np.isfinite(T)):
+                    raise DataError(f"{path}: a non-finite static transform to {transform.child_frame_id}")
+                out[transform.child_frame_id.lstrip("/")] = (transform.header.frame_id.lstrip("/"), T)
+    return out
+
+
+def transform_between(tree: Mapping[str, tuple[str, FloatArray]], base: str, frame: str) -> FloatArray | None:
+    """``T_base_frame`` through a transform tree (``static_transforms``), or None when not connected."""
+
+    def to_root(name: str) -> tuple[str, FloatArray]:
+        T = np.eye(4)
+        seen = {name}
+        while name in tree:
+            name, T_parent_child = tree[name][0], tree[name][1]
+            T = T_parent_child @ T
+            if name in seen:  # a cycle: a broken tree
+                break
+            seen.add(name)
+        return name, T
+
+    root_base, T_root_base = to_root(base.lstrip("/"))
+    root_frame, T_root_frame = to_root(frame.lstrip("/"))
+    if root_base != root_frame:
+        return None
+    return np.asarray(lie.inverse(T_root_base[None])[0] @ T_root_frame, dtype=float)
+
+
+def frame_ids(path: str | Path, topics: Iterable[str]) -> dict[str, tuple[str, str]]:
+    """The frame ids of the first message on each topic: (header.frame_id, child_frame_id or "")."""
+    out: dict[str, tuple[str, str]] = {}
+    wanted = set(topics)
+    with _open(path) as reader:
+        for connection in reader.connections:
+            if connection.topic not in wanted or connection.topic in out:
+                continue
+            for _, _, raw in reader.messages(connections=[connection]):
+                msg = reader.deserialize(raw, connection.msgtype)
+                header = msg.header.frame_id.lstrip("/") if hasattr(msg, "header") else ""
+                out[connection.topic] = (header, str(getattr(msg, "child_frame_id", "")).lstrip("/"))
+                break
+    return out
 
 
 def bag_robots(path: str | Path, topics: Mapping[str, str] | None = None) -> list[str]:

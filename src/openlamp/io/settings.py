@@ -158,3 +158,46 @@ def suggest_topics(path: str | Path, robot: str = "robot") -> tuple[dict[str, st
     if "points" not in chosen and (chosen or not named):
         notes.append("no point cloud: the robot will make no node (a node needs a keyed scan)")
     return topics, notes
+
+
+def suggest_settings(
+    path: str | Path, robot: str = "robot", defaults: RunSettings | None = None
+) -> tuple[RunSettings, list[str]]:
+    """Settings proposed for a one-robot bag, and notes on them: ``defaults`` with its topics map
+    (``suggest_topics``) and, from its ``/tf_static``, where its lidar and IMU sit on the base.
+
+    The base frame is the ``child_frame_id`` of its odometry; a sensor whose frame is the base
+    frame needs no mount, and one the static tree does not reach from it gets a note instead.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from openlamp.io.ros import frame_ids, static_transforms, transform_between
+
+    topics, notes = suggest_topics(path, robot)
+    chosen = defaults or RunSettings()
+    by_kind = {target.split("/", 2)[2]: source for source, target in topics.items()}
+    odometry = [by_kind[k] for k in ("odometry/wheel", "odometry/lidar", "odometry/visual") if k in by_kind]
+    mount_of = (("points", "lidar_mount"), ("imu", "imu_mount"))
+    sensors = {key: by_kind[kind] for kind, key in mount_of if kind in by_kind}
+    mounts: dict[str, tuple[float, ...]] = {}
+    if sensors:
+        frames = frame_ids(path, [*sensors.values(), *odometry])
+        base = next((frames[t][1] for t in odometry if t in frames and frames[t][1]), None)
+        tree = static_transforms(path) if base is not None else {}
+        for key, topic in sensors.items():
+            frame = frames.get(topic, ("", ""))[0]
+            if base is None:
+                notes.append(f"no odometry names the base frame (child_frame_id): set robot.{key} yourself")
+                continue
+            if not frame or frame == base:
+                continue  # already in the base frame
+            T = transform_between(tree, base, frame)
+            if T is None:
+                notes.append(f"no static transform from {base} to {frame} ({topic}): set robot.{key}")
+                continue
+            rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
+            value = [*T[:3, 3], *rpy] if key == "lidar_mount" else list(rpy)
+            mounts[key] = tuple(round(float(v), 6) for v in value)
+            notes.append(f"robot.{key} from /tf_static: {base} to {frame}")
+    changed = chosen.changed(robot=mounts)
+    return RunSettings(robot=changed.robot, base=changed.base, topics=topics), notes
