@@ -655,7 +655,7 @@ def _run_settings(
 
     An option left out (None) keeps the file's value; ``second_opinion`` 0 turns the second opinion off.
     """
-    from openlamp.io.settings import RunSettings, read_settings
+    from openlamp.io.settings import read_settings
 
     settings = read_settings(path, defaults) if path is not None else defaults
     robot = {
@@ -667,7 +667,7 @@ def _run_settings(
     if second_opinion is None:
         return settings
     base = settings.base.with_second_opinion(second_opinion if second_opinion > 0 else None)
-    return RunSettings(robot=settings.robot, base=base, topics=settings.topics)
+    return settings.model_copy(update={"base": base})  # every other field, topics too, kept
 
 
 def _run_full(

@@ -51,11 +51,19 @@ class RunSettings(BaseModel):
         except ConfigError as err:  # a ValueError, so that pydantic names the field
             raise ValueError(str(err)) from None
 
-    def changed(self, robot: dict[str, Any] | None = None, base: dict[str, Any] | None = None) -> RunSettings:
-        """These settings with some top-level keys of ``robot`` and ``base`` replaced (validated)."""
+    def changed(
+        self,
+        robot: dict[str, Any] | None = None,
+        base: dict[str, Any] | None = None,
+        topics: dict[str, str] | None = None,
+    ) -> RunSettings:
+        """These settings with some top-level keys of ``robot`` and ``base`` replaced, and ``topics``
+        when given (validated; every other field kept)."""
         data = self.model_dump(mode="json")
         data["robot"].update(robot or {})
         data["base"].update(base or {})
+        if topics is not None:
+            data["topics"] = topics
         return RunSettings.model_validate(data)
 
 
@@ -199,5 +207,4 @@ def suggest_settings(
             value = [*T[:3, 3], *rpy] if key == "lidar_mount" else list(rpy)
             mounts[key] = tuple(round(float(v), 6) for v in value)
             notes.append(f"robot.{key} from /tf_static: {base} to {frame}")
-    changed = chosen.changed(robot=mounts)
-    return RunSettings(robot=changed.robot, base=changed.base, topics=topics), notes
+    return chosen.changed(robot=mounts, topics=topics), notes
