@@ -73,7 +73,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-import openlamp.lamp.base as base_module
+import openlamp.nodes.base_station as base_module
 from common import console, table
 from openlamp.backend.robust import RobustConfig, RobustResult, robust_optimize
 from openlamp.backend.solvers import SolverConfig
@@ -82,11 +82,11 @@ from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
 from openlamp.core.keys import Robot, key_prefix
 from openlamp.core.messages import GraphUpdate
 from openlamp.core.noise import information_from_covariance, isotropic_covariance, pose_covariance
-from openlamp.lamp.base import BaseConfig, BaseStationLamp
 from openlamp.loop_closure.search import CandidateSearch, SearchConfig
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import GicpConfig, PreparedScan, prepare_scan
 from openlamp.mapping.voxel_map import MapUpdate, VoxelMap, VoxelMapConfig, render_full
+from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
 
 CLOCK = time.process_time
 Out = TypeVar("Out")

@@ -83,8 +83,8 @@ def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any
     count for the reclosing matrix (``SearchConfig.degenerate_settles``). ``defaults`` gives values
     for options that are not in ``argv``.
     """
-    from openlamp.lamp.robot import RobotConfig
     from openlamp.loop_closure.search import SearchConfig
+    from openlamp.nodes.robot import RobotConfig
 
     given = dict(defaults or {})
     for name in VALUED_ROBOT_OPTIONS:
@@ -110,7 +110,7 @@ def base_config(argv: list[str], base: Any = None) -> Any:
     shifted M metres both ways and refuses it when a second fit passes too
     (``GicpConfig.ambiguity_shift_m``); ``--second-opinion none`` turns that off.
     """
-    from openlamp.lamp.base import BaseConfig
+    from openlamp.nodes.base_station import BaseConfig
 
     base = base if base is not None else BaseConfig()
     if "--second-opinion" not in argv:

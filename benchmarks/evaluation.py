@@ -2,7 +2,7 @@
 
 Three parts (thesis chapter 4):
 
-1. Uniform drift (the 4.5.1/4.5.2 analogues). The corridor-slip rectangle of ``openlamp.sim.slip``
+1. Uniform drift (the 4.5.1/4.5.2 analogues). The corridor-slip rectangle of ``openlamp.eval.corridor_slip``
    without slip and without its loop closure, with a gyro-like heading bias (0.02 and 0.05 deg/m):
    the drift grows along the route. 3 and 5 surveyed landmarks.
 2. When it fails (4.5.3): lidar slip of 20 % in the 100 m featureless corridor plus the loop closure
@@ -25,12 +25,12 @@ import argparse
 from pathlib import Path
 
 from common import table, timed
-from openlamp.eval.evaluation import Evaluation, evaluate, odometry_only, without_closures
-from openlamp.eval.survey import survey_landmarks
-from openlamp.io.evaluation import load_run, write_evaluation
-from openlamp.io.mission import read_ground_truth, read_true_trajectories
-from openlamp.io.results import read_artifacts
-from openlamp.sim.slip import corridor_slip
+from openlamp.eval.corridor_slip import corridor_slip
+from openlamp.eval.evaluate import Evaluation, evaluate, odometry_only, without_closures
+from openlamp.eval.simulated_survey import survey_landmarks
+from openlamp.io.artifacts import read_artifacts
+from openlamp.io.ground_truth import read_ground_truth, read_true_trajectories
+from openlamp.runs.evaluation_outputs import load_run, write_evaluation
 
 
 def _m(value: float | None) -> str:

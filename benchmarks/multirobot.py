@@ -15,12 +15,12 @@ other, the error of the estimated relative translation (p_b - p_a, world axes) a
 one; the RMS over all such pairs, and how many pairs. It is what an operator sees as a doubled wall
 in the fused map.
 Artifacts: the reports scored one to one against the true artifacts of the same class within 5 m
-(DARPA's radius; ``eval.mission.score_artifacts``): mean error of the matches, and matches / the
+(DARPA's radius; ``eval.truth_scores.score_artifacts``): mean error of the matches, and matches / the
 true artifacts a camera ever saw (``Mission.sightings``) of all placed. Without a base station each
 robot reports its own artifacts; the two robots' reports are scored together (so the better of two
 reports of one artifact counts). Odometry-only artifacts are the robot's own landmark sightings
 placed by the odometry at each sighting's node and associated as the robot would
-(``mapping.artifacts``). Loop closures: accepted (after the robust back-end's
+(``mapping.artifact_table``). Loop closures: accepted (after the robust back-end's
 latest verdict) / verified, inter-robot by proposer, and the accepted ones that are false against
 the truth (off by more than 1 m or 5 deg): how many join two robots, and how many join a node that
 lies in the featureless entrance corridor (where a registration can slide along the walls).
@@ -68,16 +68,16 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import PoseGraph
 from openlamp.core.keys import key_prefix
+from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.eval.mission import ClosureError, closure_errors, score_artifacts, truth_at
-from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.base import BaseConfig, BaseStationLamp
-from openlamp.lamp.robot import RobotConfig, RobotLamp
-from openlamp.mapping.artifacts import artifacts, associate, landmark_estimates
+from openlamp.eval.truth_scores import ClosureError, closure_errors, score_artifacts, truth_at
+from openlamp.mapping.artifact_table import artifacts, associate, landmark_estimates
+from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
+from openlamp.nodes.robot import RobotConfig, RobotLamp
 from openlamp.runtime.replay import MissionReplay, replay_mission
+from openlamp.sim.instruments import GateConfig, TotalStationConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.routes import RouteConfig
-from openlamp.sim.survey import GateConfig, TotalStationConfig
 from openlamp.sim.uwb import UwbConfig
 from openlamp.sim.world import TunnelConfig, World, near_featureless, procedural_tunnels
 

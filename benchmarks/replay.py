@@ -55,12 +55,12 @@ from openlamp.cli.main import (
 )
 from openlamp.core.messages import SensorMessage
 from openlamp.io.ros import read_bag
-from openlamp.lamp import base as base_module
-from openlamp.lamp import robot as robot_module
-from openlamp.lamp.base import BaseConfig, BaseStationLamp
-from openlamp.lamp.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.loop_closure.store import ScanStore
 from openlamp.mapping.voxel_map import VoxelMap
+from openlamp.nodes import base_station as base_module
+from openlamp.nodes import robot as robot_module
+from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
+from openlamp.nodes.robot import RobotConfig, RobotLamp, StepOutput
 from openlamp.runtime import replay as replay_module
 from openlamp.runtime.replay import replay_bag, replay_robots
 
@@ -234,9 +234,9 @@ def mission_bag(argument: str | None, quick: bool, folder: Path) -> Path:
     if argument is not None:
         given = Path(argument)
         return given / "bag" if (given / "bag").is_dir() else given
-    from openlamp.io.mission import write_mission
-    from openlamp.io.worlds import find_mine, load_world
     from openlamp.sim.mission import MissionConfig, simulate_mission
+    from openlamp.sim.recording import write_mission
+    from openlamp.sim.world_loader import find_mine, load_world
 
     world = "mine" if find_mine() is not None else "tunnels"
     config = MissionConfig(world=world, duration_s=120.0 if quick else 600.0)

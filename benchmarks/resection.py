@@ -29,8 +29,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from common import table
+from openlamp.core.surveying import polar_to_xyz
 from openlamp.errors import DataError
-from openlamp.eval.resection import convert_measurements, polar_to_xyz, resect
+from openlamp.eval.resection import convert_measurements, resect
 
 GATE = np.array([[0.0, -1.25, 0.0], [0.0, 1.25, 0.0], [0.0, -1.25, 2.0], [0.0, 1.25, 2.0], [0.3, 0.0, 2.2]])
 ARCSEC = np.radians(1.0 / 3600.0)

@@ -33,14 +33,15 @@ from pathlib import Path
 from typing import Any
 
 from common import base_config, console, describe_base_config, option, table
-from openlamp.io.mission import read_ground_truth, write_mission
-from openlamp.io.results import write_run_outputs
-from openlamp.io.worlds import find_mine, load_world
-from openlamp.lamp.base import BaseConfig
-from openlamp.lamp.robot import RobotConfig
+from openlamp.io.ground_truth import read_ground_truth
 from openlamp.loop_closure.verify import AMBIGUOUS
+from openlamp.nodes.base_station import BaseConfig
+from openlamp.nodes.robot import RobotConfig
+from openlamp.runs.run_outputs import write_run_outputs
 from openlamp.runtime.replay import replay_bag
 from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
+from openlamp.sim.world_loader import find_mine, load_world
 
 
 def run_one(

@@ -25,9 +25,9 @@ import numpy as np
 import trimesh
 
 from common import table, timed
-from openlamp.io.mission import write_mission
 from openlamp.sim.lidar import LidarConfig, beam_directions, simulate_scan
 from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 
 SWEEPS = 20

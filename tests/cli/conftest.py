@@ -9,9 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
-from openlamp.io.mission import write_mission
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
 from openlamp.sim.world import procedural_tunnels
 
 

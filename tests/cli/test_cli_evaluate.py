@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 from openlamp.cli.main import app
 from openlamp.core.keys import format_key
 from openlamp.eval.anchoring import pose_keys
-from openlamp.eval.mission import truth_at
+from openlamp.eval.truth_scores import truth_at
 from openlamp.io.anchors import read_fixes
-from openlamp.io.mission import read_ground_truth
+from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.pointcloud import read_ply
 from openlamp.io.session import read_session
 from openlamp.io.trajectory import read_kitti, read_tum

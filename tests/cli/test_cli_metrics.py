@@ -10,7 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
-from openlamp.io.trajectory import Trajectory, read_kitti, write_kitti, write_tum
+from openlamp.core.records import Trajectory
+from openlamp.io.trajectory import read_kitti, write_kitti, write_tum
 
 runner = CliRunner()
 # A wide terminal, so that rich does not wrap a long error line (tmp paths are long).

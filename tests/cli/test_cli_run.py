@@ -23,10 +23,10 @@ from openlamp.cli.main import (
     demo_settings,
 )
 from openlamp.io.g2o import read_g2o
-from openlamp.io.results import reason_kind
-from openlamp.io.settings import RunSettings, parse_settings, read_settings
 from openlamp.io.trajectory import read_tum
-from openlamp.lamp.base import SECOND_OPINION_SHIFT_M, BaseConfig
+from openlamp.nodes.base_station import SECOND_OPINION_SHIFT_M, BaseConfig
+from openlamp.runs.run_outputs import reason_kind
+from openlamp.runs.settings import RunSettings, parse_settings, read_settings
 
 runner = CliRunner()
 

@@ -8,8 +8,8 @@ import pytest
 from typer.testing import CliRunner, Result
 
 from openlamp.cli.main import app
-from openlamp.io.mission import read_mission_config
 from openlamp.io.ros import bag_topics
+from openlamp.sim.recording import read_mission_config
 
 runner = CliRunner()
 ARGS = ["--robots", "1", "--duration", "60", "--seed", "3"]

@@ -14,6 +14,7 @@ from openlamp.core.geometry import pose_from_matrix
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import key_index, make_key
 from openlamp.core.noise import pose_covariance
+from openlamp.core.records import RobotFix, Session, SurveyedLandmark
 from openlamp.errors import DataError
 from openlamp.eval.anchoring import (
     AnchorConfig,
@@ -23,10 +24,8 @@ from openlamp.eval.anchoring import (
     placement_advice,
     pose_keys,
 )
-from openlamp.eval.evaluation import evaluate, odometry_only, without_closures
-from openlamp.io.anchors import RobotFix, SurveyedLandmark
-from openlamp.io.session import Session
-from openlamp.sim.slip import SlipScenario, corridor_slip
+from openlamp.eval.corridor_slip import SlipScenario, corridor_slip
+from openlamp.eval.evaluate import evaluate, odometry_only, without_closures
 
 
 @cache

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.eval.metrics import (
     MetricResult,
@@ -19,7 +20,7 @@ from openlamp.eval.metrics import (
     rpe,
     umeyama,
 )
-from openlamp.io.trajectory import Trajectory, read_kitti
+from openlamp.io.trajectory import read_kitti
 
 
 @pytest.fixture(scope="module")

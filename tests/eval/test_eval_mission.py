@@ -10,15 +10,15 @@ from openlamp.core import lie
 from openlamp.core.geometry import pose_from_matrix
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import key_index, make_key
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.eval.mission import (
+from openlamp.eval.truth_scores import (
     closure_error,
     error_along,
     odometry_consistency,
     score_artifacts,
     truth_at,
 )
-from openlamp.io.trajectory import Trajectory
 
 
 def _pose(x: float, y: float, yaw_deg: float) -> np.ndarray:

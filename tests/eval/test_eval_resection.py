@@ -11,8 +11,9 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
+from openlamp.core.surveying import polar_to_xyz
 from openlamp.errors import DataError
-from openlamp.eval.resection import calibrate_map, convert_measurements, polar_to_xyz, resect
+from openlamp.eval.resection import calibrate_map, convert_measurements, resect
 from openlamp.io.survey import (
     read_map_tags,
     read_measurements,

@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 
 from openlamp.core import lie
 from openlamp.core.messages import PointCloud
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.frontend.scan_filter import (
     ScanFilterConfig,
@@ -24,7 +25,6 @@ from openlamp.frontend.scan_filter import (
     voxel_downsample,
 )
 from openlamp.io.pointcloud import read_ply, xyz
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.lidar import LidarConfig, simulate_scan, sweep_poses
 from openlamp.sim.world import World
 

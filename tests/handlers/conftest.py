@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import make_key
-from openlamp.handlers.base import FactorData
+from openlamp.handlers.handler import FactorData
 
 
 def odom(t: float) -> np.ndarray:

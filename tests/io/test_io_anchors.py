@@ -8,15 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from openlamp.core.records import RobotFix, SurveyedLandmark
 from openlamp.errors import DataError
-from openlamp.io.anchors import (
-    RobotFix,
-    SurveyedLandmark,
-    read_fixes,
-    read_landmarks,
-    write_fixes,
-    write_landmarks,
-)
+from openlamp.io.anchors import read_fixes, read_landmarks, write_fixes, write_landmarks
 
 LANDMARK_HEADER = "id,x,y,z,sigma_m"
 FIX_HEADER = "robot,stamp,x,y,z,sigma_m"

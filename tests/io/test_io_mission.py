@@ -12,21 +12,16 @@ import trimesh
 import yaml
 from scipy.spatial.transform import Rotation
 
-import openlamp.io.mission as mission_io
+import openlamp.sim.recording as mission_io
 from openlamp.core import lie
 from openlamp.core.messages import ArtifactDetection
 from openlamp.errors import ConfigError, DataError
-from openlamp.io.mission import (
-    mission_yaml,
-    read_ground_truth,
-    read_mission_config,
-    write_ground_truth,
-    write_mission,
-)
+from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros import bag_topics
-from openlamp.io.worlds import load_world
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
+from openlamp.sim.recording import mission_yaml, read_mission_config, write_ground_truth, write_mission
+from openlamp.sim.world_loader import load_world
 
 CONFIG = MissionConfig(robots=1, duration_s=60, seed=5, lidar=LidarConfig(azimuth_resolution_deg=2.0))
 # Long enough for beacons and loop seeds (the tiny mission has neither); only its ground truth is written.

@@ -46,8 +46,8 @@ from openlamp.io.ros import (
     transform_between,
     typestore,
 )
-from openlamp.io.settings import suggest_settings, suggest_topics
-from openlamp.lamp.robot import RobotConfig
+from openlamp.nodes.robot import RobotConfig
+from openlamp.runs.settings import suggest_settings, suggest_topics
 
 EPOCH = 1_700_000_000.0
 POSE_FIELDS = {"T_odom_base", "T_world_base"}

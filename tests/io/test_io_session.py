@@ -17,8 +17,9 @@ from openlamp.backend.solvers import optimize_lm
 from openlamp.core.geometry import pose_from_matrix, poses_equal
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import make_key
+from openlamp.core.records import Session
 from openlamp.errors import DataError, GraphError
-from openlamp.io.session import FILENAME, Session, read_session, write_session
+from openlamp.io.session import FILENAME, read_session, write_session
 
 POSES_PER_ROBOT = 100
 ROBOTS = {"a": "husky1", "A": "husky1", "b": "spot2", "B": "spot2"}

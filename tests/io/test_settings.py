@@ -9,9 +9,9 @@ import yaml
 
 from openlamp.cli.main import demo_settings
 from openlamp.errors import ConfigError, DataError
-from openlamp.io.settings import RunSettings, parse_settings, read_settings, settings_yaml, write_settings
-from openlamp.lamp.base import BaseConfig
-from openlamp.lamp.robot import RobotConfig
+from openlamp.nodes.base_station import BaseConfig
+from openlamp.nodes.robot import RobotConfig
+from openlamp.runs.settings import RunSettings, parse_settings, read_settings, settings_yaml, write_settings
 
 
 def test_a_partial_file_changes_only_its_keys_nested_ones_included() -> None:

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory, read_kitti, read_tum, write_kitti, write_tum
+from openlamp.io.trajectory import read_kitti, read_tum, write_kitti, write_tum
 
 
 def test_the_kitti_00_ground_truth_reads_with_its_times(shared_data: Path) -> None:

@@ -136,8 +136,8 @@ def test_a_second_opinion_refuses_the_mine_stretch_that_fits_itself_3_m_off(shar
     # Jinchuan stretch near (152, -20.7), but the base's estimate there had drifted and put them
     # 0.28 m apart. From that guess GICP settles 3 m off with every test passed (the base accepted
     # it and five more like it, a mutually consistent group PCM kept).
-    from openlamp.io.worlds import load_world
     from openlamp.sim.world import TunnelConfig
+    from openlamp.sim.world_loader import load_world
 
     world = load_world("mine", TunnelConfig(), 7)
     target_pose = _pose([153.697, -20.853, -2.730], [0.0, -0.37, -6.01])

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from openlamp.errors import DataError
-from openlamp.sim.artifacts import CLASSES, Artifact, DetectorConfig, detect, place_artifacts
+from openlamp.sim.artifact_placement import CLASSES, Artifact, DetectorConfig, detect, place_artifacts
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 
 EXACT = DetectorConfig(range_noise=0.0, bearing_noise_rad=0.0, confusion=0.0, false_rate=0.0)
@@ -105,7 +105,7 @@ def test_a_route_along_no_corridor_places_artifacts_anywhere_and_says_so(
 ) -> None:
     world = procedural_tunnels(TunnelConfig(resolution_m=2.0), seed=6)
     outside = np.array([[1e4, 1e4], [1e4 + 1.0, 1e4]])
-    with caplog.at_level("WARNING", logger="openlamp.sim.artifacts"):
+    with caplog.at_level("WARNING", logger="openlamp.sim.artifact_placement"):
         placed = place_artifacts(world, 3, seed=0, routes=[outside])
     assert "no route drives along a corridor" in caplog.text
     assert [a.position.tolist() for a in placed] == [

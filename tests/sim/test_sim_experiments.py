@@ -9,12 +9,12 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from openlamp.core.messages import FiducialObservation, PointCloud, SensorMessage
+from openlamp.core.records import Trajectory
 from openlamp.errors import ConfigError
-from openlamp.io.trajectory import Trajectory
+from openlamp.sim.instruments import GateConfig, calibrate_at_gate
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.routes import RouteConfig, plan_routes
-from openlamp.sim.survey import GateConfig, calibrate_at_gate
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 
 SEED = 3

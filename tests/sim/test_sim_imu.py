@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.imu import GRAVITY_M_S2, ImuConfig, integrate_imu, simulate_imu
 from openlamp.sim.routes import RouteConfig, plan_routes, route_trajectory
 from openlamp.sim.world import TunnelConfig, procedural_tunnels

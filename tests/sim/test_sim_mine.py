@@ -12,14 +12,14 @@ from scipy.spatial import cKDTree
 from shapely.geometry import box
 from shapely.ops import unary_union
 
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.io.pointcloud import read_pcd, xyz
-from openlamp.io.trajectory import Trajectory
-from openlamp.sim.artifacts import place_artifacts
+from openlamp.sim.artifact_placement import place_artifacts
+from openlamp.sim.instruments import TotalStationConfig, station_position
 from openlamp.sim.lidar import LidarConfig, simulate_scan
 from openlamp.sim.mine import corridor_skeleton, mine_world
 from openlamp.sim.routes import RouteConfig, network_graph, plan_routes, route_trajectory
-from openlamp.sim.survey import TotalStationConfig, station_position
 from openlamp.sim.uwb import UwbConfig, drop_beacons
 from openlamp.sim.world import Segment, World
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.odometry import OdometryConfig, OdometryStream, simulate_odometry
 from openlamp.sim.routes import RouteConfig, plan_routes, route_trajectory
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels

@@ -7,14 +7,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from openlamp.errors import DataError
-from openlamp.sim.routes import RouteConfig, plan_routes, route_trajectory
-from openlamp.sim.survey import (
+from openlamp.sim.instruments import (
     GateConfig,
     TotalStationConfig,
     calibrate_at_gate,
     station_position,
     total_station_fixes,
 )
+from openlamp.sim.routes import RouteConfig, plan_routes, route_trajectory
 from openlamp.sim.world import TunnelConfig, procedural_tunnels
 
 

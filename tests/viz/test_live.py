@@ -24,15 +24,16 @@ from openlamp.cli.main import app
 from openlamp.core.geometry import pose_from_matrix
 from openlamp.core.graph import PoseGraph
 from openlamp.core.keys import make_key
+from openlamp.core.records import Trajectory
 from openlamp.errors import OpenLampError
 from openlamp.io.g2o import write_g2o
-from openlamp.io.mission import write_mission
 from openlamp.io.pointcloud import read_ply, write_ply
-from openlamp.io.trajectory import Trajectory, read_tum, write_tum
-from openlamp.lamp.base import BaseOutput, BaseStationLamp
+from openlamp.io.trajectory import read_tum, write_tum
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.runtime.replay import replay_mission
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
 from openlamp.sim.world import procedural_tunnels
 from openlamp.viz import live
 from openlamp.viz.live import LiveView, default_sink, require_rerun, robot_colour, view_run

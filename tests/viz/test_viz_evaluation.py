@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from openlamp.core.geometry import FloatArray
-from openlamp.viz.evaluation import (
+from openlamp.viz.evaluation_figures import (
     plot_error_histogram,
     plot_error_profile,
     plot_kfold,

@@ -21,7 +21,7 @@ from openlamp.errors import OpenLampError
 from openlamp.io.files import json_safe
 
 if TYPE_CHECKING:
-    from openlamp.io.settings import RunSettings
+    from openlamp.runs.settings import RunSettings
 
 app = typer.Typer(
     name="lamp",
@@ -79,7 +79,7 @@ of the four mine seeds measured (0, 3, 7, 11) had 0 such closures false instead 
 
 def demo_settings() -> RunSettings:
     """``lamp demo``'s settings: openlamp's defaults with the three robot settings above."""
-    from openlamp.io.settings import RunSettings
+    from openlamp.runs.settings import RunSettings
 
     return RunSettings().changed(
         robot={
@@ -255,9 +255,9 @@ def simulate(
     from pydantic import ValidationError
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from openlamp.io.mission import read_mission_config, write_mission
-    from openlamp.io.worlds import load_world
     from openlamp.sim.mission import MissionConfig, simulate_mission
+    from openlamp.sim.recording import read_mission_config, write_mission
+    from openlamp.sim.world_loader import load_world
 
     try:
         base = read_mission_config(config) if config is not None else MissionConfig()
@@ -599,7 +599,7 @@ def run(
     settings_file: Annotated[Path | None, typer.Option("--settings", help=_SETTINGS_HELP)] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
-    from openlamp.io.settings import RunSettings
+    from openlamp.runs.settings import RunSettings
 
     try:
         settings = _run_settings(
@@ -627,7 +627,7 @@ def run(
 
 def _open_mission(mission: Path) -> tuple[Path, Any]:
     """The bag of a mission folder (or the bag itself) and the ground truth beside it, if any."""
-    from openlamp.io.mission import read_ground_truth
+    from openlamp.io.ground_truth import read_ground_truth
     from openlamp.io.ros import bag_topics
 
     bag = mission / "bag" if (mission / "bag").is_dir() else mission
@@ -655,7 +655,7 @@ def _run_settings(
 
     An option left out (None) keeps the file's value; ``second_opinion`` 0 turns the second opinion off.
     """
-    from openlamp.io.settings import read_settings
+    from openlamp.runs.settings import read_settings
 
     settings = read_settings(path, defaults) if path is not None else defaults
     robot = {
@@ -680,9 +680,9 @@ def _run_full(
     processes: int = 2,
 ) -> dict[str, Any]:
     """Replay robots and base station over a mission and write everything; return the summary."""
-    from openlamp.io.results import write_run_outputs
     from openlamp.io.ros import BagReport
-    from openlamp.io.settings import FILENAME, write_settings
+    from openlamp.runs.run_outputs import write_run_outputs
+    from openlamp.runs.settings import FILENAME, write_settings
     from openlamp.runtime.replay import replay_bag
 
     bag, truth = _open_mission(mission)
@@ -852,9 +852,9 @@ def _print_run_footer(summary: dict[str, Any], output: Path) -> None:
 
 def _run_robots_only(mission: Path, output: Path, quiet: bool, settings: RunSettings) -> None:
     """Replay every robot alone over a mission and write each one's results."""
-    from openlamp.io.results import write_robot_outputs
     from openlamp.io.ros import BagReport, bag_robots, read_bag
-    from openlamp.io.settings import FILENAME, write_settings
+    from openlamp.runs.run_outputs import write_robot_outputs
+    from openlamp.runs.settings import FILENAME, write_settings
     from openlamp.runtime.replay import replay_robots
 
     bag, truth = _open_mission(mission)
@@ -953,9 +953,9 @@ def demo(
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
     import time
 
-    from openlamp.io.mission import write_mission
-    from openlamp.io.worlds import find_mine, load_world
     from openlamp.sim.mission import MissionConfig, simulate_mission
+    from openlamp.sim.recording import write_mission
+    from openlamp.sim.world_loader import find_mine, load_world
 
     started = time.perf_counter()
     try:
@@ -1015,7 +1015,7 @@ def settings_command(
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
     """Print every robot and base-station setting with its default, as a file for --settings."""
-    from openlamp.io.settings import RunSettings, settings_yaml, suggest_settings, write_settings
+    from openlamp.runs.settings import RunSettings, settings_yaml, suggest_settings, write_settings
 
     chosen = demo_settings() if demo else RunSettings()
     notes: list[str] = []
@@ -1084,10 +1084,10 @@ def survey(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")] = False,
 ) -> None:
     """Make the survey a total station would have measured on a simulated mission (for lamp evaluate)."""
-    from openlamp.eval.survey import survey_fixes, survey_landmarks
+    from openlamp.eval.simulated_survey import survey_fixes, survey_landmarks
     from openlamp.io.anchors import write_fixes, write_landmarks
-    from openlamp.io.mission import read_ground_truth
-    from openlamp.io.results import read_artifacts
+    from openlamp.io.artifacts import read_artifacts
+    from openlamp.io.ground_truth import read_ground_truth
 
     try:
         truth = read_ground_truth(mission)
@@ -1160,12 +1160,12 @@ def evaluate(
 ) -> None:
     """Anchor a run to a few surveyed points and measure its error at every node."""
     from openlamp.eval.anchoring import AnchorConfig
-    from openlamp.eval.evaluation import evaluate as run_evaluation
-    from openlamp.eval.evaluation import odometry_only as dead_reckoning
-    from openlamp.eval.evaluation import without_closures
+    from openlamp.eval.evaluate import evaluate as run_evaluation
+    from openlamp.eval.evaluate import odometry_only as dead_reckoning
+    from openlamp.eval.evaluate import without_closures
     from openlamp.io.anchors import read_fixes, read_landmarks
-    from openlamp.io.evaluation import load_run, write_evaluation
-    from openlamp.io.mission import read_true_trajectories
+    from openlamp.io.ground_truth import read_true_trajectories
+    from openlamp.runs.evaluation_outputs import load_run, write_evaluation
 
     try:
         if landmarks is None and fixes is None:
@@ -1282,7 +1282,8 @@ def resection(
     --convert m.csv --converted w.csv: measurements into world x,y,z with a propagated sigma_m.
     --map-tags tags.csv --map-output map_to_world.yaml: the map-to-world transform from tags.
     """
-    from openlamp.eval.resection import DEFAULT_SIGMA_M, calibrate_map, convert_measurements, resect
+    from openlamp.core.surveying import DEFAULT_SIGMA_M
+    from openlamp.eval.resection import calibrate_map, convert_measurements, resect
     from openlamp.io.survey import (
         read_map_tags,
         read_measurements,

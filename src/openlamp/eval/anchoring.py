@@ -46,9 +46,8 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix, parse_key
 from openlamp.core.noise import pose_covariance
+from openlamp.core.records import RobotFix, Session, SurveyedLandmark
 from openlamp.errors import DataError, KeyFormatError, SolverError
-from openlamp.io.anchors import RobotFix, SurveyedLandmark
-from openlamp.io.session import Session
 
 log = logging.getLogger(__name__)
 

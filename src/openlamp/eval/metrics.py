@@ -17,8 +17,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 
 IndexArray = NDArray[np.intp]
 

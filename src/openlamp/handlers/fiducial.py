@@ -13,7 +13,7 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix
 from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.messages import FiducialObservation
-from openlamp.handlers.base import (
+from openlamp.handlers.handler import (
     FactorData,
     HandlerContext,
     finite_array,

@@ -11,7 +11,7 @@ import numpy as np
 
 from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.messages import TotalStationFix
-from openlamp.handlers.base import FactorData, HandlerContext, apply_point, finite_array
+from openlamp.handlers.handler import FactorData, HandlerContext, apply_point, finite_array
 
 
 class TotalStationHandler:

@@ -4,33 +4,13 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from openlamp.core.geometry import FloatArray
+from openlamp.core.records import RobotFix, SurveyedLandmark
 from openlamp.errors import DataError
 from openlamp.io.files import read_text, write_text
-
-
-@dataclass(frozen=True)
-class SurveyedLandmark:
-    """A landmark whose world position a total station measured (an artifact or a tag)."""
-
-    id: str
-    xyz: FloatArray
-    sigma_m: float | None = None
-
-
-@dataclass(frozen=True)
-class RobotFix:
-    """A total-station position of a robot's prism at one moment."""
-
-    robot: str
-    stamp: float
-    xyz: FloatArray
-    sigma_m: float | None = None
 
 
 def _rows(

@@ -22,7 +22,6 @@ import gzip
 import json
 import zlib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from openlamp.core.geometry import pose3_from_xyz_quat, pose3_to_xyz_quat
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
+from openlamp.core.records import Session
 from openlamp.errors import DataError, GraphError, KeyFormatError
 
 FORMAT = "openlamp-session"
@@ -48,23 +48,6 @@ _MEASUREMENT_SIZES = {
     EdgeKind.ATTITUDE: (3,),
     EdgeKind.POSITION_FIX: (3,),
 }
-
-
-@dataclass
-class Session:
-    """A stored run: the graph, who owns which keys, the rejected edges and the artifacts."""
-
-    graph: PoseGraph
-    robots: dict[str, str] = field(default_factory=dict)
-    """Key prefix -> robot name."""
-    rejected: set[int] = field(default_factory=set)
-    """Edge ids (in ``graph``) the run did not accept."""
-    artifacts: dict[str, tuple[str, tuple[int, ...]]] = field(default_factory=dict)
-    """Artifact id -> (class, landmark keys of its cluster)."""
-
-    def accepted_edges(self) -> list[int]:
-        """The ids of the edges the run accepted."""
-        return [i for i in range(len(self.graph.edges)) if i not in self.rejected]
 
 
 def _measurement_json(edge: Edge) -> list[float]:

@@ -19,8 +19,8 @@ import numpy as np
 import yaml
 
 from openlamp.core.geometry import FloatArray, pose_yaml
+from openlamp.core.surveying import DEFAULT_SIGMA_M, Conversion, MapCalibration, Resection, polar_to_xyz
 from openlamp.errors import DataError
-from openlamp.eval.resection import DEFAULT_SIGMA_M, Conversion, MapCalibration, Resection, polar_to_xyz
 from openlamp.io.files import read_text, write_text
 
 XYZ_COLUMNS = ("sx", "sy", "sz")

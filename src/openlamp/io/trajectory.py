@@ -7,7 +7,6 @@ an (N, 4, 4) array of ``T_world_body``. Numbers are written at full precision, a
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
@@ -15,35 +14,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray, project_to_rotation
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.io.files import read_text, write_text
 
 Source = str | Path | TextIO
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """Time-stamped poses ``T_world_body``: stamps (N,) and poses (N, 4, 4)."""
-
-    stamps: FloatArray
-    poses: FloatArray
-
-    def __post_init__(self) -> None:
-        if self.poses.ndim != 3 or self.poses.shape[1:] != (4, 4) or len(self.stamps) != len(self.poses):
-            raise DataError(
-                f"a trajectory needs N stamps and (N, 4, 4) poses, got {self.stamps.shape}, "
-                f"{self.poses.shape}"
-            )
-        if not (np.all(np.isfinite(self.poses)) and np.all(np.isfinite(self.stamps))):
-            raise DataError("a trajectory has non-finite stamps or poses")
-
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    @property
-    def positions(self) -> FloatArray:
-        """Return the (N, 3) positions."""
-        return np.asarray(self.poses[:, :3, 3], dtype=float)
 
 
 def _rows(name: str, text: str, width: int) -> FloatArray:

@@ -13,8 +13,8 @@ from __future__ import annotations
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 
-from openlamp.lamp.base import BaseOutput, BaseStationLamp, VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp, VerificationJob, run_verification
 
 
 class WorkerVerifier:

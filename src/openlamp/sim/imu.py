@@ -15,8 +15,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 
 GRAVITY_M_S2 = 9.80665
 

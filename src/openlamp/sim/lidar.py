@@ -10,8 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, checked_transform
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.world import World
 
 

@@ -33,14 +33,11 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
+from openlamp.core.records import Trajectory
 from openlamp.errors import ConfigError
-from openlamp.io.trajectory import Trajectory
-from openlamp.sim.artifacts import Artifact, DetectorConfig, detect, place_artifacts
+from openlamp.sim.artifact_placement import Artifact, DetectorConfig, detect, place_artifacts
 from openlamp.sim.imu import ImuConfig, simulate_imu
-from openlamp.sim.lidar import LidarConfig, simulate_scan, sweep_poses
-from openlamp.sim.odometry import OdometryConfig, OdometryStream, simulate_odometry
-from openlamp.sim.routes import RouteConfig, network_graph, plan_routes, route_trajectory
-from openlamp.sim.survey import (
+from openlamp.sim.instruments import (
     GateCalibration,
     GateConfig,
     TotalStationConfig,
@@ -48,6 +45,9 @@ from openlamp.sim.survey import (
     station_position,
     total_station_fixes,
 )
+from openlamp.sim.lidar import LidarConfig, simulate_scan, sweep_poses
+from openlamp.sim.odometry import OdometryConfig, OdometryStream, simulate_odometry
+from openlamp.sim.routes import RouteConfig, network_graph, plan_routes, route_trajectory
 from openlamp.sim.uwb import Beacon, UwbConfig, drop_beacons, measure_ranges
 from openlamp.sim.world import TunnelConfig, World
 

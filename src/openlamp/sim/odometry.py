@@ -25,8 +25,8 @@ from scipy.spatial.transform import Rotation
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.noise import pose_covariances
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.world import World, near_featureless
 
 OdometryKind = Literal["lidar", "visual", "wheel"]

@@ -20,8 +20,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.records import Trajectory
 from openlamp.errors import ConfigError, DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.world import World
 
 

@@ -35,7 +35,7 @@ from openlamp.core.geometry import FloatArray
 from openlamp.errors import OpenLampError
 
 if TYPE_CHECKING:
-    from openlamp.lamp.base import BaseOutput, BaseStationLamp
+    from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 
 Sink = Literal["spawn", "save", "connect"]
 SINKS: tuple[Sink, ...] = ("spawn", "save", "connect")
@@ -362,7 +362,7 @@ def view_run(
 
 def _artifacts(table: Path) -> tuple[list[str], list[str], FloatArray, FloatArray]:
     """Ids, classes, positions and sigmas of artifacts.csv."""
-    from openlamp.io.results import read_artifacts
+    from openlamp.io.artifacts import read_artifacts
 
     rows = read_artifacts(table)
     xyz = np.array([r[2] for r in rows], dtype=float).reshape(-1, 3)

@@ -12,7 +12,7 @@ import numpy as np
 from openlamp.core.geometry import FloatArray, translation_of
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key
-from openlamp.io.trajectory import Trajectory
+from openlamp.core.records import Trajectory
 from openlamp.sim.mission import Mission
 from openlamp.sim.world import World
 
@@ -318,7 +318,7 @@ def plot_odometry_consistency(
     ``windows`` maps a robot to (distance at each window's end, translation NEES of the window);
     ``rotation`` to the rotation NEES of the same windows, drawn in a second panel below.
     """
-    from openlamp.eval.mission import CHI2_3_95, CHI2_3_MEDIAN
+    from openlamp.eval.truth_scores import CHI2_3_95, CHI2_3_MEDIAN
 
     plt = _pyplot()
     panels = [("translation", {r: n for r, (_, n) in windows.items()})]

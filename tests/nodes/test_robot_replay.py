@@ -22,15 +22,15 @@ from openlamp.core.messages import (
     UwbDrop,
     UwbRange,
 )
+from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.io.mission import write_mission
 from openlamp.io.ros import BagWriter, read_bag
-from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.robot import RobotConfig, RobotLamp
 from openlamp.loop_closure.search import SearchConfig
+from openlamp.nodes.robot import RobotConfig, RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
 from openlamp.sim.world import TunnelConfig, procedural_tunnels
 
 CONFIG = MissionConfig(robots=1, duration_s=150, seed=2, lidar=LidarConfig(azimuth_resolution_deg=0.4))

@@ -13,7 +13,7 @@ from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import make_key
 from openlamp.core.noise import pose_covariance
-from openlamp.mapping.artifacts import (
+from openlamp.mapping.artifact_table import (
     AssociationConfig,
     artifacts,
     associate,

@@ -17,7 +17,7 @@ from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.keys import UWB_PREFIX, make_key
 from openlamp.core.messages import UwbDrop, UwbRange
 from openlamp.errors import KeyFormatError
-from openlamp.handlers.base import (
+from openlamp.handlers.handler import (
     FactorData,
     HandlerContext,
     NewNode,

@@ -56,7 +56,7 @@ from openlamp.loop_closure.descriptors import (
 from openlamp.loop_closure.search import CandidateSearch, SearchConfig
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import GicpConfig, Verification, prepare_scan, verify
-from openlamp.mapping.artifacts import (
+from openlamp.mapping.artifact_table import (
     Artifact,
     AssociationConfig,
     LandmarkEstimate,

@@ -1,7 +1,7 @@
 """What ``lamp evaluate`` reads and writes: the run, the truth, and the EVAL folder.
 
 EVAL/
-    summary.json                 per robot and overall (see ``openlamp.eval.evaluation``)
+    summary.json                 per robot and overall (see ``openlamp.eval.evaluate``)
     report.md                    one page: the numbers and the figures
     nodes/<robot>.csv            per node: error per axis, horizontal, total, heading (and vs truth)
     corrected/<robot>.tum|.kitti the approximate ground truth (evo reads both; .times.txt: stamps)
@@ -23,14 +23,15 @@ from typing import Any
 import numpy as np
 
 from openlamp.core.keys import format_key
+from openlamp.core.records import Session, Trajectory
 from openlamp.errors import DataError
-from openlamp.eval.evaluation import Evaluation, corrected_points
+from openlamp.eval.evaluate import Evaluation, corrected_points
 from openlamp.io.files import json_safe, write_text
 from openlamp.io.g2o import read_g2o
 from openlamp.io.pointcloud import read_ply, write_ply
 from openlamp.io.session import FILENAME as SESSION_FILE
-from openlamp.io.session import Session, read_session
-from openlamp.io.trajectory import Trajectory, write_kitti, write_tum
+from openlamp.io.session import read_session
+from openlamp.io.trajectory import write_kitti, write_tum
 
 
 def load_run(path: str | Path) -> tuple[Session, Path | None]:
@@ -165,7 +166,7 @@ def _figures(
     original_xyz: np.ndarray | None,
     corrected_xyz: np.ndarray | None,
 ) -> list[tuple[str, str]]:
-    from openlamp.viz.evaluation import (
+    from openlamp.viz.evaluation_figures import (
         plot_error_histogram,
         plot_error_profile,
         plot_kfold,

@@ -1,7 +1,7 @@
 """Artifacts a robot reports on a 300 s mission with revisits, before and after revisable association.
 
 Before: every landmark node was an artifact (the gate at detection time decided once and for
-all). After: landmarks are associated again after every solve (``mapping.artifacts``): split
+all). After: landmarks are associated again after every solve (``mapping.artifact_table``): split
 landmarks of one object merge, a misclassified sighting joins the artifact it was taken for, and
 an artifact is reported once seen twice. Measured on this mission (seed 2, one robot, 7 true
 artifacts in view): before 20 reported, 35 % within 5 m of a true artifact of their class; after
@@ -16,9 +16,9 @@ import pytest
 from openlamp.core import lie
 from openlamp.core.graph import PoseGraph
 from openlamp.core.messages import ArtifactDetection, SensorMessage
+from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.robot import RobotConfig, RobotLamp
+from openlamp.nodes.robot import RobotConfig, RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission

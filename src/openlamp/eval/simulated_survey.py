@@ -15,10 +15,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.records import GroundTruth, RobotFix, SurveyedLandmark
 from openlamp.errors import DataError
-from openlamp.eval.mission import score_artifacts, truth_at
-from openlamp.io.anchors import RobotFix, SurveyedLandmark
-from openlamp.io.mission import GroundTruth
+from openlamp.eval.truth_scores import score_artifacts, truth_at
 
 
 def spread_order(points: FloatArray, count: int) -> list[int]:

@@ -31,9 +31,7 @@ from openlamp.core.geometry import FloatArray, pose_from_matrix
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import make_key
 from openlamp.core.noise import pose_covariance
-from openlamp.io.anchors import SurveyedLandmark
-from openlamp.io.session import Session
-from openlamp.io.trajectory import Trajectory
+from openlamp.core.records import Session, SurveyedLandmark, Trajectory
 
 EAST_M = 30.0
 NORTH_M = 120.0

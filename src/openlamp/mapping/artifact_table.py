@@ -1,7 +1,7 @@
 """Revisable artifact association: which landmark nodes are one object, decided again after every solve.
 
 Why. A detection carries a class but no identity. The robot gates it to the nearest landmark of
-its class in the current estimate (``handlers.artifacts``) and never reconsiders: on a 600 s
+its class in the current estimate (``handlers.artifact_detections``) and never reconsiders: on a 600 s
 three-robot simulated mission each robot held 39-54 landmark nodes for 13-19 true artifacts in
 view. Counted against the truth, the surplus per robot was about 20 misclassified sightings (the
 detector calls an object by another class 5 % of the time, and such a sighting starts a landmark
@@ -64,7 +64,7 @@ from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix
 
 ARTIFACT_SOURCE = "artifact:"
-"""The source of an artifact sighting edge is ``artifact:<class>`` (as ``handlers.artifacts`` writes it)."""
+"""The source of an artifact sighting edge: ``artifact:<class>``, as the artifact handler writes it."""
 
 
 class AssociationConfig(BaseModel):

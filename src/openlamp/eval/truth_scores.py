@@ -16,8 +16,8 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.noise import compose_covariance, covariance_from_information
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 
 ARTIFACT_RADIUS_M = 5.0
 """DARPA's scoring radius: a report counts when it lies this close to a true artifact of its class."""

@@ -8,8 +8,8 @@ import pytest
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import make_key
 from openlamp.core.messages import ArtifactDetection
-from openlamp.handlers.artifacts import ARTIFACT_SOURCE, ArtifactHandler
-from openlamp.mapping import artifacts as mapping_artifacts
+from openlamp.handlers.artifact_detections import ARTIFACT_SOURCE, ArtifactHandler
+from openlamp.mapping import artifact_table as mapping_artifacts
 
 # A backpack 6 m ahead and 1 m to the left: the simulator's detector noise there (5 % of the range
 # along the line of sight, 0.02 rad across it).

@@ -4,7 +4,7 @@ The detection is placed on the fused trajectory: the node before its stamp, comp
 fused odometry from that node to the stamp, whose length adds to the sighting's noise (2 cm plus
 2 % of the gap). The sighting goes to the landmark of the same class nearest to it in the current
 map estimate within ``gate_m``; without one, a new landmark starts there. This first choice only
-decides which node takes the edge: ``openlamp.mapping.artifacts`` revises which landmarks are one
+decides which node takes the edge: ``openlamp.mapping.artifact_table`` revises which landmarks are one
 artifact after every solve.
 """
 
@@ -14,7 +14,7 @@ import numpy as np
 
 from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.messages import ArtifactDetection
-from openlamp.handlers.base import (
+from openlamp.handlers.handler import (
     FactorData,
     HandlerContext,
     NewNode,
@@ -24,7 +24,7 @@ from openlamp.handlers.base import (
 )
 
 ARTIFACT_SOURCE = "artifact:"
-"""Landmark edges of artifacts carry ``artifact:<class>`` as their source (``mapping.artifacts`` reads it)."""
+"""Landmark edges of artifacts carry ``artifact:<class>`` as their source (the artifact table reads it)."""
 
 
 class ArtifactHandler:

@@ -14,7 +14,7 @@ import numpy as np
 
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import Edge, EdgeKind
-from openlamp.handlers.base import FactorData, HandlerContext
+from openlamp.handlers.handler import FactorData, HandlerContext
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from openlamp.errors import ReplayError
-from openlamp.io.mission import write_mission
 from openlamp.io.ros import BagReport, read_bag
 from openlamp.runtime.replay import MissionReplay, _receive, replay_bag, replay_mission
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.recording import write_mission
 from openlamp.sim.world import TunnelConfig, procedural_tunnels
 
 CONFIG = MissionConfig(robots=3, duration_s=90, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.4))

@@ -21,8 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from openlamp.errors import ConfigError, DataError
 from openlamp.io.files import load_yaml, read_text, validated, write_text
 from openlamp.io.ros import topic_map
-from openlamp.lamp.base import BaseConfig
-from openlamp.lamp.robot import RobotConfig
+from openlamp.nodes.base_station import BaseConfig
+from openlamp.nodes.robot import RobotConfig
 
 FILENAME = "settings.yaml"
 """The name of the settings file a run writes into its output folder."""

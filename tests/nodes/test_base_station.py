@@ -13,13 +13,13 @@ from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
+from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.eval.mission import closure_error, truth_at
-from openlamp.io.trajectory import Trajectory
-from openlamp.lamp.base import BaseConfig, BaseOutput, BaseStationLamp
-from openlamp.lamp.robot import RobotLamp, StepOutput
+from openlamp.eval.truth_scores import closure_error, truth_at
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
+from openlamp.nodes.base_station import BaseConfig, BaseOutput, BaseStationLamp
+from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission

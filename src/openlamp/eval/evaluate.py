@@ -3,7 +3,7 @@
 ``evaluate`` takes a loaded run (a ``Session``), the surveyed landmarks and fixes, and optionally
 true trajectories; it returns an ``Evaluation`` holding the corrected graph, the error of every
 node, the k-fold hold-out, the placement advice and the summary that ``EVAL/summary.json`` holds.
-Writing it all out (trajectories, map, figures, report) is ``openlamp.io.evaluation``.
+Writing it all out (trajectories, map, figures, report) is ``openlamp.runs.evaluation_outputs``.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from openlamp.backend.solvers import SolverConfig, run_lm
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.keys import format_key
+from openlamp.core.records import RobotFix, Session, SurveyedLandmark, Trajectory
 from openlamp.errors import DataError, SolverError
 from openlamp.eval.anchoring import (
     Advice,
@@ -37,10 +38,7 @@ from openlamp.eval.anchoring import (
     robot_errors,
     robot_of_key,
 )
-from openlamp.eval.mission import truth_at
-from openlamp.io.anchors import RobotFix, SurveyedLandmark
-from openlamp.io.session import Session
-from openlamp.io.trajectory import Trajectory
+from openlamp.eval.truth_scores import truth_at
 
 DEAD_RECKONING = frozenset({EdgeKind.ODOMETRY, EdgeKind.PRIOR, EdgeKind.ATTITUDE, EdgeKind.LANDMARK})
 """What ``--odometry-only`` keeps: the robots' own odometry, their gate priors and attitude, and the

@@ -10,7 +10,7 @@ from openlamp.core.geometry import pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import Robot
 from openlamp.core.messages import LoopSeed, SensorMessage
-from openlamp.lamp.robot import LoopClosureRecord, RobotLamp
+from openlamp.nodes.robot import LoopClosureRecord, RobotLamp
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
 from openlamp.sim.world import TunnelConfig, procedural_tunnels

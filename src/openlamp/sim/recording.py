@@ -19,17 +19,16 @@ from __future__ import annotations
 import csv
 import io
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import yaml
 
-from openlamp.core.geometry import FloatArray, pose_yaml
+from openlamp.core.geometry import pose_yaml
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.io.files import load_yaml, read_text, validated, write_bytes, write_text
 from openlamp.io.ros import BagWriter
-from openlamp.io.trajectory import Trajectory, read_tum, write_tum
+from openlamp.io.trajectory import write_tum
 from openlamp.sim.mission import Mission, MissionConfig
 
 TRUTH_RATE_HZ = 20.0
@@ -147,52 +146,3 @@ def write_ground_truth(mission: Mission, folder: str | Path) -> None:
         ),
     )
     write_bytes(folder / "world.ply", mission.world.mesh.export(file_type="ply"))
-
-
-@dataclass(frozen=True)
-class GroundTruth:
-    """The ground truth of a mission folder, as read back."""
-
-    trajectories: dict[str, Trajectory]
-    artifacts: list[tuple[str, str, FloatArray]]  # id, class, position
-    sightings: dict[str, int] | None = None
-    """True detections per artifact id when the folder says (a simulated mission's does)."""
-
-
-def _truth_folder(folder: str | Path) -> Path:
-    folder = Path(folder)
-    return folder / "ground_truth" if (folder / "ground_truth").is_dir() else folder
-
-
-def read_true_trajectories(folder: str | Path) -> dict[str, Trajectory]:
-    """Every ``<robot>.tum`` of a ground-truth folder (or of a mission folder's ``ground_truth``)."""
-    folder = _truth_folder(folder)
-    tums = sorted(folder.glob("*.tum"))
-    if not tums:
-        raise DataError(f"{folder} holds no ground-truth trajectories (*.tum)")
-    return {p.stem: read_tum(p) for p in tums}
-
-
-def read_ground_truth(folder: str | Path) -> GroundTruth:
-    """Read the trajectories and artifacts of a mission folder's ground truth."""
-    trajectories = read_true_trajectories(folder)
-    folder = _truth_folder(folder)
-    name, text = read_text(folder / "artifacts.csv", "artifact truth")
-    artifacts = []
-    reader = csv.DictReader(io.StringIO(text))
-    counted = "detections" in (reader.fieldnames or [])
-    sightings: dict[str, int] = {}
-    for line, row in enumerate(reader, start=2):
-        try:
-            xyz = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
-            if not np.all(np.isfinite(xyz)):
-                raise ValueError
-            artifacts.append((row["id"], row["class"], xyz))
-            if counted:
-                count = int(row["detections"])
-                if count < 0:
-                    raise ValueError
-                sightings[row["id"]] = count
-        except (KeyError, TypeError, ValueError):
-            raise DataError(f"{name}:{line}: expected id,class,x,y,z[,detections]") from None
-    return GroundTruth(trajectories, artifacts, sightings if counted else None)

@@ -19,8 +19,8 @@ from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.core.noise import pose_covariance
+from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
-from openlamp.io.trajectory import Trajectory
 from openlamp.sim.world import World
 
 

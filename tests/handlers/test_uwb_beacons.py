@@ -8,7 +8,7 @@ import pytest
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import UWB_PREFIX, key_index, key_prefix
 from openlamp.core.messages import UwbDrop, UwbRange
-from openlamp.handlers.uwb import UwbDropHandler, UwbRangeHandler, beacon_key
+from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beacon_key
 
 
 def test_beacon_keys_come_from_the_id_and_are_the_same_everywhere() -> None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from openlamp.core.graph import EdgeKind
-from openlamp.handlers.imu import GravityHandler, StandingStill
+from openlamp.handlers.imu_attitude import GravityHandler, StandingStill
 
 rng = np.random.default_rng(3)
 # One second of a resting IMU at 100 Hz, tilted by 3 degrees about x, with 0.02 m/s^2 of noise.

@@ -16,9 +16,10 @@ from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.noise import covariance_from_information, largest_sigma
+from openlamp.core.records import GroundTruth, Trajectory
 from openlamp.errors import DataError
 from openlamp.eval.metrics import ate
-from openlamp.eval.mission import (
+from openlamp.eval.truth_scores import (
     ClosureError,
     OdometryConsistency,
     closure_errors,
@@ -26,18 +27,17 @@ from openlamp.eval.mission import (
     odometry_consistency,
     score_artifacts,
 )
-from openlamp.io.files import json_safe, read_text, write_text
+from openlamp.io.files import json_safe, write_text
 from openlamp.io.g2o import write_g2o
-from openlamp.io.mission import GroundTruth
 from openlamp.io.pointcloud import write_ply
 from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import write_session
-from openlamp.io.trajectory import Trajectory, write_tum
-from openlamp.lamp.robot import RobotLamp
+from openlamp.io.trajectory import write_tum
+from openlamp.nodes.robot import RobotLamp
 
 if TYPE_CHECKING:
-    from openlamp.lamp.base import BaseStationLamp
-    from openlamp.mapping.artifacts import Artifact
+    from openlamp.mapping.artifact_table import Artifact
+    from openlamp.nodes.base_station import BaseStationLamp
     from openlamp.runtime.replay import MissionReplay
 
 
@@ -59,29 +59,6 @@ def pose_part(graph: PoseGraph, rejected: set[int]) -> tuple[PoseGraph, list[int
             if new_id is not None:
                 kept.append(new_id)
     return out, kept
-
-
-def read_artifacts(source: str | Path) -> list[tuple[str, str, FloatArray, float]]:
-    """Read a run's artifacts.csv: (id, class, xyz, sigma_m) per artifact; DataError on a bad row."""
-    name, text = read_text(source, "artifact list")
-    reader = csv.DictReader(io.StringIO(text))
-    needed = ("id", "class", "x", "y", "z", "sigma_m")
-    missing = [c for c in needed if c not in (reader.fieldnames or [])]
-    if missing:
-        raise DataError(f"{name}: no column {', '.join(missing)}")
-    out = []
-    for line, row in enumerate(reader, start=2):
-        try:
-            xyz = np.array([float(row[c]) for c in ("x", "y", "z")])
-            sigma = float(row["sigma_m"])
-        except (TypeError, ValueError) as err:
-            raise DataError(
-                f"{name}:{line}: a coordinate or sigma is missing or not a number ({err})"
-            ) from None
-        if not (np.all(np.isfinite(xyz)) and np.isfinite(sigma)):
-            raise DataError(f"{name}:{line}: NaN or infinite value")
-        out.append((str(row["id"]), str(row["class"]), xyz, sigma))
-    return out
 
 
 def write_robot_outputs(

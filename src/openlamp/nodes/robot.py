@@ -13,7 +13,7 @@ Detections, UWB, fiducial and total-station messages (and the IMU at rest) go to
 in ``openlamp.handlers``: each reads the node through a small read-only context and hands back
 FactorData, which the node applies to its graph or counts as a rejection. The node keeps what
 needs its state: the fusion, node creation, keyed scans, loop closures (radius and seeds) and the
-solves. After every solve it associates its landmarks again (``openlamp.mapping.artifacts``) and
+solves. After every solve it associates its landmarks again (``openlamp.mapping.artifact_table``) and
 solves the next time on the aliased graph; the graph it sends (``StepOutput.graph``) stays the
 raw one, so the base station can associate across robots with the same functions.
 """
@@ -61,16 +61,16 @@ from openlamp.frontend.fusion import (
     check_ready,
 )
 from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan
-from openlamp.handlers.artifacts import ArtifactHandler
-from openlamp.handlers.base import FactorData, Handler, information
+from openlamp.handlers.artifact_detections import ArtifactHandler
 from openlamp.handlers.fiducial import FiducialHandler, check_fiducial, gate_prior
-from openlamp.handlers.imu import GravityHandler, StandingStill
+from openlamp.handlers.handler import FactorData, Handler, information
+from openlamp.handlers.imu_attitude import GravityHandler, StandingStill
 from openlamp.handlers.total_station import TotalStationHandler
-from openlamp.handlers.uwb import UwbDropHandler, UwbRangeHandler, beacon_key
+from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beacon_key
 from openlamp.loop_closure.search import CandidateSearch, SearchConfig
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import GicpConfig, translation_observability
-from openlamp.mapping.artifacts import (
+from openlamp.mapping.artifact_table import (
     Artifact,
     AssociationConfig,
     LandmarkEstimate,
@@ -127,7 +127,7 @@ class RobotConfig(BaseModel):
     incremental_pcm: bool = True
     """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
     revise_artifacts: bool = True
-    """After every solve, decide again which landmarks are one artifact (``mapping.artifacts``)."""
+    """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
     association: AssociationConfig = AssociationConfig()
     artifact_min_observations: int = Field(2, ge=1)
     """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
@@ -678,7 +678,7 @@ def _weak_directions(normals: FloatArray, threshold: float) -> FloatArray:
 
 
 class _Context:
-    """The read-only view of a RobotLamp that its handlers get (``handlers.base.HandlerContext``)."""
+    """The read-only view of a RobotLamp that its handlers get (``handlers.handler.HandlerContext``)."""
 
     def __init__(self, lamp: RobotLamp) -> None:
         self._lamp = lamp
