@@ -86,7 +86,8 @@ from openlamp.loop_closure.search import CandidateSearch, SearchConfig
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import GicpConfig, PreparedScan, prepare_scan
 from openlamp.mapping.voxel_map import MapUpdate, VoxelMap, VoxelMapConfig, render_full
-from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
+from openlamp.nodes.base_station import BaseStationLamp
+from openlamp.nodes.config import BaseConfig
 
 CLOCK = time.process_time
 Out = TypeVar("Out")

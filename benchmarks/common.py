@@ -84,7 +84,7 @@ def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any
     for options that are not in ``argv``.
     """
     from openlamp.loop_closure.search import SearchConfig
-    from openlamp.nodes.robot import RobotConfig
+    from openlamp.nodes.config import RobotConfig
 
     given = dict(defaults or {})
     for name in VALUED_ROBOT_OPTIONS:
@@ -110,7 +110,7 @@ def base_config(argv: list[str], base: Any = None) -> Any:
     shifted M metres both ways and refuses it when a second fit passes too
     (``GicpConfig.ambiguity_shift_m``); ``--second-opinion none`` turns that off.
     """
-    from openlamp.nodes.base_station import BaseConfig
+    from openlamp.nodes.config import BaseConfig
 
     base = base if base is not None else BaseConfig()
     if "--second-opinion" not in argv:

@@ -72,8 +72,9 @@ from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
 from openlamp.eval.truth_scores import ClosureError, closure_errors, score_artifacts, truth_at
 from openlamp.mapping.artifact_table import artifacts, associate, landmark_estimates
-from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
-from openlamp.nodes.robot import RobotConfig, RobotLamp
+from openlamp.nodes.base_station import BaseStationLamp
+from openlamp.nodes.config import BaseConfig, RobotConfig
+from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import MissionReplay, replay_mission
 from openlamp.sim.instruments import GateConfig, TotalStationConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission

@@ -59,8 +59,9 @@ from openlamp.loop_closure.store import ScanStore
 from openlamp.mapping.voxel_map import VoxelMap
 from openlamp.nodes import base_station as base_module
 from openlamp.nodes import robot as robot_module
-from openlamp.nodes.base_station import BaseConfig, BaseStationLamp
-from openlamp.nodes.robot import RobotConfig, RobotLamp, StepOutput
+from openlamp.nodes.base_station import BaseStationLamp
+from openlamp.nodes.config import BaseConfig, RobotConfig
+from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime import replay as replay_module
 from openlamp.runtime.replay import replay_bag, replay_robots
 

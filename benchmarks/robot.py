@@ -24,7 +24,7 @@ from common import DATA, table, timed
 from openlamp.core.keys import Robot
 from openlamp.io.pointcloud import read_ply, xyz
 from openlamp.loop_closure.verify import GicpConfig, prepare_scan, verify
-from openlamp.nodes.base_station import SECOND_OPINION_SHIFT_M
+from openlamp.nodes.config import SECOND_OPINION_SHIFT_M
 from openlamp.nodes.robot import RobotLamp
 from openlamp.sim.lidar import LidarConfig, simulate_scan
 from openlamp.sim.mission import MissionConfig, simulate_mission

@@ -35,8 +35,7 @@ from typing import Any
 from common import base_config, console, describe_base_config, option, table
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.loop_closure.verify import AMBIGUOUS
-from openlamp.nodes.base_station import BaseConfig
-from openlamp.nodes.robot import RobotConfig
+from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.runs.run_outputs import write_run_outputs
 from openlamp.runtime.replay import replay_bag
 from openlamp.sim.mission import MissionConfig, simulate_mission

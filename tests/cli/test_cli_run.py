@@ -24,7 +24,7 @@ from openlamp.cli.main import (
 )
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
-from openlamp.nodes.base_station import SECOND_OPINION_SHIFT_M, BaseConfig
+from openlamp.nodes.config import SECOND_OPINION_SHIFT_M, BaseConfig
 from openlamp.runs.run_outputs import reason_kind
 from openlamp.runs.settings import RunSettings, parse_settings, read_settings
 

@@ -46,7 +46,7 @@ from openlamp.io.ros import (
     transform_between,
     typestore,
 )
-from openlamp.nodes.robot import RobotConfig
+from openlamp.nodes.config import RobotConfig
 from openlamp.runs.settings import suggest_settings, suggest_topics
 
 EPOCH = 1_700_000_000.0

@@ -9,8 +9,7 @@ import yaml
 
 from openlamp.cli.main import demo_settings
 from openlamp.errors import ConfigError, DataError
-from openlamp.nodes.base_station import BaseConfig
-from openlamp.nodes.robot import RobotConfig
+from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.runs.settings import RunSettings, parse_settings, read_settings, settings_yaml, write_settings
 
 

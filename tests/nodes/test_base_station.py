@@ -18,7 +18,8 @@ from openlamp.eval.metrics import ate
 from openlamp.eval.truth_scores import closure_error, truth_at
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
-from openlamp.nodes.base_station import BaseConfig, BaseOutput, BaseStationLamp
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
+from openlamp.nodes.config import BaseConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig

@@ -18,7 +18,8 @@ from openlamp.core.graph import PoseGraph
 from openlamp.core.messages import ArtifactDetection, SensorMessage
 from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.nodes.robot import RobotConfig, RobotLamp
+from openlamp.nodes.config import RobotConfig
+from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission

@@ -26,7 +26,8 @@ from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
 from openlamp.io.ros import BagWriter, read_bag
 from openlamp.loop_closure.search import SearchConfig
-from openlamp.nodes.robot import RobotConfig, RobotLamp
+from openlamp.nodes.config import RobotConfig
+from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission

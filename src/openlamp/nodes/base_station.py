@@ -33,11 +33,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.backend.pcm import KeptPcm, PcmResult
-from openlamp.backend.robust import RobustConfig, RobustResult, held_verdicts, robust_optimize
-from openlamp.backend.solvers import SolverConfig
+from openlamp.backend.robust import RobustResult, held_verdicts, robust_optimize
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
@@ -53,93 +51,28 @@ from openlamp.loop_closure.descriptors import (
     initial_guess,
     scan_descriptor,
 )
-from openlamp.loop_closure.search import CandidateSearch, SearchConfig
+from openlamp.loop_closure.search import CandidateSearch
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import GicpConfig, Verification, prepare_scan, verify
 from openlamp.mapping.artifact_table import (
     Artifact,
-    AssociationConfig,
     LandmarkEstimate,
     artifacts,
     associate,
     landmark_estimates,
 )
-from openlamp.mapping.voxel_map import MapUpdate, VoxelMap, VoxelMapConfig
+from openlamp.mapping.voxel_map import MapUpdate, VoxelMap
+from openlamp.nodes.config import BaseConfig
 
 log = logging.getLogger(__name__)
 
 ClosureKind = Literal["intra", "inter"]
 
-SECOND_OPINION_SHIFT_M = 2.0
 """How far the base shifts a passing registration's result to register it again
 (``GicpConfig.ambiguity_shift_m``)."""
 
 BASE_EDGE_INDEX = 1000
 """Parallel-edge indices of the closures the base station adds (robots number theirs from 0)."""
-
-
-class BaseConfig(BaseModel):
-    """Settings of the base station (metres of travel, seconds of mission time)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    search: SearchConfig = SearchConfig(max_candidates=3)
-    intra_robot: bool = True
-    """Also search closures within each robot (the base has every robot's scans)."""
-    gicp: GicpConfig = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
-    """The verifier's settings; the base asks for a second opinion on every closure it would accept.
-    On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
-    consistent group of six inter-robot closures 2.6-3.1 m off, each claiming 8 cm, got through
-    PCM. Registered again from 2 m either way along x and y, each found a second passing fit about
-    3 m away, and none of 283 true closures did (the farthest came back 3 cm away); with this
-    second opinion the same replay refuses eight as ambiguous and accepts no false closure."""
-    prepared_cache: int = Field(400, ge=2)
-    budget_per_step: int = Field(4, ge=1)
-    """Candidates registered per step (inline verification)."""
-    inline_verification: bool = True
-    """Register candidates inside ``step`` (replay); False leaves them to ``verification_jobs``."""
-    queue_limit: int = Field(200, ge=1)
-    """Candidates waiting beyond this are dropped, the lowest priority first."""
-    solve_period_s: float = Field(30.0, gt=0.0)
-    """New data without a closure is folded in at least this often."""
-    min_solve_gap_s: float = Field(10.0, ge=0.0)
-    """Closures found within this much mission time of a solve wait for the next one."""
-    descriptors: DescriptorConfig | None = DescriptorConfig()
-    """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
-    descriptor_candidates: int = Field(2, ge=1)
-    """Best descriptor matches per new node that are queued for registration."""
-    max_translation_sigma_m: float = Field(0.5, gt=0.0)
-    """A registration that leaves a translation direction this uncertain (a featureless corridor)
-    is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
-    robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
-    """The robust back-end of every solve (``robust_optimize``, warm)."""
-    gnc_period_s: float = Field(60.0, ge=0.0)
-    """Every this often a solve judges again the closures earlier solves rejected by their residual."""
-    doubt_gate_priors: bool = True
-    """Let the robust back-end reject a robot's gate prior that its closures with the others
-    contradict (a calibration far off), as it rejects a false closure. With two robots the first
-    robot's (the smallest key prefix) is kept: one prior against one cannot say which is wrong, and
-    its gate defines the world frame. With three or more every prior is judged, so the priors that
-    agree outvote a wrong one, the first robot's too (the last prior left fixes the frame alone, so
-    the leave-one-out test never rejects it)."""
-    incremental_pcm: bool = True
-    """Keep one PCM between solves and give it only the edges that came since (a full solve, and
-    any change of the artifact association of landmarks it has seen, start it afresh); False runs
-    PCM from scratch in every solve."""
-    warm_solves: bool = True
-    """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
-    the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
-    cold_final_solve: bool = False
-    """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one
-    (the same closures and ATE to 1 mm on a 180 s 3-robot mission, and 4.5 s more)."""
-    map: VoxelMapConfig = VoxelMapConfig()
-    association: AssociationConfig = AssociationConfig()
-    report_min_observations: int = Field(2, ge=1)
-    """An artifact is reported once seen this often: a single sighting is most often a false detection."""
-
-    def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
-        """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
-        return self.model_copy(update={"gicp": self.gicp.model_copy(update={"ambiguity_shift_m": shift_m})})
 
 
 @dataclass

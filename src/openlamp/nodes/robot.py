@@ -22,18 +22,15 @@ from __future__ import annotations
 
 import bisect
 import logging
-import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from openlamp.backend.pcm import KeptPcm
-from openlamp.backend.robust import RobustConfig, held_verdicts, robust_optimize
-from openlamp.backend.solvers import SolverConfig
+from openlamp.backend.robust import held_verdicts, robust_optimize
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
@@ -56,29 +53,28 @@ from openlamp.core.noise import compose_covariance, scale_sigmas
 from openlamp.errors import DataError, GraphError
 from openlamp.frontend.fusion import (
     FusedIncrement,
-    FusionConfig,
     OdometryFusion,
     check_ready,
 )
-from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan
+from openlamp.frontend.scan_filter import deskew, filter_scan
 from openlamp.handlers.artifact_detections import ArtifactHandler
 from openlamp.handlers.fiducial import FiducialHandler, check_fiducial, gate_prior
 from openlamp.handlers.handler import FactorData, Handler, information
 from openlamp.handlers.imu_attitude import GravityHandler, StandingStill
 from openlamp.handlers.total_station import TotalStationHandler
 from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beacon_key
-from openlamp.loop_closure.search import CandidateSearch, SearchConfig
+from openlamp.loop_closure.search import CandidateSearch
 from openlamp.loop_closure.store import ScanStore
-from openlamp.loop_closure.verify import GicpConfig, translation_observability
+from openlamp.loop_closure.verify import translation_observability
 from openlamp.mapping.artifact_table import (
     Artifact,
-    AssociationConfig,
     LandmarkEstimate,
     artifact_label,
     artifacts,
     associate,
     landmark_estimates,
 )
+from openlamp.nodes.config import RobotConfig
 
 log = logging.getLogger(__name__)
 
@@ -92,102 +88,6 @@ __all__ = [
     "StepOutput",
     "beacon_key",
 ]
-
-
-class RobotConfig(BaseModel):
-    """Settings of one robot's LAMP (every section its own frozen model)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    node_spacing_m: float = Field(1.0, gt=0.0)
-    node_rotation_deg: float = Field(30.0, gt=0.0)
-    scan_tolerance: float = Field(0.75, gt=0.0, le=1.0)
-    """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
-    artifact_gate_m: float = Field(3.0, gt=0.0)
-    """A detection within this distance of a landmark of the same class is that landmark."""
-    max_translation_sigma_m: float | None = Field(None, gt=0.0)
-    """Refuse a registration that leaves a translation direction this uncertain (a featureless
-    corridor), as the base station does (``verify(refuse_sigma_m=...)``); None (the default) adds
-    it with its stretched covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
-    such a closure was 1.9 m off along the corridor (false by the 1 m rule, though within its own
-    3.7 m sigma there; 1.5 m since GICP's slide is taken back, ``GicpConfig.slide_m``). Refusing
-    at 0.5 m removed it, but a refused candidate does not hold the next ones back as an accepted one
-    does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
-    station's ATE grew from 3.3 to 4.4 m."""
-    odometry_sigma_scale: float = Field(1.0, gt=0.0)
-    """The fused odometry's translation sigmas (and its rotation sigmas, unless
-    ``odometry_rotation_sigma_scale`` says otherwise) are multiplied by this in the pose graph. The
-    sources' covariances assume white noise; slow errors (a visual scale drift, a wheel slip the
-    fusion does not catch) make the true error larger. ``lamp run`` on a mission with ground truth
-    measures the factor (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
-    odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
-    """The fused odometry's rotation sigmas are multiplied by this instead (None: by
-    ``odometry_sigma_scale`` too). The simulated sources claim too much rotation noise and too
-    little translation noise (``odometry_consistency.rotation_sigma_scale``)."""
-    incremental_pcm: bool = True
-    """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
-    revise_artifacts: bool = True
-    """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
-    association: AssociationConfig = AssociationConfig()
-    artifact_min_observations: int = Field(2, ge=1)
-    """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
-    prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
-    """Where the total station's prism sits in the base frame."""
-    lidar_mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    """The lidar's pose in the base frame (``T_base_lidar``, a URDF joint's origin): x, y, z in
-    metres, then roll, pitch, yaw in degrees (about the base's fixed x, y and z axes, in that
-    order). Each sweep is moved into the base frame before it is deskewed, so keyed scans,
-    registrations and the map are in the frame the odometry tracks; the range crop of
-    ``scan_filter`` then counts from the base's origin."""
-    total_station_sigma_m: float = Field(0.01, gt=0.0)
-    degeneracy: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction whose share of the keyed scan's normals is below this is degenerate."""
-    prepared_cache: int = Field(200, ge=2)
-    """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
-    optimize_on_board: bool = True
-    solve_period_s: float = Field(20.0, ge=0.0)
-    """New absolute information (fixes, ranges) is folded in at most this often; a closure at once."""
-    fusion: FusionConfig = FusionConfig()
-    scan_filter: ScanFilterConfig = ScanFilterConfig()
-    search: SearchConfig = SearchConfig()
-    gicp: GicpConfig = GicpConfig()
-    robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
-
-    imu_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees, as in
-    ``lidar_mount``. Each reading's angular rate and specific force are turned into the base frame
-    (its position does not matter to the gyro, and the robot uses the accelerometer only standing
-    still)."""
-
-    @field_validator("lidar_mount", "imu_mount")
-    @classmethod
-    def _finite_mount(cls, value: tuple[float, ...]) -> tuple[float, ...]:
-        if not all(math.isfinite(v) for v in value):
-            raise ValueError(f"a sensor mount must be finite numbers, got {value}")
-        return value
-
-    def T_base_lidar(self) -> FloatArray:
-        """The lidar's pose in the base frame as a 4x4 matrix (``lidar_mount``)."""
-        T = np.eye(4)
-        T[:3, :3] = _rotation(self.lidar_mount[3:])
-        T[:3, 3] = self.lidar_mount[:3]
-        return T
-
-    def R_base_imu(self) -> FloatArray:
-        """The IMU's orientation in the base frame as a 3x3 matrix (``imu_mount``)."""
-        return _rotation(self.imu_mount)
-
-    @property
-    def rotation_sigma_scale(self) -> float:
-        """The factor the rotation sigmas are multiplied by (``odometry_rotation_sigma_scale``)."""
-        return self.odometry_rotation_sigma_scale or self.odometry_sigma_scale
-
-
-def _rotation(rpy_deg: tuple[float, ...]) -> FloatArray:
-    """Roll, pitch, yaw in degrees about fixed x, y, z axes (a URDF origin's rpy) as a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    return np.asarray(Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix(), dtype=float)
 
 
 @dataclass

@@ -21,8 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from openlamp.errors import ConfigError, DataError
 from openlamp.io.files import load_yaml, read_text, validated, write_text
 from openlamp.io.ros import topic_map
-from openlamp.nodes.base_station import BaseConfig
-from openlamp.nodes.robot import RobotConfig
+from openlamp.nodes.config import BaseConfig, RobotConfig
 
 FILENAME = "settings.yaml"
 """The name of the settings file a run writes into its output folder."""

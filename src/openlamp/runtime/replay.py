@@ -22,8 +22,9 @@ from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
-from openlamp.nodes.base_station import BaseConfig, BaseOutput, BaseStationLamp
-from openlamp.nodes.robot import RobotConfig, RobotLamp, StepOutput
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
+from openlamp.nodes.config import BaseConfig, RobotConfig
+from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime.workers import WorkerVerifier
 
 Listener = Callable[[str, StepOutput], None]

@@ -1,0 +1,191 @@
+"""The settings of the two nodes: ``RobotConfig`` (each robot's LAMP) and ``BaseConfig`` (the base station).
+
+Each section is a frozen pydantic model of the room it configures; a settings file (``lamp run --settings``)
+holds only what it changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from openlamp.backend.robust import RobustConfig
+from openlamp.backend.solvers import SolverConfig
+from openlamp.core.geometry import FloatArray
+from openlamp.frontend.fusion import (
+    FusionConfig,
+)
+from openlamp.frontend.scan_filter import ScanFilterConfig
+from openlamp.loop_closure.descriptors import (
+    DescriptorConfig,
+)
+from openlamp.loop_closure.search import SearchConfig
+from openlamp.loop_closure.verify import GicpConfig
+from openlamp.mapping.artifact_table import (
+    AssociationConfig,
+)
+from openlamp.mapping.voxel_map import VoxelMapConfig
+
+SECOND_OPINION_SHIFT_M = 2.0
+
+
+class BaseConfig(BaseModel):
+    """Settings of the base station (metres of travel, seconds of mission time)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    search: SearchConfig = SearchConfig(max_candidates=3)
+    intra_robot: bool = True
+    """Also search closures within each robot (the base has every robot's scans)."""
+    gicp: GicpConfig = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
+    """The verifier's settings; the base asks for a second opinion on every closure it would accept.
+    On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
+    consistent group of six inter-robot closures 2.6-3.1 m off, each claiming 8 cm, got through
+    PCM. Registered again from 2 m either way along x and y, each found a second passing fit about
+    3 m away, and none of 283 true closures did (the farthest came back 3 cm away); with this
+    second opinion the same replay refuses eight as ambiguous and accepts no false closure."""
+    prepared_cache: int = Field(400, ge=2)
+    budget_per_step: int = Field(4, ge=1)
+    """Candidates registered per step (inline verification)."""
+    inline_verification: bool = True
+    """Register candidates inside ``step`` (replay); False leaves them to ``verification_jobs``."""
+    queue_limit: int = Field(200, ge=1)
+    """Candidates waiting beyond this are dropped, the lowest priority first."""
+    solve_period_s: float = Field(30.0, gt=0.0)
+    """New data without a closure is folded in at least this often."""
+    min_solve_gap_s: float = Field(10.0, ge=0.0)
+    """Closures found within this much mission time of a solve wait for the next one."""
+    descriptors: DescriptorConfig | None = DescriptorConfig()
+    """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
+    descriptor_candidates: int = Field(2, ge=1)
+    """Best descriptor matches per new node that are queued for registration."""
+    max_translation_sigma_m: float = Field(0.5, gt=0.0)
+    """A registration that leaves a translation direction this uncertain (a featureless corridor)
+    is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
+    robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+    """The robust back-end of every solve (``robust_optimize``, warm)."""
+    gnc_period_s: float = Field(60.0, ge=0.0)
+    """Every this often a solve judges again the closures earlier solves rejected by their residual."""
+    doubt_gate_priors: bool = True
+    """Let the robust back-end reject a robot's gate prior that its closures with the others
+    contradict (a calibration far off), as it rejects a false closure. With two robots the first
+    robot's (the smallest key prefix) is kept: one prior against one cannot say which is wrong, and
+    its gate defines the world frame. With three or more every prior is judged, so the priors that
+    agree outvote a wrong one, the first robot's too (the last prior left fixes the frame alone, so
+    the leave-one-out test never rejects it)."""
+    incremental_pcm: bool = True
+    """Keep one PCM between solves and give it only the edges that came since (a full solve, and
+    any change of the artifact association of landmarks it has seen, start it afresh); False runs
+    PCM from scratch in every solve."""
+    warm_solves: bool = True
+    """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
+    the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
+    cold_final_solve: bool = False
+    """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one
+    (the same closures and ATE to 1 mm on a 180 s 3-robot mission, and 4.5 s more)."""
+    map: VoxelMapConfig = VoxelMapConfig()
+    association: AssociationConfig = AssociationConfig()
+    report_min_observations: int = Field(2, ge=1)
+    """An artifact is reported once seen this often: a single sighting is most often a false detection."""
+
+    def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
+        """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
+        return self.model_copy(update={"gicp": self.gicp.model_copy(update={"ambiguity_shift_m": shift_m})})
+
+
+class RobotConfig(BaseModel):
+    """Settings of one robot's LAMP (every section its own frozen model)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    node_spacing_m: float = Field(1.0, gt=0.0)
+    node_rotation_deg: float = Field(30.0, gt=0.0)
+    scan_tolerance: float = Field(0.75, gt=0.0, le=1.0)
+    """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
+    artifact_gate_m: float = Field(3.0, gt=0.0)
+    """A detection within this distance of a landmark of the same class is that landmark."""
+    max_translation_sigma_m: float | None = Field(None, gt=0.0)
+    """Refuse a registration that leaves a translation direction this uncertain (a featureless
+    corridor), as the base station does (``verify(refuse_sigma_m=...)``); None (the default) adds
+    it with its stretched covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
+    such a closure was 1.9 m off along the corridor (false by the 1 m rule, though within its own
+    3.7 m sigma there; 1.5 m since GICP's slide is taken back, ``GicpConfig.slide_m``). Refusing
+    at 0.5 m removed it, but a refused candidate does not hold the next ones back as an accepted one
+    does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
+    station's ATE grew from 3.3 to 4.4 m."""
+    odometry_sigma_scale: float = Field(1.0, gt=0.0)
+    """The fused odometry's translation sigmas (and its rotation sigmas, unless
+    ``odometry_rotation_sigma_scale`` says otherwise) are multiplied by this in the pose graph. The
+    sources' covariances assume white noise; slow errors (a visual scale drift, a wheel slip the
+    fusion does not catch) make the true error larger. ``lamp run`` on a mission with ground truth
+    measures the factor (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
+    odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
+    """The fused odometry's rotation sigmas are multiplied by this instead (None: by
+    ``odometry_sigma_scale`` too). The simulated sources claim too much rotation noise and too
+    little translation noise (``odometry_consistency.rotation_sigma_scale``)."""
+    incremental_pcm: bool = True
+    """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
+    revise_artifacts: bool = True
+    """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
+    association: AssociationConfig = AssociationConfig()
+    artifact_min_observations: int = Field(2, ge=1)
+    """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
+    prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
+    """Where the total station's prism sits in the base frame."""
+    lidar_mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    """The lidar's pose in the base frame (``T_base_lidar``, a URDF joint's origin): x, y, z in
+    metres, then roll, pitch, yaw in degrees (about the base's fixed x, y and z axes, in that
+    order). Each sweep is moved into the base frame before it is deskewed, so keyed scans,
+    registrations and the map are in the frame the odometry tracks; the range crop of
+    ``scan_filter`` then counts from the base's origin."""
+    total_station_sigma_m: float = Field(0.01, gt=0.0)
+    degeneracy: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
+    """A translation direction whose share of the keyed scan's normals is below this is degenerate."""
+    prepared_cache: int = Field(200, ge=2)
+    """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
+    optimize_on_board: bool = True
+    solve_period_s: float = Field(20.0, ge=0.0)
+    """New absolute information (fixes, ranges) is folded in at most this often; a closure at once."""
+    fusion: FusionConfig = FusionConfig()
+    scan_filter: ScanFilterConfig = ScanFilterConfig()
+    search: SearchConfig = SearchConfig()
+    gicp: GicpConfig = GicpConfig()
+    robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+
+    imu_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees, as in
+    ``lidar_mount``. Each reading's angular rate and specific force are turned into the base frame
+    (its position does not matter to the gyro, and the robot uses the accelerometer only standing
+    still)."""
+
+    @field_validator("lidar_mount", "imu_mount")
+    @classmethod
+    def _finite_mount(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError(f"a sensor mount must be finite numbers, got {value}")
+        return value
+
+    def T_base_lidar(self) -> FloatArray:
+        """The lidar's pose in the base frame as a 4x4 matrix (``lidar_mount``)."""
+        T = np.eye(4)
+        T[:3, :3] = _rotation(self.lidar_mount[3:])
+        T[:3, 3] = self.lidar_mount[:3]
+        return T
+
+    def R_base_imu(self) -> FloatArray:
+        """The IMU's orientation in the base frame as a 3x3 matrix (``imu_mount``)."""
+        return _rotation(self.imu_mount)
+
+    @property
+    def rotation_sigma_scale(self) -> float:
+        """The factor the rotation sigmas are multiplied by (``odometry_rotation_sigma_scale``)."""
+        return self.odometry_rotation_sigma_scale or self.odometry_sigma_scale
+
+
+def _rotation(rpy_deg: tuple[float, ...]) -> FloatArray:
+    """Roll, pitch, yaw in degrees about fixed x, y, z axes (a URDF origin's rpy) as a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix(), dtype=float)
