@@ -14,13 +14,22 @@ MINE_FILE = "mine_jinchuan_a.pcd"
 MINE_ENV = "OPENLAMP_MINE"
 
 
+def packaged_mine() -> Path | None:
+    """The mine map that ships with the package (``openlamp/sim/maps``), if the install kept it."""
+    path = Path(__file__).resolve().parent / "maps" / MINE_FILE
+    return path if path.is_file() else None
+
+
 def find_mine(start: str | Path | None = None) -> Path | None:
-    """Find the real mine map: ``$OPENLAMP_MINE``, else ``shared/data/worlds/`` beside a parent folder."""
+    """Find the real mine map: ``$OPENLAMP_MINE``, else the packaged copy, else ``shared/data/worlds/`` above."""
     explicit = os.environ.get(MINE_ENV)
     if explicit:
         if not Path(explicit).is_file():
             raise DataError(f"{MINE_ENV}={explicit}: no such file (point it at {MINE_FILE})")
         return Path(explicit)
+    packaged = packaged_mine()
+    if packaged is not None:
+        return packaged
     here = Path(start or Path.cwd()).resolve()
     for folder in (here, *here.parents):
         for candidate in (folder / "shared" / "data" / "worlds" / MINE_FILE, folder / "worlds" / MINE_FILE):
@@ -40,7 +49,7 @@ def load_world(spec: str, tunnels: TunnelConfig | None = None, seed: int = 0) ->
         path = find_mine()
         if path is None:
             raise DataError(
-                f"the real mine map ({MINE_FILE}) is not shipped with openlamp: set {MINE_ENV} to its path "
+                f"the real mine map ({MINE_FILE}) is missing from this install: set {MINE_ENV} to its path "
                 "or pass --world PATH"
             )
         return mine_world(_points(path), tunnels, seed, join=True)
