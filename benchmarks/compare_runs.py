@@ -20,7 +20,9 @@ from openlamp.io.g2o import read_g2o
 def closures(run: Path) -> dict[tuple[str, str, str], bool]:
     """(from, to, proposed_by) -> accepted, of a run's loop_closures.csv."""
     with (run / "loop_closures.csv").open() as handle:
-        return {(r["from"], r["to"], r["proposed_by"]): r["accepted"] == "True" for r in csv.DictReader(handle)}
+        return {
+            (r["from"], r["to"], r["proposed_by"]): r["accepted"] == "True" for r in csv.DictReader(handle)
+        }
 
 
 def poses(run: Path) -> dict[int, np.ndarray]:
@@ -47,7 +49,8 @@ def main() -> int:
     accepted_old = {k for k, v in old_c.items() if v}
     accepted_new = {k for k, v in new_c.items() if v}
     print(
-        f"closures: {len(old_c)} vs {len(new_c)} proposed, {len(accepted_old)} vs {len(accepted_new)} accepted, "
+        f"closures: {len(old_c)} vs {len(new_c)} proposed, "
+        f"{len(accepted_old)} vs {len(accepted_new)} accepted, "
         f"{len(accepted_old ^ accepted_new)} accepted in one run only, "
         f"{sum(old_c[k] != new_c[k] for k in old_c.keys() & new_c.keys())} verdicts differ"
     )

@@ -27,7 +27,7 @@ def _renamed_copy(
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from openlamp.io.ros import typestore
+    from openlamp.io.ros_codec import typestore
 
     store = typestore()
     with (

@@ -31,19 +31,21 @@ from openlamp.io.ros import (
     bag_robots,
     bag_topics,
     bare_topics,
+    frame_ids,
+    read_bag,
+    static_transforms,
+    topic_map,
+    transform_between,
+)
+from openlamp.io.ros_codec import (
     covariance_from_ros,
     covariance_to_ros,
     decode,
     encode,
     fast_cdr,
     fast_decode,
-    frame_ids,
     quat_xyzw,
-    read_bag,
     stamp_ns,
-    static_transforms,
-    topic_map,
-    transform_between,
     typestore,
 )
 from openlamp.nodes.config import RobotConfig

@@ -1,4 +1,4 @@
-"""Where worlds come from: the mine map ships with the package, an explicit path wins, a bad one is refused."""
+"""Where worlds come from: the mine map ships with the package, an explicit path wins, a bad one fails."""
 
 from __future__ import annotations
 

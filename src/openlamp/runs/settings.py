@@ -128,7 +128,8 @@ def suggest_topics(path: str | Path, robot: str = "robot") -> tuple[dict[str, st
     would be read as one kind, the one with more messages is, and a note names the other. The
     proposal is a start: check it (``lamp settings --bag``) before a run.
     """
-    from openlamp.io.ros import TOPICS, bag_topics, robot_of_topic
+    from openlamp.io.ros import bag_topics
+    from openlamp.io.ros_codec import TOPICS, robot_of_topic
 
     if not robot.isidentifier():
         raise ConfigError(f"a robot name must be an identifier, got {robot!r}")

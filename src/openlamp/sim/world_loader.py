@@ -21,7 +21,7 @@ def packaged_mine() -> Path | None:
 
 
 def find_mine(start: str | Path | None = None) -> Path | None:
-    """Find the real mine map: ``$OPENLAMP_MINE``, else the packaged copy, else ``shared/data/worlds/`` above."""
+    """Find the real mine map: ``$OPENLAMP_MINE``, else the packaged copy, else ``shared/data/worlds/``."""
     explicit = os.environ.get(MINE_ENV)
     if explicit:
         if not Path(explicit).is_file():
