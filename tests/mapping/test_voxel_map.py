@@ -9,14 +9,8 @@ import pytest
 from pydantic import ValidationError
 
 from openlamp.errors import DataError
-from openlamp.mapping.voxel_map import (
-    MapInputError,
-    VoxelMap,
-    VoxelMapConfig,
-    pack_voxel_keys,
-    render_full,
-    unpack_voxel_keys,
-)
+from openlamp.mapping.voxel_keys import pack_voxel_keys, unpack_voxel_keys
+from openlamp.mapping.voxel_map import MapInputError, VoxelMap, VoxelMapConfig, render_full
 from openlamp.sim.lidar import LidarConfig, simulate_scan
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 

@@ -62,33 +62,26 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
-from openlamp.errors import DataError
+from openlamp.mapping.voxel_keys import (
+    AXIS_OFFSET,
+    EMPTY,
+    MAX_LOAD,
+    MIN_TABLE_BITS,
+    REBUILD_LOAD,
+    IntArray,
+    KeyArray,
+    VoxelKeyTable,
+    pack_indices,
+    sorted_unique,
+    unpack_voxel_keys,
+)
+from openlamp.mapping.voxel_keys import MapInputError as MapInputError
 
-IntArray = NDArray[np.int64]
-KeyArray = NDArray[np.int64]
-
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-_AXIS_MASK = (1 << _BITS) - 1
-_EMPTY = -1
-_TOMBSTONE = -2  # a deleted entry: probes go on past it (keys are never negative)
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * golden
-_MIN_TABLE_BITS = 10
-_WINDOW = 8
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
-_WINDOW_OFFSETS = np.arange(_WINDOW)
-# The hash is rebuilt (tombstones dropped, resized) once keys and tombstones fill _MAX_LOAD of it, to
-# at most _REBUILD_LOAD full: the gap is what an update may add before the next rebuild.
-_MAX_LOAD = 0.6
-_REBUILD_LOAD = 0.3
 _SLOT_GROWTH = 1.5
 # Nodes of one update are applied in batches of about this many (node, voxel) pairs: the temporaries
 # stay small enough for the allocator to reuse memory instead of faulting in fresh pages each time.
 _BATCH_PAIRS = 1 << 19
-
-
-class MapInputError(DataError, ValueError):
-    """Bad input to the voxel map: a wrong shape, a non-finite pose, a key inserted twice."""
 
 
 class VoxelMapConfig(BaseModel):
@@ -158,31 +151,6 @@ class _Render:
     sums: NDArray[np.float32]
 
 
-def pack_voxel_keys(ijk: ArrayLike) -> KeyArray:
-    """Pack integer voxel indices (K, 3) into one int64 key each (21 bits per axis)."""
-    idx = np.asarray(ijk, dtype=np.int64).reshape(-1, 3)
-    if idx.size and (idx.min() < -_OFFSET or idx.max() >= _OFFSET):
-        raise MapInputError(f"voxel indices must lie in [-{_OFFSET}, {_OFFSET}) on every axis")
-    return _pack(idx)
-
-
-def _pack(idx: IntArray) -> KeyArray:
-    """Pack voxel indices already known to be in range."""
-    shifted = idx + _OFFSET
-    packed: KeyArray = (shifted[:, 0] << (2 * _BITS)) | (shifted[:, 1] << _BITS) | shifted[:, 2]
-    return packed
-
-
-def unpack_voxel_keys(keys: ArrayLike) -> IntArray:
-    """Return the integer voxel indices (K, 3) of packed voxel keys."""
-    k = np.asarray(keys, dtype=np.int64).reshape(-1)
-    out: IntArray = (
-        np.stack([(k >> (2 * _BITS)) & _AXIS_MASK, (k >> _BITS) & _AXIS_MASK, k & _AXIS_MASK], axis=1)
-        - _OFFSET
-    )
-    return out
-
-
 def _to_world(points: NDArray[np.float32], T: FloatArray) -> FloatArray:
     """Points in the world frame, by elementwise products only: no BLAS kernel whose rounding could
     depend on the batch, so the incremental map and ``render_full`` put a point in the same voxel."""
@@ -196,9 +164,10 @@ def _to_world(points: NDArray[np.float32], T: FloatArray) -> FloatArray:
 def _voxel_corners(world: FloatArray, voxel_m: float, what: str) -> FloatArray:
     """Voxel indices (as floats) of world points; refuse points beyond the packable range."""
     cells = np.floor(world / voxel_m)
-    if cells.size and (cells.min() < -_OFFSET or cells.max() >= _OFFSET):
+    if cells.size and (cells.min() < -AXIS_OFFSET or cells.max() >= AXIS_OFFSET):
         raise MapInputError(
-            f"{what}: points lie beyond {_OFFSET * voxel_m:.0f} m of the origin, outside the voxel key range"
+            f"{what}: points lie beyond {AXIS_OFFSET * voxel_m:.0f} m of the origin, "
+            "outside the voxel key range"
         )
     return cells
 
@@ -242,7 +211,7 @@ def _render(points: NDArray[np.float32], T: FloatArray, voxel_m: float, what: st
         return _Render(np.empty(0, np.int64), np.empty(0, np.uint16), np.empty((0, 3), np.float32))
     world = _to_world(points, T)
     cells = _voxel_corners(world, voxel_m, what)
-    keys = _pack(cells.astype(np.int64))
+    keys = pack_indices(cells.astype(np.int64))
     order = np.argsort(keys)
     sorted_keys = keys[order]
     starts = np.flatnonzero(np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1])))
@@ -255,144 +224,12 @@ def _render(points: NDArray[np.float32], T: FloatArray, voxel_m: float, what: st
     return _Render(sorted_keys[starts], counts.astype(count_type), sums)
 
 
-def _sorted_unique(keys: KeyArray) -> KeyArray:
-    """Sorted distinct keys (by sorting: numpy's hash-based ``unique`` is slower on int64 keys)."""
-    ordered = np.sort(keys)
-    first = np.ones(ordered.size, dtype=bool)
-    first[1:] = ordered[1:] != ordered[:-1]
-    out: KeyArray = ordered[first]
-    return out
-
-
 def _owners(counts: NDArray[np.int64] | NDArray[np.int32], robots: list[str]) -> IntArray:
     """Index of the robot with most points per row of ``counts``; ties go to the name sorting first."""
     if counts.shape[0] == 0:
         return np.empty(0, dtype=np.int64)
     by_name = np.argsort(np.array(robots, dtype=object), kind="stable")
     return np.asarray(by_name[np.argmax(counts[:, by_name], axis=1)], dtype=np.int64)
-
-
-class _KeyTable:
-    """Open-addressing hash (linear probing, tombstones) from packed voxel keys to slots, probed by arrays."""
-
-    def __init__(self, bits: int = _MIN_TABLE_BITS) -> None:
-        self._bits = bits
-        self._keys: KeyArray = np.full(1 << bits, _EMPTY, dtype=np.int64)
-        self._slots: NDArray[np.int32] = np.zeros(1 << bits, dtype=np.int32)
-        self.size = 0
-        """Entries in use: keys and tombstones."""
-
-    @property
-    def bits(self) -> int:
-        """log2 of the capacity."""
-        return self._bits
-
-    @property
-    def capacity(self) -> int:
-        """Number of entries (a power of two)."""
-        return int(self._keys.size)
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the table's arrays."""
-        return int(self._keys.nbytes + self._slots.nbytes)
-
-    def home(self, keys: KeyArray) -> NDArray[np.intp]:
-        """Where the probe of each key starts."""
-        mixed = keys.astype(np.uint64) * _GOLDEN  # wraps modulo 2^64, as Fibonacci hashing wants
-        return (mixed >> np.uint64(64 - self._bits)).astype(np.intp)
-
-    def lookup(self, keys: KeyArray) -> tuple[IntArray, NDArray[np.intp]]:
-        """Slot of each key (-1 when absent) and the entry its probe stopped at (its own, or an empty one)."""
-        out = np.full(keys.size, -1, dtype=np.int64)
-        mask = self.capacity - 1
-        stop = self.home(keys)
-        # Most probes end at their home entry: one cheap gather settles them.
-        found = self._keys[stop]
-        hit = found == keys
-        out[hit] = self._slots[stop[hit]]
-        idx = np.flatnonzero(~hit & (found != _EMPTY))
-        pos = (stop[idx] + 1) & mask
-        wanted = keys[idx]
-        while idx.size:
-            window = (pos[:, None] + _WINDOW_OFFSETS) & mask
-            found_w = self._keys[window]
-            # A probe ends at the key or at the first empty entry, whichever comes first.
-            ends = (found_w == wanted[:, None]) | (found_w == _EMPTY)
-            ended = np.flatnonzero(ends.any(axis=1))
-            at = window[ended, ends[ended].argmax(axis=1)]
-            is_hit = self._keys[at] == wanted[ended]
-            out[idx[ended[is_hit]]] = self._slots[at[is_hit]]
-            stop[idx[ended]] = at
-            more = np.ones(idx.size, dtype=bool)
-            more[ended] = False
-            idx, pos, wanted = idx[more], (pos[more] + _WINDOW) & mask, wanted[more]
-        return out, stop
-
-    def insert(self, keys: KeyArray, slots: NDArray[np.int32], start: NDArray[np.intp]) -> None:
-        """Add distinct keys not in the table, probing from ``start`` (``home``, or where ``lookup`` stopped).
-
-        The caller keeps the table at most ``_MAX_LOAD`` full.
-        """
-        mask = self.capacity - 1
-        idx = np.arange(keys.size)
-        pos = start.copy()
-        window_rounds = False
-        while idx.size:
-            if window_rounds:
-                window = (pos[:, None] + _WINDOW_OFFSETS) & mask
-                empty = self._keys[window] == _EMPTY
-                rows = np.flatnonzero(empty.any(axis=1))
-                target = window[rows, empty[rows].argmax(axis=1)]
-                skip = _WINDOW
-            else:
-                # The first round tries the start entry alone: usually empty, and a 1-D gather is cheap.
-                rows = np.flatnonzero(self._keys[pos] == _EMPTY)
-                target = pos[rows]
-                skip = 1
-                window_rounds = True
-            # Keys aiming at the same empty entry all write it and one wins: read back to see which.
-            self._keys[target] = keys[idx[rows]]
-            won = self._keys[target] == keys[idx[rows]]
-            self._slots[target[won]] = slots[idx[rows[won]]]
-            # Losers probe on from the entry they lost (now taken); keys that saw no empty entry skip
-            # what they read.
-            pos = (pos + skip) & mask
-            pos[rows] = target
-            more = np.ones(idx.size, dtype=bool)
-            more[rows[won]] = False
-            idx, pos = idx[more], pos[more]
-        self.size += int(keys.size)
-
-    def build(self, keys: KeyArray, slots: NDArray[np.int32]) -> None:
-        """Fill an empty table with distinct keys, all at once.
-
-        Sorted by home entry, key ``i`` lands at ``max(home_i, position_{i-1} + 1)``: linear probing's
-        placement as a running maximum, with no probing at all. Keys pushed past the end wrap around
-        with an ordinary insert.
-        """
-        home = self.home(keys)
-        order = np.argsort(home)
-        ranks = np.arange(order.size)
-        at = np.maximum.accumulate(home[order] - ranks) + ranks
-        inside = at < self.capacity
-        placed = order[inside]
-        self._keys[at[inside]] = keys[placed]
-        self._slots[at[inside]] = slots[placed]
-        self.size += int(placed.size)
-        spill = order[~inside]
-        if spill.size:
-            self.insert(keys[spill], slots[spill], home[spill])
-
-    def clear(self) -> None:
-        """Empty the table, keeping its memory."""
-        self._keys.fill(_EMPTY)
-        self.size = 0
-
-    def delete(self, keys: KeyArray) -> None:
-        """Replace the entries of keys that are in the table by tombstones."""
-        slots, at = self.lookup(keys)
-        self._keys[at[slots >= 0]] = _TOMBSTONE
 
 
 class VoxelMap:
@@ -410,9 +247,9 @@ class VoxelMap:
         self._nodes: dict[int, _Node] = {}
         self._robots: list[str] = []
         self._robot_index: dict[str, int] = {}
-        self._table = _KeyTable()
+        self._table = VoxelKeyTable()
         # Slot arrays, grown by half again when full; _slot_key is -1 for a free slot.
-        self._slot_key: KeyArray = np.full(1024, _EMPTY, dtype=np.int64)
+        self._slot_key: KeyArray = np.full(1024, EMPTY, dtype=np.int64)
         self._sums: FloatArray = np.zeros((1024, 3))
         self._total: NDArray[np.int32] = np.zeros(1024, dtype=np.int32)
         self._counts: NDArray[np.int32] = np.zeros((1024, 1), dtype=np.int32)  # a column per robot
@@ -547,7 +384,7 @@ class VoxelMap:
             skipped=skipped,
             unknown=unknown,
             points_changed=points_changed,
-            voxels_touched=_sorted_unique(np.concatenate(touched)) if touched else np.empty(0, np.int64),
+            voxels_touched=sorted_unique(np.concatenate(touched)) if touched else np.empty(0, np.int64),
         )
 
     def remove(self, key: int) -> bool:
@@ -646,7 +483,7 @@ class VoxelMap:
             return
         extent = np.array([node.extent for _, node in nodes])
         bound = np.abs(poses[:, :3, :3]).sum(axis=2) * extent[:, None] + np.abs(poses[:, :3, 3])
-        for i in np.flatnonzero((bound / self._config.voxel_m >= _OFFSET - 1).any(axis=1)):
+        for i in np.flatnonzero((bound / self._config.voxel_m >= AXIS_OFFSET - 1).any(axis=1)):
             key, node = nodes[i]
             _render(node.points, poses[i], self._config.voxel_m, f"node {key}")  # raises when out of range
 
@@ -737,7 +574,7 @@ class VoxelMap:
             # The rounding left by adding and subtracting goes with the voxel: its slot restarts at zero.
             self._sums[emptied] = 0.0
             self._table.delete(self._slot_key[emptied])
-            self._slot_key[emptied] = _EMPTY
+            self._slot_key[emptied] = EMPTY
             self._free_slots = np.concatenate([self._free_slots, emptied.astype(np.int32)])
         return keys
 
@@ -761,7 +598,7 @@ class VoxelMap:
         if missing.size:
             fresh, first, inverse = np.unique(keys[missing], return_index=True, return_inverse=True)
             start = stop[missing[first]]
-            if self._table.size + fresh.size > _MAX_LOAD * self._table.capacity:
+            if self._table.size + fresh.size > MAX_LOAD * self._table.capacity:
                 self._rebuild_table(extra=fresh.size)
                 start = self._table.lookup(fresh)[1]
             given = self._allocate(fresh.size)
@@ -790,7 +627,7 @@ class VoxelMap:
             out[:old] = array
             return out
 
-        self._slot_key = grown(self._slot_key, _EMPTY)
+        self._slot_key = grown(self._slot_key, EMPTY)
         self._sums = grown(self._sums, 0.0)
         self._total = grown(self._total, 0)
         self._counts = grown(self._counts, 0)
@@ -798,12 +635,12 @@ class VoxelMap:
 
     def _rebuild_table(self, extra: int) -> None:
         """Rebuild the hash from the occupied voxels, with room for ``extra`` more (tombstones go)."""
-        live = np.flatnonzero(self._slot_key[: self._high_water] != _EMPTY).astype(np.int32)
-        bits = max(_MIN_TABLE_BITS, math.ceil(math.log2((live.size + extra) / _REBUILD_LOAD + 1)))
+        live = np.flatnonzero(self._slot_key[: self._high_water] != EMPTY).astype(np.int32)
+        bits = max(MIN_TABLE_BITS, math.ceil(math.log2((live.size + extra) / REBUILD_LOAD + 1)))
         if bits == self._table.bits:
             self._table.clear()  # fresh memory is slow to touch the first time: reuse it
         else:
-            self._table = _KeyTable(bits)
+            self._table = VoxelKeyTable(bits)
         self._table.build(self._slot_key[live], live)
         self._rebuilds += 1
 
@@ -837,7 +674,7 @@ def render_full(
         return np.empty((0, 3)), np.empty(0, dtype=np.int64), robots
     world = np.concatenate(worlds)
     robot_of = np.concatenate(owners)
-    keys = _pack(_voxel_corners(world, config.voxel_m, "render_full").astype(np.int64))
+    keys = pack_indices(_voxel_corners(world, config.voxel_m, "render_full").astype(np.int64))
     voxel_keys, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     m = voxel_keys.size
     xyz = np.stack([np.bincount(inverse, world[:, a], m) for a in range(3)], axis=1) / counts[:, None]
