@@ -1,6 +1,16 @@
 """openlamp: open multi-robot lidar SLAM for GPS-denied, perceptually degraded places.
 
-The Python API in one import::
+The Python API in one import. A recorded mission through every robot and the base station::
+
+    from openlamp import read_settings, replay_bag
+
+    settings = read_settings("my_settings.yaml")  # or RunSettings() for the defaults
+    replay = replay_bag("mission/bag", config=settings.robot, base_config=settings.base,
+                        topics=settings.topics)
+    base = replay.base                            # a BaseStationLamp: graph, map, artifacts
+    print(base.closure_counts(), [a.id for a in base.artifacts()])
+
+The robust back-end alone on pose graphs::
 
     from openlamp import read_g2o, robust_optimize, write_g2o
 
@@ -8,6 +18,9 @@ The Python API in one import::
     result = robust_optimize(graph)            # PCM + GNC by default
     graph.update_estimates(result.values)
     write_g2o(graph, "optimized.g2o", result.accepted)
+
+The nodes themselves (``RobotLamp``, ``BaseStationLamp``) are pure state machines: ``handle(message)``
+buffers, ``step(now)`` processes and returns what changed; a runtime decides when they step.
 """
 
 from openlamp.backend.pcm import PairwiseConsistency, PcmConfig, run_pcm
@@ -24,10 +37,17 @@ from openlamp.errors import (
     SolverError,
 )
 from openlamp.io.g2o import read_g2o, write_g2o
+from openlamp.nodes.base_station import BaseStationLamp
+from openlamp.nodes.config import BaseConfig, RobotConfig
+from openlamp.nodes.robot import RobotLamp
+from openlamp.runs.settings import RunSettings, read_settings
+from openlamp.runtime.replay import MissionReplay, replay_bag
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BaseConfig",
+    "BaseStationLamp",
     "ConfigError",
     "DataError",
     "Edge",
@@ -37,15 +57,19 @@ __all__ = [
     "IncrementalGraph",
     "IncrementalSolver",
     "KeyFormatError",
+    "MissionReplay",
     "Node",
     "OpenLampError",
     "PairwiseConsistency",
     "PcmConfig",
     "PoseGraph",
     "Robot",
+    "RobotConfig",
+    "RobotLamp",
     "RobotRegistry",
     "RobustConfig",
     "RobustResult",
+    "RunSettings",
     "SolverConfig",
     "SolverError",
     "__version__",
@@ -54,6 +78,8 @@ __all__ = [
     "optimize_lm",
     "parse_key",
     "read_g2o",
+    "read_settings",
+    "replay_bag",
     "robust_optimize",
     "run_pcm",
     "write_g2o",
