@@ -140,154 +140,27 @@ def write_run_outputs(
     folder = Path(folder)
     base = run.base
     rejected_ids = {r.edge_id for r in base.closures if r.edge_id is not None and not r.accepted}
-    graph, kept = pose_part(base.graph, rejected_ids)
-    write_g2o(graph, folder / "pose_graph.g2o", kept)
-    trajectories: dict[str, Trajectory] = {}
-    for name in base.robots():
-        stamps, poses = base.trajectory(name)
-        if len(stamps):
-            trajectories[name] = Trajectory(stamps, poses)
-            write_tum(trajectories[name], folder / "trajectories" / f"{name}.tum")
+    trajectories = _write_graph(base, folder, rejected_ids)
     xyz, owner, map_robots = base.map.points()
     write_ply(
         {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "robot": owner.astype(np.uint8)}, folder / "map.ply"
     )
     artifacts = base.artifacts()
-    rows = io.StringIO()
-    table = csv.writer(rows, lineterminator="\n")
-    table.writerow(["id", "class", "x", "y", "z", "sigma_m", "robots", "observations"])
-    for a in artifacts:
-        x, y, z = (f"{v:.3f}" for v in a.position)
-        table.writerow(
-            [a.id, a.label, x, y, z, f"{a.sigma_m:.3f}", " ".join(sorted(a.robots)), a.observations]
-        )
-    write_text(folder / "artifacts.csv", rows.getvalue())
-    solvable, ids = base.solvable_graph()
-    not_accepted = set(base.rejected_edges) | rejected_ids
-    left_out = {i for i, edge_id in enumerate(ids) if edge_id in not_accepted}
-    write_session(
-        folder / SESSION_FILE,
-        solvable,
-        base.robot_names,
-        left_out,
-        [(a.id, a.label, a.members) for a in artifacts],
-    )
-
+    _write_artifacts(artifacts, folder / "artifacts.csv")
+    _write_session(base, folder / SESSION_FILE, rejected_ids, artifacts)
     errors = _closure_truth(base, truth)
-    rows = io.StringIO()
-    table = csv.writer(rows, lineterminator="\n")
-    header = ["from", "to", "type", "proposed_by", "accepted", "reason"]
-    table.writerow(
-        header
-        + (["true_error_m", "true_error_deg", "true_error_sigmas"] if truth is not None else [])
-        + ["sigma_m"]
-    )
     covariances = [_closure_covariance(base.graph, record.edge_id) for record in base.closures]
-    for record, error, covariance in zip(base.closures, errors, covariances, strict=True):
-        row: list[Any] = [
-            format_key(record.other_key),
-            format_key(record.key),
-            record.kind,
-            record.proposed_by,
-            record.accepted,
-            record.reason,
-        ]
-        if truth is not None:
-            if error is None:
-                row += ["", "", ""]
-            else:
-                # A refused registration has no covariance in the graph to measure its error in.
-                sigmas = "" if covariance is None else f"{error.within_sigmas(covariance):.1f}"
-                row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", sigmas]
-        row.append("" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}")
-        table.writerow(row)
-    write_text(folder / "loop_closures.csv", rows.getvalue())
-
-    counts = base.closure_counts()
-    span = run.report.span_s
-    summary: dict[str, Any] = {
-        "robots": {},
-        "nodes": len(base.travel),
-        "loop_closures": {
-            "total": counts.get("total", 0),
-            "accepted": counts.get("accepted", 0),
-            "accepted_inter": counts.get("accepted_inter", 0),
-            "accepted_intra": counts.get("accepted_intra", 0),
-            "rejected": counts.get("rejected", 0),
-            "by_proposer": dict(Counter(r.proposed_by for r in base.closures if r.accepted)),
-            "rejected_by_reason": dict(
-                Counter(reason_kind(r.reason) for r in base.closures if not r.accepted).most_common()
-            ),
-            "dropped_for_budget": base.counters.dropped_candidates,
-            "second_opinion_shift_m": base.config.gicp.ambiguity_shift_m,
-        },
-        "artifacts_reported": len(artifacts),
-        "map_points": len(xyz),
-        "solves": base.counters.solves,
-        "mission_s": span,
-        "wall_s": run.report.wall_s,
-        "realtime_factor": run.report.realtime_factor,
-        "base_realtime_factor": span / run.base_wall_s if run.base_wall_s > 0 else None,
-        "robots_wall_s": run.robots_wall_s,
-        "base_wall_s": run.base_wall_s,
-        "rejected": dict(base.counters.rejected),
-        "gate_priors_rejected": base.rejected_gate_priors(),
-        "gaps": [g.__dict__ for g in base.handler.gaps()],
-    }
+    _write_closures(base, folder / "loop_closures.csv", errors, covariances, truth is not None)
+    summary = _base_summary(run, len(artifacts), len(xyz))
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}
     consistency: dict[str, OdometryConsistency] = {}
     for name, robot in run.robots.items():
-        entry: dict[str, Any] = {
-            "distance_m": robot.travelled_m,
-            "nodes": len(robot.node_keys()),
-            **_robot_settings(robot),
-        }
         reference = None if truth is None else truth.trajectories.get(name)
-        estimate = trajectories.get(name)
-        if reference is not None and estimate is not None:
-            odom = Trajectory(*robot.odometry_trajectory())
-            own = Trajectory(*robot.node_trajectory())
-            entry["ate_m"] = ate(estimate, reference, align="none", max_diff_s=0.06).rmse
-            entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
-            entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
-            entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
-            consistency[name] = odometry_consistency(robot.graph, robot.node_keys(), reference)
-            entry["odometry_consistency"] = _consistency_summary(consistency[name])
-            curves[name] = {
-                "odometry": error_along(odom, reference),
-                "robot": error_along(own, reference),
-                "base station": error_along(estimate, reference),
-            }
-        summary["robots"][name] = entry
+        summary["robots"][name] = _robot_entry(robot, trajectories.get(name), reference, curves, consistency)
     true_artifacts: list[tuple[str, FloatArray]] = []
     if truth is not None:
         true_artifacts = [(label, xyz_) for _, label, xyz_ in truth.artifacts]
-        score = score_artifacts([(a.label, a.position) for a in artifacts], true_artifacts)
-        summary["artifacts_total"] = score.total
-        if truth.sightings is not None:
-            # An artifact no camera ever had in view cannot be reported by any system.
-            summary["artifacts_seen"] = sum(1 for n in truth.sightings.values() if n > 0)
-        summary["artifacts_within_5m"] = score.within
-        summary["artifact_error_mean_m"] = score.mean_error_m
-        summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None
-        checked = [
-            (e, c)
-            for r, e, c in zip(base.closures, errors, covariances, strict=True)
-            if r.accepted and e is not None
-        ]
-        false = [(e, c) for e, c in checked if e.is_false()]
-        summary["loop_closures"]["false_accepted"] = len(false)
-        # False ones whose own covariance does not cover the error either.
-        summary["loop_closures"]["false_accepted_beyond_3_sigma"] = sum(not _covered(e, c) for e, c in false)
-        summary["loop_closures"]["checked_against_truth"] = len(checked)
-        # Refused registrations that had found the true relative pose: what the refusals cost.
-        summary["loop_closures"]["rejected_true_by_reason"] = dict(
-            Counter(
-                reason_kind(r.reason)
-                for r, e in zip(base.closures, errors, strict=True)
-                if not r.accepted and e is not None and not e.is_false()
-            ).most_common()
-        )
+        _add_truth_scores(summary, base, artifacts, true_artifacts, truth, errors, covariances)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     if figures:
         _run_figures(
@@ -303,6 +176,186 @@ def write_run_outputs(
             consistency,
         )
     return summary
+
+
+def _write_graph(base: BaseStationLamp, folder: Path, rejected_ids: set[int]) -> dict[str, Trajectory]:
+    """Write the accepted pose graph (g2o) and each robot's trajectory (TUM); return the trajectories."""
+    graph, kept = pose_part(base.graph, rejected_ids)
+    write_g2o(graph, folder / "pose_graph.g2o", kept)
+    trajectories: dict[str, Trajectory] = {}
+    for name in base.robots():
+        stamps, poses = base.trajectory(name)
+        if len(stamps):
+            trajectories[name] = Trajectory(stamps, poses)
+            write_tum(trajectories[name], folder / "trajectories" / f"{name}.tum")
+    return trajectories
+
+
+def _write_artifacts(artifacts: list[Artifact], target: Path) -> None:
+    """Write the reported artifacts as ``artifacts.csv`` (millimetres in the positions)."""
+    rows = io.StringIO()
+    table = csv.writer(rows, lineterminator="\n")
+    table.writerow(["id", "class", "x", "y", "z", "sigma_m", "robots", "observations"])
+    for a in artifacts:
+        x, y, z = (f"{v:.3f}" for v in a.position)
+        table.writerow(
+            [a.id, a.label, x, y, z, f"{a.sigma_m:.3f}", " ".join(sorted(a.robots)), a.observations]
+        )
+    write_text(target, rows.getvalue())
+
+
+def _write_session(
+    base: BaseStationLamp, target: Path, rejected_ids: set[int], artifacts: list[Artifact]
+) -> None:
+    """Write the whole graph with what the run left out (``session.json.gz``, for ``lamp evaluate``)."""
+    solvable, ids = base.solvable_graph()
+    not_accepted = set(base.rejected_edges) | rejected_ids
+    left_out = {i for i, edge_id in enumerate(ids) if edge_id in not_accepted}
+    write_session(
+        target, solvable, base.robot_names, left_out, [(a.id, a.label, a.members) for a in artifacts]
+    )
+
+
+def _write_closures(
+    base: BaseStationLamp,
+    target: Path,
+    errors: list[ClosureError | None],
+    covariances: list[FloatArray | None],
+    with_truth: bool,
+) -> None:
+    """Write every loop-closure verdict as ``loop_closures.csv`` (with its true error when known)."""
+    rows = io.StringIO()
+    table = csv.writer(rows, lineterminator="\n")
+    header = ["from", "to", "type", "proposed_by", "accepted", "reason"]
+    table.writerow(
+        header + (["true_error_m", "true_error_deg", "true_error_sigmas"] if with_truth else []) + ["sigma_m"]
+    )
+    for record, error, covariance in zip(base.closures, errors, covariances, strict=True):
+        row: list[Any] = [
+            format_key(record.other_key),
+            format_key(record.key),
+            record.kind,
+            record.proposed_by,
+            record.accepted,
+            record.reason,
+        ]
+        if with_truth:
+            if error is None:
+                row += ["", "", ""]
+            else:
+                # A refused registration has no covariance in the graph to measure its error in.
+                sigmas = "" if covariance is None else f"{error.within_sigmas(covariance):.1f}"
+                row += [f"{error.translation_m:.3f}", f"{error.rotation_deg:.2f}", sigmas]
+        row.append("" if covariance is None else f"{largest_sigma(covariance[3:, 3:]):.3f}")
+        table.writerow(row)
+    write_text(target, rows.getvalue())
+
+
+def _base_summary(run: MissionReplay, artifacts_reported: int, map_points: int) -> dict[str, Any]:
+    """The base station's part of ``summary.json`` (its ``robots`` entry still empty)."""
+    base = run.base
+    counts = base.closure_counts()
+    span = run.report.span_s
+    return {
+        "robots": {},
+        "nodes": len(base.travel),
+        "loop_closures": {
+            "total": counts.get("total", 0),
+            "accepted": counts.get("accepted", 0),
+            "accepted_inter": counts.get("accepted_inter", 0),
+            "accepted_intra": counts.get("accepted_intra", 0),
+            "rejected": counts.get("rejected", 0),
+            "by_proposer": dict(Counter(r.proposed_by for r in base.closures if r.accepted)),
+            "rejected_by_reason": dict(
+                Counter(reason_kind(r.reason) for r in base.closures if not r.accepted).most_common()
+            ),
+            "dropped_for_budget": base.counters.dropped_candidates,
+            "second_opinion_shift_m": base.config.gicp.ambiguity_shift_m,
+        },
+        "artifacts_reported": artifacts_reported,
+        "map_points": map_points,
+        "solves": base.counters.solves,
+        "mission_s": span,
+        "wall_s": run.report.wall_s,
+        "realtime_factor": run.report.realtime_factor,
+        "base_realtime_factor": span / run.base_wall_s if run.base_wall_s > 0 else None,
+        "robots_wall_s": run.robots_wall_s,
+        "base_wall_s": run.base_wall_s,
+        "rejected": dict(base.counters.rejected),
+        "gate_priors_rejected": base.rejected_gate_priors(),
+        "gaps": [g.__dict__ for g in base.handler.gaps()],
+    }
+
+
+def _robot_entry(
+    robot: RobotLamp,
+    estimate: Trajectory | None,
+    reference: Trajectory | None,
+    curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]],
+    consistency: dict[str, OdometryConsistency],
+) -> dict[str, Any]:
+    """One robot's entry of a full run's summary; with truth, its ATEs, error curves and consistency."""
+    name = robot.robot.name
+    entry: dict[str, Any] = {
+        "distance_m": robot.travelled_m,
+        "nodes": len(robot.node_keys()),
+        **_robot_settings(robot),
+    }
+    if reference is None or estimate is None:
+        return entry
+    odom = Trajectory(*robot.odometry_trajectory())
+    own = Trajectory(*robot.node_trajectory())
+    entry["ate_m"] = ate(estimate, reference, align="none", max_diff_s=0.06).rmse
+    entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
+    entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
+    entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
+    consistency[name] = odometry_consistency(robot.graph, robot.node_keys(), reference)
+    entry["odometry_consistency"] = _consistency_summary(consistency[name])
+    curves[name] = {
+        "odometry": error_along(odom, reference),
+        "robot": error_along(own, reference),
+        "base station": error_along(estimate, reference),
+    }
+    return entry
+
+
+def _add_truth_scores(
+    summary: dict[str, Any],
+    base: BaseStationLamp,
+    artifacts: list[Artifact],
+    true_artifacts: list[tuple[str, FloatArray]],
+    truth: GroundTruth,
+    errors: list[ClosureError | None],
+    covariances: list[FloatArray | None],
+) -> None:
+    """Add the artifact scores and the closures' truth counts to a full run's summary."""
+    score = score_artifacts([(a.label, a.position) for a in artifacts], true_artifacts)
+    summary["artifacts_total"] = score.total
+    if truth.sightings is not None:
+        # An artifact no camera ever had in view cannot be reported by any system.
+        summary["artifacts_seen"] = sum(1 for n in truth.sightings.values() if n > 0)
+    summary["artifacts_within_5m"] = score.within
+    summary["artifact_error_mean_m"] = score.mean_error_m
+    summary["artifact_error_max_m"] = max(score.errors_m) if score.errors_m else None
+    checked = [
+        (e, c)
+        for r, e, c in zip(base.closures, errors, covariances, strict=True)
+        if r.accepted and e is not None
+    ]
+    false = [(e, c) for e, c in checked if e.is_false()]
+    closures = summary["loop_closures"]
+    closures["false_accepted"] = len(false)
+    # False ones whose own covariance does not cover the error either.
+    closures["false_accepted_beyond_3_sigma"] = sum(not _covered(e, c) for e, c in false)
+    closures["checked_against_truth"] = len(checked)
+    # Refused registrations that had found the true relative pose: what the refusals cost.
+    closures["rejected_true_by_reason"] = dict(
+        Counter(
+            reason_kind(r.reason)
+            for r, e in zip(base.closures, errors, strict=True)
+            if not r.accepted and e is not None and not e.is_false()
+        ).most_common()
+    )
 
 
 def _closure_covariance(graph: PoseGraph, edge_id: int | None) -> FloatArray | None:
