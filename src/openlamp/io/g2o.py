@@ -45,6 +45,7 @@ class _RawEdge:
     measurement: Pose
     information: np.ndarray
     where: str
+    repaired: bool = False  # its information was indefinite and GTSAM's repaired one is used
 
 
 def _upper_to_full(values: Sequence[float], n: int) -> np.ndarray:
@@ -95,60 +96,72 @@ def read_g2o(*sources: Source) -> PoseGraph:
     vertex_where: dict[int, str] = {}
     edges: list[_RawEdge] = []
     dims: set[int] = set()
-    repaired = 0
     for source in sources:
         name, lines = _lines(source)
         for number, line in enumerate(lines, start=1):
             tokens = line.split()
-            if not tokens or tokens[0].startswith("#"):
+            if not tokens or tokens[0].startswith("#") or tokens[0] in _IGNORED:
                 continue
             where = f"{name}:{number}"
-            tag = tokens[0]
-            if tag in _IGNORED:
-                continue
-            size = _SIZES.get(tag)
-            if size is None:
-                raise DataError(f"{where}: unsupported g2o tag {tag!r} (supported: {', '.join(_SIZES)})")
-            if len(tokens) != size:
-                raise DataError(f"{where}: {tag} needs {size - 1} fields, got {len(tokens) - 1}")
-            dim = 2 if tag.endswith("SE2") else 3
-            dims.add(dim)
-            if len(dims) > 1:
-                raise DataError(f"{where}: {tag} mixes SE(2) and SE(3) in one graph")
-            if tag.startswith("VERTEX"):
+            dim = _line_dim(tokens, where, dims)
+            if tokens[0].startswith("VERTEX"):
                 key = _parse_id(tokens[1], where)
                 if key in vertices:
                     raise DataError(
                         f"{where}: vertex {format_key(key)} is defined twice (first at {vertex_where[key]})"
                     )
-                values = _floats(tokens[2:], where)
-                vertices[key] = _pose(dim, values, where)
+                vertices[key] = _pose(dim, _floats(tokens[2:], where), where)
                 vertex_where[key] = where
             else:
-                key_from, key_to = _parse_id(tokens[1], where), _parse_id(tokens[2], where)
-                if key_from == key_to:
-                    raise DataError(f"{where}: edge connects node {format_key(key_from)} to itself")
-                values = _floats(tokens[3:], where)
-                n_meas = 3 if dim == 2 else 7
-                meas = _pose(dim, values[:n_meas], where)
-                info = _upper_to_full(values[n_meas:], 3 if dim == 2 else 6)
-                if dim == 3:
-                    info = g2o_information_to_gtsam(info)
-                if not is_positive_semidefinite(info):
-                    repaired += 1
-                    log.debug("%s: indefinite information matrix, using GTSAM's repaired one", where)
-                    try:
-                        info = effective_information(info)
-                    except DataError as err:
-                        raise DataError(f"{where}: {err}") from None
-                edges.append(_RawEdge(key_from, key_to, meas, info, where))
+                edges.append(_parse_edge(tokens, dim, where))
     if not vertices and not edges:
         raise DataError(f"{', '.join(source_name(s) for s in sources)}: no vertices and no edges")
+    repaired = sum(edge.repaired for edge in edges)
     if repaired:
         log.warning(
             "%d edges had an indefinite information matrix; using GTSAM's repaired matrices", repaired
         )
-    estimates = _initialise(vertices, edges)
+    return _graph_of(_initialise(vertices, edges), edges)
+
+
+def _line_dim(tokens: Sequence[str], where: str, dims: set[int]) -> int:
+    """Check a line's tag and field count; return its dimension (2 or 3), refusing SE(2) mixed with SE(3)."""
+    tag = tokens[0]
+    size = _SIZES.get(tag)
+    if size is None:
+        raise DataError(f"{where}: unsupported g2o tag {tag!r} (supported: {', '.join(_SIZES)})")
+    if len(tokens) != size:
+        raise DataError(f"{where}: {tag} needs {size - 1} fields, got {len(tokens) - 1}")
+    dim = 2 if tag.endswith("SE2") else 3
+    dims.add(dim)
+    if len(dims) > 1:
+        raise DataError(f"{where}: {tag} mixes SE(2) and SE(3) in one graph")
+    return dim
+
+
+def _parse_edge(tokens: Sequence[str], dim: int, where: str) -> _RawEdge:
+    """One EDGE line: its keys, measurement and information (GTSAM order, repaired if indefinite)."""
+    key_from, key_to = _parse_id(tokens[1], where), _parse_id(tokens[2], where)
+    if key_from == key_to:
+        raise DataError(f"{where}: edge connects node {format_key(key_from)} to itself")
+    values = _floats(tokens[3:], where)
+    n_meas = 3 if dim == 2 else 7
+    meas = _pose(dim, values[:n_meas], where)
+    info = _upper_to_full(values[n_meas:], 3 if dim == 2 else 6)
+    if dim == 3:
+        info = g2o_information_to_gtsam(info)
+    repaired = not is_positive_semidefinite(info)
+    if repaired:
+        log.debug("%s: indefinite information matrix, using GTSAM's repaired one", where)
+        try:
+            info = effective_information(info)
+        except DataError as err:
+            raise DataError(f"{where}: {err}") from None
+    return _RawEdge(key_from, key_to, meas, info, where, repaired)
+
+
+def _graph_of(estimates: dict[int, Pose], edges: list[_RawEdge]) -> PoseGraph:
+    """The PoseGraph of initialised nodes and parsed edges (repeated odometry pairs become parallel edges)."""
     graph = PoseGraph()
     for key in sorted(estimates):
         graph.add_node(key, estimates[key])

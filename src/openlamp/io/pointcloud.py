@@ -71,6 +71,25 @@ def lzf_decompress(data: bytes, expected: int) -> bytes:
 def read_pcd(source: Source) -> Cloud:
     """Read a PCD file (ascii, binary or binary_compressed) into named columns."""
     name, raw = read_bytes(source, "point cloud")
+    header, offset = _pcd_header(name, raw)
+    fields, dtypes, counts, points, kind = _pcd_layout(name, header)
+    body = raw[offset:]
+    if kind == "ascii":
+        return _pcd_ascii(name, body, fields, dtypes, counts, points)
+    if kind == "binary":
+        layout = zip(fields, dtypes, counts, strict=True)
+        row = np.dtype([(f"{f}_{k}", d) for f, d, c in layout for k in range(c)])
+        if len(body) < row.itemsize * points:
+            raise DataError(f"{name}: binary PCD is truncated ({len(body)} of {row.itemsize * points} bytes)")
+        table = np.frombuffer(body, dtype=row, count=points)
+        return _columns(table, fields, counts)
+    if kind == "binary_compressed":
+        return _pcd_compressed(name, body, fields, dtypes, counts, points)
+    raise DataError(f"{name}: unsupported PCD DATA kind {kind!r}")
+
+
+def _pcd_header(name: str, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """A PCD header's lines by their upper-case keyword, and the offset of the data after DATA."""
     header: dict[str, list[str]] = {}
     offset = 0
     while True:
@@ -84,7 +103,13 @@ def read_pcd(source: Source) -> Cloud:
         key, *values = line.split()
         header[key.upper()] = values
         if key.upper() == "DATA":
-            break
+            return header, offset
+
+
+def _pcd_layout(
+    name: str, header: dict[str, list[str]]
+) -> tuple[list[str], list[np.dtype], list[int], int, str]:
+    """Fields, their dtypes and counts, the point count and the DATA kind of a PCD header."""
     try:
         fields = header["FIELDS"]
         sizes = [int(v) for v in header["SIZE"]]
@@ -102,38 +127,33 @@ def read_pcd(source: Source) -> Cloud:
         if scalar is None:
             raise DataError(f"{name}: field {field} has unsupported TYPE {t} SIZE {s}")
         dtypes.append(np.dtype(scalar))
-    body = raw[offset:]
-    if kind == "ascii":
-        return _pcd_ascii(name, body, fields, dtypes, counts, points)
-    layout = zip(fields, dtypes, counts, strict=True)
-    row = np.dtype([(f"{f}_{k}", d) for f, d, c in layout for k in range(c)])
-    if kind == "binary":
-        if len(body) < row.itemsize * points:
-            raise DataError(f"{name}: binary PCD is truncated ({len(body)} of {row.itemsize * points} bytes)")
-        table = np.frombuffer(body, dtype=row, count=points)
-        return _columns(table, fields, counts)
-    if kind == "binary_compressed":
-        if len(body) < 8:
-            raise DataError(f"{name}: binary_compressed PCD has no size words")
-        packed, unpacked = np.frombuffer(body[:8], dtype="<u4")
-        if len(body) < 8 + int(packed):
-            raise DataError(f"{name}: binary_compressed PCD is truncated")
-        try:
-            data = lzf_decompress(body[8 : 8 + int(packed)], int(unpacked))
-        except DataError as err:
-            raise DataError(f"{name}: {err}") from None
-        # The decompressed data is column after column (all x, then all y, ...).
-        cloud: Cloud = {}
-        pos = 0
-        for field, dtype, count in zip(fields, dtypes, counts, strict=True):
-            nbytes = dtype.itemsize * count * points
-            if pos + nbytes > len(data):
-                raise DataError(f"{name}: binary_compressed PCD holds fewer points than POINTS says")
-            column = np.frombuffer(data, dtype=dtype, count=count * points, offset=pos)
-            cloud[field] = column.reshape(points, count)[:, 0].copy() if count > 1 else column.copy()
-            pos += nbytes
-        return cloud
-    raise DataError(f"{name}: unsupported PCD DATA kind {kind!r}")
+    return fields, dtypes, counts, points, kind
+
+
+def _pcd_compressed(
+    name: str, body: bytes, fields: list[str], dtypes: list[np.dtype], counts: list[int], points: int
+) -> Cloud:
+    """The columns of a binary_compressed PCD body (LZF, then column after column)."""
+    if len(body) < 8:
+        raise DataError(f"{name}: binary_compressed PCD has no size words")
+    packed, unpacked = np.frombuffer(body[:8], dtype="<u4")
+    if len(body) < 8 + int(packed):
+        raise DataError(f"{name}: binary_compressed PCD is truncated")
+    try:
+        data = lzf_decompress(body[8 : 8 + int(packed)], int(unpacked))
+    except DataError as err:
+        raise DataError(f"{name}: {err}") from None
+    # The decompressed data is column after column (all x, then all y, ...).
+    cloud: Cloud = {}
+    pos = 0
+    for field, dtype, count in zip(fields, dtypes, counts, strict=True):
+        nbytes = dtype.itemsize * count * points
+        if pos + nbytes > len(data):
+            raise DataError(f"{name}: binary_compressed PCD holds fewer points than POINTS says")
+        column = np.frombuffer(data, dtype=dtype, count=count * points, offset=pos)
+        cloud[field] = column.reshape(points, count)[:, 0].copy() if count > 1 else column.copy()
+        pos += nbytes
+    return cloud
 
 
 def _pcd_ascii(
@@ -198,32 +218,8 @@ def read_ply(source: Source) -> Cloud:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise DataError(f"{name}: not a PLY file (no 'ply' magic or no end_header)")
-    body_start = raw.find(b"\n", end) + 1
-    lines = raw[:end].decode("ascii", errors="replace").splitlines()
-    fmt, vertices, props = "", -1, []
-    current = ""
-    for line in lines[1:]:
-        tokens = line.split()
-        if not tokens or tokens[0] in ("comment", "obj_info"):
-            continue
-        if tokens[0] == "format":
-            fmt = tokens[1]
-        elif tokens[0] == "element":
-            current = tokens[1]
-            if current == "vertex":
-                vertices = int(tokens[2])
-            elif vertices < 0:
-                raise DataError(f"{name}: openlamp reads PLY files whose first element is vertex")
-        elif tokens[0] == "property" and current == "vertex":
-            if tokens[1] == "list":
-                raise DataError(f"{name}: vertex list properties are not supported")
-            dtype = _PLY_TYPES.get(tokens[1])
-            if dtype is None:
-                raise DataError(f"{name}: unknown PLY property type {tokens[1]!r}")
-            props.append((tokens[2], np.dtype(dtype)))
-    if vertices < 0 or not props:
-        raise DataError(f"{name}: PLY header has no vertex element with properties")
-    body = raw[body_start:]
+    fmt, vertices, props = _ply_header(name, raw[:end].decode("ascii", errors="replace").splitlines())
+    body = raw[raw.find(b"\n", end) + 1 :]
     if fmt == "binary_little_endian":
         row = np.dtype([(p, d.newbyteorder("<")) for p, d in props])
         if len(body) < row.itemsize * vertices:
@@ -240,6 +236,39 @@ def read_ply(source: Source) -> Cloud:
             raise DataError(f"{name}: ascii PLY has {values.shape[0]} vertices, the header says {vertices}")
         return {p: values[:, i].astype(d) for i, (p, d) in enumerate(props)}
     raise DataError(f"{name}: unsupported PLY format {fmt!r}")
+
+
+def _ply_header(name: str, lines: list[str]) -> tuple[str, int, list[tuple[str, np.dtype]]]:
+    """A PLY header's format, vertex count and vertex properties (the vertex element must come first)."""
+    fmt, vertices, props = "", -1, []
+    current = ""
+    for line in lines[1:]:
+        tokens = line.split()
+        if not tokens or tokens[0] in ("comment", "obj_info"):
+            continue
+        if tokens[0] == "format":
+            fmt = tokens[1]
+        elif tokens[0] == "element":
+            current = tokens[1]
+            if current == "vertex":
+                vertices = int(tokens[2])
+            elif vertices < 0:
+                raise DataError(f"{name}: openlamp reads PLY files whose first element is vertex")
+        elif tokens[0] == "property" and current == "vertex":
+            props.append((tokens[2], _ply_property(name, tokens)))
+    if vertices < 0 or not props:
+        raise DataError(f"{name}: PLY header has no vertex element with properties")
+    return fmt, vertices, props
+
+
+def _ply_property(name: str, tokens: list[str]) -> np.dtype:
+    """The dtype of a vertex property line (``property float x``); lists are refused."""
+    if tokens[1] == "list":
+        raise DataError(f"{name}: vertex list properties are not supported")
+    dtype = _PLY_TYPES.get(tokens[1])
+    if dtype is None:
+        raise DataError(f"{name}: unknown PLY property type {tokens[1]!r}")
+    return np.dtype(dtype)
 
 
 def write_ply(cloud: Mapping[str, np.ndarray], target: str | Path | BinaryIO) -> None:
