@@ -154,45 +154,14 @@ def read_session(source: str | Path) -> Session:
 
 
 def _session_of(doc: dict[str, Any], name: str) -> Session:
+    """The Session a parsed document describes; DataError naming the first bad node, edge or artifact."""
     graph = PoseGraph()
     for i, (key, stamp, values) in enumerate(doc["nodes"]):
-        where = f"{name}: node {i}"
-        vec = _finite(values, (3, 7), where)
-        try:
-            estimate: Any = pose3_from_xyz_quat(vec) if vec.size == 7 else vec
-            added = graph.add_node(int(key), estimate, None if stamp is None else float(stamp))
-        except (GraphError, DataError) as err:
-            raise DataError(f"{where}: {err}") from None
-        if not added:
-            raise DataError(f"{where}: key {key} appears twice")
+        _add_node(graph, key, stamp, values, f"{name}: node {i}")
     rejected = set()
     for i, item in enumerate(doc["edges"]):
         where = f"{name}: edge {i}"
-        try:
-            kind = EdgeKind(item["kind"])
-        except ValueError:
-            raise DataError(f"{where}: unknown edge kind {item['kind']!r}") from None
-        meas_where = f"{where} {kind.value} measurement"
-        meas_values = _finite(item["measurement"], _MEASUREMENT_SIZES[kind], meas_where)
-        try:
-            measurement: Any = pose3_from_xyz_quat(meas_values) if meas_values.size == 7 else meas_values
-        except DataError as err:
-            raise DataError(f"{meas_where}: {err}") from None
-        if kind == EdgeKind.UWB_RANGE:
-            measurement = float(meas_values[0])
-        info = np.asarray(item["information"], dtype=float)
-        n = round(float(np.sqrt(info.size)))
-        if n * n != info.size or not np.all(np.isfinite(info)):
-            raise DataError(f"{where}: the information matrix is not square or not finite")
-        edge = Edge(
-            kind,
-            tuple(int(k) for k in item["keys"]),
-            measurement,
-            info.reshape(n, n),
-            int(item.get("index", 0)),
-            None if item.get("stamp") is None else float(item["stamp"]),
-            str(item.get("source", "")),
-        )
+        edge = _edge_of(item, where)
         try:
             edge_id = graph.add_edge(edge)
         except (GraphError, DataError) as err:
@@ -210,3 +179,44 @@ def _session_of(doc: dict[str, Any], name: str) -> Session:
         artifacts[str(item["id"])] = (str(item["class"]), members)
     robots = {str(p): str(r) for p, r in doc.get("robots", {}).items()}
     return Session(graph, robots, rejected, artifacts)
+
+
+def _add_node(graph: PoseGraph, key: Any, stamp: Any, values: Any, where: str) -> None:
+    """Add one stored node (a pose as xyz + quaternion, or a point) to ``graph``."""
+    vec = _finite(values, (3, 7), where)
+    try:
+        estimate: Any = pose3_from_xyz_quat(vec) if vec.size == 7 else vec
+        added = graph.add_node(int(key), estimate, None if stamp is None else float(stamp))
+    except (GraphError, DataError) as err:
+        raise DataError(f"{where}: {err}") from None
+    if not added:
+        raise DataError(f"{where}: key {key} appears twice")
+
+
+def _edge_of(item: dict[str, Any], where: str) -> Edge:
+    """The Edge a stored edge entry describes (its measurement's size checked against its kind)."""
+    try:
+        kind = EdgeKind(item["kind"])
+    except ValueError:
+        raise DataError(f"{where}: unknown edge kind {item['kind']!r}") from None
+    meas_where = f"{where} {kind.value} measurement"
+    meas_values = _finite(item["measurement"], _MEASUREMENT_SIZES[kind], meas_where)
+    try:
+        measurement: Any = pose3_from_xyz_quat(meas_values) if meas_values.size == 7 else meas_values
+    except DataError as err:
+        raise DataError(f"{meas_where}: {err}") from None
+    if kind == EdgeKind.UWB_RANGE:
+        measurement = float(meas_values[0])
+    info = np.asarray(item["information"], dtype=float)
+    n = round(float(np.sqrt(info.size)))
+    if n * n != info.size or not np.all(np.isfinite(info)):
+        raise DataError(f"{where}: the information matrix is not square or not finite")
+    return Edge(
+        kind,
+        tuple(int(k) for k in item["keys"]),
+        measurement,
+        info.reshape(n, n),
+        int(item.get("index", 0)),
+        None if item.get("stamp") is None else float(item["stamp"]),
+        str(item.get("source", "")),
+    )
