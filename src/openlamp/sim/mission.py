@@ -281,25 +281,63 @@ def simulate_mission(
 ) -> Mission:
     """Plan and draw a mission in ``world``; stream its messages with ``Mission.messages()``."""
     say = progress or (lambda _: None)
-    route_cfg = config.route
-    fast = route_cfg.speed_m_s[1]
     names = ROBOT_NAMES[: config.robots]
     starts = [config.epoch_s + i * config.start_interval_s for i in range(config.robots)]
+    say("planning routes")
+    trajectories = _robot_trajectories(world, config, names, starts)
+    say("placing artifacts, beacons and the total station")
+    if config.artifact_reach_m is None:
+        artifacts = place_artifacts(world, config.artifacts, config.seed)
+    else:
+        routes = [t.poses[:, :2, 3] for t in trajectories.values()]
+        artifacts = place_artifacts(
+            world, config.artifacts, config.seed, routes=routes, reach_m=config.artifact_reach_m
+        )
+    beacons = drop_beacons(world, trajectories, config.uwb)
+    station = station_position(world, config.total_station)
+    light: list[SensorMessage] = []
+    robots: dict[str, RobotTruth] = {}
+    seeds: list[SeedTruth] = []
+    sightings = {a.id: 0 for a in artifacts}
+    for index, (name, trajectory) in enumerate(trajectories.items()):
+        say(f"sensing along {name}'s route")
+        robots[name] = _sense(
+            world, config, index, name, trajectory, (artifacts, beacons), sightings, light, seeds
+        )
+    for beacon in beacons:
+        truth = trajectories[beacon.robot]
+        pose = lie.interpolate(truth.stamps, truth.poses, np.array([beacon.stamp]))[0]
+        local = pose[:3, :3].T @ (beacon.position - pose[:3, 3])
+        light.append(UwbDrop(beacon.robot, beacon.stamp, beacon.id, local))
+    light.sort(key=lambda m: m.stamp)
+    return Mission(config, world, robots, artifacts, beacons, station, seeds, light, sightings)
+
+
+def _route_budgets(config: MissionConfig, starts: list[float]) -> list[float]:
+    """Metres each robot's route may take: the configured distance, or what its time allows."""
+    fast = config.route.speed_m_s[1]
     budgets: list[float] = []
     for start in starts:
         if config.distance_m is not None:
             budgets.append(config.distance_m)
-        else:
-            assert config.duration_s is not None
-            available = config.duration_s - (start - config.epoch_s) - config.dwell_s
-            if available <= 10.0:
-                raise ConfigError(
-                    f"a {config.duration_s:.0f} s mission leaves robot {len(budgets) + 1} no time to move; "
-                    "use a longer duration or a shorter start_interval_s"
-                )
-            budgets.append(0.7 * fast * available)  # turns and slopes slow the robots
-    say("planning routes")
-    trajectories: dict[str, Trajectory] = {}
+            continue
+        assert config.duration_s is not None
+        available = config.duration_s - (start - config.epoch_s) - config.dwell_s
+        if available <= 10.0:
+            raise ConfigError(
+                f"a {config.duration_s:.0f} s mission leaves robot {len(budgets) + 1} no time to move; "
+                "use a longer duration or a shorter start_interval_s"
+            )
+        budgets.append(0.7 * fast * available)  # turns and slopes slow the robots
+    return budgets
+
+
+def _robot_trajectories(
+    world: World, config: MissionConfig, names: tuple[str, ...] | list[str], starts: list[float]
+) -> dict[str, Trajectory]:
+    """Each robot's true trajectory: a planned route driven from its start, cut at the mission's end."""
+    route_cfg = config.route
+    budgets = _route_budgets(config, starts)
     for attempt in range(5):
         polylines = plan_routes(world, config.robots, route_cfg, config.seed, budgets)
         moving = [
@@ -317,70 +355,59 @@ def simulate_mission(
         if all(0.9 <= u <= 1.02 for u in used):
             break
         budgets = [b / max(u, 0.2) for b, u in zip(budgets, used, strict=True)]
+    trajectories: dict[str, Trajectory] = {}
     for name, route in zip(names, moving, strict=True):
         trajectory = _with_dwell(route, config.dwell_s, route_cfg.rate_hz)
         if config.duration_s is not None:
-            end = config.epoch_s + config.duration_s
-            keep = trajectory.stamps <= end
+            keep = trajectory.stamps <= config.epoch_s + config.duration_s
             trajectory = Trajectory(trajectory.stamps[keep], trajectory.poses[keep])
         trajectories[name] = trajectory
-    say("placing artifacts, beacons and the total station")
-    if config.artifact_reach_m is None:
-        artifacts = place_artifacts(world, config.artifacts, config.seed)
-    else:
-        routes = [t.poses[:, :2, 3] for t in trajectories.values()]
-        artifacts = place_artifacts(
-            world, config.artifacts, config.seed, routes=routes, reach_m=config.artifact_reach_m
+    return trajectories
+
+
+def _sense(
+    world: World,
+    config: MissionConfig,
+    index: int,
+    name: str,
+    trajectory: Trajectory,
+    landmarks: tuple[list[Artifact], list[Beacon]],
+    sightings: dict[str, int],
+    light: list[SensorMessage],
+    seeds: list[SeedTruth],
+) -> RobotTruth:
+    """Draw what robot ``index`` senses along its route into ``light`` (and its seeds); return its truth."""
+    artifacts, beacons = landmarks
+    calibration = calibrate_at_gate(
+        trajectory.poses[0], config.gate, _rng(config.seed, index, _GATE), robot=index
+    )
+    light.append(
+        FiducialObservation(
+            name, float(trajectory.stamps[0]), calibration.T_world_start_reported, calibration.covariance
         )
-    beacons = drop_beacons(world, trajectories, config.uwb)
-    station = station_position(world, config.total_station)
-    light: list[SensorMessage] = []
-    robots: dict[str, RobotTruth] = {}
-    seeds: list[SeedTruth] = []
-    sightings = {a.id: 0 for a in artifacts}
-    for index, (name, trajectory) in enumerate(trajectories.items()):
-        say(f"sensing along {name}'s route")
-        calibration = calibrate_at_gate(
-            trajectory.poses[0], config.gate, _rng(config.seed, index, _GATE), robot=index
-        )
-        light.append(
-            FiducialObservation(
-                name, float(trajectory.stamps[0]), calibration.T_world_start_reported, calibration.covariance
-            )
-        )
-        odometry: dict[str, OdometryStream] = {}
-        failures: dict[str, list[tuple[float, float]]] = {}
-        for number, source_cfg in enumerate(
-            (config.lidar_odometry, config.visual_odometry, config.wheel_odometry)
-        ):
-            rng = _rng(config.seed, index, _ODOMETRY, number)
-            stream = simulate_odometry(trajectory, world, source_cfg, rng)
-            odometry[source_cfg.kind] = stream
-            failures[source_cfg.kind] = _episodes(stream)
-            light.extend(_odometry_messages(name, stream))
-        light.extend(
-            _detections(
-                world, name, trajectory, artifacts, config, _rng(config.seed, index, _CAMERA), sightings
-            )
-        )
-        light.extend(_uwb(world, name, trajectory, beacons, config, _rng(config.seed, index, _UWB)))
-        fixes = total_station_fixes(
-            world, name, trajectory, config.total_station, _rng(config.seed, index, _STATION)
-        )
-        light.extend(TotalStationFix(name, f.stamp, f.position) for f in fixes)
-        robot_seeds = _loop_seeds(world, name, trajectory, config.seeds, _rng(config.seed, index, _SEEDS))
-        seeds.extend(robot_seeds)
-        light.extend(s.seed for s in robot_seeds)
-        robots[name] = RobotTruth(
-            name, trajectory, calibration, failures, _scan_stamps(trajectory, config), odometry
-        )
-    for beacon in beacons:
-        truth = trajectories[beacon.robot]
-        pose = lie.interpolate(truth.stamps, truth.poses, np.array([beacon.stamp]))[0]
-        local = pose[:3, :3].T @ (beacon.position - pose[:3, 3])
-        light.append(UwbDrop(beacon.robot, beacon.stamp, beacon.id, local))
-    light.sort(key=lambda m: m.stamp)
-    return Mission(config, world, robots, artifacts, beacons, station, seeds, light, sightings)
+    )
+    odometry: dict[str, OdometryStream] = {}
+    failures: dict[str, list[tuple[float, float]]] = {}
+    for number, source_cfg in enumerate(
+        (config.lidar_odometry, config.visual_odometry, config.wheel_odometry)
+    ):
+        rng = _rng(config.seed, index, _ODOMETRY, number)
+        stream = simulate_odometry(trajectory, world, source_cfg, rng)
+        odometry[source_cfg.kind] = stream
+        failures[source_cfg.kind] = _episodes(stream)
+        light.extend(_odometry_messages(name, stream))
+    light.extend(
+        _detections(world, name, trajectory, artifacts, config, _rng(config.seed, index, _CAMERA), sightings)
+    )
+    light.extend(_uwb(world, name, trajectory, beacons, config, _rng(config.seed, index, _UWB)))
+    fixes = total_station_fixes(
+        world, name, trajectory, config.total_station, _rng(config.seed, index, _STATION)
+    )
+    light.extend(TotalStationFix(name, f.stamp, f.position) for f in fixes)
+    robot_seeds = _loop_seeds(world, name, trajectory, config.seeds, _rng(config.seed, index, _SEEDS))
+    seeds.extend(robot_seeds)
+    light.extend(s.seed for s in robot_seeds)
+    return RobotTruth(name, trajectory, calibration, failures, _scan_stamps(trajectory, config), odometry)
 
 
 def _with_dwell(moving: Trajectory, dwell_s: float, rate_hz: float) -> Trajectory:
