@@ -48,7 +48,7 @@ from common import (
     robot_config,
     table,
 )
-from openlamp.cli.main import (
+from openlamp.cli.run_cmd import (
     DEMO_MAX_CLOSURE_SIGMA_M,
     SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
     SIMULATED_ODOMETRY_SIGMA_SCALE,

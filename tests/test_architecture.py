@@ -119,9 +119,6 @@ def test_no_two_modules_share_a_file_name() -> None:
     assert not [n for n, c in names.items() if c > 1], {n: c for n, c in names.items() if c > 1}
 
 
-@pytest.mark.xfail(
-    strict=True, reason="cli/main.py, io/ros.py, the nodes, voxel_map and mine are being split"
-)
 def test_no_module_is_over_the_size_limit() -> None:
     over = {}
     for path in _modules():

@@ -14,13 +14,13 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from openlamp.cli.main import (
+from openlamp.cli.main import app
+from openlamp.cli.run_cmd import (
     DEMO_MAX_CLOSURE_SIGMA_M,
     SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
     SIMULATED_ODOMETRY_SIGMA_SCALE,
-    _run_settings,
-    app,
     demo_settings,
+    run_settings,
 )
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
@@ -305,16 +305,16 @@ def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp
         "robot:\n  odometry_sigma_scale: 2\n  max_translation_sigma_m: 0.7\n"
         "base:\n  gicp:\n    ambiguity_shift_m: 1.5\ntopics:\n  /odom: /husky/odometry/wheel\n"
     )
-    from_file = _run_settings(settings_file, RunSettings(), None, None, None, None)
+    from_file = run_settings(settings_file, RunSettings(), None, None, None, None)
     assert from_file == parse_settings(settings_file.read_text())
-    over = _run_settings(settings_file, RunSettings(), 3.0, 0.5, 0.4, 0.0)
+    over = run_settings(settings_file, RunSettings(), 3.0, 0.5, 0.4, 0.0)
     assert over.robot.odometry_sigma_scale == 3.0 and over.robot.odometry_rotation_sigma_scale == 0.5
     assert over.robot.max_translation_sigma_m == 0.4
     assert over.base.gicp.ambiguity_shift_m is None  # 0: no second opinion, whatever the file says
     assert over.topics == {"/odom": "/husky/odometry/wheel"}  # the rest of the file stays
-    assert _run_settings(None, RunSettings(), None, None, None, 2.5).base.gicp.ambiguity_shift_m == 2.5
+    assert run_settings(None, RunSettings(), None, None, None, 2.5).base.gicp.ambiguity_shift_m == 2.5
     # without a file, the defaults given (lamp demo's) are the start
-    assert _run_settings(None, demo_settings(), None, None, None, None) == demo_settings()
+    assert run_settings(None, demo_settings(), None, None, None, None) == demo_settings()
 
 
 def test_lamp_settings_prints_a_file_that_reads_back_as_the_defaults(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from openlamp.cli.main import demo_settings
+from openlamp.cli.run_cmd import demo_settings
 from openlamp.errors import ConfigError, DataError
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.runs.settings import RunSettings, parse_settings, read_settings, settings_yaml, write_settings

@@ -1,0 +1,54 @@
+"""``lamp optimize``: a g2o pose graph through the robust back-end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from openlamp.cli.app import QuietOpt, bad_option, console, fail, status
+from openlamp.errors import OpenLampError
+
+
+def optimize(
+    inputs: Annotated[list[Path], typer.Argument(help="g2o file(s), read as one graph.", show_default=False)],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Where to write the optimised g2o file.")],
+    robust: Annotated[
+        str, typer.Option("--robust", help="Outlier rejection: none, pcm, gnc or pcm+gnc.")
+    ] = "pcm+gnc",
+    test: Annotated[str, typer.Option("--test", help="PCM consistency test: auto, chi2 or metric.")] = "auto",
+    init: Annotated[
+        str, typer.Option("--init", help="Start from a chordal relaxation or from the file's values (given).")
+    ] = "chordal",
+    report: Annotated[Path | None, typer.Option("--report", help="Write a JSON report here.")] = None,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Save a top view with accepted/rejected closures (PNG).")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Optimise a pose graph with a robust back-end; rejected loop closures are left out of OUTPUT."""
+    from pydantic import ValidationError
+
+    from openlamp.backend.pcm import PcmConfig
+    from openlamp.backend.robust import RobustConfig
+    from openlamp.backend.solvers import SolverConfig
+    from openlamp.cli.tables import optimize_table
+    from openlamp.runs.optimize_outputs import optimize_files
+
+    try:
+        config = RobustConfig(mode=robust, pcm=PcmConfig(test=test), solver=SolverConfig(init=init))
+    except ValidationError as err:
+        raise bad_option(err) from None
+    try:
+        with status(quiet, "optimising") as spinner:
+
+            def progress(iteration: int, before: float, after: float) -> None:
+                if spinner is not None:
+                    spinner.update(f"optimising: iteration {iteration}, error {after:.6g}")
+
+            summary = optimize_files(inputs, output, config, progress, report, plot)
+    except OpenLampError as err:
+        raise fail(err) from None
+    if not quiet:
+        console.print(optimize_table(inputs, output, summary, plot))

@@ -1,0 +1,47 @@
+"""``lamp settings``: every robot and base-station setting, as a file for ``lamp run --settings``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from openlamp.cli.app import fail
+from openlamp.errors import OpenLampError
+
+
+def settings_command(
+    demo: Annotated[bool, typer.Option("--demo", help="lamp demo's settings instead of lamp run's.")] = False,
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="Write them to this file instead of printing.")
+    ] = None,
+    bag: Annotated[
+        Path | None,
+        typer.Option(
+            "--bag",
+            help="Propose the topics map for this one-robot bag of your own (its point-cloud, IMU and "
+            "odometry topics, by type and name) and the lidar's and IMU's mounts (from its "
+            "/tf_static); check them before a run.",
+        ),
+    ] = None,
+    robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
+) -> None:
+    """Print every robot and base-station setting with its default, as a file for --settings."""
+    from openlamp.cli.run_cmd import demo_settings
+    from openlamp.runs.settings import RunSettings, settings_yaml, suggest_settings, write_settings
+
+    chosen = demo_settings() if demo else RunSettings()
+    notes: list[str] = []
+    try:
+        if bag is not None:
+            chosen, notes = suggest_settings(bag, robot, chosen)
+        if output is None:
+            sys.stdout.write(settings_yaml(chosen, notes))  # plain text: rich would wrap and colour it
+            return
+        write_settings(chosen, output, notes)
+    except OpenLampError as err:
+        raise fail(err) from None
+    except OSError as err:
+        raise fail(OpenLampError(f"cannot write {output}: {err.strerror}")) from None

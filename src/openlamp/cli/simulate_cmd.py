@@ -1,0 +1,109 @@
+"""``lamp simulate``: a multi-robot mission written as a ROS 2 bag with its ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from openlamp.cli.app import QuietOpt, bad_option, console, fail, status
+from openlamp.errors import OpenLampError
+
+
+def simulate(
+    output: Annotated[
+        Path, typer.Option("--output", "-o", help="Mission folder to write (bag, ground truth).")
+    ],
+    world: Annotated[
+        str | None,
+        typer.Option("--world", help="tunnels (default), mine (the real mine joined to tunnels), or a file."),
+    ] = None,
+    robots: Annotated[
+        int | None, typer.Option("--robots", help="How many robots (1 to 8; default 3).")
+    ] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Mission length in seconds.")] = None,
+    distance: Annotated[
+        float | None,
+        typer.Option("--distance", help="Route length per robot in metres (instead of a duration)."),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="Random seed (default 0): the same seed gives the same bag.")
+    ] = None,
+    full_rate: Annotated[
+        bool | None,
+        typer.Option("--full-rate/--keyed", help="Every 10 Hz lidar sweep, or keyed scans only (default)."),
+    ] = None,
+    gate_error_deg: Annotated[
+        float | None,
+        typer.Option(
+            "--gate-error-deg", help="Fiducial-gate rotation error (default 2; 8 for the thesis test)."
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="A mission.yaml to re-create (other options override it).")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Simulate a multi-robot mission and write it as a ROS 2 bag with ground truth."""
+    import time
+
+    from pydantic import ValidationError
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from openlamp.runs.run_mission import mission_config, simulated_mission
+    from openlamp.sim.mission import MissionConfig
+    from openlamp.sim.recording import read_mission_config, write_mission
+    from openlamp.viz.plot import plot_mission
+
+    try:
+        base = read_mission_config(config) if config is not None else MissionConfig()
+        options = {"robots": robots, "seed": seed, "world": world, "full_rate": full_rate}
+        chosen = mission_config(
+            base, **options, distance=distance, duration=duration, gate_error_deg=gate_error_deg
+        )
+    except ValidationError as err:
+        raise bad_option(err) from None
+    except OpenLampError as err:
+        raise fail(err) from None
+    started = time.perf_counter()
+    try:
+        with status(quiet, "building the world"):
+            mission = simulated_mission(chosen)
+        span = mission.end_s - mission.start_s
+        columns = (
+            TextColumn("simulating"),
+            BarColumn(),
+            TextColumn("{task.fields[clock]}"),
+            TimeRemainingColumn(),
+        )
+        with Progress(*columns, console=console, disable=quiet) as bar:
+            task = bar.add_task("mission", total=span, clock="")
+
+            def progress(stamp: float) -> None:
+                done = stamp - mission.start_s
+                bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s simulated")
+
+            counts = write_mission(mission, output, progress)
+        plot_mission(mission, output / "mission.png")
+    except OpenLampError as err:
+        raise fail(err) from None
+    if not quiet:
+        _print_mission(mission, output, counts, time.perf_counter() - started)
+
+
+def _print_mission(mission: Any, output: Path, counts: dict[str, int], seconds: float) -> None:
+    """The mission's table and what was written, how fast."""
+    from openlamp.cli.tables import mission_table
+
+    span = mission.end_s - mission.start_s
+    console.print(mission_table(mission, counts))
+    console.print(
+        f"{len(mission.artifacts)} artifacts, {len(mission.beacons)} UWB beacons, "
+        f"{len(mission.seeds)} loop seeds ({sum(s.true for s in mission.seeds)} true); "
+        f"{sum(counts.values()):,} messages"
+    )
+    console.print(
+        f"wrote {output}/bag, {output}/ground_truth, {output}/mission.yaml in {seconds:.1f} s "
+        f"({span / max(seconds, 1e-9):.1f}x real time)"
+    )

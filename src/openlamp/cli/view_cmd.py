@@ -1,0 +1,67 @@
+"""``lamp view`` and the live view of ``lamp run --viz``, in rerun (the optional extra openlamp[viz])."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from openlamp.cli.app import QuietOpt, console, fail
+from openlamp.errors import OpenLampError
+
+
+def viz_sink(fallback: Path, save: Path | None) -> tuple[Any, Path | None]:
+    """Where a view goes: the --save file, else a viewer, else ``fallback`` when there is no display."""
+    from openlamp.viz.live import default_sink, require_rerun
+
+    require_rerun()  # the install hint before any work is done
+    return default_sink(save, fallback)
+
+
+def viz_note(sink: Any, path: Path | None, save: Path | None, done: bool = False) -> None:
+    """Say where the view went (and why, when it fell back to a file)."""
+    if sink == "spawn":
+        console.print(f"live view: {'sent to' if done else 'opening'} the rerun viewer")
+    else:
+        reason = "" if save is not None else "no display: "
+        verb = "saved to" if done else "saving to"
+        line = f"live view: {reason}{verb} {path} (open it with: rerun {path})"
+        console.print(line, soft_wrap=True, markup=False)  # a path may hold brackets
+
+
+def live_view(fallback: Path, save: Path | None, quiet: bool) -> Any:
+    """A LiveView for lamp run --viz (a base listener that must be closed)."""
+    from openlamp.viz.live import LiveView
+
+    sink, path = viz_sink(fallback, save)
+    view = LiveView(sink, path)
+    if not quiet:
+        viz_note(sink, path, save)
+    return view
+
+
+def view(
+    run_dir: Annotated[Path, typer.Argument(help="A folder written by lamp run.", show_default=False)],
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write a .rrd file instead of opening the viewer.")
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Open a finished run (map, trajectories, loop closures, artifacts) in the rerun viewer."""
+    from openlamp.viz.live import view_run
+
+    try:
+        if not run_dir.is_dir():
+            raise OpenLampError(f"{run_dir}: no such run folder")
+        sink, path = viz_sink(run_dir / "view.rrd", save)
+        counts = view_run(run_dir, sink, path)
+    except OpenLampError as err:
+        raise fail(err) from None
+    if not quiet:
+        viz_note(sink, path, save, done=True)
+        console.print(
+            f"{counts['trajectories']} trajectories ({counts['trajectory_poses']:,} poses), "
+            f"{counts['map_points']:,} map points, {counts['artifacts']} artifacts, "
+            f"{counts['accepted_closures']} accepted and {counts['rejected_closures']} rejected loop closures"
+        )

@@ -1,0 +1,151 @@
+"""Running a mission as ``lamp run`` and ``lamp demo`` do: replay its bag, then write every output.
+
+Each run is two calls, the replay and the writing, so that a caller can show a progress bar over
+the first and a spinner over the second; ``progress`` gets the mission time of each message read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from openlamp.core.records import GroundTruth
+from openlamp.io.ground_truth import read_ground_truth
+from openlamp.io.ros import BagReport, bag_robots, bag_topics, read_bag
+from openlamp.nodes.robot import RobotLamp
+from openlamp.runs.run_outputs import write_robot_outputs, write_run_outputs
+from openlamp.runs.settings import FILENAME, RunSettings, write_settings
+from openlamp.runtime.replay import MissionReplay, ReplayReport, replay_bag, replay_robots
+from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.world_loader import find_mine, load_world
+
+Progress = Callable[[float], None]
+
+
+@dataclass
+class ReplayedRun:
+    """A full replay of a mission (robots and base station), its ground truth and what the bag held."""
+
+    replay: MissionReplay
+    truth: GroundTruth | None
+    bag_report: BagReport
+
+
+@dataclass
+class ReplayedRobots:
+    """Every robot of a mission replayed alone, its ground truth and what the bag held."""
+
+    robots: dict[str, RobotLamp]
+    replay: ReplayReport
+    truth: GroundTruth | None
+    bag_report: BagReport
+
+
+@dataclass(frozen=True)
+class MissionFiles:
+    """A mission's bag and the ground truth beside it, if any."""
+
+    bag: Path
+    truth: GroundTruth | None
+
+
+def open_mission(mission: Path, topics: Mapping[str, str] | None = None) -> MissionFiles:
+    """The bag of a mission folder (or the bag itself) and the ground truth beside it, if any.
+
+    A path that is not a bag is a DataError now, before any replay starts; with ``topics`` (a
+    settings' topics map, ``{}`` for none) so is a bag whose topics name no robot.
+    """
+    bag = mission / "bag" if (mission / "bag").is_dir() else mission
+    bag_topics(bag)
+    if topics is not None:
+        bag_robots(bag, topics)
+    truth = read_ground_truth(mission) if (mission / "ground_truth").is_dir() else None
+    return MissionFiles(bag, truth)
+
+
+def replay_run(
+    mission: MissionFiles,
+    settings: RunSettings,
+    processes: int = 2,
+    progress: Progress | None = None,
+    base_listener: Any = None,
+) -> ReplayedRun:
+    """Replay a mission through every robot (in ``processes`` worker processes) and the base station."""
+    report = BagReport()
+    replay = replay_bag(
+        mission.bag,
+        processes,
+        settings.robot,
+        settings.base,
+        progress=progress,
+        base_listener=base_listener,
+        bag_report=report,
+        topics=settings.topics,
+    )
+    return ReplayedRun(replay, mission.truth, report)
+
+
+def write_run(done: ReplayedRun, output: Path, settings: RunSettings) -> dict[str, Any]:
+    """Write a full run's outputs and the settings it used; return its summary."""
+    summary = write_run_outputs(done.replay, output, done.truth)
+    write_settings(settings, output / FILENAME)
+    summary["messages"] = sum(done.replay.report.messages.values())
+    summary["skipped_messages"] = sum(done.bag_report.skipped.values())
+    summary["skipped_by_reason"] = dict(done.bag_report.skipped)
+    return summary
+
+
+def replay_robots_alone(
+    mission: MissionFiles, settings: RunSettings, progress: Progress | None = None
+) -> ReplayedRobots:
+    """Replay every robot of a mission alone, with no base station."""
+    report = BagReport()
+    messages = read_bag(mission.bag, report=report, topics=settings.topics)
+    robots, replay = replay_robots(messages, config=settings.robot, progress=progress)
+    return ReplayedRobots(robots, replay, mission.truth, report)
+
+
+def write_robots_alone(
+    done: ReplayedRobots, output: Path, settings: RunSettings
+) -> dict[str, dict[str, Any]]:
+    """Write each robot's outputs under ``output/robots/`` and the settings used; return the summaries."""
+    summaries = {}
+    for name, robot in done.robots.items():
+        reference = None if done.truth is None else done.truth.trajectories.get(name)
+        summaries[name] = write_robot_outputs(
+            robot, output / "robots" / name, reference, done.replay.realtime_factor
+        )
+    write_settings(settings, output / FILENAME)
+    return summaries
+
+
+def demo_world(world: str | None) -> str:
+    """The world ``lamp demo`` simulates: ``world``, else the mine when its map is found, else tunnels."""
+    if world is not None:
+        return world
+    return "mine" if find_mine() is not None else "tunnels"
+
+
+def simulated_mission(config: MissionConfig) -> Mission:
+    """Build the world ``config`` names and simulate the mission in it."""
+    return simulate_mission(config, load_world(config.world, config.tunnels, config.seed))
+
+
+def mission_config(base: MissionConfig, **options: Any) -> MissionConfig:
+    """``base`` with the options given (not None) over it, as ``lamp simulate`` takes them.
+
+    ``distance`` (metres per robot) replaces the duration, ``duration`` (seconds) the distance, and
+    ``gate_error_deg`` is the fiducial gate's rotation error; the others are MissionConfig fields.
+    """
+    given = {key: value for key, value in options.items() if value is not None}
+    distance, duration = given.pop("distance", None), given.pop("duration", None)
+    if distance is not None:
+        given.update(distance_m=distance, duration_s=None)
+    elif duration is not None:
+        given.update(duration_s=duration, distance_m=None)
+    gate_error_deg = given.pop("gate_error_deg", None)
+    if gate_error_deg is not None:
+        given["gate"] = base.gate.model_copy(update={"rotation_error_deg": gate_error_deg}).model_dump()
+    return MissionConfig.model_validate({**base.model_dump(), **given})
