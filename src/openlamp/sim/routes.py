@@ -127,19 +127,7 @@ def plan_routes(
     candidates = [i for i in range(len(points)) if i != gate and distance[i] > 10.0]
     if not candidates:
         raise DataError("the world has no junction farther than 10 m from the gate to explore")
-    budgets = (
-        [None] * robots
-        if budget_m is None
-        else [float(budget_m)] * robots
-        if isinstance(budget_m, int | float)
-        else [float(b) for b in budget_m]
-    )
-    if len(budgets) != robots:
-        raise ConfigError(f"{len(budgets)} route budgets for {robots} robots")
-
-    def length(path: list[int]) -> float:
-        return float(sum(np.linalg.norm(points[a] - points[b]) for a, b in itertools.pairwise(path)))
-
+    budgets = _budget_list(budget_m, robots)
     routes = []
     for k in range(robots):
         # Sector k of the network, seen from its centre; far junctions first so robots go deep.
@@ -149,30 +137,57 @@ def plan_routes(
         weights = distance[sector] / distance[sector].sum()
         count = min(config.targets_per_robot, len(sector))
         targets = [int(t) for t in rng.choice(sector, size=count, replace=False, p=weights)]
-        tour = [gate]
         budget = budgets[k]
         if budget is None:
+            tour = [gate]
             for target in [*targets, gate]:
                 tour += _shortest_path(adjacency, tour[-1], target)[1:]
             routes.append(points[tour])
             continue
         others = [int(i) for i in rng.permutation(candidates) if int(i) not in targets]
-        travelled = 0.0
-        for target in [*targets, *others, *targets, *others]:
-            if target == tour[-1]:
-                continue
-            leg = _shortest_path(adjacency, tour[-1], target)
-            back = _shortest_path(adjacency, target, gate)
-            if travelled + length(leg) + length(back) > budget:
-                continue
-            tour += leg[1:]
-            travelled += length(leg)
-        if len(tour) == 1:  # no junction in reach: go half the budget towards the first, then back
-            routes.append(_out_and_back(points[_shortest_path(adjacency, gate, targets[0])], budget / 2))
-            continue
-        tour += _shortest_path(adjacency, tour[-1], gate)[1:]
-        routes.append(points[tour])
+        routes.append(
+            _budgeted_route(points, adjacency, gate, [*targets, *others, *targets, *others], budget)
+        )
     return routes
+
+
+def _budget_list(budget_m: float | Sequence[float] | None, robots: int) -> list[float | None]:
+    """One budget per robot (None: unlimited) from one for all, one each, or none."""
+    budgets: list[float | None] = (
+        [None] * robots
+        if budget_m is None
+        else [float(budget_m)] * robots
+        if isinstance(budget_m, int | float)
+        else [float(b) for b in budget_m]
+    )
+    if len(budgets) != robots:
+        raise ConfigError(f"{len(budgets)} route budgets for {robots} robots")
+    return budgets
+
+
+def _budgeted_route(
+    points: FloatArray, adjacency: Adjacency, gate: int, wishes: list[int], budget: float
+) -> FloatArray:
+    """Visit the wished junctions in order while the way back to the gate still fits the budget."""
+
+    def length(path: list[int]) -> float:
+        return float(sum(np.linalg.norm(points[a] - points[b]) for a, b in itertools.pairwise(path)))
+
+    tour = [gate]
+    travelled = 0.0
+    for target in wishes:
+        if target == tour[-1]:
+            continue
+        leg = _shortest_path(adjacency, tour[-1], target)
+        back = _shortest_path(adjacency, target, gate)
+        if travelled + length(leg) + length(back) > budget:
+            continue
+        tour += leg[1:]
+        travelled += length(leg)
+    if len(tour) == 1:  # no junction in reach: go half the budget towards the first, then back
+        return _out_and_back(points[_shortest_path(adjacency, gate, wishes[0])], budget / 2)
+    tour += _shortest_path(adjacency, tour[-1], gate)[1:]
+    return points[tour]
 
 
 def _out_and_back(path: FloatArray, reach_m: float) -> FloatArray:
