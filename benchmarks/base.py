@@ -73,7 +73,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-import openlamp.nodes.base_station as base_module
+import openlamp.nodes.solve as solve_module
 from common import console, table
 from openlamp.backend.robust import RobustConfig, RobustResult, robust_optimize
 from openlamp.backend.solvers import SolverConfig
@@ -248,8 +248,8 @@ class TimedBase(BaseStationLamp):
 @contextmanager
 def timed_robust(meter: Meter) -> Iterator[None]:
     """Time the robust back-end's share of the base's solves (``robust_optimize`` as the base calls it)."""
-    # The base calls the name it imported, so that is the name to wrap (and to restore).
-    names = vars(base_module)
+    # The base solves through nodes.solve, which calls the name it imported: that is the one to wrap.
+    names = vars(solve_module)
     original = names["robust_optimize"]
 
     def wrapped(

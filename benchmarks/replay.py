@@ -57,8 +57,8 @@ from openlamp.core.messages import SensorMessage
 from openlamp.io.ros import read_bag
 from openlamp.loop_closure.store import ScanStore
 from openlamp.mapping.voxel_map import VoxelMap
-from openlamp.nodes import base_station as base_module
 from openlamp.nodes import robot as robot_module
+from openlamp.nodes import solve as solve_module
 from openlamp.nodes.base_station import BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
@@ -194,8 +194,8 @@ def base_alone(blobs: list[bytes], clock: Clock, config: BaseConfig | None = Non
     """
     clock.owner = "base station"
     parts = [
-        (base_module, "robust_optimize", timer(clock, "solves: robust back-end")),
-        (base_module.KeptPcm, "decide", timer(clock, "solves: PCM")),
+        (solve_module, "robust_optimize", timer(clock, "solves: robust back-end")),
+        (solve_module.KeptPcm, "decide", timer(clock, "solves: PCM")),
         (BaseStationLamp, "_verify_budget", timer(clock, "loop closures (search, GICP)")),
         (BaseStationLamp, "_search_new", timer(clock, "candidate search (radius, descriptors)")),
         (BaseStationLamp, "_take_scans", timer(clock, "keyed scans in (map insert)")),

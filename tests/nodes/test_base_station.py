@@ -428,8 +428,8 @@ def test_the_kept_pcm_decides_as_pcm_from_scratch_and_is_not_rebuilt_every_solve
 ) -> None:
     fresh = BaseStationLamp(BaseConfig(incremental_pcm=False))
     _feed(fresh, recorded.outputs)
-    assert fresh._pcm.builds == 0  # robust_optimize ran PCM afresh (run_pcm) in every solve
-    assert base.counters.solves >= 5 and 1 <= base._pcm.builds < base.counters.solves / 2
+    assert fresh.solver.pcm.builds == 0  # robust_optimize ran PCM afresh (run_pcm) in every solve
+    assert base.counters.solves >= 5 and 1 <= base.solver.pcm.builds < base.counters.solves / 2
 
     def verdicts(station: BaseStationLamp) -> list[tuple[int, int, bool]]:
         return [(r.key, r.other_key, r.accepted) for r in station.closures]

@@ -14,28 +14,26 @@ What a step does, in order:
    estimate, limited per ordered robot pair by the reclosing matrix P (metres of travel), and the
    place-recognition search on scan descriptors when one is configured (it does not depend on the
    estimate, so robots whose frames disagree by more than the radius still meet).
-3. Verify a budget of candidates from a priority queue: pairs of robots that have not closed a
-   loop yet come first, then the nearest. When the queue grows past its limit the worst
-   candidates are dropped and counted, so several robots driving one corridor never flood the
-   verifier.
-4. Solve the whole graph with the robust back-end when a closure was accepted or new absolute
-   information arrived (at most every ``min_solve_gap_s``), or every ``solve_period_s``. The
-   robust back-end decides about every candidate edge again at each solve, and loop-closure
-   records follow its latest verdict. The map follows the solves when it is read (``map``).
+3. Verify a budget of candidates from a priority queue (``loop_closure.candidate_queue``): pairs
+   of robots that have not closed a loop yet come first, then the nearest. When the queue grows
+   past its limit the worst candidates are dropped and counted, so several robots driving one
+   corridor never flood the verifier.
+4. Solve the graph with the robust back-end when a closure was accepted or new absolute
+   information arrived (at most every ``min_solve_gap_s``), or every ``solve_period_s``, through
+   the solve component both nodes share (``nodes.solve.GraphSolver``: held verdicts, kept PCM,
+   artifact aliases). The base decides what the back-end sees (no ignored robot, no closure the
+   operator rejected), associates the artifacts before each solve, and its loop-closure records
+   follow the latest verdict. The map follows the solves when it is read (``map``).
 """
 
 from __future__ import annotations
 
-import heapq
 import logging
 from collections import Counter
-from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
-from openlamp.backend.pcm import KeptPcm, PcmResult
-from openlamp.backend.robust import RobustResult, held_verdicts, robust_optimize
+from openlamp.backend.robust import RobustResult
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
@@ -43,7 +41,8 @@ from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
 from openlamp.core.noise import information_from_covariance
 from openlamp.errors import DataError, OpenLampError
-from openlamp.handlers.robot_graph import Gap, RobotGraphHandler
+from openlamp.handlers.robot_graph import RobotGraphHandler
+from openlamp.loop_closure.candidate_queue import CandidateQueue, QueuedCandidate
 from openlamp.loop_closure.descriptors import (
     DescriptorConfig,
     DescriptorIndex,
@@ -53,114 +52,30 @@ from openlamp.loop_closure.descriptors import (
 )
 from openlamp.loop_closure.search import CandidateSearch
 from openlamp.loop_closure.store import ScanStore
-from openlamp.loop_closure.verify import GicpConfig, Verification, prepare_scan, verify
-from openlamp.mapping.artifact_table import (
-    Artifact,
-    LandmarkEstimate,
-    artifacts,
-    associate,
-    landmark_estimates,
-)
+from openlamp.loop_closure.verification_job import VerificationJob, run_verification
+from openlamp.loop_closure.verify import Verification
+from openlamp.mapping.artifact_table import Artifact
 from openlamp.mapping.voxel_map import MapUpdate, VoxelMap
 from openlamp.nodes.config import BaseConfig
+from openlamp.nodes.outputs import BaseCounters, BaseOutput, ClosureKind, ClosureRecord, closure_kind
+from openlamp.nodes.solve import GraphSolver
 
 log = logging.getLogger(__name__)
 
-ClosureKind = Literal["intra", "inter"]
-
-"""How far the base shifts a passing registration's result to register it again
-(``GicpConfig.ambiguity_shift_m``)."""
+__all__ = [
+    "BASE_EDGE_INDEX",
+    "BaseCounters",
+    "BaseOutput",
+    "BaseStationLamp",
+    "ClosureKind",
+    "ClosureRecord",
+    "VerificationJob",
+    "closure_kind",
+    "run_verification",
+]
 
 BASE_EDGE_INDEX = 1000
 """Parallel-edge indices of the closures the base station adds (robots number theirs from 0)."""
-
-
-@dataclass
-class ClosureRecord:
-    """One loop closure seen by the base: who proposed it and the latest verdict."""
-
-    key: int
-    other_key: int
-    kind: ClosureKind
-    proposed_by: str  # "robot:radius", "base:radius", "base:descriptor", "manual", ...
-    accepted: bool
-    reason: str
-    edge_id: int | None = None
-    stamp: float = 0.0
-    refused_pose: FloatArray | None = None
-    """T_other_key that a refused registration ended at (None: accepted, whose edge has it, or never
-    registered): with ground truth it tells a refused true closure from a refused false one."""
-
-
-@dataclass(order=True)
-class _Queued:
-    priority: tuple[int, float]
-    order: int
-    key: int = field(compare=False)
-    other_key: int = field(compare=False)
-    how: str = field(compare=False)
-    match: PlaceMatch | None = field(default=None, compare=False)
-
-
-@dataclass(frozen=True, eq=False)
-class VerificationJob:
-    """One candidate to register: scan ``key`` onto scan ``other_key`` from ``guess`` (T_other_key)."""
-
-    key: int
-    other_key: int
-    how: str
-    guess: FloatArray
-    points: tuple[np.ndarray, np.ndarray] | None = None
-    """(target = other_key's scan, source = key's scan), when the job leaves the process."""
-    match: PlaceMatch | None = None
-    """The descriptor match that proposed it (None: the estimate did)."""
-    refuse_sigma_m: float | None = None
-    """Refuse a registration that leaves a direction this free (``verify``); None for a manual
-    closure, where the operator's word stands and the closure keeps its stretched covariance."""
-
-
-def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
-    """Run one registration job on its own points (in a worker process)."""
-    if job.points is None:
-        raise DataError("this verification job carries no scans (take it with with_points=True)")
-    target, source = job.points
-    return verify(
-        prepare_scan(target.astype(np.float64), config),
-        prepare_scan(source.astype(np.float64), config),
-        job.guess,
-        config,
-        job.refuse_sigma_m,
-    )
-
-
-@dataclass
-class BaseOutput:
-    """What one base step produced."""
-
-    merged_nodes: int
-    merged_edges: int
-    verified: int
-    accepted: int
-    solved: bool
-    gaps: list[Gap]
-    moved: dict[int, FloatArray] = field(default_factory=dict)
-    """Pose nodes whose estimate changed in this step's solve (4x4 in the map frame)."""
-
-
-@dataclass
-class BaseCounters:
-    """Counts of what the base station did and rejected."""
-
-    rejected: Counter[str] = field(default_factory=Counter)
-    dropped_candidates: int = 0
-    verified: int = 0
-    solves: int = 0
-    solve_time_s: float = 0.0
-
-
-def closure_kind(a: int, b: int) -> ClosureKind:
-    """Whether a closure between two pose keys joins one robot or two."""
-    return "intra" if key_prefix(a) == key_prefix(b) else "inter"
 
 
 class BaseStationLamp:
@@ -186,22 +101,21 @@ class BaseStationLamp:
         self.travel: dict[int, float] = {}
         self.operator_rejected: set[int] = set()
         self.ignored_robots: set[str] = set()
-        self.last_result: RobustResult | None = None
-        self.rejected_edges: dict[int, str] = {}
-        self._settled: set[int] = set()
-        self._pcm = KeptPcm(self.config.robust.pcm)
-        """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
-        """Edges the last solve rejected, with the reason (ids of ``graph``)."""
-        self.aliases: dict[int, int] = {}
-        """Landmark key -> the landmark that stands for it (one physical artifact)."""
+        self.solver = GraphSolver(
+            "base station",
+            self.config.robust,
+            self.config.association,
+            keep_pcm=self.config.incremental_pcm,
+            failures=self.counters.rejected,
+            robot_of=self._robot_of,
+        )
+        """The solve: verdicts, kept PCM and artifact aliases carried between solves."""
         self._inbox: list[GraphUpdate | ManualLoopClosure | OperatorCommand] = []
         self._scan_inbox: list[tuple[str, int, float, np.ndarray]] = []
         self._last_key: dict[str, int] = {}
         self._searchable: list[int] = []
-        self._queue: list[_Queued] = []
-        self._order = 0
-        self._attempted: set[tuple[int, int]] = set()
-        self._closures_by_pair: Counter[tuple[str, str]] = Counter()
+        self.queue = CandidateQueue(self.config.queue_limit)
+        """Candidates waiting for registration, best first (``loop_closure.candidate_queue``)."""
         self._record_of_edge: dict[int, ClosureRecord] = {}
         self._needs_solve = False
         self._new_data = False
@@ -258,7 +172,7 @@ class BaseStationLamp:
     def finish(self, now: float = np.inf) -> BaseOutput:
         """Verify every waiting candidate and solve once more (the end of a mission)."""
         out = self.step(now if np.isfinite(now) else self._now)
-        while (self._queue or self._searchable) and self.config.inline_verification:
+        while (self.queue or self._searchable) and self.config.inline_verification:
             self._search_new()
             v, a = self._verify_budget()
             out.verified += v
@@ -397,8 +311,7 @@ class BaseStationLamp:
         Several robots in one corridor propose more candidates than the verifier keeps up with; a
         smaller radius keeps the nearest (most likely true) ones and lets the backlog drain.
         """
-        load = len(self._queue) / self.config.queue_limit
-        return self.config.search.search_radius_m * max(0.4, 1.0 - 0.6 * load)
+        return self.config.search.search_radius_m * max(0.4, 1.0 - 0.6 * self.queue.load)
 
     def _place_search(self, key: int, robot: str) -> None:
         """Queue the best descriptor matches of a new node among the other robots' scans."""
@@ -418,21 +331,10 @@ class BaseStationLamp:
         self.places.add(key, descriptor, robot)
 
     def _enqueue(
-        self, key: int, other: int, how: str, distance: float, match: PlaceMatch | None = None
+        self, key: int, other: int, how: str, distance_m: float, match: PlaceMatch | None = None
     ) -> None:
-        pair = tuple(sorted((key, other)))
-        if pair in self._attempted:
-            return
-        robots = _robot_pair(key, other)
-        # Pairs of robots that have not met yet come first: their first closure is worth most.
-        self._order += 1
-        priority = (min(self._closures_by_pair[robots], 3), float(distance))
-        heapq.heappush(self._queue, _Queued(priority, self._order, key, other, how, match))
-        if len(self._queue) > self.config.queue_limit:
-            worst = max(self._queue)
-            self._queue.remove(worst)
-            heapq.heapify(self._queue)
-            self.counters.dropped_candidates += 1
+        self.queue.push(key, other, how, distance_m, match)
+        self.counters.dropped_candidates = self.queue.dropped
 
     def _verify_budget(self) -> tuple[int, int]:
         """Verify up to the step's budget inline (replay mode), deterministically."""
@@ -457,18 +359,8 @@ class BaseStationLamp:
         every result back through ``take_verification``.
         """
         jobs: list[VerificationJob] = []
-        while self._queue and len(jobs) < limit:
-            item = heapq.heappop(self._queue)
+        for item in self.queue.take(limit, self._admit):
             key, other = item.key, item.other_key
-            pair = (min(key, other), max(key, other))
-            if pair in self._attempted:
-                continue
-            if key not in self.scans or other not in self.scans:
-                self.counters.rejected[f"{item.how}: a node has no keyed scan"] += 1
-                continue
-            if not self.search.reclosing.allows(key_prefix(key), key_prefix(other), self.travel[key]):
-                continue  # a closure found since it was queued makes this one redundant
-            self._attempted.add(pair)
             if item.match is not None:
                 guess = initial_guess(
                     item.match, self.scans.points(key), self.scans.points(other), self.places_config
@@ -480,6 +372,15 @@ class BaseStationLamp:
             jobs.append(VerificationJob(key, other, item.how, guess, points, item.match, refuse))
         self.counters.verified += len(jobs)
         return jobs
+
+    def _admit(self, item: QueuedCandidate) -> bool:
+        """Whether a candidate off the queue is still worth registering (counts why not)."""
+        key, other = item.key, item.other_key
+        if key not in self.scans or other not in self.scans:
+            self.counters.rejected[f"{item.how}: a node has no keyed scan"] += 1
+            return False
+        # A closure found since it was queued can make this one redundant.
+        return self.search.reclosing.allows(key_prefix(key), key_prefix(other), self.travel[key])
 
     def take_verification(self, job: VerificationJob, result: Verification) -> bool:
         """Record a registration's verdict; add the closure edge when it was accepted."""
@@ -511,7 +412,7 @@ class BaseStationLamp:
         record.edge_id = self.graph.add_edge(edge)
         self._add_record(record)
         self.search.record_closure(key, other)
-        self._closures_by_pair[_robot_pair(key, other)] += 1
+        self.queue.record_closure(key, other)
         self._needs_solve = True
         return True
 
@@ -551,7 +452,7 @@ class BaseStationLamp:
             self.counters.rejected["manual loop closure: a node has no keyed scan"] += 1
             return
         job = VerificationJob(message.key, message.other_key, "manual", guess)
-        self._attempted.add((min(job.key, job.other_key), max(job.key, job.other_key)))
+        self.queue.mark_attempted(job.key, job.other_key)
         try:
             result = self.scans.verify(job.other_key, job.key, guess)
         except DataError as err:
@@ -634,43 +535,20 @@ class BaseStationLamp:
         before = {k: self._pose(k) for k in self.travel if k in graph}
         # Artifacts are associated again before every solve, from each landmark's own sightings:
         # across robots as well as within one (the robots send their graphs un-associated).
-        estimates = self._landmark_estimates(graph, ids)
-        aliases = associate(estimates, self.config.association)
-        config = self.config.robust
+        aliases = self.solver.associate(graph, ids)
         if full:
             self._last_full = self._now
-        try:
-            # Closures the last solves rejected by their residual stay out without a new GNC; a
-            # full solve takes back those that fit now, and tests every closure's leverage again.
-            last = held_verdicts(self.rejected_edges)
-            held = {i: last[g] for i, g in enumerate(ids) if g in last}
-            settled = () if full else [i for i, g in enumerate(ids) if g in self._settled]
-            solved = graph.aliased(aliases) if aliases else graph
-            result = robust_optimize(
-                solved,
-                config,
-                warm=warm,
-                held=held,
-                settled=settled,
-                recheck=full,
-                doubtful=self._doubtful_priors(graph) if self.config.doubt_gate_priors else (),
-                pcm=self._pcm_decision(solved, graph is self.graph, aliases, full),
-            )
-        except OpenLampError as err:
-            log.warning("base station solve failed: %s", err)
-            self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
-            return {}
-        self.last_result = result
-        self.aliases = aliases
+        # Closures the last solves rejected by their residual stay out without a new GNC; a full
+        # solve takes back those that fit now, and tests every closure's leverage again.
+        doubtful = self._doubtful_priors(graph) if self.config.doubt_gate_priors else ()
+        result = self.solver.solve(
+            self.graph, aliases, part=graph, ids=ids, warm=warm, full=full, recheck=full, doubtful=doubtful
+        )
+        if result is None:
+            return {}  # logged and counted by the solver; the estimate stays
         self.counters.solves += 1
         self.counters.solve_time_s += result.time_s
-        self.graph.update_estimates(result.values)
-        canonical = {a: result.values.atPoint3(c) for a, c in aliases.items() if result.values.exists(c)}
-        if canonical:
-            self.graph.update_estimates({a: np.asarray(p, dtype=float) for a, p in canonical.items()})
-        rejected = {ids[i]: why for i, why in result.rejected.items()}
-        self.rejected_edges = rejected
-        self._settled = {ids[i] for i in result.accepted}
+        rejected = self.solver.rejected_edges
         for eid, record in self._record_of_edge.items():
             if eid in self.operator_rejected:
                 record.accepted, record.reason = False, "rejected by the operator"
@@ -692,19 +570,6 @@ class BaseStationLamp:
         self._map_moves.update(moved)
         return moved
 
-    def _pcm_decision(
-        self, graph: PoseGraph, whole: bool, aliases: dict[int, int], full: bool
-    ) -> PcmResult | None:
-        """The kept PCM's decision over ``graph`` (None: robust_optimize runs PCM afresh).
-
-        Kept only while the solvable graph is the whole graph (no robot ignored, no closure
-        rejected by the operator), so that edge ids stay put; a full solve starts it afresh.
-        """
-        if not (self.config.incremental_pcm and self.config.robust.uses_pcm and whole):
-            self._pcm.reset()
-            return None
-        return self._pcm.decide(self.graph, graph, aliases, afresh=full)
-
     def _doubtful_priors(self, graph: PoseGraph) -> list[int]:
         """Edge ids (in ``graph``) of the gate priors the back-end may judge (``doubt_gate_priors``)."""
         gates = [i for i in graph.edge_ids(EdgeKind.PRIOR) if graph.edge(i).source == "fiducial"]
@@ -716,6 +581,21 @@ class BaseStationLamp:
         reference = min(prefixes)
         return [i for i in gates if key_prefix(graph.edge(i).keys[0]) != reference]
 
+    @property
+    def rejected_edges(self) -> dict[int, str]:
+        """Edges the last solve rejected, with the reason (ids of ``graph``)."""
+        return self.solver.rejected_edges
+
+    @property
+    def aliases(self) -> dict[int, int]:
+        """Landmark key -> the landmark that stands for it (one physical artifact), as last solved."""
+        return self.solver.aliases
+
+    @property
+    def last_result(self) -> RobustResult | None:
+        """The robust back-end's result of the last solve that succeeded (edge ids of its graph)."""
+        return self.solver.last_result
+
     def rejected_gate_priors(self) -> dict[str, str]:
         """Robots whose gate prior the last solve rejected, with the reason."""
         out = {}
@@ -725,20 +605,13 @@ class BaseStationLamp:
                 out[self._robot_of(edge.keys[0])] = why
         return out
 
-    def _landmark_estimates(self, graph: PoseGraph, ids: list[int]) -> dict[int, LandmarkEstimate]:
-        """Each landmark's own estimate from the sightings the last solve did not reject."""
-        local = {i for i, original in enumerate(ids) if original in self.rejected_edges}
-        return landmark_estimates(graph, local, self._robot_of)
-
     def _robot_of(self, key: int) -> str:
         return self.robot_names.get(key_prefix(key), key_prefix(key))
 
     def artifacts(self) -> list[Artifact]:
         """The artifacts in the map frame: every robot's landmarks clustered and fused (last solve)."""
         graph, ids = self.solvable_graph()
-        estimates = self._landmark_estimates(graph, ids)
-        found = artifacts(graph, associate(estimates, self.config.association), estimates)
-        return [a for a in found if a.observations >= self.config.report_min_observations]
+        return self.solver.artifacts(graph, ids, min_observations=self.config.report_min_observations)
 
     def _ignored_prefixes(self) -> set[str]:
         return {p for p, r in self.robot_names.items() if r in self.ignored_robots}
@@ -818,9 +691,3 @@ def _closure_information(covariance: FloatArray) -> FloatArray:
     """Information of a registration covariance, symmetrised and floored so that it inverts."""
     cov = np.asarray(covariance, dtype=float)
     return information_from_covariance(0.5 * (cov + cov.T) + np.eye(cov.shape[0]) * 1e-9)
-
-
-def _robot_pair(a: int, b: int) -> tuple[str, str]:
-    """The two robots' pose prefixes of a closure, sorted."""
-    pa, pb = key_prefix(a), key_prefix(b)
-    return (pa, pb) if pa <= pb else (pb, pa)

@@ -12,10 +12,12 @@ travel) or turned ``node_rotation_deg``. Its keyed scan is the deskewed, filtere
 Detections, UWB, fiducial and total-station messages (and the IMU at rest) go to their handlers
 in ``openlamp.handlers``: each reads the node through a small read-only context and hands back
 FactorData, which the node applies to its graph or counts as a rejection. The node keeps what
-needs its state: the fusion, node creation, keyed scans, loop closures (radius and seeds) and the
-solves. After every solve it associates its landmarks again (``openlamp.mapping.artifact_table``) and
-solves the next time on the aliased graph; the graph it sends (``StepOutput.graph``) stays the
-raw one, so the base station can associate across robots with the same functions.
+needs its state: the fusion, node creation, keyed scans, loop closures (radius and seeds) and when
+to solve. The solve itself, with the verdicts, the kept PCM and the artifact aliases it carries
+over, is the component both nodes share (``openlamp.nodes.solve.GraphSolver``). After every solve
+the robot associates its landmarks again and solves the next time on the aliased graph; the graph
+it sends (``StepOutput.graph``) stays the raw one, so the base station can associate across robots
+with the same functions.
 """
 
 from __future__ import annotations
@@ -29,11 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from openlamp.backend.pcm import KeptPcm
-from openlamp.backend.robust import held_verdicts, robust_optimize
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
-from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
+from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import UWB_PREFIX, Robot, key_prefix
 from openlamp.core.messages import (
     ArtifactDetection,
@@ -66,15 +66,10 @@ from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beaco
 from openlamp.loop_closure.search import CandidateSearch
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import translation_observability
-from openlamp.mapping.artifact_table import (
-    Artifact,
-    LandmarkEstimate,
-    artifact_label,
-    artifacts,
-    associate,
-    landmark_estimates,
-)
+from openlamp.mapping.artifact_table import Artifact, LandmarkEstimate, artifact_label
 from openlamp.nodes.config import RobotConfig
+from openlamp.nodes.outputs import LoopClosureRecord, StepOutput
+from openlamp.nodes.solve import GraphSolver
 
 log = logging.getLogger(__name__)
 
@@ -88,27 +83,6 @@ __all__ = [
     "StepOutput",
     "beacon_key",
 ]
-
-
-@dataclass
-class LoopClosureRecord:
-    """One loop-closure attempt: the two keys, how it was proposed, and the verdict."""
-
-    key: int
-    other_key: int
-    proposed_by: str  # "radius" or "seed"
-    accepted: bool
-    reason: str
-    edge_id: int | None = None
-
-
-@dataclass
-class StepOutput:
-    """What one step produced: the new part of the graph, new keyed scans, the current pose."""
-
-    graph: IncrementalGraph
-    scans: list[KeyedScan]
-    pose: RobotPose | None
 
 
 @dataclass
@@ -156,14 +130,17 @@ class RobotLamp:
         self._fiducial: FiducialObservation | None = None
         self._T_map_odom = np.eye(4)
         self._T_map_odom_initial = np.eye(4)
-        self.rejected_edges: dict[int, str] = {}
-        self._settled: set[int] = set()
-        self._pcm = KeptPcm(self.config.robust.pcm)
-        """Candidate edges the last solve accepted (a warm solve checks only their residual)."""
+        self.solver = GraphSolver(
+            robot.name,
+            self.config.robust,
+            self.config.association,
+            keep_pcm=self.config.incremental_pcm,
+            failures=self.counters.rejected,
+            robot_of=self._robot_of,
+        )
+        """The on-board solve: verdicts, kept PCM and artifact aliases carried between solves."""
         self._landmarks: dict[str, list[int]] = {}  # class -> landmark keys, in the order they came
         self._labels: dict[int, str] = {}
-        self.aliases: dict[int, int] = {}
-        """Landmark key -> canonical key of its artifact, as decided after the last solve."""
         self._landmark_count = 0
         self._still_ticks = 0
         self._context = _Context(self)
@@ -182,7 +159,6 @@ class RobotLamp:
         self._needs_solve = False
         self._solve_due = False
         self._last_solve = -np.inf
-        self.solves = 0
 
     # ----------------------------------------------------------------- input
     def handle(self, message: SensorMessage) -> None:
@@ -243,6 +219,21 @@ class RobotLamp:
     def travelled_m(self) -> float:
         """Metres of fused odometry so far."""
         return self._travelled
+
+    @property
+    def rejected_edges(self) -> dict[int, str]:
+        """Edges the last on-board solve rejected, with the reason."""
+        return self.solver.rejected_edges
+
+    @property
+    def aliases(self) -> dict[int, int]:
+        """Landmark key -> canonical key of its artifact, as decided after the last solve."""
+        return self.solver.aliases
+
+    @property
+    def solves(self) -> int:
+        """On-board solves that succeeded."""
+        return self.solver.solves
 
     def _extend(self, increment: FusedIncrement) -> None:
         check_ready(increment)
@@ -417,15 +408,21 @@ class RobotLamp:
         """T_node_t: where the base is at ``stamp`` seen from ``node`` (fused odometry)."""
         return np.asarray(lie.inverse(node.T_odom[None])[0] @ self.odom_at(stamp))
 
+    def _robot_of(self, key: int) -> str:
+        """Every key of this graph is this robot's (a bound method, so the node still pickles)."""
+        return self.robot.name
+
     def landmark_estimates(self) -> dict[int, LandmarkEstimate]:
         """Every landmark's own estimate from its sightings the back-end kept, at the current poses."""
-        return landmark_estimates(self.graph, self.rejected_edges, lambda _: self.robot.name)
+        return self.solver.landmark_estimates(self.graph)
 
     def artifact_table(self) -> list[Artifact]:
         """The artifacts this robot reports: its landmarks merged by the current association."""
-        estimates = self.landmark_estimates()
-        aliases = associate(estimates, self.config.association) if self.config.revise_artifacts else {}
-        return artifacts(self.graph, aliases, estimates, self.config.artifact_min_observations)
+        return self.solver.artifacts(
+            self.graph,
+            revise=self.config.revise_artifacts,
+            min_observations=self.config.artifact_min_observations,
+        )
 
     def artifacts(self) -> list[tuple[int, str, FloatArray, int]]:
         """Artifacts as (canonical landmark key, class, map position, sightings)."""
@@ -490,44 +487,25 @@ class RobotLamp:
         self._solve_due = False
         if len(self.graph) < 3:
             return
-        try:
-            # Edge ids of the aliased copy are this graph's, so the verdicts below need no mapping.
-            graph = self.graph.aliased(self.aliases) if self.aliases else self.graph
-            held = held_verdicts(self.rejected_edges)
-            # A robot's graph is small: every solve takes back the held closures that fit now.
-            kept = self.config.incremental_pcm and self.config.robust.uses_pcm
-            result = robust_optimize(
-                graph,
-                self.config.robust,
-                warm=warm,
-                held=held,
-                settled=self._settled,
-                recheck=True,
-                pcm=self._pcm.decide(self.graph, graph, self.aliases) if kept else None,
-            )
-        except Exception as err:  # a failed solve must not stop the robot; the estimate stays
-            log.warning("%s: on-board solve failed: %s", self.robot.name, err)
-            self.counters.rejected[f"solve failed: {type(err).__name__}"] += 1
-            return
-        self.solves += 1
-        self.graph.update_estimates(result.values)
-        merged = {a: c for a, c in self.aliases.items() if result.values.exists(c)}
-        self.graph.update_estimates({a: np.asarray(result.values.atPoint3(c)) for a, c in merged.items()})
+        # The aliases decided after the last solve; a robot's graph is small, so every solve takes
+        # back the held closures that fit now (recheck).
+        solver = self.solver
+        if solver.solve(self.graph, solver.aliases, warm=warm, recheck=True) is None:
+            return  # logged and counted by the solver; the estimate stays
+        rejected = solver.rejected_edges
         for record in self.loop_closures:
-            if record.edge_id is not None and record.edge_id in result.rejected:
+            if record.edge_id is not None and record.edge_id in rejected:
                 record.accepted = False
-                record.reason = f"robust back-end: {result.rejected[record.edge_id]}"
+                record.reason = f"robust back-end: {rejected[record.edge_id]}"
         last = self._nodes[-1]
         self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
         self.search.update_positions({n.key: self._pose(n.key)[:3, 3] for n in self._nodes})
-        self.rejected_edges = dict(result.rejected)
-        self._settled = set(result.accepted)
         if self.config.revise_artifacts:
-            aliases = associate(self.landmark_estimates(), self.config.association)
-            if aliases != self.aliases:
+            aliases = solver.associate(self.graph)
+            if aliases != solver.aliases:
                 # The estimate was solved under the old aliases: fold the new ones in soon.
                 self._solve_due = True
-            self.aliases = aliases
+            solver.aliases = aliases
 
     def _pose(self, key: int) -> FloatArray:
         """The current estimate of a pose node as a 4x4 matrix."""

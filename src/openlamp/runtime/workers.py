@@ -13,8 +13,9 @@ from __future__ import annotations
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 
+from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
-from openlamp.nodes.base_station import BaseOutput, BaseStationLamp, VerificationJob, run_verification
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 
 
 class WorkerVerifier:
