@@ -82,6 +82,7 @@ TOPICS = {
     "total_station": "geometry_msgs/msg/PointStamped",
     "loop_seeds": "openlamp_msgs/msg/LoopSeed",
 }
+"""Topic names under ``/<robot>/`` and their message types."""
 
 
 USED_TYPES = frozenset(TOPICS.values())

@@ -20,6 +20,7 @@ BoolArray = NDArray[np.bool_]
 
 
 MIN_SEGMENT_M = 1.5
+"""Shortest corridor piece: network_graph merges corridor ends closer than 1 m into one junction."""
 
 
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
