@@ -75,7 +75,7 @@ def replay_robots(
     started = time.perf_counter()
     first: float | None = None
     last = -float("inf")
-    next_step: float | None = None
+    next_step = 0.0
     for message in messages:
         if allowed is not None and message.robot not in allowed:
             report.unknown_robots[message.robot] += 1
@@ -89,17 +89,38 @@ def replay_robots(
         if first is None:
             first = message.stamp
             next_step = (message.stamp if start is None else start) + step_s
-        assert next_step is not None
-        while message.stamp >= next_step:
-            for name, robot in nodes.items():
-                out = robot.step(next_step)
-                if listener is not None:
-                    listener(name, out)
-            if progress is not None:
-                progress(next_step)
-            next_step += step_s
+        next_step = _step_until(nodes, message.stamp, next_step, step_s, listener, progress)
         node.handle(message)
         report.messages[message.robot] += 1
+    _finish_robots(nodes, listener)
+    report.wall_s = time.perf_counter() - started
+    report.span_s = 0.0 if first is None else last - first
+    report.end_s = 0.0 if first is None else last
+    return nodes, report
+
+
+def _step_until(
+    nodes: dict[str, RobotLamp],
+    stamp: float,
+    next_step: float,
+    step_s: float,
+    listener: Listener | None,
+    progress: Callable[[float], None] | None,
+) -> float:
+    """Step every robot at each tick of the clock up to ``stamp``; return the next tick."""
+    while stamp >= next_step:
+        for name, robot in nodes.items():
+            out = robot.step(next_step)
+            if listener is not None:
+                listener(name, out)
+        if progress is not None:
+            progress(next_step)
+        next_step += step_s
+    return next_step
+
+
+def _finish_robots(nodes: dict[str, RobotLamp], listener: Listener | None) -> None:
+    """Process what each robot still holds, hand out its last outputs, and solve on board a last time."""
     for name, robot in nodes.items():
         out = robot.finish()
         if listener is not None:
@@ -107,10 +128,6 @@ def replay_robots(
         if robot.config.optimize_on_board:
             # Warm, as every solve before it: a cold GNC was a tenth of a robot's time.
             robot.solve(warm=True)
-    report.wall_s = time.perf_counter() - started
-    report.span_s = 0.0 if first is None else last - first
-    report.end_s = 0.0 if first is None else last
-    return nodes, report
 
 
 def _robot(registry: RobotRegistry, name: str) -> Robot:
@@ -322,36 +339,12 @@ def replay_bag(
     ]
     feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
     started = time.perf_counter()
-    nodes: dict[str, RobotLamp] = {}
     report = ReplayReport()
-    robots_s = 0.0
     try:
         for child in children:
             child.start()
-        ended = [False] * len(groups)
-        while not all(ended):
-            # Every process steps on the same clock: take step k from each that is still going.
-            stamp: float | None = None
-            for index, queue in enumerate(queues):
-                if ended[index]:
-                    continue
-                kind, when, blob = _receive(queue, children[index])
-                outputs: list[tuple[str, StepOutput]] = pickle.loads(blob)
-                for name, out in outputs:
-                    feed.deliver(name, out)
-                if kind == "end":
-                    ended[index] = True
-                else:
-                    stamp = when
-            if stamp is not None:
-                feed.tick(stamp)
-        for index, queue in enumerate(queues):
-            _, part, part_report, part_bag = _receive(queue, children[index])
-            nodes.update(part)
-            _add_report(report, part_report)
-            robots_s = max(robots_s, part_report.wall_s)
-            bag_report.decoded.update(part_bag.decoded)
-            bag_report.skipped.update(part_bag.skipped)
+        _pump(queues, children, feed)
+        nodes, robots_s = _collect(queues, children, report, bag_report)
         feed.finish()
     finally:
         feed.close()
@@ -363,6 +356,43 @@ def replay_bag(
     report.span_s = report.end_s - first.stamp
     # The robot processes ran beside the base station: the robots' time is the slowest process's.
     return MissionReplay(nodes, feed.base, report, robots_s, feed.base_s)
+
+
+def _pump(queues: list[Any], children: list[Any], feed: _BaseFeed) -> None:
+    """Hand the robot processes' step outputs to the base station until every process has ended."""
+    ended = [False] * len(queues)
+    while not all(ended):
+        # Every process steps on the same clock: take step k from each that is still going.
+        stamp: float | None = None
+        for index, queue in enumerate(queues):
+            if ended[index]:
+                continue
+            kind, when, blob = _receive(queue, children[index])
+            outputs: list[tuple[str, StepOutput]] = pickle.loads(blob)
+            for name, out in outputs:
+                feed.deliver(name, out)
+            if kind == "end":
+                ended[index] = True
+            else:
+                stamp = when
+        if stamp is not None:
+            feed.tick(stamp)
+
+
+def _collect(
+    queues: list[Any], children: list[Any], report: ReplayReport, bag_report: BagReport
+) -> tuple[dict[str, RobotLamp], float]:
+    """The robots each process sent back at the end, their reports folded in; the slowest one's time."""
+    nodes: dict[str, RobotLamp] = {}
+    robots_s = 0.0
+    for index, queue in enumerate(queues):
+        _, part, part_report, part_bag = _receive(queue, children[index])
+        nodes.update(part)
+        _add_report(report, part_report)
+        robots_s = max(robots_s, part_report.wall_s)
+        bag_report.decoded.update(part_bag.decoded)
+        bag_report.skipped.update(part_bag.skipped)
+    return nodes, robots_s
 
 
 def _receive(queue: Any, child: Any) -> tuple[Any, ...]:
