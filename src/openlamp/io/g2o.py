@@ -224,44 +224,52 @@ def _edge_kind(a: int, b: int, parallel: bool = False) -> EdgeKind:
 def _initialise(vertices: dict[int, Pose], edges: list[_RawEdge]) -> dict[int, Pose]:
     """Give every node an estimate: its vertex, else a chain along a spanning tree of the edges."""
     estimates = dict(vertices)
-    adjacency: dict[int, list[tuple[int, Pose, bool]]] = {}
-    for raw in edges:
-        odom = _edge_kind(raw.key_from, raw.key_to) == EdgeKind.ODOMETRY
-        adjacency.setdefault(raw.key_from, []).append((raw.key_to, raw.measurement, odom))
-        adjacency.setdefault(raw.key_to, []).append((raw.key_from, raw.measurement.inverse(), odom))
-    missing = sorted(set(adjacency) - set(estimates))
+    growth = _SpanningGrowth(edges, estimates)
+    missing = sorted(set(growth.adjacency) - set(estimates))
     if not missing:
         return estimates
     like = next(iter(vertices.values()), edges[0].measurement)
     identity: Pose = gtsam.Pose2() if isinstance(like, gtsam.Pose2) else gtsam.Pose3()
-    # Prim-like growth: odometry costs 1, any other edge a lot, so chains follow odometry first.
-    heap: list[tuple[int, int, int, int]] = []
-    counter = 0
-
-    def push_from(key: int) -> None:
-        nonlocal counter
-        for idx, (other, _, odom) in enumerate(adjacency.get(key, ())):
-            if other not in estimates:
-                heapq.heappush(heap, (0 if odom else 1, counter, key, idx))
-                counter += 1
-
-    def grow() -> None:
-        while heap:
-            _, _, key, idx = heapq.heappop(heap)
-            other, rel, _ = adjacency[key][idx]
-            if other not in estimates:
-                estimates[other] = estimates[key].compose(rel)  # type: ignore[arg-type]
-                push_from(other)
-
     for key in sorted(estimates):
-        push_from(key)
-    grow()
+        growth.push_from(key)
+    growth.grow()
     for root in missing:
         if root not in estimates:
             estimates[root] = identity
-            push_from(root)
-            grow()
+            growth.push_from(root)
+            growth.grow()
     return estimates
+
+
+class _SpanningGrowth:
+    """Prim-like growth of estimates over the edges: odometry costs 1, any other edge a lot, so chains
+    follow odometry first."""
+
+    def __init__(self, edges: list[_RawEdge], estimates: dict[int, Pose]) -> None:
+        self.adjacency: dict[int, list[tuple[int, Pose, bool]]] = {}
+        for raw in edges:
+            odom = _edge_kind(raw.key_from, raw.key_to) == EdgeKind.ODOMETRY
+            self.adjacency.setdefault(raw.key_from, []).append((raw.key_to, raw.measurement, odom))
+            self.adjacency.setdefault(raw.key_to, []).append((raw.key_from, raw.measurement.inverse(), odom))
+        self.estimates = estimates
+        self.heap: list[tuple[int, int, int, int]] = []
+        self.counter = 0
+
+    def push_from(self, key: int) -> None:
+        """Offer every edge from ``key`` to a node without an estimate."""
+        for idx, (other, _, odom) in enumerate(self.adjacency.get(key, ())):
+            if other not in self.estimates:
+                heapq.heappush(self.heap, (0 if odom else 1, self.counter, key, idx))
+                self.counter += 1
+
+    def grow(self) -> None:
+        """Chain estimates along the cheapest offered edges until none is left."""
+        while self.heap:
+            _, _, key, idx = heapq.heappop(self.heap)
+            other, rel, _ = self.adjacency[key][idx]
+            if other not in self.estimates:
+                self.estimates[other] = self.estimates[key].compose(rel)  # type: ignore[arg-type]
+                self.push_from(other)
 
 
 def _fmt(value: float) -> str:

@@ -257,13 +257,7 @@ def read_bag(
     rename = topic_map(topics)
     with _open(path) as reader:
         named = {c.id: rename.get(c.topic, c.topic) for c in reader.connections}
-        connections = []
-        for c in reader.connections:
-            robot = robot_of_topic(named[c.id])
-            if robot and (wanted is None or robot in wanted):
-                connections.append(c)
-            elif not robot and wanted is None:
-                report.skipped[_bare_topic_reason(c.topic, c.msgtype)] += c.msgcount
+        connections = _robot_connections(reader, named, wanted, report)
         if not connections:
             return  # rosbags reads every connection when given none
         stream = reader.messages(connections=connections)
@@ -282,8 +276,7 @@ def read_bag(
             try:
                 message = fast_decode(topic, connection.msgtype, raw) if cdr[connection.id] else None
                 if message is None:
-                    msg = reader.deserialize(raw, connection.msgtype)
-                    message = decode(topic, connection.msgtype, msg)
+                    message = decode(topic, connection.msgtype, reader.deserialize(raw, connection.msgtype))
             except Exception as err:
                 log.warning("%s: cannot decode a message on %s: %s", path, connection.topic, err)
                 report.skipped[f"{connection.topic}: undecodable"] += 1
@@ -293,3 +286,17 @@ def read_bag(
                 continue
             report.decoded[connection.topic] += 1
             yield message
+
+
+def _robot_connections(
+    reader: Any, named: Mapping[int, str], wanted: set[str] | None, report: BagReport
+) -> list[Any]:
+    """The bag's connections of the wanted robots; with every robot wanted, count the topics of none."""
+    connections = []
+    for c in reader.connections:
+        robot = robot_of_topic(named[c.id])
+        if robot and (wanted is None or robot in wanted):
+            connections.append(c)
+        elif not robot and wanted is None:
+            report.skipped[_bare_topic_reason(c.topic, c.msgtype)] += c.msgcount
+    return connections
