@@ -380,18 +380,7 @@ class PoseGraph:
         unknown key, a canonical key that is itself aliased, nodes of different kinds, or an edge
         that would join a node to itself.
         """
-        for alias, canonical in aliases.items():
-            name = f"alias {format_key(alias)} -> {format_key(canonical)}"
-            if alias == canonical:
-                raise GraphError(f"{name}: a node cannot stand for itself")
-            for key in (alias, canonical):
-                if key not in self._nodes:
-                    raise GraphError(f"{name}: unknown node {format_key(key)}")
-            if canonical in aliases:
-                raise GraphError(f"{name}: the canonical node is aliased itself")
-            kinds = _estimate_kind(self.estimate(alias)), _estimate_kind(self.estimate(canonical))
-            if kinds[0] != kinds[1]:
-                raise GraphError(f"{name}: a {kinds[0]} cannot stand for a {kinds[1]}")
+        self._check_aliases(aliases)
         # Nodes and edges are immutable and were checked when they came into this graph, and a
         # canonical node is of its alias's kind, so the copy is filled directly (a solve makes
         # one every time: the checks would cost a tenth of the solve).
@@ -420,6 +409,21 @@ class PoseGraph:
             copy._edges.append(edge)
             copy._edge_versions.append(copy._version)
         return copy
+
+    def _check_aliases(self, aliases: Mapping[int, int]) -> None:
+        """Raise GraphError for an alias ``aliased`` cannot apply (see there)."""
+        for alias, canonical in aliases.items():
+            name = f"alias {format_key(alias)} -> {format_key(canonical)}"
+            if alias == canonical:
+                raise GraphError(f"{name}: a node cannot stand for itself")
+            for key in (alias, canonical):
+                if key not in self._nodes:
+                    raise GraphError(f"{name}: unknown node {format_key(key)}")
+            if canonical in aliases:
+                raise GraphError(f"{name}: the canonical node is aliased itself")
+            kinds = _estimate_kind(self.estimate(alias)), _estimate_kind(self.estimate(canonical))
+            if kinds[0] != kinds[1]:
+                raise GraphError(f"{name}: a {kinds[0]} cannot stand for a {kinds[1]}")
 
     # ---- structure --------------------------------------------------------------------------------
     def trajectories(self) -> dict[int, int]:
