@@ -31,13 +31,15 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.backend.factors import Problem, build_problem, connected_components
@@ -163,14 +165,7 @@ def make_anchors(
         for key in keys:
             anchors.append(Anchor(item.id, "landmark", key, np.asarray(item.xyz, float), sigma, item.xyz))
     by_robot = pose_keys(session)
-    stamped: dict[str, tuple[FloatArray, list[int], FloatArray]] = {}
-    for robot, keys in by_robot.items():
-        with_stamp = [k for k in keys if session.graph.node(k).stamp is not None]
-        if with_stamp:
-            stamps = np.array([session.graph.node(k).stamp for k in with_stamp], dtype=float)
-            order = np.argsort(stamps, kind="stable")
-            ordered = [with_stamp[i] for i in order]
-            stamped[robot] = (stamps[order], ordered, np.stack([_pose(session, k) for k in ordered]))
+    stamped = _stamped_poses(session, by_robot)
     for fix in fixes:
         name = f"{fix.robot}@{fix.stamp:.3f}"
         if fix.robot not in by_robot:
@@ -193,6 +188,21 @@ def make_anchors(
     for reason, count in rejected.items():
         log.warning("%s (%d)", reason, count)
     return Anchors(anchors, rejected)
+
+
+def _stamped_poses(
+    session: Session, by_robot: dict[str, list[int]]
+) -> dict[str, tuple[FloatArray, list[int], FloatArray]]:
+    """Per robot with stamped pose nodes: their stamps in order, their keys and their poses."""
+    stamped: dict[str, tuple[FloatArray, list[int], FloatArray]] = {}
+    for robot, keys in by_robot.items():
+        with_stamp = [k for k in keys if session.graph.node(k).stamp is not None]
+        if with_stamp:
+            stamps = np.array([session.graph.node(k).stamp for k in with_stamp], dtype=float)
+            order = np.argsort(stamps, kind="stable")
+            ordered = [with_stamp[i] for i in order]
+            stamped[robot] = (stamps[order], ordered, np.stack([_pose(session, k) for k in ordered]))
+    return stamped
 
 
 def _anchor_factor(anchor: Anchor, graph_estimate: object) -> gtsam.NonlinearFactor:
@@ -483,6 +493,50 @@ def _columns(session: Session, keys: Sequence[int]) -> tuple[dict[int, int], int
     return out, offset
 
 
+def _spaced_candidates(
+    errors: Mapping[str, RobotErrors], cols: Mapping[int, int], spacing_m: float, max_candidates: int
+) -> list[tuple[str, int, float]]:
+    """(robot, key, distance) of nodes at least ``spacing_m`` apart along each robot, thinned evenly."""
+    candidates: list[tuple[str, int, float]] = []
+    for robot, item in errors.items():
+        last = -np.inf
+        for key, d in zip(item.keys, item.distance_m, strict=True):
+            if d - last >= spacing_m and key in cols:
+                candidates.append((robot, key, float(d)))
+                last = d
+    if len(candidates) > max_candidates:
+        pick = np.linspace(0, len(candidates) - 1, max_candidates).round().astype(int)
+        candidates = [candidates[i] for i in pick]
+    return candidates
+
+
+def _best_pick(
+    solver: Any,
+    candidates: list[tuple[str, int, float]],
+    cols: Mapping[int, int],
+    n: int,
+    translation: NDArray[np.int64],
+    sigma: float,
+) -> tuple[float, str, int, float, float] | None:
+    """The candidate whose surveyed point would shrink the summed position variance most.
+
+    Returned as (reduction, robot, key, distance, the node's own position sigma); None without one.
+    """
+    best = None
+    for robot, key, d in candidates:
+        c = cols[key] + 3
+        unit = np.zeros((n, 3))
+        unit[c : c + 3, :] = np.eye(3)
+        x = solver.solve(unit)
+        block = x[c : c + 3]
+        gain = np.linalg.inv(block + sigma**2 * np.eye(3))
+        cross = x[translation]
+        reduction = float(np.sum((cross @ gain) * cross))
+        if best is None or reduction > best[0]:
+            best = (reduction, robot, key, d, float(np.sqrt(np.trace(block))))
+    return best
+
+
 def placement_advice(
     session: Session,
     anchors: Anchors,
@@ -511,16 +565,7 @@ def placement_advice(
     errors = robot_errors(session, anchored)
     pose_cols = [cols[k] + 3 for r in errors.values() for k in r.keys if k in cols]
     translation = np.array([c + i for c in pose_cols for i in range(3)])
-    candidates: list[tuple[str, int, float]] = []
-    for robot, item in errors.items():
-        last = -np.inf
-        for key, d in zip(item.keys, item.distance_m, strict=True):
-            if d - last >= spacing_m and key in cols:
-                candidates.append((robot, key, float(d)))
-                last = d
-    if len(candidates) > max_candidates:
-        pick = np.linspace(0, len(candidates) - 1, max_candidates).round().astype(int)
-        candidates = [candidates[i] for i in pick]
+    candidates = _spaced_candidates(errors, cols, spacing_m, max_candidates)
     advice: list[Advice] = []
     node_keys = [k for r in errors.values() for k in r.keys if k in cols]
     try:
@@ -536,20 +581,8 @@ def placement_advice(
         solver = spla.splu(
             hessian, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
         )
-        best = None
-        for robot, key, d in candidates:
-            if any(a.key == key for a in advice):
-                continue
-            c = cols[key] + 3
-            unit = np.zeros((n, 3))
-            unit[c : c + 3, :] = np.eye(3)
-            x = solver.solve(unit)
-            block = x[c : c + 3]
-            gain = np.linalg.inv(block + sigma**2 * np.eye(3))
-            cross = x[translation]
-            reduction = float(np.sum((cross @ gain) * cross))
-            if best is None or reduction > best[0]:
-                best = (reduction, robot, key, d, float(np.sqrt(np.trace(block))))
+        taken = {a.key for a in advice}
+        best = _best_pick(solver, [c for c in candidates if c[1] not in taken], cols, n, translation, sigma)
         if best is None:
             break
         reduction, robot, key, d, own = best
