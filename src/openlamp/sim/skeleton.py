@@ -189,14 +189,7 @@ def trace_skeleton(
         else:  # a loop with no junction on it: one of its pixels becomes a node
             start = min(pixels)
             a_labels = []
-        order = [start]
-        seen = {start}
-        while True:
-            step = [q for q in links[order[-1]] if q not in seen]
-            if not step:
-                break
-            order.append(step[0])
-            seen.add(step[0])
+        order = _walk(start, links)
         if a_labels:
             a = node_of_label[a_labels[0]]
             b_labels = sorted({int(labels[q]) for q in around(*order[-1]) if labels[q]})
@@ -211,11 +204,24 @@ def trace_skeleton(
     return graph
 
 
+def _walk(
+    start: tuple[int, int], links: dict[tuple[int, int], list[tuple[int, int]]]
+) -> list[tuple[int, int]]:
+    """The pixels of a run in order from ``start``, always to the first linked pixel not yet seen."""
+    order = [start]
+    seen = {start}
+    while True:
+        step = [q for q in links[order[-1]] if q not in seen]
+        if not step:
+            return order
+        order.append(step[0])
+        seen.add(step[0])
+
+
 def prune_spurs(graph: SkeletonGraph, min_branch_m: float) -> None:
     """Remove spurs shorter than ``min_branch_m``, merge what they leave, contract crowded junctions."""
     changed = True
     while changed:
-        changed = False
         graph.merge_through()
         deg = graph.degree()
         spurs = sorted(
@@ -224,43 +230,52 @@ def prune_spurs(graph: SkeletonGraph, min_branch_m: float) -> None:
             if e.a != e.b and (deg[e.a] == 1) != (deg[e.b] == 1) and e.length < min_branch_m
         )
         if spurs:
-            _, k = spurs[0]
-            e = graph.edges[k]
-            junction = e.b if deg[e.a] == 1 else e.a
-            here = [s for _, s in spurs if junction in (graph.edges[s].a, graph.edges[s].b)]
-            rest = deg[junction] - len(here)
-            if rest >= 2:  # a junction of real corridors: the shortest tip goes, one at a time
-                doomed = [k]
-            elif rest == 1:  # a corridor's end thinned into a fork of short tips: the fork is the end
-                doomed = here
-            else:  # nothing but short tips: keep the longest
-                doomed = here[:-1]
-            for s in doomed:
-                del graph.edges[s]
-            graph.drop_isolated()
+            _cut_spur(graph, deg, spurs)
             changed = True
             continue
-        for k, e in sorted(graph.edges.items()):
-            if e.a == e.b and e.length < min_branch_m:
-                del graph.edges[k]
-                changed = True
-                break
-            threshold = max(MIN_SEGMENT_M, 0.5 * (graph.clearance[e.a] + graph.clearance[e.b]))
-            if e.a != e.b and deg[e.a] >= 3 and deg[e.b] >= 3 and e.length < threshold:
-                # Two junctions within one crossing's open space are one junction.
-                keep, gone = (e.a, e.b) if graph.clearance[e.a] >= graph.clearance[e.b] else (e.b, e.a)
-                del graph.edges[k]
-                for other in graph.edges.values():
-                    if other.a == gone:
-                        other.a = keep
-                        other.path = np.vstack([graph.nodes[keep], other.path[1:]])
-                    if other.b == gone:
-                        other.b = keep
-                        other.path = np.vstack([other.path[:-1], graph.nodes[keep]])
-                del graph.nodes[gone]
-                changed = True
-                break
+        changed = _drop_loop_or_contract(graph, deg, min_branch_m)
     graph.drop_isolated()
+
+
+def _cut_spur(graph: SkeletonGraph, deg: dict[int, int], spurs: list[tuple[float, int]]) -> None:
+    """Cut the shortest spur, or the short tips of its junction when they are all that is there."""
+    _, k = spurs[0]
+    e = graph.edges[k]
+    junction = e.b if deg[e.a] == 1 else e.a
+    here = [s for _, s in spurs if junction in (graph.edges[s].a, graph.edges[s].b)]
+    rest = deg[junction] - len(here)
+    if rest >= 2:  # a junction of real corridors: the shortest tip goes, one at a time
+        doomed = [k]
+    elif rest == 1:  # a corridor's end thinned into a fork of short tips: the fork is the end
+        doomed = here
+    else:  # nothing but short tips: keep the longest
+        doomed = here[:-1]
+    for s in doomed:
+        del graph.edges[s]
+    graph.drop_isolated()
+
+
+def _drop_loop_or_contract(graph: SkeletonGraph, deg: dict[int, int], min_branch_m: float) -> bool:
+    """Drop one short loop, or merge two junctions within one crossing; say whether anything changed."""
+    for k, e in sorted(graph.edges.items()):
+        if e.a == e.b and e.length < min_branch_m:
+            del graph.edges[k]
+            return True
+        threshold = max(MIN_SEGMENT_M, 0.5 * (graph.clearance[e.a] + graph.clearance[e.b]))
+        if e.a != e.b and deg[e.a] >= 3 and deg[e.b] >= 3 and e.length < threshold:
+            # Two junctions within one crossing's open space are one junction.
+            keep, gone = (e.a, e.b) if graph.clearance[e.a] >= graph.clearance[e.b] else (e.b, e.a)
+            del graph.edges[k]
+            for other in graph.edges.values():
+                if other.a == gone:
+                    other.a = keep
+                    other.path = np.vstack([graph.nodes[keep], other.path[1:]])
+                if other.b == gone:
+                    other.b = keep
+                    other.path = np.vstack([other.path[:-1], graph.nodes[keep]])
+            del graph.nodes[gone]
+            return True
+    return False
 
 
 def simplified_corridor(path: FloatArray, tolerance: float) -> list[FloatArray]:

@@ -154,27 +154,7 @@ def tunnel_layout(config: TunnelConfig, seed: int) -> tuple[Segment, ...]:
         for c in range(cols)
         for r in range(rows)
     }
-    candidates = []
-    for c, r in nodes:
-        for dc, dr in ((1, 0), (0, 1)):
-            if (c + dc, r + dr) in nodes:
-                candidates.append(((c, r), (c + dc, r + dr)))
-    order = rng.permutation(len(candidates))
-    parent = {n: n for n in nodes}
-
-    def find(n: tuple[int, int]) -> tuple[int, int]:
-        while parent[n] != n:
-            n = parent[n]
-        return n
-
-    chosen = []
-    for i in order:
-        a, b = candidates[i]
-        if find(a) != find(b):
-            parent[find(a)] = find(b)
-            chosen.append((a, b))
-        elif rng.random() < config.loop_probability:
-            chosen.append((a, b))
+    chosen = _tree_with_loops(nodes, rng, config.loop_probability)
 
     def width() -> float:
         return float(rng.uniform(*config.width_m))
@@ -189,6 +169,37 @@ def tunnel_layout(config: TunnelConfig, seed: int) -> tuple[Segment, ...]:
         end = start + rng.uniform(8.0, 0.6 * config.spacing_m) * np.array([np.cos(angle), np.sin(angle)])
         segments.append(Segment(_xy(start), _xy(end), width()))
     return tuple(segments)
+
+
+Cell = tuple[int, int]
+
+
+def _tree_with_loops(
+    nodes: dict[Cell, FloatArray], rng: np.random.Generator, loop_probability: float
+) -> list[tuple[Cell, Cell]]:
+    """Grid neighbours joined in a random spanning tree; each pair left over is kept with the loop probability."""
+    candidates = []
+    for c, r in nodes:
+        for dc, dr in ((1, 0), (0, 1)):
+            if (c + dc, r + dr) in nodes:
+                candidates.append(((c, r), (c + dc, r + dr)))
+    order = rng.permutation(len(candidates))
+    parent = {n: n for n in nodes}
+
+    def find(n: Cell) -> Cell:
+        while parent[n] != n:
+            n = parent[n]
+        return n
+
+    chosen = []
+    for i in order:
+        a, b = candidates[i]
+        if find(a) != find(b):
+            parent[find(a)] = find(b)
+            chosen.append((a, b))
+        elif rng.random() < loop_probability:
+            chosen.append((a, b))
+    return chosen
 
 
 def _xy(point: FloatArray) -> tuple[float, float]:
