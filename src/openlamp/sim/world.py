@@ -177,7 +177,7 @@ Cell = tuple[int, int]
 def _tree_with_loops(
     nodes: dict[Cell, FloatArray], rng: np.random.Generator, loop_probability: float
 ) -> list[tuple[Cell, Cell]]:
-    """Grid neighbours joined in a random spanning tree; each pair left over kept with the loop probability."""
+    """Grid neighbours joined in a random spanning tree, each pair left over kept by the loop chance."""
     candidates = []
     for c, r in nodes:
         for dc, dr in ((1, 0), (0, 1)):
