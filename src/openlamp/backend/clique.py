@@ -107,29 +107,44 @@ def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: i
     best_size = max(len(best), lower_bound)
     if pool.bit_count() > EXACT_MAX_VERTICES:
         return CliqueResult(tuple(sorted(best)), False)
-    order, colours = _colour_order(adj, pool)
+    _, colours = _colour_order(adj, pool)
     if colours and colours[-1] <= best_size:
         return CliqueResult(tuple(sorted(best)), True)  # the greedy clique meets the colour bound
-    core = core_numbers([adj[v] & pool if pool >> v & 1 else 0 for v in range(n)])
+    members, adj = _dense_first(adj, pool, best_size)
+    found, exact = _branch_and_bound(adj, (1 << len(members)) - 1, best_size)
+    if not found:
+        return CliqueResult(tuple(sorted(best)), exact)
+    return CliqueResult(tuple(sorted(members[i] for i in found)), exact)
+
+
+def _dense_first(adj: Sequence[int], pool: int, best_size: int) -> tuple[list[int], list[int]]:
+    """The vertices whose core number can still beat ``best_size``, renumbered densest first.
+
+    Renumbered by decreasing core number and degree: the colouring then takes dense vertices first,
+    which tightens its bound enormously on dense consistency graphs (MCQ's order). Returns the kept
+    vertices (old numbers, in their new order) and their adjacency in the new numbering.
+    """
+    core = core_numbers([adj[v] & pool if pool >> v & 1 else 0 for v in range(len(adj))])
     kept = [v for v in _bits(pool) if core[v] + 1 > best_size]
-    # Renumber the survivors by decreasing core number and degree: the colouring then takes dense
-    # vertices first, which tightens its bound enormously on dense consistency graphs (MCQ's order).
     kept_mask = sum(1 << v for v in kept)
     members = sorted(kept, key=lambda v: (-core[v], -(adj[v] & kept_mask).bit_count()))
     new_index = {v: i for i, v in enumerate(members)}
-    adj = [sum(1 << new_index[u] for u in _bits(adj[v] & kept_mask)) for v in members]
-    pool = (1 << len(members)) - 1
-    found: list[list[int]] = [[]]  # a clique (new numbering) that beats ``best_size``, once found
+    return members, [sum(1 << new_index[u] for u in _bits(adj[v] & kept_mask)) for v in members]
 
-    # Depth-first search with an explicit stack: cliques of thousands of vertices occur (every loop
-    # closure of a clean graph agrees with every other), deeper than Python's recursion allows.
-    # A frame is [candidates, vertex order, colours, next position]; each frame but the root was
-    # entered by adding one vertex to ``clique``.
+
+def _branch_and_bound(adj: Sequence[int], pool: int, best_size: int) -> tuple[list[int], bool]:
+    """A clique of more than ``best_size`` vertices (empty if none), and whether the search was exhaustive.
+
+    Depth-first search with an explicit stack: cliques of thousands of vertices occur (every loop
+    closure of a clean graph agrees with every other), deeper than Python's recursion allows.
+    A frame is [candidates, vertex order, colours, next position]; each frame but the root was
+    entered by adding one vertex to ``clique``.
+    """
+    found: list[int] = []
     clique: list[int] = []
     order, colours = _colour_order(adj, pool)
     stack: list[list[Any]] = [[pool, order, colours, len(order) - 1]]
     expansions = 0
-    exact = True
     while stack:
         frame = stack[-1]
         p, order, colours, i = frame
@@ -146,20 +161,17 @@ def max_clique(adj: Sequence[int], candidates: int | None = None, lower_bound: i
         if sub:
             expansions += 1
             if expansions > EXPANSION_BUDGET:
-                exact = False
-                break
+                return found, False
             sub_order, sub_colours = _colour_order(adj, sub)
             stack.append([sub, sub_order, sub_colours, len(sub_order) - 1])
             continue
         if len(clique) > best_size:
             best_size = len(clique)
-            found[0] = list(clique)
+            found = list(clique)
         clique.pop()
         frame[0] &= ~(1 << v)
         frame[3] -= 1
-    if not found[0]:
-        return CliqueResult(tuple(sorted(best)), exact)
-    return CliqueResult(tuple(sorted(members[i] for i in found[0])), exact)
+    return found, True
 
 
 class IncrementalClique:
