@@ -72,7 +72,14 @@ def _make_factor(edge: Edge, pose_dim: int) -> gtsam.NonlinearFactor:
         if edge.kind == EdgeKind.PRIOR:
             return gtsam.PriorFactorPose3(keys[0], meas, model)
         return gtsam.BetweenFactorPose3(keys[0], keys[1], meas, model)
-    vec = np.asarray(meas, dtype=float).reshape(-1)
+    return _vector_factor(edge, np.asarray(meas, dtype=float).reshape(-1), model, pose_dim)
+
+
+def _vector_factor(
+    edge: Edge, vec: FloatArray, model: gtsam.noiseModel.Base, pose_dim: int
+) -> gtsam.NonlinearFactor:
+    """The factor of an edge whose measurement is a vector: a fix, a range, an attitude, a sighting."""
+    keys = edge.keys
     kind = edge.kind
     if kind == EdgeKind.POSITION_FIX and vec.size == 2:
         return gtsam.PoseTranslationPrior2D(keys[0], vec, model)

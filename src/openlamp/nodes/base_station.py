@@ -57,6 +57,7 @@ from openlamp.loop_closure.verify import Verification
 from openlamp.mapping.artifact_table import Artifact
 from openlamp.mapping.voxel_map import MapUpdate, VoxelMap
 from openlamp.nodes.config import BaseConfig
+from openlamp.nodes.operator_overrides import OperatorOverrides
 from openlamp.nodes.outputs import BaseCounters, BaseOutput, ClosureKind, ClosureRecord, closure_kind
 from openlamp.nodes.solve import GraphSolver
 
@@ -99,8 +100,8 @@ class BaseStationLamp:
         self.robot_names: dict[str, str] = {}
         """Pose-key prefix -> robot name."""
         self.travel: dict[int, float] = {}
-        self.operator_rejected: set[int] = set()
-        self.ignored_robots: set[str] = set()
+        self.operator = OperatorOverrides()
+        """Closures the operator rejected and robots the operator ignores."""
         self.solver = GraphSolver(
             "base station",
             self.config.robust,
@@ -476,44 +477,16 @@ class BaseStationLamp:
                         self._draw(key, command.robot)
             self._needs_solve = True
             return
-        if command.key is None or command.other_key is None:
-            self.counters.rejected[f"operator: {command.action} needs two keys"] += 1
+        problem = self.operator.judge_closures(self.graph, command)
+        if problem is not None:
+            self.counters.rejected[f"operator: {problem}"] += 1
             return
-        ids = [
-            i
-            for i in self.graph.edge_ids(EdgeKind.LOOP_CLOSURE)
-            if set(self.graph.edge(i).keys) == {command.key, command.other_key}
-        ]
-        if not ids:
-            pair = f"{format_key(command.key)} and {format_key(command.other_key)}"
-            self.counters.rejected[f"operator: no loop closure between {pair}"] += 1
-            return
-        if command.action == "reject":
-            self.operator_rejected.update(ids)
-        else:
-            self.operator_rejected.difference_update(ids)
         self._needs_solve = True
 
     # --------------------------------------------------------------- solving
     def solvable_graph(self) -> tuple[PoseGraph, list[int]]:
         """The graph the back-end sees (no ignored robot, no operator-rejected edge), and its edge ids."""
-        if not self.ignored_robots and not self.operator_rejected:
-            return self.graph, list(range(len(self.graph.edges)))
-        ignored = {p for p, r in self.robot_names.items() if r in self.ignored_robots}
-        sub = PoseGraph()
-        keep_nodes = set()
-        for node in self.graph.nodes():
-            if key_prefix(node.key) in ignored:
-                continue
-            sub.add_node(node.key, node.estimate, node.stamp)
-            keep_nodes.add(node.key)
-        ids = []
-        for i, edge in enumerate(self.graph.edges):
-            if i in self.operator_rejected or not set(edge.keys) <= keep_nodes:
-                continue
-            sub.add_edge(edge)
-            ids.append(i)
-        return sub, ids
+        return self.operator.solvable_graph(self.graph, self.robot_names)
 
     def solve(self, full: bool | None = None, warm: bool = True) -> dict[int, FloatArray]:
         """Run the robust back-end on the whole graph now; return the pose nodes that moved.
@@ -550,14 +523,9 @@ class BaseStationLamp:
         self.counters.solve_time_s += result.time_s
         rejected = self.solver.rejected_edges
         for eid, record in self._record_of_edge.items():
-            if eid in self.operator_rejected:
-                record.accepted, record.reason = False, "rejected by the operator"
-            elif eid in rejected:
-                record.accepted, record.reason = False, f"robust back-end: {rejected[eid]}"
-            elif key_prefix(record.key) in self._ignored_prefixes():
-                record.accepted, record.reason = False, "robot ignored by the operator"
-            else:
-                record.accepted, record.reason = True, "accepted"
+            record.accepted, record.reason = self.operator.verdict(
+                eid, record.key, rejected, self.robot_names
+            )
         moved = {}
         if before:
             keys = list(before)
@@ -613,8 +581,15 @@ class BaseStationLamp:
         graph, ids = self.solvable_graph()
         return self.solver.artifacts(graph, ids, min_observations=self.config.report_min_observations)
 
-    def _ignored_prefixes(self) -> set[str]:
-        return {p for p, r in self.robot_names.items() if r in self.ignored_robots}
+    @property
+    def ignored_robots(self) -> set[str]:
+        """Robots the operator ignores (their nodes and scans stay, the solve and map leave them out)."""
+        return self.operator.ignored_robots
+
+    @property
+    def operator_rejected(self) -> set[int]:
+        """Loop closures the operator rejected (edge ids of ``graph``)."""
+        return self.operator.rejected
 
     # ---------------------------------------------------------------- output
     def _pose(self, key: int) -> FloatArray:
