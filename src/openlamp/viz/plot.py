@@ -85,22 +85,11 @@ def plot_top_view(
     return _save(fig, path)
 
 
-def plot_world_top_view(
-    world: World,
-    path: str | Path,
-    trajectories: Sequence[Trajectory] = (),
-    names: Sequence[str] = (),
-    title: str = "",
-    artifacts: Sequence[tuple[str, FloatArray]] = (),
-    beacons: Sequence[FloatArray] = (),
-    station: FloatArray | None = None,
-) -> Path:
-    """Save a top view of a world's floor plan with robots' paths, artifacts and beacons as PNG."""
-    plt = _pyplot()
+def _draw_floor_plan(ax: Any, world: World) -> None:
+    """Fill a world's corridors in grey (holes white) and mark its featureless stretches."""
     from shapely.geometry import LineString
     from shapely.ops import unary_union
 
-    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
     plan = unary_union([LineString([s.start, s.end]).buffer(s.width_m / 2.0) for s in world.segments])
     for polygon in getattr(plan, "geoms", [plan]):
         ax.fill(*polygon.exterior.xy, color="0.85", zorder=0)
@@ -116,6 +105,22 @@ def plot_world_top_view(
                 zorder=1,
                 label="featureless corridor",
             )
+
+
+def plot_world_top_view(
+    world: World,
+    path: str | Path,
+    trajectories: Sequence[Trajectory] = (),
+    names: Sequence[str] = (),
+    title: str = "",
+    artifacts: Sequence[tuple[str, FloatArray]] = (),
+    beacons: Sequence[FloatArray] = (),
+    station: FloatArray | None = None,
+) -> Path:
+    """Save a top view of a world's floor plan with robots' paths, artifacts and beacons as PNG."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
+    _draw_floor_plan(ax, world)
     colours = plt.get_cmap("tab10")
     for i, trajectory in enumerate(trajectories):
         label = names[i] if i < len(names) else f"robot {i}"
