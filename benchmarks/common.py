@@ -98,7 +98,7 @@ def robot_config(argv: list[str], defaults: dict[str, str] | None = None) -> Any
     return RobotConfig(
         odometry_sigma_scale=float(given.get("--odometry-sigma-scale", "1")),
         odometry_rotation_sigma_scale=None if rotation is None else float(rotation),
-        max_translation_sigma_m=None if refuse == "none" else float(refuse),
+        max_closure_sigma_m=None if refuse == "none" else float(refuse),
         search=SearchConfig(degenerate_settles=settle),
     )
 
@@ -130,7 +130,7 @@ def describe_robot_config(config: Any) -> str:
     """One line saying which robot settings a benchmark runs with."""
     if config is None:
         return "the robots: lamp run's defaults"
-    refuse = config.max_translation_sigma_m
+    refuse = config.max_closure_sigma_m
     refusal = "no closure refused" if refuse is None else f"closures refused past {refuse:g} m"
     settle = "settle" if config.search.degenerate_settles else "do not settle"
     return (

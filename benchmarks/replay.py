@@ -48,11 +48,6 @@ from common import (
     robot_config,
     table,
 )
-from openlamp.cli.run_cmd import (
-    DEMO_MAX_CLOSURE_SIGMA_M,
-    SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
-    SIMULATED_ODOMETRY_SIGMA_SCALE,
-)
 from openlamp.core.messages import SensorMessage
 from openlamp.io.ros import read_bag
 from openlamp.loop_closure.store import ScanStore
@@ -62,17 +57,19 @@ from openlamp.nodes import solve as solve_module
 from openlamp.nodes.base_station import BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
+from openlamp.runs.settings import demo_settings
 from openlamp.runtime import replay as replay_module
 from openlamp.runtime.replay import replay_bag, replay_robots
 
 CORES = 2
 """The machine's cores: the bound assumes all of them busy for the whole replay."""
+_DEMO_ROBOT = demo_settings().robot
 DEMO_SETTINGS = {
-    "--odometry-sigma-scale": str(SIMULATED_ODOMETRY_SIGMA_SCALE),
-    "--odometry-rotation-sigma-scale": str(SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE),
-    "--max-closure-sigma": str(DEMO_MAX_CLOSURE_SIGMA_M),
+    "--odometry-sigma-scale": str(_DEMO_ROBOT.odometry_sigma_scale),
+    "--odometry-rotation-sigma-scale": str(_DEMO_ROBOT.odometry_rotation_sigma_scale),
+    "--max-closure-sigma": str(_DEMO_ROBOT.max_closure_sigma_m),
 }
-"""The robot settings measured unless the options say otherwise: lamp demo's."""
+"""The robot settings measured unless the options say otherwise: lamp demo's (the simulated profile)."""
 
 
 class Clock:

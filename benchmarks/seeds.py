@@ -15,7 +15,7 @@ and their mean error, and the real-time factor.
 ``--rotation-scale R``: the rotation sigmas are multiplied by R instead of the factor
 (``RobotConfig.odometry_rotation_sigma_scale``; ``lamp demo`` keeps them, R = 1).
 ``--max-closure-sigma M``: the robots refuse a closure more uncertain than M metres along a
-direction (``RobotConfig.max_translation_sigma_m``, as ``lamp demo`` does at 1).
+direction (``RobotConfig.max_closure_sigma_m``, as ``lamp demo`` does at 1).
 ``--second-opinion M|none``: the base station's second opinion on its closures (``common.base_config``).
 ``--quick``: seeds
 0 and 7, factor 4, 240 s missions. Missions and runs are written under a
@@ -52,7 +52,7 @@ def run_one(
 ) -> dict[str, Any]:
     """Replay one written mission at one odometry sigma factor; return its summary."""
     config = RobotConfig(
-        odometry_sigma_scale=scale, odometry_rotation_sigma_scale=rotation, max_translation_sigma_m=refuse_m
+        odometry_sigma_scale=scale, odometry_rotation_sigma_scale=rotation, max_closure_sigma_m=refuse_m
     )
     replay = replay_bag(folder / "bag", 2, config, base)
     out = folder / f"run_x{scale:g}"

@@ -15,20 +15,19 @@ import yaml
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
-from openlamp.cli.run_cmd import (
-    DEMO_MAX_CLOSURE_SIGMA_M,
-    SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
-    SIMULATED_ODOMETRY_SIGMA_SCALE,
-    demo_settings,
-    run_settings,
-)
+from openlamp.cli.run_cmd import old_flag_sets, settings_from_options
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
 from openlamp.nodes.config import SECOND_OPINION_SHIFT_M, BaseConfig
 from openlamp.runs.run_outputs import reason_kind
-from openlamp.runs.settings import RunSettings, parse_settings, read_settings
+from openlamp.runs.settings import DEMO_PROFILE, RunSettings, demo_settings, parse_settings, read_settings
 
 runner = CliRunner()
+
+# lamp demo's robot settings, as its profile (openlamp/profiles/simulated.yaml) has them
+SIMULATED_ODOMETRY_SIGMA_SCALE = demo_settings().robot.odometry_sigma_scale
+SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = demo_settings().robot.odometry_rotation_sigma_scale
+DEMO_MAX_CLOSURE_SIGMA_M = demo_settings().robot.max_closure_sigma_m
 
 
 def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path, tmp_path: Path) -> None:
@@ -84,7 +83,10 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
         ]
         applied = (float(scale), 1.0 if scale == "1" else 0.5)
         shown = any(abs(h / a - 1.0) > 0.25 for h, a in zip(honest, applied, strict=True))
-        hint = f"--odometry-sigma-scale {honest[0]:.2g} --odometry-rotation-sigma-scale {honest[1]:.2g}"
+        hint = (
+            f"--set robot.odometry_sigma_scale={honest[0]:.2g} "
+            f"--set robot.odometry_rotation_sigma_scale={honest[1]:.2g}"
+        )
         assert (hint in " ".join(result.output.split())) == shown
         hinted.append(shown)
         closures = []
@@ -259,6 +261,13 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     assert summary["loop_closures"]["second_opinion_shift_m"] == 1.5
     for column in ("ATE odometry", "ATE single-robot", "ATE multi-robot", "artifacts:", "map.ply"):
         assert column in result.output, column
+    # lamp demo is lamp run with the simulated profile: the same settings file over it, the same settings
+    again = tmp_path / "again"
+    args = ["run", str(out / "mission"), "-o", str(again), "--robots-only", "--profile", "simulated"]
+    rerun = runner.invoke(app, [*args, "--settings", str(settings_file)], env={"COLUMNS": "200"})
+    assert rerun.exit_code == 0, rerun.output
+    assert read_settings(again / "settings.yaml") == used
+    assert (again / "settings.yaml").read_text() == (out / "run" / "settings.yaml").read_text()
 
 
 def test_the_run_writes_the_settings_it_used(full_run: Any) -> None:
@@ -302,19 +311,22 @@ def test_a_bad_settings_file_is_one_error_before_anything_runs(mission_folder: P
 def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp_path: Path) -> None:
     settings_file = tmp_path / "s.yaml"
     settings_file.write_text(
-        "robot:\n  odometry_sigma_scale: 2\n  max_translation_sigma_m: 0.7\n"
+        "robot:\n  odometry_sigma_scale: 2\n  max_closure_sigma_m: 0.7\n"
         "base:\n  gicp:\n    ambiguity_shift_m: 1.5\ntopics:\n  /odom: /husky/odometry/wheel\n"
     )
-    from_file = run_settings(settings_file, RunSettings(), None, None, None, None)
+    from_file = settings_from_options(None, settings_file, None)
     assert from_file == parse_settings(settings_file.read_text())
-    over = run_settings(settings_file, RunSettings(), 3.0, 0.5, 0.4, 0.0)
+    over = settings_from_options(None, settings_file, None, old_flag_sets(3.0, 0.5, 0.4, 0.0))
     assert over.robot.odometry_sigma_scale == 3.0 and over.robot.odometry_rotation_sigma_scale == 0.5
-    assert over.robot.max_translation_sigma_m == 0.4
+    assert over.robot.max_closure_sigma_m == 0.4
     assert over.base.gicp.ambiguity_shift_m is None  # 0: no second opinion, whatever the file says
     assert over.topics == {"/odom": "/husky/odometry/wheel"}  # the rest of the file stays
-    assert run_settings(None, RunSettings(), None, None, None, 2.5).base.gicp.ambiguity_shift_m == 2.5
+    assert (
+        settings_from_options(None, None, None, old_flag_sets(second_opinion=2.5)).base.gicp.ambiguity_shift_m
+        == 2.5
+    )
     # without a file, the defaults given (lamp demo's) are the start
-    assert run_settings(None, demo_settings(), None, None, None, None) == demo_settings()
+    assert settings_from_options(DEMO_PROFILE, None, None) == demo_settings()
 
 
 def test_lamp_settings_prints_a_file_that_reads_back_as_the_defaults(tmp_path: Path) -> None:

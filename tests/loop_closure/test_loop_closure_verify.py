@@ -37,7 +37,7 @@ def test_the_real_pair_is_accepted_and_lands_near_small_gicps_own_estimate(real_
         assert result.accepted, result.reason
         # The real mine scans hold every direction: the base's refusal of degenerate scenes
         # registers them all the same.
-        refusing = verify(target, source, guess, refuse_sigma_m=0.5)
+        refusing = verify(target, source, guess, max_closure_sigma_m=0.5)
         np.testing.assert_array_equal(refusing.T_target_source, result.T_target_source)
         # Nor does any direction lie free, so GICP's result is kept as it is.
         unkept = verify(target, source, guess, GicpConfig(slide_m=None))
@@ -95,10 +95,10 @@ def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() ->
     for guess_x, lands_x in ((3.6, 4.0), (1.3, 1.0)):
         guess = np.eye(4)
         guess[0, 3] = guess_x
-        plain = verify(target, source, guess, refuse_sigma_m=0.5)
+        plain = verify(target, source, guess, max_closure_sigma_m=0.5)
         assert plain.accepted, plain.reason
         assert abs(plain.T_target_source[0, 3] - lands_x) < 0.05
-        doubted = verify(target, source, guess, doubting, refuse_sigma_m=0.5)
+        doubted = verify(target, source, guess, doubting, max_closure_sigma_m=0.5)
         # The scans cannot tell the true fit from one a period off, so neither is a closure.
         assert not doubted.accepted
         assert doubted.reason == "ambiguous: a second fit 3.0 m away passes too"
@@ -106,16 +106,16 @@ def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() ->
         assert not doubted.degenerate
     # A second fit closer than ``ambiguity_m`` is the same minimum.
     lenient = GicpConfig(ambiguity_shift_m=2.0, ambiguity_m=3.5)
-    assert verify(target, source, guess, lenient, refuse_sigma_m=0.5).accepted
+    assert verify(target, source, guess, lenient, max_closure_sigma_m=0.5).accepted
 
 
 def test_a_second_opinion_keeps_the_real_mine_pair(real_pair) -> None:
     target, source, reference = real_pair
     guess = reference.copy()
     guess[:3, 3] += [0.8, -0.4, 0.1]
-    plain = verify(target, source, guess, refuse_sigma_m=0.5)
+    plain = verify(target, source, guess, max_closure_sigma_m=0.5)
     for shift in (1.0, 2.0, 3.0):
-        doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=shift), refuse_sigma_m=0.5)
+        doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=shift), max_closure_sigma_m=0.5)
         assert doubted.accepted, doubted.reason
         np.testing.assert_array_equal(doubted.T_target_source, plain.T_target_source)
     with pytest.raises(ValueError):
@@ -148,15 +148,15 @@ def test_a_second_opinion_refuses_the_mine_stretch_that_fits_itself_3_m_off(shar
     ]
     true = np.linalg.inv(target_pose) @ source_pose
     drifted = _pose([-0.284, 0.041, -0.003], [-0.66, -0.03, 0.36])
-    plain = verify(*scans, drifted, refuse_sigma_m=0.5)
+    plain = verify(*scans, drifted, max_closure_sigma_m=0.5)
     assert plain.accepted, plain.reason
     assert abs(np.linalg.norm(plain.T_target_source[:3, 3] - true[:3, 3]) - 3.0) < 0.2
-    doubted = verify(*scans, drifted, GicpConfig(ambiguity_shift_m=2.0), refuse_sigma_m=0.5)
+    doubted = verify(*scans, drifted, GicpConfig(ambiguity_shift_m=2.0), max_closure_sigma_m=0.5)
     assert not doubted.accepted and doubted.reason.startswith("ambiguous: a second fit")
     second = float(doubted.reason.split()[4])
     assert 2.5 < second < 3.5  # the other fit is about where the truth is
     # From the truth GICP stays there: the scans alone hold both fits.
-    truthful = verify(*scans, true, refuse_sigma_m=0.5)
+    truthful = verify(*scans, true, max_closure_sigma_m=0.5)
     assert truthful.accepted and np.linalg.norm(truthful.T_target_source[:3, 3] - true[:3, 3]) < 0.05
 
 
@@ -189,11 +189,11 @@ def test_a_corridor_pair_can_be_refused_without_registering_it() -> None:
     guess[0, 3] = 1.0
     registered = verify(target, source, guess)
     along = float(np.sqrt(registered.covariance[3, 3]))
-    refused = verify(target, source, guess, refuse_sigma_m=0.5)
+    refused = verify(target, source, guess, max_closure_sigma_m=0.5)
     assert not refused.accepted and refused.iterations == 0 and "not registered" in refused.reason
     assert refused.degenerate and not registered.degenerate
     assert along >= 0.5  # the registration would have been as free along the corridor
-    kept = verify(target, source, guess, refuse_sigma_m=2 * along)  # below the bar: registered
+    kept = verify(target, source, guess, max_closure_sigma_m=2 * along)  # below the bar: registered
     assert kept.iterations > 0 and kept.accepted == registered.accepted
 
 

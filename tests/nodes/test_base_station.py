@@ -19,7 +19,7 @@ from openlamp.eval.truth_scores import closure_error, truth_at
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
-from openlamp.nodes.config import BaseConfig
+from openlamp.nodes.config import BaseConfig, BaseExperiments
 from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
@@ -116,7 +116,7 @@ def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
 ) -> None:
     counts = base.closure_counts()
     # 120 s of smooth procedural tunnels: most places the two robots share are corridors, where a
-    # registration is refused as degenerate (GicpConfig.degeneracy) rather than risked.
+    # registration is refused as degenerate (GicpConfig.closure_degeneracy_share) rather than risked.
     assert counts.get("accepted_inter", 0) >= 1, counts
     assert not _false_closures(base, mission)
 
@@ -315,9 +315,10 @@ def test_worker_processes_verify_the_same_kind_of_closures(
         executor.finish(next_step)
         assert executor.failed == 0 and executor.submitted == station.counters.verified
 
-    # The base's own closures, intra and inter: since the degeneracy test (GicpConfig.degeneracy)
-    # this corridor mission leaves one inter-robot closure, and which candidate the reclosing
-    # matrix lets through depends on when the workers' verdicts arrive.
+    # The base's own closures, intra and inter: since the degeneracy test
+    # (GicpConfig.closure_degeneracy_share) this corridor mission leaves one inter-robot closure,
+    # and which candidate the reclosing matrix lets through depends on when the workers' verdicts
+    # arrive.
     def by_base(station: BaseStationLamp) -> int:
         return sum(r.accepted and r.proposed_by.startswith("base:") for r in station.closures)
 
@@ -426,7 +427,7 @@ def test_with_three_robots_a_wrong_gate_is_outvoted_even_the_first_robots(
 def test_the_kept_pcm_decides_as_pcm_from_scratch_and_is_not_rebuilt_every_solve(
     base: BaseStationLamp, recorded: Recorded
 ) -> None:
-    fresh = BaseStationLamp(BaseConfig(incremental_pcm=False))
+    fresh = BaseStationLamp(BaseConfig(experiments=BaseExperiments(incremental_pcm=False)))
     _feed(fresh, recorded.outputs)
     assert fresh.solver.pcm.builds == 0  # robust_optimize ran PCM afresh (run_pcm) in every solve
     assert base.counters.solves >= 5 and 1 <= base.solver.pcm.builds < base.counters.solves / 2

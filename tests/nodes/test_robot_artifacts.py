@@ -18,7 +18,7 @@ from openlamp.core.graph import PoseGraph
 from openlamp.core.messages import ArtifactDetection, SensorMessage
 from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
-from openlamp.nodes.config import RobotConfig
+from openlamp.nodes.config import RobotConfig, RobotExperiments
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
 from openlamp.sim.lidar import LidarConfig
@@ -26,7 +26,7 @@ from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.world import TunnelConfig, procedural_tunnels
 
 CONFIG = MissionConfig(robots=1, duration_s=300, seed=2, lidar=LidarConfig(azimuth_resolution_deg=0.4))
-BEFORE = RobotConfig(revise_artifacts=False, artifact_min_observations=1)
+BEFORE = RobotConfig(experiments=RobotExperiments(revise_artifacts=False), artifact_min_observations=1)
 """How the robot reported before: each landmark node as it was made, however often it was seen."""
 
 

@@ -186,13 +186,13 @@ def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
                 sigmas.append(float(np.sqrt(np.linalg.eigvalsh(covariance[3:, 3:]).max())))
         return max(sigmas)
 
-    nodes, _ = replay_robots(read_bag(bag), config=RobotConfig(max_translation_sigma_m=0.5))
+    nodes, _ = replay_robots(read_bag(bag), config=RobotConfig(max_closure_sigma_m=0.5))
     strict = nodes["alpha"]
     assert widest(strict) <= 0.5 < widest(replayed)  # the default keeps a stretchy corridor closure
     assert any("degenerate" in r.reason for r in strict.loop_closures if not r.accepted)
 
     # With degenerate refusals settling the place, the robot waits as after a closure.
-    config = RobotConfig(max_translation_sigma_m=0.5, search=SearchConfig(degenerate_settles=True))
+    config = RobotConfig(max_closure_sigma_m=0.5, search=SearchConfig(degenerate_settles=True))
     settled = replay_robots(read_bag(bag), config=config)[0]["alpha"]
     assert widest(settled) <= 0.5
     travel = {n.key: n.travelled_m for n in settled._nodes}

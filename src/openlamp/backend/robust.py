@@ -65,7 +65,9 @@ class GncConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     loss: Literal["tls", "gm"] = "tls"
+    """GNC's robust loss: truncated least squares (tls) or Geman-McClure (gm)."""
     inlier_probability: float = Field(0.99, gt=0.5, lt=1.0)
+    """The chi-square probability whose quantile is a candidate's inlier threshold."""
     weight_threshold: float = Field(0.5, gt=0.0, lt=1.0)
     """A candidate whose final GNC weight is below this is rejected."""
 
@@ -76,9 +78,13 @@ class RobustConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mode: RobustMode = "pcm+gnc"
+    """Outlier rejection of loop closures: none, pcm, gnc or pcm+gnc (PCM first, then GNC)."""
     pcm: PcmConfig = Field(default_factory=PcmConfig)
+    """The pairwise consistency check (PCM) of the loop closures."""
     gnc: GncConfig = Field(default_factory=GncConfig)
+    """GTSAM's graduated non-convexity over the closures PCM kept."""
     solver: SolverConfig = Field(default_factory=SolverConfig)
+    """The batch solver (Levenberg-Marquardt) and where it starts."""
     warm_max_prunes: int = Field(10, ge=0)
     """A warm ``pcm+gnc`` solve prunes at most this many times (then runs GNC instead)."""
     warm_batch_from: int = Field(5, ge=2)

@@ -37,6 +37,11 @@ def fail(err: OpenLampError) -> typer.Exit:
     return typer.Exit(code=1)
 
 
+def deprecated(line: str) -> None:
+    """Say on stderr, in one line, that something given goes in the next release and what replaces it."""
+    err_console.print(f"[yellow]deprecated:[/] {escape(line)}", soft_wrap=True)
+
+
 def bad_option(err: Any) -> typer.Exit:
     """Turn a pydantic ValidationError of the options into one line and exit code 1."""
     first = err.errors()[0]

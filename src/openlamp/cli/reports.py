@@ -54,8 +54,8 @@ def print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
     honest = honest_factors(robots, known)
     if honest is not None:
         console.print(
-            f"  honest sigmas for these robots: --odometry-sigma-scale {honest[0]:.2g} "
-            f"--odometry-rotation-sigma-scale {honest[1]:.2g} (the median over the robots)"
+            f"  honest sigmas for these robots: --set robot.odometry_sigma_scale={honest[0]:.2g} "
+            f"--set robot.odometry_rotation_sigma_scale={honest[1]:.2g} (the median over the robots)"
         )
 
 

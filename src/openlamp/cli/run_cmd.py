@@ -5,94 +5,31 @@ The two commands share their settings options (declared once below) and the way 
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Sequence
 from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from openlamp.cli.app import QuietOpt, console, fail, progress_bar, status
+from openlamp.cli.app import QuietOpt, console, deprecated, fail, progress_bar, status
 from openlamp.errors import OpenLampError
+from openlamp.runs.settings import DEMO_PROFILE
 
 if TYPE_CHECKING:
     from rich.progress import Progress, TaskID
 
     from openlamp.runs.settings import RunSettings
 
-SIMULATED_ODOMETRY_SIGMA_SCALE = 4.0
-"""``lamp demo``'s odometry sigma factor. The simulated sources report white noise, but their
-errors are slow (lidar slip along corridors, a visual scale drift, undetected wheel slip). At 1.0
-the robots' odometry measured 1.2-2.9x on the demo mission, 3.7-6.2x on seed 7 of the mine mission
-and 1.3-2.1x on the tunnels demo. At 4 the demo has no false closure (2 at 1.0) and seed 7 has 4
-(7), with 19 of 20 artifacts within 5 m (11); the tunnels demo keeps 0 false closures, its ATE
-0.48-0.50 m instead of 0.38-0.43 when the rotation is widened by 4 too (it is not since the rotation
-has its own factor, below)."""
-
-SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = 1.0
-"""``lamp demo``'s factor on the odometry's rotation sigmas: the simulated sources' own, for only
-their translation sigmas are too small. Over 20 m windows of the demo mission the rotation error is
-0.6x the rotation sigma they claim, the translation error 1.2-2.9x the translation sigma. With the
-refusal below, widening the rotation by 4 as well gave the four mine seeds (0, 3, 7, 11) artifact
-errors of 0.70, 0.55, 1.62 and 1.21 m (77 of their 78 seen artifacts within 5 m); by 1, 0.73, 0.65,
-1.32 and 0.47 m (all 78), with no false closure either way. The tunnels demo then has an ATE of
-0.25-0.29 m (0.47-0.49 with the rotation x4, 0.38-0.43 with the sources' sigmas)."""
-
-DEMO_MAX_CLOSURE_SIGMA_M = 1.0
-"""``lamp demo``'s robots refuse a loop closure that leaves a direction more uncertain than this (a
-smooth corridor, where the closure keeps the robot's guess along it). With the sigmas times 4, each
-of the four mine seeds measured (0, 3, 7, 11) had 0 such closures false instead of 0, 4, 4, 4."""
-
-
-def demo_settings() -> RunSettings:
-    """``lamp demo``'s settings: openlamp's defaults with the three robot settings above."""
-    from openlamp.runs.settings import RunSettings
-
-    return RunSettings().changed(
-        robot={
-            "odometry_sigma_scale": SIMULATED_ODOMETRY_SIGMA_SCALE,
-            "odometry_rotation_sigma_scale": SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE,
-            "max_translation_sigma_m": DEMO_MAX_CLOSURE_SIGMA_M,
-        }
-    )
-
-
 # The settings options of run and demo, declared once.
-OdometrySigmaOpt = Annotated[
-    float | None,
+ProfileOpt = Annotated[
+    str | None,
     typer.Option(
-        "--odometry-sigma-scale",
-        min=0.01,
-        help="Multiply the fused odometry's translation sigmas (and its rotation sigmas unless "
-        "--odometry-rotation-sigma-scale) by this; a run with ground truth measures both. "
-        f"Default: the settings' (1; lamp demo's {SIMULATED_ODOMETRY_SIGMA_SCALE:g}).",
-    ),
-]
-RotationSigmaOpt = Annotated[
-    float | None,
-    typer.Option(
-        "--odometry-rotation-sigma-scale",
-        min=0.01,
-        help="Multiply the fused odometry's rotation sigmas by this instead (default: the same factor; "
-        f"lamp demo's {SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE:g}).",
-    ),
-]
-ClosureSigmaOpt = Annotated[
-    float | None,
-    typer.Option(
-        "--max-closure-sigma",
-        min=0.01,
-        help="Robots refuse a loop closure more uncertain than this (m) along a direction (a corridor). "
-        f"Default: the settings' (none; lamp demo's {DEMO_MAX_CLOSURE_SIGMA_M:g}).",
-    ),
-]
-SecondOpinionOpt = Annotated[
-    float | None,
-    typer.Option(
-        "--second-opinion",
-        min=0.0,
-        help="The base station registers every closure it would accept again from its result shifted "
-        "this far (m) both ways, and refuses it when a second fit passes too (a tunnel that repeats "
-        "itself); 0 turns that off. Default: the base station's own setting.",
+        "--profile",
+        metavar="NAME|FILE",
+        help="Tuned settings: one of openlamp's profiles by name (simulated: the simulator's odometry "
+        "made honest) or a settings file of the same form. --settings and --set go over it.",
     ),
 ]
 SettingsOpt = Annotated[
@@ -100,37 +37,97 @@ SettingsOpt = Annotated[
     typer.Option(
         "--settings",
         help="A settings file (YAML: robot, base and topics sections, only what it changes; `lamp "
-        "settings` prints them all). The options above override it. The run writes the settings it "
-        "used to settings.yaml in its results folder.",
+        "settings` prints them all, each with its doc). It goes over the profile. The run writes the "
+        "settings it used to settings.yaml in its results folder.",
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="Change one setting, over the profile and the settings file (repeatable): "
+        "--set robot.node_spacing_m=2 --set base.gicp.ambiguity_shift_m=null.",
+    ),
+]
+OdometrySigmaOpt = Annotated[
+    float | None,
+    typer.Option("--odometry-sigma-scale", min=0.01, help="Deprecated: --set robot.odometry_sigma_scale=S."),
+]
+RotationSigmaOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--odometry-rotation-sigma-scale",
+        min=0.01,
+        help="Deprecated: --set robot.odometry_rotation_sigma_scale=R.",
+    ),
+]
+ClosureSigmaOpt = Annotated[
+    float | None,
+    typer.Option("--max-closure-sigma", min=0.01, help="Deprecated: --set robot.max_closure_sigma_m=M."),
+]
+SecondOpinionOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--second-opinion",
+        min=0.0,
+        help="Deprecated: --set base.gicp.ambiguity_shift_m=M (0: =null, no second opinion).",
     ),
 ]
 
 
-def run_settings(
-    path: Path | None,
-    defaults: RunSettings,
-    odometry_sigma_scale: float | None,
-    odometry_rotation_sigma_scale: float | None,
-    max_closure_sigma: float | None,
-    second_opinion: float | None,
+def old_flag_sets(
+    odometry_sigma_scale: float | None = None,
+    odometry_rotation_sigma_scale: float | None = None,
+    max_closure_sigma: float | None = None,
+    second_opinion: float | None = None,
+) -> list[tuple[str, str]]:
+    """The deprecated options given, each with the ``--set`` that does what it did."""
+    given = [
+        ("--odometry-sigma-scale", "robot.odometry_sigma_scale", odometry_sigma_scale),
+        (
+            "--odometry-rotation-sigma-scale",
+            "robot.odometry_rotation_sigma_scale",
+            odometry_rotation_sigma_scale,
+        ),
+        ("--max-closure-sigma", "robot.max_closure_sigma_m", max_closure_sigma),
+        (
+            "--second-opinion",
+            "base.gicp.ambiguity_shift_m",
+            None if second_opinion is None else second_opinion or "null",
+        ),
+    ]
+    return [
+        (flag, f"{key}={value!r}" if isinstance(value, float) else f"{key}={value}")
+        for flag, key, value in given
+        if value is not None
+    ]
+
+
+def settings_from_options(
+    profile: str | None,
+    settings_file: Path | None,
+    sets: list[str] | None,
+    old_flags: Sequence[tuple[str, str]] = (),
 ) -> RunSettings:
-    """A run's settings: ``defaults``, the settings file over them, and the options given over both.
+    """The settings a run's options say: defaults < profile < --settings < --set < the deprecated options.
 
-    An option left out (None) keeps the file's value; ``second_opinion`` 0 turns the second opinion off.
+    Each deprecated option and each old setting name read prints one line on stderr saying what
+    replaces it.
     """
-    from openlamp.runs.settings import read_settings
+    from openlamp.runs.settings import RenamedSetting, resolve_settings
 
-    settings = read_settings(path, defaults) if path is not None else defaults
-    robot = {
-        "odometry_sigma_scale": odometry_sigma_scale,
-        "odometry_rotation_sigma_scale": odometry_rotation_sigma_scale,
-        "max_translation_sigma_m": max_closure_sigma,
-    }
-    settings = settings.changed(robot={k: v for k, v in robot.items() if v is not None})
-    if second_opinion is None:
-        return settings
-    base = settings.base.with_second_opinion(second_opinion if second_opinion > 0 else None)
-    return settings.model_copy(update={"base": base})  # every other field, topics too, kept
+    for flag, setting in old_flags:
+        deprecated(f"{flag} goes in the next release: use --set {setting}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RenamedSetting)
+        settings = resolve_settings(profile, settings_file, [*(sets or []), *(s for _, s in old_flags)])
+    for warning in caught:
+        if issubclass(warning.category, RenamedSetting):
+            deprecated(str(warning.message))
+        else:
+            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    return settings
 
 
 def _clock(bar: Progress, task: TaskID, completed: bool = True) -> Any:
@@ -208,21 +205,24 @@ def run(
             help="Worker processes for the robots, beside the base station (0: all in one process).",
         ),
     ] = 2,
+    profile: ProfileOpt = None,
+    settings_file: SettingsOpt = None,
+    sets: SetOpt = None,
     odometry_sigma_scale: OdometrySigmaOpt = None,
     odometry_rotation_sigma_scale: RotationSigmaOpt = None,
     max_closure_sigma: ClosureSigmaOpt = None,
     second_opinion: SecondOpinionOpt = None,
-    settings_file: SettingsOpt = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.cli.reports import print_run_footer
     from openlamp.cli.tables import run_table
     from openlamp.cli.view_cmd import live_view
-    from openlamp.runs.settings import RunSettings
 
-    flags = (odometry_sigma_scale, odometry_rotation_sigma_scale, max_closure_sigma, second_opinion)
+    old = old_flag_sets(
+        odometry_sigma_scale, odometry_rotation_sigma_scale, max_closure_sigma, second_opinion
+    )
     try:
-        settings = run_settings(settings_file, RunSettings(), *flags)
+        settings = settings_from_options(profile, settings_file, sets, old)
         if robots_only:
             if viz or viz_save is not None:
                 raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
@@ -248,11 +248,13 @@ def demo(
         typer.Option("--world", help="mine (default when the mine map is found) or tunnels."),
     ] = None,
     quiet: QuietOpt = False,
+    profile: ProfileOpt = DEMO_PROFILE,
+    settings_file: SettingsOpt = None,
+    sets: SetOpt = None,
     odometry_sigma_scale: OdometrySigmaOpt = None,
     odometry_rotation_sigma_scale: RotationSigmaOpt = None,
     max_closure_sigma: ClosureSigmaOpt = None,
     second_opinion: SecondOpinionOpt = None,
-    settings_file: SettingsOpt = None,
 ) -> None:
     """Simulate the default 3-robot mission, run robots and base station on it, and show the results."""
     import time
@@ -264,9 +266,11 @@ def demo(
     from openlamp.sim.recording import write_mission
 
     started = time.perf_counter()
-    flags = (odometry_sigma_scale, odometry_rotation_sigma_scale, max_closure_sigma, second_opinion)
+    old = old_flag_sets(
+        odometry_sigma_scale, odometry_rotation_sigma_scale, max_closure_sigma, second_opinion
+    )
     try:
-        settings = run_settings(settings_file, demo_settings(), *flags)
+        settings = settings_from_options(profile, settings_file, sets, old)
         chosen = demo_world(world)
         if world is None and chosen == "tunnels" and not quiet:
             console.print("the real mine map was not found ($OPENLAMP_MINE): using procedural tunnels")

@@ -9,11 +9,23 @@ from typing import Annotated
 import typer
 
 from openlamp.cli.app import fail
+from openlamp.cli.run_cmd import settings_from_options
 from openlamp.errors import OpenLampError
+from openlamp.runs.settings import DEMO_PROFILE
 
 
 def settings_command(
-    demo: Annotated[bool, typer.Option("--demo", help="lamp demo's settings instead of lamp run's.")] = False,
+    demo: Annotated[
+        bool, typer.Option("--demo", help="lamp demo's settings instead of lamp run's (--profile simulated).")
+    ] = False,
+    profile: Annotated[
+        str | None,
+        typer.Option(
+            "--profile",
+            metavar="NAME|FILE",
+            help="A profile's settings instead: one of openlamp's by name (simulated) or a file.",
+        ),
+    ] = None,
     output: Annotated[
         Path | None, typer.Option("--output", "-o", help="Write them to this file instead of printing.")
     ] = None,
@@ -28,13 +40,14 @@ def settings_command(
     ] = None,
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
-    """Print every robot and base-station setting with its default, as a file for --settings."""
-    from openlamp.cli.run_cmd import demo_settings
-    from openlamp.runs.settings import RunSettings, settings_yaml, suggest_settings, write_settings
+    """Print every robot and base-station setting with its default and its doc, as a file for --settings."""
+    from openlamp.runs.settings import settings_yaml, suggest_settings, write_settings
 
-    chosen = demo_settings() if demo else RunSettings()
     notes: list[str] = []
     try:
+        if demo and profile is not None:
+            raise OpenLampError("--demo is --profile simulated: give one of the two")
+        chosen = settings_from_options(DEMO_PROFILE if demo else profile, None, None)
         if bag is not None:
             chosen, notes = suggest_settings(bag, robot, chosen)
         if output is None:

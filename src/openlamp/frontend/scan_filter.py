@@ -42,6 +42,7 @@ class ScanFilterConfig(BaseModel):
     min_range_m: float = Field(0.5, ge=0.0)
     """Returns closer than this are the robot itself (or the operator) and are dropped."""
     max_range_m: float = Field(60.0, gt=0.0)
+    """Returns farther than this are dropped (sparse and noisy)."""
     voxel_m: float = Field(0.2, gt=0.0)
     """The first voxel size tried; the size is then adapted to reach ``target_points``."""
     target_points: int = Field(3000, ge=1)
@@ -49,6 +50,7 @@ class ScanFilterConfig(BaseModel):
     outlier_neighbours: int = Field(8, ge=0)
     """A point with fewer neighbours than this within ``outlier_radius_m`` is an isolated return."""
     outlier_radius_m: float = Field(1.0, gt=0.0)
+    """The radius in which a point's neighbours are counted (``outlier_neighbours``)."""
 
     @model_validator(mode="after")
     def _ranges_in_order(self) -> ScanFilterConfig:

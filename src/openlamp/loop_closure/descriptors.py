@@ -65,8 +65,9 @@ class DescriptorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     angles: int = Field(60, ge=8)
-    """Projection directions over 180 degrees: 60 are 3 degrees, the yaw's resolution before its
-    refinement (45 recalled less at the same false-match rate on simulated tunnels, 30 much less)."""
+    """Projection directions over 180 degrees (60 are 3 degrees, the yaw's resolution before its refinement).
+
+    45 recalled less at the same false-match rate on simulated tunnels, 30 much less."""
     frequencies: int = Field(20, ge=2)
     """Lowest Fourier magnitudes kept per projection (without the mean): wavelengths from twice
     ``max_range_m`` down to a tenth of it. More did not recall more."""
@@ -81,6 +82,7 @@ class DescriptorConfig(BaseModel):
     """Heights above the floor of the points described: walls, neither floor nor ceiling (which
     look the same everywhere and depend on the sensor's height)."""
     floor_cell_m: float = Field(1.0, gt=0.0)
+    """Cells in whose lowest points the floor plane is fitted."""
     floor_fit_range_m: float = Field(15.0, gt=0.0)
     """The floor is a plane fitted to the lowest point of each floor cell within this range."""
     candidates: int = Field(30, ge=1)
@@ -90,6 +92,7 @@ class DescriptorConfig(BaseModel):
     so distances are small: on simulated tunnels revisits scored about 0.015 and the closest of 77
     stored places to an unrelated one about 0.027; see the tests for recall and false matches."""
     guess_cell_m: float = Field(0.2, gt=0.0)
+    """Cells of the wall images overlapped to find the initial guess of a matched pair."""
     guess_radius_m: float = Field(20.0, gt=0.0)
     """Source wall points within this range are overlapped with the target's."""
     guess_search_m: float = Field(5.0, gt=0.0)

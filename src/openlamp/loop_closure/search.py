@@ -52,9 +52,10 @@ class SearchConfig(BaseModel):
     min_separation_m: float = Field(3.0, ge=0.0)
     """Candidates of one query lie farther apart than this in travel along the other robot's path."""
     degenerate_settles: bool = False
-    """A candidate refused because its scene leaves a direction free (a corridor) counts as a
-    closure for the reclosing matrix: the next metres of the same corridor would be refused too,
-    and without it every new node there registers its candidates again."""
+    """A candidate refused as degenerate (a corridor) counts as a closure for the reclosing matrix.
+
+    The next metres of the same corridor would be refused too, and without it every new node there
+    registers its candidates again."""
 
 
 @dataclass(frozen=True)

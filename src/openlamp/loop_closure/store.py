@@ -93,11 +93,19 @@ class ScanStore:
         return prepared
 
     def verify(
-        self, target: int, source: int, T_target_source_guess: FloatArray, refuse_sigma_m: float | None = None
+        self,
+        target: int,
+        source: int,
+        T_target_source_guess: FloatArray,
+        max_closure_sigma_m: float | None = None,
     ) -> Verification:
         """Register scan ``source`` onto scan ``target`` from a guess and give the verdict (``verify``)."""
         return verify(
-            self.prepared(target), self.prepared(source), T_target_source_guess, self.gicp, refuse_sigma_m
+            self.prepared(target),
+            self.prepared(source),
+            T_target_source_guess,
+            self.gicp,
+            max_closure_sigma_m,
         )
 
     def _remember(self, key: int, prepared: PreparedScan) -> None:

@@ -32,8 +32,8 @@ class VerificationJob:
     """(target = other_key's scan, source = key's scan), when the job leaves the process."""
     match: PlaceMatch | None = None
     """The descriptor match that proposed it (None: the estimate did)."""
-    refuse_sigma_m: float | None = None
-    """Refuse a registration that leaves a direction this free (``verify``); None for a manual
+    max_closure_sigma_m: float | None = None
+    """Refuse a registration that leaves a direction this uncertain (``verify``); None for a manual
     closure, where the operator's word stands and the closure keeps its stretched covariance."""
 
 
@@ -47,5 +47,5 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
         prepare_scan(source.astype(np.float64), config),
         job.guess,
         config,
-        job.refuse_sigma_m,
+        job.max_closure_sigma_m,
     )

@@ -58,45 +58,60 @@ class GicpConfig(BaseModel):
     neighbours: int = Field(10, ge=5)
     """Points used to estimate each point's covariance."""
     max_correspondence_m: float = Field(1.0, gt=0.0)
+    """Farthest a target point may lie from a source point for GICP to pair them."""
     max_iterations: int = Field(40, ge=1)
+    """GICP iterations at most per registration."""
     min_points: int = Field(200, ge=10)
     """Scans with fewer points after downsampling are not registered."""
     inlier_m: float = Field(0.3, gt=0.0)
     """A source point is an inlier when a target point lies this close after registration."""
     min_inlier_ratio: float = Field(0.5, ge=0.0, le=1.0)
+    """Smallest share of the source points that must be inliers for a closure."""
     max_rms_m: float = Field(0.15, gt=0.0)
     """Largest RMS point-to-point distance of the inliers after registration."""
     max_correction_m: float = Field(10.0, gt=0.0)
+    """Largest move (m) away from the initial guess (the estimate's drift can be this large, no more)."""
     max_correction_deg: float = Field(30.0, gt=0.0)
-    """Largest move away from the initial guess (the estimate's drift can be this large, no more)."""
-    degeneracy: float = Field(0.10, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction is degenerate when its share of the surface normals is below this.
-    At 0.05 the false closures of the smooth entrance corridor got through: their share was
-    0.047-0.052, GICP's best fit (inliers 0.91-0.95, RMS 4-5 cm) was the range-limited scene moving
-    with the sensor, 1.7-2.0 m from the truth, and the true pose fitted worse (RMS 12 cm)."""
+    """Largest turn away from the initial guess (the estimate's drift can be this large, no more)."""
+    closure_degeneracy_share: float = Field(0.10, gt=0.0, lt=1.0 / 3.0)
+    """A direction with less than this share of the two scans' normals is degenerate for a closure.
+
+    Its covariance is stretched along it, fully so where the share is 0 (``degenerate_sigma_m``).
+    The robots' odometry has its own threshold (``RobotConfig.odometry_degeneracy_share``). At 0.05 the
+    false closures of the smooth entrance corridor got through: their share was 0.047-0.052, GICP's best
+    fit (inliers 0.91-0.95, RMS 4-5 cm) was the range-limited scene moving with the sensor, 1.7-2.0 m
+    from the truth, and the true pose fitted worse (RMS 12 cm)."""
     degenerate_sigma_m: float = Field(5.0, gt=0.0)
     """Extra standard deviation along a fully degenerate direction."""
     min_sigma_m: float = Field(0.08, gt=0.0)
+    """Floor (m) of the closure covariance's translation sigmas (``min_sigma_deg`` says why)."""
     min_sigma_deg: float = Field(0.5, gt=0.0)
-    """Floors of the closure covariance. The Hessian says about 2 cm, but true errors of accepted
+    """Floor of the closure covariance's rotation sigmas.
+
+    The Hessian says about 2 cm, but true errors of accepted
     closures were 0.1-0.37 m in simulated tunnels; with 2 cm and 0.2 deg the robust back-end rejected
     true closures as inconsistent (115 accepted of 456 on a 240 s 3-robot mission, against 143 with
     these floors, none false either way)."""
     slide_m: float | None = Field(0.1, gt=0.0)
-    """Along a direction the surfaces leave free, GICP's result is taken as a slide when it puts the
-    two sensors within this of each other along it, and the guess is kept there instead. The robots'
+    """Along a free direction, a fit putting the two sensors this close is a slide, and the guess is kept.
+
+    That is, along a direction the surfaces leave free, GICP's result is taken as a slide when it
+    puts the two sensors within this of each other along it, and the guess is kept there. The robots'
     eight accepted closures on the demo mission with 3.8 m or more of sigma along a corridor all
     came out within 2 cm of zero offset, where the nodes truly were 0.17 to 1.5 m apart. None keeps
     GICP's result as it is."""
     ambiguity_shift_m: float | None = Field(None, gt=0.0)
-    """A second opinion on every registration that passes: it is run again from its own result
-    shifted this far both ways along its least certain translation direction, and refused when
-    either run also passes but ends more than ``ambiguity_m`` away and outside three sigma of the
-    first fit's covariance (two minima, and nothing to say which is right; a closure stretched along
-    a corridor already admits the second). None: no second opinion, and no extra registrations."""
+    """A second opinion: register a passing pair again, shifted this far (m) both ways (None: none).
+
+    The registration is run again from its own result shifted along its least certain translation
+    direction, and the pair is refused when either run also passes but ends more than ``ambiguity_m``
+    away and outside three sigma of the first fit's covariance (two minima, and nothing to say which
+    is right; a closure stretched along a corridor already admits the second). None: no second
+    opinion, and no extra registrations."""
     ambiguity_m: float = Field(1.0, gt=0.0)
     """How far apart two passing fits must be for the pair to count as ambiguous."""
     threads: int = Field(1, ge=1)
+    """Threads of one GICP registration."""
 
 
 @dataclass(frozen=True)
@@ -158,11 +173,11 @@ def verify(
     source: PreparedScan,
     T_target_source_guess: FloatArray,
     config: GicpConfig | None = None,
-    refuse_sigma_m: float | None = None,
+    max_closure_sigma_m: float | None = None,
 ) -> Verification:
     """Register ``source`` onto ``target`` from the guess and decide whether it is a loop closure.
 
-    With ``refuse_sigma_m`` a registration that leaves a translation direction more uncertain than
+    With ``max_closure_sigma_m`` a registration that leaves a translation direction more uncertain than
     that (a smooth corridor, where GICP keeps the guess along it and can be a metre or more off) is
     refused. A pair whose surfaces, placed by the guess, already leave a direction that free is
     refused without registering: the share of normals depends on the rotation only, which
@@ -173,14 +188,14 @@ def verify(
     unknown = np.diag(np.r_[np.full(3, 1e6), np.full(3, 1e6)])
     if len(target) < config.min_points or len(source) < config.min_points:
         return Verification(False, "too few points", guess, unknown, 0.0, np.inf, 0)
-    if refuse_sigma_m is not None:
+    if max_closure_sigma_m is not None:
         sigma = largest_sigma(_degenerate_translation(target, source, guess, config))
-        if sigma >= refuse_sigma_m:
+        if sigma >= max_closure_sigma_m:
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
             return Verification(False, why, guess, unknown, 0.0, np.inf, 0, degenerate=True)
-    verdict = _register(target, source, guess, config, refuse_sigma_m)
+    verdict = _register(target, source, guess, config, max_closure_sigma_m)
     if verdict.accepted and config.ambiguity_shift_m is not None:
-        other = _second_minimum(target, source, verdict, config, refuse_sigma_m)
+        other = _second_minimum(target, source, verdict, config, max_closure_sigma_m)
         if other is not None:
             reason = f"{AMBIGUOUS}: a second fit {other:.1f} m away passes too"
             return replace(verdict, accepted=False, reason=reason)
@@ -192,7 +207,7 @@ def _second_minimum(
     source: PreparedScan,
     verdict: Verification,
     config: GicpConfig,
-    refuse_sigma_m: float | None,
+    max_closure_sigma_m: float | None,
 ) -> float | None:
     """How far a passing fit from a shifted start lies from ``verdict``'s, when the verdict is ambiguous.
 
@@ -210,7 +225,7 @@ def _second_minimum(
         peek = np.asarray(_align(target, source, start, config, PEEK_ITERATIONS).T_target_source)
         if np.linalg.norm(peek[:3, 3] - T[:3, 3]) < config.ambiguity_m:
             continue  # already on its way back to the first fit
-        other = _register(target, source, start, config, refuse_sigma_m)
+        other = _register(target, source, start, config, max_closure_sigma_m)
         offset = T[:3, :3].T @ (other.T_target_source[:3, 3] - T[:3, 3])  # in the source frame
         apart = float(np.linalg.norm(offset))
         sigmas = float(np.sqrt(offset @ np.linalg.solve(verdict.covariance[3:, 3:], offset)))
@@ -224,7 +239,7 @@ def _register(
     source: PreparedScan,
     guess: FloatArray,
     config: GicpConfig,
-    refuse_sigma_m: float | None,
+    max_closure_sigma_m: float | None,
 ) -> Verification:
     """One GICP registration from ``guess`` and its verdict by the acceptance tests."""
     result = _align(target, source, guess, config, config.max_iterations)
@@ -250,7 +265,9 @@ def _register(
         reason = f"inlier RMS {rms:.3f} m > {config.max_rms_m:.3f} m"
     elif moved > config.max_correction_m or turned > config.max_correction_deg:
         reason = f"moved {moved:.1f} m / {turned:.1f} deg from the guess"
-    elif refuse_sigma_m is not None and (sigma := largest_sigma(covariance[3:, 3:])) > refuse_sigma_m:
+    elif (
+        max_closure_sigma_m is not None and (sigma := largest_sigma(covariance[3:, 3:])) > max_closure_sigma_m
+    ):
         reason = f"degenerate registration (sigma {sigma:.1f} m along the scene)"
     else:
         reason = "accepted"
@@ -320,8 +337,9 @@ def _degenerate_translation(
 
 
 def _weakness(values: FloatArray, config: GicpConfig) -> FloatArray:
-    """How free each direction is, from 0 (its share of normals at ``degeneracy`` or more) to 1 (none)."""
-    return np.asarray(np.clip((config.degeneracy - values) / config.degeneracy, 0.0, 1.0), dtype=float)
+    """How free each direction is, from 0 (its share of normals at the closure degeneracy share) to 1."""
+    share = config.closure_degeneracy_share
+    return np.asarray(np.clip((share - values) / share, 0.0, 1.0), dtype=float)
 
 
 def _stretch(vectors: FloatArray, weakness: FloatArray, config: GicpConfig) -> FloatArray:

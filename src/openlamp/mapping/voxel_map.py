@@ -95,6 +95,7 @@ class VoxelMapConfig(BaseModel):
     """A node whose base moved less than this and turned less than ``moved_rotation_deg`` since it was
     last rendered is left where it was drawn."""
     moved_rotation_deg: float = Field(0.5, ge=0.0, le=180.0)
+    """A node that turned less than this (and moved less than ``moved_translation_m``) is not re-rendered."""
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,7 @@ class BaseStationLamp:
             "base station",
             self.config.robust,
             self.config.association,
-            keep_pcm=self.config.incremental_pcm,
+            keep_pcm=self.config.experiments.incremental_pcm,
             failures=self.counters.rejected,
             robot_of=self._robot_of,
         )
@@ -178,7 +178,7 @@ class BaseStationLamp:
             v, a = self._verify_budget()
             out.verified += v
             out.accepted += a
-        out.moved = self.solve(full=True, warm=not self.config.cold_final_solve)
+        out.moved = self.solve(full=True, warm=not self.config.experiments.cold_final_solve)
         out.solved = True
         return out
 
@@ -345,7 +345,7 @@ class BaseStationLamp:
         for job in self.verification_jobs(self.config.budget_per_step):
             verified += 1
             try:
-                result = self.scans.verify(job.other_key, job.key, job.guess, job.refuse_sigma_m)
+                result = self.scans.verify(job.other_key, job.key, job.guess, job.max_closure_sigma_m)
             except DataError as err:  # a scan too thin to prepare: the candidate is refused
                 self.counters.rejected[f"{job.how}: {err}"] += 1
                 continue
@@ -369,7 +369,7 @@ class BaseStationLamp:
             else:
                 guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
             points = (self.scans.points(other), self.scans.points(key)) if with_points else None
-            refuse = self.config.max_translation_sigma_m
+            refuse = self.config.max_closure_sigma_m
             jobs.append(VerificationJob(key, other, item.how, guess, points, item.match, refuse))
         self.counters.verified += len(jobs)
         return jobs
@@ -498,7 +498,7 @@ class BaseStationLamp:
         """
         if full is None:
             full = self._now - self._last_full >= self.config.gnc_period_s
-        warm = warm and self.config.warm_solves
+        warm = warm and self.config.experiments.warm_solves
         self._needs_solve = False
         self._new_data = False
         self._last_solve = self._now

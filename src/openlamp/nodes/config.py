@@ -1,15 +1,21 @@
 """The settings of the two nodes: ``RobotConfig`` (each robot's LAMP) and ``BaseConfig`` (the base station).
 
 Each section is a frozen pydantic model of the room it configures; a settings file (``lamp run --settings``)
-holds only what it changes.
+holds only what it changes. Every field's docstring begins with one sentence that ``lamp settings`` writes
+beside it; what follows that sentence (the measurements behind a default) stays here.
+
+A renamed setting is read under its old name for one release (``RENAMED``, with a DeprecationWarning).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from openlamp.backend.robust import RobustConfig
 from openlamp.backend.solvers import SolverConfig
@@ -29,6 +35,82 @@ from openlamp.mapping.artifact_table import (
 from openlamp.mapping.voxel_map import VoxelMapConfig
 
 SECOND_OPINION_SHIFT_M = 2.0
+"""How far (m) the base station shifts a closure to register it again (``GicpConfig.ambiguity_shift_m``)."""
+
+
+def move_renamed(
+    data: Mapping[str, Any], renamed: Mapping[str, str]
+) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """``data`` with each old key of ``renamed`` (a dotted path) moved to its new path; and the moves made.
+
+    A key given under both its old and its new name is a ValueError (which of the two is meant?).
+    """
+    out: dict[str, Any] = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    moves = []
+    for old, new in renamed.items():
+        *old_parents, old_key = old.split(".")
+        holder: Any = out
+        for part in old_parents:
+            holder = holder.get(part) if isinstance(holder, dict) else None
+        if not isinstance(holder, dict) or old_key not in holder:
+            continue
+        value = holder.pop(old_key)
+        *new_parents, new_key = new.split(".")
+        target = out
+        for part in new_parents:
+            inner = target.get(part)
+            inner = dict(inner) if isinstance(inner, dict) else {}
+            target[part] = inner
+            target = inner
+        if new_key in target:
+            raise ValueError(f"{old} and {new} are one setting (the old name and the new): give {new} only")
+        target[new_key] = value
+        moves.append((old, new))
+    return out, moves
+
+
+def _read_renamed(model: type[BaseModel], data: Any, renamed: Mapping[str, str]) -> Any:
+    """A before-validator's work: the old names in ``data`` moved to their new ones, each with a warning."""
+    if not isinstance(data, dict):
+        return data
+    data, moves = move_renamed(data, renamed)
+    for old, new in moves:
+        warnings.warn(
+            f"{model.__name__}: {old} is now {new} (the old name is read until the next release)",
+            DeprecationWarning,
+            stacklevel=4,
+        )
+    return data
+
+
+class BaseExperiments(BaseModel):
+    """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    incremental_pcm: bool = True
+    """Keep one PCM between solves and give it only the new edges (False: PCM afresh in every solve).
+
+    A full solve, and any change of the artifact association of landmarks it has seen, start it afresh."""
+    warm_solves: bool = True
+    """Solve warm between full solves (False: GTSAM's GNC from the estimates in every solve, as LAMP did).
+
+    ``robust_optimize(warm=True)``; GNC every time is many times slower."""
+    cold_final_solve: bool = False
+    """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one.
+
+    On a 180 s 3-robot mission: the same closures and ATE to 1 mm, and 4.5 s more."""
+
+
+class RobotExperiments(BaseModel):
+    """For comparisons in the benchmarks, not for tuning: each switch turns off a saving of the robots."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    incremental_pcm: bool = True
+    """Keep one PCM between solves (``backend.pcm.KeptPcm``; False: PCM afresh in every solve)."""
+    revise_artifacts: bool = True
+    """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
 
 
 class BaseConfig(BaseModel):
@@ -36,17 +118,29 @@ class BaseConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    RENAMED: ClassVar[dict[str, str]] = {
+        "max_translation_sigma_m": "max_closure_sigma_m",
+        "gicp.degeneracy": "gicp.closure_degeneracy_share",
+        "incremental_pcm": "experiments.incremental_pcm",
+        "warm_solves": "experiments.warm_solves",
+        "cold_final_solve": "experiments.cold_final_solve",
+    }
+    """Old names (dotted paths) of settings that were renamed or moved, and their new ones."""
+
     search: SearchConfig = SearchConfig(max_candidates=3)
+    """The base station's search for loop-closure candidates between and within the robots."""
     intra_robot: bool = True
     """Also search closures within each robot (the base has every robot's scans)."""
     gicp: GicpConfig = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
-    """The verifier's settings; the base asks for a second opinion on every closure it would accept.
+    """The base station's loop-closure verifier, with a second opinion on every closure it would accept.
+
     On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
     consistent group of six inter-robot closures 2.6-3.1 m off, each claiming 8 cm, got through
     PCM. Registered again from 2 m either way along x and y, each found a second passing fit about
     3 m away, and none of 283 true closures did (the farthest came back 3 cm away); with this
     second opinion the same replay refuses eight as ambiguous and accepts no false closure."""
     prepared_cache: int = Field(400, ge=2)
+    """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
     budget_per_step: int = Field(4, ge=1)
     """Candidates registered per step (inline verification)."""
     inline_verification: bool = True
@@ -61,34 +155,38 @@ class BaseConfig(BaseModel):
     """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
     descriptor_candidates: int = Field(2, ge=1)
     """Best descriptor matches per new node that are queued for registration."""
-    max_translation_sigma_m: float = Field(0.5, gt=0.0)
-    """A registration that leaves a translation direction this uncertain (a featureless corridor)
-    is refused: a closure whose true error was 1.3 m along a corridor passed every other check."""
+    max_closure_sigma_m: float = Field(0.5, gt=0.0)
+    """A registration leaving a translation direction more uncertain than this (m) is refused as a closure.
+
+    A featureless corridor leaves one so: a closure whose true error was 1.3 m along a corridor passed
+    every other check. The base station refuses at 0.5 m by default where the robots do not
+    (``RobotConfig.max_closure_sigma_m``): it sees every robot's closures, and a refused candidate
+    costs it only the registration."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
     """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
     """Every this often a solve judges again the closures earlier solves rejected by their residual."""
     doubt_gate_priors: bool = True
-    """Let the robust back-end reject a robot's gate prior that its closures with the others
-    contradict (a calibration far off), as it rejects a false closure. With two robots the first
+    """Let the robust back-end reject a robot's gate prior that its closures with the others contradict.
+
+    A calibration far off is rejected as a false closure is. With two robots the first
     robot's (the smallest key prefix) is kept: one prior against one cannot say which is wrong, and
     its gate defines the world frame. With three or more every prior is judged, so the priors that
     agree outvote a wrong one, the first robot's too (the last prior left fixes the frame alone, so
     the leave-one-out test never rejects it)."""
-    incremental_pcm: bool = True
-    """Keep one PCM between solves and give it only the edges that came since (a full solve, and
-    any change of the artifact association of landmarks it has seen, start it afresh); False runs
-    PCM from scratch in every solve."""
-    warm_solves: bool = True
-    """Solve warm between full solves (``robust_optimize(warm=True)``); False runs GTSAM's GNC from
-    the graph's estimates in every solve, as LAMP did (for comparisons: it is many times slower)."""
-    cold_final_solve: bool = False
-    """Make the last solve of a mission GTSAM's GNC over every PCM survivor instead of a warm one
-    (the same closures and ATE to 1 mm on a 180 s 3-robot mission, and 4.5 s more)."""
     map: VoxelMapConfig = VoxelMapConfig()
+    """The voxel map of every robot's keyed scans that the base station publishes."""
     association: AssociationConfig = AssociationConfig()
+    """How the robots' landmarks are told to be one artifact or two."""
     report_min_observations: int = Field(2, ge=1)
     """An artifact is reported once seen this often: a single sighting is most often a false detection."""
+    experiments: BaseExperiments = BaseExperiments()
+    """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_names(cls, data: Any) -> Any:
+        return _read_renamed(cls, data, cls.RENAMED)
 
     def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
         """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
@@ -100,65 +198,98 @@ class RobotConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    RENAMED: ClassVar[dict[str, str]] = {
+        "max_translation_sigma_m": "max_closure_sigma_m",
+        "degeneracy": "odometry_degeneracy_share",
+        "gicp.degeneracy": "gicp.closure_degeneracy_share",
+        "incremental_pcm": "experiments.incremental_pcm",
+        "revise_artifacts": "experiments.revise_artifacts",
+    }
+    """Old names (dotted paths) of settings that were renamed or moved, and their new ones."""
+
     node_spacing_m: float = Field(1.0, gt=0.0)
+    """A pose node is added each time the fused odometry has travelled this far (m)."""
     node_rotation_deg: float = Field(30.0, gt=0.0)
+    """A pose node is also added each time the robot has turned this much since the last one."""
     scan_tolerance: float = Field(0.75, gt=0.0, le=1.0)
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
-    max_translation_sigma_m: float | None = Field(None, gt=0.0)
-    """Refuse a registration that leaves a translation direction this uncertain (a featureless
-    corridor), as the base station does (``verify(refuse_sigma_m=...)``); None (the default) adds
-    it with its stretched covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
+    max_closure_sigma_m: float | None = Field(None, gt=0.0)
+    """Refuse a closure whose registration leaves a direction more uncertain than this (m; None: refuse none).
+
+    A featureless corridor leaves one so; the base station refuses such closures
+    (``BaseConfig.max_closure_sigma_m``), while by default a robot adds it with its stretched
+    covariance. In the 420 s two-robot mission of ``benchmarks/multirobot.py``
     such a closure was 1.9 m off along the corridor (false by the 1 m rule, though within its own
     3.7 m sigma there; 1.5 m since GICP's slide is taken back, ``GicpConfig.slide_m``). Refusing
     at 0.5 m removed it, but a refused candidate does not hold the next ones back as an accepted one
     does: the robots tried 636 registrations instead of 156, took 64 % longer, and the base
     station's ATE grew from 3.3 to 4.4 m."""
     odometry_sigma_scale: float = Field(1.0, gt=0.0)
-    """The fused odometry's translation sigmas (and its rotation sigmas, unless
-    ``odometry_rotation_sigma_scale`` says otherwise) are multiplied by this in the pose graph. The
+    """The fused odometry's translation sigmas (and rotation sigmas, unless set apart) are multiplied by this.
+
+    That is in the pose graph; ``odometry_rotation_sigma_scale`` gives the rotation its own. The
     sources' covariances assume white noise; slow errors (a visual scale drift, a wheel slip the
     fusion does not catch) make the true error larger. ``lamp run`` on a mission with ground truth
     measures the factor (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
     odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
-    """The fused odometry's rotation sigmas are multiplied by this instead (None: by
-    ``odometry_sigma_scale`` too). The simulated sources claim too much rotation noise and too
+    """The fused odometry's rotation sigmas are multiplied by this instead (None: by odometry_sigma_scale).
+
+    The simulated sources claim too much rotation noise and too
     little translation noise (``odometry_consistency.rotation_sigma_scale``)."""
-    incremental_pcm: bool = True
-    """Keep one PCM between solves (``backend.pcm.KeptPcm``); False runs it afresh in every solve."""
-    revise_artifacts: bool = True
-    """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
     association: AssociationConfig = AssociationConfig()
+    """How the robot's landmarks are told to be one artifact or two."""
     artifact_min_observations: int = Field(2, ge=1)
     """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
     prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
     """Where the total station's prism sits in the base frame."""
     lidar_mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    """The lidar's pose in the base frame (``T_base_lidar``, a URDF joint's origin): x, y, z in
-    metres, then roll, pitch, yaw in degrees (about the base's fixed x, y and z axes, in that
-    order). Each sweep is moved into the base frame before it is deskewed, so keyed scans,
+    """The lidar's pose in the base frame (``T_base_lidar``): x, y, z in metres, roll, pitch, yaw in degrees.
+
+    As a URDF joint's origin: the angles are about the base's fixed x, y and z axes, in that
+    order. Each sweep is moved into the base frame before it is deskewed, so keyed scans,
     registrations and the map are in the frame the odometry tracks; the range crop of
     ``scan_filter`` then counts from the base's origin."""
     total_station_sigma_m: float = Field(0.01, gt=0.0)
-    degeneracy: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction whose share of the keyed scan's normals is below this is degenerate."""
+    """The sigma (m, per axis) of a total-station fix of the robot's prism."""
+    odometry_degeneracy_share: float = Field(0.05, gt=0.0, lt=1.0 / 3.0)
+    """A keyed scan's direction with less than this share of its normals is degenerate for the odometry.
+
+    The odometry fusion is told so, and stops trusting the lidar along it (a featureless corridor).
+    A loop closure's registration has its own threshold, ``gicp.closure_degeneracy_share``: a pair
+    of scans is judged, not one, and what follows is a stretched covariance, not a distrusted source."""
     prepared_cache: int = Field(200, ge=2)
     """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
     optimize_on_board: bool = True
+    """Solve the robot's own graph on board (False: only the base station solves)."""
     solve_period_s: float = Field(20.0, ge=0.0)
     """New absolute information (fixes, ranges) is folded in at most this often; a closure at once."""
     fusion: FusionConfig = FusionConfig()
+    """The fusion of the robot's odometry sources, with their failure detection."""
     scan_filter: ScanFilterConfig = ScanFilterConfig()
+    """How a lidar sweep is cropped, cleaned and downsampled into a keyed scan."""
     search: SearchConfig = SearchConfig()
+    """The robot's search for loop-closure candidates within its own graph."""
     gicp: GicpConfig = GicpConfig()
+    """The robot's loop-closure verifier (GICP between two keyed scans)."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
+    """The robust back-end of the robot's solves."""
 
     imu_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees, as in
-    ``lidar_mount``. Each reading's angular rate and specific force are turned into the base frame
+    """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees (as lidar_mount).
+
+    Each reading's angular rate and specific force are turned into the base frame
     (its position does not matter to the gyro, and the robot uses the accelerometer only standing
     still)."""
+
+    experiments: RobotExperiments = RobotExperiments()
+    """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the robots."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_names(cls, data: Any) -> Any:
+        return _read_renamed(cls, data, cls.RENAMED)
 
     @field_validator("lidar_mount", "imu_mount")
     @classmethod

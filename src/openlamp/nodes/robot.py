@@ -134,7 +134,7 @@ class RobotLamp:
             robot.name,
             self.config.robust,
             self.config.association,
-            keep_pcm=self.config.incremental_pcm,
+            keep_pcm=self.config.experiments.incremental_pcm,
             failures=self.counters.rejected,
             robot_of=self._robot_of,
         )
@@ -355,7 +355,7 @@ class RobotLamp:
         self._since_node_T = np.eye(4)
         self._new_scans.append(KeyedScan(self.robot.name, key, stamp, points))
         prepared = self.scans.add(key, points)
-        weak = _weak_directions(prepared.normals, self.config.degeneracy)
+        weak = _weak_directions(prepared.normals, self.config.odometry_degeneracy_share)
         self.fusion.set_degeneracy(stamp, weak)
         self._radius_search(key, T_map)
 
@@ -420,7 +420,7 @@ class RobotLamp:
         """The artifacts this robot reports: its landmarks merged by the current association."""
         return self.solver.artifacts(
             self.graph,
-            revise=self.config.revise_artifacts,
+            revise=self.config.experiments.revise_artifacts,
             min_observations=self.config.artifact_min_observations,
         )
 
@@ -457,7 +457,7 @@ class RobotLamp:
         T_map_a = self._pose(key)
         T_map_b = self._pose(other)
         guess = lie.inverse(T_map_b[None])[0] @ T_map_a  # T_other_key
-        result = self.scans.verify(other, key, guess, self.config.max_translation_sigma_m)
+        result = self.scans.verify(other, key, guess, self.config.max_closure_sigma_m)
         record = LoopClosureRecord(key, other, how, result.accepted, result.reason)
         self.loop_closures.append(record)
         if not result.accepted:
@@ -500,7 +500,7 @@ class RobotLamp:
         last = self._nodes[-1]
         self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
         self.search.update_positions({n.key: self._pose(n.key)[:3, 3] for n in self._nodes})
-        if self.config.revise_artifacts:
+        if self.config.experiments.revise_artifacts:
             aliases = solver.associate(self.graph)
             if aliases != solver.aliases:
                 # The estimate was solved under the old aliases: fold the new ones in soon.

@@ -373,7 +373,7 @@ def _robot_settings(robot: RobotLamp) -> dict[str, Any]:
     return {
         "odometry_sigma_scale": robot.config.odometry_sigma_scale,
         "odometry_rotation_sigma_scale": robot.config.rotation_sigma_scale,
-        "max_closure_sigma_m": robot.config.max_translation_sigma_m,
+        "max_closure_sigma_m": robot.config.max_closure_sigma_m,
         # odometry messages that carried no covariance and got the fusion's motion model instead
         "odometry_covariance_modelled": dict(robot.fusion.modelled),
     }

@@ -1,4 +1,4 @@
-"""Run settings: the robots' and the base station's configuration as one YAML file.
+"""Run settings: the robots' and the base station's configuration as one YAML file, and its sources.
 
 ``lamp run MISSION -o OUT --settings FILE`` reads it, and every run writes the settings it used to
 ``OUT/settings.yaml``, so a run can be made again, or changed, from its own folder. The file has
@@ -6,25 +6,46 @@ three sections, ``robot`` (``RobotConfig``, the same for every robot), ``base`` 
 and ``topics`` (a bag's own topic names mapped to ``/<robot>/<kind>``), and holds only what it
 changes: a missing section or key keeps its default, while an unknown key or a value out of range
 is a ConfigError that names it (``settings.yaml: robot.node_spacing_m: ...``).
-``lamp settings`` prints every key with its default.
+``lamp settings`` prints every key with its default and its one-sentence doc as a comment.
+
+A run's settings are laid over one another (``resolve_settings``): openlamp's defaults, a profile
+(a settings file that ships with the package, in ``openlamp/profiles/``, each value with its
+reason), a settings file, then single settings (``--set robot.node_spacing_m=2``). A renamed
+setting is read under its old name for one release, with a ``RenamedSetting`` warning.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import ast
+import inspect
+import itertools
+import re
+import textwrap
+import warnings
+from collections.abc import Iterable, Sequence
+from functools import cache
+from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from openlamp.errors import ConfigError, DataError
+from openlamp.io.commented_yaml import Entry, commented_yaml
 from openlamp.io.files import load_yaml, read_text, validated, write_text
 from openlamp.io.ros import topic_map
-from openlamp.nodes.config import BaseConfig, RobotConfig
+from openlamp.nodes.config import BaseConfig, RobotConfig, move_renamed
 
 FILENAME = "settings.yaml"
 """The name of the settings file a run writes into its output folder."""
+
+DEMO_PROFILE = "simulated"
+"""The profile ``lamp demo`` runs with (``openlamp/profiles/simulated.yaml``)."""
+
+
+class RenamedSetting(FutureWarning):
+    """A setting was given under a name it had before a release; it is read under its new one."""
 
 
 class RunSettings(BaseModel):
@@ -33,9 +54,12 @@ class RunSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     robot: RobotConfig = Field(default_factory=RobotConfig)
+    """The settings of every robot (the same for each)."""
     base: BaseConfig = Field(default_factory=BaseConfig)
+    """The settings of the base station."""
     topics: dict[str, str] = Field(default_factory=dict)
-    """The bag's topics renamed to ``/<robot>/<kind>`` before reading (``io.ros.topic_map``):
+    """The bag's topics renamed to ``/<robot>/<kind>`` before reading (``io.ros.topic_map``).
+
     ``/velodyne_points: /husky/points`` reads a bare topic as robot husky's lidar."""
 
     @field_validator("topics", mode="before")
@@ -66,6 +90,30 @@ class RunSettings(BaseModel):
         return RunSettings.model_validate(data)
 
 
+_SECTIONS: dict[str, type[RobotConfig] | type[BaseConfig]] = {"robot": RobotConfig, "base": BaseConfig}
+"""The sections whose settings were renamed (``RENAMED`` of each model)."""
+
+
+def _read_old_names(data: dict[Any, Any], name: str) -> dict[Any, Any]:
+    """``data`` (a settings file's) with renamed settings under their new names, each with a warning."""
+    out = dict(data)
+    for section, model in _SECTIONS.items():
+        part = out.get(section)
+        if not isinstance(part, dict):
+            continue
+        try:
+            out[section], moves = move_renamed(part, model.RENAMED)
+        except ValueError as err:
+            raise ConfigError(f"{name}: {section}: {err}") from None
+        for old, new in moves:
+            _warn_renamed(f"{name}: {section}.{old} is now {section}.{new}")
+    return out
+
+
+def _warn_renamed(what: str) -> None:
+    warnings.warn(f"{what} (the old name is read until the next release)", RenamedSetting, stacklevel=3)
+
+
 def parse_settings(text: str, name: str = "settings", defaults: RunSettings | None = None) -> RunSettings:
     """Read settings from YAML ``text``: its keys over ``defaults`` (by default openlamp's own)."""
     data = load_yaml(name, text)
@@ -74,7 +122,7 @@ def parse_settings(text: str, name: str = "settings", defaults: RunSettings | No
     if not isinstance(data, dict):
         raise DataError(f"{name} does not hold a mapping of settings")
     base = (defaults or RunSettings()).model_dump(mode="json")
-    return validated(RunSettings, _merged(base, data), name)
+    return validated(RunSettings, _merged(base, _read_old_names(data, name)), name)
 
 
 def read_settings(source: str | Path, defaults: RunSettings | None = None) -> RunSettings:
@@ -83,8 +131,121 @@ def read_settings(source: str | Path, defaults: RunSettings | None = None) -> Ru
     return parse_settings(text, name, defaults)
 
 
+def profile_names() -> list[str]:
+    """The names of the profiles that ship with openlamp (``openlamp/profiles/NAME.yaml``)."""
+    folder = resources.files("openlamp") / "profiles"
+    return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def read_profile(profile: str | Path, defaults: RunSettings | None = None) -> RunSettings:
+    """A profile's settings over ``defaults``: a file of that path, else one of openlamp's by name.
+
+    A profile is a settings file (``parse_settings``) with a reason beside each value; a name that
+    is neither a file nor a profile of openlamp's is a ConfigError that lists them.
+    """
+    if Path(profile).is_file():
+        return read_settings(profile, defaults)
+    name = str(profile).removesuffix(".yaml")
+    packaged = resources.files("openlamp") / "profiles" / f"{name}.yaml"
+    if "/" in name or not packaged.is_file():
+        known = ", ".join(profile_names())
+        raise ConfigError(f"no profile {profile}: neither a file nor one of openlamp's profiles ({known})")
+    return parse_settings(packaged.read_text(encoding="utf-8"), f"profile {name}", defaults)
+
+
+def demo_settings() -> RunSettings:
+    """``lamp demo``'s settings: openlamp's defaults under the ``simulated`` profile."""
+    return read_profile(DEMO_PROFILE)
+
+
+def apply_setting(settings: RunSettings, text: str) -> RunSettings:
+    """``settings`` with the one setting ``text`` (``section.key=value``, a YAML value) changed.
+
+    ``robot.gicp.max_iterations=60``, ``base.gicp.ambiguity_shift_m=null``,
+    ``topics./odom=/husky/odometry/wheel``; an unknown key or a bad value is a ConfigError naming it.
+    """
+    key, equals, raw = text.partition("=")
+    key = key.strip()
+    if not equals or not key or not raw.strip():
+        raise ConfigError(
+            f"--set {text}: give section.key=value, e.g. robot.node_spacing_m=2 (null for none)"
+        )
+    path = _setting_path(key, text)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(
+            f"--set {text}: {raw!r} is not a value (a number, true/false, null, [a, b], text)"
+        ) from None
+    change: Any = value
+    for part in reversed(path):
+        change = {part: change}
+    return validated(RunSettings, _merged(settings.model_dump(mode="json"), change), f"--set {text}")
+
+
+def _setting_path(key: str, text: str) -> list[str]:
+    """The path of a ``--set`` key (its old name's new one), or a ConfigError for a key that is none."""
+    section, _, rest = key.partition(".")
+    if section == "topics":
+        if not rest:
+            raise ConfigError(f"--set {text}: give topics.<bag topic>=/<robot>/<kind>")
+        return ["topics", rest]  # a topic name may hold dots: the rest of the key is one
+    model = _SECTIONS.get(section)
+    if model is None or not rest:
+        raise ConfigError(f"--set {text}: a key begins with its section, robot, base or topics")
+    if rest in model.RENAMED:
+        _warn_renamed(f"--set {section}.{rest}: {section}.{rest} is now {section}.{model.RENAMED[rest]}")
+        rest = model.RENAMED[rest]
+    path = [section, *rest.split(".")]
+    current: type[BaseModel] | None = model
+    i = 1
+    while i < len(path):
+        if current is None:
+            raise ConfigError(f"--set {text}: {'.'.join(path[:i])} is a value, not a section")
+        field = current.model_fields.get(path[i])
+        if field is None:
+            where = ".".join(path[:i])
+            raise ConfigError(f"--set {text}: {where} has no setting {path[i]} (`lamp settings` lists them)")
+        current, keyed = _section_of(field.annotation)
+        i += 2 if keyed else 1  # in a mapping of sections (fusion.motion_noise.lidar) the next key is free
+    return path
+
+
+def _section_of(annotation: Any) -> tuple[type[BaseModel] | None, bool]:
+    """The settings model a field holds (or holds a mapping of: then True), or None for a value."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation, False
+    args = get_args(annotation)
+    if getattr(annotation, "__origin__", None) is dict and len(args) == 2:
+        inner, _ = _section_of(args[1])
+        return inner, inner is not None
+    for arg in args:  # Optional[Model]
+        inner, keyed = _section_of(arg)
+        if inner is not None:
+            return inner, keyed
+    return None, False
+
+
+def resolve_settings(
+    profile: str | Path | None = None,
+    settings_file: str | Path | None = None,
+    sets: Sequence[str] = (),
+    defaults: RunSettings | None = None,
+) -> RunSettings:
+    """A run's settings: ``defaults`` (openlamp's), then the profile, the file and each set over them."""
+    settings = defaults or RunSettings()
+    if profile is not None:
+        settings = read_profile(profile, settings)
+    if settings_file is not None:
+        settings = read_settings(settings_file, settings)
+    for text in sets:
+        settings = apply_setting(settings, text)
+    return settings
+
+
 def settings_yaml(settings: RunSettings, notes: Iterable[str] = ()) -> str:
-    """Every setting written out as YAML, with a header that says how to use the file (and ``notes``)."""
+    """Every setting written out as YAML, each with its doc as a comment, under a header that says
+    how to use the file (and ``notes``)."""
     header = (
         "# openlamp run settings: `lamp run MISSION -o OUT --settings settings.yaml` runs with them.\n"
         "# Keep only what you change; a missing key keeps its default. topics maps a bag's own topics\n"
@@ -92,12 +253,71 @@ def settings_yaml(settings: RunSettings, notes: Iterable[str] = ()) -> str:
         "# /husky/imu, /odom: /husky/odometry/wheel} (kinds: points, imu, odometry/lidar|visual|wheel).\n"
     )
     header += "".join(f"# note: {note}\n" for note in notes)
-    return header + str(yaml.safe_dump(settings.model_dump(mode="json"), sort_keys=False))
+    return header + commented_yaml(_entries(settings))
 
 
 def write_settings(settings: RunSettings, target: str | Path, notes: Iterable[str] = ()) -> None:
     """Write ``settings_yaml(settings, notes)`` to a file (its folder created)."""
     write_text(target, settings_yaml(settings, notes))
+
+
+def _entries(model: BaseModel, comments: bool = True) -> tuple[Entry, ...]:
+    """A model's fields as commented YAML entries (each section's fields under it)."""
+    values = model.model_dump(mode="json")
+    out = []
+    for name in type(model).model_fields:
+        held = getattr(model, name)
+        comment = _in_yaml_words(field_doc(type(model), name)) if comments else ""
+        if isinstance(held, BaseModel):
+            out.append(Entry(name, comment=comment, children=_entries(held, comments)))
+        elif isinstance(held, dict):
+            children = tuple(
+                Entry(str(key), children=_entries(item, comments and i == 0))  # one section's docs once
+                if isinstance(item, BaseModel)
+                else Entry(str(key), values[name][key])
+                for i, (key, item) in enumerate(held.items())
+            )
+            out.append(Entry(name, comment=comment, children=children))
+        else:
+            out.append(Entry(name, values[name], comment))
+    return tuple(out)
+
+
+def _in_yaml_words(doc: str) -> str:
+    """A docstring's sentence as a YAML comment says it: null, true and false, no reST quotes."""
+    words = {"None": "null", "True": "true", "False": "false"}
+    return re.sub(r"\b(None|True|False)\b", lambda m: words[m.group(1)], doc.replace("``", ""))
+
+
+def field_doc(model: type[BaseModel], name: str) -> str:
+    """The first sentence of a settings field's docstring (or description), or "" when it has none."""
+    field = model.model_fields[name]
+    text = field.description or next((d[name] for d in map(_attribute_docs, model.__mro__) if name in d), "")
+    paragraph = " ".join(textwrap.dedent(text).strip().split("\n\n")[0].split())
+    return re.split(r"(?<=[.!?])\s+(?=[A-Z`(])", paragraph, maxsplit=1)[0]
+
+
+@cache
+def _attribute_docs(cls: type) -> dict[str, str]:
+    """The docstrings written under the fields of a class's own body (``name: type = ...`` then a string)."""
+    if not (isinstance(cls, type) and issubclass(cls, BaseModel)) or cls is BaseModel:
+        return {}
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):  # no source to read (a frozen install)
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs = {}
+    for node, after in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = after.value.value
+    return docs
 
 
 def _merged(defaults: dict[str, Any], changes: dict[Any, Any]) -> dict[Any, Any]:
