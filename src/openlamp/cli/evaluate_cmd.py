@@ -11,50 +11,60 @@ from rich.markup import escape
 from openlamp.cli.app import QuietOpt, console, fail
 from openlamp.errors import OpenLampError
 
+_RunPathArg = Annotated[
+    Path,
+    typer.Argument(
+        metavar="RUN", help="A lamp run folder, a session.json.gz or a g2o file.", show_default=False
+    ),
+]
+_OutputOpt = Annotated[Path, typer.Option("--output", "-o", help="Folder for the evaluation.")]
+_LandmarksOpt = Annotated[
+    Path | None,
+    typer.Option("--landmarks", help="Surveyed landmarks, CSV id,x,y,z[,sigma_m] (ids as in artifacts.csv)."),
+]
+_FixesOpt = Annotated[
+    Path | None,
+    typer.Option("--fixes", help="Total-station fixes of the robots, CSV robot,stamp,x,y,z[,sigma_m]."),
+]
+_TruthOpt = Annotated[
+    Path | None,
+    typer.Option("--truth", help="Folder of true trajectories <robot>.tum (or a simulated mission)."),
+]
+_KfoldKOpt = Annotated[
+    int | None,
+    typer.Option("--kfold", min=2, help="Hold the landmarks out in K folds to estimate the accuracy."),
+]
+_SigmaOpt = Annotated[
+    float, typer.Option("--sigma", min=1e-6, help="Sigma (m) of a surveyed point that gives none.")
+]
+_AdviceOpt = Annotated[
+    int, typer.Option("--advice", min=0, help="How many places to suggest for more surveyed points.")
+]
+_NoClosuresOpt = Annotated[
+    bool, typer.Option("--no-closures", help="Evaluate the run with its loop closures left out.")
+]
+_OdometryOnlyOpt = Annotated[
+    bool,
+    typer.Option(
+        "--odometry-only",
+        help="Evaluate the run as dead reckoning: odometry, gate priors and landmark sightings only.",
+    ),
+]
+_FiguresOpt = Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the PNG figures.")]
+
 
 def evaluate(
-    run_path: Annotated[
-        Path,
-        typer.Argument(
-            metavar="RUN", help="A lamp run folder, a session.json.gz or a g2o file.", show_default=False
-        ),
-    ],
-    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the evaluation.")],
-    landmarks: Annotated[
-        Path | None,
-        typer.Option(
-            "--landmarks", help="Surveyed landmarks, CSV id,x,y,z[,sigma_m] (ids as in artifacts.csv)."
-        ),
-    ] = None,
-    fixes: Annotated[
-        Path | None,
-        typer.Option("--fixes", help="Total-station fixes of the robots, CSV robot,stamp,x,y,z[,sigma_m]."),
-    ] = None,
-    truth: Annotated[
-        Path | None,
-        typer.Option("--truth", help="Folder of true trajectories <robot>.tum (or a simulated mission)."),
-    ] = None,
-    kfold_k: Annotated[
-        int | None,
-        typer.Option("--kfold", min=2, help="Hold the landmarks out in K folds to estimate the accuracy."),
-    ] = None,
-    sigma: Annotated[
-        float, typer.Option("--sigma", min=1e-6, help="Sigma (m) of a surveyed point that gives none.")
-    ] = 0.01,
-    advice: Annotated[
-        int, typer.Option("--advice", min=0, help="How many places to suggest for more surveyed points.")
-    ] = 3,
-    no_closures: Annotated[
-        bool, typer.Option("--no-closures", help="Evaluate the run with its loop closures left out.")
-    ] = False,
-    odometry_only: Annotated[
-        bool,
-        typer.Option(
-            "--odometry-only",
-            help="Evaluate the run as dead reckoning: odometry, gate priors and landmark sightings only.",
-        ),
-    ] = False,
-    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the PNG figures.")] = True,
+    run_path: _RunPathArg,
+    output: _OutputOpt,
+    landmarks: _LandmarksOpt = None,
+    fixes: _FixesOpt = None,
+    truth: _TruthOpt = None,
+    kfold_k: _KfoldKOpt = None,
+    sigma: _SigmaOpt = 0.01,
+    advice: _AdviceOpt = 3,
+    no_closures: _NoClosuresOpt = False,
+    odometry_only: _OdometryOnlyOpt = False,
+    figures: _FiguresOpt = True,
     quiet: QuietOpt = False,
 ) -> None:
     """Anchor a run to a few surveyed points and measure its error at every node."""

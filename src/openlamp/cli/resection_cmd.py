@@ -12,44 +12,53 @@ from rich.markup import escape
 from openlamp.cli.app import QuietOpt, console, fail
 from openlamp.errors import OpenLampError
 
+_PrismsArg = Annotated[
+    Path | None,
+    typer.Argument(
+        help="CSV: id,x,y,z and sx,sy,sz or range_m,horizontal_deg,vertical_deg (or use --station).",
+        show_default=False,
+    ),
+]
+_OutputOpt = Annotated[
+    Path | None, typer.Option("--output", "-o", help="Where to write station.yaml (with PRISMS).")
+]
+_StationOpt = Annotated[
+    Path | None,
+    typer.Option("--station", help="A station.yaml saved by lamp resection -o, instead of PRISMS."),
+]
+_ConvertOpt = Annotated[
+    Path | None,
+    typer.Option("--convert", help="CSV to convert: id, the station columns, optional stamp,robot."),
+]
+_ConvertedOpt = Annotated[
+    Path | None, typer.Option("--converted", help="Output CSV: id, stamp/robot if given, x,y,z,sigma_m.")
+]
+_MapTagsOpt = Annotated[
+    Path | None,
+    typer.Option("--map-tags", help="CSV: id,mx,my,mz (map frame) and the station columns."),
+]
+_MapOutputOpt = Annotated[
+    Path | None, typer.Option("--map-output", help="Where to write map_to_world.yaml (T_world_map).")
+]
+_SigmaOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--sigma",
+        help="A-priori accuracy of one station coordinate (m): 0.003, or the --station file's value.",
+        show_default=False,
+    ),
+]
+
 
 def resection(
-    prisms: Annotated[
-        Path | None,
-        typer.Argument(
-            help="CSV: id,x,y,z and sx,sy,sz or range_m,horizontal_deg,vertical_deg (or use --station).",
-            show_default=False,
-        ),
-    ] = None,
-    output: Annotated[
-        Path | None, typer.Option("--output", "-o", help="Where to write station.yaml (with PRISMS).")
-    ] = None,
-    station: Annotated[
-        Path | None,
-        typer.Option("--station", help="A station.yaml saved by lamp resection -o, instead of PRISMS."),
-    ] = None,
-    convert: Annotated[
-        Path | None,
-        typer.Option("--convert", help="CSV to convert: id, the station columns, optional stamp,robot."),
-    ] = None,
-    converted: Annotated[
-        Path | None, typer.Option("--converted", help="Output CSV: id, stamp/robot if given, x,y,z,sigma_m.")
-    ] = None,
-    map_tags: Annotated[
-        Path | None,
-        typer.Option("--map-tags", help="CSV: id,mx,my,mz (map frame) and the station columns."),
-    ] = None,
-    map_output: Annotated[
-        Path | None, typer.Option("--map-output", help="Where to write map_to_world.yaml (T_world_map).")
-    ] = None,
-    sigma: Annotated[
-        float | None,
-        typer.Option(
-            "--sigma",
-            help="A-priori accuracy of one station coordinate (m): 0.003, or the --station file's value.",
-            show_default=False,
-        ),
-    ] = None,
+    prisms: _PrismsArg = None,
+    output: _OutputOpt = None,
+    station: _StationOpt = None,
+    convert: _ConvertOpt = None,
+    converted: _ConvertedOpt = None,
+    map_tags: _MapTagsOpt = None,
+    map_output: _MapOutputOpt = None,
+    sigma: _SigmaOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Resect the total station from prisms; convert measurements and calibrate a map with it.

@@ -10,39 +10,45 @@ import typer
 from openlamp.cli.app import QuietOpt, bad_option, console, fail, status
 from openlamp.errors import OpenLampError
 
+_OutputOpt = Annotated[
+    Path, typer.Option("--output", "-o", help="Mission folder to write (bag, ground truth).")
+]
+_WorldOpt = Annotated[
+    str | None,
+    typer.Option("--world", help="tunnels (default), mine (the real mine joined to tunnels), or a file."),
+]
+_RobotsOpt = Annotated[int | None, typer.Option("--robots", help="How many robots (1 to 8; default 3).")]
+_DurationOpt = Annotated[float | None, typer.Option("--duration", help="Mission length in seconds.")]
+_DistanceOpt = Annotated[
+    float | None,
+    typer.Option("--distance", help="Route length per robot in metres (instead of a duration)."),
+]
+_SeedOpt = Annotated[
+    int | None, typer.Option("--seed", help="Random seed (default 0): the same seed gives the same bag.")
+]
+_FullRateOpt = Annotated[
+    bool | None,
+    typer.Option("--full-rate/--keyed", help="Every 10 Hz lidar sweep, or keyed scans only (default)."),
+]
+_GateErrorDegOpt = Annotated[
+    float | None,
+    typer.Option("--gate-error-deg", help="Fiducial-gate rotation error (default 2; 8 for the thesis test)."),
+]
+_ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", help="A mission.yaml to re-create (other options override it).")
+]
+
 
 def simulate(
-    output: Annotated[
-        Path, typer.Option("--output", "-o", help="Mission folder to write (bag, ground truth).")
-    ],
-    world: Annotated[
-        str | None,
-        typer.Option("--world", help="tunnels (default), mine (the real mine joined to tunnels), or a file."),
-    ] = None,
-    robots: Annotated[
-        int | None, typer.Option("--robots", help="How many robots (1 to 8; default 3).")
-    ] = None,
-    duration: Annotated[float | None, typer.Option("--duration", help="Mission length in seconds.")] = None,
-    distance: Annotated[
-        float | None,
-        typer.Option("--distance", help="Route length per robot in metres (instead of a duration)."),
-    ] = None,
-    seed: Annotated[
-        int | None, typer.Option("--seed", help="Random seed (default 0): the same seed gives the same bag.")
-    ] = None,
-    full_rate: Annotated[
-        bool | None,
-        typer.Option("--full-rate/--keyed", help="Every 10 Hz lidar sweep, or keyed scans only (default)."),
-    ] = None,
-    gate_error_deg: Annotated[
-        float | None,
-        typer.Option(
-            "--gate-error-deg", help="Fiducial-gate rotation error (default 2; 8 for the thesis test)."
-        ),
-    ] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", help="A mission.yaml to re-create (other options override it).")
-    ] = None,
+    output: _OutputOpt,
+    world: _WorldOpt = None,
+    robots: _RobotsOpt = None,
+    duration: _DurationOpt = None,
+    distance: _DistanceOpt = None,
+    seed: _SeedOpt = None,
+    full_rate: _FullRateOpt = None,
+    gate_error_deg: _GateErrorDegOpt = None,
+    config: _ConfigOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Simulate a multi-robot mission and write it as a ROS 2 bag with ground truth."""
