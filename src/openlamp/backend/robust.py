@@ -264,23 +264,10 @@ def _warm_solve(
             return None
         if not check:
             return solve, {}
-        outside: list[tuple[float, int, str]] = []
-        fresh: list[tuple[int, int, float]] = []
-        weights: dict[int, float] = {}
-        for index, owner in enumerate(solve.problem.edge_of_factor):
-            if owner < 0 or owner in trusted_set:
-                continue
-            factor = solve.problem.factors.at(index)
-            limit = _tls_limit(config.gnc.inlier_probability, factor.dim())
-            error = float(factor.error(solve.values))
-            if not np.isfinite(error):
-                return None
-            if error > limit:
-                why = f"gnc threshold: error {error:.1f} above {limit:.1f} after a warm solve"
-                outside.append((error / limit, owner, why))
-            if owner not in settled:
-                fresh.append((index, owner, limit))
-            weights[owner] = 1.0
+        scored = _score_candidates(solve, trusted_set, settled, config)
+        if scored is None:
+            return None
+        outside, fresh, weights = scored
         failing = sorted(outside, key=lambda f: (-f[0], f[1]))
         if not failing and fresh:
             failing = _leave_one_out(solve, fresh)
@@ -291,10 +278,7 @@ def _warm_solve(
             if not back:
                 rejected.update(pruned)
                 return solve, weights
-            taken_back.update(back)
-            for edge_id in back:
-                del pruned[edge_id]
-            kept = sorted(kept + back)
+            _take_back(back, pruned, taken_back, kept)
             values = solve.values
             continue
         if rounds >= config.warm_max_prunes:
@@ -308,6 +292,43 @@ def _warm_solve(
             pruned[owner] = why
             kept.remove(owner)
         values = solve.values
+
+
+def _take_back(back: list[int], pruned: dict[int, str], taken_back: set[int], kept: list[int]) -> None:
+    """Return pruned candidates to the solve (``kept`` stays sorted); each is taken back once only."""
+    taken_back.update(back)
+    for edge_id in back:
+        del pruned[edge_id]
+    kept[:] = sorted(kept + back)
+
+
+def _score_candidates(
+    solve: SolveResult, trusted: set[int], settled: Collection[int], config: RobustConfig
+) -> tuple[list[tuple[float, int, str]], list[tuple[int, int, float]], dict[int, float]] | None:
+    """Each candidate's residual against GNC's inlier threshold after a warm solve.
+
+    Returns the candidates outside it (error / limit, edge id, why), those not settled yet (factor
+    index, edge id, limit) for the leave-one-out test, and a weight of 1 for every candidate; None
+    when an error is not finite.
+    """
+    outside: list[tuple[float, int, str]] = []
+    fresh: list[tuple[int, int, float]] = []
+    weights: dict[int, float] = {}
+    for index, owner in enumerate(solve.problem.edge_of_factor):
+        if owner < 0 or owner in trusted:
+            continue
+        factor = solve.problem.factors.at(index)
+        limit = _tls_limit(config.gnc.inlier_probability, factor.dim())
+        error = float(factor.error(solve.values))
+        if not np.isfinite(error):
+            return None
+        if error > limit:
+            why = f"gnc threshold: error {error:.1f} above {limit:.1f} after a warm solve"
+            outside.append((error / limit, owner, why))
+        if owner not in settled:
+            fresh.append((index, owner, limit))
+        weights[owner] = 1.0
+    return outside, fresh, weights
 
 
 def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: RobustConfig) -> list[int]:

@@ -36,7 +36,7 @@ import numpy as np
 from openlamp.backend.robust import RobustResult
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
-from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
+from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, Node, PoseGraph
 from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
 from openlamp.core.noise import information_from_covariance
@@ -185,12 +185,8 @@ class BaseStationLamp:
     # ----------------------------------------------------------------- merge
     def _merge(self, robot: str, increment: IncrementalGraph) -> None:
         pose_nodes = [n for n in increment.nodes if not is_landmark(n.key) and key_prefix(n.key) != "u"]
-        for node in pose_nodes:
-            prefix = key_prefix(node.key)
-            owner = self.robot_names.setdefault(prefix, robot)
-            if owner != robot:
-                self.counters.rejected[f"{robot}: key {format_key(node.key)} belongs to {owner}"] += 1
-                return
+        if not self._owns(robot, pose_nodes):
+            return
         report = self.graph.merge(increment)
         for reason in report.rejected:
             self.counters.rejected[f"{robot}: {reason}"] += 1
@@ -206,20 +202,35 @@ class BaseStationLamp:
             if is_landmark(node.key) or key_prefix(node.key) == "u":
                 self._place_point(node.key, increment)
         for edge in increment.edges:
-            eid = self.graph.find_edge(edge.kind, edge.keys, edge.index)
-            if eid is None:
-                continue
-            if edge.kind == EdgeKind.LOOP_CLOSURE and eid not in self._record_of_edge:
-                a, b = edge.keys
-                record = ClosureRecord(
-                    b, a, closure_kind(a, b), f"robot:{edge.source}", True, "accepted", eid, edge.stamp or 0.0
-                )
-                self._add_record(record)
-                if a in self.search and b in self.search:
-                    self.search.record_closure(b, a)
-                self._needs_solve = True
-            elif edge.kind in (EdgeKind.PRIOR, EdgeKind.POSITION_FIX):
-                self._needs_solve = True
+            self._take_robot_edge(edge)
+
+    def _owns(self, robot: str, pose_nodes: list[Node]) -> bool:
+        """Whether every pose key of an increment has ``robot``'s prefix (the first robot to use a
+        prefix owns it); a key of another robot's prefix is counted and the increment refused."""
+        for node in pose_nodes:
+            prefix = key_prefix(node.key)
+            owner = self.robot_names.setdefault(prefix, robot)
+            if owner != robot:
+                self.counters.rejected[f"{robot}: key {format_key(node.key)} belongs to {owner}"] += 1
+                return False
+        return True
+
+    def _take_robot_edge(self, edge: Edge) -> None:
+        """Record a robot's own loop closure as accepted; ask for a solve on it or on absolute information."""
+        eid = self.graph.find_edge(edge.kind, edge.keys, edge.index)
+        if eid is None:
+            return
+        if edge.kind == EdgeKind.LOOP_CLOSURE and eid not in self._record_of_edge:
+            a, b = edge.keys
+            record = ClosureRecord(
+                b, a, closure_kind(a, b), f"robot:{edge.source}", True, "accepted", eid, edge.stamp or 0.0
+            )
+            self._add_record(record)
+            if a in self.search and b in self.search:
+                self.search.record_closure(b, a)
+            self._needs_solve = True
+        elif edge.kind in (EdgeKind.PRIOR, EdgeKind.POSITION_FIX):
+            self._needs_solve = True
 
     def _place(self, robot: str, key: int, odometry: Edge | None) -> None:
         """Give a new pose node the base's estimate and its travel."""
