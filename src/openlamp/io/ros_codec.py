@@ -232,64 +232,11 @@ def encode(store: Any, message: SensorMessage) -> tuple[str, str, Any]:
     types = store.types
     base = f"{message.robot}/base_link"
     if isinstance(message, PointCloud):
-        n = len(message.points)
-        cloud = np.zeros(n, dtype=_CLOUD_DTYPE)
-        for i, axis in enumerate("xyz"):
-            cloud[axis] = message.points[:, i]
-        cloud["intensity"], cloud["ring"], cloud["time"] = message.intensity, message.ring, message.time_s
-        field_type = types["sensor_msgs/msg/PointField"]
-        fields = [
-            field_type(name=name, offset=offset, datatype=kind, count=1)
-            for name, offset, kind in (
-                ("x", 0, field_type.FLOAT32),
-                ("y", 4, field_type.FLOAT32),
-                ("z", 8, field_type.FLOAT32),
-                ("intensity", 12, field_type.FLOAT32),
-                ("ring", 16, field_type.UINT16),
-                ("time", 18, field_type.FLOAT32),
-            )
-        ]
-        msg = types[msgtype](
-            header=_header(store, message.stamp, f"{message.robot}/lidar"),
-            height=1,
-            width=n,
-            fields=fields,
-            is_bigendian=False,
-            point_step=_CLOUD_DTYPE.itemsize,
-            row_step=_CLOUD_DTYPE.itemsize * n,
-            data=np.frombuffer(cloud.tobytes(), dtype=np.uint8),
-            is_dense=True,
-        )
+        msg = _cloud_msg(store, message, msgtype)
     elif isinstance(message, Imu):
-        vec = types["geometry_msgs/msg/Vector3"]
-        unknown = np.zeros(9)
-        unknown[0] = -1.0  # ROS: no orientation estimate
-        msg = types[msgtype](
-            header=_header(store, message.stamp, base),
-            orientation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-            orientation_covariance=unknown,
-            angular_velocity=vec(
-                x=float(message.gyro[0]), y=float(message.gyro[1]), z=float(message.gyro[2])
-            ),
-            angular_velocity_covariance=np.zeros(9),
-            linear_acceleration=vec(
-                x=float(message.accel[0]), y=float(message.accel[1]), z=float(message.accel[2])
-            ),
-            linear_acceleration_covariance=np.zeros(9),
-        )
+        msg = _imu_msg(store, message, msgtype)
     elif isinstance(message, Odometry):
-        vec = types["geometry_msgs/msg/Vector3"]
-        zero = vec(x=0.0, y=0.0, z=0.0)
-        msg = types[msgtype](
-            header=_header(store, message.stamp, f"{message.robot}/odom_{message.source}"),
-            child_frame_id=base,
-            pose=types["geometry_msgs/msg/PoseWithCovariance"](
-                pose=_pose_msg(store, message.T_odom_base), covariance=covariance_to_ros(message.covariance)
-            ),
-            twist=types["geometry_msgs/msg/TwistWithCovariance"](
-                twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
-            ),
-        )
+        msg = _odometry_msg(store, message, msgtype)
     elif isinstance(message, ArtifactDetection):
         msg = types[msgtype](
             header=_header(store, message.stamp, base),
@@ -330,6 +277,77 @@ def encode(store: Any, message: SensorMessage) -> tuple[str, str, Any]:
             score=float(message.score),
         )
     return topic, msgtype, msg
+
+
+def _cloud_msg(store: Any, message: PointCloud, msgtype: str) -> Any:
+    """A PointCloud2 of x, y, z, intensity (float32), ring (uint16) and time (float32, seconds)."""
+    types = store.types
+    n = len(message.points)
+    cloud = np.zeros(n, dtype=_CLOUD_DTYPE)
+    for i, axis in enumerate("xyz"):
+        cloud[axis] = message.points[:, i]
+    cloud["intensity"], cloud["ring"], cloud["time"] = message.intensity, message.ring, message.time_s
+    field_type = types["sensor_msgs/msg/PointField"]
+    fields = [
+        field_type(name=name, offset=offset, datatype=kind, count=1)
+        for name, offset, kind in (
+            ("x", 0, field_type.FLOAT32),
+            ("y", 4, field_type.FLOAT32),
+            ("z", 8, field_type.FLOAT32),
+            ("intensity", 12, field_type.FLOAT32),
+            ("ring", 16, field_type.UINT16),
+            ("time", 18, field_type.FLOAT32),
+        )
+    ]
+    return types[msgtype](
+        header=_header(store, message.stamp, f"{message.robot}/lidar"),
+        height=1,
+        width=n,
+        fields=fields,
+        is_bigendian=False,
+        point_step=_CLOUD_DTYPE.itemsize,
+        row_step=_CLOUD_DTYPE.itemsize * n,
+        data=np.frombuffer(cloud.tobytes(), dtype=np.uint8),
+        is_dense=True,
+    )
+
+
+def _imu_msg(store: Any, message: Imu, msgtype: str) -> Any:
+    """A sensor_msgs/Imu with rates and specific force, and no orientation estimate."""
+    types = store.types
+    base = f"{message.robot}/base_link"
+    vec = types["geometry_msgs/msg/Vector3"]
+    unknown = np.zeros(9)
+    unknown[0] = -1.0  # ROS: no orientation estimate
+    return types[msgtype](
+        header=_header(store, message.stamp, base),
+        orientation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=unknown,
+        angular_velocity=vec(x=float(message.gyro[0]), y=float(message.gyro[1]), z=float(message.gyro[2])),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=vec(
+            x=float(message.accel[0]), y=float(message.accel[1]), z=float(message.accel[2])
+        ),
+        linear_acceleration_covariance=np.zeros(9),
+    )
+
+
+def _odometry_msg(store: Any, message: Odometry, msgtype: str) -> Any:
+    """A nav_msgs/Odometry in the source's own odom frame, its covariance that of the increment."""
+    types = store.types
+    base = f"{message.robot}/base_link"
+    vec = types["geometry_msgs/msg/Vector3"]
+    zero = vec(x=0.0, y=0.0, z=0.0)
+    return types[msgtype](
+        header=_header(store, message.stamp, f"{message.robot}/odom_{message.source}"),
+        child_frame_id=base,
+        pose=types["geometry_msgs/msg/PoseWithCovariance"](
+            pose=_pose_msg(store, message.T_odom_base), covariance=covariance_to_ros(message.covariance)
+        ),
+        twist=types["geometry_msgs/msg/TwistWithCovariance"](
+            twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
+        ),
+    )
 
 
 def robot_of_topic(topic: str) -> str:
