@@ -1,11 +1,20 @@
-"""Shared fixtures of the openlamp test suite."""
+"""Shared fixtures of the openlamp test suite: the real-data folder, bag copies, the simulated missions."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import functools
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import MappingProxyType
 
+import numpy as np
 import pytest
+
+from openlamp.sim.lidar import LidarConfig
+from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
+from openlamp.sim.recording import write_mission
+from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
 
 # The repo root is the parent of tests/; the real data lives in its sibling folder ../shared/data.
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -40,7 +49,7 @@ def _renamed_copy(
         }
         for connection, stamp, raw in reader.messages():
             writer.write(out[connection.id], stamp, raw)
-        added: dict[str, object] = {}
+        added = {}
         for topic, msgtype, stamp, raw in extra:
             if topic not in added:
                 added[topic] = writer.add_connection(topic, msgtype, typestore=store)
@@ -74,3 +83,174 @@ _OWN_NAMES = {
 def own_topic_names() -> Callable[[str], dict[str, str]]:
     """``own_topic_names(robot)``: each of the robot's mission topics to a driver's bare name."""
     return lambda robot: {f"/{robot}/{kind}": name for kind, name in _OWN_NAMES.items()}
+
+
+# ------------------------------------------------------------------------------------------ missions
+# Every simulated mission the tests need, simulated once per session. A mission fixture is shared by
+# every module that asks for it, so its arrays are read-only: a test that wants to change one copies it.
+
+FINE = LidarConfig(azimuth_resolution_deg=0.4)
+"""The lidar of the missions the nodes replay: fine enough for registrations to hold."""
+# One robot (seed 2) in the procedural tunnels at a fine lidar: the robot node's own tests.
+ONE_ROBOT_150S = MissionConfig(robots=1, duration_s=150, seed=2, lidar=FINE)
+# The same robot with the simulator's place recogniser made eager: every revisit it can see, and many
+# false proposals (half of them between look-alike junctions).
+ONE_ROBOT_200S_SEEDED = MissionConfig(
+    robots=1,
+    duration_s=200,
+    seed=2,
+    lidar=FINE,
+    seeds=SeedConfig(recall=1.0, false_per_100m=4.0, min_gap_s=30.0, spacing_m=5.0),
+)
+# Long enough for revisits of the artifacts it passes.
+ONE_ROBOT_300S = MissionConfig(robots=1, duration_s=300, seed=2, lidar=FINE)
+# Six minutes: out through the featureless entrance corridor (lidar slips), round part of the network
+# (visual tracking losses, wheel slips, turns) and back; coarse sweeps, no artifacts (odometry only).
+ONE_ROBOT_360S = MissionConfig(
+    robots=1, duration_s=360, seed=3, lidar=LidarConfig(azimuth_resolution_deg=5.0), artifacts=0
+)
+# A small mission to write and read back as a folder (coarse sweeps).
+ONE_ROBOT_60S = MissionConfig(robots=1, duration_s=60, seed=5, lidar=LidarConfig(azimuth_resolution_deg=2.0))
+# The base station's two-robot mission.
+TWO_ROBOTS_120S = MissionConfig(robots=2, duration_s=120, seed=3, lidar=FINE)
+# Two robots long enough for beacons, loop seeds and odometry failures of every kind, with seeds from a
+# recogniser that never misses a revisit, whichever way the robot faces, and errs often.
+TWO_ROBOTS_240S_SEEDED = MissionConfig(
+    robots=2,
+    duration_s=240,
+    start_interval_s=20,
+    seed=3,
+    lidar=LidarConfig(azimuth_resolution_deg=1.0),
+    seeds=SeedConfig(recall=1.0, max_heading_deg=180.0, false_per_100m=5.0),
+)
+# The CLI's mission: two robots through `lamp run`.
+TWO_ROBOTS_80S = MissionConfig(robots=2, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
+# The live view's mission: the second robot starts 10 s after the first, so 40 s is enough for both to move.
+TWO_ROBOTS_40S = MissionConfig(
+    robots=2, duration_s=40, start_interval_s=10, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5)
+)
+# Three robots: a gate outvoted two to one, and robots replayed in two processes.
+THREE_ROBOTS_90S = MissionConfig(robots=3, duration_s=90, seed=4, lidar=FINE)
+
+
+@functools.cache
+def _tunnels(seed: int) -> World:
+    """The default procedural tunnels of ``seed``, built once per session."""
+    return procedural_tunnels(TunnelConfig(), seed)
+
+
+def _read_only(value: object) -> None:
+    """Make every numpy array reachable through ``value``'s dataclass fields, lists and dicts read-only."""
+    if isinstance(value, np.ndarray):
+        value.flags.writeable = False
+    elif isinstance(value, dict):
+        for item in value.values():
+            _read_only(item)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _read_only(item)
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type | World):
+        for f in dataclasses.fields(value):
+            _read_only(getattr(value, f.name))
+
+
+def _simulate(config: MissionConfig) -> Mission:
+    """Simulate ``config`` in its procedural tunnels, with the mission's truth and messages read-only."""
+    assert config.world == "tunnels" and config.tunnels == TunnelConfig()
+    mission = simulate_mission(config, _tunnels(config.seed))
+    _read_only(mission)
+    return mission
+
+
+def _bag(mission: Mission, tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
+    """The mission written as a mission folder; its bag."""
+    folder = tmp_path_factory.mktemp(name)
+    write_mission(mission, folder)
+    return folder / "bag"
+
+
+@pytest.fixture(scope="session")
+def tunnels_world() -> Callable[[int], World]:
+    """``tunnels_world(seed)``: the default procedural tunnels of that seed (shared: do not change it)."""
+    return _tunnels
+
+
+@pytest.fixture(scope="session")
+def one_robot_150s() -> Mission:
+    """One robot for 150 s (seed 2, lidar at 0.4 deg)."""
+    return _simulate(ONE_ROBOT_150S)
+
+
+@pytest.fixture(scope="session")
+def one_robot_150s_bag(one_robot_150s: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bag of ``one_robot_150s``."""
+    return _bag(one_robot_150s, tmp_path_factory, "one_robot_150s")
+
+
+@pytest.fixture(scope="session")
+def one_robot_200s_seeded() -> Mission:
+    """One robot for 200 s (seed 2) with an eager place recogniser: many true and false loop seeds."""
+    return _simulate(ONE_ROBOT_200S_SEEDED)
+
+
+@pytest.fixture(scope="session")
+def one_robot_300s() -> Mission:
+    """One robot for 300 s (seed 2), passing artifacts more than once."""
+    return _simulate(ONE_ROBOT_300S)
+
+
+@pytest.fixture(scope="session")
+def one_robot_360s() -> Mission:
+    """One robot for six minutes (seed 3) through every kind of odometry failure; coarse sweeps."""
+    return _simulate(ONE_ROBOT_360S)
+
+
+@pytest.fixture(scope="session")
+def one_robot_60s() -> Mission:
+    """One robot for 60 s (seed 5, coarse sweeps)."""
+    return _simulate(ONE_ROBOT_60S)
+
+
+@pytest.fixture(scope="session")
+def one_robot_60s_folder(
+    one_robot_60s: Mission, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, Mapping[str, int]]:
+    """``one_robot_60s`` written as a mission folder, and the counts per topic that write_mission returned."""
+    folder = tmp_path_factory.mktemp("one_robot_60s") / "mission"
+    return folder, MappingProxyType(write_mission(one_robot_60s, folder))
+
+
+@pytest.fixture(scope="session")
+def two_robots_120s() -> Mission:
+    """Two robots for 120 s (seed 3, lidar at 0.4 deg): the base station's mission."""
+    return _simulate(TWO_ROBOTS_120S)
+
+
+@pytest.fixture(scope="session")
+def two_robots_240s_seeded() -> Mission:
+    """Two robots for 240 s (seed 3) with beacons, odometry failures and many true and false loop seeds."""
+    return _simulate(TWO_ROBOTS_240S_SEEDED)
+
+
+@pytest.fixture(scope="session")
+def two_robots_80s() -> Mission:
+    """Two robots for 80 s (seed 4, lidar at 0.5 deg): the mission of the CLI tests."""
+    return _simulate(TWO_ROBOTS_80S)
+
+
+@pytest.fixture(scope="session")
+def two_robots_40s() -> Mission:
+    """Two robots for 40 s, the second starting 10 s after the first (seed 4): the live view's mission."""
+    return _simulate(TWO_ROBOTS_40S)
+
+
+@pytest.fixture(scope="session")
+def three_robots_90s() -> Mission:
+    """Three robots for 90 s (seed 4, lidar at 0.4 deg)."""
+    return _simulate(THREE_ROBOTS_90S)
+
+
+@pytest.fixture(scope="session")
+def three_robots_90s_bag(three_robots_90s: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bag of ``three_robots_90s``."""
+    return _bag(three_robots_90s, tmp_path_factory, "three_robots_90s")

@@ -3,28 +3,30 @@ calibrations deliberately off per robot (yaw and translation), exact and determi
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-from openlamp.core.messages import FiducialObservation, PointCloud, SensorMessage
+from openlamp.core.messages import FiducialObservation, SensorMessage
 from openlamp.core.records import Trajectory
 from openlamp.errors import ConfigError
 from openlamp.sim.instruments import GateConfig, calibrate_at_gate
 from openlamp.sim.lidar import LidarConfig
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.routes import RouteConfig, plan_routes
-from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
+from openlamp.sim.world import World
 
 SEED = 3
 COARSE = LidarConfig(azimuth_resolution_deg=10.0)  # cheap sweeps: these tests never look at them
 
 
 @pytest.fixture(scope="module")
-def world() -> World:
+def world(tunnels_world: Callable[[int], World]) -> World:
     """The default procedural tunnels."""
-    return procedural_tunnels(TunnelConfig(), SEED)
+    return tunnels_world(SEED)
 
 
 def positions_at_travel(trajectory: Trajectory, travel: np.ndarray) -> np.ndarray:
@@ -51,9 +53,10 @@ def fiducials(mission: Mission) -> dict[str, FiducialObservation]:
     raise AssertionError("a robot got no FiducialObservation")
 
 
-def light(mission: Mission, skip: type = PointCloud) -> list[SensorMessage]:
-    """Every message but the sweeps, in stream order (cheap, and enough to tell streams apart)."""
-    return [m for m in mission._light if not isinstance(m, skip)]
+def light(mission: Mission, skip: type) -> list[SensorMessage]:
+    """Every message but the IMU readings, the sweeps and those of type ``skip``, in stream order
+    (cheap, and enough to tell streams apart)."""
+    return [m for m in mission.light_messages() if not isinstance(m, skip)]
 
 
 def test_a_shared_route_is_planned_once_for_every_robot_within_the_smallest_budget(world: World) -> None:

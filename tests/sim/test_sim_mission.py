@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 from collections import Counter
 from collections.abc import Iterable
 
@@ -27,31 +28,24 @@ from openlamp.core.messages import (
 )
 from openlamp.errors import ConfigError
 from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
+from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.odometry import OdometryConfig
 from openlamp.sim.world import TunnelConfig, World, near_featureless, procedural_tunnels
 
 SEED = 3
-# Seeds as a recogniser that never misses a revisit, whichever way the robot faces, and errs often:
-# a short mission then has enough true and false seeds to check.
-CONFIG = MissionConfig(
-    robots=2,
-    duration_s=240,
-    start_interval_s=20,
-    seed=SEED,
-    lidar=LidarConfig(azimuth_resolution_deg=1.0),
-    seeds=SeedConfig(recall=1.0, max_heading_deg=180.0, false_per_100m=5.0),
-)
+"""The seed of ``two_robots_240s_seeded``, the mission these tests check, and of its tunnels."""
 
 
 @pytest.fixture(scope="module")
-def world() -> World:
-    return procedural_tunnels(TunnelConfig(), SEED)
+def mission(two_robots_240s_seeded: Mission) -> Mission:
+    """Two robots for 240 s with an eager, error-prone place recogniser (see tests/conftest.py)."""
+    assert two_robots_240s_seeded.config.seed == SEED
+    return two_robots_240s_seeded
 
 
 @pytest.fixture(scope="module")
-def mission(world: World) -> Mission:
-    return simulate_mission(CONFIG, world)
+def world(mission: Mission) -> World:
+    return mission.world
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +109,9 @@ def test_every_robot_has_every_topic(mission: Mission, messages: list[SensorMess
 def test_uwb_ranges_go_to_dropped_beacons_and_are_never_much_short(
     mission: Mission, messages: list[SensorMessage]
 ) -> None:
+    config = mission.config
     beacons = {b.id: b for b in mission.beacons}
-    sigma = CONFIG.uwb.range_noise_m
+    sigma = config.uwb.range_noise_m
     for name in mission.robots:
         ranges = of(messages, UwbRange, name)
         assert all(r.stamp >= beacons[r.beacon_id].stamp for r in ranges)
@@ -128,7 +123,7 @@ def test_uwb_ranges_go_to_dropped_beacons_and_are_never_much_short(
             ]
         )
         error = np.array([r.range_m for r in ranges]) - true
-        assert true.max() <= CONFIG.uwb.radio_range_m
+        assert true.max() <= config.uwb.radio_range_m
         assert error.min() > -6 * sigma  # non-line-of-sight only makes a range longer
         assert np.median(np.abs(error)) < 3 * sigma  # most are in line of sight
         assert all(r.sigma_m == sigma for r in ranges)
@@ -137,20 +132,21 @@ def test_uwb_ranges_go_to_dropped_beacons_and_are_never_much_short(
 def test_total_station_fixes_are_the_prism_near_the_entrance(
     mission: Mission, world: World, messages: list[SensorMessage]
 ) -> None:
-    config = CONFIG.total_station
+    config = mission.config
+    station = config.total_station
     for name in mission.robots:
         fixes = of(messages, TotalStationFix, name)
         assert len(fixes) > 20
         poses = truth_at(mission, name, [f.stamp for f in fixes])
-        prisms = poses[:, :3, 3] + poses[:, :3, 2] * config.prism_height_m
+        prisms = poses[:, :3, 3] + poses[:, :3, 2] * station.prism_height_m
         positions = np.array([f.position for f in fixes])
-        assert np.max(np.linalg.norm(positions - prisms, axis=1)) < 6 * config.noise_m
+        assert np.max(np.linalg.norm(positions - prisms, axis=1)) < 6 * station.noise_m
         assert all(world.line_of_sight(mission.station, p) for p in prisms)
         # Only the straight entrance corridor (and the junction it ends in) is in sight of the station.
-        assert positions[:, 0].max() < CONFIG.tunnels.entrance_length_m + CONFIG.tunnels.jitter_m + 15.0
+        assert positions[:, 0].max() < config.tunnels.entrance_length_m + config.tunnels.jitter_m + 15.0
         # ... and the robots do go out of sight (a fix every second would be 1 Hz all the way).
         stamps = mission.robots[name].trajectory.stamps
-        assert len(fixes) < 0.9 * (stamps[-1] - stamps[0]) * config.rate_hz
+        assert len(fixes) < 0.9 * (stamps[-1] - stamps[0]) * station.rate_hz
         assert np.mean(near_featureless(positions[:, :2], world.segments)) > 0.7
 
 
@@ -165,8 +161,9 @@ def test_the_imu_runs_at_100_hz(mission: Mission, messages: list[SensorMessage])
 def test_the_imu_sees_no_more_than_a_few_g_when_a_robot_leaves_the_gate(
     mission: Mission, messages: list[SensorMessage]
 ) -> None:
+    config = mission.config
     for name, truth in mission.robots.items():
-        leave = truth.trajectory.stamps[0] + CONFIG.dwell_s
+        leave = truth.trajectory.stamps[0] + config.dwell_s
         imu = [m for m in of(messages, Imu, name) if leave - 0.5 <= m.stamp <= leave + 0.5]
         assert len(imu) > 90
         assert max(np.linalg.norm(m.accel) for m in imu) < 3 * 9.81, name
@@ -192,9 +189,9 @@ def test_odometry_runs_at_its_rate_and_starts_at_identity_in_its_own_frame(
             assert np.linalg.norm(mission.robots[name].trajectory.poses[0][:3, 3]) > 1.0
 
 
-def test_noise_free_odometry_composes_back_to_the_ground_truth(world: World) -> None:
+def test_noise_free_odometry_composes_back_to_the_ground_truth(mission: Mission, world: World) -> None:
     quiet = {"translation_noise": 0.0, "rotation_noise": 0.0}
-    config = CONFIG.model_copy(
+    config = mission.config.model_copy(
         update={
             "lidar": LidarConfig(azimuth_resolution_deg=10.0),
             "lidar_odometry": OdometryConfig(kind="lidar", rate_hz=10.0, slip_fraction=(0.0, 0.0), **quiet),
@@ -206,10 +203,10 @@ def test_noise_free_odometry_composes_back_to_the_ground_truth(world: World) -> 
             ),
         }
     )
-    mission = simulate_mission(config, world)
-    odometry = [m for m in mission.messages(workers=0) if isinstance(m, Odometry)]
+    noise_free = simulate_mission(config, world)
+    odometry = [m for m in noise_free.messages(workers=0) if isinstance(m, Odometry)]
     checked = 0
-    for name, truth in mission.robots.items():
+    for name, truth in noise_free.robots.items():
         for source in ("lidar", "visual", "wheel"):
             stream = [m for m in odometry if m.robot == name and m.source == source]
             poses = np.array([m.T_odom_base for m in stream])
@@ -219,7 +216,7 @@ def test_noise_free_odometry_composes_back_to_the_ground_truth(world: World) -> 
             composed = [truth.trajectory.poses[0]]
             for step in increments:
                 composed.append(composed[-1] @ step)
-            expected = truth_at(mission, name, [m.stamp for m in stream])
+            expected = truth_at(noise_free, name, [m.stamp for m in stream])
             np.testing.assert_allclose(np.array(composed), expected, atol=1e-9)
             checked += len(stream)
         # Only the lidar "fails" (the corridor), and without slip that costs nothing here.
@@ -252,6 +249,7 @@ def test_lidar_odometry_slips_in_the_featureless_corridor_and_says_so(
 def test_artifact_detections_need_line_of_sight_and_false_ones_are_rare(
     mission: Mission, world: World, messages: list[SensorMessage]
 ) -> None:
+    config = mission.config
     positions = np.array([a.position for a in mission.artifacts])
     matched = unmatched = right_class = 0
     for name in mission.robots:
@@ -271,7 +269,7 @@ def test_artifact_detections_need_line_of_sight_and_false_ones_are_rare(
                 int(i)
                 for i in close
                 if world.line_of_sight(pose[:3, 3], positions[i])
-                and np.linalg.norm(positions[i] - pose[:3, 3]) <= CONFIG.detector.max_range_m
+                and np.linalg.norm(positions[i] - pose[:3, 3]) <= config.detector.max_range_m
             ]
             assert seeable, (name, detection.stamp, [mission.artifacts[i].id for i in close])
             artifact = mission.artifacts[min(seeable, key=lambda i: gaps[i])]
@@ -286,9 +284,10 @@ def test_artifact_detections_need_line_of_sight_and_false_ones_are_rare(
 def test_the_time_field_undoes_the_motion_during_a_sweep(
     mission: Mission, world: World, messages: list[SensorMessage]
 ) -> None:
+    config = mission.config
     name = "alpha"
     trajectory = mission.robots[name].trajectory
-    period = 1.0 / CONFIG.lidar.rate_hz
+    period = 1.0 / config.lidar.rate_hz
     sweeps = of(messages, PointCloud, name)
     ends = truth_at(mission, name, [s.stamp + period for s in sweeps])
     starts = truth_at(mission, name, [s.stamp for s in sweeps])
@@ -306,7 +305,7 @@ def test_the_time_field_undoes_the_motion_during_a_sweep(
     columns = lie.interpolate(trajectory.stamps, trajectory.poses, cloud.stamp + cloud.time_s.astype(float))
     world_rays = np.einsum("nij,nj->ni", columns[:, :3, :3], rays)
     residual = ranges - world.raycast(columns[:, :3, 3], world_rays, 200.0)
-    sigma = CONFIG.lidar.range_noise_m
+    sigma = config.lidar.range_noise_m
     assert np.median(np.abs(residual)) < sigma and np.percentile(np.abs(residual), 99) < 4 * sigma
     # ... while one pose for the whole sweep puts the later points off by the distance driven meanwhile.
     start = starts[k]
@@ -326,7 +325,8 @@ def test_the_time_field_undoes_the_motion_during_a_sweep(
 def test_keyed_scans_come_every_metre_turn_or_idle_period(
     mission: Mission, messages: list[SensorMessage]
 ) -> None:
-    period = 1.0 / CONFIG.lidar.rate_hz
+    config = mission.config
+    period = 1.0 / config.lidar.rate_hz
     for name, truth in mission.robots.items():
         stamps = truth.scan_stamps
         assert [c.stamp for c in of(messages, PointCloud, name)] == list(stamps)
@@ -340,14 +340,14 @@ def test_keyed_scans_come_every_metre_turn_or_idle_period(
             turned = np.degrees(lie.rotation_angle(lie.inverse(last[None]) @ poses[k][None])[0])
             gap = stamps[k] - stamps[k - 1]
             assert (
-                moved >= CONFIG.scan_spacing_m or turned >= CONFIG.scan_turn_deg or gap >= CONFIG.scan_idle_s
+                moved >= config.scan_spacing_m or turned >= config.scan_turn_deg or gap >= config.scan_idle_s
             )
             if gap > 1.5 * period:  # and not earlier: the sweep before was not due yet
                 moved = np.linalg.norm(before[k - 1, :3, 3] - last[:3, 3])
                 turned = np.degrees(lie.rotation_angle(lie.inverse(last[None]) @ before[k - 1][None])[0])
-                assert moved < CONFIG.scan_spacing_m + 1e-6
-                assert turned < CONFIG.scan_turn_deg + 1e-6
-                assert gap - period < CONFIG.scan_idle_s + 1e-6
+                assert moved < config.scan_spacing_m + 1e-6
+                assert turned < config.scan_turn_deg + 1e-6
+                assert gap - period < config.scan_idle_s + 1e-6
 
 
 def test_full_rate_casts_every_sweep(world: World) -> None:
@@ -365,18 +365,19 @@ def test_full_rate_casts_every_sweep(world: World) -> None:
 def test_loop_seeds_true_and_false_are_what_they_claim(
     mission: Mission, messages: list[SensorMessage]
 ) -> None:
-    config = CONFIG.seeds
+    config = mission.config
+    seeds = config.seeds
     assert sum(s.true for s in mission.seeds) >= 5 and sum(not s.true for s in mission.seeds) >= 5
     for truth in mission.seeds:
         seed = truth.seed
         assert seed.other_robot in mission.robots
-        assert seed.other_stamp < seed.stamp - config.min_gap_s
+        assert seed.other_stamp < seed.stamp - seeds.min_gap_s
         here = truth_at(mission, seed.robot, [seed.stamp])[0, :3, 3]
         there = truth_at(mission, seed.other_robot, [seed.other_stamp])[0, :3, 3]
         distance = float(np.linalg.norm(here - there))
         assert distance == pytest.approx(truth.distance_m, abs=1e-6)
         if truth.true:
-            assert distance < config.revisit_radius_m
+            assert distance < seeds.revisit_radius_m
         else:
             assert distance > 20.0
     streamed = [
@@ -390,35 +391,40 @@ def test_loop_seeds_true_and_false_are_what_they_claim(
 
 
 def test_the_same_config_gives_the_same_stream_also_from_worker_processes(
-    messages: list[SensorMessage],
+    mission: Mission, messages: list[SensorMessage]
 ) -> None:
     world = procedural_tunnels(TunnelConfig(), SEED)  # built again: nothing is shared with the fixture
-    again = simulate_mission(CONFIG, world)
+    again = simulate_mission(mission.config, world)
     assert digest(again.messages(workers=2)) == digest(messages)
 
 
-def test_another_seed_gives_another_stream(world: World, messages: list[SensorMessage]) -> None:
-    other = simulate_mission(CONFIG.model_copy(update={"seed": SEED + 1}), world)
-    assert digest(other.messages(workers=0))[0] != digest(messages)[0]
+def test_another_seed_gives_another_stream(
+    mission: Mission, world: World, messages: list[SensorMessage]
+) -> None:
+    other = simulate_mission(mission.config.model_copy(update={"seed": SEED + 1}), world)
+    # Streams that differ in their first messages differ: only those first sweeps are cast.
+    first = 2000
+    assert digest(itertools.islice(other.messages(workers=0), first))[0] != digest(messages[:first])[0]
 
 
 def test_robots_start_in_turn_dwell_at_the_gate_and_stop_at_the_end(
     mission: Mission, messages: list[SensorMessage]
 ) -> None:
-    end = CONFIG.epoch_s + CONFIG.duration_s
+    config = mission.config
+    end = config.epoch_s + config.duration_s
     assert max(m.stamp for m in messages) <= end
     assert max(c.stamp + float(c.time_s.max()) for c in messages if isinstance(c, PointCloud)) <= end
     for index, truth in enumerate(mission.robots.values()):
         t = truth.trajectory
-        assert t.stamps[0] == pytest.approx(CONFIG.epoch_s + index * CONFIG.start_interval_s, abs=1e-6)
+        assert t.stamps[0] == pytest.approx(config.epoch_s + index * config.start_interval_s, abs=1e-6)
         assert end - 15.0 < t.stamps[-1] <= end
-        dwell = t.stamps < t.stamps[0] + CONFIG.dwell_s - 1e-6
-        assert dwell.sum() == pytest.approx(CONFIG.dwell_s * CONFIG.route.rate_hz, abs=1)
+        dwell = t.stamps < t.stamps[0] + config.dwell_s - 1e-6
+        assert dwell.sum() == pytest.approx(config.dwell_s * config.route.rate_hz, abs=1)
         np.testing.assert_array_equal(t.poses[dwell], np.broadcast_to(t.poses[0], t.poses[dwell].shape))
         # It then accelerates at the route's limit: after 3 s it has covered about a * t^2 / 2.
-        after = lie.interpolate(t.stamps, t.poses, np.array([t.stamps[0] + CONFIG.dwell_s + 3.0]))[0]
+        after = lie.interpolate(t.stamps, t.poses, np.array([t.stamps[0] + config.dwell_s + 3.0]))[0]
         moved = np.linalg.norm(after[:3, 3] - t.poses[0][:3, 3])
-        assert 0.5 < moved <= 0.5 * CONFIG.route.max_accel_m_s2 * 3.0**2 + 0.05
+        assert 0.5 < moved <= 0.5 * config.route.max_accel_m_s2 * 3.0**2 + 0.05
 
 
 def test_a_mission_too_short_to_move_is_a_config_error(world: World) -> None:
@@ -444,9 +450,10 @@ def test_distance_mode_gives_routes_of_about_that_length(world: World) -> None:
 
 
 def test_every_artifact_lies_near_a_route_and_is_seen(mission: Mission) -> None:
+    config = mission.config
     # The default places artifacts where the robots drive: each one is seen by some camera.
     route = np.vstack([truth.trajectory.poses[:, :2, 3] for truth in mission.robots.values()])
-    assert CONFIG.artifact_reach_m is not None
+    assert config.artifact_reach_m is not None
     for artifact in mission.artifacts:
-        assert np.min(np.linalg.norm(route - artifact.position[:2], axis=1)) <= CONFIG.artifact_reach_m
+        assert np.min(np.linalg.norm(route - artifact.position[:2], axis=1)) <= config.artifact_reach_m
     assert mission.sightings and min(mission.sightings.values()) > 0, mission.sightings

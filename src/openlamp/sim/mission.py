@@ -195,6 +195,10 @@ class Mission:
         streams.append(self._scans(count))
         return heapq.merge(*streams, key=lambda m: m.stamp)
 
+    def light_messages(self) -> list[SensorMessage]:
+        """Every message but the IMU readings and the lidar sweeps, in time order (none is cast)."""
+        return list(self._light)
+
     def _imu(self, index: int, truth: RobotTruth) -> Iterator[SensorMessage]:
         imu = simulate_imu(truth.trajectory, self.config.imu, _rng(self.config.seed, index, _IMU))
         for stamp, gyro, accel in zip(imu.stamps, imu.gyro, imu.accel, strict=True):

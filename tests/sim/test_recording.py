@@ -1,9 +1,11 @@
-"""Mission folders: every documented file, ground truth that reads back, re-creation from mission.yaml."""
+"""Mission folders (sim.recording writes them, io.ground_truth reads their truth back): every documented
+file, ground truth that reads back, re-creation from mission.yaml."""
 
 from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -18,20 +20,9 @@ from openlamp.core.messages import ArtifactDetection
 from openlamp.errors import ConfigError, DataError
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros import bag_topics
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
+from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.recording import mission_yaml, read_mission_config, write_ground_truth, write_mission
 from openlamp.sim.world_loader import load_world
-
-CONFIG = MissionConfig(robots=1, duration_s=60, seed=5, lidar=LidarConfig(azimuth_resolution_deg=2.0))
-# Long enough for beacons and loop seeds (the tiny mission has neither); only its ground truth is written.
-RICH = MissionConfig(
-    robots=2,
-    duration_s=150,
-    start_interval_s=20,
-    seed=3,
-    seeds=SeedConfig(recall=1.0, max_heading_deg=180.0, false_per_100m=5.0),
-)
 
 
 def documented_layout() -> dict[str, str]:
@@ -51,18 +42,26 @@ def make_mission(config: MissionConfig) -> Mission:
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return make_mission(CONFIG)
+def mission(one_robot_60s: Mission) -> Mission:
+    """A small mission: one robot for 60 s."""
+    return one_robot_60s
 
 
 @pytest.fixture(scope="module")
-def written(tmp_path_factory: pytest.TempPathFactory, mission: Mission) -> tuple[Path, dict[str, int]]:
-    folder = tmp_path_factory.mktemp("first") / "mission"
-    return folder, write_mission(mission, folder)
+def written(one_robot_60s_folder: tuple[Path, Mapping[str, int]]) -> tuple[Path, Mapping[str, int]]:
+    """That mission's folder and the counts per topic write_mission returned."""
+    return one_robot_60s_folder
+
+
+@pytest.fixture(scope="module")
+def rich(two_robots_240s_seeded: Mission) -> Mission:
+    """A mission with beacons, true and false loop seeds and odometry failures (the small one has
+    neither beacons nor seeds); only its ground truth is written."""
+    return two_robots_240s_seeded
 
 
 def test_write_mission_writes_every_documented_file(
-    written: tuple[Path, dict[str, int]], mission: Mission
+    written: tuple[Path, Mapping[str, int]], mission: Mission
 ) -> None:
     folder, counts = written
     layout = documented_layout()
@@ -89,7 +88,7 @@ def test_write_mission_writes_every_documented_file(
 
 
 def test_the_ground_truth_trajectories_read_back_at_20_hz_and_match_the_mission(
-    written: tuple[Path, dict[str, int]], mission: Mission
+    written: tuple[Path, Mapping[str, int]], mission: Mission
 ) -> None:
     folder, _ = written
     truth = read_ground_truth(folder)
@@ -105,10 +104,10 @@ def test_the_ground_truth_trajectories_read_back_at_20_hz_and_match_the_mission(
         np.testing.assert_allclose(back.poses, expected, atol=1e-9)
 
 
-def test_artifact_truth_reads_back_exactly(written: tuple[Path, dict[str, int]], mission: Mission) -> None:
+def test_artifact_truth_reads_back_exactly(written: tuple[Path, Mapping[str, int]], mission: Mission) -> None:
     folder, _ = written
     artifacts = read_ground_truth(folder).artifacts
-    assert len(artifacts) == len(mission.artifacts) == CONFIG.artifacts
+    assert len(artifacts) == len(mission.artifacts) == mission.config.artifacts
     for (ident, cls, position), artifact in zip(artifacts, mission.artifacts, strict=True):
         assert (ident, cls) == (artifact.id, artifact.cls)
         np.testing.assert_array_equal(position, artifact.position)
@@ -122,7 +121,7 @@ def test_artifact_sightings_count_true_detections_and_read_back(rich: Mission, t
     assert truth.sightings == mission.sightings
     assert set(mission.sightings) == {a.id for a in mission.artifacts}
     # The light messages only: casting every lidar sweep of the mission would take long.
-    detections = sum(isinstance(m, ArtifactDetection) for m in mission._light)
+    detections = sum(isinstance(m, ArtifactDetection) for m in mission.light_messages())
     assert 0 < sum(mission.sightings.values()) <= detections  # the rest are false detections
     reach = mission.config.detector.max_range_m
     for artifact in mission.artifacts:
@@ -154,7 +153,7 @@ def _pose(entry: dict[str, list[float]]) -> np.ndarray:
 
 
 def test_calibration_yaml_has_the_true_and_reported_start_poses(
-    written: tuple[Path, dict[str, int]], mission: Mission
+    written: tuple[Path, Mapping[str, int]], mission: Mission
 ) -> None:
     folder, _ = written
     calibration = yaml.safe_load((folder / "ground_truth" / "calibration.yaml").read_text())
@@ -165,22 +164,18 @@ def test_calibration_yaml_has_the_true_and_reported_start_poses(
         np.testing.assert_allclose(true, robot.calibration.T_world_start_true, atol=1e-9)
         np.testing.assert_allclose(true, robot.trajectory.poses[0], atol=1e-9)
         np.testing.assert_allclose(reported, robot.calibration.T_world_start_reported, atol=1e-9)
-        assert entry["sigma_rotation_deg"] == CONFIG.gate.rotation_error_deg
-        assert entry["sigma_translation_m"] == CONFIG.gate.translation_error_m
+        gate = mission.config.gate
+        assert entry["sigma_rotation_deg"] == gate.rotation_error_deg
+        assert entry["sigma_translation_m"] == gate.translation_error_m
         # The reported pose is off by about the configured error, not by nothing and not by much more.
         error = np.linalg.inv(true) @ reported
         angle = np.degrees(Rotation.from_matrix(error[:3, :3]).magnitude())
-        assert 0.0 < angle < 5 * CONFIG.gate.rotation_error_deg
-        assert 0.0 < np.linalg.norm(error[:3, 3]) < 5 * CONFIG.gate.translation_error_m
+        assert 0.0 < angle < 5 * gate.rotation_error_deg
+        assert 0.0 < np.linalg.norm(error[:3, 3]) < 5 * gate.translation_error_m
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(path.read_text())))
-
-
-@pytest.fixture(scope="module")
-def rich() -> Mission:
-    return make_mission(RICH)
 
 
 def test_the_other_truth_files_hold_the_mission(rich: Mission, tmp_path: Path) -> None:
@@ -217,12 +212,14 @@ def test_the_other_truth_files_hold_the_mission(rich: Mission, tmp_path: Path) -
     np.testing.assert_allclose(mesh.vertices, mission.world.mesh.vertices, atol=1e-5)
 
 
-def test_mission_yaml_re_creates_the_same_bag(tmp_path: Path, written: tuple[Path, dict[str, int]]) -> None:
+def test_mission_yaml_re_creates_the_same_bag(
+    tmp_path: Path, written: tuple[Path, Mapping[str, int]], mission: Mission
+) -> None:
     folder, counts = written
     text = (folder / "mission.yaml").read_text()
-    assert text == mission_yaml(CONFIG)
+    assert text == mission_yaml(mission.config)
     config = read_mission_config(folder / "mission.yaml")
-    assert config == CONFIG == read_mission_config(folder)  # a folder holding mission.yaml works too
+    assert config == mission.config == read_mission_config(folder)  # a folder holding mission.yaml works too
     again = tmp_path / "again" / "mission"
     assert write_mission(make_mission(config), again) == counts
     for name in ("bag/bag.mcap", "bag/metadata.yaml", "mission.yaml"):
@@ -232,7 +229,7 @@ def test_mission_yaml_re_creates_the_same_bag(tmp_path: Path, written: tuple[Pat
 
 
 def test_a_mission_is_not_written_over_another(
-    written: tuple[Path, dict[str, int]], mission: Mission
+    written: tuple[Path, Mapping[str, int]], mission: Mission
 ) -> None:
     folder, _ = written
     before = (folder / "bag" / "bag.mcap").read_bytes()
