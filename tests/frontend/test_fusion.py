@@ -22,24 +22,18 @@ from openlamp.frontend.fusion import (
     FusedIncrement,
     FusionConfig,
     OdometryFusion,
-    _bracket,
-    _median,
-    _median_rows,
+    bracket,
     check_ready,
+    median,
+    median_rows,
 )
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, RobotTruth, simulate_mission
-from openlamp.sim.world import TunnelConfig, World, near_featureless, procedural_tunnels
+from openlamp.sim.mission import Mission, RobotTruth
+from openlamp.sim.world import World, near_featureless
 
 pytestmark = pytest.mark.slow
 
 SEED = 3
 ROBOT = "alpha"
-# One robot for six minutes: out through the featureless entrance corridor (lidar slips), round part
-# of the network (visual tracking losses, wheel slips, turns) and back through the corridor.
-CONFIG = MissionConfig(
-    robots=1, duration_s=360, seed=SEED, lidar=LidarConfig(azimuth_resolution_deg=5.0), artifacts=0
-)
 MOVING_M = 0.02
 """A tick whose true motion is shorter than this is left out of the per-metre statistics."""
 
@@ -119,13 +113,15 @@ def compose(increments: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def world() -> World:
-    return procedural_tunnels(TunnelConfig(), SEED)
+def mission(one_robot_360s: Mission) -> Mission:
+    """One robot for six minutes: out through the featureless entrance corridor (lidar slips), round
+    part of the network (visual tracking losses, wheel slips, turns) and back through the corridor."""
+    return one_robot_360s
 
 
 @pytest.fixture(scope="module")
-def mission(world: World) -> Mission:
-    return simulate_mission(CONFIG, world)
+def world(mission: Mission) -> World:
+    return mission.world
 
 
 @pytest.fixture(scope="module")
@@ -364,11 +360,14 @@ def test_a_visual_recovery_does_not_get_the_healthy_wheel_flagged(
 # ------------------------------------------------------------------------------------ standing still
 
 
-def test_the_dwell_at_the_gate_is_standing_still(fused: Run, ticks: Ticks, truth: RobotTruth) -> None:
+def test_the_dwell_at_the_gate_is_standing_still(
+    fused: Run, ticks: Ticks, truth: RobotTruth, mission: Mission
+) -> None:
     config = fused.fusion.config
-    leave = truth.trajectory.stamps[0] + CONFIG.dwell_s
+    dwell_s = mission.config.dwell_s
+    leave = truth.trajectory.stamps[0] + dwell_s
     dwell = [t for t in fused.ticks if t.end <= leave + 1e-6]
-    assert len(dwell) >= round(CONFIG.dwell_s / config.tick_s) - 1
+    assert len(dwell) >= round(dwell_s / config.tick_s) - 1
     for t in dwell:
         assert t.stationary and t.used == ()
         np.testing.assert_array_equal(t.T, np.eye(4))
@@ -719,9 +718,9 @@ def test_the_medians_are_numpys_bit_for_bit() -> None:
     for n in (1, 2, 3, 4, 5):
         for _ in range(200):
             values = rng.normal(size=n).tolist()
-            assert _median(values) == float(np.median(values))
+            assert median(values) == float(np.median(values))
             rows = rng.normal(size=(n, 3))
-            np.testing.assert_array_equal(_median_rows(rows), np.median(rows, axis=0))
+            np.testing.assert_array_equal(median_rows(rows), np.median(rows, axis=0))
 
 
 def test_bracketing_a_time_locates_it_as_lie_interpolate_does() -> None:
@@ -734,7 +733,7 @@ def test_bracketing_a_time_locates_it_as_lie_interpolate_does() -> None:
         t = float(rng.uniform(stamps[lo] - 0.01, stamps[hi - 1] + 0.01))
         if rng.random() < 0.2:
             t = stamps[int(rng.integers(lo, hi))]  # exactly at a stamp
-        k, f = _bracket(stamps, lo, hi, t)
+        k, f = bracket(stamps, lo, hi, t)
         expected = lie.interpolate(np.array(stamps[lo:hi]), poses[lo:hi], np.array([t]))
         np.testing.assert_array_equal(
             lie.interpolate_between(poses[k : k + 1], poses[k + 1 : k + 2], np.array([f])), expected
@@ -744,7 +743,8 @@ def test_bracketing_a_time_locates_it_as_lie_interpolate_does() -> None:
 def _plain_increment(
     fusion: OdometryFusion, source: str, start: float, end: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One source's motion over a tick as the fusion computed it before it batched the sources."""
+    """One source's motion over a tick, the plain way: lie.interpolate over the window of its history
+    and the sum of its increment covariances weighted by their overlap with the tick."""
     h = fusion._history[source]
     lo = max(0, int(np.searchsorted(h.stamps, start)) - 1)
     hi = min(len(h.stamps), int(np.searchsorted(h.stamps, end)) + 1)
@@ -780,7 +780,7 @@ def test_the_imu_is_kept_and_integrated_as_with_a_plain_queue(stream: list[Messa
 
     fusion = OdometryFusion()
     config = fusion.config
-    kept: deque[Imu] = deque()  # what the fusion keeps, trimmed as it was before
+    kept: deque[Imu] = deque()  # a plain queue, trimmed to what the fusion must keep
     checked = 0
     for m in stream[:40000]:
         if isinstance(m, Odometry):

@@ -293,7 +293,7 @@ class OdometryFusion:
             # The poses just before and after the tick, as lie.interpolate would window them.
             lo = max(0, bisect.bisect_left(h.stamps, start) - 1)
             hi = min(len(h.stamps), bisect.bisect_left(h.stamps, end) + 1)
-            ends += [_bracket(h.stamps, lo, hi, start), _bracket(h.stamps, lo, hi, end)]
+            ends += [bracket(h.stamps, lo, hi, start), bracket(h.stamps, lo, hi, end)]
             # Sum the reported increment covariances, each weighted by its overlap with the tick.
             cov: FloatArray | None = None
             for k in range(lo + 1, hi):
@@ -353,7 +353,7 @@ class OdometryFusion:
         gyro, still = self._gyro(start, end)
         # An IMU cannot tell rest from constant velocity: the odometry must agree that nothing moved.
         moving = [math.sqrt(T[:3, 3] @ T[:3, 3]) for T, _ in increments.values()]
-        still = still and bool(moving) and _median(moving) < cfg.stationary_motion_m
+        still = still and bool(moving) and median(moving) < cfg.stationary_motion_m
         if still:
             self._window.append({s: np.zeros(3) for s in increments})
             return FusedIncrement(start, end, np.eye(4), self._stationary_cov.copy(), (), failures, True)
@@ -424,7 +424,7 @@ class OdometryFusion:
         translations = np.array([increments[s][0][:3, 3] for s in candidates])
         variances = np.array([increments[s][1].diagonal()[3:] for s in candidates])
         sigma = _row_norms(np.sqrt(np.maximum(variances, 0.0)))
-        tick = _median_rows(translations)
+        tick = median_rows(translations)
         gaps = _row_norms(translations - tick).tolist()
         tick_allowed = cfg.floor_m + cfg.floor_fraction * math.sqrt(tick @ tick) + cfg.gate_sigma * sigma
         rows = [
@@ -432,7 +432,7 @@ class OdometryFusion:
         ]
         # A running sum adds the window's entries one by one, in order, as a loop would.
         sums = np.cumsum(np.array(rows), axis=0)[-1] if rows else np.zeros((len(candidates), 3))
-        reference = _median_rows(sums)
+        reference = median_rows(sums)
         window_gaps = _row_norms(sums - reference).tolist()
         span = len(self._window)
         root = math.sqrt(span)
@@ -484,7 +484,7 @@ class OdometryFusion:
         return FusedIncrement(start, end, T, 0.5 * (covariance + covariance.T), tuple(names), failures)
 
 
-def _bracket(stamps: list[float], lo: int, hi: int, t: float) -> tuple[int, float]:
+def bracket(stamps: list[float], lo: int, hi: int, t: float) -> tuple[int, float]:
     """The segment of ``stamps[lo:hi]`` holding ``t`` and the fraction of it at ``t``, located exactly
     as ``lie.interpolate`` locates its query times (clamped to the window)."""
     q = min(max(t, stamps[lo]), stamps[hi - 1])
@@ -512,14 +512,14 @@ def _row_norms(rows: FloatArray) -> FloatArray:
     return np.asarray(np.sqrt((rows * rows).sum(1)), dtype=float)
 
 
-def _median(values: list[float]) -> float:
+def median(values: list[float]) -> float:
     """np.median of a few floats, without its array machinery (the same value, bit for bit)."""
     ordered = sorted(values)
     mid = len(ordered) // 2
     return ordered[mid] if len(ordered) % 2 else (ordered[mid - 1] + ordered[mid]) / 2
 
 
-def _median_rows(rows: FloatArray) -> FloatArray:
+def median_rows(rows: FloatArray) -> FloatArray:
     """np.median(rows, axis=0) for a few rows, without its array machinery (the same values)."""
     ordered = np.sort(rows, axis=0)
     mid = len(ordered) // 2
