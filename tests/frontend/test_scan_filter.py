@@ -16,12 +16,12 @@ from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.frontend.scan_filter import (
     ScanFilterConfig,
-    _surely_supported,
-    _unique_times,
-    _voxel_count,
     deskew,
     filter_scan,
     remove_isolated,
+    surely_supported,
+    unique_times,
+    voxel_count,
     voxel_downsample,
 )
 from openlamp.io.pointcloud import read_ply, xyz
@@ -319,7 +319,7 @@ def test_the_grid_only_ever_vouches_for_truly_supported_points() -> None:
     # reverse: every point it keeps on its own has the neighbours.
     cloud = _clustered_cloud(7, 2000)
     for radius_m in (0.2, 0.7, 1.0, 3.0):
-        sure = _surely_supported(cloud, 9, radius_m)
+        sure = surely_supported(cloud, 9, radius_m)
         distance = np.linalg.norm(cloud[sure][:, None, :] - cloud[None, :, :], axis=2)
         assert sure.any() and np.all((distance < radius_m).sum(axis=1) >= 9)
 
@@ -350,9 +350,7 @@ def test_voxel_downsampling_matches_the_unique_rows_reference(voxel_m: float, dt
     # rows path); the others fit 32 bits. float32 points are divided in float32, as in the reference.
     cloud = _clustered_cloud(9, 3000).astype(dtype)
     np.testing.assert_array_equal(voxel_downsample(cloud, voxel_m), _voxel_reference(cloud, voxel_m))
-    assert _voxel_count(cloud, np.ascontiguousarray(cloud.T), voxel_m) == len(
-        _voxel_reference(cloud, voxel_m)
-    )
+    assert voxel_count(cloud, np.ascontiguousarray(cloud.T), voxel_m) == len(_voxel_reference(cloud, voxel_m))
 
 
 def test_voxel_indices_beyond_float32_integers_are_still_exact() -> None:
@@ -368,7 +366,7 @@ def test_sweep_times_are_made_unique_as_np_unique_does() -> None:
     rng = np.random.default_rng(10)
     rings = np.tile(np.sort(rng.uniform(0.0, 0.1, 300)).astype(np.float32), 16).astype(np.float64)
     for times in (rings, rng.permutation(rings), np.array([0.05]), np.zeros(7)):
-        unique, inverse = _unique_times(times)
+        unique, inverse = unique_times(times)
         expected_unique, expected_inverse = np.unique(times, return_inverse=True)
         np.testing.assert_array_equal(unique, expected_unique)
         np.testing.assert_array_equal(inverse, expected_inverse)
@@ -399,8 +397,8 @@ def test_deskewing_moves_each_point_with_the_pose_of_its_firing_time() -> None:
 
 
 def _filter_reference(points: np.ndarray, config: ScanFilterConfig) -> np.ndarray:
-    """The filter written plainly: crop, fine grid, k-th neighbour test on every point, voxel search
-    that downsamples at every step (as filter_scan did before it was made faster)."""
+    """The filter written plainly: crop, fine grid, k-th neighbour test on every point, and a voxel
+    search that downsamples at every step instead of only counting voxels."""
     pts = _cropped(np.asarray(points, dtype=np.float64), config)
     if len(pts) > 4 * config.target_points:
         pts = _voxel_reference(pts, 0.5 * config.voxel_m)

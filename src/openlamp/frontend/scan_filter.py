@@ -93,7 +93,7 @@ def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> Flo
 
     The same points as the k-nearest-neighbour test (the ``neighbours + 1``-th nearest, the point
     itself being the first, closer than ``radius_m``) on every point, which it runs only where a count
-    in a grid cannot already tell (see ``_surely_supported``).
+    in a grid cannot already tell (see ``surely_supported``).
     """
     from scipy.spatial import cKDTree
 
@@ -102,7 +102,7 @@ def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> Flo
     if len(points) <= neighbours:
         return points[:0]
     pts = np.asarray(points, dtype=np.float64)
-    keep = _surely_supported(pts, neighbours + 1, radius_m)
+    keep = surely_supported(pts, neighbours + 1, radius_m)
     rest = np.flatnonzero(~keep)
     if len(rest):
         # The k-th nearest neighbour (the point itself is the first hit) tells the same as counting the
@@ -114,7 +114,7 @@ def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> Flo
     return np.asarray(points.take(np.flatnonzero(keep), axis=0), dtype=np.float64)
 
 
-def _surely_supported(points: FloatArray, count: int, radius_m: float) -> np.ndarray:
+def surely_supported(points: FloatArray, count: int, radius_m: float) -> np.ndarray:
     """Flag points that surely have ``count`` points (themselves included) closer than ``radius_m``.
 
     Points are sorted into cubes of ``_SUPPORT_CUBE * radius_m``: every point of a cube and of its six
@@ -216,7 +216,7 @@ def voxel_downsample(points: FloatArray, voxel_m: float) -> FloatArray:
     return np.asarray(sums / counts[:, None], dtype=np.float64)
 
 
-def _voxel_count(points: FloatArray, points_t: FloatArray, voxel_m: float) -> int:
+def voxel_count(points: FloatArray, points_t: FloatArray, voxel_m: float) -> int:
     """How many voxels of side ``voxel_m`` the points occupy: len(voxel_downsample(...)), cheaper."""
     keys = _cell_keys(points_t, voxel_m)
     if keys is None:
@@ -240,7 +240,7 @@ def _adaptive_voxel(points: FloatArray, start_m: float, target: int) -> FloatArr
     best: tuple[float, int] | None = None  # (voxel size, count)
     voxel = max(start_m, _MIN_VOXEL_M)
     for _ in range(_MAX_VOXEL_STEPS):
-        count = _voxel_count(points, points_t, voxel)
+        count = voxel_count(points, points_t, voxel)
         if best is None or _closer(count, best[1], target):
             best = (voxel, count)
         if low <= count <= high:
@@ -269,7 +269,7 @@ def _closer(count: int, best: int, target: int) -> bool:
     )
 
 
-def _unique_times(times: FloatArray) -> tuple[FloatArray, np.ndarray]:
+def unique_times(times: FloatArray) -> tuple[FloatArray, np.ndarray]:
     """np.unique(times, return_inverse=True), the same arrays, faster on a sweep's firing times.
 
     A sweep lists its points ring by ring (or column by column), so its times are a few ascending
@@ -305,7 +305,7 @@ def deskew(cloud: PointCloud, T_start_at: Callable[[FloatArray], FloatArray]) ->
         return np.empty((0, 3))
     # A sweep has one firing time per azimuth column (about 1800), so the poses (an interpolation in
     # the caller, typically) are asked for once per column rather than once per point.
-    unique, inverse = _unique_times(offsets)
+    unique, inverse = unique_times(offsets)
     poses = np.asarray(T_start_at(float(cloud.stamp) + unique), dtype=np.float64)
     if poses.shape != (len(unique), 4, 4):
         raise DataError(
