@@ -16,22 +16,13 @@ import pytest
 
 from openlamp.errors import ReplayError
 from openlamp.io.ros import BagReport, read_bag
-from openlamp.runtime.replay import MissionReplay, _receive, replay_bag, replay_mission
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import MissionConfig, simulate_mission
-from openlamp.sim.recording import write_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
-
-CONFIG = MissionConfig(robots=3, duration_s=90, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+from openlamp.runtime.replay import MissionReplay, receive_from_process, replay_bag, replay_mission
 
 
 @pytest.fixture(scope="module")
-def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def bag(three_robots_90s_bag: Path) -> Path:
     """A 90 s 3-robot mission written as a bag."""
-    mission = simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
-    folder = tmp_path_factory.mktemp("mission")
-    write_mission(mission, folder)
-    return folder / "bag"
+    return three_robots_90s_bag
 
 
 @pytest.fixture(scope="module")
@@ -97,10 +88,10 @@ def test_a_robot_process_that_dies_or_fails_stops_the_replay_with_a_reason() -> 
     dead.start()
     dead.join()
     with pytest.raises(ReplayError, match="died \\(exit code 3\\)"):
-        _receive(queue, dead)
+        receive_from_process(queue, dead)
     queue.put(("failed", "DataError: the bag is gone", None, None))
     with pytest.raises(ReplayError, match="failed: DataError: the bag is gone"):
-        _receive(queue, dead)
+        receive_from_process(queue, dead)
 
 
 def test_a_bag_without_robot_topics_is_refused(tmp_path: Path) -> None:

@@ -367,7 +367,7 @@ def _pump(queues: list[Any], children: list[Any], feed: _BaseFeed) -> None:
         for index, queue in enumerate(queues):
             if ended[index]:
                 continue
-            kind, when, blob = _receive(queue, children[index])
+            kind, when, blob = receive_from_process(queue, children[index])
             outputs: list[tuple[str, StepOutput]] = pickle.loads(blob)
             for name, out in outputs:
                 feed.deliver(name, out)
@@ -386,7 +386,7 @@ def _collect(
     nodes: dict[str, RobotLamp] = {}
     robots_s = 0.0
     for index, queue in enumerate(queues):
-        _, part, part_report, part_bag = _receive(queue, children[index])
+        _, part, part_report, part_bag = receive_from_process(queue, children[index])
         nodes.update(part)
         _add_report(report, part_report)
         robots_s = max(robots_s, part_report.wall_s)
@@ -395,7 +395,7 @@ def _collect(
     return nodes, robots_s
 
 
-def _receive(queue: Any, child: Any) -> tuple[Any, ...]:
+def receive_from_process(queue: Any, child: Any) -> tuple[Any, ...]:
     """The next item a robot process sent; a ReplayError if it failed or died instead."""
     while True:
         try:
