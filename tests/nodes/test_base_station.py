@@ -22,11 +22,7 @@ from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, BaseExperiments
 from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.runtime.replay import replay_robots
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
-
-CONFIG = MissionConfig(robots=2, duration_s=120, seed=3, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+from openlamp.sim.mission import Mission
 
 
 @dataclass
@@ -38,8 +34,9 @@ class Recorded:
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+def mission(two_robots_120s: Mission) -> Mission:
+    """Two robots for 120 s in the procedural tunnels (seed 3)."""
+    return two_robots_120s
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +125,7 @@ def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     _feed(settling, recorded.outputs)
     refused = [r for r in base.closures if not r.accepted and "degenerate" in r.reason]
     assert refused, "the mission has no corridor refusal: the option is not exercised"
-    # Each refusal now advances the reclosing matrix, so fewer candidates reach the verifier ...
+    # With the option each refusal advances the reclosing matrix, so fewer candidates reach the verifier ...
     assert settling.counters.verified < base.counters.verified
     reclosing = settling.search.reclosing
     first = next(r for r in settling.closures if not r.accepted and "degenerate" in r.reason)
@@ -315,7 +312,7 @@ def test_worker_processes_verify_the_same_kind_of_closures(
         executor.finish(next_step)
         assert executor.failed == 0 and executor.submitted == station.counters.verified
 
-    # The base's own closures, intra and inter: since the degeneracy test
+    # The base's own closures, intra and inter: with degenerate registrations refused
     # (GicpConfig.closure_degeneracy_share) this corridor mission leaves one inter-robot closure,
     # and which candidate the reclosing matrix lets through depends on when the workers' verdicts
     # arrive.
@@ -384,13 +381,10 @@ def test_a_gate_prior_the_other_robot_contradicts_is_rejected_and_reported(
     assert fused.rmse < 0.5  # placed by the closures with alpha and the total station, not the gate
 
 
-THREE = MissionConfig(robots=3, duration_s=90, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.4))
-
-
 @pytest.fixture(scope="module")
-def three() -> tuple[Mission, Recorded]:
+def three(three_robots_90s: Mission) -> tuple[Mission, Recorded]:
     """A 90 s mission of three robots and every output they sent."""
-    mission = simulate_mission(THREE, procedural_tunnels(TunnelConfig(), THREE.seed))
+    mission = three_robots_90s
     outputs: list[tuple[float, str, StepOutput]] = []
 
     def listen(name: str, out: StepOutput) -> None:
