@@ -263,15 +263,13 @@ def test_a_manual_closure_is_registered_and_bad_ones_are_counted(
     _feed(station, recorded.outputs)
     a_keys, b_keys = (station.pose_keys(name) for name in station.robots())
     # Two nodes of the two robots at about the same true place, far into the mission.
-    best = None
-    for a in a_keys[len(a_keys) // 3 :]:
-        ta = _truth_pose(mission, station, a)[:3, 3]
-        for b in b_keys:
-            d = float(np.linalg.norm(_truth_pose(mission, station, b)[:3, 3] - ta))
-            if best is None or d < best[0]:
-                best = (d, a, b)
-    assert best is not None and best[0] < 2.0
-    _, a, b = best
+    late = a_keys[len(a_keys) // 3 :]
+    here = np.array([_truth_pose(mission, station, key)[:3, 3] for key in late])
+    there = np.array([_truth_pose(mission, station, key)[:3, 3] for key in b_keys])
+    gaps = np.linalg.norm(here[:, None, :] - there[None, :, :], axis=2)
+    i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+    assert gaps[i, j] < 2.0
+    a, b = late[i], b_keys[j]
     station.handle(ManualLoopClosure(0.0, a, b))
     station.handle(ManualLoopClosure(0.0, a, 12345))
     station.handle(ManualLoopClosure(0.0, a, a))
