@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import random
 from dataclasses import dataclass, replace
 
@@ -66,10 +67,17 @@ def _feed(base: BaseStationLamp, outputs: list[tuple[float, str, StepOutput]], s
 
 
 @pytest.fixture(scope="module")
-def base(recorded: Recorded) -> BaseStationLamp:
+def fed(recorded: Recorded) -> BaseStationLamp:
+    """A base station (default settings) fed every output; never read or changed: tests use copies."""
     station = BaseStationLamp()
     _feed(station, recorded.outputs)
     return station
+
+
+@pytest.fixture(scope="module")
+def base(fed: BaseStationLamp) -> BaseStationLamp:
+    """A copy of ``fed`` that the read-only tests share."""
+    return copy.deepcopy(fed)
 
 
 def _truth_pose(mission: Mission, base: BaseStationLamp, key: int) -> np.ndarray:
@@ -151,7 +159,9 @@ def test_the_fused_trajectories_are_no_worse_than_odometry(
         assert fused < 1.5, (name, fused)
 
 
-def test_the_map_follows_the_solves_when_read_and_costs_less_read_once(recorded: Recorded) -> None:
+def test_the_map_follows_the_solves_when_read_and_costs_less_read_once(
+    recorded: Recorded, fed: BaseStationLamp
+) -> None:
     eager = BaseStationLamp()
     rendered = 0
 
@@ -173,8 +183,7 @@ def test_the_map_follows_the_solves_when_read_and_costs_less_read_once(recorded:
     eager.step = step_and_publish  # type: ignore[method-assign]
     _feed(eager, recorded.outputs)
     publish()  # after the last solve, in ``finish``
-    lazy = BaseStationLamp()
-    _feed(lazy, recorded.outputs)
+    lazy = copy.deepcopy(fed)  # fed alike, and its map never read
     assert lazy.last_map_update is None  # nobody read the map: no solve re-rendered anything
     xyz, _, _ = lazy.map.points()
     assert lazy.last_map_update is not None
@@ -226,9 +235,8 @@ def test_repeated_shuffled_and_late_updates_give_the_same_graph(
     assert other.handler.gaps() == []
 
 
-def test_operator_rejects_restores_and_ignores(recorded: Recorded) -> None:
-    station = BaseStationLamp()
-    _feed(station, recorded.outputs)
+def test_operator_rejects_restores_and_ignores(fed: BaseStationLamp) -> None:
+    station = copy.deepcopy(fed)
     inter = [r for r in station.closures if r.accepted and r.kind == "inter" and r.edge_id is not None]
     assert inter
     target = inter[0]
