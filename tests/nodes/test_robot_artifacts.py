@@ -1,14 +1,15 @@
-"""Artifacts a robot reports on a 300 s mission with revisits, before and after revisable association.
+"""Artifacts a robot reports on a 300 s mission with revisits, with and without revisable association.
 
-Before: every landmark node was an artifact (the gate at detection time decided once and for
-all). After: landmarks are associated again after every solve (``mapping.artifact_table``): split
-landmarks of one object merge, a misclassified sighting joins the artifact it was taken for, and
-an artifact is reported once seen twice. Measured on this mission (seed 2, one robot, 7 true
-artifacts in view): before 20 reported, 35 % within 5 m of a true artifact of their class; after
-7 reported, all within 5 m.
+Decided at detection time (``revise_artifacts=False``, one sighting enough), every landmark node is an
+artifact: the robot over-splits and confuses them. Revised (the default), landmarks are associated
+again after every solve (``mapping.artifact_table``): split landmarks of one object merge, a
+misclassified sighting joins the artifact it was taken for, and an artifact is reported once seen
+twice; so each artifact the robot saw is reported about once, near the true one.
 """
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import pytest
@@ -21,18 +22,16 @@ from openlamp.eval.metrics import ate
 from openlamp.nodes.config import RobotConfig, RobotExperiments
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
+from openlamp.sim.mission import Mission
 
-CONFIG = MissionConfig(robots=1, duration_s=300, seed=2, lidar=LidarConfig(azimuth_resolution_deg=0.4))
-BEFORE = RobotConfig(experiments=RobotExperiments(revise_artifacts=False), artifact_min_observations=1)
-"""How the robot reported before: each landmark node as it was made, however often it was seen."""
+AT_DETECTION = RobotConfig(experiments=RobotExperiments(revise_artifacts=False), artifact_min_observations=1)
+"""Association decided at detection time: each landmark node an artifact, however often it was seen."""
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+def mission(one_robot_300s: Mission) -> Mission:
+    """One robot for 300 s in the procedural tunnels (seed 2), passing artifacts more than once."""
+    return one_robot_300s
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +47,9 @@ def sent() -> PoseGraph:
 
 @pytest.fixture(scope="module")
 def runs(messages: list[SensorMessage], sent: PoseGraph) -> dict[str, RobotLamp]:
-    before = replay_robots(messages, config=BEFORE)[0]["alpha"]
-    after = replay_robots(messages, listener=lambda _, out: sent.merge(out.graph))[0]["alpha"]
-    return {"before": before, "after": after}
+    at_detection = replay_robots(messages, config=AT_DETECTION)[0]["alpha"]
+    revised = replay_robots(messages, listener=lambda _, out: sent.merge(out.graph))[0]["alpha"]
+    return {"at_detection": at_detection, "revised": revised}
 
 
 @pytest.fixture(scope="module")
@@ -89,11 +88,11 @@ def _scores(robot: RobotLamp, mission: Mission) -> tuple[int, float, set[int]]:
 def test_revisable_association_reports_each_seen_artifact_once(
     runs, mission: Mission, seen: set[int]
 ) -> None:
-    before, share_before, found_before = _scores(runs["before"], mission)
-    after, share_after, found_after = _scores(runs["after"], mission)
+    before, share_before, found_before = _scores(runs["at_detection"], mission)
+    after, share_after, found_after = _scores(runs["revised"], mission)
     print(
-        f"seen {len(seen)}: before {before} ({share_before:.0%} within 5 m), "
-        f"after {after} ({share_after:.0%})"
+        f"seen {len(seen)}: decided at detection {before} ({share_before:.0%} within 5 m), "
+        f"revised {after} ({share_after:.0%})"
     )
     assert len(seen) >= 5
     assert before >= 2 * len(seen) and share_before < 0.6  # over-split and confused
@@ -103,7 +102,7 @@ def test_revisable_association_reports_each_seen_artifact_once(
 
 
 def test_the_artifacts_are_where_the_true_ones_are(runs, mission: Mission) -> None:
-    table = runs["after"].artifact_table()
+    table = runs["revised"].artifact_table()
     assert all(a.observations >= 2 and a.robots == frozenset({"alpha"}) for a in table)
     errors = []
     for artifact in table:
@@ -124,18 +123,17 @@ def test_association_does_not_spoil_the_trajectory(runs, mission: Mission) -> No
         name: ate(Trajectory(*robot.node_trajectory()), truth, align="none", max_diff_s=0.06).rmse
         for name, robot in runs.items()
     }
-    assert errors["after"] <= errors["before"] * 1.1 + 0.05
+    assert errors["revised"] <= errors["at_detection"] * 1.1 + 0.05
 
 
 def test_the_robot_sends_its_raw_graph(runs, sent: PoseGraph) -> None:
-    robot = runs["after"]
+    robot = runs["revised"]
     assert sent.keys() == robot.graph.keys() and set(robot.aliases) <= set(sent.keys())
     assert [e.identity for e in sent.edges] == [e.identity for e in robot.graph.edges]
 
 
 def test_the_raw_graph_keeps_every_landmark_and_the_solve_uses_the_aliases(runs) -> None:
-    # Last in this file: it solves once more.
-    robot = runs["after"]
+    robot = copy.deepcopy(runs["revised"])  # it solves once more: the shared robot stays as it was
     landmarks = [k for k in robot.graph.keys() if k in robot.landmark_estimates()]
     assert len(robot.aliases) > 0 and set(robot.aliases) <= set(landmarks)
     assert len(landmarks) > len(robot.artifacts())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -29,24 +30,19 @@ from openlamp.loop_closure.search import SearchConfig
 from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
-from openlamp.sim.recording import write_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
-
-CONFIG = MissionConfig(robots=1, duration_s=150, seed=2, lidar=LidarConfig(azimuth_resolution_deg=0.4))
+from openlamp.sim.mission import Mission
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+def mission(one_robot_150s: Mission) -> Mission:
+    """One robot for 150 s in the procedural tunnels (seed 2)."""
+    return one_robot_150s
 
 
 @pytest.fixture(scope="module")
-def bag(mission: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    folder = tmp_path_factory.mktemp("mission")
-    write_mission(mission, folder)
-    return folder / "bag"
+def bag(one_robot_150s_bag: Path) -> Path:
+    """That mission's bag."""
+    return one_robot_150s_bag
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +124,11 @@ def test_artifacts_are_landmarks_near_the_true_ones(replayed: RobotLamp, mission
 
 
 def test_bad_messages_are_counted_and_change_nothing(mission: Mission) -> None:
-    clean: list[SensorMessage] = [m for m in mission.messages(workers=0) if m.stamp < mission.start_s + 30]
+    # The first 30 s (the stream is in time order: the later sweeps are never cast).
+    end = mission.start_s + 30
+    clean: list[SensorMessage] = list(
+        itertools.takewhile(lambda m: m.stamp < end, mission.messages(workers=0))
+    )
 
     def run(messages: list[SensorMessage]) -> RobotLamp:
         robot = RobotLamp(Robot("alpha", "a", "A"))

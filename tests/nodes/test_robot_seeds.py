@@ -11,24 +11,14 @@ from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import Robot
 from openlamp.core.messages import LoopSeed, SensorMessage
 from openlamp.nodes.robot import LoopClosureRecord, RobotLamp
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, SeedConfig, simulate_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
-
-# The place recogniser of the simulator, made eager: every revisit it can see, and many false
-# proposals (half of them between look-alike junctions).
-CONFIG = MissionConfig(
-    robots=1,
-    duration_s=200,
-    seed=2,
-    lidar=LidarConfig(azimuth_resolution_deg=0.4),
-    seeds=SeedConfig(recall=1.0, false_per_100m=4.0, min_gap_s=30.0, spacing_m=5.0),
-)
+from openlamp.sim.mission import Mission
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return simulate_mission(CONFIG, procedural_tunnels(TunnelConfig(), CONFIG.seed))
+def mission(one_robot_200s_seeded: Mission) -> Mission:
+    """One robot for 200 s with the simulator's place recogniser made eager: every revisit it can
+    see, and many false proposals (half of them between look-alike junctions)."""
+    return one_robot_200s_seeded
 
 
 def _revisits(mission: Mission, count: int) -> list[LoopSeed]:
