@@ -9,10 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from openlamp.cli.main import app
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.mission import Mission
 from openlamp.sim.recording import write_mission
-from openlamp.sim.world import procedural_tunnels
 
 
 @dataclass(frozen=True)
@@ -25,11 +23,10 @@ class FullRun:
 
 
 @pytest.fixture(scope="session")
-def mission_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two robots, 80 s, procedural tunnels (no shared data needed)."""
-    config = MissionConfig(robots=2, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
+def mission_folder(two_robots_80s: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two robots, 80 s, procedural tunnels (no shared data needed), as a mission folder."""
     folder = tmp_path_factory.mktemp("mission")
-    write_mission(simulate_mission(config, procedural_tunnels(config.tunnels, config.seed)), folder)
+    write_mission(two_robots_80s, folder)
     return folder
 
 

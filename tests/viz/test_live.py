@@ -31,10 +31,8 @@ from openlamp.io.pointcloud import read_ply, write_ply
 from openlamp.io.trajectory import read_tum, write_tum
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.runtime.replay import replay_mission
-from openlamp.sim.lidar import LidarConfig
-from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
+from openlamp.sim.mission import Mission
 from openlamp.sim.recording import write_mission
-from openlamp.sim.world import procedural_tunnels
 from openlamp.viz import live
 from openlamp.viz.live import LiveView, default_sink, require_rerun, robot_colour, view_run
 
@@ -44,11 +42,6 @@ needs_rerun = pytest.mark.skipif(
     not HAS_RERUN,
     reason="rerun-sdk is not installed: the live view is the optional extra (pip install 'openlamp[viz]')",
 )
-# The mission's second robot starts 10 s after the first, so 40 s is enough for both to move.
-CONFIG = MissionConfig(
-    robots=2, duration_s=40, start_interval_s=10, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5)
-)
-
 Rows = dict[str, list[dict[str, Any]]]
 
 
@@ -267,8 +260,9 @@ def test_live_view_rejects_bad_settings(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def mission() -> Mission:
-    return simulate_mission(CONFIG, procedural_tunnels(CONFIG.tunnels, CONFIG.seed))
+def mission(two_robots_40s: Mission) -> Mission:
+    """Two robots for 40 s, the second starting 10 s after the first: both move."""
+    return two_robots_40s
 
 
 class Recorded:
