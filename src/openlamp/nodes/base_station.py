@@ -654,8 +654,10 @@ class BaseStationLamp:
         return sorted(keys, key=lambda k: (key_prefix(k), key_index(k)))
 
     def closure_counts(self) -> dict[str, int]:
-        """Loop closures by verdict and kind: accepted/rejected, intra/inter."""
-        out: Counter[str] = Counter()
+        """Loop closures by verdict and kind: accepted/rejected, intra/inter (every key, zeros too)."""
+        out: Counter[str] = Counter(
+            {f"{v}{k}": 0 for v in ("accepted", "rejected") for k in ("", "_intra", "_inter")}
+        )
         for record in self.closures:
             verdict = "accepted" if record.accepted else "rejected"
             out[f"{verdict}_{record.kind}"] += 1
