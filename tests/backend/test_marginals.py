@@ -135,16 +135,16 @@ def test_the_leave_one_out_verdict_is_the_same_with_the_sweep_and_with_gtsam(
     )
     solve = solved(graph)
     fresh = [
-        (i, owner, robust._tls_limit(0.99, solve.problem.factors.at(i).dim()))
+        (i, owner, robust.tls_limit(0.99, solve.problem.factors.at(i).dim()))
         for i, owner in enumerate(solve.problem.edge_of_factor)
         if owner >= 0 and graph.edge(owner).kind in (EdgeKind.LANDMARK, EdgeKind.LOOP_CLOSURE)
     ]
-    swept = robust._leave_one_out(solve, fresh)
+    swept = robust.leave_one_out(solve, fresh)
     reference = gtsam.Marginals(solve.problem.factors, solve.values)
     monkeypatch.setattr(
-        robust, "_joint_covariances", lambda solve: lambda keys: gtsam_joint(reference, list(keys))
+        robust, "joint_covariances", lambda solve: lambda keys: gtsam_joint(reference, list(keys))
     )
-    asked = robust._leave_one_out(solve, fresh)
+    asked = robust.leave_one_out(solve, fresh)
     # The same candidates, worst first, by the same gains to 0.1.
     assert [(owner, why) for _, owner, why in swept] == [(owner, why) for _, owner, why in asked]
     assert swept

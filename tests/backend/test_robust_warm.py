@@ -41,7 +41,7 @@ def count_calls(monkeypatch: pytest.MonkeyPatch, name: str) -> list[int]:
 @pytest.fixture
 def gnc_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Count the calls of GTSAM's GNC inside robust_optimize (one entry per call)."""
-    return count_calls(monkeypatch, "_gnc")
+    return count_calls(monkeypatch, "gnc_solve")
 
 
 def two_robots(false_closure: bool = True) -> tuple[PoseGraph, int | None]:
@@ -170,16 +170,14 @@ def test_the_leave_one_out_gain_is_what_removing_the_closure_really_saves() -> N
     assert false_id is not None
     every = list(range(len(graph.edges)))
     config = RobustConfig()
-    with_it = robust._warm_solve(
-        graph, every, every[:-2], config.model_copy(update={"mode": "pcm"}), None, {}
-    )
-    without = robust._warm_solve(
+    with_it = robust.warm_solve(graph, every, every[:-2], config.model_copy(update={"mode": "pcm"}), None, {})
+    without = robust.warm_solve(
         graph, every[:-1], every[:-2], config.model_copy(update={"mode": "pcm"}), None, {}
     )
     assert with_it is not None and without is not None
     saved = with_it[0].final_error - without[0].final_error
     index = with_it[0].problem.edge_of_factor.index(false_id)
-    [(_, worst, why)] = robust._leave_one_out(with_it[0], [(index, false_id, 1e-9)])
+    [(_, worst, why)] = robust.leave_one_out(with_it[0], [(index, false_id, 1e-9)])
     assert worst == false_id
     gain = float(why.split("by ")[1].split(",")[0])
     assert saved > 20.0
@@ -279,7 +277,7 @@ def test_many_failures_at_once_are_pruned_together_and_few_one_at_a_time(
         runs.clear()
         rejected: dict[int, str] = {}
         config = RobustConfig(warm_batch_from=batch_from)
-        assert robust._warm_solve(copy(graph), every, trusted, config, None, rejected) is not None
+        assert robust.warm_solve(copy(graph), every, trusted, config, None, rejected) is not None
         verdicts[batch_from] = (set(rejected), len(runs))
     assert verdicts[5][0] == verdicts[1000][0] == false  # the same verdicts either way: every false one
     if false_closures >= 5:
@@ -296,17 +294,17 @@ def test_the_batch_prune_takes_back_the_true_closures_it_pruned_with_the_false_o
     # the first round and pruned together with them.
     every = list(range(len(graph.edges)))
     taken_back: list[int] = []
-    real = robust._fitting
+    real = robust.edges_that_fit
 
     def recording(*args: Any, **kwargs: Any) -> list[int]:
         back = real(*args, **kwargs)
         taken_back.extend(back)
         return back
 
-    monkeypatch.setattr(robust, "_fitting", recording)
+    monkeypatch.setattr(robust, "edges_that_fit", recording)
     rejected: dict[int, str] = {}
     strict = RobustConfig(gnc=robust.GncConfig(inlier_probability=0.6))
-    assert robust._warm_solve(copy(graph), every, trusted, strict, None, rejected) is not None
+    assert robust.warm_solve(copy(graph), every, trusted, strict, None, rejected) is not None
     assert false <= set(rejected)
     assert taken_back and not set(taken_back) & false  # true closures came back, no false one
 
@@ -315,7 +313,7 @@ def test_addition_costs_match_gtsams_marginals_for_edges_whose_ends_share_no_cli
     graph, _, false = laps(3)
     kept = [i for i in range(len(graph.edges)) if i not in false]
     solve = robust.run_lm(robust.build_problem(graph, kept), robust.SolverConfig())
-    costs = robust._addition_costs(graph, sorted(false), solve)
+    costs = robust.addition_costs(graph, sorted(false), solve)
     reference = gtsam.Marginals(solve.problem.factors, solve.values)
     tree = solve.problem.factors.linearize(solve.values).eliminateMultifrontal()
     apart = 0

@@ -157,16 +157,16 @@ def robust_optimize(
     if warm and config.mode in ("pcm", "pcm+gnc", "none"):
         held = {i: why for i, why in (held or {}).items() if i in kept}
         warm_used = [i for i in used if i not in held]
-        shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
+        shortcut = warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
         if shortcut is not None and recheck and held:
             # A held closure that would cost less than its threshold in the estimate made without
             # it is one GNC would keep: those are taken back and the warm solve runs again.
-            back = _fitting(graph, list(held), shortcut[0], config)
+            back = edges_that_fit(graph, list(held), shortcut[0], config)
             if back:
                 held = {i: why for i, why in held.items() if i not in back}
                 # What the first warm solve pruned stays out: its verdict is in ``rejected``.
                 warm_used = sorted([i for i in warm_used if i not in rejected] + back)
-                shortcut = _warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
+                shortcut = warm_solve(graph, warm_used, trusted, config, progress, rejected, set(settled))
         if shortcut is not None:
             solve, weights = shortcut
             rejected.update(held)
@@ -188,7 +188,7 @@ def robust_optimize(
         # GNC keeps doubtful edges as known inliers: with a wrong gate prior and the closures that
         # contradict it, its continuation can give up every one of them (only the warm tests,
         # which prune one at a time, judge them).
-        solve, weights = _gnc(graph, used, sorted(set(trusted) | doubt), initial, config, progress)
+        solve, weights = gnc_solve(graph, used, sorted(set(trusted) | doubt), initial, config, progress)
         gnc_initial_error = solve.initial_error
         for edge_id, weight in weights.items():
             if weight < config.gnc.weight_threshold:
@@ -223,12 +223,12 @@ _SOLE_LEVERAGE = 1.0 - 1e-6
 
 
 @functools.lru_cache(maxsize=64)
-def _tls_limit(probability: float, dim: int) -> float:
+def tls_limit(probability: float, dim: int) -> float:
     """GNC's inlier threshold on a factor's error: half the chi-square quantile (GTSAM's 0.5 error)."""
     return 0.5 * float(chi2.ppf(probability, dim))
 
 
-def _warm_solve(
+def warm_solve(
     graph: PoseGraph,
     used: list[int],
     trusted: list[int],
@@ -246,7 +246,7 @@ def _warm_solve(
     where it stopped, because dropping the worst often brings the rest back; when
     ``warm_batch_from`` or more fail at once they are pruned together. Beyond ``warm_max_prunes``
     rounds of pruning it gives up (None) and the caller runs GNC. Once nothing more is pruned,
-    the pruned candidates that fit the final estimate (``_fitting``) are taken back, once each, and
+    the pruned candidates that fit the final estimate (``edges_that_fit``) are taken back, once each, and
     the loop goes on. Candidates in ``settled``
     (accepted by an earlier solve) skip the leave-one-out test, which needs marginal covariances.
     """
@@ -270,11 +270,11 @@ def _warm_solve(
         outside, fresh, weights = scored
         failing = sorted(outside, key=lambda f: (-f[0], f[1]))
         if not failing and fresh:
-            failing = _leave_one_out(solve, fresh)
+            failing = leave_one_out(solve, fresh)
         if not failing:
             # Worst-first can prune a good candidate that the real outlier had pulled (the closure
             # nearest a wrong gate prior): those that fit the final estimate are taken back, once.
-            back = _fitting(graph, [i for i in pruned if i not in taken_back], solve, config)
+            back = edges_that_fit(graph, [i for i in pruned if i not in taken_back], solve, config)
             if not back:
                 rejected.update(pruned)
                 return solve, weights
@@ -318,7 +318,7 @@ def _score_candidates(
         if owner < 0 or owner in trusted:
             continue
         factor = solve.problem.factors.at(index)
-        limit = _tls_limit(config.gnc.inlier_probability, factor.dim())
+        limit = tls_limit(config.gnc.inlier_probability, factor.dim())
         error = float(factor.error(solve.values))
         if not np.isfinite(error):
             return None
@@ -331,18 +331,20 @@ def _score_candidates(
     return outside, fresh, weights
 
 
-def _fitting(graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: RobustConfig) -> list[int]:
+def edges_that_fit(
+    graph: PoseGraph, edge_ids: list[int], solve: SolveResult, config: RobustConfig
+) -> list[int]:
     """The edges (not in ``solve``) that adding to it would cost less than GNC's inlier threshold.
 
     A closure that corrects drift has a large residual, but the drift is uncertain too
-    (``_addition_costs``). TLS keeps a closure whose cost is below its threshold.
+    (``addition_costs``). TLS keeps a closure whose cost is below its threshold.
     """
     probability = config.gnc.inlier_probability
-    costs = _addition_costs(graph, edge_ids, solve)
-    return [i for i, (cost, dim) in costs.items() if cost <= _tls_limit(probability, dim)]
+    costs = addition_costs(graph, edge_ids, solve)
+    return [i for i, (cost, dim) in costs.items() if cost <= tls_limit(probability, dim)]
 
 
-def _addition_costs(
+def addition_costs(
     graph: PoseGraph, edge_ids: Sequence[int], solve: SolveResult
 ) -> dict[int, tuple[float, int]]:
     """What adding each edge (not in ``solve``) would raise its least-squares cost by, with its dimension.
@@ -380,7 +382,7 @@ def _addition_costs(
 
 
 _FAINT = 1e-12
-"""The weight of an asked edge in ``_fitting``'s elimination: it joins its variables in one clique
+"""The weight of an asked edge in ``edges_that_fit``'s elimination: it joins its variables in one clique
 and moves their covariance by about this share, far below what the test can tell."""
 
 
@@ -388,7 +390,7 @@ JointCovariance = Callable[[list[int]], FloatArray]
 """The joint marginal covariance of some variables of a solved problem, in the order given."""
 
 
-def _joint_covariances(solve: SolveResult) -> JointCovariance:
+def joint_covariances(solve: SolveResult) -> JointCovariance:
     """Joint marginal covariances of ``solve``'s variables, swept from its Bayes tree where asked."""
     return CliqueMarginals(solve.problem.factors, solve.values).joint
 
@@ -405,7 +407,7 @@ def _leverage(
     return 0.5 * (H + H.T), np.asarray(b, dtype=float)
 
 
-def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> list[tuple[float, int, str]]:
+def leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> list[tuple[float, int, str]]:
     """The candidates whose removal would lower the cost beyond their threshold, worst first.
 
     Each comes as (gain over its threshold, edge id, why).
@@ -416,7 +418,7 @@ def _leave_one_out(solve: SolveResult, fresh: list[tuple[int, int, float]]) -> l
     leverage near one.
     """
     try:
-        joint = _joint_covariances(solve)
+        joint = joint_covariances(solve)
     except SolverError:
         return []
     failing: list[tuple[float, int, str]] = []
@@ -441,7 +443,7 @@ def _initial(graph: PoseGraph, edge_ids: list[int], solver: SolverConfig) -> gts
     return graph.values()
 
 
-def _gnc(
+def gnc_solve(
     graph: PoseGraph,
     used: list[int],
     trusted: list[int],
@@ -449,6 +451,8 @@ def _gnc(
     config: RobustConfig,
     progress: Progress | None,
 ) -> tuple[SolveResult, dict[int, float]]:
+    """GTSAM's GNC over the edges ``used`` from ``initial``, the ``trusted`` ones known inliers; the
+    solve and the final GNC weight of every other edge (1 kept, 0 rejected)."""
     start = time.perf_counter()
     problem = build_problem(graph, used, initial)
     trusted_set = set(trusted)
