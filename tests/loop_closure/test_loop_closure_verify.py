@@ -89,7 +89,7 @@ def _corridor_scan(x: float, pillars_every_m: float | None = None) -> np.ndarray
 
 def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() -> None:
     # Pillars every 3 m: from a guess 2.6 m off, GICP settles a whole period away and every test
-    # passes, as in the seed-7 mine mission's group of inter-robot closures 3 m off.
+    # passes, as it can where a real tunnel repeats itself (the next test).
     target, source = prepare_scan(_corridor_scan(0.0, 3.0)), prepare_scan(_corridor_scan(1.0, 3.0))
     doubting = GicpConfig(ambiguity_shift_m=2.0)
     for guess_x, lands_x in ((3.6, 4.0), (1.3, 1.0)):
@@ -132,10 +132,9 @@ def _pose(xyz: list[float], roll_pitch_yaw_deg: list[float]) -> np.ndarray:
 
 
 def test_a_second_opinion_refuses_the_mine_stretch_that_fits_itself_3_m_off(shared_data: Path) -> None:
-    # Charlie's node c232 and alpha's a327 on the seed-7 mine mission: truly 3.2 m apart in the real
-    # Jinchuan stretch near (152, -20.7), but the base's estimate there had drifted and put them
-    # 0.28 m apart. From that guess GICP settles 3 m off with every test passed (the base accepted
-    # it and five more like it, a mutually consistent group PCM kept).
+    # Two places 3.2 m apart in the real Jinchuan stretch near (152, -20.7) of the seed-7 mine world,
+    # and a drifted guess that puts them 0.28 m apart. From that guess GICP settles 3 m off with every
+    # test passed: a closure the base station would accept, and PCM keep among others like it.
     from openlamp.sim.world import TunnelConfig
     from openlamp.sim.world_loader import load_world
 

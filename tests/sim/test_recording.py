@@ -131,7 +131,7 @@ def test_artifact_sightings_count_true_detections_and_read_back(rich: Mission, t
         )
         if closest > reach:  # never in range: a camera cannot have seen it
             assert mission.sightings[artifact.id] == 0, artifact.id
-    # A file written before the column existed still reads; a bad count is refused with its line.
+    # A file without the detections column reads (no sightings); a bad count is refused with its line.
     truth_dir = tmp_path / "old" / "ground_truth"
     truth_dir.mkdir(parents=True)
     for tum in (folder / "ground_truth").glob("*.tum"):
