@@ -88,6 +88,8 @@ def own_topic_names() -> Callable[[str], dict[str, str]]:
 # ------------------------------------------------------------------------------------------ missions
 # Every simulated mission the tests need, simulated once per session. A mission fixture is shared by
 # every module that asks for it, so its arrays are read-only: a test that wants to change one copies it.
+# Bags are written with the sweeps cast in this process (workers=0): for missions this short that is
+# several times cheaper than starting worker processes, and the messages are the same.
 
 FINE = LidarConfig(azimuth_resolution_deg=0.4)
 """The lidar of the missions the nodes replay: fine enough for registrations to hold."""
@@ -165,7 +167,7 @@ def _simulate(config: MissionConfig) -> Mission:
 def _bag(mission: Mission, tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
     """The mission written as a mission folder; its bag."""
     folder = tmp_path_factory.mktemp(name)
-    write_mission(mission, folder)
+    write_mission(mission, folder, workers=0)
     return folder / "bag"
 
 
@@ -217,7 +219,7 @@ def one_robot_60s_folder(
 ) -> tuple[Path, Mapping[str, int]]:
     """``one_robot_60s`` written as a mission folder, and the counts per topic that write_mission returned."""
     folder = tmp_path_factory.mktemp("one_robot_60s") / "mission"
-    return folder, MappingProxyType(write_mission(one_robot_60s, folder))
+    return folder, MappingProxyType(write_mission(one_robot_60s, folder, workers=0))
 
 
 @pytest.fixture(scope="session")

@@ -26,7 +26,7 @@ class FullRun:
 def mission_folder(two_robots_80s: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two robots, 80 s, procedural tunnels (no shared data needed), as a mission folder."""
     folder = tmp_path_factory.mktemp("mission")
-    write_mission(two_robots_80s, folder)
+    write_mission(two_robots_80s, folder, workers=0)
     return folder
 
 

@@ -49,7 +49,7 @@ def recorded(mission: Mission) -> Recorded:
         if len(out.graph) or out.scans:
             outputs.append((stamp, name, out))
 
-    robots, _ = replay_robots(mission.messages(), listener=listen)
+    robots, _ = replay_robots(mission.messages(workers=0), listener=listen)
     return Recorded(robots, outputs)
 
 
@@ -397,7 +397,7 @@ def three(three_robots_90s: Mission) -> tuple[Mission, Recorded]:
         if len(out.graph) or out.scans:
             outputs.append((out.pose.stamp if out.pose is not None else 0.0, name, out))
 
-    robots, _ = replay_robots(mission.messages(), listener=listen)
+    robots, _ = replay_robots(mission.messages(workers=0), listener=listen)
     return mission, Recorded(robots, outputs)
 
 

@@ -286,7 +286,7 @@ def recorded(mission: Mission, tmp_path_factory: pytest.TempPathFactory) -> Reco
             counters = base.map.counters
             out.steps.append((stamp, step.solved, (counters.inserted, counters.removed, counters.rendered)))
 
-        out.base = replay_mission(mission.messages(), base_listener=listen).base
+        out.base = replay_mission(mission.messages(workers=0), base_listener=listen).base
     out.rows = read_rrd(path)
     return out
 
@@ -373,7 +373,7 @@ def test_lamp_run_viz_save_streams_what_the_run_writes(
     mission: Mission, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     folder = tmp_path_factory.mktemp("mission")
-    write_mission(mission, folder)
+    write_mission(mission, folder, workers=0)
     out, rrd = folder / "out", folder / "stream.rrd"
     result = runner.invoke(
         app, ["run", str(folder), "-o", str(out), "--viz-save", str(rrd)], env={"COLUMNS": "200"}

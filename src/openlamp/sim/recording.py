@@ -35,11 +35,16 @@ TRUTH_RATE_HZ = 20.0
 
 
 def write_mission(
-    mission: Mission, folder: str | Path, progress: Callable[[float], None] | None = None
+    mission: Mission,
+    folder: str | Path,
+    progress: Callable[[float], None] | None = None,
+    workers: int | None = None,
 ) -> dict[str, int]:
     """Write a mission folder (it must not hold a bag yet); return the message count per topic.
 
     ``progress`` is called with the simulated time of each message written, for a progress bar.
+    ``workers`` processes cast the lidar sweeps, as in ``Mission.messages`` (default: one per core,
+    at most 4; 0 casts them here, cheaper for a short mission); the bag is the same either way.
     """
     folder = Path(folder)
     if (folder / "bag").exists():
@@ -48,7 +53,7 @@ def write_mission(
     write_text(folder / "mission.yaml", mission_yaml(mission.config))
     write_ground_truth(mission, folder / "ground_truth")
     with BagWriter(folder / "bag") as bag:
-        for message in mission.messages():
+        for message in mission.messages(workers):
             bag.write(message)
             if progress is not None:
                 progress(message.stamp)
