@@ -242,8 +242,9 @@ def test_a_mounted_lidar_gives_the_same_robot_once_its_mount_is_set(
     _, got = mounted.node_trajectory()
     assert np.max(np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=1)) < 0.05
     # Without the mount the scans stay turned a quarter turn from the base: the map and the
-    # registrations would be in the wrong frame.
-    nodes, _ = replay_robots(read_bag(mounted_bag))
+    # registrations would be in the wrong frame (the first half of the mission shows it).
+    half = 0.5 * (mission.start_s + mission.end_s)
+    nodes, _ = replay_robots(itertools.takewhile(lambda m: m.stamp < half, read_bag(mounted_bag)))
     unmounted = nodes["alpha"]
     key = unmounted.node_keys()[len(unmounted.node_keys()) // 2]
     distance, _ = cKDTree(replayed.scans.points(key)).query(unmounted.scans.points(key))
