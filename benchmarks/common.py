@@ -108,7 +108,7 @@ def base_config(argv: list[str], base: Any = None) -> Any:
 
     The one option: ``--second-opinion M`` re-registers every passing base closure from its result
     shifted M metres both ways and refuses it when a second fit passes too
-    (``GicpConfig.ambiguity_shift_m``); ``--second-opinion none`` turns that off.
+    (``GicpConfig.second_opinion_shift_m``); ``--second-opinion none`` turns that off.
     """
     from openlamp.nodes.config import BaseConfig
 
@@ -121,7 +121,7 @@ def base_config(argv: list[str], base: Any = None) -> Any:
 
 def describe_base_config(config: Any) -> str:
     """One line saying which base-station settings a benchmark runs with."""
-    shift = config.gicp.ambiguity_shift_m
+    shift = config.gicp.second_opinion_shift_m
     opinion = "no second opinion" if shift is None else f"a second opinion from {shift:g} m both ways"
     return f"the base station: {opinion} on each closure"
 

@@ -8,7 +8,7 @@ Table 2 times ``loop_closure.verify`` (prepare both scans, register, judge) agai
 ``small_gicp.align`` call on the same scans (the real scan pair of ../shared/data/scans when it is
 there, else two simulated sweeps), measured in the same run: the overhead is what the verdict costs.
 Its last row is the base station's case: scans prepared, and the second opinion on the pair
-(``GicpConfig.ambiguity_shift_m``, two more registrations from shifted starts).
+(``GicpConfig.second_opinion_shift_m``, two more registrations from shifted starts).
 
 Run: .venv/bin/python benchmarks/robot.py
 """
@@ -110,7 +110,7 @@ def verification_cost() -> None:
     )
     prepared_t, prepared_s = prepare_scan(target, config), prepare_scan(source, config)
     _, warm = timed(lambda: [verify(prepared_t, prepared_s, guess, config) for _ in range(REPEATS)])
-    doubting = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
+    doubting = GicpConfig(second_opinion_shift_m=SECOND_OPINION_SHIFT_M)
     _, doubted = timed(lambda: [verify(prepared_t, prepared_s, guess, doubting) for _ in range(REPEATS)])
     rows = [
         ["small_gicp.align (preprocess + register)", f"{raw / REPEATS * 1000:.1f} ms", "1.00"],

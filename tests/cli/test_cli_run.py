@@ -238,7 +238,9 @@ def test_demo_simulates_runs_and_prints_the_table(tmp_path: Path) -> None:
     # A settings file reaches the robots (keyed scans 1.5 m apart) and the base station (its second
     # opinion from 1.5 m), over the demo's own robot settings, which it leaves alone.
     settings_file = tmp_path / "mine.yaml"
-    settings_file.write_text("robot:\n  node_spacing_m: 1.5\nbase:\n  gicp:\n    ambiguity_shift_m: 1.5\n")
+    settings_file.write_text(
+        "robot:\n  node_spacing_m: 1.5\nbase:\n  gicp:\n    second_opinion_shift_m: 1.5\n"
+    )
     result = runner.invoke(
         app,
         ["demo", "-o", str(out), "--duration", "100", "--world", "tunnels", "--settings", str(settings_file)],
@@ -312,17 +314,19 @@ def test_options_go_over_the_settings_file_and_second_opinion_0_turns_it_off(tmp
     settings_file = tmp_path / "s.yaml"
     settings_file.write_text(
         "robot:\n  odometry_sigma_scale: 2\n  max_closure_sigma_m: 0.7\n"
-        "base:\n  gicp:\n    ambiguity_shift_m: 1.5\ntopics:\n  /odom: /husky/odometry/wheel\n"
+        "base:\n  gicp:\n    second_opinion_shift_m: 1.5\ntopics:\n  /odom: /husky/odometry/wheel\n"
     )
     from_file = settings_from_options(None, settings_file, None)
     assert from_file == parse_settings(settings_file.read_text())
     over = settings_from_options(None, settings_file, None, old_flag_sets(3.0, 0.5, 0.4, 0.0))
     assert over.robot.odometry_sigma_scale == 3.0 and over.robot.odometry_rotation_sigma_scale == 0.5
     assert over.robot.max_closure_sigma_m == 0.4
-    assert over.base.gicp.ambiguity_shift_m is None  # 0: no second opinion, whatever the file says
+    assert over.base.gicp.second_opinion_shift_m is None  # 0: no second opinion, whatever the file says
     assert over.topics == {"/odom": "/husky/odometry/wheel"}  # the rest of the file stays
     assert (
-        settings_from_options(None, None, None, old_flag_sets(second_opinion=2.5)).base.gicp.ambiguity_shift_m
+        settings_from_options(
+            None, None, None, old_flag_sets(second_opinion=2.5)
+        ).base.gicp.second_opinion_shift_m
         == 2.5
     )
     # without a file, the defaults given (lamp demo's) are the start

@@ -88,8 +88,8 @@ def test_a_bad_profile_or_set_is_one_error_before_anything_runs(
         ("--odometry-sigma-scale", "3", "--set robot.odometry_sigma_scale=3.0"),
         ("--odometry-rotation-sigma-scale", "0.5", "--set robot.odometry_rotation_sigma_scale=0.5"),
         ("--max-closure-sigma", "0.3", "--set robot.max_closure_sigma_m=0.3"),
-        ("--second-opinion", "1.5", "--set base.gicp.ambiguity_shift_m=1.5"),
-        ("--second-opinion", "0", "--set base.gicp.ambiguity_shift_m=null"),
+        ("--second-opinion", "1.5", "--set base.gicp.second_opinion_shift_m=1.5"),
+        ("--second-opinion", "0", "--set base.gicp.second_opinion_shift_m=null"),
     ],
 )
 def test_a_deprecated_option_still_works_and_says_what_replaces_it(

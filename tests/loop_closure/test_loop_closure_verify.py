@@ -91,7 +91,7 @@ def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() ->
     # Pillars every 3 m: from a guess 2.6 m off, GICP settles a whole period away and every test
     # passes, as it can where a real tunnel repeats itself (the next test).
     target, source = prepare_scan(_corridor_scan(0.0, 3.0)), prepare_scan(_corridor_scan(1.0, 3.0))
-    doubting = GicpConfig(ambiguity_shift_m=2.0)
+    doubting = GicpConfig(second_opinion_shift_m=2.0)
     for guess_x, lands_x in ((3.6, 4.0), (1.3, 1.0)):
         guess = np.eye(4)
         guess[0, 3] = guess_x
@@ -105,7 +105,7 @@ def test_a_second_opinion_refuses_a_fit_that_a_repeating_scene_allows_twice() ->
         np.testing.assert_array_equal(doubted.T_target_source, plain.T_target_source)
         assert not doubted.degenerate
     # A second fit closer than ``ambiguity_m`` is the same minimum.
-    lenient = GicpConfig(ambiguity_shift_m=2.0, ambiguity_m=3.5)
+    lenient = GicpConfig(second_opinion_shift_m=2.0, ambiguity_m=3.5)
     assert verify(target, source, guess, lenient, max_closure_sigma_m=0.5).accepted
 
 
@@ -115,11 +115,13 @@ def test_a_second_opinion_keeps_the_real_mine_pair(real_pair) -> None:
     guess[:3, 3] += [0.8, -0.4, 0.1]
     plain = verify(target, source, guess, max_closure_sigma_m=0.5)
     for shift in (1.0, 2.0, 3.0):
-        doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=shift), max_closure_sigma_m=0.5)
+        doubted = verify(
+            target, source, guess, GicpConfig(second_opinion_shift_m=shift), max_closure_sigma_m=0.5
+        )
         assert doubted.accepted, doubted.reason
         np.testing.assert_array_equal(doubted.T_target_source, plain.T_target_source)
     with pytest.raises(ValueError):
-        GicpConfig(ambiguity_shift_m=0.0)
+        GicpConfig(second_opinion_shift_m=0.0)
 
 
 def _pose(xyz: list[float], roll_pitch_yaw_deg: list[float]) -> np.ndarray:
@@ -150,7 +152,7 @@ def test_a_second_opinion_refuses_the_mine_stretch_that_fits_itself_3_m_off(shar
     plain = verify(*scans, drifted, max_closure_sigma_m=0.5)
     assert plain.accepted, plain.reason
     assert abs(np.linalg.norm(plain.T_target_source[:3, 3] - true[:3, 3]) - 3.0) < 0.2
-    doubted = verify(*scans, drifted, GicpConfig(ambiguity_shift_m=2.0), max_closure_sigma_m=0.5)
+    doubted = verify(*scans, drifted, GicpConfig(second_opinion_shift_m=2.0), max_closure_sigma_m=0.5)
     assert not doubted.accepted and doubted.reason.startswith("ambiguous: a second fit")
     second = float(doubted.reason.split()[4])
     assert 2.5 < second < 3.5  # the other fit is about where the truth is
@@ -212,7 +214,7 @@ def test_along_a_free_corridor_the_guess_is_kept_where_gicp_slides_onto_itself()
     np.testing.assert_allclose(kept.covariance, slid.covariance, atol=1e-3 * slid.covariance.max())
     # A second opinion from 2 m along the corridor keeps the guess there too: a second fit that
     # the stretched covariance already admits is not an ambiguity.
-    doubted = verify(target, source, guess, GicpConfig(ambiguity_shift_m=2.0))
+    doubted = verify(target, source, guess, GicpConfig(second_opinion_shift_m=2.0))
     assert doubted.accepted, doubted.reason
     np.testing.assert_array_equal(doubted.T_target_source, kept.T_target_source)
 

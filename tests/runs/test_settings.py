@@ -39,14 +39,14 @@ robot:
     target_points: 2000
 base:
   gicp:
-    ambiguity_shift_m: null
+    second_opinion_shift_m: null
   budget_per_step: 6
 """
     settings = parse_settings(text, "partial.yaml")
     defaults = RunSettings()
     assert settings.robot.node_spacing_m == 2.0
     assert settings.robot.scan_filter.target_points == 2000
-    assert settings.base.gicp.ambiguity_shift_m is None and settings.base.budget_per_step == 6
+    assert settings.base.gicp.second_opinion_shift_m is None and settings.base.budget_per_step == 6
     # Everything else, down to the siblings of the changed nested keys, keeps its default.
     assert settings.robot.scan_filter.voxel_m == defaults.robot.scan_filter.voxel_m
     assert settings.base.gicp.max_iterations == defaults.base.gicp.max_iterations
@@ -178,11 +178,11 @@ def test_defaults_then_profile_then_file_then_each_set(tmp_path: Path) -> None:
     sets = [
         "robot.odometry_sigma_scale=3",
         "robot.odometry_sigma_scale=2.5",
-        "base.gicp.ambiguity_shift_m=null",
+        "base.gicp.second_opinion_shift_m=null",
     ]
     last = resolve_settings("simulated", settings_file, sets)
     assert last.robot.odometry_sigma_scale == 2.5  # each set over the file, the last one last
-    assert last.robot.node_spacing_m == 1.5 and last.base.gicp.ambiguity_shift_m is None
+    assert last.robot.node_spacing_m == 1.5 and last.base.gicp.second_opinion_shift_m is None
     assert resolve_settings(defaults=demo_settings()) == demo_settings()
 
 
@@ -193,7 +193,7 @@ def test_defaults_then_profile_then_file_then_each_set(tmp_path: Path) -> None:
     ("text", "check"),
     [
         ("robot.node_spacing_m=2", lambda s: s.robot.node_spacing_m == 2.0),
-        ("base.gicp.ambiguity_shift_m=0.5", lambda s: s.base.gicp.ambiguity_shift_m == 0.5),
+        ("base.gicp.second_opinion_shift_m=0.5", lambda s: s.base.gicp.second_opinion_shift_m == 0.5),
         ("base.descriptors=null", lambda s: s.base.descriptors is None),
         ("robot.lidar_mount=[0, 0, 0.2, 0, 0, 90]", lambda s: s.robot.lidar_mount == (0, 0, 0.2, 0, 0, 90)),
         (
@@ -326,6 +326,7 @@ base:
   cold_final_solve: true
   gicp:
     degeneracy: 0.11
+    ambiguity_shift_m: 3.0
 """
 
 NEW_FILE = """
@@ -340,6 +341,7 @@ base:
   experiments: {incremental_pcm: false, warm_solves: false, cold_final_solve: true}
   gicp:
     closure_degeneracy_share: 0.11
+    second_opinion_shift_m: 3.0
 """
 
 
@@ -348,11 +350,12 @@ def test_a_settings_file_of_old_names_reads_as_the_new_with_a_warning_for_each()
         old = parse_settings(OLD_FILE, "old.yaml")
     assert old == parse_settings(NEW_FILE, "new.yaml") != RunSettings()
     said = sorted(str(w.message) for w in caught)
-    assert len(said) == 10 and all(m.startswith("old.yaml: ") for m in said)
+    assert len(said) == 11 and all(m.startswith("old.yaml: ") for m in said)
     tail = " (the old name is read until the next release)"
     assert f"old.yaml: robot.max_translation_sigma_m is now robot.max_closure_sigma_m{tail}" in said
     assert f"old.yaml: robot.gicp.degeneracy is now robot.gicp.closure_degeneracy_share{tail}" in said
     assert f"old.yaml: base.warm_solves is now base.experiments.warm_solves{tail}" in said
+    assert f"old.yaml: base.gicp.ambiguity_shift_m is now base.gicp.second_opinion_shift_m{tail}" in said
 
 
 def test_the_settings_a_run_wrote_before_the_renames_read_as_they_were() -> None:
@@ -385,6 +388,11 @@ def test_an_old_and_a_new_name_together_are_refused() -> None:
 def test_a_set_of_an_old_name_and_old_python_keywords_still_work_with_a_warning() -> None:
     with pytest.warns(RenamedSetting, match="robot.degeneracy is now robot.odometry_degeneracy_share"):
         assert apply_setting(RunSettings(), "robot.degeneracy=0.04").robot.odometry_degeneracy_share == 0.04
+    with pytest.warns(
+        RenamedSetting, match="base.gicp.ambiguity_shift_m is now base.gicp.second_opinion_shift_m"
+    ):
+        changed = apply_setting(RunSettings(), "base.gicp.ambiguity_shift_m=null")
+    assert changed.base.gicp.second_opinion_shift_m is None
     with pytest.warns(
         DeprecationWarning, match="RobotConfig: max_translation_sigma_m is now max_closure_sigma_m"
     ):

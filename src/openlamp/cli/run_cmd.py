@@ -47,7 +47,7 @@ SetOpt = Annotated[
         "--set",
         metavar="SECTION.KEY=VALUE",
         help="Change one setting, over the profile and the settings file (repeatable): "
-        "--set robot.node_spacing_m=2 --set base.gicp.ambiguity_shift_m=null.",
+        "--set robot.node_spacing_m=2 --set base.gicp.second_opinion_shift_m=null.",
     ),
 ]
 OdometrySigmaOpt = Annotated[
@@ -71,7 +71,7 @@ SecondOpinionOpt = Annotated[
     typer.Option(
         "--second-opinion",
         min=0.0,
-        help="Deprecated: --set base.gicp.ambiguity_shift_m=M (0: =null, no second opinion).",
+        help="Deprecated: --set base.gicp.second_opinion_shift_m=M (0: =null, no second opinion).",
     ),
 ]
 
@@ -93,7 +93,7 @@ def old_flag_sets(
         ("--max-closure-sigma", "robot.max_closure_sigma_m", max_closure_sigma),
         (
             "--second-opinion",
-            "base.gicp.ambiguity_shift_m",
+            "base.gicp.second_opinion_shift_m",
             None if second_opinion is None else second_opinion or "null",
         ),
     ]

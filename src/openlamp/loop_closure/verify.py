@@ -17,7 +17,7 @@ the guess is the estimate's.
 
 Nor does one registration see a scene that fits itself twice: in a stretch of mine that repeats
 every few metres, GICP started from a drifted estimate settles a period off and passes every test
-as well as the true fit would. The second opinion (``GicpConfig.ambiguity_shift_m``) registers a
+as well as the true fit would. The second opinion (``GicpConfig.second_opinion_shift_m``) registers a
 passing pair again from its own result shifted both ways, and refuses it when a second fit passes
 too, away from the first by more than the first's covariance admits.
 """
@@ -100,7 +100,7 @@ class GicpConfig(BaseModel):
     eight accepted closures on the demo mission with 3.8 m or more of sigma along a corridor all
     came out within 2 cm of zero offset, where the nodes truly were 0.17 to 1.5 m apart. None keeps
     GICP's result as it is."""
-    ambiguity_shift_m: float | None = Field(None, gt=0.0)
+    second_opinion_shift_m: float | None = Field(None, gt=0.0)
     """A second opinion: register a passing pair again, shifted this far (m) both ways (None: none).
 
     The registration is run again from its own result shifted along its least certain translation
@@ -194,7 +194,7 @@ def verify(
             why = f"degenerate scene (sigma {sigma:.1f} m along it), not registered"
             return Verification(False, why, guess, unknown, 0.0, np.inf, 0, degenerate=True)
     verdict = _register(target, source, guess, config, max_closure_sigma_m)
-    if verdict.accepted and config.ambiguity_shift_m is not None:
+    if verdict.accepted and config.second_opinion_shift_m is not None:
         other = _second_minimum(target, source, verdict, config, max_closure_sigma_m)
         if other is not None:
             reason = f"{AMBIGUOUS}: a second fit {other:.1f} m away passes too"
@@ -215,13 +215,13 @@ def _second_minimum(
     tunnel repeats itself, that is the way a wrong minimum lies. A second fit counts when it is
     beyond ``ambiguity_m`` and beyond ``COVERED_SIGMAS`` of the verdict's own covariance.
     """
-    assert config.ambiguity_shift_m is not None
+    assert config.second_opinion_shift_m is not None
     T = verdict.T_target_source
     _, vectors = np.linalg.eigh(verdict.covariance[3:, 3:])
     along = T[:3, :3] @ vectors[:, -1]  # the source-frame direction, in the target frame
     for sign in (1.0, -1.0):
         start = np.array(T, dtype=float)
-        start[:3, 3] += sign * config.ambiguity_shift_m * along
+        start[:3, 3] += sign * config.second_opinion_shift_m * along
         peek = np.asarray(_align(target, source, start, config, PEEK_ITERATIONS).T_target_source)
         if np.linalg.norm(peek[:3, 3] - T[:3, 3]) < config.ambiguity_m:
             continue  # already on its way back to the first fit

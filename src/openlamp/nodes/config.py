@@ -35,7 +35,7 @@ from openlamp.mapping.artifact_table import (
 from openlamp.mapping.voxel_map import VoxelMapConfig
 
 SECOND_OPINION_SHIFT_M = 2.0
-"""How far (m) the base station shifts a closure to register it again (``GicpConfig.ambiguity_shift_m``)."""
+"""How far (m) the base station shifts a closure to register it again."""
 
 
 def move_renamed(
@@ -121,6 +121,7 @@ class BaseConfig(BaseModel):
     RENAMED: ClassVar[dict[str, str]] = {
         "max_translation_sigma_m": "max_closure_sigma_m",
         "gicp.degeneracy": "gicp.closure_degeneracy_share",
+        "gicp.ambiguity_shift_m": "gicp.second_opinion_shift_m",
         "incremental_pcm": "experiments.incremental_pcm",
         "warm_solves": "experiments.warm_solves",
         "cold_final_solve": "experiments.cold_final_solve",
@@ -131,7 +132,7 @@ class BaseConfig(BaseModel):
     """The base station's search for loop-closure candidates between and within the robots."""
     intra_robot: bool = True
     """Also search closures within each robot (the base has every robot's scans)."""
-    gicp: GicpConfig = GicpConfig(ambiguity_shift_m=SECOND_OPINION_SHIFT_M)
+    gicp: GicpConfig = GicpConfig(second_opinion_shift_m=SECOND_OPINION_SHIFT_M)
     """The base station's loop-closure verifier, with a second opinion on every closure it would accept.
 
     On the seed-7 mine mission, with the robots settling on degenerate refusals, a mutually
@@ -190,7 +191,9 @@ class BaseConfig(BaseModel):
 
     def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
         """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
-        return self.model_copy(update={"gicp": self.gicp.model_copy(update={"ambiguity_shift_m": shift_m})})
+        return self.model_copy(
+            update={"gicp": self.gicp.model_copy(update={"second_opinion_shift_m": shift_m})}
+        )
 
 
 class RobotConfig(BaseModel):
@@ -202,6 +205,7 @@ class RobotConfig(BaseModel):
         "max_translation_sigma_m": "max_closure_sigma_m",
         "degeneracy": "odometry_degeneracy_share",
         "gicp.degeneracy": "gicp.closure_degeneracy_share",
+        "gicp.ambiguity_shift_m": "gicp.second_opinion_shift_m",
         "incremental_pcm": "experiments.incremental_pcm",
         "revise_artifacts": "experiments.revise_artifacts",
     }

@@ -270,7 +270,7 @@ def _base_summary(run: MissionReplay, artifacts_reported: int, map_points: int) 
                 Counter(reason_kind(r.reason) for r in base.closures if not r.accepted).most_common()
             ),
             "dropped_for_budget": base.counters.dropped_candidates,
-            "second_opinion_shift_m": base.config.gicp.ambiguity_shift_m,
+            "second_opinion_shift_m": base.config.gicp.second_opinion_shift_m,
         },
         "artifacts_reported": artifacts_reported,
         "map_points": map_points,

@@ -161,7 +161,7 @@ def demo_settings() -> RunSettings:
 def apply_setting(settings: RunSettings, text: str) -> RunSettings:
     """``settings`` with the one setting ``text`` (``section.key=value``, a YAML value) changed.
 
-    ``robot.gicp.max_iterations=60``, ``base.gicp.ambiguity_shift_m=null``,
+    ``robot.gicp.max_iterations=60``, ``base.gicp.second_opinion_shift_m=null``,
     ``topics./odom=/husky/odometry/wheel``; an unknown key or a bad value is a ConfigError naming it.
     """
     key, equals, raw = text.partition("=")
