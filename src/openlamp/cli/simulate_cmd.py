@@ -34,6 +34,12 @@ _GateErrorDegOpt = Annotated[
     float | None,
     typer.Option("--gate-error-deg", help="Fiducial-gate rotation error (default 2; 8 for the thesis test)."),
 ]
+_LidarOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--lidar", help="The lidar: vlp16, vlp32c, os1-64 or os0-128 (default: the simulator's VLP-16)."
+    ),
+]
 _ConfigOpt = Annotated[
     Path | None, typer.Option("--config", help="A mission.yaml to re-create (other options override it).")
 ]
@@ -48,6 +54,7 @@ def simulate(
     seed: _SeedOpt = None,
     full_rate: _FullRateOpt = None,
     gate_error_deg: _GateErrorDegOpt = None,
+    lidar: _LidarOpt = None,
     config: _ConfigOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -64,7 +71,7 @@ def simulate(
 
     try:
         base = read_mission_config(config) if config is not None else MissionConfig()
-        options = {"robots": robots, "seed": seed, "world": world, "full_rate": full_rate}
+        options = {"robots": robots, "seed": seed, "world": world, "full_rate": full_rate, "lidar": lidar}
         chosen = mission_config(
             base, **options, distance=distance, duration=duration, gate_error_deg=gate_error_deg
         )

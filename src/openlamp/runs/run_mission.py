@@ -136,10 +136,15 @@ def simulated_mission(config: MissionConfig) -> Mission:
 def mission_config(base: MissionConfig, **options: Any) -> MissionConfig:
     """``base`` with the options given (not None) over it, as ``lamp simulate`` takes them.
 
-    ``distance`` (metres per robot) replaces the duration, ``duration`` (seconds) the distance, and
-    ``gate_error_deg`` is the fiducial gate's rotation error; the others are MissionConfig fields.
+    ``distance`` (metres per robot) replaces the duration, ``duration`` (seconds) the distance,
+    ``gate_error_deg`` is the fiducial gate's rotation error and ``lidar`` the name of a lidar model
+    (``sim.lidar.LIDAR_MODELS``); the others are MissionConfig fields.
     """
+    from openlamp.sim.lidar import lidar_model
+
     given = {key: value for key, value in options.items() if value is not None}
+    if "lidar" in given:
+        given["lidar"] = lidar_model(given["lidar"]).model_dump()
     distance, duration = given.pop("distance", None), given.pop("duration", None)
     if distance is not None:
         given.update(distance_m=distance, duration_s=None)

@@ -1,12 +1,19 @@
-"""A spinning multi-beam lidar ray-cast in a World (Velodyne VLP-16 by default)."""
+"""A spinning multi-beam lidar ray-cast in a World (Velodyne VLP-16 by default, other models by name).
+
+``LIDAR_MODELS`` holds spinning lidars of 16 to 128 beams with their datasheets' beam angles, ranges,
+rates and range noise; ``lamp simulate --lidar NAME`` takes one. The default ``LidarConfig()`` is the
+simulator's VLP-16 of earlier releases (its 1 cm range noise is less than the datasheet's), kept so
+that missions simulated before read the same.
+"""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, checked_transform
@@ -31,6 +38,70 @@ class LidarConfig(BaseModel):
     """Probability that a return is lost (dark or wet surfaces, grazing angles)."""
     rate_hz: float = Field(10.0, gt=0.0)
     """Rotation rate: a sweep lasts 1 / rate_hz, and the sensor moves meanwhile."""
+    beam_elevations_deg: tuple[float, ...] | None = None
+    """Each beam's elevation, lowest first, for sensors whose beams are not evenly spaced (None: evenly
+    over ``vertical_fov_deg``)."""
+
+    @model_validator(mode="after")
+    def _elevations_fit(self) -> LidarConfig:
+        beams = self.beam_elevations_deg
+        if beams is None:
+            return self
+        if len(beams) != self.channels:
+            raise ValueError(f"beam_elevations_deg has {len(beams)} angles for {self.channels} channels")
+        if any(not -90.0 <= b <= 90.0 for b in beams) or any(b >= c for b, c in itertools.pairwise(beams)):
+            raise ValueError("beam_elevations_deg must rise strictly, within -90 to 90 deg")
+        if (beams[0], beams[-1]) != tuple(self.vertical_fov_deg):
+            raise ValueError(f"beam_elevations_deg spans {beams[0]} to {beams[-1]} deg, not vertical_fov_deg")
+        return self
+
+
+# Velodyne VLP-32C beam elevations (its user manual's laser table, sorted): dense around the horizon.
+_VLP32C_ELEVATIONS_DEG = (
+    -25.0, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667, -4.0, -3.667, -3.333, -3.0,
+    -2.667, -2.333, -2.0, -1.667, -1.333, -1.0, -0.667, -0.333, 0.0, 0.333, 0.667, 1.0, 1.333, 1.667,
+    2.333, 3.333, 4.667, 7.0, 10.333, 15.0,
+)  # fmt: skip
+
+LIDAR_MODELS: dict[str, LidarConfig] = {
+    # 16 beams over +-15 deg, 0.2 deg at 10 Hz, 100 m, +-3 cm typical (taken as 2 sigma).
+    "vlp16": LidarConfig(range_noise_m=0.015),
+    # 32 beams from -25 to +15 deg, densest at the horizon; 0.2 deg at 10 Hz, 200 m, +-3 cm.
+    "vlp32c": LidarConfig(
+        channels=32,
+        vertical_fov_deg=(-25.0, 15.0),
+        beam_elevations_deg=_VLP32C_ELEVATIONS_DEG,
+        max_range_m=200.0,
+        range_noise_m=0.015,
+    ),
+    # Ouster OS1-64: 64 even beams over 45 deg, 1024 columns at 10 Hz, 120 m, 0.5 m minimum, +-3 cm.
+    "os1-64": LidarConfig(
+        channels=64,
+        vertical_fov_deg=(-22.5, 22.5),
+        azimuth_resolution_deg=360.0 / 1024,
+        min_range_m=0.5,
+        max_range_m=120.0,
+        range_noise_m=0.015,
+    ),
+    # Ouster OS0-128: 128 even beams over 90 deg, 1024 columns at 10 Hz, 50 m, 0.3 m minimum, +-3 cm.
+    "os0-128": LidarConfig(
+        channels=128,
+        vertical_fov_deg=(-45.0, 45.0),
+        azimuth_resolution_deg=360.0 / 1024,
+        min_range_m=0.3,
+        max_range_m=50.0,
+        range_noise_m=0.015,
+    ),
+}
+"""Spinning lidars by name, from their datasheets (``lamp simulate --lidar NAME``)."""
+
+
+def lidar_model(name: str) -> LidarConfig:
+    """The lidar called ``name`` in ``LIDAR_MODELS``; a DataError naming the models for another name."""
+    model = LIDAR_MODELS.get(name.lower())
+    if model is None:
+        raise DataError(f"unknown lidar {name!r}: the models are {', '.join(LIDAR_MODELS)}")
+    return model
 
 
 @dataclass(frozen=True)
@@ -50,9 +121,12 @@ def beam_directions(config: LidarConfig) -> tuple[FloatArray, np.ndarray, np.nda
     low, high = config.vertical_fov_deg
     if high < low:
         raise DataError(f"vertical field of view {config.vertical_fov_deg} is upside down")
-    elevation = (
-        np.radians(np.linspace(low, high, config.channels)) if config.channels > 1 else np.radians([low])
-    )
+    if config.beam_elevations_deg is not None:
+        elevation = np.radians(np.asarray(config.beam_elevations_deg, dtype=float))
+    elif config.channels > 1:
+        elevation = np.radians(np.linspace(low, high, config.channels))
+    else:
+        elevation = np.radians([low])
     azimuths = np.radians(np.arange(0.0, 360.0, config.azimuth_resolution_deg))
     el, az = np.meshgrid(elevation, azimuths, indexing="ij")
     dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
