@@ -21,7 +21,7 @@ from openlamp.sim.world import World
 DATASHEETS = {
     "vlp16": (16, -15.0, 15.0, 1800, 100.0),
     "vlp32c": (32, -25.0, 15.0, 1800, 200.0),
-    "os1-64": (64, -22.5, 22.5, 1024, 120.0),
+    "os1-64": (64, -16.6, 16.6, 1024, 120.0),
     "os0-128": (128, -45.0, 45.0, 1024, 50.0),
 }
 
@@ -92,3 +92,31 @@ def test_lamp_simulate_lidar_writes_that_sensors_sweeps_and_records_it(tmp_path:
     assert clouds and max(int(c.ring.max()) for c in clouds) == 63
     bad = CliRunner().invoke(app, ["simulate", "-o", str(tmp_path / "other"), "--lidar", "hdl-64"])
     assert bad.exit_code == 1 and "unknown lidar 'hdl-64'" in bad.output and "Traceback" not in bad.output
+
+
+def _elevations_deg(xyz: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arcsin(xyz[:, 2] / np.linalg.norm(xyz, axis=1)))
+
+
+def test_the_vlp16_beams_are_those_of_a_real_vlp16_sweep(shared_data: Path) -> None:
+    from openlamp.io.pointcloud import read_pcd, xyz
+
+    cloud = read_pcd(shared_data / "real_sensors" / "decoded_frames" / "velodyne_vlp16.pcd")
+    channel, elevation = cloud["channel"].astype(int), _elevations_deg(xyz(cloud))
+    dirs, ring, _ = beam_directions(lidar_model("vlp16"))
+    modelled = np.degrees(np.arcsin(dirs[:, 2]))
+    seen = np.unique(channel)
+    assert len(seen) >= 15  # the lowest beam may see nothing of the ground in a sweep
+    for k in seen:
+        beam = float(np.median(modelled[ring == k]))
+        assert np.median(elevation[channel == k]) == pytest.approx(beam, abs=0.1), k
+
+
+def test_the_os1_64_field_of_view_is_that_of_a_real_os1_64_sweep(shared_data: Path) -> None:
+    raw = np.fromfile(shared_data / "real_sensors" / "newer_college06" / "raw_00.bin", dtype=np.float32)
+    low, high = np.percentile(_elevations_deg(raw.reshape(-1, 3).astype(float)), [0.1, 99.9])
+    model = lidar_model("os1-64")
+    # The sensor sits tilted by about a degree on its rig: compare the span, and the centre loosely.
+    span = model.vertical_fov_deg[1] - model.vertical_fov_deg[0]
+    assert high - low == pytest.approx(span, abs=1.0)
+    assert abs((high + low) / 2 - sum(model.vertical_fov_deg) / 2) < 1.5

@@ -74,10 +74,11 @@ LIDAR_MODELS: dict[str, LidarConfig] = {
         max_range_m=200.0,
         range_noise_m=0.015,
     ),
-    # Ouster OS1-64: 64 even beams over 45 deg, 1024 columns at 10 Hz, 120 m, 0.5 m minimum, +-3 cm.
+    # Ouster OS1-64 (first generation, as in the Newer College recordings): 64 even beams over 33.2 deg,
+    # 1024 columns at 10 Hz, 120 m, 0.5 m minimum, +-3 cm.
     "os1-64": LidarConfig(
         channels=64,
-        vertical_fov_deg=(-22.5, 22.5),
+        vertical_fov_deg=(-16.6, 16.6),
         azimuth_resolution_deg=360.0 / 1024,
         min_range_m=0.5,
         max_range_m=120.0,
