@@ -9,7 +9,7 @@ from typing import Any
 from openlamp.backend.report import optimize_report
 from openlamp.backend.robust import RobustConfig, robust_optimize
 from openlamp.backend.solvers import Progress
-from openlamp.io.files import json_safe
+from openlamp.io.files import json_safe, write_text
 from openlamp.io.g2o import read_g2o, write_g2o
 
 
@@ -32,8 +32,7 @@ def optimize_files(
     write_g2o(graph, output, result.accepted)
     summary = optimize_report(graph, result)
     if report is not None:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+        write_text(report, json.dumps(json_safe(summary), indent=2) + "\n")
     if plot is not None:
         from openlamp.viz.plot import plot_top_view
 
