@@ -78,6 +78,7 @@ class OperatorOverrides:
             return False, "rejected by the operator"
         if edge_id in rejected:
             return False, f"robust back-end: {rejected[edge_id]}"
-        if key_prefix(key) in self.ignored_prefixes(robot_names):
+        # Called for every closure record after every solve: build the prefixes only when a robot is ignored.
+        if self.ignored_robots and key_prefix(key) in self.ignored_prefixes(robot_names):
             return False, "robot ignored by the operator"
         return True, "accepted"
