@@ -85,7 +85,7 @@ class GraphSolver:
         """Landmark key -> the landmark that stands for it (one physical artifact), as last solved."""
         self.last_result: RobustResult | None = None
         self.solves = 0
-        self.solve_time_s = 0.0
+        """Solves that succeeded."""
 
     # ------------------------------------------------------------- artifacts
     def landmark_estimates(
@@ -167,7 +167,6 @@ class GraphSolver:
         self.last_result = result
         self.aliases = dict(aliases)
         self.solves += 1
-        self.solve_time_s += result.time_s
         graph.update_estimates(result.values)
         # An aliased landmark is not in the solved graph: it takes its canonical landmark's position.
         canonical = {
