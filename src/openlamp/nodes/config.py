@@ -69,18 +69,24 @@ def move_renamed(
     return out, moves
 
 
-def _read_renamed(model: type[BaseModel], data: Any, renamed: Mapping[str, str]) -> Any:
-    """A before-validator's work: the old names in ``data`` moved to their new ones, each with a warning."""
-    if not isinstance(data, dict):
+class _RenamedSettings(BaseModel):
+    """A settings section that reads the old names of its ``RENAMED`` settings, each with a warning."""
+
+    RENAMED: ClassVar[dict[str, str]] = {}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_names(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        data, moves = move_renamed(data, cls.RENAMED)
+        for old, new in moves:
+            warnings.warn(
+                f"{cls.__name__}: {old} is now {new} (the old name is read until the next release)",
+                DeprecationWarning,
+                stacklevel=3,
+            )
         return data
-    data, moves = move_renamed(data, renamed)
-    for old, new in moves:
-        warnings.warn(
-            f"{model.__name__}: {old} is now {new} (the old name is read until the next release)",
-            DeprecationWarning,
-            stacklevel=4,
-        )
-    return data
 
 
 class BaseExperiments(BaseModel):
@@ -113,7 +119,7 @@ class RobotExperiments(BaseModel):
     """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
 
 
-class BaseConfig(BaseModel):
+class BaseConfig(_RenamedSettings):
     """Settings of the base station (metres of travel, seconds of mission time)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -184,11 +190,6 @@ class BaseConfig(BaseModel):
     experiments: BaseExperiments = BaseExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
 
-    @model_validator(mode="before")
-    @classmethod
-    def _old_names(cls, data: Any) -> Any:
-        return _read_renamed(cls, data, cls.RENAMED)
-
     def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
         """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
         return self.model_copy(
@@ -196,7 +197,7 @@ class BaseConfig(BaseModel):
         )
 
 
-class RobotConfig(BaseModel):
+class RobotConfig(_RenamedSettings):
     """Settings of one robot's LAMP (every section its own frozen model)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -289,11 +290,6 @@ class RobotConfig(BaseModel):
 
     experiments: RobotExperiments = RobotExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the robots."""
-
-    @model_validator(mode="before")
-    @classmethod
-    def _old_names(cls, data: Any) -> Any:
-        return _read_renamed(cls, data, cls.RENAMED)
 
     @field_validator("lidar_mount", "imu_mount")
     @classmethod
