@@ -20,18 +20,12 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from openlamp.backend.robust import RobustConfig
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core.geometry import FloatArray
-from openlamp.frontend.fusion import (
-    FusionConfig,
-)
+from openlamp.frontend.fusion import FusionConfig
 from openlamp.frontend.scan_filter import ScanFilterConfig
-from openlamp.loop_closure.descriptors import (
-    DescriptorConfig,
-)
+from openlamp.loop_closure.descriptors import DescriptorConfig
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.loop_closure.verify import GicpConfig
-from openlamp.mapping.artifact_table import (
-    AssociationConfig,
-)
+from openlamp.mapping.artifact_table import AssociationConfig
 from openlamp.mapping.voxel_map import VoxelMapConfig
 
 SECOND_OPINION_SHIFT_M = 2.0
