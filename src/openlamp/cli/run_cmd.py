@@ -6,7 +6,7 @@ The two commands share their settings options (declared once below) and the way 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -130,7 +130,7 @@ def settings_from_options(
     return settings
 
 
-def _clock(bar: Progress, task: TaskID, completed: bool = True) -> Any:
+def _clock(bar: Progress, task: TaskID, completed: bool = True) -> Callable[[float], None]:
     """A replay's progress callback: the seconds of mission read so far, on the bar."""
     start: list[float] = []
 
@@ -138,10 +138,7 @@ def _clock(bar: Progress, task: TaskID, completed: bool = True) -> Any:
         if not start:
             start.append(stamp)
         done = stamp - start[0]
-        if completed:
-            bar.update(task, completed=done, clock=f"{done:6.0f} s of mission")
-        else:
-            bar.update(task, clock=f"{done:6.0f} s of mission")
+        bar.update(task, completed=done if completed else None, clock=f"{done:6.0f} s of mission")
 
     return progress
 
