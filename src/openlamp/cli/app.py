@@ -60,11 +60,13 @@ def status(quiet: bool, text: str) -> AbstractContextManager[Any]:
     return nullcontext() if quiet else console.status(text)
 
 
-def progress_bar(quiet: bool, label: str) -> Progress:
-    """A bar for a replay or a simulation: ``label``, the bar, a clock field and the time elapsed."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+def progress_bar(quiet: bool, label: str, remaining: bool = False) -> Progress:
+    """A bar for a replay or a simulation: ``label``, the bar, a clock field and the time elapsed
+    (or, with ``remaining``, the time left)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    columns = (TextColumn(label), BarColumn(), TextColumn("{task.fields[clock]}"), TimeElapsedColumn())
+    timer = TimeRemainingColumn() if remaining else TimeElapsedColumn()
+    columns = (TextColumn(label), BarColumn(), TextColumn("{task.fields[clock]}"), timer)
     return Progress(*columns, console=console, disable=quiet)
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from openlamp.cli.app import QuietOpt, bad_option, console, fail, status
+from openlamp.cli.app import QuietOpt, bad_option, console, fail, progress_bar, status
 from openlamp.errors import OpenLampError
 
 _OutputOpt = Annotated[
@@ -62,7 +62,6 @@ def simulate(
     import time
 
     from pydantic import ValidationError
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from openlamp.runs.run_mission import mission_config, simulated_mission
     from openlamp.sim.mission import MissionConfig
@@ -84,13 +83,7 @@ def simulate(
         with status(quiet, "building the world"):
             mission = simulated_mission(chosen)
         span = mission.end_s - mission.start_s
-        columns = (
-            TextColumn("simulating"),
-            BarColumn(),
-            TextColumn("{task.fields[clock]}"),
-            TimeRemainingColumn(),
-        )
-        with Progress(*columns, console=console, disable=quiet) as bar:
+        with progress_bar(quiet, "simulating", remaining=True) as bar:
             task = bar.add_task("mission", total=span, clock="")
 
             def progress(stamp: float) -> None:
