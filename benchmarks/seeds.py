@@ -3,22 +3,24 @@
 ``lamp demo`` simulates one mission (seed 0). This simulates the same mission with other seeds (the
 robots' routes, the odometry's errors, the artifacts and the place recogniser's seeds all change),
 writes each as a bag with ground truth, and runs it as ``lamp run`` does (robots in two worker
-processes beside the base station) at each odometry sigma factor given. One row per seed and factor:
+processes beside the base station) with ``lamp run``'s defaults (``self``: the robots estimate and
+apply their odometry's sigma factors themselves) and at each fixed odometry sigma factor given (the
+robots' own estimate off). One row per seed and factor:
 the base station's ATE per robot, false closures accepted (how many of them their own covariance
 does not cover, and how many are stretched along a corridor: sigma over 1 m), artifacts within 5 m
 and their mean error, and the real-time factor.
 
-    .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,7,11] [--scales 1,4]
+    .venv/bin/python benchmarks/seeds.py [--world mine|tunnels] [--seeds 0,3,7,11] [--scales self,1,4]
                                          [--duration 600] [--max-closure-sigma M] [--rotation-scale R]
                                          [--second-opinion M|none] [--keep DIR] [--quick]
 
-``--rotation-scale R``: the rotation sigmas are multiplied by R instead of the factor
-(``RobotConfig.odometry_rotation_sigma_scale``; ``lamp demo`` keeps them, R = 1).
+``--rotation-scale R``: with a fixed factor, the rotation sigmas are multiplied by R instead
+(``RobotConfig.odometry_rotation_sigma_scale``).
 ``--max-closure-sigma M``: the robots refuse a closure more uncertain than M metres along a
-direction (``RobotConfig.max_closure_sigma_m``, as ``lamp demo`` does at 1).
+direction (``RobotConfig.max_closure_sigma_m``; by default lamp run's, 1 m).
 ``--second-opinion M|none``: the base station's second opinion on its closures (``common.base_config``).
 ``--quick``: seeds
-0 and 7, factor 4, 240 s missions. Missions and runs are written under a
+0 and 7, the defaults only, 240 s missions. Missions and runs are written under a
 temporary folder and removed afterwards, or kept in ``--keep DIR``.
 """
 
@@ -43,19 +45,29 @@ from openlamp.sim.recording import write_mission
 from openlamp.sim.world_loader import find_mine, load_world
 
 
+SELF = "self"
+"""The factor named by the robots' own estimate: lamp run's defaults."""
+
+
 def run_one(
     folder: Path,
-    scale: float,
+    scale: str,
     refuse_m: float | None,
     rotation: float | None = None,
     base: BaseConfig | None = None,
 ) -> dict[str, Any]:
-    """Replay one written mission at one odometry sigma factor; return its summary."""
-    config = RobotConfig(
-        odometry_sigma_scale=scale, odometry_rotation_sigma_scale=rotation, max_closure_sigma_m=refuse_m
-    )
-    replay = replay_bag(folder / "bag", 2, config, base)
-    out = folder / f"run_x{scale:g}"
+    """Replay one written mission with lamp run's defaults (``self``) or a fixed odometry sigma factor."""
+    fields: dict[str, Any] = {}
+    if refuse_m is not None:
+        fields["max_closure_sigma_m"] = refuse_m
+    if scale != SELF:
+        fields |= {
+            "odometry_self_calibration": False,
+            "odometry_sigma_scale": float(scale),
+            "odometry_rotation_sigma_scale": rotation,
+        }
+    replay = replay_bag(folder / "bag", 2, RobotConfig(**fields), base)
+    out = folder / f"run_{scale if scale == SELF else 'x' + scale}"
     summary = write_run_outputs(replay, out, read_ground_truth(folder), figures=False)
     summary["false_stretched"] = stretched_false(out / "loop_closures.csv")
     return summary
@@ -69,7 +81,7 @@ def stretched_false(path: Path) -> int:
     return sum(1 for r in false if r["sigma_m"] and float(r["sigma_m"]) > 1.0)
 
 
-def row(seed: int, scale: float, summary: dict[str, Any]) -> list[str]:
+def row(seed: int, scale: str, summary: dict[str, Any]) -> list[str]:
     """One table row of a run's summary."""
     closures = summary["loop_closures"]
     ates = " / ".join(f"{e['ate_m']:.2f}" for _, e in sorted(summary["robots"].items()))
@@ -78,7 +90,7 @@ def row(seed: int, scale: float, summary: dict[str, Any]) -> list[str]:
     )
     return [
         str(seed),
-        f"x{scale:g}",
+        "own estimate" if scale == SELF else f"x{scale}",
         ates,
         scales,
         f"{closures['accepted']} ({closures['accepted_inter']} inter)",
@@ -97,11 +109,14 @@ def main(argv: list[str]) -> None:
     quick = "--quick" in argv
     world = option(argv, "--world", "mine" if find_mine() is not None else "tunnels")
     seeds = [int(s) for s in option(argv, "--seeds", "0,7" if quick else "0,7,11").split(",")]
-    scales = [float(s) for s in option(argv, "--scales", "4" if quick else "1,4").split(",")]
+    scales = [s.strip() for s in option(argv, "--scales", SELF if quick else f"{SELF},1,4").split(",")]
+    for scale in scales:
+        if scale != SELF:
+            float(scale)  # a factor is a number; anything else stops here, before any simulation
     duration = float(option(argv, "--duration", "240" if quick else "600"))
     started = time.perf_counter()
     rows: list[list[str]] = []
-    failures: dict[float, list[int]] = {s: [] for s in scales}
+    failures: dict[str, list[int]] = {s: [] for s in scales}
     keep = option(argv, "--keep", "")
     refuse = option(argv, "--max-closure-sigma", "")
     refuse_m = float(refuse) if refuse else None
@@ -120,7 +135,7 @@ def main(argv: list[str]) -> None:
                 summary = run_one(folder, scale, refuse_m, rotation, base)
                 rows.append(row(seed, scale, summary))
                 failures[scale].append(summary["loop_closures"]["false_accepted"])
-                console.print(f"seed {seed}, x{scale:g}: done ({time.perf_counter() - started:.0f} s)")
+                console.print(f"seed {seed}, {scale}: done ({time.perf_counter() - started:.0f} s)")
     columns = [
         "seed",
         "odometry sigmas",
@@ -138,7 +153,7 @@ def main(argv: list[str]) -> None:
         refusing += f", rotation sigmas x{rotation:g}"
     table(f"the demo mission ({world}, {duration:.0f} s) on {len(seeds)} seeds{refusing}", columns, rows)
     for scale, false in failures.items():
-        console.print(f"x{scale:g}: median {statistics.median(false):g} false closures per mission, {false}")
+        console.print(f"{scale}: median {statistics.median(false):g} false closures per mission, {false}")
     console.print(f"{time.perf_counter() - started:.0f} s wall")
 
 

@@ -19,14 +19,15 @@ from openlamp.cli.run_cmd import old_flag_sets, settings_from_options
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
 from openlamp.nodes.config import SECOND_OPINION_SHIFT_M, BaseConfig
+from openlamp.nodes.odometry_calibration import APPLIED_RANGE
 from openlamp.runs.run_outputs import reason_kind
 from openlamp.runs.settings import DEMO_PROFILE, RunSettings, demo_settings, parse_settings, read_settings
 
 runner = CliRunner()
 
-# lamp demo's robot settings, as its profile (openlamp/profiles/simulated.yaml) has them
+# lamp demo's robot settings, as its profile (openlamp/profiles/simulated.yaml, now lamp run's defaults) has them
 SIMULATED_ODOMETRY_SIGMA_SCALE = demo_settings().robot.odometry_sigma_scale
-SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = demo_settings().robot.odometry_rotation_sigma_scale
+SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = demo_settings().robot.rotation_sigma_scale
 DEMO_MAX_CLOSURE_SIGMA_M = demo_settings().robot.max_closure_sigma_m
 
 
@@ -48,9 +49,11 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     assert match["min_overlap"] < match["median_overlap"] and match["max_residual"] > match["residual_p90"]
     # Its own estimate of its odometry's honesty, with no ground truth, printed and in the summary.
     own = summary["odometry_self_estimate"]
-    assert own["applied"] is False and own["pairs"] > 0 and own["windows_m"] == 20.0
-    assert (own["last_translation_factor"], own["last_rotation_factor"]) == (1.0, 1.0)
-    assert "odometry, by the robots' own scans" in " ".join(result.output.split())
+    assert own["applied"] is True and own["pairs"] > 0 and own["windows_m"] == 20.0
+    low, high = APPLIED_RANGE  # applied by default, held to the calibration's range
+    assert low <= own["last_translation_factor"] <= high and low <= own["last_rotation_factor"] <= high
+    said = " ".join(result.output.split())
+    assert "odometry, by the robots' own scans" in said and "applied to new odometry edges" in said
     consistency = summary["odometry_consistency"]
     assert consistency["windows"] >= 2 and consistency["sigma_scale"] > 0
     assert 0.0 <= summary["ate_m"] < 3.0
@@ -74,6 +77,7 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
     for scale in ("1", "2.5"):
         out = tmp_path / scale
         args = ["run", str(mission_folder), "-o", str(out), "--robots-only", "--odometry-sigma-scale", scale]
+        args += ["--set", "robot.odometry_self_calibration=false"]  # the fixed factors throughout
         if scale != "1":
             args += ["--max-closure-sigma", "0.3", "--odometry-rotation-sigma-scale", "0.5"]
         else:  # the robots' refusal of stretched closures off (it is on by default, at 1 m)
@@ -118,7 +122,7 @@ def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
     (plain, plain_summary, plain_out), (wide, wide_summary, wide_out) = runs["1"], runs["2.5"]
     plain_out, wide_out = " ".join(plain_out.split()), " ".join(wide_out.split())  # undo rich's wrapping
     assert "the graph has" not in plain_out and "the translation sigma it claims" in plain_out
-    assert "the graph has the sources' sigmas x2.5, rotation x0.5)" in wide_out
+    assert "the graph has the sources' sigmas times alpha x2.5 (rotation x0.5)" in wide_out
 
     def odometry(graph: Any) -> dict[tuple[int, int], Any]:
         return {e.keys: e for e in graph.edges if e.kind.name == "ODOMETRY"}

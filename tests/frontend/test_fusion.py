@@ -559,6 +559,45 @@ def test_a_degenerate_lidar_axis_keeps_the_lidar_for_the_other_axes(degenerate: 
     assert np.mean(["lidar" in w.used and "lidar" not in w.failures for _, w in pairs]) >= 0.9
 
 
+def test_no_tick_claims_more_translation_error_than_the_robot_could_travel(
+    degenerate: Degenerate, stream: list[Message], truth: RobotTruth
+) -> None:
+    # A robot left with its lidar alone, told from 80 s on that x is free: the lidar's x sigma per
+    # tick is then 5 m, "anywhere within metres" in 0.1 s. The robot's top speed holds it.
+    config = FusionConfig()
+    bound = config.max_speed_m_s * config.tick_s
+    t0 = truth.trajectory.stamps[0]
+    alone = [
+        m
+        for m in stream
+        if m.stamp < t0 + 120.0 and not (isinstance(m, Odometry) and m.source != "lidar")
+    ]
+    told: list[bool] = []
+
+    def tell(fusion: OdometryFusion, m: Message) -> None:
+        if not told and m.stamp >= degenerate.at - 5.0:
+            fusion.set_degeneracy(degenerate.at, np.array([[1.0, 0.0, 0.0]]))
+            told.append(True)
+
+    def widest(r: Run) -> np.ndarray:
+        return np.array([np.linalg.eigvalsh(t.covariance[3:, 3:]).max() for t in r.ticks]) ** 0.5
+
+    bounded = run(alone, before=tell)
+    told.clear()
+    unbounded = run(alone, OdometryFusion(FusionConfig(max_speed_m_s=1e6)), before=tell)
+    assert widest(bounded).max() <= bound * (1 + 1e-9)
+    wide = widest(unbounded) > bound
+    assert wide.sum() > 200  # every moving tick after 80 s: the bound did something ...
+    for t, u, w in zip(bounded.ticks, unbounded.ticks, wide, strict=True):
+        np.testing.assert_array_equal(t.T, u.T)
+        if not w:  # ... and only where a tick was wider than it
+            np.testing.assert_array_equal(t.covariance, u.covariance)
+        else:
+            np.testing.assert_allclose(t.covariance[:3, :3], u.covariance[:3, :3])  # rotation kept
+            assert np.all(np.linalg.eigvalsh(t.covariance) > 0)
+    assert widest(degenerate.weak).max() <= bound * (1 + 1e-9)  # with every source, too
+
+
 # ---------------------------------------------------------------------------------------- bad input
 
 

@@ -137,9 +137,8 @@ def test_a_profile_by_name_is_the_packaged_file_over_the_defaults() -> None:
     assert "simulated" in profile_names()
     simulated = read_profile("simulated")
     assert read_profile("simulated.yaml") == simulated == demo_settings()
-    # The profile changes the robots' odometry sigmas, and nothing else.
-    changed = {k for k, v in simulated.robot.model_dump().items() if v != RobotConfig().model_dump()[k]}
-    assert changed == {"odometry_sigma_scale", "odometry_rotation_sigma_scale"}
+    # lamp demo needs nothing beyond lamp run's defaults: the robots calibrate their own odometry.
+    assert simulated == RunSettings()
     assert simulated.base == BaseConfig() and simulated.topics == {}
 
 
@@ -156,9 +155,8 @@ def test_a_profile_by_file_and_a_missing_profile(tmp_path: Path) -> None:
     mine = tmp_path / "mine.yaml"
     mine.write_text("robot:\n  node_spacing_m: 2  # keyed scans 2 m apart: a long, slow survey\n")
     assert read_profile(mine).robot.node_spacing_m == 2.0
-    assert (
-        read_profile(str(mine), demo_settings()).robot.odometry_sigma_scale == 4.0
-    )  # over the defaults given
+    given = RunSettings().changed(robot={"odometry_sigma_scale": 4.0})
+    assert read_profile(str(mine), given).robot.odometry_sigma_scale == 4.0  # over the defaults given
     with pytest.raises(
         ConfigError, match=r"no profile nope: neither a file nor one of openlamp's .*simulated"
     ):
@@ -170,9 +168,14 @@ def test_a_profile_by_file_and_a_missing_profile(tmp_path: Path) -> None:
 def test_defaults_then_profile_then_file_then_each_set(tmp_path: Path) -> None:
     settings_file = tmp_path / "s.yaml"
     settings_file.write_text("robot:\n  odometry_sigma_scale: 2\n  node_spacing_m: 1.5\n")
+    profile = tmp_path / "profile.yaml"
+    profile.write_text(
+        "robot:\n  # sigmas known to be 4x too small\n  odometry_sigma_scale: 4\n"
+        "  # and rotation ones right\n  odometry_rotation_sigma_scale: 1\n"
+    )
     assert resolve_settings() == RunSettings()
     assert resolve_settings("simulated") == demo_settings()
-    over = resolve_settings("simulated", settings_file)
+    over = resolve_settings(str(profile), settings_file)
     assert over.robot.odometry_sigma_scale == 2.0  # the file over the profile
     assert over.robot.odometry_rotation_sigma_scale == 1.0  # the profile where the file is silent
     sets = [
@@ -180,7 +183,7 @@ def test_defaults_then_profile_then_file_then_each_set(tmp_path: Path) -> None:
         "robot.odometry_sigma_scale=2.5",
         "base.gicp.second_opinion_shift_m=null",
     ]
-    last = resolve_settings("simulated", settings_file, sets)
+    last = resolve_settings(str(profile), settings_file, sets)
     assert last.robot.odometry_sigma_scale == 2.5  # each set over the file, the last one last
     assert last.robot.node_spacing_m == 1.5 and last.base.gicp.second_opinion_shift_m is None
     assert resolve_settings(defaults=demo_settings()) == demo_settings()

@@ -51,7 +51,7 @@ def print_odometry_self_estimate(robots: dict[str, dict[str, Any]]) -> None:
     how = (
         "applied to new odometry edges"
         if applied
-        else "--set robot.odometry_self_calibration=true applies them"
+        else "not applied: robot.odometry_self_calibration is off"
     )
     console.print(
         f"odometry, by the robots' own scans: their true error is {translation} the translation sigma the "
@@ -67,17 +67,18 @@ def print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
     scales = ", ".join(f"{name} {c['sigma_scale']:.1f}x" for name, c in known.items())
     turns = ", ".join(f"{c.get('rotation_sigma_scale', float('nan')):.1f}x" for c in known.values())
     window = next(iter(known.values()))["window_m"]
-    applied = {applied_factors(robots[name]) for name in known}
+    applied = {name: applied_factors(robots[name]) for name in known}
     where, note = "it claims", ""
-    if applied != {(1.0, 1.0)}:
-        factors = ", ".join(f"x{t:g}" + ("" if r == t else f", rotation x{r:g}") for t, r in sorted(applied))
-        where, note = "in the graph", f"; the graph has the sources' sigmas {factors}"
+    if set(applied.values()) != {(1.0, 1.0)}:
+        factors = ", ".join(f"{name} x{t:.2g} (rotation x{r:.2g})" for name, (t, r) in applied.items())
+        where, note = "in the graph", f"; the graph has the sources' sigmas times {factors}"
     console.print(
         f"odometry: over {window:.0f} m windows the true error is {scales} the translation sigma "
         f"{where}, {turns} the rotation sigma (1.0 is honest{note})"
     )
     honest = honest_factors(robots, known)
-    if honest is not None:
+    calibrating = any(e.get("odometry_self_estimate", {}).get("applied") for e in robots.values())
+    if honest is not None and not calibrating:  # calibrating, the robots' own factors replace these
         console.print(
             f"  honest sigmas for these robots: --set robot.odometry_sigma_scale={honest[0]:.2g} "
             f"--set robot.odometry_rotation_sigma_scale={honest[1]:.2g} (the median over the robots)"

@@ -22,6 +22,7 @@ accelerometer at rest) gets a zero-motion increment.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -117,6 +118,12 @@ class FusionConfig(BaseModel):
     """Floor of a fused tick's translation sigma."""
     min_sigma_rad: float = Field(0.0005, gt=0.0)
     """Floor of a fused tick's rotation sigma."""
+    max_speed_m_s: float = Field(3.0, gt=0.0)
+    """The robot's top speed: a tick's translation error along any direction is held to what it
+    could travel at this speed in the tick. Without it, a tick whose sources all failed or left a
+    direction free (a slipping lidar in a smooth corridor) says "anywhere within tens of metres",
+    and a stretch of nodes between two such edges floats freely in the graph. Set it to the robot's
+    top speed (ground robots of the SubT kind: 1 to 3 m/s; a drone: more)."""
     motion_noise: dict[str, MotionNoise] = Field(default_factory=_default_motion_noise)
     """Per source, the covariance model of messages that carry none (or of all, with ``always``)."""
 
@@ -254,7 +261,7 @@ class OdometryFusion:
             ]
             if waiting and now < end + self.config.silence_s:
                 break  # a live source has not reported past this tick yet
-            out.append(self._fuse(start, end))
+            out.append(self._bounded(self._fuse(start, end)))
             self._next_tick = end
         self._trim()
         return out
@@ -344,6 +351,21 @@ class OdometryFusion:
     def _weak_directions(self, stamp: float) -> FloatArray:
         i = bisect.bisect_right(self._degenerate_stamps, stamp) - 1
         return self._degenerate[i] if i >= 0 else np.zeros((0, 3))
+
+    def _bounded(self, increment: FusedIncrement) -> FusedIncrement:
+        """The increment with its translation covariance held to the robot's top speed."""
+        bound = self.config.max_speed_m_s * (increment.end - increment.start)
+        cov = increment.covariance
+        if bound <= 0.0 or float(np.trace(cov[3:, 3:])) <= bound * bound:
+            return increment  # no direction can exceed the bound (the usual case, no eigensolve)
+        values, vectors = np.linalg.eigh(cov[3:, 3:])
+        if values.max() <= bound * bound:
+            return increment
+        # Shrink along the too-wide directions only, keeping the correlations with the rotation.
+        shrink = np.eye(6)
+        shrink[3:, 3:] = (vectors * np.minimum(1.0, bound / np.sqrt(np.maximum(values, 1e-30)))) @ vectors.T
+        bounded = shrink @ cov @ shrink.T
+        return dataclasses.replace(increment, covariance=0.5 * (bounded + bounded.T))
 
     def _fuse(self, start: float, end: float) -> FusedIncrement:
         cfg = self.config

@@ -232,14 +232,17 @@ class RobotConfig(_RenamedSettings):
     sources' covariances assume white noise; slow errors (a visual scale drift, a wheel slip the
     fusion does not catch) make the true error larger. ``lamp run`` on a mission with ground truth
     measures the factor (``odometry_consistency.sigma_scale``); set it from a calibration mission."""
-    odometry_self_calibration: bool = False
+    odometry_self_calibration: bool = True
     """Multiply the sigmas of new odometry edges by the robot's own estimate of their honesty.
 
     The robot estimates, as it drives, the factors that would make its odometry's sigmas honest
     (``nodes.odometry_calibration``: its consecutive keyed-scan registrations over 20 m and its loop
-    closures, no ground truth); they are in ``summary.json`` either way. With this on, each new
-    odometry edge takes them instead of ``odometry_sigma_scale`` and ``odometry_rotation_sigma_scale``
-    (which stay until there is an estimate)."""
+    closures, no ground truth); they are in ``summary.json`` either way. With this on (the default:
+    real drivers publish covariances that are zero, constant or wrong, and a user has no ground
+    truth to find the factor by), each new odometry edge takes them instead of
+    ``odometry_sigma_scale`` and ``odometry_rotation_sigma_scale``, which hold until the first
+    estimate (after 20 m) and for a robot whose estimate has too little evidence. Off, those two
+    factors hold throughout (for odometry whose sigmas are known to be right)."""
     odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
     """The fused odometry's rotation sigmas are multiplied by this instead (None: by odometry_sigma_scale).
 

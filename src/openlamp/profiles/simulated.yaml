@@ -1,8 +1,7 @@
 # The simulated profile: `lamp demo` runs with it, `lamp run MISSION -o OUT --profile simulated` too.
-# openlamp's defaults with the simulated odometry's sigmas made honest; the measurements behind
-# each value are in docs/results.md. A --settings file and --set go over it.
-robot:
-  # the simulated sources' slow errors (slip, scale drift) are 1.2-2.9x the translation sigmas they claim
-  odometry_sigma_scale: 4.0
-  # their rotation sigmas are honest already (the true error is 0.6x them): keep the sources' own
-  odometry_rotation_sigma_scale: 1.0
+# It holds nothing: lamp run's defaults are what the simulated missions need. Until 2026-12 it
+# multiplied the odometry's translation sigmas by 4 (the simulated sources' slow errors are 1.2-2.9x
+# the sigmas they claim); the robots now estimate that factor from their own consecutive scans and
+# apply it (robot.odometry_self_calibration), which does as well without ground truth (docs/results.md).
+# Kept so that scripts naming the profile go on working; a --settings file and --set go over it.
+{}
