@@ -16,6 +16,7 @@ from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.frontend.scan_filter import (
     ScanFilterConfig,
+    angular_spacing,
     deskew,
     filter_scan,
     remove_isolated,
@@ -41,7 +42,8 @@ def real_scan(shared_data: Path) -> np.ndarray:
 def _cropped(points: np.ndarray, config: ScanFilterConfig) -> np.ndarray:
     points = points[np.all(np.isfinite(points), axis=1)]
     distance = np.linalg.norm(points, axis=1)
-    return points[(distance >= config.min_range_m) & (distance <= config.max_range_m)]
+    far = np.inf if config.max_range_m is None else config.max_range_m
+    return points[(distance >= config.min_range_m) & (distance <= far)]
 
 
 def test_the_real_scan_keeps_about_3000_points_over_the_same_extent(real_scan: np.ndarray) -> None:
@@ -104,6 +106,28 @@ def test_far_random_outliers_are_removed_and_the_target_is_met() -> None:
     out = filter_scan(np.vstack([floor, outliers]))
     assert abs(len(out) - 3000) <= 0.15 * 3000
     assert np.all(np.abs(out[:, 2] + 1.5) < 1e-9)
+
+
+def test_a_sparse_far_wall_is_kept_and_dust_beside_it_is_not() -> None:
+    # A lidar with 1 deg between returns: a wall 60 m out has its points 1 m apart, so none has 8
+    # neighbours within a fixed 1 m; within five of its own spacings times the range (5.2 m) they do.
+    rng = np.random.default_rng(3)
+    step = np.radians(1.0)
+    azimuth, elevation = np.meshgrid(np.arange(-0.4, 0.4, step), np.arange(-0.15, 0.15, step))
+    near = np.column_stack(
+        [np.full(azimuth.size, 8.0), 8.0 * np.tan(azimuth.ravel()), 8.0 * np.tan(elevation.ravel())]
+    )
+    wall = 60.0 * np.column_stack([np.ones(azimuth.size), np.tan(azimuth.ravel()), np.tan(elevation.ravel())])
+    ground = np.column_stack([rng.uniform(2, 10, 2000), rng.uniform(-5, 5, 2000), np.full(2000, -1.5)])
+    dust = np.column_stack([rng.uniform(20, 50, 5), rng.uniform(-30, 30, 5), rng.uniform(5, 15, 5)])
+    cloud = np.vstack([ground, near, wall, dust])
+    assert abs(angular_spacing(np.vstack([near, wall])) - step) < 0.1 * step  # the scan's own spacing
+    out = filter_scan(cloud, ScanFilterConfig(target_points=10_000))
+    kept = {tuple(p) for p in out.tolist()}
+    assert all(tuple(p) in kept for p in wall.tolist())
+    assert not any(tuple(p) in kept for p in dust.tolist())
+    fixed = filter_scan(cloud, ScanFilterConfig(target_points=10_000, outlier_spacings=None))
+    assert len(fixed) == len(cloud) - len(wall) - len(dust)  # a fixed radius loses the wall
 
 
 def test_non_finite_points_are_dropped() -> None:
@@ -400,13 +424,18 @@ def _filter_reference(points: np.ndarray, config: ScanFilterConfig) -> np.ndarra
     """The filter written plainly: crop, fine grid, k-th neighbour test on every point, and a voxel
     search that downsamples at every step instead of only counting voxels."""
     pts = _cropped(np.asarray(points, dtype=np.float64), config)
+    spread = 0.0
+    if config.outlier_spacings is not None and len(pts) > 1:
+        # the scan's angular spacing: median nearest-neighbour distance over range, 1000 points
+        sample = pts[np.unique(np.linspace(0, len(pts) - 1, min(len(pts), 1000)).astype(int))]
+        nearest = cKDTree(pts).query(sample, k=2)[0][:, 1]
+        spread = config.outlier_spacings * float(np.median(nearest / np.linalg.norm(sample, axis=1)))
     if len(pts) > 4 * config.target_points:
         pts = _voxel_reference(pts, 0.5 * config.voxel_m)
     if len(pts) > config.outlier_neighbours:
-        far, _ = cKDTree(pts).query(
-            pts, k=[config.outlier_neighbours + 1], distance_upper_bound=config.outlier_radius_m
-        )
-        pts = pts[np.isfinite(far[:, 0])]
+        radius = np.maximum(config.outlier_radius_m, spread * np.linalg.norm(pts, axis=1))
+        far, _ = cKDTree(pts).query(pts, k=[config.outlier_neighbours + 1])
+        pts = pts[far[:, 0] < radius]
     else:
         pts = pts[:0]
     target = config.target_points

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.messages import PointCloud
-from openlamp.frontend.scan_filter import ScanFilterConfig, deskew, filter_scan
+from openlamp.frontend.scan_filter import ScanFilterConfig, angular_spacing, deskew, filter_scan
 from openlamp.io.pointcloud import ScanReport, read_pcd, read_ply, read_scan, xyz
 from openlamp.io.ros import BagReport, read_bag
 
@@ -337,12 +337,16 @@ def test_filter_scan_keeps_the_surfaces_of_every_real_scan_at_the_promised_count
         assert len(out) <= target * (1.0 + tolerance)
         assert np.all(np.diff(rows) > 0)
         # What it dropped are the isolated returns, as the config defines them (the (k + 1)-th nearest
-        # point, the point itself the first, no closer than the radius), and only those.
-        k, radius = config.outlier_neighbours, config.outlier_radius_m
+        # point, the point itself the first, no closer than the point's radius: the near radius, or
+        # the scan's own angular spacing times the range, farther out), and only those.
+        k = config.outlier_neighbours
+        spread = config.outlier_spacings * angular_spacing(cropped)
+        radius = np.maximum(config.outlier_radius_m, spread * _ranges(cropped))
         far = cKDTree(cropped).query(cropped, k=[k + 1])[0][:, 0]
         dropped = np.ones(len(cropped), dtype=bool)
         dropped[rows] = False
-        assert np.all(far[dropped] >= radius * (1 - 1e-9)) and np.all(far[~dropped] <= radius * (1 + 1e-9))
+        assert np.all(far[dropped] >= radius[dropped] * (1 - 1e-9))
+        assert np.all(far[~dropped] <= radius[~dropped] * (1 + 1e-9))
         return
     assert abs(len(out) - target) <= tolerance * target, f"{len(out)} points for a target of {target}"
     # The surfaces are kept: every kept point lies within a voxel's diagonal of an original point (the

@@ -6,8 +6,15 @@ narrow tunnel and a large stope give very different counts. So the voxel size is
 (bisection on the voxel size, in log space) until the count is close to the target.
 
 The steps, in order: non-finite points are dropped, the range is cropped (the robot's own body and
-far, sparse returns), isolated returns are removed (dust, spray, multipath: a point with fewer than
-``outlier_neighbours`` neighbours within ``outlier_radius_m``), and the rest is voxel-averaged.
+returns too sparse to register), isolated returns are removed (dust, spray, multipath: a point with fewer
+than ``outlier_neighbours`` neighbours within its radius), and the rest is voxel-averaged.
+
+Nothing here is fitted to one lidar. A lidar's returns spread with range: two neighbours at range r
+lie about ``alpha * r`` apart, ``alpha`` the sensor's angular spacing, which each scan gives itself
+(the median over a sample of its points of the nearest-neighbour distance over the range). So a
+point's radius for the isolated-return test is ``outlier_radius_m`` near the sensor and
+``outlier_spacings * alpha * r`` beyond: a sparse lidar keeps its walls at 40 m, a dense one its
+returns out to the crop, and a lone speck of dust is still alone.
 """
 
 from __future__ import annotations
@@ -41,8 +48,10 @@ class ScanFilterConfig(BaseModel):
 
     min_range_m: float = Field(0.5, ge=0.0)
     """Returns closer than this are the robot itself (or the operator) and are dropped."""
-    max_range_m: float = Field(60.0, gt=0.0)
-    """Returns farther than this are dropped (sparse and noisy)."""
+    max_range_m: float | None = Field(100.0, gt=0.0)
+    """Returns farther than this are dropped (None: none are). Beyond 100 m even a 64-beam lidar's
+    returns lie metres apart, too sparse for one inlier distance to serve them and the near surfaces
+    alike: on a real VLP-32C pair, keeping its returns out to 200 m cost 8 of 20 true closures."""
     voxel_m: float = Field(0.2, gt=0.0)
     """The first voxel size tried; the size is then adapted to reach ``target_points``."""
     target_points: int = Field(3000, ge=1)
@@ -50,11 +59,14 @@ class ScanFilterConfig(BaseModel):
     outlier_neighbours: int = Field(8, ge=0)
     """A point with fewer neighbours than this within ``outlier_radius_m`` is an isolated return."""
     outlier_radius_m: float = Field(1.0, gt=0.0)
-    """The radius in which a point's neighbours are counted (``outlier_neighbours``)."""
+    """The radius in which a point's neighbours are counted (``outlier_neighbours``), near the sensor."""
+    outlier_spacings: float | None = Field(5.0, gt=0.0)
+    """Farther out, the radius is this many of the scan's own angular point spacings times the range
+    (eight neighbours along one ring lie within four spacings either side; None: the radius is fixed)."""
 
     @model_validator(mode="after")
     def _ranges_in_order(self) -> ScanFilterConfig:
-        if self.max_range_m <= self.min_range_m:
+        if self.max_range_m is not None and self.max_range_m <= self.min_range_m:
             raise ValueError(f"max_range_m ({self.max_range_m}) must exceed min_range_m ({self.min_range_m})")
         return self
 
@@ -73,27 +85,51 @@ def filter_scan(points: FloatArray, config: ScanFilterConfig | None = None) -> F
     # faster. A non-finite point has a NaN or infinite range, which the crop drops.
     x, y, z = pts.T
     distance = np.sqrt(x * x + y * y + z * z)
-    keep = (distance >= config.min_range_m) & (distance <= config.max_range_m)
-    if not math.isfinite(config.max_range_m):
+    keep = distance >= config.min_range_m
+    if config.max_range_m is not None:
+        keep &= distance <= config.max_range_m
+    if config.max_range_m is None or not math.isfinite(config.max_range_m):
         keep &= np.isfinite(pts).all(axis=1)
     # take() of the kept rows is several times faster than boolean indexing of a 2-D array.
     pts = pts.take(np.flatnonzero(keep), axis=0)
+    spread = 0.0
+    if config.outlier_spacings is not None and config.outlier_neighbours > 0:
+        # Measured before the fine grid below, which would hide the spacing of the near returns.
+        spread = config.outlier_spacings * angular_spacing(pts)
     if len(pts) > 4 * config.target_points:
         # A fine voxel grid first: the same surfaces, a third of the points, so the neighbour
         # search that finds isolated returns costs a third (it dominated a robot's step).
         pts = voxel_downsample(pts, 0.5 * config.voxel_m)
-    pts = remove_isolated(pts, config.outlier_neighbours, config.outlier_radius_m)
+    pts = remove_isolated(pts, config.outlier_neighbours, config.outlier_radius_m, spread)
     if len(pts) <= config.target_points * (1.0 + _TARGET_TOLERANCE):
         return np.ascontiguousarray(pts)
     return _adaptive_voxel(pts, config.voxel_m, config.target_points)
 
 
-def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> FloatArray:
-    """Return the points that have at least ``neighbours`` other points within ``radius_m``.
+def angular_spacing(points: FloatArray, sample: int = 1000) -> float:
+    """The scan's own angular point spacing (radians): the median, over an evenly spread sample of its
+    points, of the distance to the nearest other point over the range (0 for fewer than two points)."""
+    from scipy.spatial import cKDTree
 
-    The same points as the k-nearest-neighbour test (the ``neighbours + 1``-th nearest, the point
-    itself being the first, closer than ``radius_m``) on every point, which it runs only where a count
-    in a grid cannot already tell (see ``surely_supported``).
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 2:
+        return 0.0
+    chosen = np.unique(np.linspace(0, len(pts) - 1, min(len(pts), sample)).astype(np.intp))
+    ranges = np.sqrt((pts[chosen] ** 2).sum(axis=1))
+    tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+    nearest = tree.query(pts[chosen], k=[2])[0][:, 0]
+    usable = np.isfinite(nearest) & (ranges > 0)
+    return float(np.median(nearest[usable] / ranges[usable])) if usable.any() else 0.0
+
+
+def remove_isolated(points: FloatArray, neighbours: int, radius_m: float, spread: float = 0.0) -> FloatArray:
+    """Return the points that have at least ``neighbours`` other points within their radius.
+
+    A point's radius is ``radius_m``, or ``spread`` times its range where that is larger (a lidar's
+    returns spread with range). The same points as the k-nearest-neighbour test (the
+    ``neighbours + 1``-th nearest, the point itself being the first, closer than the radius) on every
+    point, which it runs only where a count in a grid cannot already tell (see ``surely_supported``:
+    a point supported within ``radius_m`` is within any larger radius).
     """
     from scipy.spatial import cKDTree
 
@@ -109,8 +145,14 @@ def remove_isolated(points: FloatArray, neighbours: int, radius_m: float) -> Flo
         # whole ball, at a fixed cost per point: near the sensor a 1 m ball holds thousands of returns.
         # The tree's shape changes its speed, never the distances it finds; this one builds fastest.
         tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
-        far, _ = tree.query(pts[rest], k=[neighbours + 1], distance_upper_bound=radius_m)
-        keep[rest] = np.isfinite(far[:, 0])
+        if spread > 0.0:
+            radius = np.maximum(radius_m, spread * np.sqrt((pts[rest] ** 2).sum(axis=1)))
+            widest = float(radius.max())
+            far, _ = tree.query(pts[rest], k=[neighbours + 1], distance_upper_bound=widest)
+            keep[rest] = far[:, 0] < radius
+        else:
+            far, _ = tree.query(pts[rest], k=[neighbours + 1], distance_upper_bound=radius_m)
+            keep[rest] = np.isfinite(far[:, 0])
     return np.asarray(points.take(np.flatnonzero(keep), axis=0), dtype=np.float64)
 
 
