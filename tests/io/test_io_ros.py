@@ -535,6 +535,48 @@ def test_an_ouster_layout_cloud_is_read_with_its_nanosecond_times(tmp_path: Path
     assert back.time_s.dtype == np.float32 and back.time_s.max() < 0.1
 
 
+@pytest.mark.parametrize(
+    ("time_field", "kind", "beam_field"),
+    [
+        ("offset_time", "<u4", "line"),  # Livox ROS driver 2: nanoseconds from the sweep's start
+        ("timestamp", "<f8", "ring"),  # Hesai: float seconds since 1970
+        ("time", "<f4", "laser_id"),  # Velodyne: float seconds from the sweep's start
+        ("time", "<f4", "channel"),
+    ],
+)
+def test_each_drivers_point_times_and_beams_are_read_as_offsets_from_the_stamp(
+    tmp_path: Path, time_field: str, kind: str, beam_field: str
+) -> None:
+    layout = np.dtype(
+        {
+            "names": ["x", "y", "z", time_field, beam_field],
+            "formats": ["<f4", "<f4", "<f4", kind, "<u1"],
+            "offsets": [0, 4, 8, 16, 24],
+            "itemsize": 32,
+        }
+    )
+    stamp = 1_700_000_000.25
+    offsets = np.linspace(0.0, 0.099, 200)  # a 10 Hz sweep stamped at its start
+    cloud = np.zeros(len(offsets), dtype=layout)
+    for axis in "xyz":
+        cloud[axis] = np.random.default_rng(2).uniform(-9.0, 9.0, len(cloud))
+    cloud[beam_field] = np.arange(len(cloud)) % 4
+    if time_field == "offset_time":
+        cloud[time_field] = np.round(offsets * 1e9)
+    elif kind == "<f8":
+        cloud[time_field] = stamp + offsets
+    else:
+        cloud[time_field] = offsets
+    datatypes = {"<u4": 6, "<f8": 8, "<f4": 7}
+    fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), (time_field, 16, datatypes[kind]), (beam_field, 24, 2)]
+    msg = _cloud_msg(typestore(), fields, cloud, 1, len(cloud) * 32)
+    path = _ros_bag(tmp_path / "bag", [("/alpha/points", "sensor_msgs/msg/PointCloud2", msg, 1)])
+    (back,) = read_bag(path)
+    assert isinstance(back, PointCloud) and back.stamp == stamp
+    np.testing.assert_allclose(back.time_s, offsets, atol=2e-6)
+    np.testing.assert_array_equal(back.ring, np.arange(len(cloud)) % 4)
+
+
 def test_an_organised_cloud_with_padded_rows_is_read_right(tmp_path: Path) -> None:
     layout = np.dtype(
         {"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [0, 4, 8], "itemsize": 16}

@@ -230,10 +230,14 @@ def test_the_luminar_bag_decodes_to_five_point_clouds_of_the_driver(shared_data:
             np.testing.assert_array_equal(cloud.points[:, k], table[axis])
         np.testing.assert_array_equal(cloud.intensity, table["intensity"])
         assert cloud.intensity.min() >= 0.0 and cloud.intensity.max() < 2.0
-        # Per-point absolute times (time_sec, time_nsec: about 88 ms a sweep) and laser_id are fields
-        # openlamp does not read: time and ring stay 0.
-        assert not cloud.time_s.any() and not cloud.ring.any()
-        assert set(np.unique(table["laser_id"])) == {0, 1}
+        # Per-point clock readings (time_sec, time_nsec) become offsets from the stamp: the driver
+        # stamps a sweep at its last firing, so they run from about -88 ms to 0, as the table's own.
+        absolute = table["time_sec"].astype(np.float64) + 1e-9 * table["time_nsec"].astype(np.float64)
+        np.testing.assert_allclose(cloud.time_s, absolute - cloud.stamp, atol=2e-6)
+        assert -0.090 < cloud.time_s.min() < -0.085 and abs(cloud.time_s.max()) < 1e-6
+        # laser_id is the beam: read as the ring.
+        np.testing.assert_array_equal(cloud.ring, table["laser_id"])
+        assert set(np.unique(cloud.ring)) == {0, 1}
 
 
 def test_the_kitti00_frames_are_four_column_bins_with_kitti_intensity(shared_data: Path) -> None:

@@ -397,6 +397,36 @@ def decode(topic: str, msgtype: str, msg: Any) -> SensorMessage | None:
     return None
 
 
+_RING_FIELDS = ("ring", "laser_id", "channel", "line")
+"""The names drivers give a point's beam: Velodyne and Ouster ``ring``, Luminar ``laser_id``, others
+``channel``, Livox ``line`` (the first present is read)."""
+_TIME_FIELDS = ("time", "t", "offset_time", "timestamp", "time_sec", "time_nsec")
+"""The names drivers give a point's firing time (see ``_point_times``)."""
+_ABSOLUTE_S = 1e6
+"""A time field above this many seconds is a clock reading (since 1970), not an offset in the sweep."""
+
+
+def _point_times(cloud: np.ndarray, wanted: list[str], stamp: float, count: int) -> np.ndarray:
+    """Each point's firing time in seconds after the message's stamp (float32; 0 where none is given).
+
+    Drivers differ: Velodyne ``time`` (float seconds from the sweep's start), Ouster ``t`` and Livox
+    ``offset_time`` (integer nanoseconds from it), Hesai ``timestamp`` (float seconds since 1970), Luminar ``time_sec`` and ``time_nsec`` (since 1970). A clock reading
+    is turned into an offset from the stamp, so a sweep stamped at its end has negative offsets.
+    """
+    if "time_sec" in wanted and "time_nsec" in wanted:
+        seconds = cloud["time_sec"].astype(np.float64) - math.floor(stamp)
+        offset = seconds + 1e-9 * cloud["time_nsec"].astype(np.float64) - (stamp - math.floor(stamp))
+        return offset.astype(np.float32)
+    for name, scale in (("time", 1.0), ("t", 1e-9), ("offset_time", 1e-9), ("timestamp", 1.0)):
+        if name not in wanted:
+            continue
+        values = cloud[name].astype(np.float64) * scale
+        if len(values) and float(np.nanmax(np.abs(values))) > _ABSOLUTE_S:
+            values = values - stamp  # a clock reading, not an offset
+        return values.astype(np.float32)
+    return np.zeros(count, np.float32)
+
+
 def _decode_cloud(robot: str, stamp: float, msg: Any) -> PointCloud:
     """Read x, y, z (and intensity, ring, time when present) from any PointCloud2 layout."""
     if msg.is_bigendian:
@@ -405,7 +435,7 @@ def _decode_cloud(robot: str, stamp: float, msg: Any) -> PointCloud:
     fields = {f.name: f for f in msg.fields}
     if not {"x", "y", "z"} <= set(fields):
         raise DataError(f"a PointCloud2 on /{robot} has no x, y, z fields")
-    wanted = [n for n in ("x", "y", "z", "intensity", "ring", "time", "t") if n in fields]
+    wanted = [n for n in ("x", "y", "z", "intensity", *_RING_FIELDS, *_TIME_FIELDS) if n in fields]
     dtype = np.dtype(
         {
             "names": wanted,
@@ -429,13 +459,9 @@ def _decode_cloud(robot: str, stamp: float, msg: Any) -> PointCloud:
     intensity = (
         cloud["intensity"].astype(np.float32) if "intensity" in wanted else np.zeros(count, np.float32)
     )
-    ring = cloud["ring"].astype(np.uint16) if "ring" in wanted else np.zeros(count, np.uint16)
-    if "time" in wanted:
-        time = cloud["time"].astype(np.float32)
-    elif "t" in wanted:  # Ouster: nanoseconds since the start of the sweep
-        time = (cloud["t"].astype(np.float64) * 1e-9).astype(np.float32)
-    else:
-        time = np.zeros(count, np.float32)
+    rings = [n for n in _RING_FIELDS if n in wanted]
+    ring = cloud[rings[0]].astype(np.uint16) if rings else np.zeros(count, np.uint16)
+    time = _point_times(cloud, wanted, stamp, count)
     keep = np.all(np.isfinite(points), axis=1)  # drivers mark missing returns with NaN
     return PointCloud(robot, stamp, points[keep], intensity[keep], ring[keep], time[keep])
 
