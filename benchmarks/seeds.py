@@ -44,7 +44,6 @@ from openlamp.sim.mission import MissionConfig, simulate_mission
 from openlamp.sim.recording import write_mission
 from openlamp.sim.world_loader import find_mine, load_world
 
-
 SELF = "self"
 """The factor named by the robots' own estimate: lamp run's defaults."""
 

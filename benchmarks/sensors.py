@@ -8,11 +8,13 @@ mission of one world has the same seed, so the robots drive the same routes with
 errors and only the lidar changes.
 
     .venv/bin/python benchmarks/sensors.py [--worlds mine,tunnels] [--lidars vlp16,os1-64] [--robots 3]
-                                           [--duration 600] [--seed 0] [--keep DIR] [--quick]
+                                           [--duration 600] [--seed 0] [--keep DIR | --rescore DIR]
+                                           [--quick]
 
 ``--quick``: 2 robots, 180 s, the vlp16 and one other model (the os1-64, or the first other one).
 Missions and runs are written under a temporary folder and removed afterwards, or kept in
-``--keep DIR`` (``DIR/<world>-<lidar>/mission`` and ``.../run``, as the two commands write them).
+``--keep DIR`` (``DIR/<world>-<lidar>/mission`` and ``.../run``, as the two commands write them);
+``--rescore DIR`` scores what an earlier ``--keep DIR`` kept again, without simulating or running.
 
 One row per (world, lidar):
 
@@ -24,6 +26,8 @@ One row per (world, lidar):
   of another robot, or of its own robot at least ``search.skip_recent_m`` of travel earlier; it is
   recalled when an accepted true closure (within 1 m and 5 deg of the truth) ends within 3 nodes of
   it on its robot. The reclosing distance keeps it well below 1: compare rows, not against 1;
+- recall in view: the same over the revisits the lidar could see, for a lidar that looks one way
+  (the Mid-70's 70 deg cone): pairs of nodes whose headings differ by less than its field of view;
 - ATE m per robot of the base station's trajectories, and of the fused odometry;
 - artifacts within 5 m of those seen (a camera had them in view), and their mean error;
 - the odometry factor: the robots' own estimate of how far their odometry sigmas must be scaled
@@ -38,6 +42,7 @@ error under 1 m, and a recall no worse than the vlp16's in the same world.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import statistics
 import sys
@@ -60,7 +65,7 @@ from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import read_session
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.runs.run_mission import mission_config, simulated_mission
-from openlamp.sim.lidar import LIDAR_MODELS, lidar_model
+from openlamp.sim.lidar import LIDAR_MODELS, horizontal_fov_deg, lidar_model
 from openlamp.sim.mission import MissionConfig
 from openlamp.sim.recording import write_mission
 from openlamp.sim.world_loader import find_mine
@@ -102,8 +107,11 @@ def points_per_sweep(bag: Path) -> float:
     return statistics.fmean(counts) if counts else float("nan")
 
 
-def node_positions(mission: Path, run: Path) -> tuple[dict[str, np.ndarray], dict[int, tuple[str, int]]]:
-    """Each robot's true node positions in node order, and every node key's (robot, index) among them.
+def node_positions(
+    mission: Path, run: Path
+) -> tuple[dict[str, np.ndarray], dict[int, tuple[str, int]], dict[str, np.ndarray]]:
+    """Each robot's true node positions in node order, every node key's (robot, index) among them, and
+    each robot's true node headings (yaw, radians).
 
     The keys and stamps are the run's (its session file); the positions the mission's ground truth
     at those stamps. A node the truth does not cover is left out.
@@ -115,18 +123,19 @@ def node_positions(mission: Path, run: Path) -> tuple[dict[str, np.ndarray], dic
         name = session.robots.get(key_prefix(node.key))
         if name is not None and node.stamp is not None:
             keys[name].append((node.key, node.stamp))
-    positions, where = {}, {}
+    positions, where, headings = {}, {}, {}
     for name, nodes in keys.items():
         nodes.sort(key=lambda item: key_index(item[0]))
         if name not in truth or not nodes:
-            positions[name] = np.zeros((0, 3))
+            positions[name], headings[name] = np.zeros((0, 3)), np.zeros(0)
             continue
         poses = truth_at(truth[name], np.array([stamp for _, stamp in nodes]))
         covered = np.all(np.isfinite(poses[:, :3, 3]), axis=1)
         positions[name] = poses[covered, :3, 3]
+        headings[name] = np.arctan2(poses[covered, 1, 0], poses[covered, 0, 0])
         for index, (key, _) in enumerate(k for k, ok in zip(nodes, covered, strict=True) if ok):
             where[key] = (name, index)
-    return positions, where
+    return positions, where, headings
 
 
 def true_closures(run: Path) -> list[tuple[str, str]]:
@@ -140,12 +149,20 @@ def true_closures(run: Path) -> list[tuple[str, str]]:
     ]
 
 
-def run_recall(mission: Path, run: Path, search: SearchConfig) -> RevisitRecall:
-    """The run's recall of the mission's true revisits (the module docstring says how)."""
-    positions, where = node_positions(mission, run)
+def run_recall(
+    mission: Path, run: Path, search: SearchConfig, field_of_view_deg: float = 360.0
+) -> tuple[RevisitRecall, RevisitRecall]:
+    """The run's recall of the mission's true revisits, and of those in the lidar's view (the module
+    docstring says how)."""
+    positions, where, headings = node_positions(mission, run)
     ends = [(parse_key(a), parse_key(b)) for a, b in true_closures(run)]
     closures = [(where[a], where[b]) for a, b in ends if a in where and b in where]
-    return revisit_recall(positions, closures, search.search_radius_m, search.skip_recent_m, RECALL_WINDOW)
+    radius, skip = search.search_radius_m, search.skip_recent_m
+    every = revisit_recall(positions, closures, radius, skip, RECALL_WINDOW)
+    if field_of_view_deg >= 360.0:
+        return every, every
+    in_view = revisit_recall(positions, closures, radius, skip, RECALL_WINDOW, headings, field_of_view_deg)
+    return every, in_view
 
 
 def per_robot(summary: dict[str, Any], value: Any) -> str:
@@ -188,13 +205,14 @@ def row(world: str, lidar: str, result: dict[str, Any]) -> list[str]:
         f"{result['points']:,.0f}",
         f"{true}/{false}",
         f"{recall.recall:.2f} ({recall.recalled}/{recall.revisits})",
+        f"{result['in_view'].recall:.2f} ({result['in_view'].revisits})",
         per_robot(summary, lambda e: e.get("ate_m")),
         per_robot(summary, lambda e: e.get("ate_odometry_m")),
         f"{summary.get('artifacts_within_5m', 0)}/{seen}",
         "n/a" if mean is None or not math.isfinite(mean) else f"{mean:.2f}",
         estimated,
         measured,
-        f"{result['simulate_s']:.0f}+{result['run_s']:.0f}",
+        "-" if result["run_s"] is None else f"{result['simulate_s']:.0f}+{result['run_s']:.0f}",
     ]
 
 
@@ -232,13 +250,36 @@ def measure(world: str, lidar: str, folder: Path, robots: int, duration: float, 
     _, simulate_s = timed(simulate, world, lidar, robots, duration, seed, mission)
     settings = settings_from_options(None, None, None)
     summary, run_s = timed(full_run, mission, run, True, settings)
+    return scored(lidar, folder, summary, simulate_s, run_s)
+
+
+def scored(
+    lidar: str, folder: Path, summary: dict[str, Any], simulate_s: float | None, run_s: float | None
+) -> dict[str, Any]:
+    """What the table shows of one written mission and its run (``folder/mission``, ``folder/run``)."""
+    search = settings_from_options(None, None, None).base.search
+    view = horizontal_fov_deg(lidar_model(lidar))
+    every, in_view = run_recall(folder / "mission", folder / "run", search, view)
     return {
         "summary": summary,
-        "recall": run_recall(mission, run, settings.base.search),
-        "points": points_per_sweep(mission / "bag"),
+        "recall": every,
+        "in_view": in_view,
+        "points": points_per_sweep(folder / "mission" / "bag"),
         "simulate_s": simulate_s,
         "run_s": run_s,
     }
+
+
+def rescored(folder: Path, worlds: list[str], lidars: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
+    """The rows of missions and runs kept by an earlier ``--keep DIR``, scored again without running."""
+    results = {}
+    for world in worlds:
+        for lidar in lidars:
+            kept = folder / f"{world}-{lidar}"
+            if (kept / "run" / "summary.json").is_file():
+                summary = json.loads((kept / "run" / "summary.json").read_text())
+                results[(world, lidar)] = scored(lidar, kept, summary, None, None)
+    return results
 
 
 def chosen_lidars(argv: list[str], quick: bool) -> list[str]:
@@ -281,19 +322,24 @@ def main(argv: list[str]) -> None:
     )
     started = time.perf_counter()
     results: dict[tuple[str, str], dict[str, Any]] = {}
-    with tempfile.TemporaryDirectory(prefix="openlamp-sensors-") as temporary:
-        scratch = Path(keep or temporary)
-        for world in worlds:
-            for lidar in lidars:
-                folder = scratch / f"{world}-{lidar}"
-                results[(world, lidar)] = measure(world, lidar, folder, robots, duration, seed)
-                console.print(f"{world}, {lidar}: done ({time.perf_counter() - started:.0f} s)")
+    again = option(argv, "--rescore", "")
+    if again:
+        results = rescored(Path(again), worlds, lidars)
+    else:
+        with tempfile.TemporaryDirectory(prefix="openlamp-sensors-") as temporary:
+            scratch = Path(keep or temporary)
+            for world in worlds:
+                for lidar in lidars:
+                    folder = scratch / f"{world}-{lidar}"
+                    results[(world, lidar)] = measure(world, lidar, folder, robots, duration, seed)
+                    console.print(f"{world}, {lidar}: done ({time.perf_counter() - started:.0f} s)")
     columns = [
         "world",
         "lidar",
         "points/sweep",
         "closures true/false",
         "recall",
+        "recall in view (revisits)",
         "base ATE m",
         "odometry ATE m",
         "artifacts 5 m/seen",

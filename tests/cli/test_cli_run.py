@@ -25,7 +25,7 @@ from openlamp.runs.settings import DEMO_PROFILE, RunSettings, demo_settings, par
 
 runner = CliRunner()
 
-# lamp demo's robot settings, as its profile (openlamp/profiles/simulated.yaml, now lamp run's defaults) has them
+# lamp demo's robot settings, as its profile (openlamp/profiles/simulated.yaml, empty now) has them
 SIMULATED_ODOMETRY_SIGMA_SCALE = demo_settings().robot.odometry_sigma_scale
 SIMULATED_ODOMETRY_ROTATION_SIGMA_SCALE = demo_settings().robot.rotation_sigma_scale
 DEMO_MAX_CLOSURE_SIGMA_M = demo_settings().robot.max_closure_sigma_m

@@ -84,3 +84,35 @@ def test_bad_inputs_are_refused_with_what_to_fix() -> None:
         revisit_nodes({"a": line(5, 0.0)}, 0.0, 10.0)
     with pytest.raises(DataError, match=r"\(N, 3\)"):
         revisit_nodes({"a": np.zeros((4, 2))}, 2.5, 10.0)
+
+
+def test_a_narrow_field_of_view_counts_only_passes_that_faced_the_same_way() -> None:
+    # Robot b drives a's corridor twice: first the same way as a, then back the other way.
+    a = line(20, 0.0)
+    b = np.vstack([line(20, 1.0), line(20, 1.0)[::-1]])
+    positions = {"a": a, "b": b}
+    headings = {"a": np.zeros(20), "b": np.r_[np.zeros(20), np.full(20, math.pi)]}
+    every = revisit_nodes(positions, 2.5, 100.0)
+    assert every["b"].all() and every["a"].all()
+    # A 70 deg cone: b's pass back faces away from all of a's nodes (its own first pass is too
+    # recent by travel), so only its first pass is a revisit; a's nodes still face b's first pass.
+    cone = revisit_nodes(positions, 2.5, 100.0, headings, 70.0)
+    assert cone["b"][:20].all() and not cone["b"][20:].any() and cone["a"].all()
+    # A turn of 60 deg still shares a sector with a 70 deg cone; 90 deg does not.
+    for turn, shared in ((math.radians(60.0), True), (math.radians(90.0), False)):
+        turned = {"a": np.zeros(20), "b": np.full(40, turn)}
+        assert revisit_nodes(positions, 2.5, 100.0, turned, 70.0)["b"][:20].all() == shared
+    # Round the sensor (360 deg) the headings do not matter, and none are needed.
+    assert {k: v.tolist() for k, v in revisit_nodes(positions, 2.5, 100.0, None, 360.0).items()} == {
+        k: v.tolist() for k, v in every.items()
+    }
+
+
+def test_headings_must_be_one_finite_yaw_per_node() -> None:
+    positions = {"a": line(5, 0.0)}
+    with pytest.raises(DataError, match="finite headings needed"):
+        revisit_nodes(positions, 2.5, 10.0, {"a": np.zeros(4)}, 70.0)
+    with pytest.raises(DataError, match="finite headings needed"):
+        revisit_nodes(positions, 2.5, 10.0, {"a": np.r_[np.zeros(4), np.nan]}, 70.0)
+    with pytest.raises(DataError, match="field of view"):
+        revisit_nodes(positions, 2.5, 10.0, None, 0.0)

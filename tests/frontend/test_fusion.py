@@ -568,9 +568,7 @@ def test_no_tick_claims_more_translation_error_than_the_robot_could_travel(
     bound = config.max_speed_m_s * config.tick_s
     t0 = truth.trajectory.stamps[0]
     alone = [
-        m
-        for m in stream
-        if m.stamp < t0 + 120.0 and not (isinstance(m, Odometry) and m.source != "lidar")
+        m for m in stream if m.stamp < t0 + 120.0 and not (isinstance(m, Odometry) and m.source != "lidar")
     ]
     told: list[bool] = []
 

@@ -49,9 +49,7 @@ def print_odometry_self_estimate(robots: dict[str, dict[str, Any]]) -> None:
     rotation = ", ".join(factor(e["rotation_factor"]) for e in estimates.values())
     applied = any(e.get("applied") for e in estimates.values())
     how = (
-        "applied to new odometry edges"
-        if applied
-        else "not applied: robot.odometry_self_calibration is off"
+        "applied to new odometry edges" if applied else "not applied: robot.odometry_self_calibration is off"
     )
     console.print(
         f"odometry, by the robots' own scans: their true error is {translation} the translation sigma the "

@@ -6,6 +6,10 @@ at least ``skip_recent_m`` of travel earlier (nearer ones are odometry neighbour
 skips too). A revisit is *recalled* when an accepted, true closure has an end among its robot's
 nodes within ``window`` nodes of it. Recall is the share of revisits recalled.
 
+A lidar that looks one way (a Livox Mid-70's 70 deg cone) cannot close two passes that faced apart:
+with ``headings`` and ``field_of_view_deg``, a pair of nodes makes a revisit only when their headings
+differ by less than the field of view (their view cones share a sector).
+
 The search does not look for a new closure between two robots for a stretch of travel after one
 (``SearchConfig.reclose_distance_m``), so a long shared corridor is recalled only in patches: the
 recall is a measure to compare runs and sensors by on the same mission, not a share to reach 1.
@@ -60,37 +64,63 @@ def _checked_positions(positions: Mapping[str, FloatArray]) -> dict[str, FloatAr
     return out
 
 
+def _checked_headings(
+    headings: Mapping[str, FloatArray] | None, points: dict[str, FloatArray]
+) -> dict[str, FloatArray] | None:
+    """Each robot's node headings (radians), one finite yaw per position; DataError otherwise."""
+    if headings is None:
+        return None
+    out = {}
+    for name, xyz in points.items():
+        yaw = np.asarray(headings.get(name, ()), dtype=float).reshape(-1)
+        if len(yaw) != len(xyz) or not np.all(np.isfinite(yaw)):
+            raise DataError(f"robot {name}: {len(yaw)} finite headings needed, one per node ({len(xyz)})")
+        out[name] = yaw
+    return out
+
+
+def _facing(yaw: float, others: FloatArray, field_of_view_deg: float) -> np.ndarray:
+    """Which of ``others`` (headings, radians) differ from ``yaw`` by less than the field of view."""
+    apart = np.abs((others - yaw + np.pi) % (2.0 * np.pi) - np.pi)
+    return np.asarray(apart < np.radians(field_of_view_deg))
+
+
 def revisit_nodes(
-    positions: Mapping[str, FloatArray], radius_m: float, skip_recent_m: float
+    positions: Mapping[str, FloatArray],
+    radius_m: float,
+    skip_recent_m: float,
+    headings: Mapping[str, FloatArray] | None = None,
+    field_of_view_deg: float = 360.0,
 ) -> dict[str, np.ndarray]:
     """Which nodes of each robot are revisits (a boolean array per robot; the module docstring says how).
 
     ``positions`` holds each robot's true node positions in the order the nodes were added; travel
-    is measured along them.
+    is measured along them. ``headings`` (each node's true yaw, radians) with a field of view under
+    360 deg leave out pairs that faced apart.
     """
     if not (np.isfinite(radius_m) and radius_m > 0 and np.isfinite(skip_recent_m) and skip_recent_m >= 0):
         raise DataError(f"radius {radius_m} m must be > 0 and skip {skip_recent_m} m >= 0, both finite")
+    if not 0.0 < field_of_view_deg <= 360.0:
+        raise DataError(f"a field of view is over 0 and at most 360 deg, got {field_of_view_deg}")
     points = _checked_positions(positions)
+    yaws = _checked_headings(headings, points) if field_of_view_deg < 360.0 else None
     trees = {name: cKDTree(xyz) for name, xyz in points.items() if len(xyz)}
     out = {}
     for name, xyz in points.items():
         revisit = np.zeros(len(xyz), dtype=bool)
         if len(xyz):
+            travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
             for other, tree in trees.items():
-                if other != name:
-                    distance, _ = tree.query(xyz, distance_upper_bound=radius_m)
-                    revisit |= np.isfinite(distance)
-            revisit |= _own_revisits(xyz, trees[name], radius_m, skip_recent_m)
+                for i, near in enumerate(tree.query_ball_point(xyz, radius_m)):
+                    if revisit[i] or not near:
+                        continue
+                    near = np.asarray(near, dtype=int)
+                    if other == name:  # its own earlier path, far enough back along it
+                        near = near[travel[i] - travel[near] >= skip_recent_m]
+                    if len(near) and yaws is not None:
+                        near = near[_facing(yaws[name][i], yaws[other][near], field_of_view_deg)]
+                    revisit[i] = len(near) > 0
         out[name] = revisit
-    return out
-
-
-def _own_revisits(xyz: FloatArray, tree: cKDTree, radius_m: float, skip_recent_m: float) -> np.ndarray:
-    """Which nodes lie within ``radius_m`` of a node of the same path ``skip_recent_m`` of travel earlier."""
-    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
-    out = np.zeros(len(xyz), dtype=bool)
-    for i, near in enumerate(tree.query_ball_point(xyz, radius_m)):
-        out[i] = bool(np.any(travel[i] - travel[np.asarray(near, dtype=int)] >= skip_recent_m))
     return out
 
 
@@ -100,14 +130,17 @@ def revisit_recall(
     radius_m: float,
     skip_recent_m: float,
     window: int = 3,
+    headings: Mapping[str, FloatArray] | None = None,
+    field_of_view_deg: float = 360.0,
 ) -> RevisitRecall:
     """The recall of ``true_closures`` (accepted closures the truth confirms) over the true revisits.
 
-    ``positions`` as for ``revisit_nodes``; each closure is its two ends as (robot, node index).
+    ``positions``, ``headings`` and ``field_of_view_deg`` as for ``revisit_nodes``; each closure is
+    its two ends as (robot, node index).
     """
     if window < 0:
         raise DataError(f"the window is a number of nodes >= 0, got {window}")
-    revisits = revisit_nodes(positions, radius_m, skip_recent_m)
+    revisits = revisit_nodes(positions, radius_m, skip_recent_m, headings, field_of_view_deg)
     reached = {name: np.zeros(len(flags), dtype=bool) for name, flags in revisits.items()}
     for ends in true_closures:
         for name, index in ends:

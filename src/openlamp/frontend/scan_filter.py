@@ -61,8 +61,9 @@ class ScanFilterConfig(BaseModel):
     outlier_radius_m: float = Field(1.0, gt=0.0)
     """The radius in which a point's neighbours are counted (``outlier_neighbours``), near the sensor."""
     outlier_spacings: float | None = Field(5.0, gt=0.0)
-    """Farther out, the radius is this many of the scan's own angular point spacings times the range
-    (eight neighbours along one ring lie within four spacings either side; None: the radius is fixed)."""
+    """Farther out, the radius is this many of the scan's own angular point spacings times the range.
+
+    Eight neighbours along one ring lie within four spacings either side; None keeps the radius fixed."""
 
     @model_validator(mode="after")
     def _ranges_in_order(self) -> ScanFilterConfig:

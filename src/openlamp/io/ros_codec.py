@@ -410,8 +410,9 @@ def _point_times(cloud: np.ndarray, wanted: list[str], stamp: float, count: int)
     """Each point's firing time in seconds after the message's stamp (float32; 0 where none is given).
 
     Drivers differ: Velodyne ``time`` (float seconds from the sweep's start), Ouster ``t`` and Livox
-    ``offset_time`` (integer nanoseconds from it), Hesai ``timestamp`` (float seconds since 1970), Luminar ``time_sec`` and ``time_nsec`` (since 1970). A clock reading
-    is turned into an offset from the stamp, so a sweep stamped at its end has negative offsets.
+    ``offset_time`` (integer nanoseconds from it), Hesai ``timestamp`` (float seconds since 1970),
+    Luminar ``time_sec`` and ``time_nsec`` (since 1970). A clock reading is turned into an offset from
+    the stamp, so a sweep stamped at its end has negative offsets.
     """
     if "time_sec" in wanted and "time_nsec" in wanted:
         seconds = cloud["time_sec"].astype(np.float64) - math.floor(stamp)

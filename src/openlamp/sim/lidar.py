@@ -158,6 +158,13 @@ LIDAR_MODELS: dict[str, LidarConfig] = {
 """Lidars by name, from their datasheets (``lamp simulate --lidar NAME``): spinning, then solid-state."""
 
 
+def horizontal_fov_deg(config: LidarConfig) -> float:
+    """How wide round the vertical the lidar sees (deg): a rosette's cone, 360 for every other pattern."""
+    if config.pattern == "rosette":
+        return 2.0 * max(abs(a) for a in config.vertical_fov_deg)
+    return 360.0
+
+
 def lidar_model(name: str) -> LidarConfig:
     """The lidar called ``name`` in ``LIDAR_MODELS``; a DataError naming the models for another name."""
     model = LIDAR_MODELS.get(name.lower())
