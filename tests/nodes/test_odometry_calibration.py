@@ -63,8 +63,8 @@ def test_a_gap_in_the_odometry_gives_no_check_and_a_bad_covariance_is_counted() 
 def calibrated(one_robot_300s: Mission) -> tuple[object, object, object]:
     """The 300 s tunnel robot replayed with its sources' sigmas, and again applying its own estimate."""
     messages = list(one_robot_300s.messages(workers=0))
-    plain = replay_robots(iter(messages), config=RobotConfig())[0]["alpha"]
-    applying = replay_robots(iter(messages), config=RobotConfig(odometry_self_calibration=True))[0]["alpha"]
+    plain = replay_robots(iter(messages), config=RobotConfig(odometry_self_calibration=False))[0]["alpha"]
+    applying = replay_robots(iter(messages), config=RobotConfig())[0]["alpha"]  # applied by default
     return plain, applying, one_robot_300s.robots["alpha"].trajectory
 
 

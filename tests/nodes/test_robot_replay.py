@@ -188,7 +188,9 @@ def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
 
     nodes, _ = replay_robots(read_bag(bag), config=RobotConfig(max_closure_sigma_m=0.5))
     strict = nodes["alpha"]
-    assert widest(strict) <= 0.5 < widest(replayed)  # the default keeps a stretchy corridor closure
+    permissive = replay_robots(read_bag(bag), config=RobotConfig(max_closure_sigma_m=None))[0]["alpha"]
+    assert widest(strict) <= 0.5 < widest(permissive)  # with no refusal a stretchy corridor closure stays
+    assert widest(replayed) <= RobotConfig().max_closure_sigma_m  # the default refuses beyond 1 m
     assert any("degenerate" in r.reason for r in strict.loop_closures if not r.accepted)
 
     # With degenerate refusals settling the place, the robot waits as after a closure.

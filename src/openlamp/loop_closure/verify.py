@@ -118,14 +118,18 @@ class GicpConfig(BaseModel):
     """Largest move (m) away from the initial guess (the estimate's drift can be this large, no more)."""
     max_correction_deg: float = Field(30.0, gt=0.0)
     """Largest turn away from the initial guess (the estimate's drift can be this large, no more)."""
-    closure_degeneracy_share: float = Field(0.10, gt=0.0, lt=1.0 / 3.0)
-    """A direction with less than this share of the two scans' normals is degenerate for a closure.
+    closure_degeneracy_share: float = Field(0.125, gt=0.0, lt=0.5)
+    """A direction with less than this share of the two scans' normals that could constrain it is
+    degenerate for a closure (``translation_observability`` says which could: the walls' for a level
+    direction, the floor's and ceiling's for the vertical).
 
     Its covariance is stretched along it, fully so where the share is 0 (``degenerate_sigma_m``).
-    The robots' odometry has its own threshold (``RobotConfig.odometry_degeneracy_share``). At 0.05 the
-    false closures of the smooth entrance corridor got through: their share was 0.047-0.052, GICP's best
-    fit (inliers 0.91-0.95, RMS 4-5 cm) was the range-limited scene moving with the sensor, 1.7-2.0 m
-    from the truth, and the true pose fitted worse (RMS 12 cm)."""
+    The robots' odometry has its own threshold (``RobotConfig.odometry_degeneracy_share``). As a share
+    of all normals, 0.05 let the false closures of the smooth entrance corridor through (their share
+    0.047-0.052: GICP's best fit, inliers 0.91-0.95 and RMS 4-5 cm, was the range-limited scene moving
+    with the sensor, 1.7-2.0 m from the truth), and 0.10 held; 0.125 is that 0.10 on a VLP-16, whose
+    keyed scans give a fifth of their normals to the floor and ceiling. Of all normals, it held an
+    OS0-128 (a third on floor and ceiling) to a stricter test than a VLP-16 for the same walls."""
     degenerate_sigma_m: float = Field(5.0, gt=0.0)
     """Extra standard deviation along a fully degenerate direction."""
     min_sigma_m: float = Field(0.08, gt=0.0)
@@ -523,13 +527,24 @@ def match_quality(
 
 
 def translation_observability(normals: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Eigenvalues (ascending, summing to 1) and eigenvectors of the mean normal outer product."""
+    """How well the surfaces constrain each principal translation direction: shares and directions.
+
+    The directions are the eigenvectors of the mean normal outer product; each one's share is its
+    eigenvalue (the normals' energy along it, all of it summing to 1) over what the normals' tilt lets
+    it reach: level normals (walls) are all a level direction can get, vertical ones (floor, ceiling)
+    all the vertical can. So the share does not depend on how much floor and ceiling a lidar's
+    vertical field of view takes in: a corridor's axis has a share near 0 on a 30 deg VLP-16 and a
+    90 deg OS0-128 alike, and the wall across it near 1. The scan's z axis is taken as up.
+    """
     n = np.asarray(normals, dtype=float)
     n = n[np.all(np.isfinite(n), axis=1)]
     if len(n) == 0:
         return np.zeros(3), np.eye(3)
     values, vectors = np.linalg.eigh(n.T @ n / len(n))
-    return values / max(float(values.sum()), 1e-12), vectors
+    values = values / max(float(values.sum()), 1e-12)
+    vertical = float(np.mean(n[:, 2] ** 2) / max(float(np.mean((n**2).sum(axis=1))), 1e-12))
+    reach = (1.0 - vertical) * (1.0 - vectors[2] ** 2) + vertical * vectors[2] ** 2
+    return np.clip(values / np.maximum(reach, 1e-12), 0.0, 1.0), vectors
 
 
 def _free_directions(
