@@ -19,8 +19,12 @@ earlier releases (inlier ratio 0.5 at 0.3 m, RMS 0.15 m, no coarse pass). With `
 present the real pairs follow: KITTI 07's HDL-64E keyframes with their known poses and the
 Argoverse 2 VLP-32C pair with its relative pose, from guesses ``--perturb`` metres and 15 deg off.
 
-    .venv/bin/python benchmarks/verification.py [--lidars vlp16,os1-64] [--world mine|tunnels]
+    .venv/bin/python benchmarks/verification.py [--lidars vlp16,os1-64|none] [--world mine|tunnels]
                                                 [--perturb 2] [--seed 3] [--duration 240]
+                                                [--max-range M|none] [--fixed-isolation]
+
+``--max-range`` and ``--fixed-isolation`` filter the real scans with another crop (``none``: none)
+and with the isolated-return radius fixed at 1 m (as before issue 21), to compare with the default.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from scipy.spatial.transform import Rotation
 from common import DATA, console, option, table
 from openlamp.core import lie
 from openlamp.core.geometry import pose3_from_xyz_quat, pose_to_matrix
-from openlamp.frontend.scan_filter import filter_scan
+from openlamp.frontend.scan_filter import ScanFilterConfig, filter_scan
 from openlamp.loop_closure.match_reference import MatchReference, MatchThresholds, thresholds
 from openlamp.loop_closure.verify import GicpConfig, PreparedScan, prepare_scan, register_consecutive, verify
 from openlamp.runtime.replay import replay_robots
@@ -187,8 +191,11 @@ def _pose(fields: list[str]) -> np.ndarray:
     return pose_to_matrix(pose3_from_xyz_quat([x, y, z, qw, qx, qy, qz]))
 
 
-def real_pairs(perturb: float) -> list[tuple[str, list[np.ndarray], list[Pair]]]:
-    """KITTI 07 keyframes and the Argoverse pair as (name, scans, pairs), when the shared data is there."""
+def real_pairs(
+    perturb: float, scan_filter: ScanFilterConfig | None = None
+) -> list[tuple[str, list[np.ndarray], list[Pair]]]:
+    """KITTI 07 keyframes and the Argoverse pair as (name, scans, pairs), when the shared data is there,
+    each scan filtered as a robot filters its keyed scans (by ``scan_filter``: the default's if None)."""
     folder = DATA / "real_sensors"
     if not folder.is_dir():
         return []
@@ -225,15 +232,22 @@ def real_pairs(perturb: float) -> list[tuple[str, list[np.ndarray], list[Pair]]]
                     turned[:3, :3] @ Rotation.from_euler("z", rng.uniform(90, 270), degrees=True).as_matrix()
                 )
                 pairs.append(Pair("wrong", i, j, _perturbed(turned, rng, 3.0, 15.0), truth))
-        out.append((name, [filter_scan(s) for s in scans], pairs))
+        out.append((name, [filter_scan(s, scan_filter) for s in scans], pairs))
     return out
 
 
 def main(argv: list[str]) -> None:
     """Build the pairs of every lidar (and the real ones), verify them both ways, print one table."""
     world = option(argv, "--world", "mine" if find_mine() is not None else "tunnels")
-    lidars = option(argv, "--lidars", ",".join(LIDAR_MODELS)).split(",")
+    lidars = [n for n in option(argv, "--lidars", ",".join(LIDAR_MODELS)).split(",") if n not in ("", "none")]
     perturb = float(option(argv, "--perturb", "2"))
+    crop = option(argv, "--max-range", "")
+    fields: dict[str, float | None] = {}
+    if crop:
+        fields["max_range_m"] = None if crop == "none" else float(crop)
+    if "--fixed-isolation" in argv:
+        fields["outlier_spacings"] = None
+    scan_filter = ScanFilterConfig(**fields)
     seed = int(option(argv, "--seed", "3"))
     duration = float(option(argv, "--duration", "240"))
     started = time.perf_counter()
@@ -242,7 +256,7 @@ def main(argv: list[str]) -> None:
         scans, pairs = mission_pairs(lidar, world, seed, duration, perturb)
         rows.append(_row(f"{lidar} ({world})", scans, pairs, float(np.mean([len(s) for s in scans]))))
         console.print(f"{lidar}: done ({time.perf_counter() - started:.0f} s)")
-    for name, scans, pairs in real_pairs(perturb):
+    for name, scans, pairs in real_pairs(perturb, scan_filter):
         rows.append(_row(name, scans, pairs, float(np.mean([len(s) for s in scans]))))
     table(
         f"loop-closure verification: true pairs from guesses {perturb:g} m off, wrong ones within 3 m",
