@@ -119,11 +119,11 @@ class GicpConfig(BaseModel):
     max_correction_deg: float = Field(30.0, gt=0.0)
     """Largest turn away from the initial guess (the estimate's drift can be this large, no more)."""
     closure_degeneracy_share: float = Field(0.125, gt=0.0, lt=0.5)
-    """A direction with less than this share of the two scans' normals that could constrain it is
-    degenerate for a closure (``translation_observability`` says which could: the walls' for a level
-    direction, the floor's and ceiling's for the vertical).
+    """A direction with less than this share of the two scans' normals that could hold it is degenerate.
 
-    Its covariance is stretched along it, fully so where the share is 0 (``degenerate_sigma_m``).
+    Which normals could (``translation_observability``): the walls' for a level direction, the floor's
+    and ceiling's for the vertical. Its covariance is stretched along it, fully so where the share
+    is 0 (``degenerate_sigma_m``).
     The robots' odometry has its own threshold (``RobotConfig.odometry_degeneracy_share``). As a share
     of all normals, 0.05 let the false closures of the smooth entrance corridor through (their share
     0.047-0.052: GICP's best fit, inliers 0.91-0.95 and RMS 4-5 cm, was the range-limited scene moving

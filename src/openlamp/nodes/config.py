@@ -264,10 +264,11 @@ class RobotConfig(_RenamedSettings):
     total_station_sigma_m: float = Field(0.01, gt=0.0)
     """The sigma (m, per axis) of a total-station fix of the robot's prism."""
     odometry_degeneracy_share: float = Field(0.0625, gt=0.0, lt=0.5)
-    """A keyed scan's direction with less than this share of its normals that could constrain it is
-    degenerate for the odometry (``loop_closure.verify.translation_observability``).
+    """A keyed scan's direction with less than this share of the normals that could hold it is degenerate.
 
-    The odometry fusion is told so, and stops trusting the lidar along it (a featureless corridor).
+    Which normals could: the walls' for a level direction, the floor's and ceiling's for the vertical
+    (``loop_closure.verify.translation_observability``). The odometry fusion is told so, and stops
+    trusting the lidar along it (a featureless corridor).
     0.0625 is the 0.05 of all normals it was on a VLP-16 (a fifth of them on floor and ceiling).
     A loop closure's registration has its own threshold, ``gicp.closure_degeneracy_share``: a pair
     of scans is judged, not one, and what follows is a stretched covariance, not a distrusted source."""
