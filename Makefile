@@ -54,12 +54,13 @@ bench: $(STAMP) ## Every benchmark (prints ratios against baselines run in the s
 	$(BIN)/python benchmarks/base.py --quick
 	$(BIN)/python benchmarks/marginals.py --quick
 	$(BIN)/python benchmarks/multirobot.py --quick
-	$(BIN)/python benchmarks/seeds.py --quick --max-closure-sigma 1 --rotation-scale 1
+	$(BIN)/python benchmarks/seeds.py --quick
 	$(BIN)/python benchmarks/evaluation.py
 	$(BIN)/python benchmarks/resection.py
 	$(BIN)/python benchmarks/replay.py --quick
 	$(BIN)/python benchmarks/verification.py --lidars vlp16,os1-64,mid360
 	$(BIN)/python benchmarks/sensors.py --quick
+	$(BIN)/python benchmarks/degeneracy.py --poses 60
 
 clean: ## Remove the virtual environment and caches
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache
