@@ -72,7 +72,7 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import is_landmark, key_index, key_prefix
-from openlamp.core.noise import covariance_from_information
+from openlamp.core.noise import covariance_from_information, is_positive_semidefinite
 from openlamp.errors import DataError, GraphError
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ def _checked_covariance(cov: FloatArray, what: str) -> FloatArray:
     if arr.shape != (6, 6) or not np.all(np.isfinite(arr)):
         raise DataError(f"{what} must be a finite 6x6 covariance (rotation first), got {arr.shape}")
     sym: FloatArray = 0.5 * (arr + arr.T)
-    if np.linalg.eigvalsh(sym)[0] < -1e-9 * max(float(np.abs(sym).max()), 1e-300):
+    if not is_positive_semidefinite(sym):
         raise DataError(f"{what} is not positive semi-definite")
     return sym
 
@@ -417,33 +417,44 @@ class _Block:
         return float(np.median(np.einsum("na,na->n", e, np.linalg.solve(S, e[..., None])[..., 0])))
 
 
-def _blocks(checks: Sequence[ChainCheck], rotation_factor: float) -> tuple[_Block, _Block, int]:
-    """The rotation block and (with ``rotation_factor`` on the lever arm) the translation block."""
-    rows: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None] = []
-    for c in checks:
-        usable = _usable(c)
-        rows.append((*c.error(), c.chain_parts, c.measured_covariance) if usable else None)
-    good = [r for r in rows if r is not None]
-    skipped = len(rows) - len(good)
-    if not good:
-        none = np.zeros((0, 3, 3))
-        empty = _Block(np.zeros((0, 3)), none, none, none, none)
-        return empty, empty, skipped
-    rot_e = np.array([g[0] for g in good])
-    trans_e = np.array([g[1] for g in good])
-    parts = np.array([g[2] for g in good])
-    measured = np.array([g[3] for g in good])
-    r = float(rotation_factor)
-    zero = np.zeros((len(good), 3, 3))
-    rotation = _Block(rot_e, parts[:, 0, :3, :3], zero, zero, measured[:, :3, :3])
-    translation = _Block(
-        trans_e,
-        parts[:, 1, 3:, 3:],
-        r * parts[:, 2, 3:, 3:],
-        r * r * parts[:, 0, 3:, 3:],
-        measured[:, 3:, 3:],
+@dataclass(frozen=True)
+class _Rows:
+    """The usable checks' errors and covariances as arrays, and how many checks were not usable."""
+
+    rotation_error: FloatArray  # (n, 3)
+    translation_error: FloatArray  # (n, 3)
+    parts: FloatArray  # (n, 3, 6, 6): the chains' rotation, translation and cross parts
+    measured: FloatArray  # (n, 6, 6)
+    skipped: int
+
+    def rotation(self) -> _Block:
+        """The rotation block (the chain's rotation covariance does not depend on the translation)."""
+        zero = np.zeros((len(self.parts), 3, 3))
+        return _Block(self.rotation_error, self.parts[:, 0, :3, :3], zero, zero, self.measured[:, :3, :3])
+
+    def translation(self, rotation_factor: float) -> _Block:
+        """The translation block, with ``rotation_factor`` on the rotation's lever arm."""
+        r = float(rotation_factor)
+        return _Block(
+            self.translation_error,
+            self.parts[:, 1, 3:, 3:],
+            r * self.parts[:, 2, 3:, 3:],
+            r * r * self.parts[:, 0, 3:, 3:],
+            self.measured[:, 3:, 3:],
+        )
+
+
+def _rows(checks: Sequence[ChainCheck]) -> _Rows:
+    """The usable checks (``_usable``) as arrays, each check's error computed once."""
+    good = [c for c in checks if _usable(c)]
+    errors = [c.error() for c in good]
+    return _Rows(
+        np.array([e[0] for e in errors]).reshape(-1, 3),
+        np.array([e[1] for e in errors]).reshape(-1, 3),
+        np.array([c.chain_parts for c in good]).reshape(-1, 3, 6, 6),
+        np.array([c.measured_covariance for c in good]).reshape(-1, 6, 6),
+        len(checks) - len(good),
     )
-    return rotation, translation, skipped
 
 
 def _usable(check: ChainCheck) -> bool:
@@ -457,12 +468,7 @@ def _usable(check: ChainCheck) -> bool:
         return False
     if not all(np.all(np.isfinite(a)) for a in (*arrays, parts, measured)):
         return False
-    return _is_psd(parts.sum(axis=0)) and _is_psd(measured)
-
-
-def _is_psd(covariance: FloatArray) -> bool:
-    sym = 0.5 * (covariance + covariance.T)
-    return bool(np.linalg.eigvalsh(sym)[0] >= -1e-9 * max(float(np.abs(sym).max()), 1e-300))
+    return all(is_positive_semidefinite(0.5 * (c + c.T)) for c in (parts.sum(axis=0), measured))
 
 
 def _solve(block: _Block, use: np.ndarray) -> float:
@@ -525,13 +531,13 @@ def odometry_honesty(
         raise DataError(f"min_pairs must be at least 1, got {min_pairs}")
     if not informative_ratio > 0.0:
         raise DataError(f"informative_ratio must be positive, got {informative_ratio}")
-    rotation, _, skipped = _blocks(checks, 1.0)
-    pairs = len(rotation.error)
+    rows = _rows(checks)
+    skipped, pairs = rows.skipped, len(rows.parts)
     reasons = []
-    rotation_factor, rotation_pairs = _factor(rotation, min_pairs, informative_ratio)
+    rotation_factor, rotation_pairs = _factor(rows.rotation(), min_pairs, informative_ratio)
     if rotation_factor is None:
         reasons.append(f"rotation: {rotation_pairs} informative checks of {pairs}, {min_pairs} needed")
-    _, translation, _ = _blocks(checks, 1.0 if rotation_factor is None else rotation_factor)
+    translation = rows.translation(1.0 if rotation_factor is None else rotation_factor)
     translation_factor, translation_pairs = _factor(translation, min_pairs, informative_ratio)
     if translation_factor is None:
         reasons.append(f"translation: {translation_pairs} informative checks of {pairs}, {min_pairs} needed")

@@ -8,7 +8,7 @@ from typing import Any
 from rich.markup import escape
 
 from openlamp.cli.app import console
-from openlamp.eval.sigma_factors import applied_factors, honest_factors, measured_robots
+from openlamp.eval.sigma_factors import applied_factors, honest_factors, measured_robots, self_calibrated
 
 
 def print_input_warnings(robots: dict[str, Any], skipped: dict[str, int]) -> None:
@@ -47,9 +47,10 @@ def print_odometry_self_estimate(robots: dict[str, dict[str, Any]]) -> None:
 
     translation = ", ".join(f"{name} {factor(e['translation_factor'])}" for name, e in estimates.items())
     rotation = ", ".join(factor(e["rotation_factor"]) for e in estimates.values())
-    applied = any(e.get("applied") for e in estimates.values())
     how = (
-        "applied to new odometry edges" if applied else "not applied: robot.odometry_self_calibration is off"
+        "applied to new odometry edges"
+        if any(self_calibrated(e) for e in robots.values())
+        else "not applied: robot.odometry_self_calibration is off"
     )
     console.print(
         f"odometry, by the robots' own scans: their true error is {translation} the translation sigma the "
@@ -75,8 +76,8 @@ def print_odometry_consistency(robots: dict[str, dict[str, Any]]) -> None:
         f"{where}, {turns} the rotation sigma (1.0 is honest{note})"
     )
     honest = honest_factors(robots, known)
-    calibrating = any(e.get("odometry_self_estimate", {}).get("applied") for e in robots.values())
-    if honest is not None and not calibrating:  # calibrating, the robots' own factors replace these
+    if honest is not None and not any(self_calibrated(e) for e in robots.values()):
+        # calibrating, the robots' own factors replace these
         console.print(
             f"  honest sigmas for these robots: --set robot.odometry_sigma_scale={honest[0]:.2g} "
             f"--set robot.odometry_rotation_sigma_scale={honest[1]:.2g} (the median over the robots)"

@@ -15,14 +15,19 @@ HONEST_WITHIN = 0.25
 """Factors within this share of the honest ones are left alone (no advice is given)."""
 
 
+def self_calibrated(entry: dict[str, Any]) -> bool:
+    """Whether a robot's summary says it applied its own odometry factors (``odometry_self_estimate``)."""
+    return bool((entry.get("odometry_self_estimate") or {}).get("applied"))
+
+
 def applied_factors(entry: dict[str, Any]) -> tuple[float, float]:
     """The (translation, rotation) factors a robot's summary says its odometry sigmas had.
 
     A robot that applied its own estimate (``odometry_self_estimate.applied``) gave its edges the
     estimate's factors from its first estimate on: those are the ones its graph has, but for the
     first 20 m of travel."""
-    own = entry.get("odometry_self_estimate") or {}
-    if own.get("applied"):
+    if self_calibrated(entry):
+        own = entry["odometry_self_estimate"]
         return float(own["last_translation_factor"]), float(own["last_rotation_factor"])
     translation = float(entry.get("odometry_sigma_scale", 1.0))
     # a summary written before the rotation had its own factor scaled both alike

@@ -350,7 +350,7 @@ def _register_from(
         if slid.any():
             T = _keep_guess_along(T, guess, vectors, slid.astype(float))
     quality, ratio, rms = match_quality(target, source, T, config)
-    covariance = _covariance(np.asarray(result.H, dtype=float), config)
+    covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
     covariance[3:, 3:] += _stretch(vectors, weakness, config)
     reason = _refusal(result.converged, quality, ratio, rms, config, limits) or _implausible(
         guess, T, covariance, config, max_closure_sigma_m
@@ -434,8 +434,7 @@ def register_consecutive(
     metres, degrees = CONSECUTIVE_AGREEMENT
     if float(np.linalg.norm(correction[:3, 3])) > metres or turned > degrees:
         return None
-    unfloored = config.model_copy(update={"min_sigma_m": 1e-4, "min_sigma_deg": 1e-3})
-    covariance = _covariance(np.asarray(result.H, dtype=float), unfloored)
+    covariance = _covariance(np.asarray(result.H, dtype=float), *_STEP_FLOOR)
     return T, match_quality(target, source, T, config)[0], covariance
 
 
@@ -585,9 +584,14 @@ def _keep_guess_along(T: FloatArray, guess: FloatArray, vectors: FloatArray, sha
     return out
 
 
-def _covariance(H: FloatArray, config: GicpConfig) -> FloatArray:
-    """Invert the GICP Hessian (small_gicp orders it rotation then translation, as GTSAM does)."""
-    floor = np.r_[np.full(3, np.radians(config.min_sigma_deg) ** 2), np.full(3, config.min_sigma_m**2)]
+_STEP_FLOOR = (1e-3, 1e-4)
+"""The (deg, m) floor of a consecutive registration's covariance: only against a singular Hessian."""
+
+
+def _covariance(H: FloatArray, floor_deg: float, floor_m: float) -> FloatArray:
+    """Invert the GICP Hessian (small_gicp orders it rotation then translation, as GTSAM does), plus
+    a floor of ``floor_deg`` and ``floor_m`` sigma on each axis."""
+    floor = np.r_[np.full(3, np.radians(floor_deg) ** 2), np.full(3, floor_m**2)]
     H = 0.5 * (H + H.T)
     values, vectors = np.linalg.eigh(H)
     # A direction the scans cannot fix has (near) zero information: give it a huge variance.

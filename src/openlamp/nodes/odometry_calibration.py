@@ -121,8 +121,12 @@ class OdometryCalibration:
         """Whether the robot has travelled far enough since the last estimate for a new one."""
         return travelled_m - self._estimated_at_m >= UPDATE_EVERY_M
 
+    def estimate_now(self, closures: list[ChainCheck]) -> OdometryHonesty:
+        """The estimate from the steps' windows and ``closures``, neither kept nor counted as made."""
+        return odometry_honesty(closures + window_checks(self.steps))
+
     def update(self, closures: list[ChainCheck], travelled_m: float) -> OdometryHonesty:
         """Estimate again from the steps' windows and ``closures``; keep and return the estimate."""
         self._estimated_at_m = travelled_m
-        self.estimate = odometry_honesty(closures + window_checks(self.steps))
+        self.estimate = self.estimate_now(closures)
         return self.estimate

@@ -386,12 +386,13 @@ class RobotLamp:
         return found[1]
 
     def odometry_estimate(self) -> OdometryHonesty:
-        """How honest the odometry's sigmas are by the robot's own data, estimated now (not applied)."""
-        return self.calibration.update(self._closure_checks(), self._travelled)
+        """How honest the odometry's sigmas are by the robot's own data, estimated now (not applied,
+        and the robot's state untouched: outputs ask for it)."""
+        return self.calibration.estimate_now(self._closure_checks())
 
     def _calibrate(self) -> None:
         """Estimate the odometry's factors again; apply them to new edges when the robot is set to."""
-        estimate = self.odometry_estimate()
+        estimate = self.calibration.update(self._closure_checks(), self._travelled)
         if self.config.odometry_self_calibration:
             self.odometry_factors = self.calibration.factors(estimate, self.odometry_factors)
 
