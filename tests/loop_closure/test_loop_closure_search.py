@@ -8,7 +8,7 @@ from pydantic import ValidationError
 
 from openlamp.core.keys import key_index, make_key
 from openlamp.errors import DataError
-from openlamp.loop_closure.search import CandidateSearch, ReclosingMatrix, SearchConfig
+from openlamp.loop_closure.search import CandidateSearch, ReclosingMatrix, SearchConfig, View
 
 
 def out_and_back(prefix: str = "a") -> list[tuple[int, np.ndarray, float]]:
@@ -267,3 +267,85 @@ def test_bad_input_is_a_data_error_with_a_clear_message() -> None:
         SearchConfig(search_radius_m=0.0)
     with pytest.raises(ValidationError):
         SearchConfig(radius=3.0)  # type: ignore[call-arg]
+
+
+# ------------------------------------------------------------------ views
+def _corridor_scan(lidar: str, yaw_deg: float, x: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A simulated lidar's sweep in a 60 x 4 m corridor, facing ``yaw_deg``, with its pose."""
+    import trimesh
+
+    from openlamp.sim.lidar import LIDAR_MODELS, simulate_scan
+    from openlamp.sim.world import World
+
+    box = trimesh.creation.box(extents=[60.0, 4.0, 3.0])
+    box.apply_translation([0.0, 0.0, 1.5])
+    box.invert()
+    yaw = np.radians(yaw_deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:3, 3] = [x, 0.0, 0.8]
+    scan = simulate_scan(World(box), T, LIDAR_MODELS[lidar], np.random.default_rng(3))
+    return scan.points, T
+
+
+@pytest.fixture(scope="module")
+def corridor_views() -> dict[tuple[str, int], View]:
+    """Views of a 360 deg lidar and a 70 deg one facing either way along a corridor."""
+    return {
+        (lidar, yaw): View.of(*_corridor_scan(lidar, yaw))
+        for lidar in ("vlp16", "mid70")
+        for yaw in (0, 180, 20)
+    }
+
+
+def test_a_view_is_measured_from_the_scan_a_window_lidar_sees_a_window(
+    corridor_views: dict[tuple[str, int], View],
+) -> None:
+    spinning, window = corridor_views[("vlp16", 0)], corridor_views[("mid70", 0)]
+    # 70 deg of 360: 7 or 8 of the 36 sectors (one may be cut by the edge of the window).
+    assert 7 <= int(window.seen.sum()) <= 9
+    assert int(spinning.seen.sum()) >= 30
+    # The window is ahead of the sensor: sectors around azimuth 0 (bins 17 and 18 of -180..180).
+    assert window.seen[17] and window.seen[18] and not window.seen[0]
+    # Turned 180 deg, it sees what the other way saw, in the common frame.
+    turned = corridor_views[("mid70", 180)]
+    assert not (turned.in_common_frame() & window.in_common_frame()).any()
+    assert (turned.in_common_frame(0.0) == turned.seen).all()
+
+
+def test_a_window_lidar_is_proposed_only_the_nodes_that_looked_the_same_way(
+    corridor_views: dict[tuple[str, int], View],
+) -> None:
+    for lidar, expected in (("mid70", [0, 2]), ("vlp16", [0, 1, 2])):
+        search = CandidateSearch(SearchConfig(min_separation_m=0.0))
+        for index, yaw in enumerate((0, 180, 20)):
+            view = corridor_views[(lidar, yaw)]
+            search.add_node(make_key("a", index), [float(index), 0.0, 0.0], 10.0 * index, view)
+        query = corridor_views[(lidar, 0)]
+        found = search.query(make_key("b", 0), [0.5, 0.0, 0.0], 0.0, view=query)
+        assert sorted(key_index(c.other_key) for c in found) == expected, lidar
+        # Without a view (a caller that has none), every direction counts as seen.
+        assert len(search.query(make_key("b", 0), [0.5, 0.0, 0.0], 0.0)) == 3
+        # A node the optimiser turned round is proposed again; its position is moved too.
+        T = np.eye(4)
+        T[:3, 3] = [1.0, 0.0, 0.0]
+        search.update_poses({make_key("a", 1): T})
+        found = search.query(make_key("b", 0), [0.5, 0.0, 0.0], 0.0, view=query)
+        assert sorted(key_index(c.other_key) for c in found) == [0, 1, 2], lidar
+
+
+def test_a_view_rule_of_zero_proposes_every_way_and_bad_poses_are_refused(
+    corridor_views: dict[tuple[str, int], View],
+) -> None:
+    search = CandidateSearch(SearchConfig(min_view_overlap=0.0))
+    search.add_node(make_key("a", 0), [0.0, 0.0, 0.0], 0.0, corridor_views[("mid70", 180)])
+    query = corridor_views[("mid70", 0)]
+    assert len(search.query(make_key("b", 0), [0.0, 0.0, 0.0], 0.0, view=query)) == 1
+    with pytest.raises(DataError, match="4 x 4"):
+        search.update_poses({make_key("a", 0): np.zeros(3)})
+    with pytest.raises(DataError, match="not in the loop-closure search"):
+        search.update_poses({make_key("a", 7): np.eye(4)})
+    # An empty scan says nothing about its view: it is not held back.
+    empty = View.of(np.zeros((0, 3)), np.eye(4))
+    assert not empty.seen.any()
+    assert len(search.query(make_key("b", 0), [0.0, 0.0, 0.0], 0.0, view=empty)) == 1

@@ -9,7 +9,10 @@ found (its "reclosing" matrix P of key indices). This search keeps that design, 
 - the nodes sit in a uniform grid hash whose cell is the search radius, so a query visits the 27
   cells around it, not every node: the base station holds tens of thousands of nodes of many robots;
 - the candidates of one query are spread along the other robot's path, so that the few registrations
-  spent on a place are not five neighbours of the same spot (if one fails, they would all fail).
+  spent on a place are not five neighbours of the same spot (if one fails, they would all fail);
+- two nodes are candidates only when their keyed scans looked the same way (``View``): a lidar with a
+  70 deg window facing the other way sees other walls, and the registration is refused for overlap.
+  A 360 deg lidar sees every way, so the rule never removes one of its candidates.
 
 Positions are in one common frame, the caller's current estimate; after an optimisation the caller
 hands the moved nodes to ``update_positions``.
@@ -51,6 +54,8 @@ class SearchConfig(BaseModel):
     """Candidates returned per new node, nearest first."""
     min_separation_m: float = Field(3.0, ge=0.0)
     """Candidates of one query lie farther apart than this in travel along the other robot's path."""
+    min_view_overlap: float = Field(0.5, ge=0.0, le=1.0)
+    """Share of the narrower of two keyed scans' horizontal views (``View``) the other must share."""
     degenerate_settles: bool = False
     """A candidate refused as degenerate (a corridor) counts as a closure for the reclosing matrix.
 
@@ -70,6 +75,43 @@ class Candidate:
     other_key: int
     distance_m: float
     travel_gap_m: float
+
+
+VIEW_BINS = 36
+"""Horizontal directions a ``View`` tells apart (10 deg each)."""
+
+
+@dataclass(frozen=True)
+class View:
+    """The horizontal directions a keyed scan saw, in its own frame, and its heading in the common frame.
+
+    It is measured from the scan's points, so it needs no sensor model: a spinning lidar sees every
+    direction, a forward-looking solid-state one a window, a robot's own body may hide a sector.
+    """
+
+    seen: NDArray[np.bool_]
+    """For each of ``VIEW_BINS`` azimuth sectors of the scan's frame, whether it holds points."""
+    yaw: float
+    """The scan frame's heading in the common frame (radians)."""
+
+    @classmethod
+    def of(cls, points: ArrayLike, T_common_node: ArrayLike) -> View:
+        """The view of a keyed scan (node-frame points) at its node's pose in the common frame."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        T = np.asarray(T_common_node, dtype=np.float64)
+        azimuth = np.arctan2(pts[:, 1], pts[:, 0])
+        sector = np.floor((azimuth + np.pi) / (2 * np.pi) * VIEW_BINS).astype(np.int64) % VIEW_BINS
+        counts = np.bincount(sector, minlength=VIEW_BINS)
+        # A sector counts as seen with a tenth of what it would hold if the points were spread evenly:
+        # a few stray returns do not make a window lidar see behind it.
+        seen = counts >= max(1.0, 0.1 * len(pts) / VIEW_BINS)
+        return cls(seen, _yaw(T))
+
+    def in_common_frame(self, yaw: float | None = None) -> NDArray[np.bool_]:
+        """The seen sectors turned into the common frame (at ``yaw`` instead of the stored heading)."""
+        heading = self.yaw if yaw is None else yaw
+        shift = round(heading / (2 * np.pi) * VIEW_BINS)
+        return np.roll(self.seen, shift)
 
 
 class ReclosingMatrix:
@@ -130,6 +172,8 @@ class CandidateSearch:
         self._robot: NDArray[np.int64] = np.empty(64, dtype=np.int64)
         self._robot_codes: dict[str, int] = {}
         self._grid: dict[Cell, set[int]] = {}
+        self._views: list[View | None] = []
+        self._seen: NDArray[np.bool_] = np.ones((64, VIEW_BINS), dtype=bool)
 
     def __len__(self) -> int:
         """Number of stored nodes."""
@@ -152,8 +196,11 @@ class CandidateSearch:
         """Return the stored travel (metres along its robot's path) of ``key``."""
         return float(self._travel[self._slot_of(key)])
 
-    def add_node(self, key: int, position: ArrayLike, travelled_m: float) -> None:
-        """Store node ``key`` at ``position`` (common frame), ``travelled_m`` along its robot's path."""
+    def add_node(self, key: int, position: ArrayLike, travelled_m: float, view: View | None = None) -> None:
+        """Store node ``key`` at ``position`` (common frame), ``travelled_m`` along its robot's path.
+
+        A node without a ``view`` counts as seeing every direction.
+        """
         robot = key_prefix(key)
         if key in self._slot:
             raise DataError(f"node {format_key(key)} is already in the loop-closure search")
@@ -170,7 +217,22 @@ class CandidateSearch:
         self._positions[slot] = point
         self._travel[slot] = travel
         self._robot[slot] = code
+        self._views.append(view)
+        self._seen[slot] = True if view is None else view.in_common_frame()
         self._grid.setdefault(cell, set()).add(slot)
+
+    def update_poses(self, poses: Mapping[int, ArrayLike]) -> None:
+        """Move stored nodes to new poses (4 x 4, common frame): their positions and their views' headings."""
+        matrices = {key: np.asarray(T, dtype=np.float64) for key, T in poses.items()}
+        for key, T in matrices.items():
+            if T.shape != (4, 4):
+                raise DataError(f"new pose of node {_name(key)} must be a 4 x 4 matrix, got shape {T.shape}")
+        self.update_positions({key: T[:3, 3] for key, T in matrices.items()})
+        for key, T in matrices.items():
+            slot = self._slot[key]
+            view = self._views[slot]
+            if view is not None:
+                self._seen[slot] = view.in_common_frame(_yaw(T))
 
     def update_positions(self, positions: Mapping[int, ArrayLike]) -> None:
         """Move stored nodes to new positions (after an optimisation); all are checked before any moves."""
@@ -199,13 +261,14 @@ class CandidateSearch:
         travelled_m: float,
         robots: Iterable[str] | None = None,
         radius_m: float | None = None,
+        view: View | None = None,
     ) -> list[Candidate]:
         """Return loop-closure candidates for node ``key`` among the stored nodes of ``robots`` (all).
 
         Candidates lie within the search radius (``radius_m`` if given, at most the configured
         one), are not odometry neighbours, are allowed by ``self.reclosing``, lie apart along the
-        other robot's path, and come nearest first (ties by key). The query node itself need not
-        be stored.
+        other robot's path, looked the same way as ``view`` (``min_view_overlap``), and come
+        nearest first (ties by key). The query node itself need not be stored.
         """
         config = self.config
         radius = config.search_radius_m if radius_m is None else min(float(radius_m), config.search_radius_m)
@@ -233,6 +296,8 @@ class CandidateSearch:
         own = self._robot_codes.get(robot)
         if own is not None:
             keep &= ~((codes == own) & (gap < config.skip_recent_m))
+        if view is not None:
+            keep &= self._share_view(view.in_common_frame(), slots) >= config.min_view_overlap
         keys = np.array([self._keys[s] for s in slots[keep]], dtype=np.uint64)
         distance, gap, slots = distance[keep], gap[keep], slots[keep]
         # Nearest first; equal distances by key, so that the order never depends on the grid's.
@@ -264,6 +329,14 @@ class CandidateSearch:
             key_prefix(key), key_prefix(other_key), self.travelled(key), self.travelled(other_key)
         )
 
+    def _share_view(self, seen: NDArray[np.bool_], slots: NDArray[np.int64]) -> FloatArray:
+        """Share of the narrower view that the query's and each slot's views have in common."""
+        others = self._seen[slots]
+        common = (others & seen).sum(axis=1)
+        narrower = np.minimum(others.sum(axis=1), int(seen.sum()))
+        # A scan with no sector seen says nothing about its view: it is not held back.
+        return np.where(narrower > 0, common / np.maximum(narrower, 1), 1.0)
+
     def _cell(self, point: FloatArray) -> Cell:
         size = self._cell_m
         return (math.floor(point[0] / size), math.floor(point[1] / size), math.floor(point[2] / size))
@@ -279,6 +352,7 @@ class CandidateSearch:
         self._positions = np.concatenate([self._positions, np.empty((size - len(self._positions), 3))])
         self._travel = np.concatenate([self._travel, np.empty(size - len(self._travel))])
         self._robot = np.concatenate([self._robot, np.empty(size - len(self._robot), dtype=np.int64)])
+        self._seen = np.concatenate([self._seen, np.ones((size - len(self._seen), VIEW_BINS), dtype=bool)])
 
 
 def _name(key: int) -> str:
@@ -287,6 +361,11 @@ def _name(key: int) -> str:
         return format_key(key)
     except Exception:
         return repr(key)
+
+
+def _yaw(T: FloatArray) -> float:
+    """The heading of a pose's x axis in the common frame's horizontal plane (radians)."""
+    return float(math.atan2(T[1, 0], T[0, 0]))
 
 
 def _position(position: ArrayLike, what: str) -> FloatArray:

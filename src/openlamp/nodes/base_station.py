@@ -51,7 +51,7 @@ from openlamp.loop_closure.descriptors import (
     scan_descriptor,
 )
 from openlamp.loop_closure.match_reference import MatchQuality
-from openlamp.loop_closure.search import CandidateSearch
+from openlamp.loop_closure.search import CandidateSearch, View
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
@@ -312,15 +312,16 @@ class BaseStationLamp:
             robot = self.robot_names[key_prefix(key)]
             if robot in self.ignored_robots:
                 continue
-            position = self._pose(key)[:3, 3]
-            travel = self.travel[key]
+            T = self._pose(key)
+            position, travel = T[:3, 3], self.travel[key]
+            view = View.of(self.scans.points(key), T) if key in self.scans else None
             others = [p for p in self.robot_names if p != key_prefix(key)]
             if self.config.intra_robot:
                 others.append(key_prefix(key))
             radius = self.search_radius_m()
-            for candidate in self.search.query(key, position, travel, robots=others, radius_m=radius):
+            for candidate in self.search.query(key, position, travel, others, radius, view):
                 self._enqueue(key, candidate.other_key, "base:radius", candidate.distance_m)
-            self.search.add_node(key, position, travel)
+            self.search.add_node(key, position, travel, view)
             if self.places is not None:
                 self._place_search(key, robot)
 
@@ -553,7 +554,7 @@ class BaseStationLamp:
             # One comparison for every node (np.allclose per node cost 3 s on the demo mission).
             changed = np.abs(new_poses - old_poses).reshape(len(keys), -1).max(axis=1) > 1e-6
             moved = {keys[i]: new_poses[i] for i in np.flatnonzero(changed)}
-        self.search.update_positions({k: T[:3, 3] for k, T in moved.items() if k in self.search})
+        self.search.update_poses({k: T for k, T in moved.items() if k in self.search})
         self._map_moves.update(moved)
         return moved
 

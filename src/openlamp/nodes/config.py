@@ -160,9 +160,7 @@ class BaseConfig(_RenamedSettings):
     """A registration leaving a translation direction more uncertain than this (m) is refused as a closure.
 
     A featureless corridor leaves one so: a closure whose true error was 1.3 m along a corridor passed
-    every other check. The base station refuses at 0.5 m by default where the robots do not
-    (``RobotConfig.max_closure_sigma_m``): it sees every robot's closures, and a refused candidate
-    costs it only the registration."""
+    every other check. The robots refuse at the same value (``RobotConfig.max_closure_sigma_m``)."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
     """The robust back-end of every solve (``robust_optimize``, warm)."""
     gnc_period_s: float = Field(60.0, ge=0.0)
@@ -214,17 +212,15 @@ class RobotConfig(_RenamedSettings):
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
     artifact_gate_m: float = Field(3.0, gt=0.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
-    max_closure_sigma_m: float | None = Field(1.0, gt=0.0)
+    max_closure_sigma_m: float | None = Field(0.5, gt=0.0)
     """Refuse a closure whose registration leaves a direction more uncertain than this (m; None: refuse none).
 
-    A featureless corridor leaves one so; the base station refuses such closures too
-    (``BaseConfig.max_closure_sigma_m``). Kept with its stretched covariance, such a closure can be
-    a metre or more off along the corridor while within its own sigma: on the demo mission with
-    the scale-free verifier the robots accepted two of them 1.03 and 1.08 m off (sigma 3.4 and
-    3.9 m), false by the 1 m rule; refusing at 1 m removed both, with the same ATE. Refusing at 0.5 m
-    costs more: a refused candidate does not hold the next ones back as an accepted one does (in the
-    420 s two-robot mission of ``benchmarks/multirobot.py`` the robots tried 636 registrations
-    instead of 156). This was ``lamp demo``'s profile value before it became the default."""
+    A featureless corridor leaves one so. Kept with its stretched covariance, such a closure can be
+    a metre or more off along the corridor while within its own sigma, false by the 1 m rule that
+    counts a closure false. At half of that metre, two sigmas of an accepted closure stay inside it.
+    The base station refuses at the same value (``BaseConfig.max_closure_sigma_m``); with the
+    scale-free verifier closures this stretched are about one in a hundred accepted ones, so the
+    refusal costs little recall."""
     odometry_sigma_scale: float = Field(1.0, gt=0.0)
     """The fused odometry's translation sigmas (and rotation sigmas, unless set apart) are multiplied by this.
 

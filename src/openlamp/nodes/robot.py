@@ -66,7 +66,7 @@ from openlamp.handlers.imu_attitude import GravityHandler, StandingStill
 from openlamp.handlers.total_station import TotalStationHandler
 from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beacon_key
 from openlamp.loop_closure.match_reference import MatchQuality
-from openlamp.loop_closure.search import CandidateSearch
+from openlamp.loop_closure.search import CandidateSearch, View
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verify import translation_observability
 from openlamp.mapping.artifact_table import Artifact, LandmarkEstimate, artifact_label
@@ -497,8 +497,10 @@ class RobotLamp:
     # --------------------------------------------------------- loop closures
     def _radius_search(self, key: int, T_map: FloatArray) -> None:
         node = self._nodes[-1]
-        candidates = self.search.query(key, T_map[:3, 3], node.travelled_m, robots=[self.robot.pose_prefix])
-        self.search.add_node(key, T_map[:3, 3], node.travelled_m)
+        view = View.of(self.scans.points(key), T_map)
+        own = [self.robot.pose_prefix]
+        candidates = self.search.query(key, T_map[:3, 3], node.travelled_m, robots=own, view=view)
+        self.search.add_node(key, T_map[:3, 3], node.travelled_m, view)
         for candidate in candidates:
             accepted, degenerate = self._try_closure(key, candidate.other_key, "radius")
             if self.search.settles(accepted, degenerate):
@@ -565,7 +567,7 @@ class RobotLamp:
                 record.reason = f"robust back-end: {rejected[record.edge_id]}"
         last = self._nodes[-1]
         self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
-        self.search.update_positions({n.key: self._pose(n.key)[:3, 3] for n in self._nodes})
+        self.search.update_poses({n.key: self._pose(n.key) for n in self._nodes})
         if self.config.experiments.revise_artifacts:
             aliases = solver.associate(self.graph)
             if aliases != solver.aliases:
