@@ -209,6 +209,14 @@ def run(
     odometry_rotation_sigma_scale: RotationSigmaOpt = None,
     max_closure_sigma: ClosureSigmaOpt = None,
     second_opinion: SecondOpinionOpt = None,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="Stop with an error at a damaged part of the bag (a chunk failing its CRC, a cut end) "
+            "instead of skipping it with a warning.",
+        ),
+    ] = False,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.cli.reports import print_run_footer
@@ -220,6 +228,11 @@ def run(
     )
     try:
         settings = settings_from_options(profile, settings_file, sets, old)
+        if strict:
+            from openlamp.io.ros import check_bag
+            from openlamp.runs.run_mission import open_mission
+
+            check_bag(open_mission(mission).bag)
         if robots_only:
             if viz or viz_save is not None:
                 raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")

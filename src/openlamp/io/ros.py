@@ -6,6 +6,7 @@ The messages inside are converted by ``openlamp.io.ros_codec``, the one codec be
 from __future__ import annotations
 
 import logging
+import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
@@ -22,7 +23,9 @@ from openlamp.core.messages import (
     SensorMessage,
 )
 from openlamp.errors import ConfigError, DataError
+from openlamp.io import mcap_integrity
 from openlamp.io.ros_codec import (
+    TOPICS,
     USED_TYPES,
     decode,
     encode,
@@ -44,7 +47,7 @@ def topic_map(topics: Mapping[str, str] | None) -> dict[str, str]:
     ``/odom``), so each of its topics can be given the name it would have in a mission bag
     (``/husky/points``, ``/husky/imu``, ``/husky/odometry/wheel``). A leading slash is added where it
     is missing. Raise ConfigError for a name without a robot, a robot name that is not an
-    identifier, or two topics read as one.
+    identifier, a kind that is not one of ``ros_codec.TOPICS``, or two topics read as one.
     """
     out: dict[str, str] = {}
     for source, target in (topics or {}).items():
@@ -56,11 +59,37 @@ def topic_map(topics: Mapping[str, str] | None) -> dict[str, str]:
             raise ConfigError(
                 f"topic {source} is mapped to {target}: it must be /<robot>/<kind>, the robot an identifier"
             )
+        if kind_of_topic(target) not in TOPICS:
+            raise ConfigError(
+                f"topic {source} is mapped to {target}: {kind_of_topic(target)!r} is not a kind openlamp "
+                f"reads (the kinds: {', '.join(TOPICS)})"
+            )
         out[source] = target
     repeated = sorted(t for t, n in Counter(out.values()).items() if n > 1)
     if repeated:
         raise ConfigError(f"more than one topic is mapped to {', '.join(repeated)}")
     return out
+
+
+def kind_of_topic(topic: str) -> str:
+    """What a robot's topic carries: its names after ``/<robot>/`` (``odometry/lidar``; "" if bare)."""
+    parts = topic.strip("/").split("/")
+    return "/".join(parts[1:])
+
+
+def check_mapped_types(rename: Mapping[str, str], types: Mapping[str, str]) -> None:
+    """Raise ConfigError when a topic mapped to a kind carries another type than that kind's.
+
+    ``types`` gives each of the bag's topics its message type. An Odometry topic mapped to
+    ``/<robot>/imu`` would otherwise be read as odometry, whatever the map says.
+    """
+    for source, target in rename.items():
+        expected, got = TOPICS.get(kind_of_topic(target)), types.get(source)
+        if got is not None and expected is not None and got != expected:
+            raise ConfigError(
+                f"topic {source} is mapped to {target}, a {kind_of_topic(target)} topic of type {expected}, "
+                f"but it carries {got}: map it to the kind of its type"
+            )
 
 
 def bare_topics(path: str | Path, topics: Mapping[str, str] | None = None) -> Counter[str]:
@@ -86,7 +115,7 @@ def _bare_topic_reason(topic: str, msgtype: str) -> str:
 def static_transforms(path: str | Path) -> dict[str, tuple[str, FloatArray]]:
     """A bag's static transform tree (``/tf_static``): each child frame's parent and ``T_parent_child``."""
     out: dict[str, tuple[str, FloatArray]] = {}
-    with _open(path) as reader:
+    with _open(path, []) as reader:
         wanted = [
             c
             for c in reader.connections
@@ -128,7 +157,7 @@ def frame_ids(path: str | Path, topics: Iterable[str]) -> dict[str, tuple[str, s
     """The frame ids of the first message on each topic: (header.frame_id, child_frame_id or "")."""
     out: dict[str, tuple[str, str]] = {}
     wanted = set(topics)
-    with _open(path) as reader:
+    with _open(path, []) as reader:
         for connection in reader.connections:
             if connection.topic not in wanted or connection.topic in out:
                 continue
@@ -146,7 +175,9 @@ def bag_robots(path: str | Path, topics: Mapping[str, str] | None = None) -> lis
     Raise DataError when no topic belongs to a robot: a bag of bare topics needs ``topics``.
     """
     rename = topic_map(topics)
-    names = sorted({robot_of_topic(rename.get(t, t)) for t in bag_topics(path)} - {""})
+    found = bag_topics(path)
+    check_mapped_types(rename, {topic: msgtype for topic, (msgtype, _) in found.items()})
+    names = sorted({robot_of_topic(rename.get(t, t)) for t in found} - {""})
     if not names:
         raise DataError(
             f"{path}: no topic belongs to a robot (/<robot>/...): map its topics to robots in a settings "
@@ -196,10 +227,13 @@ class BagWriter:
     def __exit__(
         self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None
     ) -> None:
-        """Close the bag (also after an error, so what was written stays readable)."""
+        """Close the bag (also after an error, so what was written stays readable), its chunks' CRCs set."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+            for file in sorted(self.path.glob("*.mcap")):
+                # rosbags writes every CRC as 0 (none): without them a damaged chunk reads as data.
+                mcap_integrity.write_chunk_crcs(file)
 
 
 @dataclass
@@ -221,22 +255,156 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
 
 
 @contextmanager
-def _open(path: str | Path) -> Iterator[Any]:
-    """Open a bag with rosbags' reader, turning its many failure types into one DataError."""
+def _open(path: str | Path, damage: list[BagDamage] | None = None) -> Iterator[Any]:
+    """Open a bag with rosbags' reader, turning its many failure types into one DataError.
+
+    With ``damage`` (a list to fill), the chunks of its MCAP files are checked first and the damaged
+    ones left out of the reading, each listed there; an MCAP file cut short is read up to the cut.
+    """
     from rosbags.highlevel import AnyReader
 
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such bag")
+    with tempfile.TemporaryDirectory(prefix="openlamp-cut-bag-") as spare:
+        reader: Any = None
+        try:
+            reader = AnyReader([path], default_typestore=typestore())
+            reader.open()
+        except Exception as err:  # rosbags raises several unrelated types for broken bags
+            reader = _open_cut(path, Path(spare), damage) if damage is not None else None
+            if reader is None:
+                raise DataError(f"{path}: cannot open as a ROS bag: {err}") from None
+        try:
+            if damage is not None:
+                damage.extend(_leave_out_damaged_chunks(reader))
+            yield reader
+        finally:
+            reader.close()
+
+
+def _mcap_storages(reader: Any) -> list[Any]:
+    """The MCAP files of an open AnyReader (rosbags' McapReader of each, for a folder or a file)."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    out: list[Any] = []
+    for bag in getattr(reader, "readers", []):
+        storage = getattr(bag, "storage", None)
+        out.extend(s for s in getattr(storage, "storages", [storage]) if isinstance(s, McapReader))
+    return out
+
+
+def _leave_out_damaged_chunks(reader: Any) -> list[BagDamage]:
+    """Check every chunk an open reader would read; take the damaged ones out of its chunk index.
+
+    rosbags would raise in the middle of its merged stream at a chunk whose CRC fails (ending the
+    whole reading) or, for a chunk written without a CRC, hand on whatever its bytes say.
+    """
+    out: list[BagDamage] = []
+    for storage in _mcap_storages(reader):
+        topics = {c.id: (c.topic, c.msgtype) for c in storage.connections}
+        kept = []
+        with Path(storage.path).open("rb") as stream:
+            for info in storage.chunks:
+                chunk = mcap_integrity.Chunk(
+                    info.chunk_start_offset,
+                    info.message_start_time,
+                    info.message_end_time,
+                    _chunk_crc(stream, info.chunk_start_offset),
+                    info.compression,
+                    info.chunk_start_offset + 9 + 40 + len(info.compression.encode()),
+                    info.compressed_size,
+                    info.uncompressed_size,
+                )
+                stream.seek(chunk.data_offset)
+                why = mcap_integrity.chunk_error(storage.path, chunk, stream.read(chunk.compressed_size))
+                if why is None:
+                    kept.append(info)
+                    continue
+                where = mcap_integrity.Damage(
+                    Path(storage.path), chunk.offset, chunk.start_ns, chunk.end_ns, {}, why
+                ).where()
+                lost = Counter({topics[c]: n for c, n in info.channel_count.items() if c in topics and n})
+                out.append(BagDamage(where, lost))
+        storage.chunks[:] = kept
+    return out
+
+
+def _chunk_crc(stream: Any, offset: int) -> int:
+    """The CRC a chunk record says its bytes have (0: none written)."""
+    stream.seek(offset + 9 + 24)
+    head = stream.read(4)
+    return int.from_bytes(head, "little") if len(head) == 4 else -1
+
+
+def _open_cut(path: Path, spare: Path, damage: list[BagDamage]) -> Any:
+    """A reader of the part before the cut of a bag whose one MCAP file was cut short, or None.
+
+    The readable records are copied into ``spare`` with an end (a data-end record and a footer
+    without summary) so that rosbags reads them by scanning; the cut goes into ``damage``.
+    """
+    from rosbags.highlevel import AnyReader
+
+    files = [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap")) if path.is_dir() else []
+    if len(files) != 1:
+        return None
     try:
-        reader = AnyReader([path], default_typestore=typestore())
+        _, cut = mcap_integrity.walk_chunks(files[0])
+    except (DataError, OSError):
+        return None
+    if cut is None:
+        return None
+    copy = spare / files[0].name
+    mcap_integrity.write_readable_prefix(files[0], cut.offset, copy)
+    try:
+        reader = AnyReader([copy], default_typestore=typestore())
         reader.open()
-    except Exception as err:  # rosbags raises several unrelated types for broken bags
-        raise DataError(f"{path}: cannot open as a ROS bag: {err}") from None
+    except Exception:  # the part before the cut is no bag either
+        return None
+    lost = _lost_after_cut(path, reader)
+    damage.append(BagDamage(cut.where(), lost))
+    return reader
+
+
+def _lost_after_cut(path: Path, reader: Any) -> Counter[tuple[str, str]]:
+    """The messages a cut bag's metadata.yaml counts beyond those of the readable part, by topic."""
+    import yaml
+
+    meta = path / "metadata.yaml"
+    if not meta.is_file():
+        return Counter()
     try:
-        yield reader
-    finally:
-        reader.close()
+        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]["topics_with_message_count"]
+        said = {
+            (t["topic_metadata"]["name"], t["topic_metadata"]["type"]): int(t["message_count"]) for t in info
+        }
+    except Exception:  # an unreadable metadata.yaml only loses the count
+        return Counter()
+    have = Counter({(c.topic, c.msgtype): c.msgcount for c in reader.connections})
+    return Counter({key: n - have[key] for key, n in said.items() if n > have[key]})
+
+
+@dataclass
+class BagDamage:
+    """A damaged part of a bag left out of the reading: where (one phrase) and the messages it held, by
+    (topic, type)."""
+
+    where: str
+    lost: Counter[tuple[str, str]]
+
+
+def check_bag(path: str | Path) -> None:
+    """Raise DataError naming the first damaged chunk or cut end of a bag (``lamp run --strict``)."""
+    damage: list[BagDamage] = []
+    with _open(path, damage):
+        pass
+    if damage:
+        first = damage[0]
+        raise DataError(
+            f"{first.where}: {sum(first.lost.values()):,} messages cannot be read"
+            + (f" ({len(damage) - 1} more damaged parts)" if len(damage) > 1 else "")
+            + " (without --strict the run skips them, with a warning)"
+        )
 
 
 def read_bag(
@@ -244,20 +412,29 @@ def read_bag(
     robots: Iterable[str] | None = None,
     report: BagReport | None = None,
     topics: Mapping[str, str] | None = None,
+    strict: bool = False,
+    warn: bool = True,
 ) -> Iterator[SensorMessage]:
     """Yield the openlamp messages of a ROS 1 or ROS 2 bag in time order.
 
     ``topics`` renames the bag's topics first (``topic_map``). Topics of unknown types are skipped
     and counted in ``report``, and so, when every robot is read, are topics of no robot; a message
-    that cannot be decoded is skipped, counted and logged, and reading goes on. A bag cut short ends
-    at its last readable message.
+    that cannot be decoded is skipped, counted and logged, and reading goes on. A damaged MCAP chunk
+    (its CRC, size or compression fails) is skipped whole and a bag cut short is read up to the cut:
+    each such part is one warning (unless ``warn`` is False: a reader beside another that warns) and
+    its messages of the wanted robots are counted in ``report``; with ``strict`` it is a DataError.
     """
     wanted = None if robots is None else set(robots)
     report = report if report is not None else BagReport()
     rename = topic_map(topics)
-    with _open(path) as reader:
+    damage: list[BagDamage] = []
+    with _open(path, damage) as reader:
+        if strict and damage:
+            check_bag(path)
+        _count_damage(damage, rename, wanted, report, warn)
+        check_mapped_types(rename, {c.topic: c.msgtype for c in reader.connections})
         named = {c.id: rename.get(c.topic, c.topic) for c in reader.connections}
-        connections = _robot_connections(reader, named, wanted, report)
+        connections = _robot_connections(reader, named, wanted, report, warn)
         if not connections:
             return  # rosbags reads every connection when given none
         stream = reader.messages(connections=connections)
@@ -268,7 +445,7 @@ def read_bag(
                 connection, _, raw = next(stream)
             except StopIteration:
                 return
-            except Exception as err:  # a truncated or corrupt chunk: keep what was read
+            except Exception as err:  # a record broken past what the chunk checks see: keep what was read
                 log.warning("%s: stopped reading at a damaged record: %s", path, err)
                 report.skipped["damaged record"] += 1
                 return
@@ -288,14 +465,46 @@ def read_bag(
             yield message
 
 
+def _count_damage(
+    damage: list[BagDamage], rename: Mapping[str, str], wanted: set[str] | None, report: BagReport, warn: bool
+) -> None:
+    """Warn once per damaged part of a bag and count its messages of the wanted robots as skipped."""
+    for part in damage:
+        mine = sum(
+            n
+            for (topic, _), n in part.lost.items()
+            if (robot := robot_of_topic(rename.get(topic, topic))) and (wanted is None or robot in wanted)
+        )
+        if warn:
+            total = sum(part.lost.values())
+            log.warning(
+                "%s: %s messages lost, read without them (lamp run --strict stops instead)",
+                part.where,
+                f"{total:,}" if total else "an unknown number of",
+            )
+        count = mine if part.lost else 1  # a cut end of unknown size still counts, once per reader
+        if count:
+            report.skipped[f"{part.where}: damaged, skipped"] += count
+
+
 def _robot_connections(
-    reader: Any, named: Mapping[int, str], wanted: set[str] | None, report: BagReport
+    reader: Any, named: Mapping[int, str], wanted: set[str] | None, report: BagReport, warn: bool = True
 ) -> list[Any]:
-    """The bag's connections of the wanted robots; with every robot wanted, count the topics of none."""
+    """The bag's connections of the wanted robots; with every robot wanted, count the topics of none.
+
+    A topic named as a kind whose type it does not carry (``/<robot>/imu`` of Odometry) is not read:
+    its messages are counted, with one warning.
+    """
     connections = []
     for c in reader.connections:
         robot = robot_of_topic(named[c.id])
-        if robot and (wanted is None or robot in wanted):
+        kind = kind_of_topic(named[c.id])
+        if robot and (wanted is None or robot in wanted) and TOPICS.get(kind, c.msgtype) != c.msgtype:
+            reason = f"{c.topic}: a {kind} topic must carry {TOPICS[kind]}, not {c.msgtype}"
+            if warn:
+                log.warning("%s: its %s messages are not read", reason, f"{c.msgcount:,}")
+            report.skipped[reason] += c.msgcount
+        elif robot and (wanted is None or robot in wanted):
             connections.append(c)
         elif not robot and wanted is None:
             report.skipped[_bare_topic_reason(c.topic, c.msgtype)] += c.msgcount

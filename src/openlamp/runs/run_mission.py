@@ -6,12 +6,14 @@ the first and a spinner over the second; ``progress`` gets the mission time of e
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from openlamp.core.records import GroundTruth
+from openlamp.io.files import json_safe, write_text
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros import BagReport, bag_robots, bag_topics, read_bag
 from openlamp.nodes.robot import RobotLamp
@@ -94,6 +96,8 @@ def write_run(done: ReplayedRun, output: Path, settings: RunSettings) -> dict[st
     summary["messages"] = sum(done.replay.report.messages.values())
     summary["skipped_messages"] = sum(done.bag_report.skipped.values())
     summary["skipped_by_reason"] = dict(done.bag_report.skipped)
+    if done.bag_report.skipped:  # what the bag lost (a damaged chunk) marks the run on disk too
+        write_text(output / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     return summary
 
 

@@ -265,7 +265,7 @@ def _robot_process(
 
     try:
         nodes, report = replay_robots(
-            read_bag(path, robots, bag_report, topics),
+            read_bag(path, robots, bag_report, topics, warn=False),  # the parent's first read warns
             robots,
             config,
             step_s,
