@@ -44,6 +44,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import chi2
 
+from openlamp.backend.deep_stack import deep_stack
 from openlamp.backend.factors import build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
 from openlamp.backend.marginals import CliqueMarginals
@@ -116,6 +117,7 @@ class RobustResult:
         return {"total": len(ids), "accepted": len(ids) - rejected, "rejected": rejected}
 
 
+@deep_stack
 def robust_optimize(
     graph: PoseGraph,
     config: RobustConfig | None = None,
@@ -443,6 +445,7 @@ def _initial(graph: PoseGraph, edge_ids: list[int], solver: SolverConfig) -> gts
     return graph.values()
 
 
+@deep_stack
 def gnc_solve(
     graph: PoseGraph,
     used: list[int],

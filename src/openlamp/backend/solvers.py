@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from openlamp.backend.deep_stack import deep_stack
 from openlamp.backend.factors import Problem, anchor_factor, build_problem, edge_factor
 from openlamp.backend.initialization import chordal_initialization
 from openlamp.core.graph import EdgeKind, PoseGraph
@@ -63,6 +64,7 @@ def lm_params(config: SolverConfig, progress: Progress | None = None) -> gtsam.L
     return params
 
 
+@deep_stack
 def optimize_lm(
     graph: PoseGraph,
     edge_ids: Sequence[int] | None = None,
@@ -87,6 +89,7 @@ def optimize_lm(
     )
 
 
+@deep_stack
 def run_lm(
     problem: Problem, config: SolverConfig | None = None, progress: Progress | None = None
 ) -> SolveResult:
@@ -129,6 +132,7 @@ class IncrementalSolver:
         self._anchored = False
         self.updates = 0
 
+    @deep_stack
     def update(self, extra_iterations: int = 0) -> gtsam.Values:
         """Add every edge the graph gained since the last call (with new nodes) and return estimates."""
         factors = gtsam.NonlinearFactorGraph()
@@ -164,6 +168,7 @@ class IncrementalSolver:
             values.insert(key, np.asarray(est, dtype=float))
         self._known.add(key)
 
+    @deep_stack
     def error(self, values: gtsam.Values | None = None) -> float:
         """Return the graph error of all factors fed so far at ``values`` (the current estimate)."""
         est = self._isam.calculateEstimate() if values is None else values
