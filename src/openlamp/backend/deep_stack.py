@@ -9,8 +9,8 @@ fresh thread created with ``STACK_BYTES`` of stack, and a solve started from ins
 directly.
 
 The size: the stack a chain needs grows with its length (``benchmarks/large_graph.py --stack-mib N``
-solves its chains with N MiB, to measure it). The stack is reserved address space; only the pages a solve touches take memory, and they are returned when
-the thread ends.
+solves its chains with N MiB, to measure it). The stack is reserved address space; only the pages
+a solve touches take memory, and they are returned when the thread ends.
 """
 
 from __future__ import annotations
