@@ -144,6 +144,68 @@ def test_malformed_ply_is_a_data_error_naming_the_file(tmp_path: Path, content: 
         read_ply(path)
 
 
+THREE = np.arange(9, dtype="<f4").tobytes()
+PLY_X = b"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\n{more}end_header\n"
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        # A negative count once read the whole body (numpy's count=-1).
+        (
+            HEADER.replace("POINTS 3", "POINTS -5").encode() + b"DATA binary\n" + THREE,
+            "POINTS -5: a point count",
+        ),
+        (
+            HEADER.replace("WIDTH 3", "WIDTH 2").encode() + b"DATA binary\n" + THREE,
+            "WIDTH 2 x HEIGHT 1 is not",
+        ),
+        (HEADER.replace("COUNT 1 1 1", "COUNT 1 0 1").encode() + b"DATA binary\n", "each field counts 1"),
+        (
+            HEADER.encode() + b"DATA binary_compressed\n" + np.array([4, 4000], "<u4").tobytes() + b"\0" * 4,
+            "unpacks to 4,000 bytes, its POINTS 3 and fields need 36",
+        ),
+    ],
+)
+def test_pcd_counts_are_checked_against_the_data(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "counts.pcd"
+    path.write_bytes(content)
+    with pytest.raises(DataError, match=rf"counts\.pcd: .*{message}") as err:
+        read_pcd(path)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (
+            PLY_X.replace(b"{n}", b"0").replace(b"{more}", b"") + THREE,
+            "holds 9 more vertices than its element vertex 0",
+        ),
+        (PLY_X.replace(b"{n}", b"-2").replace(b"{more}", b"") + THREE, "element vertex -2: a vertex count"),
+        (PLY_X.replace(b"{n}", b"many").replace(b"{more}", b"") + THREE, "'many' is not a whole number"),
+        (b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n1\n2\n", "2 more lines"),
+        (b"ply\nformat ascii 1.0\nelement vertex\nproperty float x\nend_header\n", "is incomplete"),
+    ],
+)
+def test_ply_counts_are_checked_against_the_data(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "counts.ply"
+    path.write_bytes(content)
+    with pytest.raises(DataError, match=rf"counts\.ply: .*{message}") as err:
+        read_ply(path)
+    assert "\n" not in str(err.value)
+
+
+def test_data_after_the_vertices_is_allowed_when_another_element_follows(tmp_path: Path) -> None:
+    path = tmp_path / "faces.ply"
+    path.write_bytes(
+        PLY_X.replace(b"{n}", b"2").replace(b"{more}", b"element face 1\nproperty uchar k\n") + THREE
+    )
+    assert read_ply(path)["x"].tolist() == [0.0, 1.0]
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n\n")
+    assert read_ply(path)["x"].shape == (0,)
+
+
 def test_a_missing_point_cloud_file_is_a_data_error(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="cannot read point cloud"):
         read_pcd(tmp_path / "nope.pcd")

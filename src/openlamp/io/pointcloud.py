@@ -83,6 +83,7 @@ def read_pcd(source: Source) -> Cloud:
         row = np.dtype([(f"{f}_{k}", d) for f, d, c in layout for k in range(c)])
         if len(body) < row.itemsize * points:
             raise DataError(f"{name}: binary PCD is truncated ({len(body)} of {row.itemsize * points} bytes)")
+        # Bytes beyond POINTS are left, as PCL leaves them: real files carry them (LOCUS's garage scans).
         table = np.frombuffer(body, dtype=row, count=points)
         return _columns(table, fields, counts)
     if kind == "binary_compressed":
@@ -123,6 +124,7 @@ def _pcd_layout(
         raise DataError(f"{name}: PCD header is missing or has a bad {err}") from None
     if not len(fields) == len(sizes) == len(types) == len(counts):
         raise DataError(f"{name}: PCD header's FIELDS, SIZE, TYPE and COUNT differ in length")
+    _check_pcd_counts(name, header, points, counts)
     dtypes: list[np.dtype] = []
     for field, t, s in zip(fields, types, sizes, strict=True):
         scalar = _PCD_TYPES.get((t, s))
@@ -130,6 +132,22 @@ def _pcd_layout(
             raise DataError(f"{name}: field {field} has unsupported TYPE {t} SIZE {s}")
         dtypes.append(np.dtype(scalar))
     return fields, dtypes, counts, points, kind
+
+
+def _check_pcd_counts(name: str, header: dict[str, list[str]], points: int, counts: list[int]) -> None:
+    """Refuse a negative POINTS or COUNT, and a WIDTH x HEIGHT that is not POINTS."""
+    if points < 0:
+        raise DataError(f"{name}: PCD header says POINTS {points}: a point count is 0 or more")
+    if any(c < 1 for c in counts):
+        raise DataError(
+            f"{name}: PCD header's COUNT {' '.join(map(str, counts))}: each field counts 1 or more"
+        )
+    try:
+        width, height = int(header.get("WIDTH", [points])[0]), int(header.get("HEIGHT", [1])[0])
+    except (IndexError, ValueError):
+        raise DataError(f"{name}: PCD header has a bad WIDTH or HEIGHT") from None
+    if width * height != points:
+        raise DataError(f"{name}: PCD header's WIDTH {width} x HEIGHT {height} is not its POINTS {points}")
 
 
 def _pcd_compressed(
@@ -141,6 +159,12 @@ def _pcd_compressed(
     packed, unpacked = np.frombuffer(body[:8], dtype="<u4")
     if len(body) < 8 + int(packed):
         raise DataError(f"{name}: binary_compressed PCD is truncated")
+    expected = sum(d.itemsize * c for d, c in zip(dtypes, counts, strict=True)) * points
+    if int(unpacked) != expected:
+        raise DataError(
+            f"{name}: binary_compressed PCD unpacks to {int(unpacked):,} bytes, its POINTS {points:,} "
+            f"and fields need {expected:,}"
+        )
     try:
         data = lzf_decompress(body[8 : 8 + int(packed)], int(unpacked))
     except DataError as err:
@@ -220,47 +244,84 @@ def read_ply(source: Source) -> Cloud:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise DataError(f"{name}: not a PLY file (no 'ply' magic or no end_header)")
-    fmt, vertices, props = _ply_header(name, raw[:end].decode("ascii", errors="replace").splitlines())
+    fmt, vertices, props, more = _ply_header(name, raw[:end].decode("ascii", errors="replace").splitlines())
     body = raw[raw.find(b"\n", end) + 1 :]
     if fmt == "binary_little_endian":
         row = np.dtype([(p, d.newbyteorder("<")) for p, d in props])
-        if len(body) < row.itemsize * vertices:
-            needed = row.itemsize * vertices
+        needed = row.itemsize * vertices
+        if len(body) < needed:
             raise DataError(f"{name}: binary PLY is truncated ({len(body)} of {needed} bytes)")
+        if not more and len(body) - needed >= row.itemsize:
+            # No element follows the vertices: whole vertices beyond the count mean a wrong header.
+            whole = (len(body) - needed) // row.itemsize
+            raise DataError(
+                f"{name}: binary PLY holds {whole:,} more vertices than its element vertex {vertices:,}"
+            )
         table = np.frombuffer(body, dtype=row, count=vertices)
         return {p: np.array(table[p], dtype=d) for p, d in props}
     if fmt == "ascii":
-        try:
-            values = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, max_rows=vertices)
-        except ValueError as err:
-            raise DataError(f"{name}: ascii PLY has a bad number: {err}") from None
-        if values.shape[0] != vertices or values.shape[1] < len(props):
-            raise DataError(f"{name}: ascii PLY has {values.shape[0]} vertices, the header says {vertices}")
-        return {p: values[:, i].astype(d) for i, (p, d) in enumerate(props)}
+        return _ply_ascii(name, body, vertices, props, more)
     raise DataError(f"{name}: unsupported PLY format {fmt!r}")
 
 
-def _ply_header(name: str, lines: list[str]) -> tuple[str, int, list[tuple[str, np.dtype]]]:
-    """A PLY header's format, vertex count and vertex properties (the vertex element must come first)."""
-    fmt, vertices, props = "", -1, []
+def _ply_ascii(name: str, body: bytes, vertices: int, props: list[tuple[str, np.dtype]], more: bool) -> Cloud:
+    """The vertex columns of an ascii PLY body; with no element after the vertices, nothing may follow."""
+    try:
+        values = (
+            np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, max_rows=vertices)
+            if vertices
+            else np.zeros((0, len(props)))
+        )
+    except ValueError as err:
+        raise DataError(f"{name}: ascii PLY has a bad number: {err}") from None
+    if values.shape[0] != vertices or values.shape[1] < len(props):
+        raise DataError(f"{name}: ascii PLY has {values.shape[0]} vertices, the header says {vertices}")
+    if not more:
+        rest = [line for line in body.splitlines()[vertices:] if line.strip()]
+        if rest:
+            raise DataError(
+                f"{name}: ascii PLY has {len(rest):,} more lines than its element vertex {vertices:,}"
+            )
+    return {p: values[:, i].astype(d) for i, (p, d) in enumerate(props)}
+
+
+def _ply_header(name: str, lines: list[str]) -> tuple[str, int, list[tuple[str, np.dtype]], bool]:
+    """A PLY header's format, vertex count and vertex properties (the vertex element must come first),
+    and whether another element follows the vertices."""
+    fmt, vertices, props, more = "", -1, [], False
     current = ""
     for line in lines[1:]:
         tokens = line.split()
         if not tokens or tokens[0] in ("comment", "obj_info"):
             continue
+        if len(tokens) < 2 or (tokens[0] in ("element", "property") and len(tokens) < 3):
+            raise DataError(f"{name}: PLY header line {line.strip()!r} is incomplete")
         if tokens[0] == "format":
             fmt = tokens[1]
         elif tokens[0] == "element":
             current = tokens[1]
             if current == "vertex":
-                vertices = int(tokens[2])
+                vertices = _ply_count(name, tokens[2])
             elif vertices < 0:
                 raise DataError(f"{name}: openlamp reads PLY files whose first element is vertex")
+            else:
+                more = True
         elif tokens[0] == "property" and current == "vertex":
             props.append((tokens[2], _ply_property(name, tokens)))
     if vertices < 0 or not props:
         raise DataError(f"{name}: PLY header has no vertex element with properties")
-    return fmt, vertices, props
+    return fmt, vertices, props, more
+
+
+def _ply_count(name: str, text: str) -> int:
+    """A PLY element vertex count: a whole number, 0 or more."""
+    try:
+        count = int(text)
+    except ValueError:
+        raise DataError(f"{name}: PLY element vertex {text!r} is not a whole number") from None
+    if count < 0:
+        raise DataError(f"{name}: PLY element vertex {count}: a vertex count is 0 or more")
+    return count
 
 
 def _ply_property(name: str, tokens: list[str]) -> np.dtype:
