@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import io
+import math
 import re
+import tracemalloc
 from collections import Counter
 from pathlib import Path
 
@@ -17,7 +19,7 @@ from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix, make_key
 from openlamp.core.noise import gtsam_information_to_g2o
 from openlamp.errors import DataError
-from openlamp.io.g2o import read_g2o, write_g2o
+from openlamp.io.g2o import read_g2o, reading_progress, write_g2o
 
 # file, dimension, poses, edges: the table of ../shared/data/README.md
 POSEGRAPHS = [
@@ -513,3 +515,35 @@ def test_write_g2o_of_a_range_edge_to_a_beacon_raises() -> None:
     graph.add_edge(Edge(EdgeKind.UWB_RANGE, (make_key("a", 0), make_key("u", 0)), 3.5, np.eye(1)))
     with pytest.raises(DataError, match="cannot hold a uwb_range edge"):
         write_g2o(graph, io.StringIO())
+
+
+def _long_chain(path: Path, n: int) -> None:
+    """An SE(2) chain of ``n`` poses and ``n - 1`` odometry edges, numbers at full precision."""
+    with path.open("w") as out:
+        for i in range(n):
+            out.write(f"VERTEX_SE2 {i} {i * 1.0000000000000002!r} {math.sin(i)!r} {0.001 * i!r}\n")
+        for i in range(n - 1):
+            out.write(f"EDGE_SE2 {i} {i + 1} 1.0000000000000002 0.123456789 0.001 100 0 0 100 0 1000\n")
+
+
+def test_read_g2o_streams_a_large_file_and_reports_its_progress(tmp_path: Path) -> None:
+    # A 10-million-line file took 5.2 GB and printed nothing: the reader held the whole text, a list
+    # of its lines and a record per line beside the graph. Streamed into arrays, what reading costs
+    # beyond the graph it returns is about the size of the file (the text and its lines were 4x).
+    path = tmp_path / "chain.g2o"
+    _long_chain(path, 10_000)
+    size = path.stat().st_size
+    calls: list[tuple[str, int, int]] = []
+    tracemalloc.start()
+    try:
+        with reading_progress(lambda what, done, total: calls.append((what, done, total))):
+            graph = read_g2o(path)
+        retained, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(graph) == 10_000 and len(graph.edges) == 9_999
+    assert peak - retained < 2 * size, f"reading took {peak - retained} bytes beyond the graph's, file {size}"
+    reading = [c for c in calls if c[0] == "reading chain.g2o"]
+    assert len(reading) >= 2 and reading[-1][1:] == (size, size)
+    assert [c[1] for c in reading] == sorted(c[1] for c in reading)
+    assert calls[-1] == ("building the graph", 9_999, 9_999)

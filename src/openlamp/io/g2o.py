@@ -10,10 +10,14 @@ from __future__ import annotations
 import heapq
 import io
 import logging
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+import math
+import os
+from array import array
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO, TextIO
 
 import gtsam
 import numpy as np
@@ -25,10 +29,9 @@ from openlamp.core.noise import (
     effective_information,
     g2o_information_to_gtsam,
     gtsam_information_to_g2o,
-    is_positive_semidefinite,
 )
 from openlamp.errors import DataError, GraphError, KeyFormatError
-from openlamp.io.files import read_text, source_name, write_text
+from openlamp.io.files import source_name, write_text
 
 log = logging.getLogger(__name__)
 
@@ -36,22 +39,33 @@ Source = str | Path | TextIO
 
 _SIZES = {"VERTEX_SE2": 5, "EDGE_SE2": 12, "VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31}
 _IGNORED = frozenset({"FIX"})  # g2o's gauge fixing; openlamp anchors the gauge itself
+_SE3_ORDER = np.array([3, 4, 5, 0, 1, 2])  # g2o's [t, R] information order to GTSAM's [R, t]
 
 
-@dataclass(frozen=True)
-class _RawEdge:
-    key_from: int
-    key_to: int
-    measurement: Pose
-    information: np.ndarray
-    where: str
-    repaired: bool = False  # its information was indefinite and GTSAM's repaired one is used
+ReadProgress = Callable[[str, int, int], None]
+"""Called while graphs are read with (what is being done, how far, of how much; 0 when unknown):
+``("reading <file>", bytes read, file size)``, then ``("building the graph", edges added, edges)``."""
+
+_PROGRESS: ContextVar[ReadProgress | None] = ContextVar("g2o_read_progress", default=None)
+_PROGRESS_EVERY = 1 << 16  # edges added between two progress calls
+_PROGRESS_BYTES = 1 << 18  # bytes read between two progress calls
+_CHUNK = 1 << 16  # edges whose information matrices are checked at once (bounds the temporaries)
 
 
-def _upper_to_full(values: Sequence[float], n: int) -> np.ndarray:
-    full = np.zeros((n, n))
-    full[np.triu_indices(n)] = values
-    return full + np.triu(full, 1).T
+@contextmanager
+def reading_progress(callback: ReadProgress) -> Iterator[None]:
+    """Report the progress of every ``read_g2o`` inside the block to ``callback``."""
+    token = _PROGRESS.set(callback)
+    try:
+        yield
+    finally:
+        _PROGRESS.reset(token)
+
+
+def _report(what: str, done: int, total: int) -> None:
+    callback = _PROGRESS.get()
+    if callback is not None:
+        callback(what, done, total)
 
 
 def _parse_id(token: str, where: str) -> int:
@@ -73,14 +87,151 @@ def _floats(tokens: Sequence[str], where: str) -> list[float]:
         values = [float(t) for t in tokens]
     except ValueError as err:
         raise DataError(f"{where}: {err}") from None
-    if not all(np.isfinite(values)):
+    if not all(map(math.isfinite, values)):
         raise DataError(f"{where}: non-finite number")
     return values
 
 
-def _lines(source: Source) -> tuple[str, Iterable[str]]:
-    name, text = read_text(source, "g2o file")
-    return name, text.splitlines()
+@contextmanager
+def _lines(source: Source) -> Iterator[tuple[str, Iterator[str]]]:
+    """The name of ``source`` and its lines, read one at a time (a file is never held whole).
+
+    Lines are split as ``str.splitlines`` splits them, so line numbers are those of any editor.
+    """
+    if not isinstance(source, str | Path):
+        yield source_name(source), (part for line in source for part in line.splitlines())
+        return
+    path = Path(source)
+    try:
+        handle = path.open("rb")
+    except OSError as err:
+        raise DataError(f"cannot read g2o file {path}: {err.strerror}") from None
+    with handle:
+        yield str(path), _decoded(path, handle)
+
+
+def _decoded(path: Path, handle: BinaryIO) -> Iterator[str]:
+    """The lines of an open file, decoded, with the reading progress reported as it goes."""
+    try:
+        size = os.fstat(handle.fileno()).st_size
+    except OSError:
+        size = 0
+    done = reported = 0
+    what = f"reading {path.name}"
+    try:
+        for raw in handle:
+            done += len(raw)
+            if done - reported >= _PROGRESS_BYTES:
+                _report(what, done, size)
+                reported = done
+            yield from raw.decode().splitlines()
+    except UnicodeDecodeError:
+        raise DataError(f"cannot read g2o file {path}: it is not text") from None
+    except OSError as err:
+        raise DataError(f"cannot read g2o file {path}: {err.strerror}") from None
+    _report(what, done, size)
+
+
+class _Columns:
+    """Every vertex and edge read so far, as flat arrays (a row of numbers each, and where it was
+    written), so that a file of millions of lines costs its numbers, not millions of objects."""
+
+    def __init__(self) -> None:
+        self.dims: set[int] = set()
+        self.names: list[str] = []
+        self.vertex_keys = array("Q")
+        self.vertex_values = array("d")
+        self.vertex_at = array("Q")  # source index << 40 | line number
+        self.edge_keys = array("Q")  # from, to
+        self.edge_values = array("d")
+        self.edge_at = array("Q")
+        self.repaired = 0
+        """How many edges had an indefinite information matrix (repaired)."""
+
+    def where(self, at: int) -> str:
+        """``file:line`` of a packed place."""
+        return f"{self.names[at >> 40]}:{at & ((1 << 40) - 1)}"
+
+    def read(self, source: Source) -> None:
+        """Parse every line of ``source`` into the columns, checking each line as it comes."""
+        with _lines(source) as (name, lines):
+            self.names.append(name)
+            base = (len(self.names) - 1) << 40
+            for number, line in enumerate(lines, start=1):
+                tokens = line.split()
+                if not tokens or tokens[0].startswith("#") or tokens[0] in _IGNORED:
+                    continue
+                where = f"{name}:{number}"
+                _line_dim(tokens, where, self.dims)
+                if tokens[0].startswith("VERTEX"):
+                    self.vertex_keys.append(_parse_id(tokens[1], where))
+                    self.vertex_values.extend(_floats(tokens[2:], where))
+                    self.vertex_at.append(base | number)
+                else:
+                    key_from, key_to = _parse_id(tokens[1], where), _parse_id(tokens[2], where)
+                    if key_from == key_to:
+                        raise DataError(f"{where}: edge connects node {format_key(key_from)} to itself")
+                    self.edge_keys.extend((key_from, key_to))
+                    self.edge_values.extend(_floats(tokens[3:], where))
+                    self.edge_at.append(base | number)
+
+    @property
+    def dim(self) -> int:
+        """2 for SE(2), 3 for SE(3)."""
+        return 2 if self.dims == {2} else 3
+
+    def vertices(self) -> dict[int, Pose]:
+        """The vertices' poses by key; a key defined twice is an error at its second definition."""
+        keys = np.frombuffer(self.vertex_keys, dtype=np.uint64)
+        order = np.argsort(keys, kind="stable")
+        repeated = np.flatnonzero(keys[order][1:] == keys[order][:-1])
+        if len(repeated):
+            # Of all second definitions, the first in file order, against the key's first one.
+            second = int(order[repeated + 1].min())
+            first = int(np.flatnonzero(keys == keys[second])[0])
+            raise DataError(
+                f"{self.where(self.vertex_at[second])}: vertex {format_key(int(keys[second]))} is defined"
+                f" twice (first at {self.where(self.vertex_at[first])})"
+            )
+        rows = np.frombuffer(self.vertex_values, dtype=np.float64).reshape(
+            len(keys), 3 if self.dim == 2 else 7
+        )
+        return {
+            int(key): _pose(self.dim, row, self.where(at))
+            for key, row, at in zip(self.vertex_keys, rows, self.vertex_at, strict=True)
+        }
+
+    def edges(self) -> tuple[np.ndarray, list[Pose], np.ndarray]:
+        """The edges' key pairs (m, 2), measurements and information matrices (m, n, n), GTSAM order,
+        indefinite ones repaired the way GTSAM's factorisation repairs them."""
+        keys = np.frombuffer(self.edge_keys, dtype=np.uint64).reshape(-1, 2)
+        n_meas, n = (3, 3) if self.dim == 2 else (7, 6)
+        rows = np.frombuffer(self.edge_values, dtype=np.float64).reshape(len(keys), n_meas + n * (n + 1) // 2)
+        measurements = [
+            _pose(self.dim, row[:n_meas], self.where(at)) for row, at in zip(rows, self.edge_at, strict=True)
+        ]
+        information = np.empty((len(keys), n, n))
+        upper, lower = np.triu_indices(n), np.triu_indices(n)[::-1]
+        order = _SE3_ORDER if self.dim == 3 else np.arange(n)
+        for begin in range(0, len(keys), _CHUNK):
+            block = np.zeros((min(_CHUNK, len(keys) - begin), n, n))
+            block[:, upper[0], upper[1]] = rows[begin : begin + len(block), n_meas:]
+            block[:, lower[0], lower[1]] = rows[begin : begin + len(block), n_meas:]
+            information[begin : begin + len(block)] = block[:, order][:, :, order]
+            self._repair(information[begin : begin + len(block)], begin)
+        return keys, measurements, information
+
+    def _repair(self, block: np.ndarray, begin: int) -> None:
+        """Replace the indefinite matrices of ``block`` (edges from ``begin``) by GTSAM's repaired ones."""
+        scale = np.maximum(1.0, np.abs(block).max(axis=(1, 2)))
+        for i in np.flatnonzero(np.linalg.eigvalsh(block)[:, 0] < -1e-9 * scale):
+            where = self.where(self.edge_at[begin + i])
+            log.debug("%s: indefinite information matrix, using GTSAM's repaired one", where)
+            try:
+                block[i] = effective_information(block[i])
+            except DataError as err:
+                raise DataError(f"{where}: {err}") from None
+            self.repaired += 1
 
 
 def read_g2o(*sources: Source) -> PoseGraph:
@@ -88,40 +239,24 @@ def read_g2o(*sources: Source) -> PoseGraph:
 
     Several sources are read as one file: for example two robots' graphs and a file of
     inter-robot loop closures. Nodes without a VERTEX line are initialised by chaining edges
-    along a spanning tree that prefers odometry.
+    along a spanning tree that prefers odometry. Files are read line by line into compact arrays,
+    so the memory is that of the graph, not of the text; ``reading_progress`` reports how far.
     """
     if not sources:
         raise DataError("read_g2o needs at least one file")
-    vertices: dict[int, Pose] = {}
-    vertex_where: dict[int, str] = {}
-    edges: list[_RawEdge] = []
-    dims: set[int] = set()
+    columns = _Columns()
     for source in sources:
-        name, lines = _lines(source)
-        for number, line in enumerate(lines, start=1):
-            tokens = line.split()
-            if not tokens or tokens[0].startswith("#") or tokens[0] in _IGNORED:
-                continue
-            where = f"{name}:{number}"
-            dim = _line_dim(tokens, where, dims)
-            if tokens[0].startswith("VERTEX"):
-                key = _parse_id(tokens[1], where)
-                if key in vertices:
-                    raise DataError(
-                        f"{where}: vertex {format_key(key)} is defined twice (first at {vertex_where[key]})"
-                    )
-                vertices[key] = _pose(dim, _floats(tokens[2:], where), where)
-                vertex_where[key] = where
-            else:
-                edges.append(_parse_edge(tokens, dim, where))
-    if not vertices and not edges:
+        columns.read(source)
+    if not columns.vertex_keys and not columns.edge_keys:
         raise DataError(f"{', '.join(source_name(s) for s in sources)}: no vertices and no edges")
-    repaired = sum(edge.repaired for edge in edges)
-    if repaired:
+    vertices = columns.vertices()
+    keys, measurements, information = columns.edges()
+    if columns.repaired:
         log.warning(
-            "%d edges had an indefinite information matrix; using GTSAM's repaired matrices", repaired
+            "%d edges had an indefinite information matrix; using GTSAM's repaired matrices", columns.repaired
         )
-    return _graph_of(_initialise(vertices, edges), edges)
+    estimates = _initialise(vertices, keys, measurements)
+    return _graph_of(estimates, measurements, information, columns)
 
 
 def _line_dim(tokens: Sequence[str], where: str, dims: set[int]) -> int:
@@ -139,44 +274,33 @@ def _line_dim(tokens: Sequence[str], where: str, dims: set[int]) -> int:
     return dim
 
 
-def _parse_edge(tokens: Sequence[str], dim: int, where: str) -> _RawEdge:
-    """One EDGE line: its keys, measurement and information (GTSAM order, repaired if indefinite)."""
-    key_from, key_to = _parse_id(tokens[1], where), _parse_id(tokens[2], where)
-    if key_from == key_to:
-        raise DataError(f"{where}: edge connects node {format_key(key_from)} to itself")
-    values = _floats(tokens[3:], where)
-    n_meas = 3 if dim == 2 else 7
-    meas = _pose(dim, values[:n_meas], where)
-    info = _upper_to_full(values[n_meas:], 3 if dim == 2 else 6)
-    if dim == 3:
-        info = g2o_information_to_gtsam(info)
-    repaired = not is_positive_semidefinite(info)
-    if repaired:
-        log.debug("%s: indefinite information matrix, using GTSAM's repaired one", where)
-        try:
-            info = effective_information(info)
-        except DataError as err:
-            raise DataError(f"{where}: {err}") from None
-    return _RawEdge(key_from, key_to, meas, info, where, repaired)
-
-
-def _graph_of(estimates: dict[int, Pose], edges: list[_RawEdge]) -> PoseGraph:
+def _graph_of(
+    estimates: dict[int, Pose],
+    measurements: list[Pose],
+    information: np.ndarray,
+    columns: _Columns,
+) -> PoseGraph:
     """The PoseGraph of initialised nodes and parsed edges (repeated odometry pairs become parallel edges)."""
     graph = PoseGraph()
     for key in sorted(estimates):
-        graph.add_node(key, estimates[key])
-    for raw in edges:
-        keys = (raw.key_from, raw.key_to)
-        kind = _edge_kind(*keys)
+        graph.add_node(key, estimates.pop(key))
+    total = len(measurements)
+    pairs = iter(columns.edge_keys)  # from, to, from, to, ...: no list of pairs
+    for i, (key_from, key_to, meas) in enumerate(zip(pairs, pairs, measurements, strict=True)):
+        ends = (key_from, key_to)
+        kind = _edge_kind(*ends)
         if kind == EdgeKind.ODOMETRY and (
-            graph.find_edge(kind, keys) is not None or graph.find_edge(kind, keys[::-1]) is not None
+            graph.find_edge(kind, ends) is not None or graph.find_edge(kind, ends[::-1]) is not None
         ):
-            kind = _edge_kind(*keys, parallel=True)
-        index = graph.next_parallel_index(kind, keys)
+            kind = _edge_kind(*ends, parallel=True)
+        index = graph.next_parallel_index(kind, ends)
         try:
-            graph.add_edge(Edge(kind, keys, raw.measurement, raw.information, index=index, source="g2o"))
+            graph.add_edge(Edge(kind, ends, meas, information[i], index=index, source="g2o"))
         except (GraphError, DataError) as err:
-            raise DataError(f"{raw.where}: {err}") from None
+            raise DataError(f"{columns.where(columns.edge_at[i])}: {err}") from None
+        if (i + 1) % _PROGRESS_EVERY == 0:
+            _report("building the graph", i + 1, total)
+    _report("building the graph", total, total)
     return graph
 
 
@@ -186,25 +310,31 @@ def read_g2o_information(source: Source) -> list[FloatArray]:
     ``read_g2o`` repairs indefinite matrices the way GTSAM's factorisation does; this returns
     them untouched, for measures defined on the raw file such as the SE-Sync objective.
     """
-    name, lines = _lines(source)
     out = []
-    for number, line in enumerate(lines, start=1):
-        tokens = line.split()
-        if not tokens or tokens[0] not in ("EDGE_SE2", "EDGE_SE3:QUAT"):
-            continue
-        where = f"{name}:{number}"
-        if len(tokens) != _SIZES[tokens[0]]:
-            raise DataError(
-                f"{where}: {tokens[0]} needs {_SIZES[tokens[0]] - 1} fields, got {len(tokens) - 1}"
-            )
-        if tokens[0] == "EDGE_SE2":
-            out.append(_upper_to_full(_floats(tokens[6:], where), 3))
-        else:
-            out.append(g2o_information_to_gtsam(_upper_to_full(_floats(tokens[10:], where), 6)))
+    with _lines(source) as (name, lines):
+        for number, line in enumerate(lines, start=1):
+            tokens = line.split()
+            if not tokens or tokens[0] not in ("EDGE_SE2", "EDGE_SE3:QUAT"):
+                continue
+            where = f"{name}:{number}"
+            if len(tokens) != _SIZES[tokens[0]]:
+                raise DataError(
+                    f"{where}: {tokens[0]} needs {_SIZES[tokens[0]] - 1} fields, got {len(tokens) - 1}"
+                )
+            if tokens[0] == "EDGE_SE2":
+                out.append(_upper_to_full(_floats(tokens[6:], where), 3))
+            else:
+                out.append(g2o_information_to_gtsam(_upper_to_full(_floats(tokens[10:], where), 6)))
     return out
 
 
-def _pose(dim: int, values: Sequence[float], where: str) -> Pose:
+def _upper_to_full(values: Sequence[float], n: int) -> np.ndarray:
+    full = np.zeros((n, n))
+    full[np.triu_indices(n)] = values
+    return full + np.triu(full, 1).T
+
+
+def _pose(dim: int, values: Sequence[float] | FloatArray, where: str) -> Pose:
     try:
         if dim == 2:
             return pose2_from_xyt(values)
@@ -221,14 +351,17 @@ def _edge_kind(a: int, b: int, parallel: bool = False) -> EdgeKind:
     return EdgeKind.ODOMETRY if is_consecutive(a, b) and not parallel else EdgeKind.LOOP_CLOSURE
 
 
-def _initialise(vertices: dict[int, Pose], edges: list[_RawEdge]) -> dict[int, Pose]:
-    """Give every node an estimate: its vertex, else a chain along a spanning tree of the edges."""
-    estimates = dict(vertices)
-    growth = _SpanningGrowth(edges, estimates)
-    missing = sorted(set(growth.adjacency) - set(estimates))
-    if not missing:
+def _initialise(vertices: dict[int, Pose], keys: np.ndarray, measurements: list[Pose]) -> dict[int, Pose]:
+    """Give every node an estimate (in ``vertices``, returned): its vertex, else a chain along a
+    spanning tree of the edges."""
+    estimates = vertices
+    ends = np.unique(keys)
+    known = np.fromiter(vertices, dtype=np.uint64, count=len(vertices))
+    if not len(np.setdiff1d(ends, known)):
         return estimates
-    like = next(iter(vertices.values()), edges[0].measurement)
+    growth = _SpanningGrowth(keys.tolist(), measurements, estimates)
+    missing = sorted(set(growth.adjacency) - set(estimates))
+    like = next(iter(estimates.values()), measurements[0])
     identity: Pose = gtsam.Pose2() if isinstance(like, gtsam.Pose2) else gtsam.Pose3()
     for key in sorted(estimates):
         growth.push_from(key)
@@ -245,12 +378,12 @@ class _SpanningGrowth:
     """Prim-like growth of estimates over the edges: odometry costs 1, any other edge a lot, so chains
     follow odometry first."""
 
-    def __init__(self, edges: list[_RawEdge], estimates: dict[int, Pose]) -> None:
+    def __init__(self, pairs: list[list[int]], measurements: list[Pose], estimates: dict[int, Pose]) -> None:
         self.adjacency: dict[int, list[tuple[int, Pose, bool]]] = {}
-        for raw in edges:
-            odom = _edge_kind(raw.key_from, raw.key_to) == EdgeKind.ODOMETRY
-            self.adjacency.setdefault(raw.key_from, []).append((raw.key_to, raw.measurement, odom))
-            self.adjacency.setdefault(raw.key_to, []).append((raw.key_from, raw.measurement.inverse(), odom))
+        for (key_from, key_to), meas in zip(pairs, measurements, strict=True):
+            odom = _edge_kind(key_from, key_to) == EdgeKind.ODOMETRY
+            self.adjacency.setdefault(key_from, []).append((key_to, meas, odom))
+            self.adjacency.setdefault(key_to, []).append((key_from, meas.inverse(), odom))
         self.estimates = estimates
         self.heap: list[tuple[int, int, int, int]] = []
         self.counter = 0
