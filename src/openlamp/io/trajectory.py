@@ -49,11 +49,14 @@ def read_tum(source: Source) -> Trajectory:
     if np.any(np.diff(rows[:, 0]) <= 0):
         bad = int(np.flatnonzero(np.diff(rows[:, 0]) <= 0)[0]) + 2
         raise DataError(f"{name}: stamps must increase (pose {bad} is not after the one before)")
-    norms = np.linalg.norm(rows[:, 4:8], axis=1)
-    if np.any(norms < 1e-9):
+    # Scaled by its largest component first: the norm of a quaternion of 1e308s would overflow to inf.
+    largest = np.max(np.abs(rows[:, 4:8]), axis=1, keepdims=True)
+    scaled = rows[:, 4:8] / np.where(largest > 0.0, largest, 1.0)
+    norms = np.linalg.norm(scaled, axis=1)
+    if np.any(norms * largest[:, 0] < 1e-9):
         raise DataError(f"{name}: a quaternion has zero length")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8] / norms[:, None]).as_matrix()
+    poses[:, :3, :3] = Rotation.from_quat(scaled / norms[:, None]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]
     return Trajectory(rows[:, 0].copy(), poses)
 
