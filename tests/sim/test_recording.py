@@ -18,6 +18,7 @@ import openlamp.sim.recording as mission_io
 from openlamp.core import lie
 from openlamp.core.messages import ArtifactDetection
 from openlamp.errors import ConfigError, DataError
+from openlamp.io.folder_record import RECORD, read_record, record_problem
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros import bag_topics
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
@@ -65,7 +66,7 @@ def test_write_mission_writes_every_documented_file(
 ) -> None:
     folder, counts = written
     layout = documented_layout()
-    assert len(layout) == 10 and "mission.yaml" in layout and "bag/" in layout
+    assert len(layout) == 11 and "mission.yaml" in layout and "lamp.json" in layout and "bag/" in layout
     for entry in layout:
         names = (
             [entry.replace("<robot>", robot) for robot in mission.robots] if "<robot>" in entry else [entry]
@@ -274,3 +275,54 @@ def test_a_missing_mission_yaml_is_a_data_error(tmp_path: Path) -> None:
         read_mission_config(tmp_path)
     with pytest.raises(DataError, match="cannot read mission settings"):
         read_mission_config(tmp_path / "nothing.yaml")
+
+
+def test_a_mission_stopped_half_way_leaves_nothing_at_its_place(tmp_path: Path, mission: Mission) -> None:
+    target = tmp_path / "mission"
+    seen: list[float] = []
+
+    def stop_after_a_while(stamp: float) -> None:
+        seen.append(stamp)
+        if len(seen) == 2000:  # Ctrl-C half-way through the bag
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_mission(mission, target, stop_after_a_while, workers=0)
+    assert len(seen) == 2000
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []  # no partial folder left beside it either
+
+
+def test_a_finished_mission_has_its_record_and_is_replaced_whole_only_when_asked(
+    tmp_path: Path, written: tuple[Path, Mapping[str, int]], mission: Mission
+) -> None:
+    folder, _ = written
+    record = read_record(folder)
+    assert record is not None and record["kind"] == "mission" and record_problem(folder, "mission") is None
+    listed = {entry["path"]: entry for entry in record["outputs"]}
+    assert {"mission.yaml", "bag/bag.mcap", "ground_truth/world.ply"} <= set(listed)
+    assert listed["bag/bag.mcap"]["size"] == (folder / "bag" / "bag.mcap").stat().st_size
+    assert len(listed["bag/bag.mcap"]["sha256"]) == 64
+    # a copy with a stale file of its own, replaced whole by overwrite=True
+    again = tmp_path / "again"
+    write_mission(mission, again, workers=0)
+    (again / "ground_truth" / "charlie.tum").write_text("0 0 0 0 0 0 0 1\n")
+    with pytest.raises(DataError, match="bag exists"):
+        write_mission(mission, again, workers=0)
+    write_mission(mission, again, workers=0, overwrite=True)
+    assert not (again / "ground_truth" / "charlie.tum").exists()
+    assert record_problem(again, "mission") is None
+    # a file that changed after the record was written is said
+    (again / "mission.yaml").write_text("robots: 1\n")
+    problem = record_problem(again, "mission")
+    assert problem is not None and "mission.yaml" in problem
+    (again / RECORD).unlink()
+    problem = record_problem(again, "mission")
+    assert problem is not None and f"no {RECORD}" in problem
+
+
+def test_a_mission_is_not_written_into_a_folder_lamp_did_not_write(tmp_path: Path, mission: Mission) -> None:
+    (tmp_path / "notes.txt").write_text("mine\n")
+    with pytest.raises(ConfigError, match="holds no finished lamp mission"):
+        write_mission(mission, tmp_path, workers=0)
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]

@@ -42,6 +42,12 @@ def deprecated(line: str) -> None:
     err_console.print(f"[yellow]deprecated:[/] {escape(line)}", soft_wrap=True)
 
 
+def warn(line: str | None) -> None:
+    """Say on stderr, in one line, that what was read may not be what it seems (nothing for None)."""
+    if line is not None:
+        err_console.print(f"[bold yellow]warning:[/] {escape(line)}", soft_wrap=True, markup=True)
+
+
 def bad_option(err: Any) -> typer.Exit:
     """Turn a pydantic ValidationError of the options into one line and exit code 1."""
     first = err.errors()[0]

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from openlamp.cli.app import QuietOpt, console, fail
+from openlamp.cli.app import QuietOpt, console, fail, warn
 from openlamp.errors import OpenLampError
 
 _RunPathArg = Annotated[
@@ -51,6 +51,9 @@ _OdometryOnlyOpt = Annotated[
     ),
 ]
 _FiguresOpt = Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the PNG figures.")]
+_OverwriteOpt = Annotated[
+    bool, typer.Option("--overwrite", help="Replace the evaluation OUTPUT already holds, whole.")
+]
 
 
 def evaluate(
@@ -66,16 +69,31 @@ def evaluate(
     odometry_only: _OdometryOnlyOpt = False,
     figures: _FiguresOpt = True,
     quiet: QuietOpt = False,
+    overwrite: _OverwriteOpt = False,
 ) -> None:
     """Anchor a run to a few surveyed points and measure its error at every node."""
+    from dataclasses import replace
+
     from openlamp.cli.tables import evaluation_tables, metres
+    from openlamp.io.folder_record import StagedFolder, record_problem
+    from openlamp.io.output_paths import check_outputs
+    from openlamp.io.session import FILENAME as SESSION_FILE
     from openlamp.runs.evaluation_run import EvaluationJob, evaluate_run
 
     job = EvaluationJob(
         run_path, output, landmarks, fixes, truth, kfold_k, sigma, advice, no_closures, odometry_only, figures
     )
     try:
-        result, summary = evaluate_run(job)
+        check_outputs([run_path, landmarks, fixes, truth], folders={"-o": output})
+        # a mission given as the truth: only its ground truth is read (and hashed), not its bag
+        truth_read = (
+            truth / "ground_truth" if truth is not None and (truth / "ground_truth").is_dir() else truth
+        )
+        staged = StagedFolder(output, "evaluation", [run_path, landmarks, fixes, truth_read], overwrite)
+        if run_path.is_dir() and (run_path / SESSION_FILE).is_file():
+            warn(record_problem(run_path, "run"))
+        with staged as partial:
+            result, summary = evaluate_run(replace(job, output=partial))
     except OpenLampError as err:
         raise fail(err) from None
     if quiet:

@@ -34,8 +34,14 @@ def optimize(
     from openlamp.backend.robust import RobustConfig
     from openlamp.backend.solvers import SolverConfig
     from openlamp.cli.tables import optimize_table
+    from openlamp.io.output_paths import FIGURE_SUFFIXES, check_outputs
     from openlamp.runs.optimize_outputs import optimize_files
 
+    try:
+        outputs = {"-o": output, "--report": report, "--plot": plot}
+        check_outputs(inputs, outputs, suffixes={"--plot": FIGURE_SUFFIXES})
+    except OpenLampError as err:
+        raise fail(err) from None
     try:
         config = RobustConfig(mode=robust, pcm=PcmConfig(test=test), solver=SolverConfig(init=init))
     except ValidationError as err:

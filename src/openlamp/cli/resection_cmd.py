@@ -69,12 +69,15 @@ def resection(
     --map-tags tags.csv --map-output map_to_world.yaml: the map-to-world transform from tags.
     """
     from openlamp.cli.tables import residual_table
+    from openlamp.io.output_paths import check_outputs
     from openlamp.runs.survey_outputs import ResectionJob, run_resection
 
+    job = ResectionJob(prisms, output, station, convert, converted, map_tags, map_output, sigma)
     try:
-        done = run_resection(
-            ResectionJob(prisms, output, station, convert, converted, map_tags, map_output, sigma)
-        )
+        job.check()  # which files go together, before where they go
+        outputs = {"-o": output, "--converted": converted, "--map-output": map_output}
+        check_outputs([prisms, station, convert, map_tags], outputs)
+        done = run_resection(job)
     except OpenLampError as err:
         raise fail(err) from None
     if quiet:

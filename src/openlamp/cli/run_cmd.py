@@ -13,7 +13,15 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from openlamp.cli.app import QuietOpt, console, deprecated, fail, progress_bar, status
+from openlamp.cli.app import (
+    QuietOpt,
+    console,
+    deprecated,
+    fail,
+    progress_bar,
+    status,
+    warn,
+)
 from openlamp.errors import OpenLampError
 from openlamp.runs.settings import DEMO_PROFILE
 
@@ -65,6 +73,12 @@ RotationSigmaOpt = Annotated[
 ClosureSigmaOpt = Annotated[
     float | None,
     typer.Option("--max-closure-sigma", min=0.01, help="Deprecated: --set robot.max_closure_sigma_m=M."),
+]
+OverwriteOpt = Annotated[
+    bool,
+    typer.Option(
+        "--overwrite", help="Replace the finished run OUTPUT already holds, whole (no old file stays)."
+    ),
 ]
 SecondOpinionOpt = Annotated[
     float | None,
@@ -151,8 +165,35 @@ def full_run(
     span_s: float | None = None,
     base_listener: Any = None,
     processes: int = 2,
+    *,
+    overwrite: bool = False,
+    inputs: Sequence[Path | None] | None = None,
 ) -> dict[str, Any]:
-    """Replay robots and base station over a mission and write everything; return the summary."""
+    """Replay robots and base station over a mission and write everything, whole; return the summary.
+
+    The results go into a folder beside ``output``, moved into place with their record when done
+    (``io.folder_record``); ``output`` may hold a finished run only with ``overwrite``.
+    """
+    from openlamp.io.folder_record import StagedFolder
+    from openlamp.runs.run_folders import run_inputs
+
+    staged = StagedFolder(
+        output, "run", run_inputs(mission, None, None) if inputs is None else inputs, overwrite
+    )
+    with staged as partial:
+        return _replay_and_write(mission, partial, quiet, settings, span_s, base_listener, processes)
+
+
+def _replay_and_write(
+    mission: Path,
+    folder: Path,
+    quiet: bool,
+    settings: RunSettings,
+    span_s: float | None,
+    base_listener: Any,
+    processes: int,
+) -> dict[str, Any]:
+    """Replay a mission through robots and base station and write its outputs into ``folder``."""
     from openlamp.runs.run_mission import open_mission, replay_run, write_run
 
     files = open_mission(mission)
@@ -160,11 +201,11 @@ def full_run(
         task = bar.add_task("replay", total=span_s, clock="")
         done = replay_run(files, settings, processes, _clock(bar, task), base_listener)
     with status(quiet, "writing the map and report"):
-        return write_run(done, output, settings)
+        return write_run(done, folder, settings)
 
 
-def _robots_only(mission: Path, output: Path, quiet: bool, settings: RunSettings) -> None:
-    """Replay every robot alone over a mission, write each one's results and show them."""
+def _robots_only(mission: Path, folder: Path, quiet: bool, settings: RunSettings, output: Path) -> None:
+    """Replay every robot alone over a mission, write each one's results into ``folder`` and show them."""
     from openlamp.cli.reports import print_robots_footer
     from openlamp.cli.tables import robots_table
     from openlamp.runs.run_mission import open_mission, replay_robots_alone, write_robots_alone
@@ -173,10 +214,23 @@ def _robots_only(mission: Path, output: Path, quiet: bool, settings: RunSettings
     with progress_bar(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=None, clock="")
         done = replay_robots_alone(files, settings, _clock(bar, task, completed=False))
-    summaries = write_robots_alone(done, output, settings)
+    summaries = write_robots_alone(done, folder, settings)
     if not quiet:
         console.print(robots_table(summaries, f"lamp run --robots-only: {mission}"))
         print_robots_footer(summaries, done, output)
+
+
+def check_run_paths(
+    mission: Path, output: Path, inputs: Sequence[Path | None], viz_save: Path | None
+) -> None:
+    """Refuse, before any replay, a results folder that cannot be written or would clobber an input;
+    warn (one line) on a simulated mission folder that is not whole."""
+    from openlamp.io.folder_record import record_problem
+    from openlamp.io.output_paths import check_outputs
+
+    check_outputs([mission, *inputs], {"--viz-save": viz_save}, {"-o": output})
+    if (mission / "mission.yaml").is_file():  # lamp simulate's (a folder of a real bag has none)
+        warn(record_problem(mission, "mission"))
 
 
 def run(
@@ -217,30 +271,39 @@ def run(
             "instead of skipping it with a warning.",
         ),
     ] = False,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.cli.reports import print_run_footer
     from openlamp.cli.tables import run_table
     from openlamp.cli.view_cmd import live_view
+    from openlamp.io.folder_record import StagedFolder
+    from openlamp.runs.run_folders import run_inputs
 
     old = old_flag_sets(
         odometry_sigma_scale, odometry_rotation_sigma_scale, max_closure_sigma, second_opinion
     )
     try:
         settings = settings_from_options(profile, settings_file, sets, old)
+        if robots_only and (viz or viz_save is not None):
+            raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
+        inputs = run_inputs(mission, profile, settings_file)
+        check_run_paths(mission, output, inputs, viz_save)
+        staged = StagedFolder(output, "run", inputs, overwrite)
         if strict:
             from openlamp.io.ros import check_bag
             from openlamp.runs.run_mission import open_mission
 
             check_bag(open_mission(mission).bag)
-        if robots_only:
+        with staged as partial:
+            if robots_only:
+                _robots_only(mission, partial, quiet, settings, output)
+                return
+            live = None
             if viz or viz_save is not None:
-                raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
-            _robots_only(mission, output, quiet, settings)
-            return
-        live = live_view(output / "live.rrd", viz_save, quiet) if viz or viz_save is not None else None
-        with live or nullcontext():
-            summary = full_run(mission, output, quiet, settings, base_listener=live, processes=processes)
+                live = live_view(partial / "live.rrd", viz_save, quiet, shown=output / "live.rrd")
+            with live or nullcontext():
+                summary = _replay_and_write(mission, partial, quiet, settings, None, live, processes)
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
@@ -271,6 +334,7 @@ def demo(
 
     from openlamp.cli.reports import print_run_footer
     from openlamp.cli.tables import run_table
+    from openlamp.runs.run_folders import demo_folder, run_inputs
     from openlamp.runs.run_mission import demo_world, simulated_mission
     from openlamp.sim.mission import MissionConfig
     from openlamp.sim.recording import write_mission
@@ -281,29 +345,30 @@ def demo(
     )
     try:
         settings = settings_from_options(profile, settings_file, sets, old)
+        staged = demo_folder(output, run_inputs(output, profile, settings_file)[2:])
         chosen = demo_world(world)
         if world is None and chosen == "tunnels" and not quiet:
             console.print("the real mine map was not found ($OPENLAMP_MINE): using procedural tunnels")
-        mission_dir, run_dir = output / "mission", output / "run"
-        with status(quiet, f"building the {chosen} world"):
-            mission = simulated_mission(MissionConfig(world=chosen, duration_s=duration))
-        span = mission.end_s - mission.start_s
-        with progress_bar(quiet, "simulating") as bar:
-            task = bar.add_task("mission", total=span, clock="")
+        with staged as partial:
+            mission_dir, run_dir = partial / "mission", partial / "run"
+            with status(quiet, f"building the {chosen} world"):
+                mission = simulated_mission(MissionConfig(world=chosen, duration_s=duration))
+            span = mission.end_s - mission.start_s
+            with progress_bar(quiet, "simulating") as bar:
+                task = bar.add_task("mission", total=span, clock="")
 
-            def progress(stamp: float) -> None:
-                done = stamp - mission.start_s
-                bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
+                def progress(stamp: float) -> None:
+                    done = stamp - mission.start_s
+                    bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s")
 
-            write_mission(mission, mission_dir, progress)
-        summary = full_run(mission_dir, run_dir, quiet, settings, span)
+                write_mission(mission, mission_dir, progress)
+            summary = full_run(mission_dir, run_dir, quiet, settings, span)
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
         console.print(
             run_table(summary, f"lamp demo: {len(summary['robots'])} robots, {chosen}, {span / 60:.0f} min")
         )
-        print_run_footer(summary, run_dir)
-        console.print(
-            f"mission (bag and ground truth): {mission_dir}; {time.perf_counter() - started:.0f} s in all"
-        )
+        print_run_footer(summary, output / "run")
+        seconds = time.perf_counter() - started
+        console.print(f"mission (bag and ground truth): {output / 'mission'}; {seconds:.0f} s in all")

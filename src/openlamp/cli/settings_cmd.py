@@ -41,10 +41,13 @@ def settings_command(
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
 ) -> None:
     """Print every robot and base-station setting with its default and its doc, as a file for --settings."""
+    from openlamp.io.output_paths import check_outputs
     from openlamp.runs.settings import settings_yaml, suggest_settings, write_settings
 
     notes: list[str] = []
     try:
+        profile_file = Path(profile) if profile is not None and Path(profile).is_file() else None
+        check_outputs([profile_file, bag], {"-o": output})
         if demo and profile is not None:
             raise OpenLampError("--demo is --profile simulated: give one of the two")
         chosen = settings_from_options(DEMO_PROFILE if demo else profile, None, None)

@@ -45,6 +45,9 @@ _LidarOpt = Annotated[
 _ConfigOpt = Annotated[
     Path | None, typer.Option("--config", help="A mission.yaml to re-create (other options override it).")
 ]
+_OverwriteOpt = Annotated[
+    bool, typer.Option("--overwrite", help="Replace the mission OUTPUT already holds, whole.")
+]
 
 
 def simulate(
@@ -59,18 +62,23 @@ def simulate(
     lidar: _LidarOpt = None,
     config: _ConfigOpt = None,
     quiet: QuietOpt = False,
+    overwrite: _OverwriteOpt = False,
 ) -> None:
     """Simulate a multi-robot mission and write it as a ROS 2 bag with ground truth."""
     import time
 
     from pydantic import ValidationError
 
+    from openlamp.io.folder_record import check_target
+    from openlamp.io.output_paths import check_outputs
     from openlamp.runs.run_mission import mission_config, simulated_mission
     from openlamp.sim.mission import MissionConfig
     from openlamp.sim.recording import read_mission_config, write_mission
-    from openlamp.viz.plot import plot_mission
 
+    world_file = Path(world) if world is not None and Path(world).is_file() else None
     try:
+        check_outputs([config, world_file], folders={"-o": output})
+        check_target(output, "mission", overwrite)  # before the world is built
         base = read_mission_config(config) if config is not None else MissionConfig()
         options = {"robots": robots, "seed": seed, "world": world, "full_rate": full_rate, "lidar": lidar}
         chosen = mission_config(
@@ -92,12 +100,26 @@ def simulate(
                 done = stamp - mission.start_s
                 bar.update(task, completed=done, clock=f"{done:6.0f} / {span:.0f} s simulated")
 
-            counts = write_mission(mission, output, progress)
-        plot_mission(mission, output / "mission.png")
+            inputs = [config, world_file]
+            counts = write_mission(
+                mission,
+                output,
+                progress,
+                overwrite=overwrite,
+                finish=lambda folder: _plot(mission, folder / "mission.png"),
+                inputs=inputs,
+            )
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
         _print_mission(mission, output, counts, time.perf_counter() - started)
+
+
+def _plot(mission: Any, path: Path) -> None:
+    """The mission's top view (matplotlib drawn lazily)."""
+    from openlamp.viz.plot import plot_mission
+
+    plot_mission(mission, path)
 
 
 def _print_mission(mission: Any, output: Path, counts: dict[str, int], seconds: float) -> None:

@@ -24,12 +24,18 @@ def survey(
     quiet: QuietOpt = False,
 ) -> None:
     """Make the survey a total station would have measured on a simulated mission (for lamp evaluate)."""
+    from openlamp.io.output_paths import check_outputs
     from openlamp.runs.survey_outputs import write_simulated_survey
 
     try:
-        written = write_simulated_survey(mission, run_path, output, landmarks, fixes_every, noise, seed)
+        written = {
+            "-o (landmarks.csv)": output / "landmarks.csv" if landmarks else None,
+            "-o (fixes.csv)": output / "fixes.csv" if fixes_every is not None else None,
+        }
+        check_outputs([mission / "ground_truth", run_path / "artifacts.csv"], written)
+        lines = write_simulated_survey(mission, run_path, output, landmarks, fixes_every, noise, seed)
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
-        for line in written:
+        for line in lines:
             console.print(f"wrote {line}")

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from openlamp.cli.app import QuietOpt, console, fail
+from openlamp.cli.app import QuietOpt, console, fail, warn
 from openlamp.errors import OpenLampError
 
 
@@ -30,14 +30,17 @@ def viz_note(sink: Any, path: Path | None, save: Path | None, done: bool = False
         console.print(line, soft_wrap=True, markup=False)  # a path may hold brackets
 
 
-def live_view(fallback: Path, save: Path | None, quiet: bool) -> Any:
-    """A LiveView for lamp run --viz (a base listener that must be closed)."""
+def live_view(fallback: Path, save: Path | None, quiet: bool, shown: Path | None = None) -> Any:
+    """A LiveView for lamp run --viz (a base listener that must be closed).
+
+    ``shown`` is where the fallback file will be once the run folder is in place (the note says it).
+    """
     from openlamp.viz.live import LiveView
 
     sink, path = viz_sink(fallback, save)
     view = LiveView(sink, path)
     if not quiet:
-        viz_note(sink, path, save)
+        viz_note(sink, shown if shown is not None and path == fallback else path, save)
     return view
 
 
@@ -49,13 +52,18 @@ def view(
     quiet: QuietOpt = False,
 ) -> None:
     """Open a finished run (map, trajectories, loop closures, artifacts) in the rerun viewer."""
+    from openlamp.io.folder_record import record_problem
+    from openlamp.io.output_paths import check_outputs
     from openlamp.viz.live import view_run
 
     try:
         if not run_dir.is_dir():
             raise OpenLampError(f"{run_dir}: no such run folder")
+        check_outputs([run_dir / "map.ply", run_dir / "trajectories"], {"--save": save})
         sink, path = viz_sink(run_dir / "view.rrd", save)
         counts = view_run(run_dir, sink, path)
+        # after the view, so that a folder that is no run at all gets its one error line alone
+        warn(record_problem(run_dir, "run"))
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:

@@ -12,13 +12,17 @@ Layout of a mission folder::
     ground_truth/loop_seeds.csv  robot,stamp,other_robot,other_stamp,true,distance_m
     ground_truth/odometry_failures.csv  robot,source,start,end
     ground_truth/world.ply       the world mesh
+    lamp.json                    the completion record: written last (``io.folder_record``)
+
+The folder is written beside its place (``<name>.partial-XXXX``) and moved in when whole, so a
+simulation stopped half-way leaves no mission that ``lamp run`` would take for a finished one.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import yaml
@@ -27,6 +31,7 @@ from openlamp.core.geometry import pose_yaml
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.io.files import load_yaml, read_text, validated, write_bytes, write_text
+from openlamp.io.folder_record import StagedFolder
 from openlamp.io.ros import BagWriter
 from openlamp.io.trajectory import write_tum
 from openlamp.sim.mission import Mission, MissionConfig
@@ -39,24 +44,35 @@ def write_mission(
     folder: str | Path,
     progress: Callable[[float], None] | None = None,
     workers: int | None = None,
+    *,
+    overwrite: bool = False,
+    finish: Callable[[Path], None] | None = None,
+    inputs: Sequence[Path | None] = (),
+    command: Sequence[str] | None = None,
 ) -> dict[str, int]:
-    """Write a mission folder (it must not hold a bag yet); return the message count per topic.
+    """Write a mission folder, whole or not at all; return the message count per topic.
 
-    ``progress`` is called with the simulated time of each message written, for a progress bar.
-    ``workers`` processes cast the lidar sweeps, as in ``Mission.messages`` (default: one per core,
-    at most 4; 0 casts them here, cheaper for a short mission); the bag is the same either way.
+    The folder must be new or empty, or (with ``overwrite``) hold a finished mission, which is then
+    replaced whole. ``progress`` is called with the simulated time of each message written, for a
+    progress bar. ``workers`` processes cast the lidar sweeps, as in ``Mission.messages`` (default:
+    one per core, at most 4; 0 casts them here, cheaper for a short mission); the bag is the same
+    either way. ``finish`` writes more files into the folder before it is complete (a figure);
+    ``inputs`` (a mission.yaml read, a world file) and ``command`` (the command that asked) go into
+    its record.
     """
     folder = Path(folder)
-    if (folder / "bag").exists():
+    if (folder / "bag").exists() and not overwrite:
         raise DataError(f"{folder / 'bag'} exists: write a mission into a new or empty folder")
-    folder.mkdir(parents=True, exist_ok=True)
-    write_text(folder / "mission.yaml", mission_yaml(mission.config))
-    write_ground_truth(mission, folder / "ground_truth")
-    with BagWriter(folder / "bag") as bag:
-        for message in mission.messages(workers):
-            bag.write(message)
-            if progress is not None:
-                progress(message.stamp)
+    with StagedFolder(folder, "mission", inputs, overwrite, command) as partial:
+        write_text(partial / "mission.yaml", mission_yaml(mission.config))
+        write_ground_truth(mission, partial / "ground_truth")
+        with BagWriter(partial / "bag") as bag:
+            for message in mission.messages(workers):
+                bag.write(message)
+                if progress is not None:
+                    progress(message.stamp)
+        if finish is not None:
+            finish(partial)
     return dict(bag.counts)
 
 
