@@ -30,6 +30,10 @@ from openlamp.errors import ConfigError
 RECORD = "lamp.json"
 KINDS = ("run", "mission", "evaluation", "demo")
 
+# The staged folders being written, outermost first: a folder staged inside another (lamp demo's run
+# inside the demo) records its inputs at the places they will have once the outer one is moved in.
+_ACTIVE: list[StagedFolder] = []
+
 
 def _version() -> str:
     try:
@@ -72,7 +76,7 @@ def check_target(
         )
     if record.get("kind") != kind:
         raise ConfigError(
-            f"{option} {target} holds a lamp {record.get('kind')}, not a {kind}: give another folder"
+            f"{option} {target} holds a lamp {record.get('kind')}, not {_a(kind)}: give another folder"
         )
     if not overwrite:
         raise ConfigError(
@@ -146,9 +150,10 @@ class StagedFolder:
     def __enter__(self) -> Path:
         """Hash the inputs, make the partial folder beside the target and return it."""
         self._started = _now()
-        self._input_entries = describe_inputs(self.inputs)
+        self._input_entries = [{**e, "path": _final(e["path"])} for e in describe_inputs(self.inputs)]
         self.target.parent.mkdir(parents=True, exist_ok=True)
         self.partial = Path(tempfile.mkdtemp(prefix=f"{self.target.name}.partial-", dir=self.target.parent))
+        _ACTIVE.append(self)
         return self.partial
 
     def __exit__(
@@ -156,6 +161,7 @@ class StagedFolder:
     ) -> None:
         """Move the finished folder into place, or remove the partial one after an exception."""
         assert self.partial is not None, "StagedFolder used outside a with block"
+        _ACTIVE.remove(self)
         if kind is not None:
             shutil.rmtree(self.partial, ignore_errors=True)
             return
@@ -206,7 +212,7 @@ def record_problem(folder: Path, kind: str) -> str | None:
             "its files may be incomplete"
         )
     if record.get("kind") != kind:
-        return f"{folder}/{RECORD} says it holds a {record.get('kind')}, not a {kind}"
+        return f"{folder}/{RECORD} says it holds {_a(str(record.get('kind')))}, not {_a(kind)}"
     changed = []
     for entry in record.get("outputs", []):
         path = folder / str(entry.get("path", ""))
@@ -216,6 +222,19 @@ def record_problem(folder: Path, kind: str) -> str | None:
         more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
         return f"{folder}: {changed[0]}{more} missing or changed since {RECORD} was written"
     return None
+
+
+def _final(path: str) -> str:
+    """``path`` as it will read once every folder being staged around it is in place."""
+    for outer in reversed(_ACTIVE):
+        if outer.partial is not None and Path(path).is_relative_to(outer.partial):
+            path = str(outer.target / Path(path).relative_to(outer.partial))
+    return path
+
+
+def _a(kind: str) -> str:
+    """``kind`` with its article: a run, an evaluation."""
+    return f"{'an' if kind[:1] in 'aeiou' else 'a'} {kind}"
 
 
 def _now() -> str:
