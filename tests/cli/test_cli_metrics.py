@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -169,3 +172,26 @@ def test_metrics_bad_input_prints_one_error_line_and_exits_1(tmp_path: Path, cas
     lines = result.stderr.splitlines()
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("error:") and message in lines[0]
+
+
+def test_metrics_ate_refuses_an_absurd_coordinate_with_its_file_and_line_instead_of_hanging(
+    tmp_path: Path,
+) -> None:
+    # One coordinate of 1.7e308 overflowed in the alignment and its SVD never returned: a subprocess
+    # with a timeout, so that the hang fails the test instead of stopping the suite.
+    rows = ["0 0 0 0 0 0 0 1", "1 1 1 0 0 0 0 1", "2 2 0 1 0 0 0 1", "3 3 2 0 0 0 0 1", "4 0 5 3 0 0 0 1"]
+    ref, est = tmp_path / "ref.tum", tmp_path / "est.tum"
+    ref.write_text("\n".join(rows) + "\n")
+    rows[2] = "2 1.7e308 0 1 0 0 0 1"
+    est.write_text("\n".join(rows) + "\n")
+    done = subprocess.run(
+        [sys.executable, "-m", "openlamp", "metrics", "ate", str(est), str(ref)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, **WIDE},
+    )
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines() or done.stdout.strip().splitlines()
+    assert len(lines) == 1, done.stdout + done.stderr
+    assert f"{est}:3" in lines[0] and "1.7e+308 m" in lines[0] and "1e+07 m" in lines[0]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -134,6 +135,24 @@ def test_umeyama_recovers_a_known_similarity_transform() -> None:
     assert scale == pytest.approx(2.5)
     _, _, unit_scale = umeyama(src, dst, with_scale=False)
     assert unit_scale == 1.0
+
+
+def test_umeyama_refuses_points_whose_squares_overflow_instead_of_hanging_in_the_svd() -> None:
+    points = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.7e308, 0.0, 1.0], [3.0, 2.0, 0.0]])
+    raised: list[BaseException] = []
+
+    def align() -> None:
+        try:
+            umeyama(points, points)
+        except DataError as err:
+            raised.append(err)
+
+    # On a daemon thread: a hang in LAPACK cannot be interrupted, but it need not stop the suite.
+    worker = threading.Thread(target=align, daemon=True)
+    worker.start()
+    worker.join(timeout=30)
+    assert not worker.is_alive(), "umeyama hung on overflowing points"
+    assert raised and "overflow" in str(raised[0])
 
 
 def test_umeyama_returns_a_proper_rotation_for_mirrored_points() -> None:

@@ -50,6 +50,8 @@ def test_tum_and_kitti_round_trips_keep_every_pose(shared_data: Path) -> None:
         ("0 1 2 3 0 0 0 nan\n", "non-finite"),
         ("0 1 2 3 0 0 0 1\n0 1 2 3 0 0 0 1\n", "stamps must increase"),
         ("0 1 2 3 0 0 0 0\n", "zero length"),
+        ("0 1 2 3 0 0 0 1\n1 1 -2e7 3 0 0 0 1\n", r"bad\.txt:2: coordinate -2e\+07 m .*1e\+07 m"),
+        ("1.7e18 1 2 3 0 0 0 1\n", r"bad\.txt:1: stamp 1\.7e\+18 s .*1e\+10 s"),
     ],
 )
 def test_malformed_tum_files_are_data_errors(tmp_path: Path, text: str, message: str) -> None:
@@ -76,3 +78,17 @@ def test_a_trajectory_rejects_mismatched_or_non_finite_arrays() -> None:
     poses[1, 0, 3] = np.inf
     with pytest.raises(DataError, match="non-finite"):
         Trajectory(np.zeros(2), poses)
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [
+        ("1 0 0 3e7 0 1 0 0 0 0 1 0", r"kitti\.txt:1: coordinate 3e\+07 m"),
+        ("1e300 0 0 0 0 1 0 0 0 0 1 0", r"kitti\.txt:1: rotation entry 1e\+300 "),
+    ],
+)
+def test_absurd_kitti_numbers_are_refused_with_the_line(tmp_path: Path, row: str, message: str) -> None:
+    path = tmp_path / "kitti.txt"
+    path.write_text(row + "\n")
+    with pytest.raises(DataError, match=message):
+        read_kitti(path)

@@ -156,8 +156,12 @@ def umeyama(
     n, dim = x.shape
     mean_x, mean_y = x.mean(axis=0), y.mean(axis=0)
     xc, yc = x - mean_x, y - mean_y
-    var_x = float(np.sum(xc**2)) / n
-    cov = yc.T @ xc / n
+    with np.errstate(over="ignore", invalid="ignore"):
+        var_x = float(np.sum(xc**2)) / n
+        cov = yc.T @ xc / n
+    # LAPACK's SVD of a matrix holding inf never returns: overflowing coordinates stop here.
+    if not (np.isfinite(var_x) and np.all(np.isfinite(cov))):
+        raise DataError("umeyama: the points are too far apart to align (their squares overflow)")
     u, d, vt = np.linalg.svd(cov)
     # A unique rotation needs rank >= d - 1: points on a line (or one point) leave a free rotation.
     if d[0] <= 0.0 or np.count_nonzero(d > _RANK_TOLERANCE * d[0]) < dim - 1:
