@@ -74,3 +74,9 @@ def test_a_folder_staged_inside_another_records_its_inputs_where_they_end_up(tmp
     assert record is not None
     assert [e["path"] for e in record["inputs"]] == [str(demo.resolve() / "mission" / "bag.mcap")]
     assert record_problem(demo, "demo") is None and record_problem(demo / "run", "run") is None
+    outer = read_record(demo)
+    assert outer is not None
+    digests = {e["path"]: e["sha256"] for e in outer["outputs"]}
+    assert digests["mission/bag.mcap"] == hashlib.sha256(b"bag").hexdigest()
+    assert digests["run/summary.json"] == hashlib.sha256(b"{}\n").hexdigest()  # from the run's own record
+    assert {"run/lamp.json", "mission/bag.mcap"} <= set(digests)

@@ -174,7 +174,7 @@ class StagedFolder:
 
     def _write_record(self, folder: Path) -> None:
         """The record: who wrote the folder, when, from what, and every file in it (size and sha256)."""
-        outputs = [file_entry(f, folder) for f in _files(folder)]
+        outputs = _output_entries(folder)
         record = {
             "kind": self.kind,
             "openlamp": _version(),
@@ -197,6 +197,26 @@ class StagedFolder:
         os.rename(folder, self.target)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def _output_entries(folder: Path) -> list[dict[str, Any]]:
+    """Every file of ``folder`` with its size and sha256; a file a nested record (lamp demo's run and
+    mission, written by this process moments ago) lists at the same size keeps its digest from there,
+    so that a demo's bag is not hashed twice more."""
+    known: dict[Path, dict[str, Any]] = {}
+    for nested in folder.rglob(RECORD):
+        for entry in (read_record(nested.parent) or {}).get("outputs", []):
+            known[nested.parent / str(entry.get("path"))] = entry
+    entries = []
+    for path in _files(folder):
+        entry = known.get(path)
+        if entry is not None and entry.get("size") == path.stat().st_size and "sha256" in entry:
+            entries.append(
+                {"path": str(path.relative_to(folder)), "size": entry["size"], "sha256": entry["sha256"]}
+            )
+        else:
+            entries.append(file_entry(path, folder))
+    return entries
 
 
 def record_problem(folder: Path, kind: str) -> str | None:
