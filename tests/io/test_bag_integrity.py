@@ -123,3 +123,21 @@ def test_lamp_run_on_a_flipped_bag_warns_once_and_marks_the_summary_and_strict_s
     damaged = {k: v for k, v in summary["skipped_by_reason"].items() if "CRC mismatch" in k}
     assert len(damaged) == 1 and next(iter(damaged.values())) > 0
     assert "CRC mismatch" in result.output
+
+
+def test_lamp_run_on_a_bag_cut_short_runs_on_what_was_read_and_marks_the_summary(
+    one_robot_60s_folder: tuple[Path, Mapping[str, int]], tmp_path: Path
+) -> None:
+    folder = tmp_path / "mission"
+    shutil.copytree(one_robot_60s_folder[0], folder)
+    (mcap,) = (folder / "bag").glob("*.mcap")
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(0.8 * len(data))])
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["run", str(folder), "-o", str(out), "--processes", "0"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    ((reason, lost),) = [(k, v) for k, v in summary["skipped_by_reason"].items() if "cut short" in k]
+    assert lost > 0 and "bag.mcap: cut short at byte" in reason
+    strict = runner.invoke(app, ["run", str(folder), "-o", str(tmp_path / "strict"), "--strict"])
+    assert strict.exit_code == 1 and "cut short" in strict.output

@@ -258,8 +258,9 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
 def _open(path: str | Path, damage: list[BagDamage] | None = None) -> Iterator[Any]:
     """Open a bag with rosbags' reader, turning its many failure types into one DataError.
 
-    With ``damage`` (a list to fill), the chunks of its MCAP files are checked first and the damaged
-    ones left out of the reading, each listed there; an MCAP file cut short is read up to the cut.
+    An MCAP file cut short is read up to the cut. With ``damage`` (a list to fill), the chunks of its
+    MCAP files are checked first and the damaged ones left out of the reading, each listed there with
+    the cut.
     """
     from rosbags.highlevel import AnyReader
 
@@ -272,7 +273,8 @@ def _open(path: str | Path, damage: list[BagDamage] | None = None) -> Iterator[A
             reader = AnyReader([path], default_typestore=typestore())
             reader.open()
         except Exception as err:  # rosbags raises several unrelated types for broken bags
-            reader = _open_cut(path, Path(spare), damage) if damage is not None else None
+            # A cut bag is read up to the cut by every reader; only a reader given ``damage`` hears of it.
+            reader = _open_cut(path, Path(spare), damage if damage is not None else [])
             if reader is None:
                 raise DataError(f"{path}: cannot open as a ROS bag: {err}") from None
         try:
