@@ -29,11 +29,13 @@ def optimize(
 ) -> None:
     """Optimise a pose graph with a robust back-end; rejected loop closures are left out of OUTPUT."""
     from pydantic import ValidationError
+    from rich.text import Text
 
     from openlamp.backend.pcm import PcmConfig
     from openlamp.backend.robust import RobustConfig
     from openlamp.backend.solvers import SolverConfig
     from openlamp.cli.tables import optimize_table
+    from openlamp.io.g2o import reading_progress
     from openlamp.io.output_paths import FIGURE_SUFFIXES, check_outputs
     from openlamp.runs.optimize_outputs import optimize_files
 
@@ -47,13 +49,21 @@ def optimize(
     except ValidationError as err:
         raise bad_option(err) from None
     try:
-        with status(quiet, "optimising") as spinner:
+        with status(quiet, "reading") as spinner:
+
+            def reading(what: str, done: int, total: int) -> None:
+                # Text, not markup: a file name is shown as it is.
+                if spinner is not None:
+                    size = f"{total / 1e6:,.1f} MB" if what.startswith("reading") else f"{total:,} edges"
+                    share = f": {done / total:.0%} of {size}" if total > 0 else ""
+                    spinner.update(Text(f"{what}{share}"))
 
             def progress(iteration: int, before: float, after: float) -> None:
                 if spinner is not None:
                     spinner.update(f"optimising: iteration {iteration}, error {after:.6g}")
 
-            summary = optimize_files(inputs, output, config, progress, report, plot)
+            with reading_progress(reading):
+                summary = optimize_files(inputs, output, config, progress, report, plot)
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
