@@ -61,6 +61,7 @@ bench: $(STAMP) ## Every benchmark (prints ratios against baselines run in the s
 	$(BIN)/python benchmarks/verification.py --lidars vlp16,os1-64,mid360
 	$(BIN)/python benchmarks/sensors.py --quick
 	$(BIN)/python benchmarks/degeneracy.py --poses 60
+	$(BIN)/python benchmarks/large_graph.py --quick
 
 clean: ## Remove the virtual environment and caches
 	rm -rf $(VENV) build dist src/*.egg-info .mypy_cache .pytest_cache .ruff_cache
