@@ -15,8 +15,9 @@ from openlamp.backend.deep_stack import STACK_BYTES, deep_stack, on_deep_stack
 from openlamp.errors import SolverError
 from openlamp.io.g2o import read_g2o
 
-# 1 MiB of main-thread stack: GTSAM overflows it on a chain of about 12,000 poses (8 MiB, the usual
-# ulimit, on about 100,000), so 20,000 reproduces lamp optimize's segfault in a few seconds.
+# 1 MiB of main-thread stack: GTSAM's solve of a one-loop chain fits in it at 10,000 poses, not at
+# 20,000 (8 MiB, the usual ulimit, overflows at 100,000), so 20,000 reproduces lamp optimize's
+# segfault in a few seconds.
 _SMALL_STACK = 1 << 20
 _CHAIN = 20_000
 
