@@ -64,7 +64,7 @@ def test_lamp_settings_refuses_a_missing_profile_in_one_line(args: list[str], me
         ),
         (
             ["--set", "robot.node_spacing_m=0"],
-            "error: --set robot.node_spacing_m=0: robot.node_spacing_m: Input",
+            "error: --set robot.node_spacing_m=0: robot.node_spacing_m = 0 m: Input",
         ),
         (["--set", "robot.node_spacing_m"], "error: --set robot.node_spacing_m: give section.key=value"),
     ],

@@ -101,11 +101,21 @@ def test_written_settings_read_back_equal_every_field(tmp_path: Path) -> None:
     ("text", "kind", "expected"),
     [
         ("robot:\n  node_spacing: 2\n", ConfigError, "bad.yaml: robot.node_spacing: Extra inputs"),
-        ("robot:\n  node_spacing_m: -1\n", ConfigError, "bad.yaml: robot.node_spacing_m: Input should be"),
-        ("robot:\n  node_spacing_m: two\n", ConfigError, "bad.yaml: robot.node_spacing_m:"),
-        ("base:\n  gicp:\n    max_iterations: 0\n", ConfigError, "bad.yaml: base.gicp.max_iterations:"),
+        (
+            "robot:\n  node_spacing_m: -1\n",
+            ConfigError,
+            "bad.yaml: robot.node_spacing_m = -1 m: Input should be greater than 0 "
+            "(allowed: more than 0 and at most 10000 m)",
+        ),
+        ("robot:\n  node_spacing_m: two\n", ConfigError, "bad.yaml: robot.node_spacing_m = 'two':"),
+        (
+            "base:\n  gicp:\n    max_iterations: 0\n",
+            ConfigError,
+            "bad.yaml: base.gicp.max_iterations = 0: Input should be greater than or equal to 1 "
+            "(allowed: 1 to 100000)",
+        ),
         ("robots:\n  node_spacing_m: 2\n", ConfigError, "bad.yaml: robots: Extra inputs"),
-        ("robot: 3\n", ConfigError, "bad.yaml: robot: Input should be a valid dictionary"),
+        ("robot: 3\n", ConfigError, "bad.yaml: robot = 3: Input should be a valid dictionary"),
         ("topics:\n  /odom: /odometry\n", ConfigError, "bad.yaml: topics: Value error, topic /odom"),
         ("topics:\n  - /odom\n", ConfigError, "bad.yaml: topics: Value error, topics must map"),
         ("- robot\n- base\n", DataError, "bad.yaml does not hold a mapping"),
@@ -232,9 +242,12 @@ def test_a_set_changes_one_setting_and_keeps_the_rest(text: str, check: Any) -> 
         ("robot.node_spacing_m=", "give section.key=value"),
         (
             "robot.node_spacing_m=-1",
-            "--set robot.node_spacing_m=-1: robot.node_spacing_m: Input should be greater",
+            "--set robot.node_spacing_m=-1: robot.node_spacing_m = -1 m: Input should be greater",
         ),
-        ("robot.node_spacing_m=two", "--set robot.node_spacing_m=two: robot.node_spacing_m: Input should be"),
+        (
+            "robot.node_spacing_m=two",
+            "--set robot.node_spacing_m=two: robot.node_spacing_m = 'two': Input should be",
+        ),
         ("robot.lidar_mount=[0, 1", "is not a value"),
         ("topics./odom=/odometry", "topics: Value error, topic /odom"),
     ],

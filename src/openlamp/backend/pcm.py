@@ -68,17 +68,17 @@ class PcmConfig(BaseModel):
     """The consistency test: auto (a threshold from the noise measured in the data), chi2 or metric."""
     confidence: float = Field(0.999, gt=0.5, lt=1.0)
     """Chi-square quantile of the ``chi2`` test (and of ``auto`` when it cannot measure)."""
-    auto_ratio: float = Field(70.0, gt=1.0)
+    auto_ratio: float = Field(70.0, gt=1.0, le=1e9)
     """``auto`` accepts cycles up to this many times the core's median squared distance."""
     auto_agreement: float = Field(0.99, gt=0.5, le=1.0)
     """``auto`` also keeps a chi-square-consistent closure that agrees with this share of its clique."""
     odometry_check: bool = True
     """Also check each closure against the odometry between its two nodes, alone."""
-    metric_translation_m: float = Field(0.05, gt=0)
+    metric_translation_m: float = Field(0.05, gt=0, le=1000.0)
     """Kimera-RPGO's bound on the cycle's translation error per node."""
-    metric_rotation_rad: float = Field(0.005, gt=0)
+    metric_rotation_rad: float = Field(0.005, gt=0, le=3.15)
     """Kimera-RPGO's bound on the cycle's rotation error per node."""
-    min_calibration_pairs: int = Field(20, ge=3)
+    min_calibration_pairs: int = Field(20, ge=3, le=1_000_000)
     """``auto`` measures the noise from a consistent core of at least this many pairs, else uses chi2."""
 
 

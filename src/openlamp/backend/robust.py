@@ -86,9 +86,9 @@ class RobustConfig(BaseModel):
     """GTSAM's graduated non-convexity over the closures PCM kept."""
     solver: SolverConfig = Field(default_factory=SolverConfig)
     """The batch solver (Levenberg-Marquardt) and where it starts."""
-    warm_max_prunes: int = Field(10, ge=0)
+    warm_max_prunes: int = Field(10, ge=0, le=1_000_000)
     """A warm ``pcm+gnc`` solve prunes at most this many times (then runs GNC instead)."""
-    warm_batch_from: int = Field(5, ge=2)
+    warm_batch_from: int = Field(5, ge=2, le=1_000_000)
     """When this many candidates fail a warm solve's tests at once, they are pruned together."""
 
     @property

@@ -31,11 +31,11 @@ class SolverConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    max_iterations: int = Field(100, ge=1)
+    max_iterations: int = Field(100, ge=1, le=1_000_000)
     """Levenberg-Marquardt iterations at most per solve."""
-    relative_error_tol: float = Field(1e-5, gt=0)
+    relative_error_tol: float = Field(1e-5, gt=0, le=1.0)
     """A solve stops when an iteration lowers the error by less than this share of it."""
-    absolute_error_tol: float = Field(1e-5, ge=0)
+    absolute_error_tol: float = Field(1e-5, ge=0, le=1e12)
     """A solve stops when an iteration lowers the error by less than this."""
     init: InitKind = "chordal"
     """'given' starts from the graph's estimates; 'chordal' from a chordal relaxation (robust)."""

@@ -24,8 +24,10 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-console = Console()
-err_console = Console(stderr=True)
+# Literal by default: paths and file contents hold brackets ([red]) and colons (:smile:) that rich would
+# read as markup and emoji codes. The few styled prefixes below ask for markup themselves.
+console = Console(markup=False, emoji=False)
+err_console = Console(stderr=True, markup=False, emoji=False)
 
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but errors.")]
 
@@ -33,13 +35,14 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing but
 def fail(err: OpenLampError) -> typer.Exit:
     """Print ``err`` as one line on stderr and return the exit (code 1) to raise."""
     # Escaped: paths and hints such as openlamp[viz] hold brackets that rich would read as markup.
-    err_console.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True)  # one line, however long
+    # soft_wrap: one line, however long.
+    err_console.print(f"[bold red]error:[/] {escape(str(err))}", soft_wrap=True, markup=True)
     return typer.Exit(code=1)
 
 
 def deprecated(line: str) -> None:
     """Say on stderr, in one line, that something given goes in the next release and what replaces it."""
-    err_console.print(f"[yellow]deprecated:[/] {escape(line)}", soft_wrap=True)
+    err_console.print(f"[yellow]deprecated:[/] {escape(line)}", soft_wrap=True, markup=True)
 
 
 def warn(line: str | None) -> None:
@@ -48,11 +51,12 @@ def warn(line: str | None) -> None:
         err_console.print(f"[bold yellow]warning:[/] {escape(line)}", soft_wrap=True, markup=True)
 
 
-def bad_option(err: Any) -> typer.Exit:
-    """Turn a pydantic ValidationError of the options into one line and exit code 1."""
-    first = err.errors()[0]
-    where = ".".join(str(p) for p in first["loc"])
-    return fail(OpenLampError(f"bad option {where}: {first['msg']}"))
+def bad_option(err: Any, model: Any = None) -> typer.Exit:
+    """Turn a pydantic ValidationError of the options (of ``model``, for its ranges) into one line and
+    exit code 1."""
+    from openlamp.io.setting_errors import describe
+
+    return fail(OpenLampError(f"bad option {describe(err, model)}"))
 
 
 def choice(option: str, value: str, choices: tuple[str, ...]) -> None:

@@ -106,7 +106,7 @@ def evaluate(
         f"residual rms {metres(anchors['residual_rms_m'], 3)}"
     )
     for why, count in anchors["rejected"].items():
-        console.print(f"[yellow]not used:[/] {escape(why)} ({count})")
+        console.print(f"[yellow]not used:[/] {escape(why)} ({count})", markup=True)
     if "kfold" in summary:
         console.print(
             f"k-fold held-out landmark error: rmse {metres(summary['kfold']['kfold_heldout_rmse_m'], 3)}"

@@ -17,7 +17,7 @@ def print_input_warnings(robots: dict[str, Any], skipped: dict[str, int]) -> Non
     for name, entry in robots.items():
         for source, count in entry.get("odometry_covariance_modelled", {}).items():
             console.print(
-                f"odometry: {count:,} {source} messages of {escape(name)} carry no covariance; their sigmas "
+                f"odometry: {count:,} {source} messages of {name} carry no covariance; their sigmas "
                 "are the fusion's motion model's (settings: robot.fusion.motion_noise)"
             )
         if entry.get("nodes") == 0:
@@ -25,11 +25,12 @@ def print_input_warnings(robots: dict[str, Any], skipped: dict[str, int]) -> Non
                 f"[yellow]warning:[/] {escape(name)} made no node: a node needs a keyed scan, and no point "
                 f"cloud (sensor_msgs/PointCloud2 on /{escape(name)}/points) was read for it. If "
                 f"{escape(name)} is a topic namespace (/imu/data), not a robot, map the bag's topics to "
-                "robots in a settings file's topics section"
+                "robots in a settings file's topics section",
+                markup=True,  # the one styled prefix; the names in it are escaped
             )
     if skipped:
         worst = sorted(skipped.items(), key=lambda item: -item[1])
-        listed = "; ".join(f"{escape(reason)} ({count:,})" for reason, count in worst[:4])
+        listed = "; ".join(f"{reason} ({count:,})" for reason, count in worst[:4])
         more = f"; and {len(worst) - 4} more" if len(worst) > 4 else ""
         console.print(f"bag: {sum(skipped.values()):,} messages skipped: {listed}{more}")
 

@@ -7,7 +7,6 @@ from typing import Annotated
 
 import numpy as np
 import typer
-from rich.markup import escape
 
 from openlamp.cli.app import QuietOpt, console, fail
 from openlamp.errors import OpenLampError
@@ -89,15 +88,15 @@ def resection(
         console.print(
             residual_table(f"lamp resection: {len(result.ids)} prisms", "prism", result.ids, result.residuals)
         )
-        console.print(f"{where}; rms {result.rms_m * 1000:.1f} mm; {spread}; wrote {escape(str(output))}")
+        console.print(f"{where}; rms {result.rms_m * 1000:.1f} mm; {spread}; wrote {output}")
     else:
-        console.print(f"{where} (from {escape(str(station))}); {spread}")
+        console.print(f"{where} (from {station}); {spread}")
     if done.conversion is not None:
         sigmas = done.conversion.sigma_m
         console.print(
             f"converted {len(sigmas)} measurements into world coordinates: sigma median "
             f"{np.median(sigmas) * 1000:.1f} mm, max {sigmas.max() * 1000:.1f} mm; "
-            f"wrote {escape(str(converted))}"
+            f"wrote {converted}"
         )
     if done.calibration is not None:
         c = done.calibration
@@ -105,5 +104,5 @@ def resection(
         console.print(
             f"map origin at {np.round(c.T_world_map[:3, 3], 4).tolist()} m in the world; "
             f"rms {c.rms_m * 1000:.1f} mm; sigma {np.degrees(c.sigmas[:3]).max():.3f} deg, "
-            f"{c.sigmas[3:].max() * 1000:.1f} mm; wrote {escape(str(map_output))}"
+            f"{c.sigmas[3:].max() * 1000:.1f} mm; wrote {map_output}"
         )

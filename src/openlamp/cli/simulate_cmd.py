@@ -85,7 +85,7 @@ def simulate(
             base, **options, distance=distance, duration=duration, gate_error_deg=gate_error_deg
         )
     except ValidationError as err:
-        raise bad_option(err) from None
+        raise bad_option(err, MissionConfig) from None
     except OpenLampError as err:
         raise fail(err) from None
     started = time.perf_counter()

@@ -62,12 +62,12 @@ class AnchorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    sigma_m: float = Field(0.01, gt=0.0)
+    sigma_m: float = Field(0.01, gt=0.0, le=1000.0)
     """Standard deviation of a surveyed point that gives none (a total station: millimetres; the
     default leaves room for the prism or tag not being exactly where the node or landmark is)."""
-    fix_max_gap_s: float = Field(1.0, gt=0.0)
+    fix_max_gap_s: float = Field(1.0, gt=0.0, le=86_400.0)
     """A fix farther in time than this from every node of its robot is rejected."""
-    max_iterations: int = Field(100, ge=1)
+    max_iterations: int = Field(100, ge=1, le=100_000)
 
 
 @dataclass(frozen=True)

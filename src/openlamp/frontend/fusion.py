@@ -51,15 +51,15 @@ class MotionNoise(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    translation_sigma_m: float = Field(0.05, gt=0.0)
+    translation_sigma_m: float = Field(0.05, gt=0.0, le=10.0)
     """Translation sigma on each axis after one metre of travel."""
-    rotation_sigma_rad_per_m: float = Field(0.005, ge=0.0)
+    rotation_sigma_rad_per_m: float = Field(0.005, ge=0.0, le=1.0)
     """Rotation sigma on each axis after one metre of travel."""
-    rotation_sigma_rad_per_rad: float = Field(0.05, ge=0.0)
+    rotation_sigma_rad_per_rad: float = Field(0.05, ge=0.0, le=1.0)
     """Rotation sigma on each axis after turning one radian."""
-    floor_m: float = Field(0.001, gt=0.0)
+    floor_m: float = Field(0.001, gt=0.0, le=10.0)
     """Translation sigma (m) of every message, however short its motion."""
-    floor_rad: float = Field(0.0002, gt=0.0)
+    floor_rad: float = Field(0.0002, gt=0.0, le=1.0)
     """Rotation sigma (rad) of every message, however short its motion."""
     always: bool = False
     """Use the model for every message of the source, not only for those whose covariance is zero."""
@@ -88,37 +88,38 @@ class FusionConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    tick_s: float = Field(0.1, gt=0.0)
+    tick_s: float = Field(0.1, ge=0.001, le=10.0)
     """The fusion's step: the sources' motions are compared and fused over each tick this long."""
-    window_ticks: int = Field(10, ge=1)
+    window_ticks: int = Field(10, ge=1, le=10_000)
     """Ticks in the sliding window of the translation check."""
-    gate_sigma: float = Field(4.0, gt=0.0)
+    gate_sigma: float = Field(4.0, gt=0.0, le=1000.0)
     """Disagreement beyond this many of a source's own sigmas (plus the floor) is a failure."""
-    floor_m: float = Field(0.03, ge=0.0)
+    floor_m: float = Field(0.03, ge=0.0, le=10.0)
     """Translation disagreement between sources always allowed in a tick (plus ``floor_fraction``)."""
-    floor_fraction: float = Field(0.06, ge=0.0)
+    floor_fraction: float = Field(0.06, ge=0.0, le=1.0)
     """Disagreement always allowed: ``floor_m`` plus this share of the motion."""
-    rotation_floor_deg: float = Field(1.0, ge=0.0)
+    rotation_floor_deg: float = Field(1.0, ge=0.0, le=360.0)
     """Rotation disagreement with the gyro always allowed in a tick (plus ``gate_sigma`` sigmas)."""
-    blowup_sigma_m_per_m: float = Field(0.5, gt=0.0)
+    blowup_sigma_m_per_m: float = Field(0.5, gt=0.0, le=1000.0)
     """A reported translation sigma above this per metre of motion (and 0.2 m) means tracking is lost."""
-    silence_s: float = Field(0.5, gt=0.0)
+    silence_s: float = Field(0.5, gt=0.0, le=86_400.0)
     """A source with no message this long after a tick is absent for it."""
-    degenerate_sigma_m: float = Field(5.0, gt=0.0)
+    degenerate_sigma_m: float = Field(5.0, gt=0.0, le=10_000.0)
     """Extra lidar sigma per tick along a degenerate direction (its information there is gone)."""
-    stationary_gyro_rad_s: float = Field(0.01, gt=0.0)
+    stationary_gyro_rad_s: float = Field(0.01, gt=0.0, le=10.0)
     """The robot stands still in a tick when the gyro turns slower than this, ..."""
-    stationary_accel_m_s2: float = Field(0.1, gt=0.0)
+    stationary_accel_m_s2: float = Field(0.1, gt=0.0, le=100.0)
     """... the accelerometer reads gravity within this, ..."""
-    stationary_motion_m: float = Field(0.005, gt=0.0)
+    stationary_motion_m: float = Field(0.005, gt=0.0, le=10.0)
     """... and the median odometry source moved less than this in the tick."""
-    stationary_sigma_m: float = Field(0.001, gt=0.0)
+    stationary_sigma_m: float = Field(0.001, gt=0.0, le=10.0)
     """Translation sigma of a tick in which the robot stands still."""
-    min_sigma_m: float = Field(0.002, gt=0.0)
+    min_sigma_m: float = Field(0.002, gt=0.0, le=10.0)
     """Floor of a fused tick's translation sigma."""
-    min_sigma_rad: float = Field(0.0005, gt=0.0)
+    min_sigma_rad: float = Field(0.0005, gt=0.0, le=3.15)
     """Floor of a fused tick's rotation sigma."""
-    max_speed_m_s: float = Field(3.0, gt=0.0)
+    # Up to 1e6 m/s, far past any robot: so large a bound is how a comparison turns it off.
+    max_speed_m_s: float = Field(3.0, gt=0.0, le=1e6)
     """The robot's top speed: a tick's translation error along any direction is held to what it
     could travel at this speed in the tick. Without it, a tick whose sources all failed or left a
     direction free (a slipping lidar in a smooth corridor) says "anywhere within tens of metres",

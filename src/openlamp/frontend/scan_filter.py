@@ -46,21 +46,21 @@ class ScanFilterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    min_range_m: float = Field(0.5, ge=0.0)
+    min_range_m: float = Field(0.5, ge=0.0, le=10_000.0)
     """Returns closer than this are the robot itself (or the operator) and are dropped."""
-    max_range_m: float | None = Field(100.0, gt=0.0)
+    max_range_m: float | None = Field(100.0, gt=0.0, le=10_000.0)
     """Returns farther than this are dropped (None: none are). Beyond 100 m even a 64-beam lidar's
     returns lie metres apart, too sparse for one inlier distance to serve them and the near surfaces
     alike: on a real VLP-32C pair, keeping its returns out to 200 m cost 8 of 20 true closures."""
-    voxel_m: float = Field(0.2, gt=0.0)
+    voxel_m: float = Field(0.2, gt=0.0, le=100.0)
     """The first voxel size tried; the size is then adapted to reach ``target_points``."""
-    target_points: int = Field(3000, ge=1)
+    target_points: int = Field(3000, ge=1, le=10_000_000)
     """Points kept per keyed scan (LAMP keeps about 3000)."""
-    outlier_neighbours: int = Field(8, ge=0)
+    outlier_neighbours: int = Field(8, ge=0, le=10_000)
     """A point with fewer neighbours than this within ``outlier_radius_m`` is an isolated return."""
-    outlier_radius_m: float = Field(1.0, gt=0.0)
+    outlier_radius_m: float = Field(1.0, gt=0.0, le=1000.0)
     """The radius in which a point's neighbours are counted (``outlier_neighbours``), near the sensor."""
-    outlier_spacings: float | None = Field(5.0, gt=0.0)
+    outlier_spacings: float | None = Field(5.0, gt=0.0, le=1000.0)
     """Farther out, the radius is this many of the scan's own angular point spacings times the range.
 
     Eight neighbours along one ring lie within four spacings either side; None keeps the radius fixed."""

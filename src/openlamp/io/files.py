@@ -98,7 +98,6 @@ def validated(model: type[Model], data: Any, name: str) -> Model:
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "settings"
-        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-        raise ConfigError(f"{name}: {where}: {first['msg']}{more}") from None
+        from openlamp.io.setting_errors import describe
+
+        raise ConfigError(f"{name}: {describe(err, model)}") from None

@@ -25,6 +25,8 @@ from openlamp.io.files import read_text, write_text
 
 XYZ_COLUMNS = ("sx", "sy", "sz")
 POLAR_COLUMNS = ("range_m", "horizontal_deg", "vertical_deg")
+MAX_RANGE_M = 10_000.0
+"""The longest total-station range read (m): a prism is a few kilometres away at the very most."""
 CARRIED_COLUMNS = ("stamp", "robot")  # copied unchanged from the measurements to the converted file
 _STATION_HINT = "either sx,sy,sz or range_m,horizontal_deg,vertical_deg"
 
@@ -80,6 +82,13 @@ def _station_xyz(name: str, line: int, row: Mapping[str, Any], polar: bool) -> l
     if not polar:
         return _numbers(name, line, row, XYZ_COLUMNS)
     r, h, v = _numbers(name, line, row, POLAR_COLUMNS)
+    if not 0.0 <= r <= MAX_RANGE_M:
+        raise DataError(f"{name}:{line}: range_m = {r:g} m is out of range (allowed: 0 to {MAX_RANGE_M:g} m)")
+    for column, angle in (("horizontal_deg", h), ("vertical_deg", v)):
+        if abs(angle) > 360.0:
+            raise DataError(
+                f"{name}:{line}: {column} = {angle:g} deg is out of range (allowed: -360 to 360 deg)"
+            )
     xyz: list[float] = polar_to_xyz(np.array(r), np.radians(np.array(h)), np.radians(np.array(v))).tolist()
     return xyz
 

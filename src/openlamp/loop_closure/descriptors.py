@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.ranges import OffsetM
 from openlamp.errors import DataError
 
 # A floor plane steeper than this is not a floor: the scan is then used in its base frame.
@@ -64,38 +65,38 @@ class DescriptorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    angles: int = Field(60, ge=8)
+    angles: int = Field(60, ge=8, le=3600)
     """Projection directions over 180 degrees (60 are 3 degrees, the yaw's resolution before its refinement).
 
     45 recalled less at the same false-match rate on simulated tunnels, 30 much less."""
-    frequencies: int = Field(20, ge=2)
+    frequencies: int = Field(20, ge=2, le=1000)
     """Lowest Fourier magnitudes kept per projection (without the mean): wavelengths from twice
     ``max_range_m`` down to a tenth of it. More did not recall more."""
-    max_range_m: float = Field(30.0, gt=0.0)
+    max_range_m: float = Field(30.0, gt=0.0, le=10_000.0)
     """Range described. Tunnels are 3-10 m wide: 30 m sees the next junction or bend; 25 m recalled
     less, 35 m no more, and far returns are sparse in a keyed scan."""
-    min_range_m: float = Field(0.5, ge=0.0)
+    min_range_m: float = Field(0.5, ge=0.0, le=10_000.0)
     """Returns closer than this (the robot's own body) are ignored."""
-    cell_m: float = Field(0.5, gt=0.0)
+    cell_m: float = Field(0.5, gt=0.0, le=100.0)
     """Bird's-eye cells marked by wall points (0.75 m and 1 m recalled less on keyed scans)."""
-    wall_band_m: tuple[float, float] = (0.3, 2.5)
+    wall_band_m: tuple[OffsetM, OffsetM] = (0.3, 2.5)
     """Heights above the floor of the points described: walls, neither floor nor ceiling (which
     look the same everywhere and depend on the sensor's height)."""
-    floor_cell_m: float = Field(1.0, gt=0.0)
+    floor_cell_m: float = Field(1.0, gt=0.0, le=100.0)
     """Cells in whose lowest points the floor plane is fitted."""
-    floor_fit_range_m: float = Field(15.0, gt=0.0)
+    floor_fit_range_m: float = Field(15.0, gt=0.0, le=10_000.0)
     """The floor is a plane fitted to the lowest point of each floor cell within this range."""
-    candidates: int = Field(30, ge=1)
+    candidates: int = Field(30, ge=1, le=100_000)
     """Key nearest neighbours compared in full per query."""
     max_distance: float = Field(0.02, gt=0.0, le=1.0)
     """Distance (0 same, 1 unrelated) below which a candidate is a match. Spectra are non-negative,
     so distances are small: on simulated tunnels revisits scored about 0.015 and the closest of 77
     stored places to an unrelated one about 0.027; see the tests for recall and false matches."""
-    guess_cell_m: float = Field(0.2, gt=0.0)
+    guess_cell_m: float = Field(0.2, gt=0.0, le=100.0)
     """Cells of the wall images overlapped to find the initial guess of a matched pair."""
-    guess_radius_m: float = Field(20.0, gt=0.0)
+    guess_radius_m: float = Field(20.0, gt=0.0, le=10_000.0)
     """Source wall points within this range are overlapped with the target's."""
-    guess_search_m: float = Field(5.0, gt=0.0)
+    guess_search_m: float = Field(5.0, gt=0.0, le=10_000.0)
     """Largest translation between two matched scans that initial_guess looks for."""
 
     @model_validator(mode="after")

@@ -44,15 +44,15 @@ class SearchConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    search_radius_m: float = Field(7.5, gt=0.0)
+    search_radius_m: float = Field(7.5, gt=0.0, le=10_000.0)
     """A stored node is a candidate when it lies this close to the new node in the current estimate."""
-    reclose_distance_m: float = Field(15.0, ge=0.0)
+    reclose_distance_m: float = Field(15.0, ge=0.0, le=100_000.0)
     """Travel of the querying robot after a closure with a robot before it looks for another one."""
-    skip_recent_m: float = Field(20.0, ge=0.0)
+    skip_recent_m: float = Field(20.0, ge=0.0, le=100_000.0)
     """Nodes of the same robot closer than this in travel are odometry neighbours, not candidates."""
-    max_candidates: int = Field(5, ge=1)
+    max_candidates: int = Field(5, ge=1, le=10_000)
     """Candidates returned per new node, nearest first."""
-    min_separation_m: float = Field(3.0, ge=0.0)
+    min_separation_m: float = Field(3.0, ge=0.0, le=100_000.0)
     """Candidates of one query lie farther apart than this in travel along the other robot's path."""
     min_view_overlap: float = Field(0.5, ge=0.0, le=1.0)
     """Share of the narrower of two keyed scans' horizontal views (``View``) the other must share."""

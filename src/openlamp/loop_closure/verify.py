@@ -66,15 +66,15 @@ class GicpConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    downsampling_m: float = Field(0.15, gt=0.0)
+    downsampling_m: float = Field(0.15, gt=0.0, le=100.0)
     """Voxel size for GICP: coarser is faster but biased (0.3 m costs 0.5 deg on the real scan pair)."""
-    neighbours: int = Field(10, ge=5)
+    neighbours: int = Field(10, ge=5, le=1000)
     """Points used to estimate each point's covariance."""
-    max_correspondence_m: float = Field(1.0, gt=0.0)
+    max_correspondence_m: float = Field(1.0, gt=0.0, le=1000.0)
     """Farthest a target point may lie from a source point for GICP to pair them."""
-    max_iterations: int = Field(40, ge=1)
+    max_iterations: int = Field(40, ge=1, le=100_000)
     """GICP iterations at most per registration."""
-    coarse_correspondence_m: float | None = Field(5.0, gt=0.0)
+    coarse_correspondence_m: float | None = Field(5.0, gt=0.0, le=1000.0)
     """Where the fine fit fails, a coarse registration pairing points this far apart (m; None: none).
 
     The guess of a closure is as far off as the estimate has drifted, up to the search radius;
@@ -83,11 +83,11 @@ class GicpConfig(BaseModel):
     lidars; with a coarse pass on scans downsampled to ``coarse_spacings`` of their spacing,
     then the fine one from its result, for 23 to 43, as many as from 2 m off, and no wrong pair
     passed either way."""
-    coarse_spacings: float = Field(3.0, gt=1.0)
+    coarse_spacings: float = Field(3.0, gt=1.0, le=1000.0)
     """The coarse registration's voxel, in point spacings of each scan."""
-    min_points: int = Field(200, ge=10)
+    min_points: int = Field(200, ge=10, le=10_000_000)
     """Scans with fewer points after downsampling are not registered."""
-    inlier_spacings: float = Field(1.5, gt=0.0)
+    inlier_spacings: float = Field(1.5, gt=0.0, le=1000.0)
     """A point is an inlier when a point of the other scan lies within this many point spacings.
 
     The spacing is each prepared scan's median distance to its nearest neighbour (the larger of the
@@ -95,7 +95,7 @@ class GicpConfig(BaseModel):
     on simulated keyed scans in a mine, 1.1 m on real HDL-64E keyframes outdoors. At 2 spacings a
     self-similar stretch of simulated tunnel 70 m away passed as a closure on an OS0-128; at 1.5
     none of 300 such wrong pairs passed on five simulated lidars, and as many true ones as at 2."""
-    inlier_m: float | None = Field(None, gt=0.0)
+    inlier_m: float | None = Field(None, gt=0.0, le=1000.0)
     """A fixed inlier distance (m) instead of ``inlier_spacings`` (None: from the spacings)."""
     min_overlap_share: float = Field(0.5, gt=0.0, le=1.0)
     """A closure must overlap, both ways, this share of the robot's consecutive keyed scans' median.
@@ -112,11 +112,11 @@ class GicpConfig(BaseModel):
 
     The absolute tests of earlier releases (0.5 at 0.3 m, with ``max_rms_m`` 0.15) were fitted to
     the simulator's VLP-16: real HDL-64E keyframes 3 m apart had 0.23 at 0.3 m."""
-    max_rms_m: float | None = Field(None, gt=0.0)
+    max_rms_m: float | None = Field(None, gt=0.0, le=1000.0)
     """An absolute ceiling (m) on the inliers' RMS distance after registration (None: none)."""
-    max_correction_m: float = Field(10.0, gt=0.0)
+    max_correction_m: float = Field(10.0, gt=0.0, le=10_000.0)
     """Largest move (m) away from the initial guess (the estimate's drift can be this large, no more)."""
-    max_correction_deg: float = Field(30.0, gt=0.0)
+    max_correction_deg: float = Field(30.0, gt=0.0, le=360.0)
     """Largest turn away from the initial guess (the estimate's drift can be this large, no more)."""
     closure_degeneracy_share: float = Field(0.125, gt=0.0, lt=0.5)
     """A direction with less than this share of the two scans' normals that could hold it is degenerate.
@@ -130,18 +130,18 @@ class GicpConfig(BaseModel):
     with the sensor, 1.7-2.0 m from the truth), and 0.10 held; 0.125 is that 0.10 on a VLP-16, whose
     keyed scans give a fifth of their normals to the floor and ceiling. Of all normals, it held an
     OS0-128 (a third on floor and ceiling) to a stricter test than a VLP-16 for the same walls."""
-    degenerate_sigma_m: float = Field(5.0, gt=0.0)
+    degenerate_sigma_m: float = Field(5.0, gt=0.0, le=10_000.0)
     """Extra standard deviation along a fully degenerate direction."""
-    min_sigma_m: float = Field(0.08, gt=0.0)
+    min_sigma_m: float = Field(0.08, gt=0.0, le=1000.0)
     """Floor (m) of the closure covariance's translation sigmas (``min_sigma_deg`` says why)."""
-    min_sigma_deg: float = Field(0.5, gt=0.0)
+    min_sigma_deg: float = Field(0.5, gt=0.0, le=360.0)
     """Floor of the closure covariance's rotation sigmas.
 
     The Hessian says about 2 cm, but true errors of accepted
     closures were 0.1-0.37 m in simulated tunnels; with 2 cm and 0.2 deg the robust back-end rejected
     true closures as inconsistent (115 accepted of 456 on a 240 s 3-robot mission, against 143 with
     these floors, none false either way)."""
-    slide_m: float | None = Field(0.1, gt=0.0)
+    slide_m: float | None = Field(0.1, gt=0.0, le=1000.0)
     """Along a free direction, a fit putting the two sensors this close is a slide, and the guess is kept.
 
     That is, along a direction the surfaces leave free, GICP's result is taken as a slide when it
@@ -149,7 +149,7 @@ class GicpConfig(BaseModel):
     eight accepted closures on the demo mission with 3.8 m or more of sigma along a corridor all
     came out within 2 cm of zero offset, where the nodes truly were 0.17 to 1.5 m apart. None keeps
     GICP's result as it is."""
-    second_opinion_shift_m: float | None = Field(None, gt=0.0)
+    second_opinion_shift_m: float | None = Field(None, gt=0.0, le=1000.0)
     """A second opinion: register a passing pair again, shifted this far (m) both ways (None: none).
 
     The registration is run again from its own result shifted along its least certain translation
@@ -157,9 +157,9 @@ class GicpConfig(BaseModel):
     away and outside three sigma of the first fit's covariance (two minima, and nothing to say which
     is right; a closure stretched along a corridor already admits the second). None: no second
     opinion, and no extra registrations."""
-    ambiguity_m: float = Field(1.0, gt=0.0)
+    ambiguity_m: float = Field(1.0, gt=0.0, le=1000.0)
     """How far apart two passing fits must be for the pair to count as ambiguous."""
-    threads: int = Field(1, ge=1)
+    threads: int = Field(1, ge=1, le=1024)
     """Threads of one GICP registration."""
 
 

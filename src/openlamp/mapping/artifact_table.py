@@ -72,11 +72,11 @@ class AssociationConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    gate_m: float = Field(3.0, gt=0.0)
+    gate_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """Two landmarks farther apart than this are never one artifact."""
-    chi2_gate: float = Field(11.34, gt=0.0)
+    chi2_gate: float = Field(11.34, gt=0.0, le=1e6)
     """Squared Mahalanobis distance bound (chi-square, 3 degrees of freedom, 99 %)."""
-    sigma_floor_m: float = Field(0.3, ge=0.0)
+    sigma_floor_m: float = Field(0.3, ge=0.0, le=1000.0)
     """Added (squared) on each axis of the summed covariance: the pose error the covariances omit."""
     confusion_share: float = Field(0.25, ge=0.0, le=1.0)
     """Artifacts of two classes join when the weaker has at most this share of the other's

@@ -91,7 +91,7 @@ class VoxelMapConfig(BaseModel):
 
     voxel_m: float = Field(0.2, ge=0.01, le=100.0)
     """Edge of a voxel; the map has one point per occupied voxel."""
-    moved_translation_m: float = Field(0.05, ge=0.0)
+    moved_translation_m: float = Field(0.05, ge=0.0, le=1000.0)
     """A node whose base moved less than this and turned less than ``moved_rotation_deg`` since it was
     last rendered is left where it was drawn."""
     moved_rotation_deg: float = Field(0.5, ge=0.0, le=180.0)

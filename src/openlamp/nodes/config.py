@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from openlamp.backend.robust import RobustConfig
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core.geometry import FloatArray
+from openlamp.core.ranges import AngleDeg, OffsetM
 from openlamp.frontend.fusion import FusionConfig
 from openlamp.frontend.scan_filter import ScanFilterConfig
 from openlamp.loop_closure.descriptors import DescriptorConfig
@@ -140,30 +141,31 @@ class BaseConfig(_RenamedSettings):
     PCM. Registered again from 2 m either way along x and y, each found a second passing fit about
     3 m away, and none of 283 true closures did (the farthest came back 3 cm away); with this
     second opinion the same replay refuses eight as ambiguous and accepts no false closure."""
-    prepared_cache: int = Field(400, ge=2)
+    prepared_cache: int = Field(400, ge=2, le=1_000_000)
     """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
-    budget_per_step: int = Field(4, ge=1)
+    budget_per_step: int = Field(4, ge=1, le=100_000)
     """Candidates registered per step (inline verification)."""
     inline_verification: bool = True
     """Register candidates inside ``step`` (replay); False leaves them to ``verification_jobs``."""
-    queue_limit: int = Field(200, ge=1)
+    queue_limit: int = Field(200, ge=1, le=10_000_000)
     """Candidates waiting beyond this are dropped, the lowest priority first."""
-    solve_period_s: float = Field(30.0, gt=0.0)
+    solve_period_s: float = Field(30.0, gt=0.0, le=86_400.0)
     """New data without a closure is folded in at least this often."""
-    min_solve_gap_s: float = Field(10.0, ge=0.0)
+    min_solve_gap_s: float = Field(10.0, ge=0.0, le=86_400.0)
     """Closures found within this much mission time of a solve wait for the next one."""
     descriptors: DescriptorConfig | None = DescriptorConfig()
     """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
-    descriptor_candidates: int = Field(2, ge=1)
+    descriptor_candidates: int = Field(2, ge=1, le=10_000)
     """Best descriptor matches per new node that are queued for registration."""
-    max_closure_sigma_m: float = Field(0.5, gt=0.0)
+    max_closure_sigma_m: float = Field(0.5, gt=0.0, le=10_000.0)
     """A registration leaving a translation direction more uncertain than this (m) is refused as a closure.
 
     A featureless corridor leaves one so: a closure whose true error was 1.3 m along a corridor passed
     every other check. The robots refuse at the same value (``RobotConfig.max_closure_sigma_m``)."""
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
     """The robust back-end of every solve (``robust_optimize``, warm)."""
-    gnc_period_s: float = Field(60.0, ge=0.0)
+    # At most 1e9 s, not a day: a period longer than any mission is how a benchmark turns the GNC off.
+    gnc_period_s: float = Field(60.0, ge=0.0, le=1e9)
     """Every this often a solve judges again the closures earlier solves rejected by their residual."""
     doubt_gate_priors: bool = True
     """Let the robust back-end reject a robot's gate prior that its closures with the others contradict.
@@ -177,7 +179,7 @@ class BaseConfig(_RenamedSettings):
     """The voxel map of every robot's keyed scans that the base station publishes."""
     association: AssociationConfig = AssociationConfig()
     """How the robots' landmarks are told to be one artifact or two."""
-    report_min_observations: int = Field(2, ge=1)
+    report_min_observations: int = Field(2, ge=1, le=1_000_000)
     """An artifact is reported once seen this often: a single sighting is most often a false detection."""
     experiments: BaseExperiments = BaseExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
@@ -204,15 +206,15 @@ class RobotConfig(_RenamedSettings):
     }
     """Old names (dotted paths) of settings that were renamed or moved, and their new ones."""
 
-    node_spacing_m: float = Field(1.0, gt=0.0)
+    node_spacing_m: float = Field(1.0, gt=0.0, le=10_000.0)
     """A pose node is added each time the fused odometry has travelled this far (m)."""
-    node_rotation_deg: float = Field(30.0, gt=0.0)
+    node_rotation_deg: float = Field(30.0, gt=0.0, le=360.0)
     """A pose node is also added each time the robot has turned this much since the last one."""
     scan_tolerance: float = Field(0.75, gt=0.0, le=1.0)
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
-    artifact_gate_m: float = Field(3.0, gt=0.0)
+    artifact_gate_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
-    max_closure_sigma_m: float | None = Field(0.5, gt=0.0)
+    max_closure_sigma_m: float | None = Field(0.5, gt=0.0, le=10_000.0)
     """Refuse a closure whose registration leaves a direction more uncertain than this (m; None: refuse none).
 
     A featureless corridor leaves one so. Kept with its stretched covariance, such a closure can be
@@ -221,7 +223,7 @@ class RobotConfig(_RenamedSettings):
     The base station refuses at the same value (``BaseConfig.max_closure_sigma_m``); with the
     scale-free verifier closures this stretched are about one in a hundred accepted ones, so the
     refusal costs little recall."""
-    odometry_sigma_scale: float = Field(1.0, gt=0.0)
+    odometry_sigma_scale: float = Field(1.0, gt=0.0, le=1e6)
     """The fused odometry's translation sigmas (and rotation sigmas, unless set apart) are multiplied by this.
 
     That is in the pose graph; ``odometry_rotation_sigma_scale`` gives the rotation its own. The
@@ -239,25 +241,32 @@ class RobotConfig(_RenamedSettings):
     ``odometry_sigma_scale`` and ``odometry_rotation_sigma_scale``, which hold until the first
     estimate (after 20 m) and for a robot whose estimate has too little evidence. Off, those two
     factors hold throughout (for odometry whose sigmas are known to be right)."""
-    odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0)
+    odometry_rotation_sigma_scale: float | None = Field(None, gt=0.0, le=1e6)
     """The fused odometry's rotation sigmas are multiplied by this instead (None: by odometry_sigma_scale).
 
     The simulated sources claim too much rotation noise and too
     little translation noise (``odometry_consistency.rotation_sigma_scale``)."""
     association: AssociationConfig = AssociationConfig()
     """How the robot's landmarks are told to be one artifact or two."""
-    artifact_min_observations: int = Field(2, ge=1)
+    artifact_min_observations: int = Field(2, ge=1, le=1_000_000)
     """An artifact is reported once seen this often (a single sighting is most often a false detection)."""
-    prism_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.4)
+    prism_offset_m: tuple[OffsetM, OffsetM, OffsetM] = (0.0, 0.0, 0.4)
     """Where the total station's prism sits in the base frame."""
-    lidar_mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    lidar_mount: tuple[OffsetM, OffsetM, OffsetM, AngleDeg, AngleDeg, AngleDeg] = (
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    )
     """The lidar's pose in the base frame (``T_base_lidar``): x, y, z in metres, roll, pitch, yaw in degrees.
 
     As a URDF joint's origin: the angles are about the base's fixed x, y and z axes, in that
     order. Each sweep is moved into the base frame before it is deskewed, so keyed scans,
     registrations and the map are in the frame the odometry tracks; the range crop of
     ``scan_filter`` then counts from the base's origin."""
-    total_station_sigma_m: float = Field(0.01, gt=0.0)
+    total_station_sigma_m: float = Field(0.01, gt=0.0, le=1000.0)
     """The sigma (m, per axis) of a total-station fix of the robot's prism."""
     odometry_degeneracy_share: float = Field(0.0625, gt=0.0, lt=0.5)
     """A keyed scan's direction with less than this share of the normals that could hold it is degenerate.
@@ -268,11 +277,11 @@ class RobotConfig(_RenamedSettings):
     0.0625 is the 0.05 of all normals it was on a VLP-16 (a fifth of them on floor and ceiling).
     A loop closure's registration has its own threshold, ``gicp.closure_degeneracy_share``: a pair
     of scans is judged, not one, and what follows is a stretched covariance, not a distrusted source."""
-    prepared_cache: int = Field(200, ge=2)
+    prepared_cache: int = Field(200, ge=2, le=1_000_000)
     """Keyed scans kept ready for GICP (the rest are prepared again when a candidate needs them)."""
     optimize_on_board: bool = True
     """Solve the robot's own graph on board (False: only the base station solves)."""
-    solve_period_s: float = Field(20.0, ge=0.0)
+    solve_period_s: float = Field(20.0, ge=0.0, le=86_400.0)
     """New absolute information (fixes, ranges) is folded in at most this often; a closure at once."""
     fusion: FusionConfig = FusionConfig()
     """The fusion of the robot's odometry sources, with their failure detection."""
@@ -285,7 +294,7 @@ class RobotConfig(_RenamedSettings):
     robust: RobustConfig = RobustConfig(solver=SolverConfig(init="given"))
     """The robust back-end of the robot's solves."""
 
-    imu_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_mount: tuple[AngleDeg, AngleDeg, AngleDeg] = (0.0, 0.0, 0.0)
     """The IMU's orientation in the base frame (``R_base_imu``): roll, pitch, yaw in degrees (as lidar_mount).
 
     Each reading's angular rate and specific force are turned into the base frame

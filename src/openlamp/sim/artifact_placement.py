@@ -47,14 +47,14 @@ class DetectorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    max_range_m: float = Field(12.0, gt=0.0)
+    max_range_m: float = Field(12.0, gt=0.0, le=10_000.0)
     fov_deg: float = Field(120.0, gt=0.0, le=360.0)
-    range_noise: float = Field(0.05, ge=0.0)
+    range_noise: float = Field(0.05, ge=0.0, le=10.0)
     """Relative range noise (a share of the range)."""
-    bearing_noise_rad: float = Field(0.02, ge=0.0)
+    bearing_noise_rad: float = Field(0.02, ge=0.0, le=3.15)
     confusion: float = Field(0.05, ge=0.0, le=1.0)
     """Probability that a detection reports a wrong class."""
-    false_rate: float = Field(0.01, ge=0.0)
+    false_rate: float = Field(0.01, ge=0.0, le=1000.0)
     """Expected false detections per call (per camera frame)."""
 
 

@@ -26,13 +26,13 @@ class ImuConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    gyro_noise: float = Field(1.7e-4, ge=0.0)
+    gyro_noise: float = Field(1.7e-4, ge=0.0, le=10.0)
     """Gyro white noise, rad/s/sqrt(Hz)."""
-    gyro_bias_walk: float = Field(2.0e-5, ge=0.0)
+    gyro_bias_walk: float = Field(2.0e-5, ge=0.0, le=10.0)
     """Gyro bias random walk, rad/s^2/sqrt(Hz)."""
-    accel_noise: float = Field(2.0e-3, ge=0.0)
+    accel_noise: float = Field(2.0e-3, ge=0.0, le=100.0)
     """Accelerometer white noise, m/s^2/sqrt(Hz)."""
-    accel_bias_walk: float = Field(3.0e-3, ge=0.0)
+    accel_bias_walk: float = Field(3.0e-3, ge=0.0, le=100.0)
     """Accelerometer bias random walk, m/s^3/sqrt(Hz)."""
 
 

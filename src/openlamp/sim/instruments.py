@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from openlamp.core.geometry import FloatArray, checked_transform
 from openlamp.core.noise import pose_covariance
+from openlamp.core.ranges import OffsetM
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.sim.world import World
@@ -29,8 +30,8 @@ class GateConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    rotation_error_deg: float = Field(2.0, ge=0.0)
-    translation_error_m: float = Field(0.1, ge=0.0)
+    rotation_error_deg: float = Field(2.0, ge=0.0, le=360.0)
+    translation_error_m: float = Field(0.1, ge=0.0, le=1000.0)
     yaw_offsets_deg: tuple[float, ...] = ()
     """Robot i's reported heading is turned by entry i (degrees, counter-clockwise about the world's
     z through its reported start position) on top of the random error; missing entries are 0."""
@@ -100,13 +101,13 @@ class TotalStationConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    offset_from_gate_m: tuple[float, float] = (0.5, 0.0)
+    offset_from_gate_m: tuple[OffsetM, OffsetM] = (0.5, 0.0)
     """Where it stands, from the gate, inside the entrance (x along the corridor)."""
-    height_m: float = Field(1.5, gt=0.0)
-    max_range_m: float = Field(150.0, gt=0.0)
-    noise_m: float = Field(0.005, ge=0.0)
-    rate_hz: float = Field(1.0, gt=0.0)
-    prism_height_m: float = Field(0.4, ge=0.0)
+    height_m: float = Field(1.5, gt=0.0, le=1000.0)
+    max_range_m: float = Field(150.0, gt=0.0, le=100_000.0)
+    noise_m: float = Field(0.005, ge=0.0, le=1000.0)
+    rate_hz: float = Field(1.0, gt=0.0, le=10_000.0)
+    prism_height_m: float = Field(0.4, ge=0.0, le=1000.0)
     """Prism above the robot's base frame."""
 
 

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, checked_transform
+from openlamp.core.ranges import AngleDeg
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.sim import solid_state
@@ -32,18 +33,18 @@ class LidarConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    channels: int = Field(16, ge=1)
-    vertical_fov_deg: tuple[float, float] = (-15.0, 15.0)
+    channels: int = Field(16, ge=1, le=1024)
+    vertical_fov_deg: tuple[AngleDeg, AngleDeg] = (-15.0, 15.0)
     azimuth_resolution_deg: float = Field(0.2, gt=0.0, le=10.0)
-    min_range_m: float = Field(0.5, ge=0.0)
-    max_range_m: float = Field(100.0, gt=0.0)
-    range_noise_m: float = Field(0.01, ge=0.0)
+    min_range_m: float = Field(0.5, ge=0.0, le=10_000.0)
+    max_range_m: float = Field(100.0, gt=0.0, le=10_000.0)
+    range_noise_m: float = Field(0.01, ge=0.0, le=100.0)
     """Standard deviation of the range noise (about 3 cm 2-sigma for a VLP-16)."""
     dropout: float = Field(0.01, ge=0.0, lt=1.0)
     """Probability that a return is lost (dark or wet surfaces, grazing angles)."""
-    rate_hz: float = Field(10.0, gt=0.0)
+    rate_hz: float = Field(10.0, gt=0.0, le=1000.0)
     """Rotation rate: a sweep lasts 1 / rate_hz, and the sensor moves meanwhile."""
-    beam_elevations_deg: tuple[float, ...] | None = None
+    beam_elevations_deg: tuple[AngleDeg, ...] | None = None
     """Each beam's elevation, lowest first, for sensors whose beams are not evenly spaced (None: evenly
     over ``vertical_fov_deg``)."""
     pattern: ScanPattern = "spinning"
@@ -53,7 +54,7 @@ class LidarConfig(BaseModel):
     ``vertical_fov_deg``'s top) and ``non-repetitive-360`` (Livox Mid-360: ``channels`` lines swinging
     over ``vertical_fov_deg`` while the head turns once a sweep). ``azimuth_resolution_deg`` is a
     spinning lidar's only."""
-    points_per_s: float | None = Field(None, gt=0.0)
+    points_per_s: float | None = Field(None, gt=0.0, le=1e9)
     """A solid-state lidar's point rate: a sweep holds ``points_per_s / rate_hz`` directions (None for a
     spinning one, whose columns and beams say it)."""
 

@@ -67,16 +67,16 @@ class SeedConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    revisit_radius_m: float = Field(3.0, gt=0.0)
+    revisit_radius_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """A place is recognised when the robot passes within this distance of where it was before."""
     max_heading_deg: float = Field(45.0, gt=0.0, le=180.0)
     """... facing within this angle of how it faced then (cameras see one way)."""
-    min_gap_s: float = Field(60.0, ge=0.0)
+    min_gap_s: float = Field(60.0, ge=0.0, le=86_400.0)
     recall: float = Field(0.3, ge=0.0, le=1.0)
     """Share of recognisable revisits that produce a seed."""
-    spacing_m: float = Field(10.0, gt=0.0)
+    spacing_m: float = Field(10.0, gt=0.0, le=10_000.0)
     """Travel between two seeds of one robot."""
-    false_per_100m: float = Field(0.5, ge=0.0)
+    false_per_100m: float = Field(0.5, ge=0.0, le=1000.0)
     """False proposals per 100 m, half of them between look-alike junctions."""
 
 
@@ -89,27 +89,27 @@ class MissionConfig(BaseModel):
     """``tunnels`` (procedural), ``mine`` (the real mine joined to procedural tunnels) or a file."""
     tunnels: TunnelConfig = TunnelConfig()
     robots: int = Field(3, ge=1, le=len(ROBOT_NAMES))
-    duration_s: float | None = Field(900.0, gt=0.0)
+    duration_s: float | None = Field(900.0, gt=0.0, le=86_400.0)
     """Mission length; robots that start later have less time."""
-    distance_m: float | None = Field(None, gt=0.0)
+    distance_m: float | None = Field(None, gt=0.0, le=1_000_000.0)
     """Route length per robot instead of a duration."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=2**63 - 1)
     full_rate: bool = False
     """Every lidar sweep (10 Hz) instead of keyed scans only."""
-    scan_spacing_m: float = Field(1.0, gt=0.0)
-    scan_turn_deg: float = Field(30.0, gt=0.0)
-    scan_idle_s: float = Field(5.0, gt=0.0)
+    scan_spacing_m: float = Field(1.0, gt=0.0, le=10_000.0)
+    scan_turn_deg: float = Field(30.0, gt=0.0, le=360.0)
+    scan_idle_s: float = Field(5.0, gt=0.0, le=86_400.0)
     """Keyed scans: one per ``scan_spacing_m`` of travel, ``scan_turn_deg`` of turn, or idle period."""
-    start_interval_s: float = Field(30.0, ge=0.0)
-    dwell_s: float = Field(5.0, ge=0.0)
+    start_interval_s: float = Field(30.0, ge=0.0, le=86_400.0)
+    dwell_s: float = Field(5.0, ge=0.0, le=86_400.0)
     """Each robot stands still at the gate this long before it leaves (gate calibration, IMU at rest)."""
-    epoch_s: float = EPOCH_S
-    artifacts: int = Field(20, ge=0)
-    artifact_reach_m: float | None = Field(6.0, gt=0.0)
+    epoch_s: float = Field(EPOCH_S, ge=0.0, le=4e9)
+    artifacts: int = Field(20, ge=0, le=10_000)
+    artifact_reach_m: float | None = Field(6.0, gt=0.0, le=10_000.0)
     """Each artifact lies in a corridor a robot drives along, within this distance of its route
     (None: anywhere in the world's corridors, also where no robot goes)."""
-    camera_rate_hz: float = Field(2.0, gt=0.0)
-    uwb_rate_hz: float = Field(1.0, gt=0.0)
+    camera_rate_hz: float = Field(2.0, gt=0.0, le=10_000.0)
+    uwb_rate_hz: float = Field(1.0, gt=0.0, le=10_000.0)
     route: RouteConfig = RouteConfig()
     lidar: LidarConfig = LidarConfig()
     imu: ImuConfig = ImuConfig()
@@ -365,6 +365,8 @@ def _robot_trajectories(
         if all(0.9 <= u <= 1.02 for u in used):
             break
         budgets = [b / max(u, 0.2) for b, u in zip(budgets, used, strict=True)]
+    if config.duration_s is not None:
+        _check_routes_fill(config, moving)
     trajectories: dict[str, Trajectory] = {}
     for name, route in zip(names, moving, strict=True):
         trajectory = _with_dwell(route, config.dwell_s, route_cfg.rate_hz)
@@ -373,6 +375,19 @@ def _robot_trajectories(
             trajectory = Trajectory(trajectory.stamps[keep], trajectory.poses[keep])
         trajectories[name] = trajectory
     return trajectories
+
+
+def _check_routes_fill(config: MissionConfig, moving: list[Trajectory]) -> None:
+    """Refuse a duration longer than the world's routes can fill: the mission would end early, exit 0,
+    and its mission.yaml would still say the duration asked."""
+    assert config.duration_s is not None
+    end = config.epoch_s + config.duration_s
+    if max(end - t.stamps[-1] for t in moving) > max(60.0, 0.1 * config.duration_s):
+        reached = min(t.stamps[-1] for t in moving) - config.epoch_s
+        raise ConfigError(
+            f"duration_s = {config.duration_s:g} s: the routes this world allows end after {reached:,.0f} s "
+            "(a robot has seen all it can reach); give a shorter duration_s, or distance_m"
+        )
 
 
 def _sense(

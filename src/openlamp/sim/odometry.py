@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.noise import pose_covariances
+from openlamp.core.ranges import Ratio, Share, SpanS
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.sim.world import World, near_featureless
@@ -38,26 +39,26 @@ class OdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: OdometryKind = "lidar"
-    rate_hz: float = Field(10.0, gt=0.0)
-    translation_noise: float = Field(0.01, ge=0.0)
+    rate_hz: float = Field(10.0, gt=0.0, le=10_000.0)
+    translation_noise: float = Field(0.01, ge=0.0, le=10.0)
     """Translation noise per sqrt(metre) travelled."""
-    rotation_noise: float = Field(0.002, ge=0.0)
+    rotation_noise: float = Field(0.002, ge=0.0, le=10.0)
     """Rotation noise (rad) per sqrt(metre) travelled."""
-    slip_fraction: tuple[float, float] = (0.3, 0.6)
+    slip_fraction: tuple[Share, Share] = (0.3, 0.6)
     """lidar: share of the along-corridor motion lost in a featureless corridor."""
     reports_degeneracy: bool = True
     """lidar: whether the reported covariance grows along the degenerate axis."""
-    loss_per_100m: float = Field(0.8, ge=0.0)
+    loss_per_100m: float = Field(0.8, ge=0.0, le=1000.0)
     """visual: tracking losses per 100 m travelled."""
-    loss_duration_s: tuple[float, float] = (1.0, 4.0)
-    jump_m: float = Field(0.5, ge=0.0)
+    loss_duration_s: tuple[SpanS, SpanS] = (1.0, 4.0)
+    jump_m: float = Field(0.5, ge=0.0, le=1000.0)
     """visual: size of the jump when tracking comes back."""
-    scale_drift: float = Field(0.002, ge=0.0)
+    scale_drift: float = Field(0.002, ge=0.0, le=1.0)
     """visual: random walk of the scale error per sqrt(metre)."""
-    slip_events_per_100m: float = Field(2.0, ge=0.0)
+    slip_events_per_100m: float = Field(2.0, ge=0.0, le=1000.0)
     """wheel: slip events per 100 m; each over-counts distance for a few metres."""
-    wheel_overrun: tuple[float, float] = (0.1, 0.4)
-    vertical_noise: float = Field(0.05, ge=0.0)
+    wheel_overrun: tuple[Ratio, Ratio] = (0.1, 0.4)
+    vertical_noise: float = Field(0.05, ge=0.0, le=10.0)
     """wheel: extra z and pitch noise per sqrt(metre)."""
 
 

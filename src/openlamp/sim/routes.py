@@ -20,6 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.ranges import SpeedMS
 from openlamp.core.records import Trajectory
 from openlamp.errors import ConfigError, DataError
 from openlamp.sim.world import World
@@ -30,17 +31,17 @@ class RouteConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    speed_m_s: tuple[float, float] = (0.5, 2.0)
+    speed_m_s: tuple[SpeedMS, SpeedMS] = (0.5, 2.0)
     """Slowest speed (in the tightest turns) and fastest (on straights)."""
-    turn_slowdown_m: float = Field(3.0, gt=0.0)
+    turn_slowdown_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """Radius of curvature below which a robot slows towards its slowest speed."""
-    max_accel_m_s2: float = Field(0.5, gt=0.0)
+    max_accel_m_s2: float = Field(0.5, gt=0.0, le=100.0)
     """Speed changes no faster than this (leaving the gate, before turns, before stopping)."""
-    max_yaw_rate_rad_s: float = Field(1.0, gt=0.0)
+    max_yaw_rate_rad_s: float = Field(1.0, gt=0.0, le=100.0)
     """Turns, including turning on the spot at a dead end, no faster than this."""
-    sensor_height_m: float = Field(0.8, gt=0.0)
-    rate_hz: float = Field(100.0, gt=0.0)
-    targets_per_robot: int = Field(3, ge=1)
+    sensor_height_m: float = Field(0.8, gt=0.0, le=100.0)
+    rate_hz: float = Field(100.0, gt=0.0, le=10_000.0)
+    targets_per_robot: int = Field(3, ge=1, le=10_000)
     shared: bool = False
     """Every robot drives the same route (the first robot's), each leaving the gate in its turn."""
 

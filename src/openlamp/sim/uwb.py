@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.ranges import OffsetM
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.sim.routes import network_graph
@@ -25,16 +26,16 @@ class UwbConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    beacons_per_robot: int = Field(4, ge=0)
-    drop_radius_m: float = Field(2.0, gt=0.0)
+    beacons_per_robot: int = Field(4, ge=0, le=1000)
+    drop_radius_m: float = Field(2.0, gt=0.0, le=1000.0)
     """A robot drops a beacon when it comes this close to a junction without one."""
-    min_spacing_m: float = Field(20.0, ge=0.0)
+    min_spacing_m: float = Field(20.0, ge=0.0, le=100_000.0)
     """... and no beacon lies closer than this (a bend or a cluster of junctions needs only one)."""
-    radio_range_m: float = Field(40.0, gt=0.0)
-    antenna_height_m: float = Field(0.3, ge=0.0)
+    radio_range_m: float = Field(40.0, gt=0.0, le=100_000.0)
+    antenna_height_m: float = Field(0.3, ge=0.0, le=100.0)
     """Height of a dropped beacon's antenna above the floor."""
-    range_noise_m: float = Field(0.05, ge=0.0)
-    nlos_bias_m: tuple[float, float] = (0.3, 3.0)
+    range_noise_m: float = Field(0.05, ge=0.0, le=1000.0)
+    nlos_bias_m: tuple[OffsetM, OffsetM] = (0.3, 3.0)
     """Extra length of a non-line-of-sight range."""
     nlos_loss: float = Field(0.5, ge=0.0, le=1.0)
     """Probability that a non-line-of-sight range is not received at all."""

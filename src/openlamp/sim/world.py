@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.ranges import GridCount, OffsetM
 from openlamp.errors import DataError
 
 
@@ -26,24 +27,24 @@ class TunnelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    grid: tuple[int, int] = (4, 3)
+    grid: tuple[GridCount, GridCount] = (4, 3)
     """Junctions on a jittered grid, columns by rows."""
-    spacing_m: float = Field(35.0, gt=5.0)
-    jitter_m: float = Field(6.0, ge=0.0)
-    width_m: tuple[float, float] = (3.0, 5.0)
-    height_m: float = Field(3.5, gt=1.0)
+    spacing_m: float = Field(35.0, gt=5.0, le=10_000.0)
+    jitter_m: float = Field(6.0, ge=0.0, le=10_000.0)
+    width_m: tuple[OffsetM, OffsetM] = (3.0, 5.0)
+    height_m: float = Field(3.5, gt=1.0, le=1000.0)
     loop_probability: float = Field(0.35, ge=0.0, le=1.0)
-    dead_ends: int = Field(3, ge=0)
-    alcoves: int = Field(6, ge=0)
+    dead_ends: int = Field(3, ge=0, le=10_000)
+    alcoves: int = Field(6, ge=0, le=10_000)
     """Short side bays (3 to 6 m) off the middle of corridors: part of the floor plan, not of routes."""
-    rocks: int = Field(60, ge=0)
+    rocks: int = Field(60, ge=0, le=1_000_000)
     """Rubble: rocks of 0.2 to 0.6 m lying along the walls (never in the featureless corridor)."""
-    entrance_length_m: float = Field(80.0, ge=10.0)
+    entrance_length_m: float = Field(80.0, ge=10.0, le=100_000.0)
     """The straight, smooth corridor from the gate to the network: where lidar odometry slips."""
     slope: float = Field(0.03, ge=0.0, le=0.2)
     """Largest grade of the smooth height field (rise over run)."""
-    roughness_m: float = Field(0.15, ge=0.0)
-    resolution_m: float = Field(1.0, gt=0.1)
+    roughness_m: float = Field(0.15, ge=0.0, le=100.0)
+    resolution_m: float = Field(1.0, gt=0.1, le=100.0)
     """Largest triangle edge after subdivision (finer walls, finer roughness)."""
 
 
