@@ -124,6 +124,7 @@ def _pcd_layout(
         raise DataError(f"{name}: PCD header is missing or has a bad {err}") from None
     if not len(fields) == len(sizes) == len(types) == len(counts):
         raise DataError(f"{name}: PCD header's FIELDS, SIZE, TYPE and COUNT differ in length")
+    _check_unique(name, fields, "PCD field")
     _check_pcd_counts(name, header, points, counts)
     dtypes: list[np.dtype] = []
     for field, t, s in zip(fields, types, sizes, strict=True):
@@ -132,6 +133,13 @@ def _pcd_layout(
             raise DataError(f"{name}: field {field} has unsupported TYPE {t} SIZE {s}")
         dtypes.append(np.dtype(scalar))
     return fields, dtypes, counts, points, kind
+
+
+def _check_unique(name: str, names: list[str], what: str) -> None:
+    """Refuse a column named twice (numpy cannot make a record of it, and which one is x?)."""
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise DataError(f"{name}: {what} {', '.join(twice)} is given more than once")
 
 
 def _check_pcd_counts(name: str, header: dict[str, list[str]], points: int, counts: list[int]) -> None:
@@ -300,17 +308,26 @@ def _ply_header(name: str, lines: list[str]) -> tuple[str, int, list[tuple[str, 
             fmt = tokens[1]
         elif tokens[0] == "element":
             current = tokens[1]
-            if current == "vertex":
-                vertices = _ply_count(name, tokens[2])
-            elif vertices < 0:
-                raise DataError(f"{name}: openlamp reads PLY files whose first element is vertex")
-            else:
-                more = True
+            vertices, other = _ply_element(name, tokens, vertices)
+            more = more or other
         elif tokens[0] == "property" and current == "vertex":
             props.append((tokens[2], _ply_property(name, tokens)))
     if vertices < 0 or not props:
         raise DataError(f"{name}: PLY header has no vertex element with properties")
+    _check_unique(name, [p for p, _ in props], "vertex property")
     return fmt, vertices, props, more
+
+
+def _ply_element(name: str, tokens: list[str], vertices: int) -> tuple[int, bool]:
+    """After an ``element`` line: the vertex count (-1 while none was read), and whether it is another
+    element than the vertices (which must come first, and once)."""
+    if tokens[1] != "vertex":
+        if vertices < 0:
+            raise DataError(f"{name}: openlamp reads PLY files whose first element is vertex")
+        return vertices, True
+    if vertices >= 0:
+        raise DataError(f"{name}: PLY header has two vertex elements")
+    return _ply_count(name, tokens[2]), False
 
 
 def _ply_count(name: str, text: str) -> int:

@@ -147,7 +147,15 @@ def read_session(source: str | Path) -> Session:
         raise DataError(f"{path}: session version {doc.get('version')!r}; this openlamp reads {VERSION}")
     try:
         return _session_of(doc, str(path))
-    except (KeyError, TypeError, IndexError, ValueError, AttributeError, KeyFormatError) as err:
+    except (
+        KeyError,
+        TypeError,
+        IndexError,
+        ValueError,
+        AttributeError,
+        OverflowError,
+        KeyFormatError,
+    ) as err:
         if isinstance(err, DataError):
             raise
         raise DataError(f"{path}: malformed session ({type(err).__name__}: {err})") from None
