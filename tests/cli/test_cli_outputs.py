@@ -60,6 +60,34 @@ def test_optimize_refuses_to_write_over_its_input_or_one_path_twice(tmp_path: Pa
     assert not (tmp_path / "o.g2o").exists()
 
 
+def test_an_output_file_is_replaced_whole_or_left_as_it_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import openlamp.io.files as files
+
+    graph = tmp_path / "g.g2o"
+    graph.write_text(GRAPH)
+    old = tmp_path / "o.g2o"
+    old.write_text("an earlier result\n")
+    calls: list[tuple[str, str]] = []
+
+    def stopped(source: str, target: str) -> None:
+        calls.append((str(source), str(target)))
+        raise KeyboardInterrupt  # Ctrl-C between writing the new file and moving it over the old
+
+    monkeypatch.setattr(files.os, "replace", stopped)
+    result = runner.invoke(app, ["optimize", str(graph), "-o", str(old), "-q"])
+    assert result.exit_code != 0 and len(calls) == 1
+    assert old.read_text() == "an earlier result\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.g2o", "o.g2o"]  # no partial file left
+    monkeypatch.undo()
+    assert runner.invoke(app, ["optimize", str(graph), "-o", str(old), "-q"]).exit_code == 0
+    assert old.read_text().startswith("VERTEX_SE2")
+    devnull = Path(os.devnull)
+    assert runner.invoke(app, ["optimize", str(graph), "-o", str(devnull), "-q"]).exit_code == 0
+    assert devnull.is_char_device()  # written to, never replaced by a file
+
+
 def test_resection_refuses_to_write_its_station_over_the_prisms(tmp_path: Path) -> None:
     prisms = prisms_csv(tmp_path)
     before = prisms.read_text()

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import uuid
 from pathlib import Path
 from typing import Any, BinaryIO, TextIO, TypeVar
 
@@ -43,21 +46,43 @@ def read_bytes(source: str | Path | BinaryIO, what: str) -> tuple[str, bytes]:
 
 
 def write_text(target: str | Path | TextIO, text: str) -> None:
-    """Write text to a path (creating its folder) or to a text stream."""
+    """Write text to a path (creating its folder, whole or not at all) or to a text stream."""
     path = _output_path(target)
     if path is None:
         target.write(text)  # type: ignore[union-attr]
     else:
-        path.write_text(text)
+        _replace(path, text.encode())
 
 
 def write_bytes(target: str | Path | BinaryIO, data: bytes) -> None:
-    """Write bytes to a path (creating its folder) or to a binary stream."""
+    """Write bytes to a path (creating its folder, whole or not at all) or to a binary stream."""
     path = _output_path(target)
     if path is None:
         target.write(data)  # type: ignore[union-attr]
     else:
+        _replace(path, data)
+
+
+def _replace(path: Path, data: bytes) -> None:
+    """Write ``data`` beside ``path`` and move it over ``path`` when whole.
+
+    A write stopped half-way (Ctrl-C, a full disk) leaves the old file as it was, never half a file;
+    a path that is not a regular file (``/dev/null``) is written as it is, and a symlink's target
+    is replaced, not the link.
+    """
+    if path.exists() and not path.is_file():
         path.write_bytes(data)
+        return
+    path = path.resolve()
+    partial = path.with_name(f".{path.name[:100]}.partial-{uuid.uuid4().hex[:8]}")  # within NAME_MAX
+    try:
+        partial.write_bytes(data)
+        if path.exists():
+            shutil.copymode(path, partial)
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
 
 
 def _output_path(target: object) -> Path | None:
