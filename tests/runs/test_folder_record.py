@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from openlamp.errors import ConfigError
+from openlamp.errors import ConfigError, DataError
 from openlamp.io.folder_record import RECORD, StagedFolder, read_record, record_problem
 
 
@@ -80,3 +80,11 @@ def test_a_folder_staged_inside_another_records_its_inputs_where_they_end_up(tmp
     assert digests["mission/bag.mcap"] == hashlib.sha256(b"bag").hexdigest()
     assert digests["run/summary.json"] == hashlib.sha256(b"{}\n").hexdigest()  # from the run's own record
     assert {"run/lamp.json", "mission/bag.mcap"} <= set(digests)
+
+
+def test_a_full_disk_in_the_block_is_one_data_error_and_leaves_nothing(tmp_path: Path) -> None:
+    target = tmp_path / "out"
+    full = r"out was not written: No space left on device \(.*map.ply\)"
+    with pytest.raises(DataError, match=full), StagedFolder(target, "run") as partial:
+        raise OSError(28, "No space left on device", str(partial / "map.ply"))
+    assert list(tmp_path.iterdir()) == []

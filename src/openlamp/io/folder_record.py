@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from openlamp.errors import ConfigError
+from openlamp.errors import ConfigError, DataError
 
 RECORD = "lamp.json"
 KINDS = ("run", "mission", "evaluation", "demo")
@@ -119,7 +119,7 @@ class StagedFolder:
 
     The target is checked when the StagedFolder is made (``check_target``), before any work; an
     exception (Ctrl-C included) in the block removes the partial folder and leaves the target as it
-    was.
+    was; an OSError there (a full disk) comes out as a one-line DataError.
     """
 
     def __init__(
@@ -164,6 +164,9 @@ class StagedFolder:
         _ACTIVE.remove(self)
         if kind is not None:
             shutil.rmtree(self.partial, ignore_errors=True)
+            if isinstance(error, OSError):  # a full disk, a file gone: one line, not a traceback
+                where = f" ({error.filename})" if error.filename else ""
+                raise DataError(f"{self.target} was not written: {error.strerror or error}{where}") from None
             return
         try:
             self._write_record(self.partial)
