@@ -18,7 +18,7 @@ from openlamp.cli.main import app
 from openlamp.cli.run_cmd import old_flag_sets, settings_from_options
 from openlamp.io.g2o import read_g2o
 from openlamp.io.trajectory import read_tum
-from openlamp.nodes.config import SECOND_OPINION_SHIFT_M, BaseConfig
+from openlamp.nodes.config import SECOND_OPINION_SHIFT_M, BaseConfig, RobotConfig
 from openlamp.nodes.odometry_calibration import APPLIED_RANGE
 from openlamp.runs.run_outputs import reason_kind
 from openlamp.runs.settings import DEMO_PROFILE, RunSettings, demo_settings, parse_settings, read_settings
@@ -64,9 +64,21 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     with (robot / "loop_closures.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert list(rows[0]) == ["from", "to", "type", "proposed_by", "accepted", "reason", "sigma_m"]
-    accepted = [r for r in rows if r["accepted"] == "True"]
-    assert accepted and all(float(r["sigma_m"]) >= 0.08 for r in accepted)  # at least the closures' floor
     assert "alpha" in result.output and "real time" in result.output
+    # The mission's tunnel is smooth: the robot's candidates are refused as degenerate, and the one
+    # closure it could make is stretched along the tunnel past the default 0.5 m refusal. Allowed up
+    # to 1 m, it is added with its stretched sigma, above the closures' floor of 0.08 m.
+    assert rows and all(r["accepted"] == "False" for r in rows)
+    assert sum("degenerate" in r["reason"] for r in rows) > len(rows) / 2
+    lenient = tmp_path / "lenient"
+    args = ["run", str(mission_folder), "-o", str(lenient), "--robots-only"]
+    result = runner.invoke(app, [*args, "--set", "robot.max_closure_sigma_m=1"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    with (lenient / "robots" / "alpha" / "loop_closures.csv").open() as handle:
+        accepted = [r for r in csv.DictReader(handle) if r["accepted"] == "True"]
+    assert accepted and all(0.08 <= float(r["sigma_m"]) < 1.0 for r in accepted)
+    refusal = RobotConfig().max_closure_sigma_m
+    assert refusal is not None and any(float(r["sigma_m"]) >= refusal for r in accepted)
 
 
 def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(
