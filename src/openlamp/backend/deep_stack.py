@@ -8,9 +8,12 @@ starts; a thread's is not. So every solve (``deep_stack`` on the back-end's entr
 fresh thread created with ``STACK_BYTES`` of stack, and a solve started from inside one runs on it
 directly.
 
-The size: the stack a chain needs grows with its length (``benchmarks/large_graph.py --stack-mib N``
-solves its chains with N MiB, to measure it). The stack is reserved address space; only the pages
-a solve touches take memory, and they are returned when the thread ends.
+The size: the stack a chain needs grows with its length, about 100 bytes a pose. A one-loop
+chain's solve fits in 1 MiB at 10,000 poses but not at 20,000; at 1,000,000 poses (PCM + GNC,
+``benchmarks/large_graph.py``) it had touched 92 MiB of its thread's stack. 4 GiB leaves room for
+tens of millions of poses. The stack is reserved address space; only the pages a solve touches
+take memory, and they are returned when the thread ends. A graph with many closures eliminates
+into a shallow tree (a 100,000-pose spiral with 36 closures touched 0.5 MiB).
 """
 
 from __future__ import annotations
