@@ -13,7 +13,7 @@ chain's solve fits in 1 MiB at 10,000 poses but not at 20,000; at 1,000,000 pose
 ``benchmarks/large_graph.py``) it had touched 92 MiB of its thread's stack. 4 GiB leaves room for
 tens of millions of poses. The stack is reserved address space; only the pages a solve touches
 take memory, and they are returned when the thread ends. A graph with many closures eliminates
-into a shallow tree (a 100,000-pose spiral with 36 closures touched 0.5 MiB).
+into a shallow tree (a 1,000,000-pose spiral with 396 closures touched 0.5 MiB).
 """
 
 from __future__ import annotations
