@@ -190,7 +190,7 @@ def test_a_robot_can_refuse_degenerate_registrations_like_the_base_station(
     strict = nodes["alpha"]
     permissive = replay_robots(read_bag(bag), config=RobotConfig(max_closure_sigma_m=None))[0]["alpha"]
     assert widest(strict) <= 0.5 < widest(permissive)  # with no refusal a stretchy corridor closure stays
-    assert widest(replayed) <= RobotConfig().max_closure_sigma_m  # the default refuses beyond 0.5 m, as the base does
+    assert widest(replayed) <= RobotConfig().max_closure_sigma_m  # the default: 0.5 m, as the base
     assert any("degenerate" in r.reason for r in strict.loop_closures if not r.accepted)
 
     # With degenerate refusals settling the place, the robot waits as after a closure.
