@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import re
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -168,11 +170,7 @@ PLY_X = b"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty flo
     ],
 )
 def test_pcd_counts_are_checked_against_the_data(tmp_path: Path, content: bytes, message: str) -> None:
-    path = tmp_path / "counts.pcd"
-    path.write_bytes(content)
-    with pytest.raises(DataError, match=rf"counts\.pcd: .*{message}") as err:
-        read_pcd(path)
-    assert "\n" not in str(err.value)
+    _refused_in_one_line(tmp_path / "counts.pcd", content, read_pcd, message)
 
 
 @pytest.mark.parametrize(
@@ -189,10 +187,14 @@ def test_pcd_counts_are_checked_against_the_data(tmp_path: Path, content: bytes,
     ],
 )
 def test_ply_counts_are_checked_against_the_data(tmp_path: Path, content: bytes, message: str) -> None:
-    path = tmp_path / "counts.ply"
+    _refused_in_one_line(tmp_path / "counts.ply", content, read_ply, message)
+
+
+def _refused_in_one_line(path: Path, content: bytes, reader: Callable[[Path], object], message: str) -> None:
+    """Write ``content`` to ``path`` and check ``reader`` refuses it in one line naming the file."""
     path.write_bytes(content)
-    with pytest.raises(DataError, match=rf"counts\.ply: .*{message}") as err:
-        read_ply(path)
+    with pytest.raises(DataError, match=rf"{re.escape(path.name)}: .*{message}") as err:
+        reader(path)
     assert "\n" not in str(err.value)
 
 
