@@ -67,3 +67,46 @@ def test_deep_stack_runs_on_a_large_stack_thread_and_hands_back_result_and_error
     # A solve called from a solve stays on its thread.
     assert deep_stack(lambda: where(False))()[0] == "solve:<lambda>"
     assert STACK_BYTES >= 1 << 30
+
+
+_MARGINALS_SCRIPT = """
+import sys
+from types import SimpleNamespace
+import gtsam
+import numpy as np
+from openlamp.eval.anchoring import _summed_position_variance
+
+n = int(sys.argv[1])
+graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+step = gtsam.Pose3(gtsam.Rot3.Yaw(0.001), np.array([1.0, 0.0, 0.0]))
+noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-3, 0.1, 0.1, 0.1]))
+graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(), noise))
+pose = gtsam.Pose3()
+for i in range(n):
+    values.insert(i, pose)
+    if i:
+        graph.add(gtsam.BetweenFactorPose3(i - 1, i, step, noise))
+    pose = pose.compose(step)
+anchored = SimpleNamespace(problem=SimpleNamespace(factors=graph), values=values)
+if sys.argv[2] == "gtsam":
+    marginals = gtsam.Marginals(graph, values)
+    print(float(np.trace(marginals.marginalCovariance(n - 1)[3:, 3:])))
+else:
+    print(_summed_position_variance(anchored, [n - 1]))
+"""
+
+
+def test_the_evaluation_marginals_of_a_chain_deeper_than_the_main_threads_stack_do_not_crash() -> None:
+    """``lamp evaluate``'s placement advice builds a Bayes tree of the anchored graph: on the deep stack."""
+
+    def run(how: str) -> subprocess.CompletedProcess[str]:
+        command = [sys.executable, "-c", _MARGINALS_SCRIPT, str(_CHAIN), how]
+        return subprocess.run(command, capture_output=True, text=True, preexec_fn=_small_stack, timeout=300)
+
+    direct = run("gtsam")
+    # Negative: the stack overflow itself (SIGSEGV), not an error of the script.
+    assert direct.returncode == -11, f"GTSAM's marginals did not overflow: exit {direct.returncode}"
+    done = run("openlamp")
+    assert done.returncode == 0, f"exit {done.returncode}: {done.stderr[-2000:]}"
+    # The last pose's position variance grows along the chain (each step adds 0.01 m^2 a direction).
+    assert float(done.stdout.strip()) > 0.01 * _CHAIN

@@ -88,6 +88,46 @@ def test_an_output_file_is_replaced_whole_or_left_as_it_was(
     assert devnull.is_char_device()  # written to, never replaced by a file
 
 
+def test_a_plot_and_a_session_are_replaced_whole_or_left_as_they_were(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import openlamp.io.files as files
+    from openlamp.core.graph import PoseGraph
+    from openlamp.io.session import read_session, write_session
+
+    graph = tmp_path / "g.g2o"
+    graph.write_text(GRAPH)
+    plot, session = tmp_path / "o.png", tmp_path / "s.json.gz"
+    plot.write_bytes(b"an earlier plot")
+    session.write_bytes(b"an earlier session")
+    real = files.os.replace
+
+    def stopped_at_plot_or_session(source: str, target: str) -> None:
+        if Path(target).name in {plot.name, session.name}:
+            raise KeyboardInterrupt  # Ctrl-C while the new file is written beside the old
+        real(source, target)
+
+    monkeypatch.setattr(files.os, "replace", stopped_at_plot_or_session)
+    result = runner.invoke(
+        app, ["optimize", str(graph), "-o", str(tmp_path / "o.g2o"), "--plot", str(plot), "-q"]
+    )
+    assert result.exit_code != 0
+    with pytest.raises(KeyboardInterrupt):
+        write_session(session, PoseGraph(), {})
+    assert plot.read_bytes() == b"an earlier plot" and session.read_bytes() == b"an earlier session"
+    assert not list(tmp_path.glob(".*partial-*"))
+    monkeypatch.undo()
+    assert (
+        runner.invoke(
+            app, ["optimize", str(graph), "-o", str(tmp_path / "o.g2o"), "--plot", str(plot), "-q"]
+        ).exit_code
+        == 0
+    )
+    assert plot.read_bytes().startswith(b"\x89PNG")
+    write_session(session, PoseGraph(), {})
+    assert len(read_session(session).graph) == 0
+
+
 def test_resection_refuses_to_write_its_station_over_the_prisms(tmp_path: Path) -> None:
     prisms = prisms_csv(tmp_path)
     before = prisms.read_text()

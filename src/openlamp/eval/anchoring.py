@@ -42,6 +42,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from openlamp.backend.deep_stack import deep_stack
 from openlamp.backend.factors import Problem, build_problem, connected_components
 from openlamp.backend.solvers import SolverConfig, run_lm
 from openlamp.core import lie
@@ -537,6 +538,19 @@ def _best_pick(
     return best
 
 
+@deep_stack
+def _summed_position_variance(anchored: Anchored, keys: Sequence[int]) -> float:
+    """The summed position variance of the pose ``keys`` in the anchored solution (m^2).
+
+    On the deep stack: GTSAM's Bayes tree of a long chain recurses as deep as the chain is long,
+    building it and freeing it, so the tree is made and dropped here (``backend.deep_stack``).
+    """
+    marginals = gtsam.Marginals(anchored.problem.factors, anchored.values)
+    total = float(sum(np.trace(marginals.marginalCovariance(k)[3:, 3:]) for k in keys))
+    del marginals
+    return total
+
+
 def placement_advice(
     session: Session,
     anchors: Anchors,
@@ -571,8 +585,7 @@ def placement_advice(
     try:
         # The summed position variance once, from GTSAM's Bayes tree (cheap); after each pick it
         # drops by exactly the pick's reduction, since the prior added is the one scored.
-        marginals = gtsam.Marginals(anchored.problem.factors, anchored.values)
-        total = float(sum(np.trace(marginals.marginalCovariance(k)[3:, 3:]) for k in node_keys))
+        total = _summed_position_variance(anchored, node_keys)
     except RuntimeError:
         log.warning("placement advice: the anchored problem is singular; no advice")
         return advice

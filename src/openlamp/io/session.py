@@ -32,6 +32,7 @@ from openlamp.core.geometry import pose3_from_xyz_quat, pose3_to_xyz_quat
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.records import Session
 from openlamp.errors import DataError, GraphError, KeyFormatError
+from openlamp.io.files import write_bytes
 
 FORMAT = "openlamp-session"
 VERSION = 1
@@ -110,11 +111,9 @@ def write_session(
 ) -> Path:
     """Write a session file (gzipped JSON); return its path."""
     path = Path(target)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(session_json(graph, robots, rejected, artifacts), separators=(",", ":"))
     # No name, mtime 0: the same run writes the same bytes wherever it is written.
-    with path.open("wb") as raw, gzip.GzipFile(filename="", fileobj=raw, mode="wb", mtime=0) as out:
-        out.write(text.encode())
+    write_bytes(path, gzip.compress(text.encode(), mtime=0))  # whole or not at all
     return path
 
 

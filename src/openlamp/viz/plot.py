@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from openlamp.core.geometry import FloatArray, translation_of
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key
 from openlamp.core.records import Trajectory
+from openlamp.io.files import write_bytes
 from openlamp.sim.mission import Mission
 from openlamp.sim.world import World
 
@@ -190,12 +192,17 @@ def _legend(ax: Any, **options: Any) -> None:
 
 
 def _save(fig: Any, path: str | Path) -> Path:
-    """Save a figure as PNG, creating its folder, and free it."""
+    """Save a figure (in the format its suffix names, PNG by default), creating its folder, and free it.
+
+    Rendered in memory and written whole (``io.files.write_bytes``): a plot stopped half-way never
+    leaves half an image where an earlier one was.
+    """
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(out)
+    image = io.BytesIO()
+    fig.savefig(image, format=out.suffix[1:].lower() or "png")
     _pyplot().close(fig)
+    write_bytes(out, image.getvalue())
     return out
 
 
