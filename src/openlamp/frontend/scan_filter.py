@@ -20,11 +20,13 @@ returns out to the crop, and a lone speck of dust is still alone.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.messages import PointCloud
 from openlamp.errors import DataError
@@ -362,3 +364,33 @@ def deskew(cloud: PointCloud, T_start_at: Callable[[FloatArray], FloatArray]) ->
     moved = np.einsum("nij,nj->ni", rotations, pts)
     moved += poses[:, :3, 3].take(inverse, axis=0)  # in place: one large array fewer to allocate
     return np.asarray(moved, dtype=np.float64)
+
+
+def deskew_by_odometry(
+    cloud: PointCloud,
+    T_start: FloatArray,
+    odom_stamps: Sequence[float],
+    odom_poses: Sequence[FloatArray],
+    T_base_lidar: FloatArray | None = None,
+) -> FloatArray:
+    """The sweep's points in the base frame at its start (odometry pose ``T_start``), motion undone.
+
+    The odometry path (``odom_stamps``, ``odom_poses``: T_odom_base, ascending) is interpolated at
+    each firing time; ``T_base_lidar`` first moves the points into the base frame, which it tracks.
+    """
+    if T_base_lidar is not None:
+        R, t = T_base_lidar[:3, :3], T_base_lidar[:3, 3]
+        cloud = replace(cloud, points=np.asarray(cloud.points, dtype=np.float64) @ R.T + t)
+    if not len(cloud.points):
+        return np.zeros((0, 3))
+    inverse_start = lie.inverse(np.asarray(T_start, dtype=float)[None])[0]
+    stamps = np.asarray(odom_stamps, dtype=float)
+    lo = max(0, int(np.searchsorted(stamps, cloud.stamp)) - 1)
+    hi = int(np.searchsorted(stamps, cloud.stamp + 0.25)) + 1
+    window_stamps, window_poses = stamps[lo:hi], np.asarray(odom_poses[lo:hi])
+
+    def T_start_at(times: FloatArray) -> FloatArray:
+        poses = lie.interpolate(window_stamps, window_poses, np.atleast_1d(times))
+        return np.asarray(inverse_start[None] @ poses, dtype=float)
+
+    return deskew(cloud, T_start_at)

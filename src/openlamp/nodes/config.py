@@ -212,6 +212,22 @@ class RobotConfig(_RenamedSettings):
     """A pose node is also added each time the robot has turned this much since the last one."""
     scan_tolerance: float = Field(0.75, gt=0.0, le=1.0)
     """A scan makes a node once this share of ``node_spacing_m`` has been travelled."""
+    keyed_scan_returns: int = Field(45_000, ge=1, le=100_000_000)
+    """A keyed scan gathers sweeps until it holds this many returns: its node's, then earlier ones.
+
+    The earlier ones are the sweeps received since the previous node, in a row, newest first
+    (``frontend.recent_sweeps``), each deskewed and moved into the node's frame by the odometry.
+    A sweep goes into one keyed scan at most, so two consecutive keyed scans never share a return
+    (their registration is the robot's check of its odometry and its model of a true match).
+    A keyed scan keeps about 3,000 points (``scan_filter.target_points``); drawn from 15 returns
+    each, its voxels are well filled whatever the lidar. One sweep of a 32-beam or denser spinning
+    lidar holds more (57,000 to 130,000), a VLP-16's 28,000, a Livox Mid-360's 20,000 and a
+    Mid-70's 10,000, whose rosette covers only part of its field in one sweep: on simulated Mid-70
+    revisits 2 to 7 m apart, the share whose overlap at the true pose passed the verifier's test
+    rose from 0.62 with one sweep to 0.82 with five in a row. Only a recording with every sweep
+    has sweeps in a row; a thinned one (``lamp simulate`` without ``full_rate``) gives one a node."""
+    keyed_scan_max_sweeps: int = Field(8, ge=1, le=1000)
+    """At most this many sweeps make one keyed scan (1: each keyed scan is its node's sweep alone)."""
     artifact_gate_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
     max_closure_sigma_m: float | None = Field(0.5, gt=0.0, le=10_000.0)

@@ -58,7 +58,8 @@ from openlamp.frontend.fusion import (
     OdometryFusion,
     check_ready,
 )
-from openlamp.frontend.scan_filter import deskew, filter_scan
+from openlamp.frontend.recent_sweeps import RecentSweeps
+from openlamp.frontend.scan_filter import deskew_by_odometry, filter_scan
 from openlamp.handlers.artifact_detections import ArtifactHandler
 from openlamp.handlers.fiducial import FiducialHandler, check_fiducial, gate_prior
 from openlamp.handlers.handler import FactorData, Handler, information
@@ -133,6 +134,8 @@ class RobotLamp:
         imu = self.config.R_base_imu()
         self._R_base_imu = None if np.array_equal(imu, np.eye(3)) else imu
         self._since_node_cov = np.zeros((6, 6))
+        self.sweeps = RecentSweeps(self.config.keyed_scan_max_sweeps - 1)
+        """The sweeps since the last node, for the next keyed scan; what the keyed scans gathered."""
         self._since_node_T = np.eye(4)
         self._travelled = 0.0
         self._fiducial: FiducialObservation | None = None
@@ -290,6 +293,7 @@ class RobotLamp:
     # ----------------------------------------------------------------- nodes
     def _on_scan(self, cloud: PointCloud) -> None:
         cfg = self.config
+        self.sweeps.heard(cloud)
         T_odom = self.odom_at(cloud.stamp)
         if self._nodes:
             last = self._nodes[-1]
@@ -297,32 +301,41 @@ class RobotLamp:
             moved = float(np.linalg.norm(rel[:3, 3]))
             turned = float(np.degrees(lie.rotation_angle(rel[None])[0]))
             if moved < cfg.scan_tolerance * cfg.node_spacing_m and turned < cfg.node_rotation_deg:
+                self.sweeps.keep(cloud)
                 return
         try:
-            if self._T_base_lidar is not None:  # into the base frame, which the odometry tracks
-                R, t = self._T_base_lidar[:3, :3], self._T_base_lidar[:3, 3]
-                cloud = replace(cloud, points=np.asarray(cloud.points, dtype=np.float64) @ R.T + t)
-            start = T_odom
-            inverse_start = lie.inverse(start[None])[0]
-
-            stamps = np.asarray(self._odom_stamps)
-            lo = max(0, int(np.searchsorted(stamps, cloud.stamp)) - 1)
-            hi = int(np.searchsorted(stamps, cloud.stamp + 0.25)) + 1
-            window_stamps, window_poses = stamps[lo:hi], np.asarray(self._odom_poses[lo:hi])
-
-            def T_start_at(times: FloatArray) -> FloatArray:
-                poses = lie.interpolate(window_stamps, window_poses, np.atleast_1d(times))
-                return np.asarray(inverse_start[None] @ poses, dtype=float)
-
-            points = deskew(cloud, T_start_at) if len(cloud.points) else np.zeros((0, 3))
-            points = filter_scan(points, cfg.scan_filter)
+            parts = self._gathered(cloud, T_odom)
+            points = filter_scan(np.vstack(parts) if len(parts) > 1 else parts[0], cfg.scan_filter)
         except Exception as err:  # a malformed cloud: count it, keep the robot running
             self.counters.rejected[f"PointCloud: {err}"] += 1
             return
         if len(points) < 50:
             self.counters.rejected["PointCloud: fewer than 50 points after filtering"] += 1
             return
+        self.sweeps.made(len(parts), sum(len(p) for p in parts))
         self._add_node(cloud.stamp, T_odom, points)
+
+    def _gathered(self, cloud: PointCloud, T_odom: FloatArray) -> list[FloatArray]:
+        """The node's deskewed sweep, then earlier sweeps in its frame until they hold enough returns."""
+        parts = [self._deskewed(cloud, T_odom)]
+        returns, inverse_node = len(parts[0]), lie.inverse(T_odom[None])[0]
+        for older in self.sweeps.before(cloud.stamp):
+            if returns >= self.config.keyed_scan_returns or len(parts) >= self.config.keyed_scan_max_sweeps:
+                break
+            try:
+                T_older = self.odom_at(older.stamp)
+                moved_in = inverse_node @ T_older  # the older sweep's frame in the node's
+                part = self._deskewed(older, T_older) @ moved_in[:3, :3].T + moved_in[:3, 3]
+            except Exception as err:  # a malformed earlier sweep: count it, gather the others
+                self.counters.rejected[f"PointCloud: {err}"] += 1
+                continue
+            parts.append(part)
+            returns += len(part)
+        return parts
+
+    def _deskewed(self, cloud: PointCloud, T_odom: FloatArray) -> FloatArray:
+        """The sweep's points in the base frame at its start (``T_odom``), its motion undone by odometry."""
+        return deskew_by_odometry(cloud, T_odom, self._odom_stamps, self._odom_poses, self._T_base_lidar)
 
     def _add_node(self, stamp: float, T_odom: FloatArray, points: FloatArray) -> None:
         key = self.robot.pose_key(len(self._nodes))

@@ -113,6 +113,7 @@ def write_robot_outputs(
         ],
         "solves": robot.solves,
         "match_reference": match_summary(robot),
+        "keyed_scans": keyed_scan_summary(robot),
         "odometry_self_estimate": self_estimate(robot),
         "odometry_failing_ticks": dict(robot.fusion.failing_ticks),
         "rejected_messages": dict(robot.counters.rejected),
@@ -305,6 +306,7 @@ def _robot_entry(
         "nodes": len(robot.node_keys()),
         **_robot_settings(robot),
         "match_reference": match_summary(robot),
+        "keyed_scans": keyed_scan_summary(robot),
         "odometry_self_estimate": self_estimate(robot),
     }
     if reference is None or estimate is None:
@@ -384,6 +386,19 @@ def self_estimate(robot: RobotLamp) -> dict[str, Any]:
         "applied": robot.config.odometry_self_calibration,
         "last_rotation_factor": rotation,
         "last_translation_factor": translation,
+    }
+
+
+def keyed_scan_summary(robot: RobotLamp) -> dict[str, float | int | dict[str, int]]:
+    """How many sweeps and returns the robot's keyed scans were gathered from (``keyed_scan_returns``)."""
+    gathered = robot.sweeps.gathered
+    scans = sum(gathered.values())
+    sweeps = sum(n * count for n, count in gathered.items())
+    return {
+        "scans": scans,
+        "sweeps_mean": sweeps / scans if scans else 0.0,
+        "returns_mean": robot.sweeps.returns / scans if scans else 0.0,
+        "by_sweeps": {str(n): count for n, count in sorted(gathered.items())},
     }
 
 
