@@ -38,6 +38,12 @@ def full_rate(world: World) -> Mission:
     return _mission(world, duration_s=25, full_rate=True)
 
 
+@pytest.fixture(scope="module")
+def gathered(full_rate: Mission) -> RobotLamp:
+    """The full-rate robot replayed with the default settings (never changed by a test)."""
+    return _robot(full_rate)
+
+
 def _robot(mission: Mission, config: RobotConfig | None = None) -> RobotLamp:
     return replay_robots(mission.messages(workers=0), config=config)[0]["alpha"]
 
@@ -85,9 +91,10 @@ def test_a_thinned_recording_keeps_each_node_to_its_own_sweep(thinned: Mission) 
     assert set(robot.sweeps.gathered) == {1} and len(robot.node_keys()) > 20
 
 
-def test_a_sparse_lidar_gathers_its_keyed_scans_from_several_sweeps(full_rate: Mission, world: World) -> None:
-    mission = full_rate
-    robot = _robot(mission)
+def test_a_sparse_lidar_gathers_its_keyed_scans_from_several_sweeps(
+    full_rate: Mission, gathered: RobotLamp, world: World
+) -> None:
+    mission, robot = full_rate, gathered
     scans = sum(robot.sweeps.gathered.values())
     assert scans == len(robot.node_keys()) > 10
     used = sum(n * count for n, count in robot.sweeps.gathered.items())
@@ -104,9 +111,11 @@ def test_a_sparse_lidar_gathers_its_keyed_scans_from_several_sweeps(full_rate: M
     assert gathered < 0.05 and gathered < 3.0 * alone, (gathered, alone)
 
 
-def test_a_sweep_left_where_the_robot_was_would_smear_the_walls(full_rate: Mission, world: World) -> None:
+def test_a_sweep_left_where_the_robot_was_would_smear_the_walls(
+    full_rate: Mission, gathered: RobotLamp, world: World
+) -> None:
     """The check above can fail: gathered sweeps kept in their own frames lie off the walls."""
-    robot = _robot(full_rate)
+    robot = gathered
     truth = full_rate.robots["alpha"].trajectory
     sweeps = _sweeps(full_rate)
     # Five sweeps stacked in their own frames, as if the robot had not moved between them, where it
@@ -120,9 +129,11 @@ def test_a_sweep_left_where_the_robot_was_would_smear_the_walls(full_rate: Missi
     assert smeared > 2 * gathered, (smeared, gathered)
 
 
-def test_a_malformed_earlier_sweep_is_counted_and_the_others_are_gathered(full_rate: Mission) -> None:
+def test_a_malformed_earlier_sweep_is_counted_and_the_others_are_gathered(
+    full_rate: Mission, gathered: RobotLamp
+) -> None:
     messages = list(full_rate.messages(workers=0))
-    good = _robot(full_rate)
+    good = gathered
     clouds = [i for i, m in enumerate(messages) if isinstance(m, PointCloud)]
     broken = messages[clouds[len(clouds) // 2]]
     assert isinstance(broken, PointCloud)

@@ -222,10 +222,11 @@ class RobotConfig(_RenamedSettings):
     A keyed scan keeps about 3,000 points (``scan_filter.target_points``); drawn from 15 returns
     each, its voxels are well filled whatever the lidar. One sweep of a 32-beam or denser spinning
     lidar holds more (57,000 to 130,000), a VLP-16's 28,000, a Livox Mid-360's 20,000 and a
-    Mid-70's 10,000, whose rosette covers only part of its field in one sweep: on simulated Mid-70
-    revisits 2 to 7 m apart, the share whose overlap at the true pose passed the verifier's test
-    rose from 0.62 with one sweep to 0.82 with five in a row. Only a recording with every sweep
-    has sweeps in a row; a thinned one (``lamp simulate`` without ``full_rate``) gives one a node."""
+    Mid-70's 10,000, whose rosette covers only part of its field in one sweep. Gathered, a Mid-70's
+    consecutive keyed scans overlap as a dense lidar's do (0.85 to 0.93 against 0.53 to 0.63), and
+    fewer true closures fail the overlap and convergence tests (docs/results.md). Only a recording
+    with every sweep has sweeps in a row; a thinned one (``lamp simulate`` without ``full_rate``)
+    gives each node one sweep."""
     keyed_scan_max_sweeps: int = Field(8, ge=1, le=1000)
     """At most this many sweeps make one keyed scan (1: each keyed scan is its node's sweep alone)."""
     artifact_gate_m: float = Field(3.0, gt=0.0, le=10_000.0)
