@@ -1,5 +1,5 @@
 """Run the lamp command as ``python -m openlamp``."""
 
-from openlamp.cli.main import app
+from openlamp.cli.entry import main
 
-app()
+main()
