@@ -20,10 +20,13 @@ import numpy as np
 
 from openlamp.core.messages import PointCloud
 
-__all__ = ["CONTIGUOUS", "RecentSweeps"]
+__all__ = ["CONTIGUOUS", "LONGEST_SWEEP_S", "RecentSweeps"]
 
 CONTIGUOUS = 1.5
 """Sweeps are in a row when each is within this many sweep periods of the next one."""
+
+LONGEST_SWEEP_S = 10.0
+"""Firing times beyond this are a driver's garbage, not a sweep's length (lidars turn at 1 Hz or faster)."""
 
 
 class RecentSweeps:
@@ -49,7 +52,7 @@ class RecentSweeps:
         times = np.asarray(cloud.time_s, dtype=float)
         if times.size:
             longest = float(np.max(times))
-            if math.isfinite(longest):
+            if math.isfinite(longest) and longest <= LONGEST_SWEEP_S:
                 self._duration = max(self._duration, longest)
 
     @property
