@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from openlamp.core.interrupts import held_interrupts
 from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
@@ -342,9 +341,8 @@ def replay_bag(
     started = time.perf_counter()
     report = ReplayReport()
     try:
-        with held_interrupts():  # the robots' processes never see a Ctrl-C: this one stops them
-            for child in children:
-                child.start()
+        for child in children:
+            child.start()
         _pump(queues, children, feed)
         nodes, robots_s = _collect(queues, children, report, bag_report)
         feed.finish()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 
-from openlamp.core.interrupts import held_interrupts
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
@@ -69,8 +68,7 @@ class WorkerVerifier:
         if free <= 0:
             return
         for job in self.base.verification_jobs(free, with_points=True):
-            with held_interrupts():  # a submit may start a worker: it must not see a Ctrl-C
-                future = self._pool.submit(run_verification, job, self.base.config.gicp)
+            future = self._pool.submit(run_verification, job, self.base.config.gicp)
             self._pending[future] = job
             self.submitted += 1
 

@@ -20,7 +20,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
-from openlamp.core.interrupts import held_interrupts
 from openlamp.core.messages import (
     ArtifactDetection,
     FiducialObservation,
@@ -248,8 +247,7 @@ class Mission:
         ) as pool:
             pending: collections.deque[Future[PointCloud]] = collections.deque()
             for job in jobs:
-                with held_interrupts():  # a submit may start a worker
-                    pending.append(pool.submit(_cast_sweep, job))
+                pending.append(pool.submit(_cast_sweep, job))
                 if len(pending) >= 4 * workers:  # bounded: sweeps are big, keep few in flight
                     yield pending.popleft().result()
             while pending:
