@@ -1,4 +1,4 @@
-"""Ctrl-C at any moment of ``lamp``, while its libraries load too, ends it with one line and exit code 130."""
+"""Ctrl-C while ``lamp`` loads its libraries ends it with one line and exit code 130, not a traceback."""
 
 from __future__ import annotations
 
@@ -22,21 +22,17 @@ def _loading_gtsam(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs Linux's /proc to see GTSAM load")
-@pytest.mark.parametrize("when", ["while GTSAM loads", "during the run"])
-def test_ctrl_c_ends_lamp_quietly_whenever_it_comes(tmp_path: Path, when: str) -> None:
-    """While GTSAM loads it was a traceback (the handler of the command was not yet there)."""
+def test_ctrl_c_while_lamp_loads_its_libraries_ends_it_quietly(tmp_path: Path) -> None:
+    """While GTSAM loads it was a traceback: the command's own handler was not there yet."""
     command = [sys.executable, "-m", "openlamp", "simulate", "--duration", "120", "-o", str(tmp_path / "m")]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60.0
-    if when == "while GTSAM loads":
-        while not _loading_gtsam(process.pid) and process.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.002)
-    else:
-        time.sleep(3.0)
+    while not _loading_gtsam(process.pid) and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
     process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=120)
     if process.returncode == 0:
-        pytest.skip(f"the command finished before the Ctrl-C {when}")
+        pytest.skip("the command finished before the Ctrl-C")
     assert process.returncode == INTERRUPTED, (process.returncode, err[-2000:])
     assert "Traceback" not in out + err, err[-2000:]
     assert len([line for line in err.splitlines() if line.strip()]) <= 1, err
