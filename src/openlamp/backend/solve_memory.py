@@ -15,10 +15,9 @@ bound of its elements: enough to refuse a file far too large before spending min
 
 from __future__ import annotations
 
-from openlamp.core.graph import PoseGraph
 from openlamp.errors import SolverError
 
-__all__ = ["BYTES_PER_ELEMENT", "check_file_fits", "check_graph_fits", "solve_bytes"]
+__all__ = ["BYTES_PER_ELEMENT", "MAX_LINE_BYTES", "check_fits", "solve_bytes"]
 
 BYTES_PER_ELEMENT = {2: 3_200, 3: 4_500}
 """Peak memory of the solve per node or edge, by pose dimension (SE(2), SE(3))."""
@@ -35,28 +34,17 @@ def solve_bytes(elements: int, pose_dim: int | None) -> int:
     return BASE_BYTES + elements * BYTES_PER_ELEMENT[3 if pose_dim == 3 else 2]
 
 
-def _refuse(what: str, elements: int, need: int, available: int) -> SolverError:
-    return SolverError(
-        f"{what}: optimising {elements:,} nodes and edges needs about {need / 1e9:.1f} GB of memory and "
-        f"{available / 1e9:.1f} GB is available; split the graph or use a machine with more memory"
-    )
+def check_fits(what: str, elements: int, pose_dim: int | None, available: int | None) -> None:
+    """Refuse a graph of ``elements`` nodes and edges whose solve needs more than ``available`` bytes.
 
-
-def check_file_fits(what: str, size_bytes: int, available: int | None) -> None:
-    """Refuse, before reading it, a g2o file whose solve surely needs more memory than ``available``."""
+    Before reading a file, ``elements`` is its size over ``MAX_LINE_BYTES`` (at least that many
+    lines) with ``pose_dim`` 2, the smaller need; after, the graph's own counts. None: not known.
+    """
     if available is None:
         return
-    elements = size_bytes // MAX_LINE_BYTES  # at least this many lines
-    need = solve_bytes(elements, 2)  # the smaller of the two dimensions' needs
+    need = solve_bytes(elements, pose_dim)
     if need > available:
-        raise _refuse(what, elements, need, available)
-
-
-def check_graph_fits(what: str, graph: PoseGraph, available: int | None) -> None:
-    """Refuse a read graph whose solve needs more memory than ``available`` (None: not known)."""
-    if available is None:
-        return
-    elements = len(graph) + len(graph.edges)
-    need = solve_bytes(elements, graph.pose_dim)
-    if need > available:
-        raise _refuse(what, elements, need, available)
+        raise SolverError(
+            f"{what}: optimising {elements:,} nodes and edges needs about {need / 1e9:.1f} GB of memory "
+            f"and {available / 1e9:.1f} GB is available; split the graph or use a machine with more memory"
+        )

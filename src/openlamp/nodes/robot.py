@@ -319,6 +319,9 @@ class RobotLamp:
         """The node's deskewed sweep, then earlier sweeps in its frame until they hold enough returns."""
         parts = [self._deskewed(cloud, T_odom)]
         returns, inverse_node = len(parts[0]), lie.inverse(T_odom[None])[0]
+        if returns >= self.config.keyed_scan_returns:  # a dense lidar's sweep: nothing to gather
+            self.sweeps.clear()
+            return parts
         for older in self.sweeps.before(cloud.stamp):
             if returns >= self.config.keyed_scan_returns or len(parts) >= self.config.keyed_scan_max_sweeps:
                 break

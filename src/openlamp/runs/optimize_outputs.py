@@ -9,7 +9,7 @@ from typing import Any
 
 from openlamp.backend.report import optimize_report
 from openlamp.backend.robust import RobustConfig, robust_optimize
-from openlamp.backend.solve_memory import check_file_fits, check_graph_fits
+from openlamp.backend.solve_memory import MAX_LINE_BYTES, check_fits
 from openlamp.backend.solvers import Progress
 from openlamp.errors import ConfigError
 from openlamp.io.files import json_safe, write_text
@@ -63,9 +63,9 @@ def optimize_files(
     """
     available = available_memory()
     name = str(inputs[0]) + (f" + {len(inputs) - 1} more" if len(inputs) > 1 else "")
-    check_file_fits(name, sum(_size(path) for path in inputs), available)
+    check_fits(name, sum(_size(path) for path in inputs) // MAX_LINE_BYTES, 2, available)
     graph = read_g2o(*inputs)
-    check_graph_fits(name, graph, available)
+    check_fits(name, len(graph) + len(graph.edges), graph.pose_dim, available)
     result = robust_optimize(graph, config, progress)
     graph.update_estimates(result.values)
     write_g2o(graph, output, result.accepted)
