@@ -65,10 +65,13 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
         rows = list(csv.DictReader(handle))
     assert list(rows[0]) == ["from", "to", "type", "proposed_by", "accepted", "reason", "sigma_m"]
     assert "alpha" in result.output and "real time" in result.output
-    # The mission's tunnel is smooth: the robot's candidates are refused as degenerate, and the one
-    # closure it could make is stretched along the tunnel past the default 0.5 m refusal. Allowed up
-    # to 1 m, it is added with its stretched sigma, above the closures' floor of 0.08 m.
-    assert rows and all(r["accepted"] == "False" for r in rows)
+    # The mission's tunnel is smooth: most of the robot's candidates are refused as degenerate, and
+    # what it accepts (against the target's local map) lies inside the default 0.5 m refusal. Allowed
+    # up to 1 m, closures stretched along the tunnel past it are added with their stretched sigma,
+    # above the closures' floor of 0.08 m.
+    refusal = RobotConfig().max_closure_sigma_m
+    assert refusal is not None and rows
+    assert all(float(r["sigma_m"]) < refusal for r in rows if r["accepted"] == "True")
     assert sum("degenerate" in r["reason"] for r in rows) > len(rows) / 2
     lenient = tmp_path / "lenient"
     args = ["run", str(mission_folder), "-o", str(lenient), "--robots-only"]
@@ -77,8 +80,7 @@ def test_run_robots_only_writes_every_output_with_accuracy(mission_folder: Path,
     with (lenient / "robots" / "alpha" / "loop_closures.csv").open() as handle:
         accepted = [r for r in csv.DictReader(handle) if r["accepted"] == "True"]
     assert accepted and all(0.08 <= float(r["sigma_m"]) < 1.0 for r in accepted)
-    refusal = RobotConfig().max_closure_sigma_m
-    assert refusal is not None and any(float(r["sigma_m"]) >= refusal for r in accepted)
+    assert any(float(r["sigma_m"]) >= refusal for r in accepted)
 
 
 def test_odometry_sigma_scale_widens_every_odometry_edge_and_is_reported(

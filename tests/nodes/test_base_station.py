@@ -296,6 +296,35 @@ def test_a_manual_closure_is_registered_and_bad_ones_are_counted(
     assert any("with itself" in r for r in station.counters.rejected)
 
 
+def test_a_job_carries_the_targets_local_map_and_a_worker_gives_the_inline_verdict(
+    fed: BaseStationLamp,
+) -> None:
+    from openlamp.loop_closure.verification_job import run_verification
+
+    station = copy.deepcopy(fed)
+    alpha, bravo = station.pose_keys("alpha"), station.pose_keys("bravo")
+    key = bravo[len(bravo) // 2]
+    here = station.search.position(key)
+    other = min(
+        (k for k in alpha[5:-5] if not station.queue.attempted(key, k)),
+        key=lambda k: float(np.linalg.norm(station.search.position(k) - here)),
+    )
+    station.queue.push(key, other, "base:radius", 1.0)
+    (job,) = station.verification_jobs(1, with_points=True)
+    span = station.config.gicp.local_map_m
+    assert job.around and all(key_prefix(k) == key_prefix(other) for k, _ in job.around)
+    assert all(abs(station.travel[k] - station.travel[other]) <= span for k, _ in job.around)
+    target, source = job.points
+    assert len(target) == len(station.scans.points(other)) + sum(
+        len(station.scans.points(k)) for k, _ in job.around
+    )
+    assert len(source) == len(station.scans.points(key))
+    inline = station.scans.verify(other, key, job.guess, job.max_closure_sigma_m, job.around)
+    worker = run_verification(job, station.config.gicp)
+    assert (worker.accepted, worker.reason) == (inline.accepted, inline.reason)
+    np.testing.assert_allclose(worker.T_target_source, inline.T_target_source, atol=1e-4)
+
+
 def test_worker_processes_verify_the_same_kind_of_closures(
     base: BaseStationLamp, recorded: Recorded, mission: Mission
 ) -> None:

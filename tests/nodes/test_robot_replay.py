@@ -85,6 +85,28 @@ def test_every_kind_of_handler_added_edges(replayed: RobotLamp) -> None:
     assert EdgeKind.ATTITUDE in kinds  # the robot stood still at the gate
 
 
+def test_each_candidate_is_registered_against_its_targets_local_map(bag: Path, monkeypatch) -> None:
+    from openlamp.loop_closure.store import ScanStore
+
+    seen: list[tuple[int, int, list[int]]] = []
+    original = ScanStore.verify
+
+    def spy(self, target, source, guess, max_closure_sigma_m=None, around=()):  # type: ignore[no-untyped-def]
+        seen.append((target, source, [k for k, _ in around]))
+        return original(self, target, source, guess, max_closure_sigma_m, around)
+
+    monkeypatch.setattr(ScanStore, "verify", spy)
+    robot = replay_robots(read_bag(bag))[0]["alpha"]
+    assert len(seen) == len(robot.loop_closures) > 0
+    span = robot.config.gicp.local_map_m
+    for target, source, around in seen:
+        assert around
+        travel = robot.search.travelled
+        assert all(abs(travel(k) - travel(target)) <= span for k in around)
+        # the map stays as far from the source as it reaches: no odometry neighbour of it in there
+        assert all(abs(travel(k) - travel(source)) >= span for k in around)
+
+
 def test_accepted_loop_closures_are_true(replayed: RobotLamp, mission: Mission) -> None:
     from openlamp.core import lie
     from openlamp.core.geometry import pose_to_matrix

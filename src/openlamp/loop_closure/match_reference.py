@@ -17,8 +17,10 @@ What a true pair gives still depends on the sensor, the place and the scan filte
 registers every new keyed scan onto its previous one (a true pair by construction: the odometry
 put them a node apart) and keeps the numbers. A closure must overlap at least
 ``GicpConfig.min_overlap_share`` of those pairs' median overlap, and its residual may exceed their
-90th percentile by ``GicpConfig.residual_margin`` of the way to a random fit's. Until a robot has
-registered ``MIN_SAMPLES`` pairs, ``PRIOR`` stands in.
+90th percentile by ``GicpConfig.residual_margin`` of the way to a random fit's. Against a local
+map of the target's neighbours (``GicpConfig.local_map_m``) the overlap is the source's way only,
+and must reach the median itself. Until a robot has registered ``MIN_SAMPLES`` pairs, ``PRIOR``
+stands in.
 """
 
 from __future__ import annotations
@@ -53,6 +55,11 @@ class MatchThresholds:
     max_residual: float
     samples: int
     """Consecutive pairs behind these thresholds (0: the prior)."""
+    map_overlap: float
+    """The overlap a source must reach against a local map (the source's share only): the
+    consecutive pairs' median itself. The map holds the place the source sees, so a true fit
+    overlaps it as much as a scan overlaps its neighbour, where a scan a few metres off overlaps
+    another scan by less."""
 
 
 PRIOR = MatchQuality(overlap=0.85, residual=0.50, inlier_m=1.0)
@@ -108,4 +115,5 @@ def thresholds(
         min_overlap=min_overlap_share * overlap,
         max_residual=residual + residual_margin * max(RANDOM_RESIDUAL - residual, 0.0),
         samples=min(t[2] for t in typicals),
+        map_overlap=overlap,
     )

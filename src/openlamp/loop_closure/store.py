@@ -8,11 +8,12 @@ of the cache is prepared again when a candidate needs it.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
-from openlamp.core.keys import format_key, key_prefix
+from openlamp.core.keys import format_key, key_index, key_prefix, make_key
 from openlamp.errors import DataError
 from openlamp.loop_closure.match_reference import MatchQuality, MatchReference, MatchThresholds, thresholds
 from openlamp.loop_closure.verify import (
@@ -23,6 +24,9 @@ from openlamp.loop_closure.verify import (
     register_consecutive,
     verify,
 )
+
+_MAP_GAP = 3
+"""Keys in a row without a scan (not arrived yet, or dropped) past which a local map stops."""
 
 
 class ScanStore:
@@ -102,16 +106,63 @@ class ScanStore:
         self._remember(key, prepared)
         return prepared
 
+    def around(
+        self, target: int, travelled: Callable[[int], float | None], pose: Callable[[int], FloatArray]
+    ) -> list[tuple[int, FloatArray]]:
+        """The stored scans of ``target``'s robot within ``gicp.local_map_m`` of travel of it, with
+        ``T_target_key`` from the estimate ``pose``; ``travelled`` is a key's travel (None: unknown).
+
+        Empty when there is no local map to make (the setting is None, or no neighbour has a scan).
+        """
+        span = self.gicp.local_map_m
+        at = travelled(target)
+        if span is None or span <= 0.0 or at is None:
+            return []
+        prefix, index = key_prefix(target), key_index(target)
+        T_world_target_inv = np.linalg.inv(pose(target))
+        out: list[tuple[int, FloatArray]] = []
+        for step in (-1, 1):
+            missing = 0
+            i = index + step
+            while i >= 0 and missing <= _MAP_GAP:
+                key = make_key(prefix, i)
+                far = travelled(key)
+                if far is None or key not in self._points:
+                    missing += 1
+                elif abs(far - at) > span:
+                    break
+                else:
+                    missing = 0
+                    out.append((key, T_world_target_inv @ pose(key)))
+                i += step
+        return out
+
+    def local_map(self, target: int, around: Sequence[tuple[int, FloatArray]]) -> np.ndarray:
+        """``target``'s scan and the scans ``around`` it (``T_target_key`` each) in its frame, float32."""
+        parts = [self._points[target]]
+        for key, T in around:
+            R, t = np.asarray(T[:3, :3], np.float32), np.asarray(T[:3, 3], np.float32)
+            parts.append(self._points[key] @ R.T + t)
+        return np.vstack(parts)
+
     def verify(
         self,
         target: int,
         source: int,
         T_target_source_guess: FloatArray,
         max_closure_sigma_m: float | None = None,
+        around: Sequence[tuple[int, FloatArray]] = (),
     ) -> Verification:
-        """Register scan ``source`` onto scan ``target`` from a guess and give the verdict (``verify``)."""
+        """Register scan ``source`` onto scan ``target`` (or its local map, with the scans ``around``
+        it) from a guess and give the verdict (``verify``)."""
+        if around:
+            prepared = prepare_scan(
+                self.local_map(target, around).astype(np.float64), self.gicp, local_map=True
+            )
+        else:
+            prepared = self.prepared(target)
         return verify(
-            self.prepared(target),
+            prepared,
             self.prepared(source),
             T_target_source_guess,
             self.gicp,

@@ -38,6 +38,9 @@ class VerificationJob:
     closure, where the operator's word stands and the closure keeps its stretched covariance."""
     limits: MatchThresholds | None = None
     """What the fit must reach, from the two robots' match references (None: the prior's)."""
+    around: tuple[tuple[int, FloatArray], ...] = ()
+    """The target's neighbours in its local map (``ScanStore.around``); the target's points in
+    ``points`` are then that map. Empty: the target's keyed scan alone."""
 
 
 def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
@@ -46,7 +49,7 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
         raise DataError("this verification job carries no scans (take it with with_points=True)")
     target, source = job.points
     return verify(
-        prepare_scan(target.astype(np.float64), config),
+        prepare_scan(target.astype(np.float64), config, local_map=bool(job.around)),
         prepare_scan(source.astype(np.float64), config),
         job.guess,
         config,

@@ -107,6 +107,14 @@ class GicpConfig(BaseModel):
     """How far a closure's residual may lie beyond the robot's consecutive pairs' 90th percentile.
 
     As a share of the way from there to a fit that does not fit (``RANDOM_RESIDUAL``)."""
+    local_map_m: float | None = Field(10.0, ge=0.0, le=1000.0)
+    """A closure's target is a local map: the target node's keyed scan and its robot's keyed scans
+    within this travel of it, placed by the current estimate (None: the target's keyed scan alone).
+
+    One keyed scan of a narrow or sparse lidar covers little of a place: two passes see different
+    parts of it, and the fit fails for overlap or does not converge. The map holds what the robot
+    saw over tens of metres there, and its drift over that span is the odometry's over a few
+    nodes. The robots' match references stay scan to scan (``register_consecutive``)."""
     min_inlier_ratio: float | None = Field(None, ge=0.0, le=1.0)
     """An absolute floor on the share of the source points that are inliers (None: none).
 
@@ -178,6 +186,9 @@ class PreparedScan:
     """The points before downsampling, for the coarse registration's own downsampling."""
     coarse: dict[float, tuple[Any, Any]] = field(default_factory=dict)
     """The coarse registration's (cloud, tree) by voxel size, made when first needed."""
+    local_map: bool = False
+    """Made of several keyed scans around a node (``ScanStore.local_map``): a target larger than
+    any one source, so a fit's overlap is the source's share only (``match_quality``)."""
 
     def __len__(self) -> int:
         """Number of points after downsampling."""
@@ -203,8 +214,10 @@ class Verification:
     """What they had to reach (the robots' match references)."""
 
 
-def prepare_scan(points: FloatArray, config: GicpConfig | None = None) -> PreparedScan:
-    """Downsample a scan and estimate its point covariances for GICP."""
+def prepare_scan(
+    points: FloatArray, config: GicpConfig | None = None, local_map: bool = False
+) -> PreparedScan:
+    """Downsample a scan (or a ``local_map`` of several) and estimate its point covariances for GICP."""
     import small_gicp
 
     config = config or GicpConfig()
@@ -226,7 +239,7 @@ def prepare_scan(points: FloatArray, config: GicpConfig | None = None) -> Prepar
     kept = np.asarray(cloud.points())[:, :3].copy()
     index = cKDTree(kept)
     spacing = float(np.median(index.query(kept, k=2)[0][:, 1])) if len(kept) > 1 else 0.0
-    return PreparedScan(cloud, tree, kept, normals, index, spacing, pts)
+    return PreparedScan(cloud, tree, kept, normals, index, spacing, pts, local_map=local_map)
 
 
 def verify(
@@ -352,7 +365,8 @@ def _register_from(
     quality, ratio, rms = match_quality(target, source, T, config)
     covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
     covariance[3:, 3:] += _stretch(vectors, weakness, config)
-    reason = _refusal(result.converged, quality, ratio, rms, config, limits) or _implausible(
+    needed = limits.map_overlap if target.local_map else limits.min_overlap
+    reason = _refusal(result.converged, quality, ratio, rms, config, limits, needed) or _implausible(
         guess, T, covariance, config, max_closure_sigma_m
     )
     reason = reason or "accepted"
@@ -378,12 +392,13 @@ def _refusal(
     rms: float,
     config: GicpConfig,
     limits: MatchThresholds,
+    min_overlap: float,
 ) -> str | None:
     """Why a registration's fit is not good enough for a closure (None: it is)."""
     if not converged:
         return "did not converge"
-    if quality.overlap < limits.min_overlap:
-        return f"overlap {quality.overlap:.2f} < {limits.min_overlap:.2f}"
+    if quality.overlap < min_overlap:
+        return f"overlap {quality.overlap:.2f} < {min_overlap:.2f}"
     if quality.residual > limits.max_residual:
         return f"residual {quality.residual:.2f} > {limits.max_residual:.2f} of the inlier distance"
     if config.min_inlier_ratio is not None and ratio < config.min_inlier_ratio:
@@ -510,15 +525,22 @@ def inlier_distance(target: PreparedScan, source: PreparedScan, config: GicpConf
 def match_quality(
     target: PreparedScan, source: PreparedScan, T: FloatArray, config: GicpConfig
 ) -> tuple[MatchQuality, float, float]:
-    """The pair's overlap and residual share after ``T``, with the source side's inlier ratio and RMS (m)."""
+    """The pair's overlap and residual share after ``T``, with the source side's inlier ratio and RMS (m).
+
+    The overlap is the smaller of the two ways (the source's points near the target's, and back),
+    so that a small scene fitting a part of a large one does not pass. Against a ``local_map``
+    target it is the source's way only: the map reaches metres beyond what the source could see.
+    """
     limit = inlier_distance(target, source, config)
     moved = source.points @ T[:3, :3].T + T[:3, 3]
     forward, _ = target.index.query(moved, distance_upper_bound=limit)
-    back_in_source = (target.points - T[:3, 3]) @ T[:3, :3]  # the target's points in the source frame
-    backward, _ = source.index.query(back_in_source, distance_upper_bound=limit)
     close = np.isfinite(forward)
     ratio = float(close.mean()) if len(close) else 0.0
-    overlap = min(ratio, float(np.isfinite(backward).mean()) if len(backward) else 0.0)
+    overlap = ratio
+    if not target.local_map:
+        back_in_source = (target.points - T[:3, 3]) @ T[:3, :3]  # the target's points in the source frame
+        backward, _ = source.index.query(back_in_source, distance_upper_bound=limit)
+        overlap = min(ratio, float(np.isfinite(backward).mean()) if len(backward) else 0.0)
     if not close.any():
         return MatchQuality(overlap, 1.0, limit), ratio, float("inf")
     rms = float(np.sqrt(np.mean(forward[close] ** 2)))
@@ -552,7 +574,11 @@ def _free_directions(
     """Translation observability of the two scans' surfaces placed by ``T``, in the source frame.
 
     The source frame because GTSAM perturbs a Pose3 on the right, so its translation tangent is there.
+    Against a local map, the source's surfaces alone: the fit's information comes from the source's
+    points, and the map's many metres of side wall would outweigh what the source sees across.
     """
+    if target.local_map:
+        return translation_observability(source.normals)
     return translation_observability(np.vstack([target.normals @ T[:3, :3], source.normals]))
 
 

@@ -364,7 +364,9 @@ class BaseStationLamp:
         for job in self.verification_jobs(self.config.budget_per_step):
             verified += 1
             try:
-                result = self.scans.verify(job.other_key, job.key, job.guess, job.max_closure_sigma_m)
+                result = self.scans.verify(
+                    job.other_key, job.key, job.guess, job.max_closure_sigma_m, job.around
+                )
             except DataError as err:  # a scan too thin to prepare: the candidate is refused
                 self.counters.rejected[f"{job.how}: {err}"] += 1
                 continue
@@ -387,10 +389,12 @@ class BaseStationLamp:
                 )
             else:
                 guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
-            points = (self.scans.points(other), self.scans.points(key)) if with_points else None
+            around = tuple(self.scans.around(other, self._travelled_at, self._pose))
+            points = (self.scans.local_map(other, around), self.scans.points(key)) if with_points else None
             refuse = self.config.max_closure_sigma_m
             limits = self.scans.thresholds(other, key)
-            jobs.append(VerificationJob(key, other, item.how, guess, points, item.match, refuse, limits))
+            job = VerificationJob(key, other, item.how, guess, points, item.match, refuse, limits, around)
+            jobs.append(job)
         self.counters.verified += len(jobs)
         return jobs
 
@@ -612,6 +616,10 @@ class BaseStationLamp:
         return self.operator.rejected
 
     # ---------------------------------------------------------------- output
+    def _travelled_at(self, key: int) -> float | None:
+        """The travel of a node in the graph (None: not there)."""
+        return self.travel.get(key) if key in self.graph else None
+
     def _pose(self, key: int) -> FloatArray:
         estimate = self.graph.estimate(key)
         if isinstance(estimate, np.ndarray):

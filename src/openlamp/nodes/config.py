@@ -84,6 +84,22 @@ class _RenamedSettings(BaseModel):
         return data
 
 
+class _ClosureSettings(_RenamedSettings):
+    """A node's settings section with a candidate search and a verifier, checked against each other."""
+
+    @model_validator(mode="after")
+    def _local_map_short_of_the_odometry_neighbours(self) -> Any:
+        span = self.gicp.local_map_m  # type: ignore[attr-defined]
+        skip = self.search.skip_recent_m  # type: ignore[attr-defined]
+        if span is not None and 2.0 * span > skip:
+            # A closure's map must stay as far from its source, in travel, as it reaches: a map
+            # reaching the source's odometry neighbours would turn an odometry step into a closure.
+            raise ValueError(
+                f"gicp.local_map_m ({span:g}) must be at most half of search.skip_recent_m ({skip:g})"
+            )
+        return self
+
+
 class BaseExperiments(BaseModel):
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
 
@@ -114,7 +130,7 @@ class RobotExperiments(BaseModel):
     """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
 
 
-class BaseConfig(_RenamedSettings):
+class BaseConfig(_ClosureSettings):
     """Settings of the base station (metres of travel, seconds of mission time)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -191,7 +207,7 @@ class BaseConfig(_RenamedSettings):
         )
 
 
-class RobotConfig(_RenamedSettings):
+class RobotConfig(_ClosureSettings):
     """Settings of one robot's LAMP (every section its own frozen model)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)

@@ -415,6 +415,7 @@ def match_summary(robot: RobotLamp) -> dict[str, float | int]:
         "residual_p90": typical[1],
         "min_overlap": limits.min_overlap,
         "max_residual": limits.max_residual,
+        "map_overlap": limits.map_overlap,
     }
 
 
