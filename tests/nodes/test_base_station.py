@@ -315,10 +315,12 @@ def test_a_job_carries_the_targets_local_map_and_a_worker_gives_the_inline_verdi
     assert job.around and all(key_prefix(k) == key_prefix(other) for k, _ in job.around)
     assert all(abs(station.travel[k] - station.travel[other]) <= span for k, _ in job.around)
     target, source = job.points
-    assert len(target) == len(station.scans.points(other)) + sum(
-        len(station.scans.points(k)) for k, _ in job.around
+    assert np.array_equal(target, station.scans.points(other)) and np.array_equal(
+        source, station.scans.points(key)
     )
-    assert len(source) == len(station.scans.points(key))
+    assert job.map_points is not None
+    around = sum(len(station.scans.points(k)) for k, _ in job.around)
+    assert len(job.map_points) == len(target) + around
     inline = station.scans.verify(other, key, job.guess, job.max_closure_sigma_m, job.around)
     worker = run_verification(job, station.config.gicp)
     assert (worker.accepted, worker.reason) == (inline.accepted, inline.reason)

@@ -22,7 +22,7 @@ from openlamp.loop_closure.verify import (
     Verification,
     prepare_scan,
     register_consecutive,
-    verify,
+    verify_against_map,
 )
 
 _MAP_GAP = 3
@@ -153,21 +153,20 @@ class ScanStore:
         max_closure_sigma_m: float | None = None,
         around: Sequence[tuple[int, FloatArray]] = (),
     ) -> Verification:
-        """Register scan ``source`` onto scan ``target`` (or its local map, with the scans ``around``
-        it) from a guess and give the verdict (``verify``)."""
-        if around:
-            prepared = prepare_scan(
-                self.local_map(target, around).astype(np.float64), self.gicp, local_map=True
-            )
-        else:
-            prepared = self.prepared(target)
-        return verify(
-            prepared,
+        """Register scan ``source`` onto scan ``target`` from a guess and give the verdict; where the
+        fit fails, again onto its local map with the scans ``around`` it (``verify_against_map``)."""
+
+        def local_map() -> PreparedScan:
+            return prepare_scan(self.local_map(target, around).astype(np.float64), self.gicp, local_map=True)
+
+        return verify_against_map(
+            self.prepared(target),
             self.prepared(source),
             T_target_source_guess,
             self.gicp,
             max_closure_sigma_m,
             self.thresholds(target, source),
+            local_map if around else None,
         )
 
     def thresholds(self, target: int, source: int) -> MatchThresholds:

@@ -16,7 +16,13 @@ from openlamp.core.geometry import FloatArray
 from openlamp.errors import DataError
 from openlamp.loop_closure.descriptors import PlaceMatch
 from openlamp.loop_closure.match_reference import MatchThresholds
-from openlamp.loop_closure.verify import GicpConfig, Verification, prepare_scan, verify
+from openlamp.loop_closure.verify import (
+    GicpConfig,
+    PreparedScan,
+    Verification,
+    prepare_scan,
+    verify_against_map,
+)
 
 __all__ = ["VerificationJob", "run_verification"]
 
@@ -39,8 +45,9 @@ class VerificationJob:
     limits: MatchThresholds | None = None
     """What the fit must reach, from the two robots' match references (None: the prior's)."""
     around: tuple[tuple[int, FloatArray], ...] = ()
-    """The target's neighbours in its local map (``ScanStore.around``); the target's points in
-    ``points`` are then that map. Empty: the target's keyed scan alone."""
+    """The target's neighbours in its local map (``ScanStore.around``; empty: no map)."""
+    map_points: np.ndarray | None = None
+    """That local map's points, when the job leaves the process (``ScanStore.local_map``)."""
 
 
 def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
@@ -48,11 +55,18 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
     if job.points is None:
         raise DataError("this verification job carries no scans (take it with with_points=True)")
     target, source = job.points
-    return verify(
-        prepare_scan(target.astype(np.float64), config, local_map=bool(job.around)),
+    map_points = job.map_points
+
+    def local_map() -> PreparedScan:
+        assert map_points is not None
+        return prepare_scan(map_points.astype(np.float64), config, local_map=True)
+
+    return verify_against_map(
+        prepare_scan(target.astype(np.float64), config),
         prepare_scan(source.astype(np.float64), config),
         job.guess,
         config,
         job.max_closure_sigma_m,
         job.limits,
+        None if map_points is None else local_map,
     )

@@ -28,6 +28,7 @@ too, away from the first by more than the first's covariance admits.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -212,6 +213,8 @@ class Verification:
     """The overlap and residual share the verdict was judged by (None: not registered)."""
     thresholds: MatchThresholds | None = None
     """What they had to reach (the robots' match references)."""
+    local_map: bool = False
+    """Accepted against the target's local map, the fit with its keyed scan having failed."""
 
 
 def prepare_scan(
@@ -279,6 +282,30 @@ def verify(
             reason = f"{AMBIGUOUS}: a second fit {other:.1f} m away passes too"
             return replace(verdict, accepted=False, reason=reason)
     return verdict
+
+
+def verify_against_map(
+    target: PreparedScan,
+    source: PreparedScan,
+    T_target_source_guess: FloatArray,
+    config: GicpConfig,
+    max_closure_sigma_m: float | None,
+    limits: MatchThresholds | None,
+    local_map: Callable[[], PreparedScan] | None,
+) -> Verification:
+    """``verify`` against the target's keyed scan; where that fit fails, again against its local map.
+
+    ``local_map`` makes the map of the target's neighbours (``ScanStore.local_map``) when it is
+    needed (None: there is none). The scan comes first: where one scan of the place holds what the
+    source sees (a 360 deg lidar's), the map adds only the estimate's small misplacements of the
+    neighbours; where it does not (a narrow or sparse lidar's scan, two passes seeing different
+    parts of a place), the map holds what the robot saw all around there.
+    """
+    verdict = verify(target, source, T_target_source_guess, config, max_closure_sigma_m, limits)
+    if verdict.accepted or local_map is None or not _fit_refused(verdict.reason):
+        return verdict
+    second = verify(local_map(), source, T_target_source_guess, config, max_closure_sigma_m, limits)
+    return replace(second, local_map=True) if second.accepted else verdict
 
 
 def _second_minimum(

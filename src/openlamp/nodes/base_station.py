@@ -390,10 +390,13 @@ class BaseStationLamp:
             else:
                 guess = lie.inverse(self._pose(other)[None])[0] @ self._pose(key)
             around = tuple(self.scans.around(other, self._travelled_at, self._pose))
-            points = (self.scans.local_map(other, around), self.scans.points(key)) if with_points else None
+            points = (self.scans.points(other), self.scans.points(key)) if with_points else None
+            local_map = self.scans.local_map(other, around) if with_points and around else None
             refuse = self.config.max_closure_sigma_m
             limits = self.scans.thresholds(other, key)
-            job = VerificationJob(key, other, item.how, guess, points, item.match, refuse, limits, around)
+            job = VerificationJob(
+                key, other, item.how, guess, points, item.match, refuse, limits, around, local_map
+            )
             jobs.append(job)
         self.counters.verified += len(jobs)
         return jobs
