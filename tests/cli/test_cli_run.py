@@ -454,6 +454,7 @@ def test_a_registration_refused_for_its_fit_is_measured_against_the_truth_where_
     # Half the true fits overlap less than the robots' median: those are refused for their fit.
     out = tmp_path / "strict"
     strict = ["--set", "base.gicp.min_overlap_share=1.0", "--set", "base.gicp.coarse_correspondence_m=null"]
+    strict += ["--set", "base.gicp.local_map_m=null"]  # no second start against the local map either
     result = runner.invoke(app, ["run", str(mission_folder), "-o", str(out), *strict], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     table = list(csv.DictReader((out / "loop_closures.csv").read_text().splitlines()))

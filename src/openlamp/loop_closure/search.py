@@ -196,6 +196,10 @@ class CandidateSearch:
         """Return the stored travel (metres along its robot's path) of ``key``."""
         return float(self._travel[self._slot_of(key)])
 
+    def travel_of(self, key: int) -> float | None:
+        """The stored travel of ``key``, or None when it is not stored."""
+        return self.travelled(key) if key in self._slot else None
+
     def add_node(self, key: int, position: ArrayLike, travelled_m: float, view: View | None = None) -> None:
         """Store node ``key`` at ``position`` (common frame), ``travelled_m`` along its robot's path.
 

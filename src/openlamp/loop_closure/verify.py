@@ -109,13 +109,14 @@ class GicpConfig(BaseModel):
 
     As a share of the way from there to a fit that does not fit (``RANDOM_RESIDUAL``)."""
     local_map_m: float | None = Field(10.0, ge=0.0, le=1000.0)
-    """A closure's target is a local map: the target node's keyed scan and its robot's keyed scans
-    within this travel of it, placed by the current estimate (None: the target's keyed scan alone).
+    """Travel either way of a closure's target whose keyed scans form its local map (None: no map).
 
-    One keyed scan of a narrow or sparse lidar covers little of a place: two passes see different
-    parts of it, and the fit fails for overlap or does not converge. The map holds what the robot
-    saw over tens of metres there, and its drift over that span is the odometry's over a few
-    nodes. The robots' match references stay scan to scan (``register_consecutive``)."""
+    Where the fit against the target's keyed scan fails, the source is registered again against
+    that scan and its robot's keyed scans within this travel of it, placed by the current estimate
+    (``verify_against_map``). One keyed scan of a narrow or sparse lidar covers little of a place,
+    and two passes see different parts of it; the map holds what the robot saw all around there,
+    and its drift over that span is the odometry's over a few nodes. The robots' match references
+    stay scan to scan (``register_consecutive``). At most half of ``search.skip_recent_m``."""
     min_inlier_ratio: float | None = Field(None, ge=0.0, le=1.0)
     """An absolute floor on the share of the source points that are inliers (None: none).
 

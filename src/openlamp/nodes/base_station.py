@@ -392,8 +392,7 @@ class BaseStationLamp:
             around = tuple(self.scans.around(other, self._travelled_at, self._pose))
             points = (self.scans.points(other), self.scans.points(key)) if with_points else None
             local_map = self.scans.local_map(other, around) if with_points and around else None
-            refuse = self.config.max_closure_sigma_m
-            limits = self.scans.thresholds(other, key)
+            refuse, limits = self.config.max_closure_sigma_m, self.scans.thresholds(other, key)
             job = VerificationJob(
                 key, other, item.how, guess, points, item.match, refuse, limits, around, local_map
             )

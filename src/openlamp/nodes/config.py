@@ -84,20 +84,15 @@ class _RenamedSettings(BaseModel):
         return data
 
 
-class _ClosureSettings(_RenamedSettings):
-    """A node's settings section with a candidate search and a verifier, checked against each other."""
-
-    @model_validator(mode="after")
-    def _local_map_short_of_the_odometry_neighbours(self) -> Any:
-        span = self.gicp.local_map_m  # type: ignore[attr-defined]
-        skip = self.search.skip_recent_m  # type: ignore[attr-defined]
-        if span is not None and 2.0 * span > skip:
-            # A closure's map must stay as far from its source, in travel, as it reaches: a map
-            # reaching the source's odometry neighbours would turn an odometry step into a closure.
-            raise ValueError(
-                f"gicp.local_map_m ({span:g}) must be at most half of search.skip_recent_m ({skip:g})"
-            )
-        return self
+def _check_local_map(gicp: GicpConfig, search: SearchConfig) -> None:
+    """Refuse a closure's local map that would reach as far as its source's odometry neighbours."""
+    span, skip = gicp.local_map_m, search.skip_recent_m
+    if span is not None and 2.0 * span > skip:
+        # A closure's map must stay as far from its source, in travel, as it reaches: a map
+        # reaching the source's odometry neighbours would turn an odometry step into a closure.
+        raise ValueError(
+            f"gicp.local_map_m ({span:g}) must be at most half of search.skip_recent_m ({skip:g})"
+        )
 
 
 class BaseExperiments(BaseModel):
@@ -130,7 +125,7 @@ class RobotExperiments(BaseModel):
     """After every solve, decide again which landmarks are one artifact (``mapping.artifact_table``)."""
 
 
-class BaseConfig(_ClosureSettings):
+class BaseConfig(_RenamedSettings):
     """Settings of the base station (metres of travel, seconds of mission time)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -200,6 +195,11 @@ class BaseConfig(_ClosureSettings):
     experiments: BaseExperiments = BaseExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
 
+    @model_validator(mode="after")
+    def _local_map_short_of_the_odometry_neighbours(self) -> BaseConfig:
+        _check_local_map(self.gicp, self.search)
+        return self
+
     def with_second_opinion(self, shift_m: float | None) -> BaseConfig:
         """These settings with the verifier's second opinion from ``shift_m`` (None: none)."""
         return self.model_copy(
@@ -207,7 +207,7 @@ class BaseConfig(_ClosureSettings):
         )
 
 
-class RobotConfig(_ClosureSettings):
+class RobotConfig(_RenamedSettings):
     """Settings of one robot's LAMP (every section its own frozen model)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -336,6 +336,11 @@ class RobotConfig(_ClosureSettings):
 
     experiments: RobotExperiments = RobotExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the robots."""
+
+    @model_validator(mode="after")
+    def _local_map_short_of_the_odometry_neighbours(self) -> RobotConfig:
+        _check_local_map(self.gicp, self.search)
+        return self
 
     @field_validator("lidar_mount", "imu_mount")
     @classmethod

@@ -541,7 +541,7 @@ class RobotLamp:
         T_map_a = self._pose(key)
         T_map_b = self._pose(other)
         guess = lie.inverse(T_map_b[None])[0] @ T_map_a  # T_other_key
-        around = self.scans.around(other, self._travelled_at, self._pose)
+        around = self.scans.around(other, self.search.travel_of, self._pose)
         result = self.scans.verify(other, key, guess, self.config.max_closure_sigma_m, around)
         record = LoopClosureRecord(key, other, how, result.accepted, result.reason)
         self.loop_closures.append(record)
@@ -591,10 +591,6 @@ class RobotLamp:
                 # The estimate was solved under the old aliases: fold the new ones in soon.
                 self._solve_due = True
             solver.aliases = aliases
-
-    def _travelled_at(self, key: int) -> float | None:
-        """The travel of one of this robot's nodes (None: no such node)."""
-        return self.search.travelled(key) if key in self.search else None
 
     def _pose(self, key: int) -> FloatArray:
         """The current estimate of a pose node as a 4x4 matrix."""
