@@ -1,5 +1,6 @@
-"""A closure's target is a local map: the target node's keyed scan and its robot's neighbours within
-``gicp.local_map_m`` of travel, placed by the estimate; its overlap is the source's share only."""
+"""Where a closure's fit against the target's keyed scan fails, it is tried against the target's local
+map: its robot's keyed scans within ``gicp.local_map_m`` of travel, placed by the estimate; the overlap
+is then the source's share only, and must reach the robot's median."""
 
 from __future__ import annotations
 
@@ -155,12 +156,14 @@ def test_a_local_map_closes_the_narrow_lidars_revisits_a_single_scan_cannot(mine
     assert len(pairs) > 100
     chosen = [pairs[i] for i in rng.choice(len(pairs), 40, replace=False)]
     accepted = {False: 0, True: 0}
+    rescued = 0
     for a, b in chosen:
         T = np.linalg.inv(scans.poses[a]) @ scans.poses[b]
         guess = T.copy()
         guess[:3, 3] += rng.uniform(-1.2, 1.2, 3) * [1.0, 1.0, 0.2]
         for local_map in (False, True):
             verdict = scans.verify(a, b, guess, local_map)
+            rescued += verdict.local_map
             if verdict.accepted:
                 accepted[local_map] += 1
                 error = np.linalg.inv(T) @ verdict.T_target_source
@@ -169,6 +172,7 @@ def test_a_local_map_closes_the_narrow_lidars_revisits_a_single_scan_cannot(mine
     # fail a third of these pairs for overlap or convergence; against the map nearly all pass.
     assert accepted[True] >= 33, accepted
     assert accepted[True] >= accepted[False] + 5, accepted
+    assert rescued == accepted[True] - accepted[False]  # the scan's own verdict first, the map's after
 
 
 def test_a_local_map_refuses_places_far_apart_laid_over_each_other(mine_scans: _Scans) -> None:
