@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.keys import format_key, key_index, key_prefix, make_key
 from openlamp.errors import DataError
@@ -119,7 +120,7 @@ class ScanStore:
         if span is None or span <= 0.0 or at is None:
             return []
         prefix, index = key_prefix(target), key_index(target)
-        T_world_target_inv = np.linalg.inv(pose(target))
+        T_world_target_inv = lie.inverse(pose(target)[None])[0]
         out: list[tuple[int, FloatArray]] = []
         for step in (-1, 1):
             missing = 0
@@ -155,10 +156,6 @@ class ScanStore:
     ) -> Verification:
         """Register scan ``source`` onto scan ``target`` from a guess and give the verdict; where the
         fit fails, again onto its local map with the scans ``around`` it (``verify_against_map``)."""
-
-        def local_map() -> PreparedScan:
-            return prepare_scan(self.local_map(target, around).astype(np.float64), self.gicp, local_map=True)
-
         return verify_against_map(
             self.prepared(target),
             self.prepared(source),
@@ -166,7 +163,7 @@ class ScanStore:
             self.gicp,
             max_closure_sigma_m,
             self.thresholds(target, source),
-            local_map if around else None,
+            (lambda: self.local_map(target, around)) if around else None,
         )
 
     def thresholds(self, target: int, source: int) -> MatchThresholds:

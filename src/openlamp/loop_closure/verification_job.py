@@ -18,7 +18,6 @@ from openlamp.loop_closure.descriptors import PlaceMatch
 from openlamp.loop_closure.match_reference import MatchThresholds
 from openlamp.loop_closure.verify import (
     GicpConfig,
-    PreparedScan,
     Verification,
     prepare_scan,
     verify_against_map,
@@ -56,11 +55,6 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
         raise DataError("this verification job carries no scans (take it with with_points=True)")
     target, source = job.points
     map_points = job.map_points
-
-    def local_map() -> PreparedScan:
-        assert map_points is not None
-        return prepare_scan(map_points.astype(np.float64), config, local_map=True)
-
     return verify_against_map(
         prepare_scan(target.astype(np.float64), config),
         prepare_scan(source.astype(np.float64), config),
@@ -68,5 +62,5 @@ def run_verification(job: VerificationJob, config: GicpConfig) -> Verification:
         config,
         job.max_closure_sigma_m,
         job.limits,
-        None if map_points is None else local_map,
+        None if map_points is None else (lambda: map_points),
     )

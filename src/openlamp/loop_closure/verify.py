@@ -292,20 +292,22 @@ def verify_against_map(
     config: GicpConfig,
     max_closure_sigma_m: float | None,
     limits: MatchThresholds | None,
-    local_map: Callable[[], PreparedScan] | None,
+    map_points: Callable[[], FloatArray] | None,
 ) -> Verification:
     """``verify`` against the target's keyed scan; where that fit fails, again against its local map.
 
-    ``local_map`` makes the map of the target's neighbours (``ScanStore.local_map``) when it is
-    needed (None: there is none). The scan comes first: where one scan of the place holds what the
-    source sees (a 360 deg lidar's), the map adds only the estimate's small misplacements of the
-    neighbours; where it does not (a narrow or sparse lidar's scan, two passes seeing different
-    parts of a place), the map holds what the robot saw all around there.
+    ``map_points`` gives the points of the map of the target's neighbours (``ScanStore.local_map``),
+    called only when the map is needed (None: there is none). The scan comes first: where one
+    scan of the place holds what the source sees (a 360 deg lidar's), the map adds only the
+    estimate's small misplacements of the neighbours; where it does not (a narrow or sparse
+    lidar's scan, two passes seeing different parts of a place), the map holds what the robot saw
+    all around there.
     """
     verdict = verify(target, source, T_target_source_guess, config, max_closure_sigma_m, limits)
-    if verdict.accepted or local_map is None or not _fit_refused(verdict.reason):
+    if verdict.accepted or map_points is None or not _fit_refused(verdict.reason):
         return verdict
-    second = verify(local_map(), source, T_target_source_guess, config, max_closure_sigma_m, limits)
+    local_map = prepare_scan(np.asarray(map_points(), dtype=np.float64), config, local_map=True)
+    second = verify(local_map, source, T_target_source_guess, config, max_closure_sigma_m, limits)
     return replace(second, local_map=True) if second.accepted else verdict
 
 
