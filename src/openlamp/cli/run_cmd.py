@@ -23,6 +23,7 @@ from openlamp.cli.app import (
     warn,
 )
 from openlamp.errors import OpenLampError
+from openlamp.io.bag_open import as_paths, bag_name
 from openlamp.runs.settings import DEMO_PROFILE
 
 if TYPE_CHECKING:
@@ -185,18 +186,19 @@ def full_run(
 
 
 def _replay_and_write(
-    mission: Path,
+    mission: Path | Sequence[Path],
     folder: Path,
     quiet: bool,
     settings: RunSettings,
     span_s: float | None,
     base_listener: Any,
     processes: int,
+    truth: Path | None = None,
 ) -> dict[str, Any]:
-    """Replay a mission through robots and base station and write its outputs into ``folder``."""
+    """Replay a mission (one bag or several) through robots and base station; write into ``folder``."""
     from openlamp.runs.run_mission import open_mission, replay_run, write_run
 
-    files = open_mission(mission)
+    files = open_mission(mission, truth=truth)
     with progress_bar(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=span_s, clock="")
         done = replay_run(files, settings, processes, _clock(bar, task), base_listener)
@@ -204,38 +206,53 @@ def _replay_and_write(
         return write_run(done, folder, settings)
 
 
-def _robots_only(mission: Path, folder: Path, quiet: bool, settings: RunSettings, output: Path) -> None:
+def _robots_only(
+    mission: Path | Sequence[Path],
+    folder: Path,
+    quiet: bool,
+    settings: RunSettings,
+    output: Path,
+    truth: Path | None = None,
+) -> None:
     """Replay every robot alone over a mission, write each one's results into ``folder`` and show them."""
     from openlamp.cli.reports import print_robots_footer
     from openlamp.cli.tables import robots_table
     from openlamp.runs.run_mission import open_mission, replay_robots_alone, write_robots_alone
 
-    files = open_mission(mission, settings.topics)
+    files = open_mission(mission, settings.topics, truth)
     with progress_bar(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=None, clock="")
         done = replay_robots_alone(files, settings, _clock(bar, task, completed=False))
     summaries = write_robots_alone(done, folder, settings)
     if not quiet:
-        console.print(robots_table(summaries, f"lamp run --robots-only: {mission}"))
+        console.print(robots_table(summaries, f"lamp run --robots-only: {bag_name(mission)}"))
         print_robots_footer(summaries, done, output)
 
 
 def check_run_paths(
-    mission: Path, output: Path, inputs: Sequence[Path | None], viz_save: Path | None
+    mission: Path | Sequence[Path], output: Path, inputs: Sequence[Path | None], viz_save: Path | None
 ) -> None:
     """Refuse, before any replay, a results folder that cannot be written or would clobber an input;
     warn (one line) on a simulated mission folder that is not whole."""
     from openlamp.io.folder_record import record_problem
     from openlamp.io.output_paths import check_outputs
 
-    check_outputs([mission, *inputs], {"--viz-save": viz_save}, {"-o": output})
-    if (mission / "mission.yaml").is_file():  # lamp simulate's (a folder of a real bag has none)
-        warn(record_problem(mission, "mission"))
+    missions = as_paths(mission)
+    check_outputs([*missions, *inputs], {"--viz-save": viz_save}, {"-o": output})
+    for one in missions:
+        if (one / "mission.yaml").is_file():  # lamp simulate's (a folder of a real bag has none)
+            warn(record_problem(one, "mission"))
 
 
 def run(
-    mission: Annotated[
-        Path, typer.Argument(help="A mission folder (with bag/) or a ROS 1/ROS 2 bag.", show_default=False)
+    missions: Annotated[
+        list[Path],
+        typer.Argument(
+            help="A mission folder (with bag/) or a bag of any shape (a rosbag2 folder, an .mcap or .db3 "
+            "file, a ROS 1 bag); several are read as one mission in time order (one per robot, or one "
+            "recording split in time).",
+            show_default=False,
+        ),
     ],
     output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the results.")],
     robots_only: Annotated[
@@ -272,6 +289,14 @@ def run(
         ),
     ] = False,
     overwrite: OverwriteOpt = False,
+    truth: Annotated[
+        Path | None,
+        typer.Option(
+            "--ground-truth",
+            help="Ground truth to score against (a mission folder or its ground_truth folder); by "
+            "default the one beside a single mission folder, none for several bags.",
+        ),
+    ] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.cli.reports import print_run_footer
@@ -287,7 +312,8 @@ def run(
         settings = settings_from_options(profile, settings_file, sets, old)
         if robots_only and (viz or viz_save is not None):
             raise OpenLampError("--viz shows the base station: it cannot be used with --robots-only")
-        inputs = run_inputs(mission, profile, settings_file)
+        mission: Path | list[Path] = missions[0] if len(missions) == 1 else missions
+        inputs = run_inputs(mission, profile, settings_file, truth)
         check_run_paths(mission, output, inputs, viz_save)
         staged = StagedFolder(output, "run", inputs, overwrite)
         if strict:
@@ -297,17 +323,17 @@ def run(
             check_bag(open_mission(mission).bag)
         with staged as partial:
             if robots_only:
-                _robots_only(mission, partial, quiet, settings, output)
+                _robots_only(mission, partial, quiet, settings, output, truth)
                 return
             live = None
             if viz or viz_save is not None:
                 live = live_view(partial / "live.rrd", viz_save, quiet, shown=output / "live.rrd")
             with live or nullcontext():
-                summary = _replay_and_write(mission, partial, quiet, settings, None, live, processes)
+                summary = _replay_and_write(mission, partial, quiet, settings, None, live, processes, truth)
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:
-        console.print(run_table(summary, f"lamp run: {mission}"))
+        console.print(run_table(summary, f"lamp run: {bag_name(mission)}"))
         print_run_footer(summary, output)
 
 

@@ -30,12 +30,13 @@ def settings_command(
         Path | None, typer.Option("--output", "-o", help="Write them to this file instead of printing.")
     ] = None,
     bag: Annotated[
-        Path | None,
+        list[Path] | None,
         typer.Option(
             "--bag",
             help="Propose the topics map for this one-robot bag of your own (its point-cloud, IMU and "
             "odometry topics, by type and name) and the lidar's and IMU's mounts (from its "
-            "/tf_static); check them before a run.",
+            "/tf_static); check them before a run. A bag of any shape; repeat it for a recording in "
+            "several bags.",
         ),
     ] = None,
     robot: Annotated[str, typer.Option("--robot", help="The robot's name in the proposed map.")] = "robot",
@@ -47,11 +48,11 @@ def settings_command(
     notes: list[str] = []
     try:
         profile_file = Path(profile) if profile is not None and Path(profile).is_file() else None
-        check_outputs([profile_file, bag], {"-o": output})
+        check_outputs([profile_file, *(bag or [])], {"-o": output})
         if demo and profile is not None:
             raise OpenLampError("--demo is --profile simulated: give one of the two")
         chosen = settings_from_options(DEMO_PROFILE if demo else profile, None, None)
-        if bag is not None:
+        if bag:
             chosen, notes = suggest_settings(bag, robot, chosen)
         if output is None:
             sys.stdout.write(settings_yaml(chosen, notes))  # plain text: rich would wrap and colour it

@@ -1,4 +1,5 @@
-"""ROS 1 / ROS 2 bags: reading them (any layout rosbags opens), writing them (ROS 2, MCAP), topics, tf.
+"""ROS 1 / ROS 2 bags: reading them (any shape, one or several at once: ``bag_open``), writing them (ROS 2,
+MCAP), topics, tf.
 
 The messages inside are converted by ``openlamp.io.ros_codec``, the one codec between openlamp and ROS.
 """
@@ -9,7 +10,7 @@ import logging
 import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -24,6 +25,16 @@ from openlamp.core.messages import (
 )
 from openlamp.errors import ConfigError, DataError
 from openlamp.io import mcap_integrity
+from openlamp.io.bag_open import (
+    BagFile,
+    BagPaths,
+    MergedReader,
+    as_paths,
+    bag_files,
+    bag_name,
+    file_kind,
+    open_one,
+)
 from openlamp.io.ros_codec import (
     TOPICS,
     USED_TYPES,
@@ -92,7 +103,7 @@ def check_mapped_types(rename: Mapping[str, str], types: Mapping[str, str]) -> N
             )
 
 
-def bare_topics(path: str | Path, topics: Mapping[str, str] | None = None) -> Counter[str]:
+def bare_topics(path: BagPaths, topics: Mapping[str, str] | None = None) -> Counter[str]:
     """The messages of a bag's topics that belong to no robot (after ``topics``), counted by reason.
 
     ``read_bag`` skips them (it counts them itself when it reads every robot).
@@ -112,7 +123,7 @@ def _bare_topic_reason(topic: str, msgtype: str) -> str:
     return f"{topic}: type {msgtype} not used"
 
 
-def static_transforms(path: str | Path) -> dict[str, tuple[str, FloatArray]]:
+def static_transforms(path: BagPaths) -> dict[str, tuple[str, FloatArray]]:
     """A bag's static transform tree (``/tf_static``): each child frame's parent and ``T_parent_child``."""
     out: dict[str, tuple[str, FloatArray]] = {}
     with _open(path, []) as reader:
@@ -124,10 +135,11 @@ def static_transforms(path: str | Path) -> dict[str, tuple[str, FloatArray]]:
         if not wanted:
             return out
         for connection, _, raw in reader.messages(connections=wanted):
-            for transform in reader.deserialize(raw, connection.msgtype).transforms:
+            for transform in reader.deserialize(raw, connection).transforms:
                 T = transform_matrix(transform.transform.translation, transform.transform.rotation)
                 if not np.all(np.isfinite(T)):
-                    raise DataError(f"{path}: a non-finite static transform to {transform.child_frame_id}")
+                    name = transform.child_frame_id
+                    raise DataError(f"{bag_name(path)}: a non-finite static transform to {name}")
                 out[transform.child_frame_id.lstrip("/")] = (transform.header.frame_id.lstrip("/"), T)
     return out
 
@@ -153,7 +165,7 @@ def transform_between(tree: Mapping[str, tuple[str, FloatArray]], base: str, fra
     return np.asarray(lie.inverse(T_root_base[None])[0] @ T_root_frame, dtype=float)
 
 
-def frame_ids(path: str | Path, topics: Iterable[str]) -> dict[str, tuple[str, str]]:
+def frame_ids(path: BagPaths, topics: Iterable[str]) -> dict[str, tuple[str, str]]:
     """The frame ids of the first message on each topic: (header.frame_id, child_frame_id or "")."""
     out: dict[str, tuple[str, str]] = {}
     wanted = set(topics)
@@ -162,14 +174,14 @@ def frame_ids(path: str | Path, topics: Iterable[str]) -> dict[str, tuple[str, s
             if connection.topic not in wanted or connection.topic in out:
                 continue
             for _, _, raw in reader.messages(connections=[connection]):
-                msg = reader.deserialize(raw, connection.msgtype)
+                msg = reader.deserialize(raw, connection)
                 header = msg.header.frame_id.lstrip("/") if hasattr(msg, "header") else ""
                 out[connection.topic] = (header, str(getattr(msg, "child_frame_id", "")).lstrip("/"))
                 break
     return out
 
 
-def bag_robots(path: str | Path, topics: Mapping[str, str] | None = None) -> list[str]:
+def bag_robots(path: BagPaths, topics: Mapping[str, str] | None = None) -> list[str]:
     """The robots of a bag's topics (after ``topics``, see ``topic_map``), in name order.
 
     Raise DataError when no topic belongs to a robot: a bag of bare topics needs ``topics``.
@@ -180,8 +192,8 @@ def bag_robots(path: str | Path, topics: Mapping[str, str] | None = None) -> lis
     names = sorted({robot_of_topic(rename.get(t, t)) for t in found} - {""})
     if not names:
         raise DataError(
-            f"{path}: no topic belongs to a robot (/<robot>/...): map its topics to robots in a settings "
-            "file's topics section (lamp run --settings; lamp settings shows it)"
+            f"{bag_name(path)}: no topic belongs to a robot (/<robot>/...): map its topics to robots in "
+            "a settings file's topics section (lamp run --settings; lamp settings shows it)"
         )
     return names
 
@@ -244,7 +256,7 @@ class BagReport:
     skipped: Counter[str] = field(default_factory=Counter)
 
 
-def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
     """Return each topic of a ROS 1 or ROS 2 bag with its type and message count."""
     with _open(path) as reader:
         out: dict[str, tuple[str, int]] = {}
@@ -255,34 +267,33 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
 
 
 @contextmanager
-def _open(path: str | Path, damage: list[BagDamage] | None = None) -> Iterator[Any]:
-    """Open a bag with rosbags' reader, turning its many failure types into one DataError.
+def _open(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator[MergedReader]:
+    """Open one bag or several (``bag_open``: any shape, by what each path is) as one reader.
 
-    An MCAP file cut short is read up to the cut. With ``damage`` (a list to fill), the chunks of its
-    MCAP files are checked first and the damaged ones left out of the reading, each listed there with
-    the cut.
+    Each bag is opened with rosbags, its many failure types turned into one DataError. An MCAP file
+    cut short is read up to the cut. With ``damage`` (a list to fill), the chunks of the MCAP files
+    are checked first and the damaged ones left out of the reading, each listed there with the cut.
     """
-    from rosbags.highlevel import AnyReader
-
-    path = Path(path)
-    if not path.exists():
-        raise DataError(f"{path}: no such bag")
-    with tempfile.TemporaryDirectory(prefix="openlamp-cut-bag-") as spare:
-        reader: Any = None
-        try:
-            reader = AnyReader([path], default_typestore=typestore())
-            reader.open()
-        except Exception as err:  # rosbags raises several unrelated types for broken bags
-            # A cut bag is read up to the cut by every reader; only a reader given ``damage`` hears of it.
-            reader = _open_cut(path, Path(spare), damage if damage is not None else [])
-            if reader is None:
-                raise DataError(f"{path}: cannot open as a ROS bag: {err}") from None
-        try:
-            if damage is not None:
-                damage.extend(_leave_out_damaged_chunks(reader))
-            yield reader
-        finally:
-            reader.close()
+    bags = [bag for p in as_paths(path) for bag in bag_files(p)]
+    store = typestore()
+    with tempfile.TemporaryDirectory(prefix="openlamp-cut-bag-") as spare, ExitStack() as opened:
+        readers = []
+        for index, bag in enumerate(bags):
+            try:
+                reader = open_one(bag, store)
+            except Exception as err:  # rosbags raises several unrelated types for broken bags
+                # A cut bag is read up to the cut by every reader; only a reader given ``damage`` hears of it.
+                cut_dir = Path(spare) / str(index)
+                cut_dir.mkdir()
+                reader = _open_cut(bag, cut_dir, damage if damage is not None else [])
+                if reader is None:
+                    raise DataError(f"{bag.path}: cannot open as a ROS bag: {err}") from None
+            opened.callback(reader.close)
+            readers.append(reader)
+        merged = MergedReader(readers)
+        if damage is not None:
+            damage.extend(_leave_out_damaged_chunks(merged))
+        yield merged
 
 
 def _mcap_storages(reader: Any) -> list[Any]:
@@ -339,15 +350,19 @@ def _chunk_crc(stream: Any, offset: int) -> int:
     return int.from_bytes(head, "little") if len(head) == 4 else -1
 
 
-def _open_cut(path: Path, spare: Path, damage: list[BagDamage]) -> Any:
+def _open_cut(bag: BagFile, spare: Path, damage: list[BagDamage]) -> Any:
     """A reader of the part before the cut of a bag whose one MCAP file was cut short, or None.
 
     The readable records are copied into ``spare`` with an end (a data-end record and a footer
     without summary) so that rosbags reads them by scanning; the cut goes into ``damage``.
     """
-    from rosbags.highlevel import AnyReader
-
-    files = [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap")) if path.is_dir() else []
+    path = bag.path
+    if bag.kind == "mcap":
+        files = [path]
+    elif bag.kind == "rosbag2":
+        files = [f for f in sorted(path.iterdir()) if f.is_file() and file_kind(f) == "mcap"]
+    else:
+        files = []
     if len(files) != 1:
         return None
     try:
@@ -356,11 +371,10 @@ def _open_cut(path: Path, spare: Path, damage: list[BagDamage]) -> Any:
         return None
     if cut is None:
         return None
-    copy = spare / files[0].name
+    copy = spare / (files[0].stem + ".mcap")
     mcap_integrity.write_readable_prefix(files[0], cut.offset, copy)
     try:
-        reader = AnyReader([copy], default_typestore=typestore())
-        reader.open()
+        reader = open_one(BagFile(copy, "mcap"), typestore())
     except Exception:  # the part before the cut is no bag either
         return None
     lost = _lost_after_cut(path, reader)
@@ -395,7 +409,7 @@ class BagDamage:
     lost: Counter[tuple[str, str]]
 
 
-def check_bag(path: str | Path) -> None:
+def check_bag(path: BagPaths) -> None:
     """Raise DataError naming the first damaged chunk or cut end of a bag (``lamp run --strict``)."""
     damage: list[BagDamage] = []
     with _open(path, damage):
@@ -410,7 +424,7 @@ def check_bag(path: str | Path) -> None:
 
 
 def read_bag(
-    path: str | Path,
+    path: BagPaths,
     robots: Iterable[str] | None = None,
     report: BagReport | None = None,
     topics: Mapping[str, str] | None = None,
@@ -441,23 +455,23 @@ def read_bag(
             return  # rosbags reads every connection when given none
         stream = reader.messages(connections=connections)
         # ROS 1 bags serialise differently: only rosbag2 (CDR) connections take the fast path.
-        cdr = {c.id: type(c.ext).__name__ == "ConnectionExtRosbag2" for c in connections}
+        cdr = {c.id: reader.is_cdr(c) for c in connections}
         while True:
             try:
                 connection, _, raw = next(stream)
             except StopIteration:
                 return
             except Exception as err:  # a record broken past what the chunk checks see: keep what was read
-                log.warning("%s: stopped reading at a damaged record: %s", path, err)
+                log.warning("%s: stopped reading at a damaged record: %s", bag_name(path), err)
                 report.skipped["damaged record"] += 1
                 return
             topic = named[connection.id]
             try:
                 message = fast_decode(topic, connection.msgtype, raw) if cdr[connection.id] else None
                 if message is None:
-                    message = decode(topic, connection.msgtype, reader.deserialize(raw, connection.msgtype))
+                    message = decode(topic, connection.msgtype, reader.deserialize(raw, connection))
             except Exception as err:
-                log.warning("%s: cannot decode a message on %s: %s", path, connection.topic, err)
+                log.warning("%s: cannot decode a message on %s: %s", bag_name(path), connection.topic, err)
                 report.skipped[f"{connection.topic}: undecodable"] += 1
                 continue
             if message is None:

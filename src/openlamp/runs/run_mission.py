@@ -7,16 +7,18 @@ the first and a spinner over the second; ``progress`` gets the mission time of e
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from openlamp.core.records import GroundTruth
+from openlamp.io.bag_open import as_paths
 from openlamp.io.files import json_safe, write_text
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros import BagReport, bag_robots, bag_topics, read_bag
 from openlamp.nodes.robot import RobotLamp
+from openlamp.runs.run_folders import mission_bags
 from openlamp.runs.run_outputs import write_robot_outputs, write_run_outputs
 from openlamp.runs.settings import FILENAME, RunSettings, write_settings
 from openlamp.runtime.replay import MissionReplay, ReplayReport, replay_bag, replay_robots
@@ -47,24 +49,30 @@ class ReplayedRobots:
 
 @dataclass(frozen=True)
 class MissionFiles:
-    """A mission's bag and the ground truth beside it, if any."""
+    """A mission's bag (a path, or several read as one) and its ground truth, if any."""
 
-    bag: Path
+    bag: Path | tuple[Path, ...]
     truth: GroundTruth | None
 
 
-def open_mission(mission: Path, topics: Mapping[str, str] | None = None) -> MissionFiles:
-    """The bag of a mission folder (or the bag itself) and the ground truth beside it, if any.
+def open_mission(
+    mission: Path | Sequence[Path], topics: Mapping[str, str] | None = None, truth: Path | None = None
+) -> MissionFiles:
+    """The bag of a mission folder (or the bag itself, or several bags) and the ground truth, if any.
 
-    A path that is not a bag is a DataError now, before any replay starts; with ``topics`` (a
-    settings' topics map, ``{}`` for none) so is a bag whose topics name no robot.
+    The ground truth is ``truth`` (a mission folder or its ground_truth folder) when given, else the
+    one beside a single mission folder; several bags have none unless given. A path that is not a
+    bag is a DataError now, before any replay starts; with ``topics`` (a settings' topics map, ``{}``
+    for none) so is a bag whose topics name no robot.
     """
-    bag = mission / "bag" if (mission / "bag").is_dir() else mission
+    bag = mission_bags(mission)
     bag_topics(bag)
     if topics is not None:
         bag_robots(bag, topics)
-    truth = read_ground_truth(mission) if (mission / "ground_truth").is_dir() else None
-    return MissionFiles(bag, truth)
+    given = as_paths(mission)
+    if truth is None and len(given) == 1 and (given[0] / "ground_truth").is_dir():
+        truth = given[0]
+    return MissionFiles(bag, None if truth is None else read_ground_truth(truth))
 
 
 def replay_run(

@@ -32,6 +32,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from openlamp.errors import ConfigError, DataError
+from openlamp.io.bag_open import BagPaths
 from openlamp.io.commented_yaml import Entry, commented_yaml
 from openlamp.io.files import load_yaml, read_text, validated, write_text
 from openlamp.io.ros import topic_map
@@ -341,7 +342,7 @@ _SOURCE_WORDS = (
 _KIND_OF_TYPE = {"sensor_msgs/msg/PointCloud2": "points", "sensor_msgs/msg/Imu": "imu"}
 
 
-def suggest_topics(path: str | Path, robot: str = "robot") -> tuple[dict[str, str], list[str]]:
+def suggest_topics(path: BagPaths, robot: str = "robot") -> tuple[dict[str, str], list[str]]:
     """A ``topics`` map for a one-robot bag, from its topics' types and names, and notes on it.
 
     Each point-cloud, IMU and odometry topic is proposed as ``/<robot>/<kind>``; where two topics
@@ -389,7 +390,7 @@ def suggest_topics(path: str | Path, robot: str = "robot") -> tuple[dict[str, st
 
 
 def suggest_settings(
-    path: str | Path, robot: str = "robot", defaults: RunSettings | None = None
+    path: BagPaths, robot: str = "robot", defaults: RunSettings | None = None
 ) -> tuple[RunSettings, list[str]]:
     """Settings proposed for a one-robot bag, and notes on them: ``defaults`` with its topics map
     (``suggest_topics``) and, from its ``/tf_static``, where its lidar and IMU sit on the base.

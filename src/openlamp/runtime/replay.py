@@ -12,7 +12,6 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from queue import Empty
 from typing import Any
 
@@ -21,6 +20,7 @@ import numpy as np
 from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
+from openlamp.io.bag_open import BagPaths, as_paths, bag_name
 from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
@@ -245,7 +245,7 @@ def replay_mission(
 
 
 def _robot_process(
-    path: str,
+    path: list[str],
     robots: list[str],
     config: RobotConfig | None,
     step_s: float,
@@ -281,7 +281,7 @@ def _robot_process(
 
 
 def replay_bag(
-    path: str | Path,
+    path: BagPaths,
     processes: int = 2,
     config: RobotConfig | None = None,
     base_config: BaseConfig | None = None,
@@ -293,7 +293,8 @@ def replay_bag(
     bag_report: BagReport | None = None,
     topics: Mapping[str, str] | None = None,
 ) -> MissionReplay:
-    """Replay a bag with the robots in ``processes`` worker processes and the base station here.
+    """Replay a bag (or several, read as one) with the robots in ``processes`` worker processes and the
+    base station here.
 
     The bag's robots are split into that many groups (in name order); each process reads only its
     robots' topics and steps them on the mission's clock, and this process hands their outputs to
@@ -302,7 +303,7 @@ def replay_bag(
     two cores the robots and the base station run side by side. ``processes=0`` is
     ``replay_mission`` in this process. ``topics`` renames the bag's topics (``io.ros.topic_map``).
     """
-    path = str(path)
+    path = [str(p) for p in as_paths(path)]  # one bag or several, as a worker process is given them
     bag_report = bag_report if bag_report is not None else BagReport()
     rename = topic_map(topics)
     names = bag_robots(path, rename)
@@ -320,7 +321,7 @@ def replay_bag(
         )
     first = next(iter(read_bag(path, names, None, rename)), None)
     if first is None:
-        raise DataError(f"{path}: no message of any robot could be read")
+        raise DataError(f"{bag_name(path)}: no message of any robot could be read")
     # The processes read their robots' topics only: the topics of no robot are counted here, once.
     bag_report.skipped.update(bare_topics(path, rename))
     registry = RobotRegistry()
