@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from openlamp.cli.app import app, version
 from openlamp.cli.evaluate_cmd import evaluate
+from openlamp.cli.inspect_cmd import inspect
 from openlamp.cli.metrics_cmd import metrics_app
 from openlamp.cli.optimize_cmd import optimize
 from openlamp.cli.resection_cmd import resection
@@ -21,6 +22,7 @@ app.command()(version)
 app.command()(optimize)
 app.command()(simulate)
 app.add_typer(metrics_app, name="metrics")
+app.command()(inspect)
 app.command()(run)
 app.command()(demo)
 app.command("settings")(settings_command)

@@ -42,6 +42,7 @@ from openlamp.io.ros_codec import (
     encode,
     fast_cdr,
     fast_decode,
+    odometry_source,
     robot_of_topic,
     stamp_ns,
     transform_matrix,
@@ -111,8 +112,9 @@ def bare_topics(path: BagPaths, topics: Mapping[str, str] | None = None) -> Coun
     rename = topic_map(topics)
     out: Counter[str] = Counter()
     for topic, (msgtype, count) in bag_topics(path).items():
-        if not robot_of_topic(rename.get(topic, topic)):
-            out[_bare_topic_reason(topic, msgtype)] += count
+        use = topic_use(topic, msgtype, rename)
+        if not use.robot:
+            out[use.why] += count
     return out
 
 
@@ -123,25 +125,57 @@ def _bare_topic_reason(topic: str, msgtype: str) -> str:
     return f"{topic}: type {msgtype} not used"
 
 
+@dataclass(frozen=True)
+class TopicUse:
+    """What ``read_bag`` does with a topic: the robot it belongs to ("" for none), the kind it is read
+    as (``points``, ``imu``, ``odometry/lidar``, ...; "" when skipped), and why it is skipped."""
+
+    robot: str
+    kind: str
+    why: str = ""
+    wrong_kind: bool = False
+    """Named as a kind of another type (``/<robot>/imu`` carrying Odometry): its topic is not read."""
+
+
+def topic_use(topic: str, msgtype: str, rename: Mapping[str, str] | None = None) -> TopicUse:
+    """What a bag's topic of ``msgtype`` feeds in openlamp, after ``rename`` (a checked ``topic_map``)."""
+    named = (rename or {}).get(topic, topic)
+    robot, kind = robot_of_topic(named), kind_of_topic(named)
+    if not robot:
+        return TopicUse("", "", _bare_topic_reason(topic, msgtype))
+    if TOPICS.get(kind, msgtype) != msgtype:
+        return TopicUse(robot, "", f"{topic}: a {kind} topic must carry {TOPICS[kind]}, not {msgtype}", True)
+    if msgtype not in USED_TYPES:
+        return TopicUse(robot, "", f"{topic}: type {msgtype} not used")
+    if msgtype == TOPICS["odometry/lidar"]:  # decoded by type, its source named by the topic's last name
+        return TopicUse(robot, f"odometry/{odometry_source(named)}")
+    return TopicUse(robot, next(k for k, t in TOPICS.items() if t == msgtype))
+
+
 def static_transforms(path: BagPaths) -> dict[str, tuple[str, FloatArray]]:
     """A bag's static transform tree (``/tf_static``): each child frame's parent and ``T_parent_child``."""
     out: dict[str, tuple[str, FloatArray]] = {}
-    with _open(path, []) as reader:
-        wanted = [
-            c
-            for c in reader.connections
-            if c.msgtype == "tf2_msgs/msg/TFMessage" and c.topic.rstrip("/").endswith("tf_static")
-        ]
+    with open_bags(path, []) as reader:
+        wanted = [c for c in reader.connections if is_static_tf(c.topic, c.msgtype)]
         if not wanted:
             return out
         for connection, _, raw in reader.messages(connections=wanted):
-            for transform in reader.deserialize(raw, connection).transforms:
-                T = transform_matrix(transform.transform.translation, transform.transform.rotation)
-                if not np.all(np.isfinite(T)):
-                    name = transform.child_frame_id
-                    raise DataError(f"{bag_name(path)}: a non-finite static transform to {name}")
-                out[transform.child_frame_id.lstrip("/")] = (transform.header.frame_id.lstrip("/"), T)
+            add_static_transforms(out, reader.deserialize(raw, connection), bag_name(path))
     return out
+
+
+def is_static_tf(topic: str, msgtype: str) -> bool:
+    """Whether a topic is a static transform tree (``/tf_static`` of TFMessage)."""
+    return msgtype == "tf2_msgs/msg/TFMessage" and topic.rstrip("/").endswith("tf_static")
+
+
+def add_static_transforms(tree: dict[str, tuple[str, FloatArray]], message: Any, bag: str) -> None:
+    """Add the transforms of one decoded TFMessage to ``tree`` (child: parent, ``T_parent_child``)."""
+    for transform in message.transforms:
+        T = transform_matrix(transform.transform.translation, transform.transform.rotation)
+        if not np.all(np.isfinite(T)):
+            raise DataError(f"{bag}: a non-finite static transform to {transform.child_frame_id}")
+        tree[transform.child_frame_id.lstrip("/")] = (transform.header.frame_id.lstrip("/"), T)
 
 
 def transform_between(tree: Mapping[str, tuple[str, FloatArray]], base: str, frame: str) -> FloatArray | None:
@@ -169,7 +203,7 @@ def frame_ids(path: BagPaths, topics: Iterable[str]) -> dict[str, tuple[str, str
     """The frame ids of the first message on each topic: (header.frame_id, child_frame_id or "")."""
     out: dict[str, tuple[str, str]] = {}
     wanted = set(topics)
-    with _open(path, []) as reader:
+    with open_bags(path, []) as reader:
         for connection in reader.connections:
             if connection.topic not in wanted or connection.topic in out:
                 continue
@@ -258,7 +292,7 @@ class BagReport:
 
 def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
     """Return each topic of a ROS 1 or ROS 2 bag with its type and message count."""
-    with _open(path) as reader:
+    with open_bags(path) as reader:
         out: dict[str, tuple[str, int]] = {}
         for c in reader.connections:
             _, count = out.get(c.topic, (c.msgtype, 0))
@@ -267,7 +301,7 @@ def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
 
 
 @contextmanager
-def _open(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator[MergedReader]:
+def open_bags(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator[MergedReader]:
     """Open one bag or several (``bag_open``: any shape, by what each path is) as one reader.
 
     Each bag is opened with rosbags, its many failure types turned into one DataError. An MCAP file
@@ -409,11 +443,17 @@ class BagDamage:
     lost: Counter[tuple[str, str]]
 
 
+def bag_damage(path: BagPaths) -> list[BagDamage]:
+    """The damaged parts of a bag (or of several): chunks failing their checks, a cut end."""
+    damage: list[BagDamage] = []
+    with open_bags(path, damage):
+        pass
+    return damage
+
+
 def check_bag(path: BagPaths) -> None:
     """Raise DataError naming the first damaged chunk or cut end of a bag (``lamp run --strict``)."""
-    damage: list[BagDamage] = []
-    with _open(path, damage):
-        pass
+    damage = bag_damage(path)
     if damage:
         first = damage[0]
         raise DataError(
@@ -444,13 +484,13 @@ def read_bag(
     report = report if report is not None else BagReport()
     rename = topic_map(topics)
     damage: list[BagDamage] = []
-    with _open(path, damage) as reader:
+    with open_bags(path, damage) as reader:
         if strict and damage:
             check_bag(path)
         _count_damage(damage, rename, wanted, report, warn)
         check_mapped_types(rename, {c.topic: c.msgtype for c in reader.connections})
         named = {c.id: rename.get(c.topic, c.topic) for c in reader.connections}
-        connections = _robot_connections(reader, named, wanted, report, warn)
+        connections = _robot_connections(reader, rename, wanted, report, warn)
         if not connections:
             return  # rosbags reads every connection when given none
         stream = reader.messages(connections=connections)
@@ -504,7 +544,7 @@ def _count_damage(
 
 
 def _robot_connections(
-    reader: Any, named: Mapping[int, str], wanted: set[str] | None, report: BagReport, warn: bool = True
+    reader: Any, rename: Mapping[str, str], wanted: set[str] | None, report: BagReport, warn: bool = True
 ) -> list[Any]:
     """The bag's connections of the wanted robots; with every robot wanted, count the topics of none.
 
@@ -513,15 +553,16 @@ def _robot_connections(
     """
     connections = []
     for c in reader.connections:
-        robot = robot_of_topic(named[c.id])
-        kind = kind_of_topic(named[c.id])
-        if robot and (wanted is None or robot in wanted) and TOPICS.get(kind, c.msgtype) != c.msgtype:
-            reason = f"{c.topic}: a {kind} topic must carry {TOPICS[kind]}, not {c.msgtype}"
+        use = topic_use(c.topic, c.msgtype, rename)
+        if not use.robot:
+            if wanted is None:
+                report.skipped[use.why] += c.msgcount
+        elif wanted is not None and use.robot not in wanted:
+            continue
+        elif use.wrong_kind:
             if warn:
-                log.warning("%s: its %s messages are not read", reason, f"{c.msgcount:,}")
-            report.skipped[reason] += c.msgcount
-        elif robot and (wanted is None or robot in wanted):
+                log.warning("%s: its %s messages are not read", use.why, f"{c.msgcount:,}")
+            report.skipped[use.why] += c.msgcount
+        else:  # a type openlamp does not use is counted message by message as it is read
             connections.append(c)
-        elif not robot and wanted is None:
-            report.skipped[_bare_topic_reason(c.topic, c.msgtype)] += c.msgcount
     return connections

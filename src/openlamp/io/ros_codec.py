@@ -356,7 +356,7 @@ def robot_of_topic(topic: str) -> str:
     return parts[0] if len(parts) > 1 else ""
 
 
-def _odometry_source(topic: str) -> OdometrySource:
+def odometry_source(topic: str) -> OdometrySource:
     """Which odometry source a topic carries: its last name when it is one we know, else lidar."""
     last = topic.strip("/").split("/")[-1]
     return next((s for s in ODOMETRY_SOURCES if s == last), "lidar")
@@ -375,7 +375,7 @@ def decode(topic: str, msgtype: str, msg: Any) -> SensorMessage | None:
         return Odometry(
             robot,
             stamp,
-            _odometry_source(topic),
+            odometry_source(topic),
             _pose_matrix(msg.pose.pose),
             covariance_from_ros(msg.pose.covariance),
         )
@@ -567,5 +567,5 @@ def fast_decode(topic: str, msgtype: str, raw: bytes) -> SensorMessage | None:
     if msgtype == TOPICS["imu"]:
         return Imu(robot, stamp, values[13:16].copy(), values[25:28].copy())
     return Odometry(
-        robot, stamp, _odometry_source(topic), _pose_from(values), covariance_from_ros(values[7:43])
+        robot, stamp, odometry_source(topic), _pose_from(values), covariance_from_ros(values[7:43])
     )
