@@ -4,8 +4,9 @@ every shape of one mission gives the run the mission's own bag gives."""
 
 from __future__ import annotations
 
+import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +14,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from openlamp.cli.main import app
 from openlamp.core.messages import Imu
 from openlamp.errors import DataError
 from openlamp.io.bag_inspect import summarize_bag
 from openlamp.io.bag_open import bag_files
 from openlamp.io.ros import BagWriter, bag_topics, read_bag
 from openlamp.io.ros_codec import robot_of_topic, typestore
+from openlamp.sim.mission import Mission
+from openlamp.sim.recording import write_mission
 
 runner = CliRunner()
 EPOCH = 1_700_000_000.0
@@ -239,3 +243,215 @@ def test_a_topics_rate_span_and_silences_come_from_its_record_times(small_bag: P
     assert alpha.gap_count == 1 and alpha.gaps == [alpha.longest_silence]
     assert summary.start_s == pytest.approx(EPOCH) and summary.end_s == pytest.approx(EPOCH + 9.994)
     assert topics["/tf_static"].count == 1 and not summary.damage
+
+
+# ------------------------------------------------------------------ through lamp inspect and lamp run
+
+_TIMINGS = {"wall_s", "realtime_factor", "base_realtime_factor", "robots_wall_s", "base_wall_s"}
+
+
+def _run(args: list[str], out: Path, *options: str) -> dict[str, Any]:
+    """``lamp run ARGS -o OUT`` (quiet); its summary."""
+    result = runner.invoke(app, ["run", *args, "-o", str(out), "-q", *options])
+    assert result.exit_code == 0, result.output
+    summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    return summary
+
+
+def _inspect(args: list[str]) -> dict[str, Any]:
+    """``lamp inspect ARGS --json``, read back."""
+    result = runner.invoke(app, ["inspect", *args, "--json"])
+    assert result.exit_code == 0, result.output
+    report: dict[str, Any] = json.loads(result.output)
+    return report
+
+
+def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested summary as one level of ``a.b.c`` keys (timings left out)."""
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            if key not in _TIMINGS:
+                out.update(_flat(item, f"{prefix}{key}."))
+        return out
+    return {prefix.rstrip("."): value}
+
+
+def _assert_same_run(got: Path, want: Path, exact: bool = True) -> None:
+    """Two runs of one mission: the same fused graph and summary (but timings), byte for byte when
+    ``exact``; else the same nodes, edges and counts and every node within a millimetre. A ROS 1
+    bag hands on the messages of one record time in another order than MCAP (two such ties here),
+    and its messages take the general decoder, not the CDR fast path: the solves start from poses a
+    few bits apart."""
+    a, b = (json.loads((folder / "summary.json").read_text()) for folder in (got, want))
+    graphs = [(folder / "pose_graph.g2o").read_text() for folder in (got, want)]
+    if exact:
+        assert graphs[0] == graphs[1]
+        assert _flat(a) == _flat(b)
+        return
+    tokens = [g.split() for g in graphs]
+    assert len(tokens[0]) == len(tokens[1])
+    # Record names and node keys alike.
+    real = [("." in t or "e" in t) and not t[0].isalpha() for t in tokens[1]]
+    assert [t for t, r in zip(tokens[0], real, strict=True) if not r] == [
+        t for t, r in zip(tokens[1], real, strict=True) if not r
+    ]
+    # Every node where the other run put it, to a millimetre.
+    vertices = [
+        np.array(
+            [[float(v) for v in line.split()[2:]] for line in g.splitlines() if line.startswith("VERTEX")]
+        )
+        for g in graphs
+    ]
+    np.testing.assert_allclose(vertices[0][:, :3], vertices[1][:, :3], atol=1e-3)
+    assert _flat(a).keys() == _flat(b).keys()
+    # The map's points are voxels: a node a fraction of a millimetre away may fill one more.
+    assert a.pop("map_points") == pytest.approx(b.pop("map_points"), rel=1e-3)
+    counts = [{k: v for k, v in _flat(x).items() if not isinstance(v, float)} for x in (a, b)]
+    assert counts[0] == counts[1]
+
+
+@pytest.fixture(scope="module")
+def one_robot_run(
+    one_robot_60s_folder: tuple[Path, Mapping[str, int]], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, Path]:
+    """The one-robot mission's bag and its run (robots and base station in one process)."""
+    bag = one_robot_60s_folder[0] / "bag"
+    out = tmp_path_factory.mktemp("one_robot_run") / "run"
+    _run([str(bag)], out, "--processes", "0")
+    return bag, out
+
+
+CLI_SHAPES = (
+    "rosbag2 folder named x.bag",
+    "bare .mcap",
+    "bare .db3",
+    "ROS 1 lz4 chunks, no suffix",
+    "zstd file compression",
+)
+
+
+@pytest.mark.parametrize("shape", CLI_SHAPES)
+def test_lamp_inspect_and_lamp_run_read_every_shape_as_the_mission_bag(
+    shape: str, one_robot_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    bag, want = one_robot_run
+    copy = SHAPES[shape](bag, tmp_path)
+    report, original = _inspect([str(copy)]), _inspect([str(bag)])
+    assert report["robots"] == ["alpha"] and report["damage"] == []
+    kind = {"bare .mcap": "mcap", "bare .db3": "db3", "ROS 1 lz4 chunks, no suffix": "ros1"}
+    assert [b["kind"] for b in report["bags"]] == [kind.get(shape, "rosbag2")]
+    assert report["topics"] == original["topics"] and report["duration_s"] == original["duration_s"]
+    assert {t["topic"]: t["reads_as"] for t in report["topics"]}["/alpha/points"] == "points"
+    _run([str(copy)], tmp_path / "run", "--processes", "0")
+    _assert_same_run(tmp_path / "run", want, exact="ROS 1" not in shape)
+
+
+def test_lamp_inspect_shows_tables_of_the_topics_and_what_a_run_reads(
+    one_robot_run: tuple[Path, Path],
+) -> None:
+    result = runner.invoke(app, ["inspect", str(one_robot_run[0])], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    for text in ("lamp inspect", "rosbag2", "robots", "alpha", "/alpha/points", "sensor_msgs/PointCloud2"):
+        assert text in result.output
+    assert "alpha: points" in result.output and "alpha: odometry/lidar" in result.output
+
+
+@pytest.fixture(scope="module")
+def two_robots(two_robots_40s: Mission, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The two-robot mission as a folder (bag and ground truth) and its run."""
+    folder = tmp_path_factory.mktemp("two_robots") / "mission"
+    write_mission(two_robots_40s, folder, workers=0)
+    out = folder.parent / "run"
+    _run([str(folder)], out)
+    return folder, out
+
+
+def test_two_bags_of_one_mission_split_in_time_run_as_the_whole_bag(
+    two_robots: tuple[Path, Path], tmp_path: Path
+) -> None:
+    mission, want = two_robots
+    whole = _inspect([str(mission)])
+    middle = int((whole["start_s"] + 0.5 * whole["duration_s"]) * 1e9)
+    first, second = split_in_time(mission / "bag", tmp_path / "first", tmp_path / "second", middle)
+    report = _inspect([str(first), str(second)])
+    assert report["start_s"] == whole["start_s"] and report["end_s"] == whole["end_s"]
+    assert [t["count"] for t in report["topics"]] == [t["count"] for t in whole["topics"]]
+    assert report["robots"] == ["alpha", "bravo"]
+    # The truth is given (several bags have none beside them): the scores are the whole bag's too.
+    _run([str(first), str(second)], tmp_path / "run", "--ground-truth", str(mission), "--processes", "0")
+    _assert_same_run(tmp_path / "run", want)
+
+
+def test_one_bag_per_robot_runs_as_the_mission_bag_in_worker_processes(
+    two_robots: tuple[Path, Path], tmp_path: Path
+) -> None:
+    mission, want = two_robots
+    parts = split_by_robot(mission / "bag", tmp_path)
+    assert [_inspect([str(p)])["robots"] for p in parts] == [["alpha"], ["bravo"]]
+    _run([str(p) for p in parts], tmp_path / "run", "--ground-truth", str(mission / "ground_truth"))
+    _assert_same_run(tmp_path / "run", want)
+    settings = runner.invoke(app, ["settings", "--bag", str(parts[0]), "--bag", str(parts[1])])
+    assert settings.exit_code == 0 and "already named /<robot>/<kind>" in settings.output
+
+
+def test_several_bags_have_no_ground_truth_unless_given(
+    two_robots: tuple[Path, Path], tmp_path: Path
+) -> None:
+    from openlamp.runs.run_mission import open_mission
+
+    mission, _ = two_robots
+    parts = split_by_robot(mission / "bag", tmp_path)
+    assert open_mission(mission).truth is not None and open_mission(mission).bag == mission / "bag"
+    assert open_mission(parts).truth is None and open_mission(parts).bag == tuple(parts)
+    assert open_mission(parts, truth=mission).truth is not None
+
+
+def test_a_bare_mcap_cut_short_is_inspected_and_run_up_to_the_cut(
+    one_robot_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    bag, _ = one_robot_run
+    cut = bare_storage(bag, tmp_path / "cut.mcap")
+    data = cut.read_bytes()
+    cut.write_bytes(data[: int(0.8 * len(data))])
+    report = _inspect([str(cut)])
+    ((part,),) = [report["damage"]]
+    assert "cut.mcap: cut short at byte" in part["where"]
+    whole = _inspect([str(bag)])
+    assert 0 < report["duration_s"] < whole["duration_s"]
+    text = runner.invoke(app, ["inspect", str(cut)], env={"COLUMNS": "200"})
+    assert text.exit_code == 0 and "damaged: " in text.output and "cut short" in text.output
+    summary = _run([str(cut)], tmp_path / "run", "--processes", "0")
+    assert [k for k in summary["skipped_by_reason"] if "cut short" in k]
+    assert summary["nodes"] > 0
+    strict = runner.invoke(app, ["run", str(cut), "-o", str(tmp_path / "strict"), "--strict"])
+    assert strict.exit_code == 1 and "cut short" in strict.output
+
+
+def test_what_is_no_bag_is_one_line_saying_what_a_bag_is(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a bag")
+    for command in (["inspect", str(notes)], ["run", str(notes), "-o", str(tmp_path / "o")]):
+        result = runner.invoke(app, command, env={"COLUMNS": "300"})
+        assert result.exit_code == 1
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: ") and "a bag is a rosbag2 folder" in lines[0]
+
+
+def test_the_real_ros1_bag_is_inspected_and_runs_through_the_proposed_settings(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    bag = shared_data / "real_sensors" / "bags" / "embag_luminar_ros1.bag"
+    report = _inspect([str(bag)])
+    assert [b["kind"] for b in report["bags"]] == ["ros1"] and report["robots"] == []
+    counts = {t["topic"]: (t["type"], t["count"], t["read"]) for t in report["topics"]}
+    assert counts["/luminar_pointcloud"] == ("sensor_msgs/msg/PointCloud2", 5, 5)
+    assert report["proposed"]["topics"]["/luminar_pointcloud"] == "/robot/points"
+    settings = tmp_path / "settings.yaml"
+    made = runner.invoke(app, ["settings", "--bag", str(bag), "-o", str(settings)])
+    assert made.exit_code == 0, made.output
+    mapped = _inspect([str(bag), "--settings", str(settings)])
+    assert mapped["robots"] == ["robot"] and mapped["proposed"] is None
+    summary = _run([str(bag)], tmp_path / "run", "--settings", str(settings), "--processes", "0")
+    assert summary["messages"] == 10  # its five clouds and five odometry messages
+    assert summary["skipped_by_reason"] == {"/base_scan: type sensor_msgs/msg/LaserScan not used": 5}
