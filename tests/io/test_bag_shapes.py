@@ -455,3 +455,15 @@ def test_the_real_ros1_bag_is_inspected_and_runs_through_the_proposed_settings(
     summary = _run([str(bag)], tmp_path / "run", "--settings", str(settings), "--processes", "0")
     assert summary["messages"] == 10  # its five clouds and five odometry messages
     assert summary["skipped_by_reason"] == {"/base_scan: type sensor_msgs/msg/LaserScan not used": 5}
+
+
+def test_a_ros1_bag_cut_short_is_one_line_saying_why_it_cannot_be_read(
+    small_bag: Path, tmp_path: Path
+) -> None:
+    ros1 = copy_ros1(small_bag, tmp_path / "whole.bag")
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(ros1.read_bytes()[: ros1.stat().st_size // 2])
+    with pytest.raises(DataError, match=r"cut\.bag: cannot open as a ROS bag: .*rosbag reindex"):
+        list(read_bag(cut))
+    result = runner.invoke(app, ["inspect", str(cut)], env={"COLUMNS": "300"})
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1

@@ -300,6 +300,9 @@ def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
         return out
 
 
+_ROS1_CUT = " (a ROS 1 bag keeps its index at its end: one cut short needs `rosbag reindex` first)"
+
+
 @contextmanager
 def open_bags(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator[MergedReader]:
     """Open one bag or several (``bag_open``: any shape, by what each path is) as one reader.
@@ -321,7 +324,8 @@ def open_bags(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator
                 cut_dir.mkdir()
                 reader = _open_cut(bag, cut_dir, damage if damage is not None else [])
                 if reader is None:
-                    raise DataError(f"{bag.path}: cannot open as a ROS bag: {err}") from None
+                    hint = _ROS1_CUT if bag.kind == "ros1" and "index" in str(err).lower() else ""
+                    raise DataError(f"{bag.path}: cannot open as a ROS bag: {err}{hint}") from None
             opened.callback(reader.close)
             readers.append(reader)
         merged = MergedReader(readers)
