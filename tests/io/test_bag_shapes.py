@@ -178,6 +178,12 @@ SHAPES: dict[str, Callable[[Path, Path], Path]] = {
     "zstd message compression": lambda s, d: copy_ros2(s, d / "zmessage", compression="message"),
     "zstd mcap chunks": lambda s, d: copy_ros2(s, d / "zstorage", compression="storage"),
     "zstd sqlite messages": lambda s, d: copy_ros2(s, d / "zsq", storage="sqlite3", compression="message"),
+    "bare db3 of zstd messages": lambda s, d: bare_storage(
+        copy_ros2(s, d / "zsq", storage="sqlite3", compression="message"), d / "b" / "x.db3"
+    ),
+    "bare mcap of zstd messages": lambda s, d: bare_storage(
+        copy_ros2(s, d / "zm", compression="message"), d / "b" / "x.mcap"
+    ),
     "ROS 1 bag": lambda s, d: copy_ros1(s, d / "ros1.bag"),
     "ROS 1 bz2 chunks": lambda s, d: copy_ros1(s, d / "bz2.bag", "bz2"),
     "ROS 1 lz4 chunks, no suffix": lambda s, d: copy_ros1(s, d / "lz4", "lz4"),

@@ -6,13 +6,15 @@ rosbags' AnyReader decides between ROS 1 and ROS 2 by the names' suffixes (a ROS
 Here each path is looked at first: a folder with a ``metadata.yaml`` is a rosbag2 folder, a folder
 without one holds bags of its own (its ``.mcap``, ``.db3`` or ROS 1 files), and a file is what its
 first bytes say (MCAP, SQLite, ROS 1). Each bag gets its own AnyReader of the right kind, and
-``MergedReader`` puts them behind one set of connections with one merged message stream.
+``MergedReader`` puts them behind one set of connections with one merged message stream. A storage
+file read alone, without the ``metadata.yaml`` that said its messages were zstd-compressed, has each
+compressed message decompressed as it is read (a zstd frame's magic is never a CDR message's start).
 """
 
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,8 @@ BagPaths = str | Path | Sequence[str | Path]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+"""A zstd frame's first bytes; a CDR message starts with its encapsulation header (0x00 0x01 ...) instead."""
 _STORAGE_SUFFIX = {"mcap": ".mcap", "db3": ".db3"}
 
 EXPECTED = (
@@ -109,6 +113,17 @@ def open_one(bag: BagFile, store: Any) -> Any:
             self.typestore = get_typestore(Stores.EMPTY)
             self.readers = [reader]
 
+        def messages(
+            self, connections: Collection[Any] = (), start: int | None = None, stop: int | None = None
+        ) -> Generator[tuple[Any, int, bytes], None, None]:
+            """Its messages; alone, a storage file of a message-compressed bag has its messages in zstd."""
+            stream = super().messages(connections, start, stop)
+            if bag.kind not in _STORAGE_SUFFIX:
+                yield from stream
+                return
+            for connection, stamp, raw in stream:
+                yield connection, stamp, _unzstd(raw) if raw[:4] == ZSTD_MAGIC else raw
+
     if bag.kind == "ros1":
         reader: Any = _KnownKind(Reader1(bag.path), ros2=False)
     elif bag.kind == "rosbag2" or bag.path.suffix == _STORAGE_SUFFIX[bag.kind]:
@@ -117,6 +132,15 @@ def open_one(bag: BagFile, store: Any) -> Any:
         reader = _KnownKind(_storage_file(bag), ros2=True)
     reader.open()
     return reader
+
+
+def _unzstd(raw: bytes) -> bytes:
+    """One message's zstd frame decompressed (rosbags' own zstd: the standard library's from 3.14)."""
+    try:
+        from compression import zstd  # type: ignore[import-not-found]
+    except ImportError:
+        from backports import zstd
+    return bytes(zstd.decompress(raw))
 
 
 def _storage_file(bag: BagFile) -> Any:
