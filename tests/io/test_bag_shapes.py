@@ -473,3 +473,22 @@ def test_a_ros1_bag_cut_short_is_one_line_saying_why_it_cannot_be_read(
         list(read_bag(cut))
     result = runner.invoke(app, ["inspect", str(cut)], env={"COLUMNS": "300"})
     assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+
+
+def test_lamp_inspect_lists_a_chunk_failing_its_crc_and_counts_what_is_still_read(
+    one_robot_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    bag = shutil.copytree(one_robot_run[0], tmp_path / "flipped")
+    (mcap,) = bag.glob("*.mcap")
+    data = bytearray(mcap.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 2000] = bytes(b ^ 0xFF for b in data[middle : middle + 2000])
+    mcap.write_bytes(bytes(data))
+    report = _inspect([str(bag)])
+    ((part,),) = [report["damage"]]
+    assert "CRC mismatch at byte" in part["where"] and sum(part["lost"].values()) > 0
+    lost = {topic.split(" ")[0]: n for topic, n in part["lost"].items()}
+    for t in report["topics"]:
+        assert t["read"] == t["count"] - lost.get(t["topic"], 0)
+    text = runner.invoke(app, ["inspect", str(bag)], env={"COLUMNS": "250"})
+    assert text.exit_code == 0 and "damaged: " in text.output and " read)" in text.output
