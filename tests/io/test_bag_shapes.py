@@ -358,9 +358,12 @@ def test_lamp_inspect_shows_tables_of_the_topics_and_what_a_run_reads(
 ) -> None:
     result = runner.invoke(app, ["inspect", str(one_robot_run[0])], env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
-    for text in ("lamp inspect", "rosbag2", "robots", "alpha", "/alpha/points", "sensor_msgs/PointCloud2"):
+    for text in ("lamp inspect", "rosbag2", "robots", "alpha", "/alpha/points", "PointCloud2"):
         assert text in result.output
-    assert "alpha: points" in result.output and "alpha: odometry/lidar" in result.output
+    rows = {line.split("│")[1].strip(): line for line in result.output.splitlines() if line.count("│") > 3}
+    assert rows["PointCloud2"].split("│")[-2].strip() == ""  # the type below the topic
+    assert rows["/alpha/points"].split("│")[-2].strip() == "points"
+    assert rows["/alpha/odometry/lidar"].split("│")[-2].strip() == "odometry/lidar"
 
 
 @pytest.fixture(scope="module")

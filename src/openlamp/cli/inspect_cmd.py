@@ -16,6 +16,7 @@ from openlamp.cli.app import console, fail
 from openlamp.cli.run_cmd import SettingsOpt, settings_from_options
 from openlamp.cli.tables import key_value_table
 from openlamp.errors import OpenLampError
+from openlamp.io.ros_codec import USED_TYPES
 
 
 def inspect(
@@ -61,8 +62,8 @@ def _seconds(value: float | None, digits: int = 2) -> str:
 
 
 def _short_type(msgtype: str) -> str:
-    """``sensor_msgs/msg/Imu`` as ROS 1 users know it too: ``sensor_msgs/Imu``."""
-    return msgtype.replace("/msg/", "/")
+    """A type by its name alone (``sensor_msgs/msg/Imu``: ``Imu``); ``--json`` gives it whole."""
+    return msgtype.rsplit("/", 1)[-1]
 
 
 def print_report(report: dict[str, Any]) -> None:
@@ -114,30 +115,26 @@ def _summary_table(report: dict[str, Any]) -> Table:
 
 def _topics_table(report: dict[str, Any]) -> Table:
     """One row a topic: type, count, rate, silences, and what openlamp reads it as (or why not)."""
-    table = Table(title=f"topics (a gap: a silence over {report['gap_factor']:g} median periods)")
-    for name, justify in (
-        ("topic", "left"),
-        ("type", "left"),
-        ("count", "right"),
-        ("Hz", "right"),
-        ("longest silence", "right"),
-        ("gaps", "right"),
-        ("openlamp reads", "left"),
-    ):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type]
+    title = f"topics (silences: length @ seconds in; a gap: over {report['gap_factor']:g} median periods)"
+    table = Table(title=title)
+    table.add_column("topic, type", min_width=16, overflow="fold")
+    for name in ("count", "Hz", "longest silence", "gaps"):
+        table.add_column(name, justify="right")
+    table.add_column("read as", min_width=12, overflow="fold")
     for t in report["topics"]:
         longest = t["longest_silence"]
-        silence = "-" if longest is None else f"{longest['length_s']:.2f} s at {longest['after_s']:.1f} s"
+        silence = "-" if longest is None else f"{longest['length_s']:.2f} s @{longest['after_s']:.1f}"
         count = f"{t['count']:,}" + (f" ({t['read']:,} read)" if t["read"] != t["count"] else "")
-        if t["reads_as"]:
+        if t["reads_as"] and t["topic"].startswith(f"/{t['robot']}/"):
+            reads = t["reads_as"]  # the robot is in the topic's name
+        elif t["reads_as"]:
             reads = f"{t['robot']}: {t['reads_as']}"
         elif t["type"] == "tf2_msgs/msg/TFMessage" and t["topic"].rstrip("/").endswith("tf_static"):
             reads = "the static tf tree (below): lamp settings --bag reads the mounts from it"
-        else:
-            reads = "skipped: " + str(t["skipped"]).removeprefix(f"{t['topic']}: ")
+        else:  # the reason, short (--json and the run's report say it whole)
+            reads = _skipped(t)
         table.add_row(
-            t["topic"],
-            _short_type(t["type"]),
+            f"{t['topic']}\n  {_short_type(t['type'])}",
             count,
             "-" if t["rate_hz"] is None else f"{t['rate_hz']:.1f}",
             silence,
@@ -145,6 +142,15 @@ def _topics_table(report: dict[str, Any]) -> Table:
             reads,
         )
     return table
+
+
+def _skipped(topic: dict[str, Any]) -> str:
+    """Why a run skips a topic, in a few words."""
+    if topic["type"] not in USED_TYPES:
+        return "-: type not used"
+    if topic["robot"] is None:
+        return "-: no robot (map it)"
+    return "-: not its kind's type"
 
 
 def _print_proposed(proposed: dict[str, Any], bags: list[str]) -> None:
