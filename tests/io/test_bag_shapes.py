@@ -376,6 +376,7 @@ def two_robots(two_robots_40s: Mission, tmp_path_factory: pytest.TempPathFactory
     return folder, out
 
 
+@pytest.mark.slow
 def test_two_bags_of_one_mission_split_in_time_run_as_the_whole_bag(
     two_robots: tuple[Path, Path], tmp_path: Path
 ) -> None:
@@ -392,6 +393,7 @@ def test_two_bags_of_one_mission_split_in_time_run_as_the_whole_bag(
     _assert_same_run(tmp_path / "run", want)
 
 
+@pytest.mark.slow
 def test_one_bag_per_robot_runs_as_the_mission_bag_in_worker_processes(
     two_robots: tuple[Path, Path], tmp_path: Path
 ) -> None:
