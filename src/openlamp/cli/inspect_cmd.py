@@ -13,7 +13,7 @@ import typer
 from rich.table import Table
 
 from openlamp.cli.app import console, fail
-from openlamp.cli.run_cmd import SettingsOpt, settings_from_options
+from openlamp.cli.run_cmd import settings_from_options
 from openlamp.cli.tables import key_value_table
 from openlamp.errors import OpenLampError
 from openlamp.io.ros_codec import USED_TYPES
@@ -26,9 +26,15 @@ def inspect(
             help="A bag of any shape (a rosbag2 folder by any name, an .mcap or .db3 file, a ROS 1 bag) or "
             "a mission folder; several are inspected as the one mission lamp run would read.",
             show_default=False,
+            metavar="BAG",
         ),
     ],
-    settings_file: SettingsOpt = None,
+    settings_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--settings", help="A settings file whose topics map a run would be given (lamp run --settings)."
+        ),
+    ] = None,
     robot: Annotated[
         str,
         typer.Option("--robot", help="The robot's name in the proposed topics map (lamp settings --bag)."),

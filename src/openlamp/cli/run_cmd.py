@@ -237,9 +237,8 @@ def check_run_paths(
     from openlamp.io.folder_record import record_problem
     from openlamp.io.output_paths import check_outputs
 
-    missions = as_paths(mission)
-    check_outputs([*missions, *inputs], {"--viz-save": viz_save}, {"-o": output})
-    for one in missions:
+    check_outputs([*as_paths(mission), *inputs], {"--viz-save": viz_save}, {"-o": output})
+    for one in as_paths(mission):
         if (one / "mission.yaml").is_file():  # lamp simulate's (a folder of a real bag has none)
             warn(record_problem(one, "mission"))
 
@@ -252,6 +251,7 @@ def run(
             "file, a ROS 1 bag); several are read as one mission in time order (one per robot, or one "
             "recording split in time).",
             show_default=False,
+            metavar="MISSION",
         ),
     ],
     output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the results.")],
