@@ -497,3 +497,15 @@ def test_lamp_inspect_lists_a_chunk_failing_its_crc_and_counts_what_is_still_rea
         assert t["read"] == t["count"] - lost.get(t["topic"], 0)
     text = runner.invoke(app, ["inspect", str(bag)], env={"COLUMNS": "250"})
     assert text.exit_code == 0 and "damaged: " in text.output and " read)" in text.output
+
+
+def test_a_bag_given_twice_is_one_line_not_its_messages_twice(small_bag: Path, tmp_path: Path) -> None:
+    for command in (
+        ["inspect", str(small_bag), str(small_bag)],
+        ["run", str(small_bag), str(small_bag / "."), "-o", str(tmp_path / "o")],
+    ):
+        result = runner.invoke(app, command, env={"COLUMNS": "300"})
+        assert result.exit_code == 1, result.output
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and "given twice" in lines[0], lines
+    assert not (tmp_path / "o").exists()

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from openlamp.core.geometry import FloatArray
-from openlamp.io.bag_open import BagFile, BagPaths, as_paths, bag_files, bag_name
+from openlamp.io.bag_open import BagFile, BagPaths, bag_name, bags_in
 from openlamp.io.ros import (
     BagDamage,
     add_static_transforms,
@@ -69,7 +69,7 @@ class BagSummary:
 
 def summarize_bag(path: BagPaths, gap_factor: float = GAP_FACTOR) -> BagSummary:
     """Summarise a bag (or several bags read as one, in time order) in one pass over its messages."""
-    bags = [bag for p in as_paths(path) for bag in bag_files(p)]
+    bags = bags_in(path)
     damage: list[BagDamage] = []
     stamps: dict[str, array[int]] = {}
     tree: dict[str, tuple[str, FloatArray]] = {}

@@ -93,6 +93,18 @@ def bag_files(path: Path) -> list[BagFile]:
     return [BagFile(path, kind)]
 
 
+def bags_in(paths: BagPaths) -> list[BagFile]:
+    """Every bag the paths hold, in order; DataError for a bag given twice (it would count twice)."""
+    bags = [bag for p in as_paths(paths) for bag in bag_files(p)]
+    seen: dict[Path, Path] = {}
+    for bag in bags:
+        real = bag.path.resolve()
+        if real in seen:
+            raise DataError(f"{bag.path}: this bag is given twice (also as {seen[real]}); give each bag once")
+        seen[real] = bag.path
+    return bags
+
+
 def open_one(bag: BagFile, store: Any) -> Any:
     """An open AnyReader of one bag, built for its kind whatever its name (rosbags' errors pass through)."""
     from rosbags.highlevel import AnyReader

@@ -29,9 +29,8 @@ from openlamp.io.bag_open import (
     BagFile,
     BagPaths,
     MergedReader,
-    as_paths,
-    bag_files,
     bag_name,
+    bags_in,
     file_kind,
     open_one,
 )
@@ -311,7 +310,7 @@ def open_bags(path: BagPaths, damage: list[BagDamage] | None = None) -> Iterator
     cut short is read up to the cut. With ``damage`` (a list to fill), the chunks of the MCAP files
     are checked first and the damaged ones left out of the reading, each listed there with the cut.
     """
-    bags = [bag for p in as_paths(path) for bag in bag_files(p)]
+    bags = bags_in(path)
     store = typestore()
     with tempfile.TemporaryDirectory(prefix="openlamp-cut-bag-") as spare, ExitStack() as opened:
         readers = []
