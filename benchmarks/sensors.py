@@ -35,6 +35,9 @@ One row per (world, lidar):
   against the ground truth's (``odometry_consistency.sigma_scale``, ``rotation_sigma_scale``);
 - wall seconds to simulate the mission and to run it.
 
+A second table says why the revisits in view that no true closure reached were missed: for each, the
+commonest verdict on the estimate's candidates near it, or "no candidate".
+
 Then the issue's targets, row by row: 0 false closures, every seen artifact within 5 m, their mean
 error under 1 m, and a recall no worse than the vlp16's in the same world.
 """
@@ -48,6 +51,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +61,7 @@ from common import console, option, table, timed
 from openlamp.cli.run_cmd import full_run, settings_from_options
 from openlamp.core.keys import key_index, key_prefix, parse_key
 from openlamp.errors import OpenLampError
-from openlamp.eval.revisits import RevisitRecall, revisit_recall
+from openlamp.eval.revisits import RevisitRecall, revisit_nodes, revisit_recall
 from openlamp.eval.truth_scores import ClosureError, truth_at
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.ros_codec import typestore
@@ -65,6 +69,7 @@ from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import read_session
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.runs.run_mission import mission_config, simulated_mission
+from openlamp.runs.run_outputs import reason_kind
 from openlamp.sim.lidar import LIDAR_MODELS, horizontal_fov_deg, lidar_model
 from openlamp.sim.mission import MissionConfig
 from openlamp.sim.recording import write_mission
@@ -165,6 +170,41 @@ def run_recall(
     return every, in_view
 
 
+def missed_in_view(mission: Path, run: Path, search: SearchConfig, field_of_view_deg: float) -> Counter[str]:
+    """Why the in-view revisits no true closure reached were missed: for each, the commonest verdict on
+    the estimate's candidates (radius search, the robots' seeds) ending within the recall window of
+    it, or "no candidate" where none was registered there (never proposed, held back by the
+    reclosing distance or the view test, or dropped for the base's budget)."""
+    positions, where, headings = node_positions(mission, run)
+    revisits = revisit_nodes(
+        positions, search.search_radius_m, search.skip_recent_m, headings, field_of_view_deg
+    )
+    true = set(true_closures(run))
+    reached = {name: np.zeros(len(flags), dtype=bool) for name, flags in revisits.items()}
+    verdicts: dict[str, list[list[str]]] = {name: [[] for _ in flags] for name, flags in revisits.items()}
+    with (run / "loop_closures.csv").open() as handle:
+        for r in csv.DictReader(handle):
+            is_true = (r["from"], r["to"]) in true
+            for end in (r["from"], r["to"]):
+                if (ref := where.get(parse_key(end))) is None:
+                    continue
+                name, index = ref
+                window = range(
+                    max(index - RECALL_WINDOW, 0), min(index + RECALL_WINDOW + 1, len(reached[name]))
+                )
+                if is_true:
+                    reached[name][window.start : window.stop] = True
+                elif "descriptor" not in r["proposed_by"]:  # a descriptor's proposal is not the estimate's
+                    for j in window:
+                        verdicts[name][j].append(reason_kind(r["reason"]))
+    out: Counter[str] = Counter()
+    for name, flags in revisits.items():
+        for index in np.flatnonzero(flags & ~reached[name]):
+            near = verdicts[name][index]
+            out[Counter(near).most_common(1)[0][0] if near else "no candidate"] += 1
+    return out
+
+
 def per_robot(summary: dict[str, Any], value: Any) -> str:
     """``value(entry)`` of each robot of a summary, in name order, as "a/b/c" ("-" where a robot has none,
     "n/a" when none has)."""
@@ -260,7 +300,9 @@ def scored(
     search = settings_from_options(None, None, None).base.search
     view = horizontal_fov_deg(lidar_model(lidar))
     every, in_view = run_recall(folder / "mission", folder / "run", search, view)
+    missed = missed_in_view(folder / "mission", folder / "run", search, view)
     return {
+        "missed": missed,
         "summary": summary,
         "recall": every,
         "in_view": in_view,
@@ -352,6 +394,19 @@ def main(argv: list[str]) -> None:
         f"lidar models, {robots} robots, {duration:.0f} s, seed {seed}, lamp run's defaults",
         columns,
         [row(world, lidar, result) for (world, lidar), result in results.items()],
+    )
+    table(
+        "why the revisits in view were missed (the commonest verdict on the estimate's candidates near each)",
+        ["world", "lidar", "missed", "verdicts"],
+        [
+            [
+                world,
+                lidar,
+                f"{sum(r['missed'].values()):,}",
+                ", ".join(f"{k} {n}" for k, n in r["missed"].most_common()),
+            ]
+            for (world, lidar), r in results.items()
+        ],
     )
     judged = verdicts(results)
     targets = ["0 false closures", "seen within 5 m", "mean < 1 m", "recall >= vlp16's"]
