@@ -262,11 +262,26 @@ class BagWriter:
         else:
             topic, msgtype, msg = encode(self._store, message)
             data = self._store.serialize_cdr(msg, msgtype)
+        self._write(topic, msgtype, message.stamp, data)
+
+    @property
+    def store(self) -> Any:
+        """The typestore the bag's messages are serialised with (to build ``write_ros``'s messages)."""
+        return self._store
+
+    def write_ros(self, topic: str, msgtype: str, stamp: float, message: Any) -> None:
+        """Append one ROS message object of ``msgtype`` (built from ``store``'s types) at ``stamp``."""
+        if self._writer is None:
+            raise DataError("the bag is not open: use BagWriter as a context manager")
+        self._write(topic, msgtype, stamp, self._store.serialize_cdr(message, msgtype))
+
+    def _write(self, topic: str, msgtype: str, stamp: float, data: bytes) -> None:
+        """Append serialised bytes on ``topic``, its connection made at its first message."""
         connection = self._connections.get(topic)
         if connection is None:
             connection = self._writer.add_connection(topic, msgtype, typestore=self._store)
             self._connections[topic] = connection
-        self._writer.write(connection, stamp_ns(message.stamp), data)
+        self._writer.write(connection, stamp_ns(stamp), data)
         self.counts[topic] += 1
 
     def __exit__(

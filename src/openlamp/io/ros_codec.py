@@ -221,6 +221,21 @@ def _point(store: Any, p: FloatArray) -> Any:
     return store.types["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
+def header_msg(store: Any, stamp: float, frame_id: str) -> Any:
+    """A ``std_msgs/Header`` at ``stamp`` (seconds) in ``frame_id``, for writers of other messages."""
+    return _header(store, stamp, frame_id)
+
+
+def pose_msg(store: Any, T: FloatArray) -> Any:
+    """A ``geometry_msgs/Pose`` of a 4x4 pose, for writers of other messages."""
+    return _pose_msg(store, T)
+
+
+def point_msg(store: Any, p: FloatArray) -> Any:
+    """A ``geometry_msgs/Point`` of a 3-vector, for writers of other messages."""
+    return _point(store, p)
+
+
 def _xyz(point: Any) -> FloatArray:
     return np.array([point.x, point.y, point.z], dtype=float)
 

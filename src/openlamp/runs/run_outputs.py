@@ -31,6 +31,8 @@ from openlamp.eval.truth_scores import (
 from openlamp.io.files import json_safe, write_text
 from openlamp.io.g2o import write_g2o
 from openlamp.io.pointcloud import write_ply
+from openlamp.io.results_mcap import FILENAME as RESULTS_FILE
+from openlamp.io.results_mcap import ArtifactMark, ClosureLine, Results, write_results_mcap
 from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import write_session
 from openlamp.io.trajectory import write_tum
@@ -167,6 +169,7 @@ def write_run_outputs(
         true_artifacts = [(label, xyz_) for _, label, xyz_ in truth.artifacts]
         _add_truth_scores(summary, base, artifacts, true_artifacts, truth, errors, covariances)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    _write_results(run, folder / RESULTS_FILE, trajectories, xyz, owner, artifacts)
     if figures:
         _run_figures(
             base,
@@ -194,6 +197,38 @@ def _write_graph(base: BaseStationLamp, folder: Path, rejected_ids: set[int]) ->
             trajectories[name] = Trajectory(stamps, poses)
             write_tum(trajectories[name], folder / "trajectories" / f"{name}.tum")
     return trajectories
+
+
+def _write_results(
+    run: MissionReplay,
+    target: Path,
+    trajectories: dict[str, Trajectory],
+    xyz: FloatArray,
+    owner: np.ndarray,
+    artifacts: list[Artifact],
+) -> None:
+    """Write ``results.mcap``: trajectories, map, artifacts and closures for Foxglove and RViz."""
+    base = run.base
+    odometry = {}
+    for name, robot in run.robots.items():
+        stamps, poses = robot.odometry_trajectory()
+        if len(stamps):
+            odometry[name] = Trajectory(stamps, poses)
+    lines = []
+    for record in base.closures:
+        a, b = base.pose_or_none(record.key), base.pose_or_none(record.other_key)
+        if a is not None and b is not None:  # a node merged away or never placed: nothing to draw
+            lines.append(ClosureLine(a[:3, 3], b[:3, 3], record.accepted, record.kind))
+    results = Results(
+        end_s=run.report.end_s,
+        paths=trajectories,
+        odometry_paths=odometry,
+        map_xyz=xyz,
+        map_robot=owner.astype(np.uint8),
+        artifacts=[ArtifactMark(a.id, a.label, a.position) for a in artifacts],
+        closures=lines,
+    )
+    write_results_mcap(target, results)
 
 
 def _write_artifacts(artifacts: list[Artifact], target: Path) -> None:
