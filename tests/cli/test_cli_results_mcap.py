@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from typer.testing import CliRunner
 
+from openlamp.cli.main import app
 from openlamp.io.folder_record import read_record
 from openlamp.io.pointcloud import read_ply
 from openlamp.io.ros import bag_topics, open_bags
@@ -125,3 +128,25 @@ def test_closure_lines_match_loop_closures_csv(full_run: Any) -> None:
     assert colours["accepted"][1] > colours["accepted"][0]  # green
     if "rejected" in colours:
         assert colours["rejected"][0] > colours["rejected"][1]  # red
+
+
+def test_robots_only_run_has_a_results_file_per_robot(mission_folder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["run", str(mission_folder), "-o", str(out), "--robots-only"])
+    assert result.exit_code == 0, result.output
+    for folder in sorted((out / "robots").iterdir()):
+        robot = folder.name
+        messages = _messages(folder / "results.mcap")
+        assert set(messages) == {f"/{robot}/path", f"/{robot}/odometry_path", "/artifacts", "/loop_closures"}
+        own = read_tum(folder / "trajectory.tum")
+        _, path = messages[f"/{robot}/path"]
+        poses = np.array([transform_matrix(p.pose.position, p.pose.orientation) for p in path.poses])
+        np.testing.assert_allclose(poses, own.poses, atol=1e-5)
+        rows = _rows(folder / "loop_closures.csv")
+        lines = {m.ns: len(m.points) // 2 for m in messages["/loop_closures"][1].markers}
+        assert set(lines) <= {"accepted/intra", "rejected/intra"}
+        for verdict, accepted in (("accepted", "True"), ("rejected", "False")):
+            assert lines.get(f"{verdict}/intra", 0) == sum(1 for r in rows if r["accepted"] == accepted)
+        summary = json.loads((folder / "summary.json").read_text())
+        spheres = [m for m in messages["/artifacts"][1].markers if m.ns == "artifacts"]
+        assert len(spheres) == len(summary["artifacts"])

@@ -74,8 +74,9 @@ def test_an_empty_run_still_has_every_topic_but_paths(tmp_path: Path) -> None:
 
 def test_paths_keep_node_stamps_under_a_header_at_the_end(tmp_path: Path) -> None:
     odometry = _results().paths["alpha"]
-    write_results_mcap(tmp_path / "results.mcap", _results(odometry_paths={"alpha": odometry}))
+    write_results_mcap(tmp_path / "results.mcap", _results(odometry_paths={"alpha": odometry}, map_xyz=None))
     topics = bag_topics(tmp_path / "results.mcap")
+    assert "/map" not in topics  # a robot's own results have no map
     assert topics["/alpha/path"] == topics["/alpha/odometry_path"] == ("nav_msgs/msg/Path", 1)
     path = _read(tmp_path / "results.mcap")["/alpha/path"]
     assert (path.header.stamp.sec, path.header.stamp.nanosec) == (12, 500_000_000)

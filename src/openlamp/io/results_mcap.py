@@ -8,7 +8,7 @@ own stamps. The topics (``TOPIC_TYPES``):
 - ``/<robot>/path`` (``nav_msgs/msg/Path``): the optimised trajectory, one pose per node;
 - ``/<robot>/odometry_path`` (``nav_msgs/msg/Path``): the robot's fused odometry, when known;
 - ``/map`` (``sensor_msgs/msg/PointCloud2``): the fused map, ``x y z`` (float32) and ``robot`` (uint8,
-  the robot's index as in ``map.ply``);
+  the robot's index as in ``map.ply``), when there is one;
 - ``/artifacts`` (``visualization_msgs/msg/MarkerArray``): a sphere (namespace ``artifacts``) and a
   text label ``<class> <id>`` (namespace ``artifact_labels``) per artifact, marker id its row;
 - ``/loop_closures`` (``visualization_msgs/msg/MarkerArray``): LINE_LIST markers between the two nodes
@@ -82,7 +82,8 @@ class Results:
     end_s: float
     paths: Mapping[str, Trajectory] = field(default_factory=dict)
     odometry_paths: Mapping[str, Trajectory] = field(default_factory=dict)
-    map_xyz: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    map_xyz: FloatArray | None = field(default_factory=lambda: np.zeros((0, 3)))
+    """The map's points (None: no map, no ``/map`` topic; a robots-only run has none)."""
     map_robot: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
     artifacts: Sequence[ArtifactMark] = ()
     closures: Sequence[ClosureLine] = ()
@@ -106,8 +107,9 @@ def write_results_mcap(target: str | Path, results: Results) -> Counter[str]:
             for robot, trajectory in sorted(results.odometry_paths.items()):
                 message = _path(writer.store, trajectory, results.end_s)
                 writer.write_ros(f"/{robot}/odometry_path", PATH_TYPE, results.end_s, message)
-            cloud = _cloud(writer.store, results.map_xyz, results.map_robot, results.end_s)
-            writer.write_ros("/map", CLOUD_TYPE, results.end_s, cloud)
+            if results.map_xyz is not None:
+                cloud = _cloud(writer.store, results.map_xyz, results.map_robot, results.end_s)
+                writer.write_ros("/map", CLOUD_TYPE, results.end_s, cloud)
             markers = _artifact_markers(writer.store, results.artifacts, results.end_s)
             writer.write_ros("/artifacts", MARKERS_TYPE, results.end_s, markers)
             lines = _closure_markers(writer.store, results.closures, results.end_s)
@@ -119,8 +121,8 @@ def write_results_mcap(target: str | Path, results: Results) -> Counter[str]:
 
 def _check(results: Results) -> None:
     """Raise DataError for results no viewer could show: non-finite numbers, a map of mismatched columns."""
-    xyz = np.asarray(results.map_xyz, dtype=float).reshape(-1, 3)
-    if len(xyz) != len(results.map_robot):
+    xyz = np.zeros((0, 3)) if results.map_xyz is None else np.asarray(results.map_xyz, float).reshape(-1, 3)
+    if results.map_xyz is not None and len(xyz) != len(results.map_robot):
         raise DataError(f"the map has {len(xyz)} points but {len(results.map_robot)} robot indices")
     if not np.isfinite(results.end_s) or not np.all(np.isfinite(xyz)):
         raise DataError("the results hold a non-finite stamp or map point: results.mcap not written")

@@ -134,7 +134,31 @@ def write_robot_outputs(
         summary["true_distance_m"] = true_length
         summary["odometry_consistency"] = _odometry_consistency(robot, truth)
     write_text(folder / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    _write_robot_results(robot, folder / RESULTS_FILE, trajectory, odometry)
     return summary
+
+
+def _write_robot_results(
+    robot: RobotLamp, target: Path, trajectory: Trajectory | None, odometry: Trajectory | None
+) -> None:
+    """Write a robot's own ``results.mcap``: its paths, artifacts and closures (it has no fused map)."""
+    name = robot.robot.name
+    poses = dict(zip(robot.node_keys(), robot.node_trajectory()[1], strict=True))
+    lines = [
+        ClosureLine(poses[r.other_key][:3, 3], poses[r.key][:3, 3], r.accepted, "intra")
+        for r in robot.loop_closures
+        if r.key in poses and r.other_key in poses
+    ]
+    ends = [float(t.stamps[-1]) for t in (trajectory, odometry) if t is not None]
+    results = Results(
+        end_s=max(ends, default=0.0),
+        paths={} if trajectory is None else {name: trajectory},
+        odometry_paths={} if odometry is None else {name: odometry},
+        map_xyz=None,
+        artifacts=[ArtifactMark(a.id, a.label, a.position) for a in robot.artifact_table()],
+        closures=lines,
+    )
+    write_results_mcap(target, results)
 
 
 def write_run_outputs(
