@@ -125,7 +125,7 @@ def _check(results: Results) -> None:
     if results.map_xyz is not None and len(xyz) != len(results.map_robot):
         raise DataError(f"the map has {len(xyz)} points but {len(results.map_robot)} robot indices")
     if not np.isfinite(results.end_s) or not np.all(np.isfinite(xyz)):
-        raise DataError("the results hold a non-finite stamp or map point: results.mcap not written")
+        raise DataError("the results hold a non-finite stamp or map point")
 
 
 def _path(store: Any, trajectory: Trajectory, end_s: float) -> Any:

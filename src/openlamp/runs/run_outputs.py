@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import re
 from collections import Counter
 from pathlib import Path
@@ -43,6 +44,8 @@ if TYPE_CHECKING:
     from openlamp.mapping.artifact_table import Artifact
     from openlamp.nodes.base_station import BaseStationLamp
     from openlamp.runtime.replay import MissionReplay
+
+log = logging.getLogger(__name__)
 
 
 def reason_kind(reason: str) -> str:
@@ -158,7 +161,15 @@ def _write_robot_results(
         artifacts=[ArtifactMark(a.id, a.label, a.position) for a in robot.artifact_table()],
         closures=lines,
     )
-    write_results_mcap(target, results)
+    _write_viewer_file(target, results)
+
+
+def _write_viewer_file(target: Path, results: Results) -> None:
+    """Write ``results.mcap``; results it cannot hold are a warning, not the loss of the whole run."""
+    try:
+        write_results_mcap(target, results)
+    except DataError as err:
+        log.warning("%s not written: %s", target.name, err)
 
 
 def write_run_outputs(
@@ -252,7 +263,7 @@ def _write_results(
         artifacts=[ArtifactMark(a.id, a.label, a.position) for a in artifacts],
         closures=lines,
     )
-    write_results_mcap(target, results)
+    _write_viewer_file(target, results)
 
 
 def _write_artifacts(artifacts: list[Artifact], target: Path) -> None:
