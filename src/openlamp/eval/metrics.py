@@ -9,6 +9,7 @@ motion between pairs of poses picked along the estimate's path.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -295,3 +296,29 @@ def rpe(
     else:
         values = np.degrees(Rotation.from_matrix(error[:, :3, :3]).magnitude())
     return MetricResult.from_errors(values)
+
+
+def segment_drift_percent(
+    est_poses: FloatArray, ref_poses: FloatArray, lengths_m: tuple[float, ...], step: int = 1
+) -> float:
+    """KITTI's relative translation error in percent of distance: over every segment of each length
+    (from every ``step``-th pose, along the reference's path), the translation error of the estimate's
+    motion seen from the reference's, over the segment's length, averaged; NaN when no segment fits.
+
+    ``est_poses`` and ``ref_poses`` are matched (N, 4, 4) stacks, each in its own frame.
+    """
+    est, ref = np.asarray(est_poses, dtype=float), np.asarray(ref_poses, dtype=float)
+    if est.shape != ref.shape or est.ndim != 3 or est.shape[1:] != (4, 4):
+        raise DataError(f"drift needs two matched (N, 4, 4) stacks, got {est.shape} and {ref.shape}")
+    travelled = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1))]
+    errors: list[float] = []
+    for length in lengths_m:
+        for i in range(0, len(ref), max(1, step)):
+            j = int(np.searchsorted(travelled, travelled[i] + length))
+            if j >= len(ref):
+                break
+            ref_rel = _inverse(ref[i][None])[0] @ ref[j]
+            est_rel = _inverse(est[i][None])[0] @ est[j]
+            error = _inverse(ref_rel[None])[0] @ est_rel
+            errors.append(float(np.linalg.norm(error[:3, 3])) / length)
+    return 100.0 * float(np.mean(errors)) if errors else math.nan

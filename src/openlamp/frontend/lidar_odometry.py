@@ -1,0 +1,558 @@
+"""openlamp's own lidar(-inertial) odometry: sweeps and IMU readings in, poses with covariance out.
+
+For a robot whose recording has clouds but no odometry topic. Each sweep is registered to a local map
+of the sweeps before it (scan-to-submap, small_gicp's VGICP against its incremental Gaussian voxel
+map), at the sensor's rate. The steps of one sweep:
+
+1. **Prediction** of the motion since the previous sweep: the rotation from the integrated gyro when
+   the IMU covers the interval, else from the last motion (constant velocity); the translation from
+   the last motion's velocity.
+2. **Deskewing**: every point moved into the sensor frame at the sweep's start (its stamp), by the
+   motion at its own firing time (``PointCloud.time_s``) under a constant twist over the sweep (the
+   gyro's mean rate and the predicted velocity). A sweep whose registration corrected the prediction
+   by more than its voxel is deskewed again with the registered motion and registered again.
+3. **Registration** of the deskewed, voxelised sweep to the map from the predicted pose, with a
+   correspondence distance that adapts to how wrong the recent predictions were (the idea of
+   KISS-ICP: three sigmas of the recent model error, where a model error is the largest displacement
+   the prediction's error makes on a point of the sweep), never below the sweep's voxel.
+4. **Covariance** from the registration's Hessian (see ``registration_covariance``) and **failure
+   signs**: the registration did not converge, too small a share of the sweep found a correspondence,
+   or directions that the surfaces leave unconstrained (a smooth corridor's axis). The fusion gets a
+   failed sweep's pose with a covariance as large as the correspondence distance, which its blow-up
+   check reads as a lost track, and the degenerate directions (``OdometryFusion.set_degeneracy``).
+
+Nothing is fitted to one lidar: the voxel of a sweep is the one that leaves it ``target_points``
+points (found on the first sweep that has enough, kept for the map's life since a voxel map has one
+resolution), the map's voxel is a fixed number of those, and the displacement of a rotation error is
+measured at the sweep's own largest range.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from openlamp.core import lie
+from openlamp.core.geometry import FloatArray
+from openlamp.core.messages import Imu, Odometry, PointCloud, SensorMessage
+from openlamp.errors import DataError
+
+# Voxel search bounds: below a millimetre voxels stop merging returns; above 100 m nothing is left.
+_MIN_VOXEL_M, _MAX_VOXEL_M = 1e-3, 100.0
+_VOXEL_STEPS = 14
+
+
+class LidarOdometryConfig(BaseModel):
+    """Settings of the lidar odometry (metres, seconds); the defaults hold for any lidar."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    target_points: int = Field(3000, ge=100, le=1_000_000)
+    """Points of a voxelised sweep that the registration uses; the voxel that gives them on the first
+    sweep is the odometry's voxel (the registration's cost is about proportional to them)."""
+    map_voxels: float = Field(3.0, ge=1.0, le=20.0)
+    """The map's voxel in sweep voxels: a map voxel gathers several sweep points to shape its Gaussian."""
+    min_range_m: float = Field(0.5, ge=0.0, le=100.0)
+    """Returns closer than this are the robot itself and are dropped (as the keyed-scan filter does)."""
+    neighbours: int = Field(10, ge=5, le=100)
+    """Neighbours of a sweep point that shape its covariance."""
+    normal_neighbours: int = Field(40, ge=5, le=1000)
+    """Neighbours of a sweep point whose plane gives its normal for the covariance and the degeneracy
+    check: enough to reach past the point's own scan line."""
+    max_iterations: int = Field(20, ge=1, le=200)
+    """Gauss-Newton iterations of one registration."""
+    model_error_window: int = Field(100, ge=1, le=100_000)
+    """Recent sweeps whose model errors set the adaptive correspondence distance."""
+    threshold_sigmas: float = Field(3.0, gt=0.0, le=100.0)
+    """The correspondence distance in sigmas of the recent model error."""
+    map_horizon_sweeps: int = Field(100, ge=1, le=100_000)
+    """Map voxels that no sweep has touched for this many sweeps are forgotten (the local map)."""
+    min_inlier_share: float = Field(0.3, gt=0.0, le=1.0)
+    """A registration in which fewer of the sweep's points found a correspondence has failed."""
+    min_facing_share: float = Field(0.02, gt=0.0, lt=1.0 / 3.0)
+    """A translation direction that less than this share of the sweep's surface faces is degenerate
+    (a third faces each axis of a box room; the axis of a smooth corridor, almost none)."""
+    deskew: bool = True
+    """Undo the motion during the sweep from the per-point times (off: for comparison)."""
+    use_imu: bool = True
+    """Predict the rotation from the gyro when the IMU covers the interval (off: constant velocity)."""
+
+
+@dataclass(frozen=True)
+class LidarOdometryEstimate:
+    """One sweep's pose in the odometry frame (the first sweep's), its covariance and failure signs."""
+
+    stamp: float
+    T_odom_lidar: FloatArray  # 4x4, at the sweep's start
+    covariance: FloatArray  # 6x6, GTSAM order, of this pose given the map (local frame)
+    converged: bool
+    inliers: int
+    points: int
+    threshold_m: float
+    weak_directions: FloatArray  # (k, 3) unit translation directions in the lidar frame
+    deskewed: FloatArray = field(repr=False)  # the sweep's points at its start, lidar frame (N, 3)
+
+    @property
+    def inlier_share(self) -> float:
+        """The share of the voxelised sweep that found a correspondence in the map."""
+        return self.inliers / self.points if self.points else 0.0
+
+    def healthy(self, min_inlier_share: float) -> bool:
+        """Whether the registration converged with enough correspondences."""
+        return self.converged and self.inlier_share >= min_inlier_share
+
+
+@dataclass
+class _Frame:
+    stamp: float
+    pose: FloatArray  # T_odom_lidar
+
+
+def voxel_for_count(points: FloatArray, target: int) -> float:
+    """The voxel size (m) whose voxel grid leaves about ``target`` of ``points`` (bisection in log space)."""
+    import small_gicp
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    lo, hi = math.log(_MIN_VOXEL_M), math.log(_MAX_VOXEL_M)
+    for _ in range(_VOXEL_STEPS):
+        mid = 0.5 * (lo + hi)
+        if small_gicp.voxelgrid_sampling(pts, math.exp(mid)).size() > target:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(0.5 * (lo + hi))
+
+
+def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
+    """The largest displacement a pose error makes on a point within ``max_range_m`` (m)."""
+    angle = float(lie.rotation_angle(T_error[None])[0])
+    return float(np.linalg.norm(T_error[:3, 3])) + 2.0 * max_range_m * math.sin(0.5 * angle)
+
+
+def plane_hessian(points: FloatArray, normals: FloatArray) -> FloatArray:
+    """The point-to-plane Gauss-Newton Hessian ``sum J^T J`` (6x6, GTSAM order, local frame) of points
+    on planes with these normals: each residual is a point's distance along its normal."""
+    J = np.concatenate([np.cross(points, normals), normals], axis=1)
+    return np.asarray(J.T @ J, dtype=float)
+
+
+def registration_covariance(hessian: FloatArray, error: float, inliers: int, correlated: float) -> FloatArray:
+    """The 6x6 covariance (GTSAM order, local frame) of a registered pose, from a point-to-plane Hessian.
+
+    ``hessian`` is ``plane_hessian`` of the sweep's points; ``error`` is small_gicp's final error, half
+    the summed Mahalanobis squares of its correspondences, whose shape covariances are flattened to
+    unit planes of thickness 1e-3 (so a residual along the normal is weighed by 1 / 2e-3). The residual
+    variance along the normals is then at most ``2e-3 * 2 error / (inliers - 6)`` (the a-posteriori
+    variance factor; at most, since the error also holds in-plane parts), and the covariance is that
+    over the Hessian. Sweep points that share a map voxel share that voxel's error, so their evidence
+    is counted ``correlated`` times over (the sweep points a map voxel holds): the covariance is
+    multiplied by it. It leaves out the map's own error (the sweeps before): it is the pose's
+    uncertainty given the map. A direction that few surfaces face has little information, so its
+    variance is large: the covariance grows as the scene degenerates.
+    """
+    H = 0.5 * (np.asarray(hessian, dtype=float) + np.asarray(hessian, dtype=float).T)
+    variance = max(2e-3 * 2.0 * error / max(inliers - 6, 1), 1e-12)
+    values, vectors = np.linalg.eigh(H)
+    # A numerically singular direction gets the largest eigenvalue over 1e12: finite, and huge.
+    values = np.maximum(values, max(float(values[-1]), 1e-12) * 1e-12)
+    cov = (vectors / values) @ vectors.T * variance * correlated
+    return np.asarray(0.5 * (cov + cov.T), dtype=float)
+
+
+def weak_translation_directions(normals: FloatArray, min_share: float) -> FloatArray:
+    """Unit translation directions that less than ``min_share`` of the surface faces ((k, 3)): the
+    eigenvectors of the normals' scatter whose eigenvalue, over the point count, is below it."""
+    n = np.asarray(normals, dtype=float)
+    if len(n) == 0:
+        return np.eye(3)
+    values, vectors = np.linalg.eigh(n.T @ n / len(n))
+    return np.asarray(vectors[:, values < min_share].T, dtype=float)
+
+
+class LidarOdometry:
+    """Sweeps and IMU readings of one robot in, one estimate per accepted sweep out (a state machine).
+
+    ``add_imu`` buffers a reading; ``add_cloud`` registers a sweep and returns its estimate, or None
+    when it is rejected (counted in ``rejected`` by reason). Readings are in the lidar's frame
+    (``gyro_in_lidar`` turns base-frame readings into it). Feed the IMU readings up to the end of a
+    sweep before the sweep for the best prediction (``lidar_odometry_messages`` does).
+    """
+
+    def __init__(self, config: LidarOdometryConfig | None = None) -> None:
+        """Start with no map; the first accepted sweep is the odometry frame's origin."""
+        self.config = config or LidarOdometryConfig()
+        self.rejected: dict[str, int] = {}
+        self.failed: dict[str, int] = {}
+        """Accepted sweeps whose registration showed a failure sign, by sign."""
+        self.voxel_m: float | None = None
+        self._maps: tuple[Any, Any] | None = None  # coarse, fine
+        self._frames: list[_Frame] = []
+        self._model_errors: list[float] = []
+        self._imu_stamps: list[float] = []
+        self._imu_gyro: list[FloatArray] = []
+
+    @property
+    def model_errors(self) -> tuple[float, ...]:
+        """Each registered sweep's model error (m): how far its prediction moved a point of it at most."""
+        return tuple(self._model_errors)
+
+    @property
+    def threshold_m(self) -> float:
+        """The correspondence distance for the next sweep (m)."""
+        # A sweep point lies up to a map voxel from the mean of the voxel it falls in: below that the
+        # distance would reject true correspondences.
+        reach = self.config.map_voxels * (self.voxel_m or 0.0)
+        if not self._model_errors:
+            return reach
+        recent = np.asarray(self._model_errors[-self.config.model_error_window :])
+        return max(self.config.threshold_sigmas * float(np.sqrt(np.mean(recent**2))), reach)
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def add_imu(self, message: Imu) -> bool:
+        """Buffer one IMU reading (gyro in the lidar frame); False (counted) when it is rejected."""
+        gyro = np.asarray(message.gyro, dtype=float).reshape(-1)
+        if gyro.shape != (3,) or not np.isfinite(gyro).all() or not math.isfinite(message.stamp):
+            self._reject("imu: non-finite reading")
+            return False
+        if self._imu_stamps and message.stamp <= self._imu_stamps[-1]:
+            self._reject("imu: stamp not after the previous one")
+            return False
+        self._imu_stamps.append(float(message.stamp))
+        self._imu_gyro.append(gyro)
+        return True
+
+    def add_cloud(self, cloud: PointCloud) -> LidarOdometryEstimate | None:
+        """Register one sweep; its estimate, or None when the sweep is rejected (counted by reason)."""
+        checked = self._checked(cloud)
+        if checked is None:
+            return None
+        points, times = checked
+        stamp = float(cloud.stamp)
+        if self.voxel_m is None:
+            self.voxel_m = voxel_for_count(points, self.config.target_points)
+        if self._maps is None:
+            return self._first(stamp, points)
+        return self._register(stamp, points, times)
+
+    def _checked(self, cloud: PointCloud) -> tuple[FloatArray, FloatArray] | None:
+        """The sweep's usable points and their firing times, or None (counted) for a bad sweep."""
+        if not math.isfinite(cloud.stamp):
+            self._reject("cloud: non-finite stamp")
+            return None
+        if self._frames and cloud.stamp <= self._frames[-1].stamp:
+            self._reject("cloud: stamp not after the previous sweep")
+            return None
+        pts = np.asarray(cloud.points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            self._reject("cloud: points not (N, 3)")
+            return None
+        times = np.asarray(cloud.time_s, dtype=np.float64).reshape(-1)
+        if len(times) != len(pts) or not self.config.deskew:
+            times = np.zeros(len(pts))
+        x, y, z = pts.T
+        distance = np.sqrt(x * x + y * y + z * z)
+        keep = np.isfinite(distance) & np.isfinite(times) & (distance >= self.config.min_range_m)
+        pts, times = pts[keep], times[keep]
+        # Fewer points than a registration's neighbourhoods need cannot be registered (nor start a map).
+        if len(pts) < 2 * self.config.neighbours:
+            self._reject("cloud: too few valid points")
+            return None
+        return pts, times
+
+    def _first(self, stamp: float, points: FloatArray) -> LidarOdometryEstimate:
+        """Start the map with the first sweep (taken as it is: there is no motion to undo yet)."""
+        import small_gicp
+
+        assert self.voxel_m is not None
+        maps = []
+        for level in (2, 1):
+            voxel_map = small_gicp.GaussianVoxelMap(self.config.map_voxels**level * self.voxel_m)
+            voxel_map.set_lru(horizon=self.config.map_horizon_sweeps, clear_cycle=10)
+            maps.append(voxel_map)
+        self._maps = (maps[0], maps[1])
+        coarse, source = self._sources(points)
+        self._insert(coarse, source, np.eye(4))
+        self._frames.append(_Frame(stamp, np.eye(4)))
+        return LidarOdometryEstimate(
+            stamp, np.eye(4), np.zeros((6, 6)), True, source.size(), source.size(), self.threshold_m,
+            np.zeros((0, 3)), points,
+        )  # fmt: skip
+
+    def _predicted(self, stamp: float) -> tuple[FloatArray, FloatArray | None]:
+        """The predicted motion since the previous sweep (T_previous_current) and the gyro's mean rate."""
+        previous = self._frames[-1]
+        dt = stamp - previous.stamp
+        delta = np.eye(4)
+        if len(self._frames) >= 2:
+            before = self._frames[-2]
+            last = lie.inverse(before.pose[None])[0] @ previous.pose
+            twist = lie.log(last[None])[0] * (dt / (previous.stamp - before.stamp))
+            delta[:3, :3] = lie.so3_exp(twist[:3])
+            delta[:3, 3] = last[:3, 3] * (dt / (previous.stamp - before.stamp))
+        rate = self._gyro_rate(previous.stamp, stamp) if self.config.use_imu else None
+        if rate is not None:
+            delta[:3, :3] = lie.so3_exp(rate * dt)
+        return delta, rate
+
+    def _gyro_rate(self, start: float, end: float) -> FloatArray | None:
+        """The mean gyro rate over [start, end] (rad/s), or None when the IMU does not cover it."""
+        stamps = self._imu_stamps
+        if not stamps or stamps[0] > start or stamps[-1] < end - 0.5 * (end - start):
+            return None
+        lo = max(0, int(np.searchsorted(stamps, start)) - 1)
+        hi = int(np.searchsorted(stamps, end))
+        rate = np.mean(np.asarray(self._imu_gyro[lo : max(hi, lo + 1)]), axis=0)
+        # Readings before the interval are needed no more.
+        if lo > 1000:
+            del self._imu_stamps[:lo], self._imu_gyro[:lo]
+        return np.asarray(rate, dtype=float)
+
+    def _register(self, stamp: float, points: FloatArray, times: FloatArray) -> LidarOdometryEstimate:
+        """Predict, deskew, register, update the map and the adaptive threshold."""
+        previous = self._frames[-1]
+        dt = stamp - previous.stamp
+        delta, _ = self._predicted(stamp)
+        # The rotation during the sweep itself, where the gyro covers it (a turn may start within it).
+        span = float(times.max())
+        rate = self._gyro_rate(stamp, stamp + span) if self.config.use_imu and span > 0.0 else None
+        predicted = previous.pose @ delta
+        deskewed = deskew_constant_twist(points, times, _twist(delta, dt, rate))
+        threshold = self.threshold_m
+        result, coarse, source = self._align(deskewed, predicted, threshold)
+        T = _finite_or(result.T_target_source, predicted)
+        error = model_error_m(lie.inverse(predicted[None])[0] @ T, _max_range(points))
+        assert self.voxel_m is not None
+        if error > self.voxel_m and np.any(times > 0):
+            # The prediction was off by more than a voxel: so was the deskew. Once more with the motion
+            # just registered.
+            registered = lie.inverse(previous.pose[None])[0] @ T
+            deskewed = deskew_constant_twist(points, times, _twist(registered, dt, rate))
+            result, coarse, source = self._align(deskewed, T, threshold)
+            T = _finite_or(result.T_target_source, predicted)
+        estimate = self._estimate(stamp, T, result, source, threshold, deskewed)
+        if estimate.healthy(self.config.min_inlier_share):
+            # A failed registration's error says nothing of the prediction's.
+            self._model_errors.append(error)
+            self._insert(coarse, source, T)
+        self._frames = [*self._frames[-1:], _Frame(stamp, T)]
+        return estimate
+
+    def _sources(self, deskewed: FloatArray) -> tuple[Any, Any]:
+        """The sweep voxelised for the coarse and the fine map, with each point's shape covariance."""
+        import small_gicp
+
+        assert self.voxel_m is not None
+        k = self.config.neighbours
+        coarse, _ = small_gicp.preprocess_points(deskewed, self.config.map_voxels * self.voxel_m, k)
+        fine, _ = small_gicp.preprocess_points(deskewed, self.voxel_m, k)
+        return coarse, fine
+
+    def _insert(self, coarse: Any, fine: Any, T: FloatArray) -> None:
+        assert self._maps is not None
+        self._maps[0].insert(coarse, T)
+        self._maps[1].insert(fine, T)
+
+    def _align(self, deskewed: FloatArray, initial: FloatArray, threshold: float) -> tuple[Any, Any, Any]:
+        """Register coarse to fine: the coarse map catches a prediction off by up to its voxel (with the
+        adaptive distance), the fine map refines; the fine result and both voxelised sweeps."""
+        import small_gicp
+
+        assert self.voxel_m is not None and self._maps is not None
+        coarse, fine = self._sources(deskewed)
+        fine_reach = self.config.map_voxels * self.voxel_m
+        first = small_gicp.align(
+            self._maps[0],
+            coarse,
+            init_T_target_source=initial,
+            max_correspondence_distance=min(threshold, self.config.map_voxels * fine_reach),
+            max_iterations=self.config.max_iterations,
+        )
+        start = np.asarray(first.T_target_source, dtype=float)
+        if not np.isfinite(start).all():
+            start = initial
+        result = small_gicp.align(
+            self._maps[1],
+            fine,
+            init_T_target_source=start,
+            max_correspondence_distance=fine_reach,
+            max_iterations=self.config.max_iterations,
+        )
+        return result, coarse, fine
+
+    def _estimate(
+        self, stamp: float, T: FloatArray, result: Any, source: Any, threshold: float, deskewed: FloatArray
+    ) -> LidarOdometryEstimate:
+        """The sweep's estimate from its registration, with the failure signs counted."""
+        assert self.voxel_m is not None
+        inliers = int(result.num_inliers)
+        points = int(source.size())
+        converged = bool(result.converged) and bool(np.isfinite(T).all())
+        share = inliers / points if points else 0.0
+        healthy = converged and share >= self.config.min_inlier_share
+        import small_gicp
+
+        # Normals of wider neighbourhoods than the registration's shapes: a few neighbours of a far
+        # point lie on one scan line, whose "normal" may point anywhere across it (along a corridor,
+        # too) and would fake information there.
+        small_gicp.estimate_normals(source, None, self.config.normal_neighbours)
+        points_l = np.asarray(source.points(), dtype=float)[:, :3]
+        normals = np.asarray(source.normals(), dtype=float)[:, :3]
+        cov = registration_covariance(
+            plane_hessian(points_l, normals), float(result.error), inliers, self.config.map_voxels**2
+        )
+        weak = weak_translation_directions(normals, self.config.min_facing_share)
+        signs = {
+            "did not converge": not converged,
+            "few correspondences": share < self.config.min_inlier_share,
+            "degenerate": len(weak) > 0,
+        }
+        for sign, shown in signs.items():
+            if shown:
+                self.failed[sign] = self.failed.get(sign, 0) + 1
+        if not healthy or not np.isfinite(cov).all():
+            cov = _lost_covariance(threshold, _max_range(deskewed))
+        return LidarOdometryEstimate(stamp, T, cov, converged, inliers, points, threshold, weak, deskewed)
+
+
+def _finite_or(T: FloatArray, fallback: FloatArray) -> FloatArray:
+    """The registered pose, or the fallback (the prediction) when the registration diverged."""
+    pose = np.asarray(T, dtype=float)
+    return pose if np.isfinite(pose).all() else np.asarray(fallback, dtype=float)
+
+
+def _lost_covariance(threshold_m: float, max_range_m: float) -> FloatArray:
+    """A failed registration's covariance: its pose is known to no better than the correspondence
+    distance (and the rotation that moves the farthest point by it)."""
+    rotation = threshold_m / max(max_range_m, threshold_m)
+    return np.diag(np.r_[np.full(3, rotation**2), np.full(3, threshold_m**2)])
+
+
+def _max_range(points: FloatArray) -> float:
+    """The sweep's largest range (m)."""
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", points, points)))) if len(points) else 0.0
+
+
+def _twist(delta: FloatArray, dt: float, rate: FloatArray | None) -> FloatArray:
+    """The constant twist [omega, v] (rad/s, m/s, in the frame at the sweep's start) of a motion
+    ``delta`` over ``dt``; the gyro's rate, when given, for the rotation."""
+    if dt <= 0.0:
+        return np.zeros(6)
+    # The logarithm is the body-frame twist that makes exactly this motion at a constant rate.
+    twist = lie.log(np.asarray(delta, dtype=float)[None])[0] / dt
+    if rate is not None:
+        twist[:3] = rate
+    return np.asarray(twist, dtype=float)
+
+
+def deskew_constant_twist(points: FloatArray, times: FloatArray, twist: FloatArray) -> FloatArray:
+    """The points moved into the sensor frame at time 0, each measured at its ``times`` (s) while the
+    sensor moved with a constant ``twist`` [omega, v] (rad/s, m/s, in the frame at time 0)."""
+    pts = np.asarray(points, dtype=np.float64)
+    offsets = np.asarray(times, dtype=np.float64)
+    if len(pts) != len(offsets):
+        raise DataError(f"{len(pts)} points but {len(offsets)} firing times")
+    if not np.any(offsets) or not np.any(twist):
+        return pts.copy()
+    # A sweep has one time per column (or a few thousand): one rotation per distinct time.
+    unique, inverse = np.unique(offsets, return_inverse=True)
+    rotations = lie.so3_exp(unique[:, None] * np.asarray(twist[:3])[None])
+    moved = np.einsum("nij,nj->ni", rotations.take(inverse, axis=0), pts)
+    moved += offsets[:, None] * np.asarray(twist[3:])[None]
+    return np.asarray(moved, dtype=np.float64)
+
+
+class LidarOdometrySource:
+    """One robot's lidar odometry as an odometry source: sensor messages in, ``Odometry`` messages out.
+
+    The sweeps' poses are turned into the base frame (``T_base_lidar``), the gyro into the lidar's
+    (``R_base_imu``). A sweep is registered once the IMU has reached its end (or the next sweep or
+    ``flush`` comes), so its rotation is predicted from the gyro over the whole interval.
+    """
+
+    def __init__(
+        self,
+        robot: str,
+        config: LidarOdometryConfig | None = None,
+        T_base_lidar: FloatArray | None = None,
+        R_base_imu: FloatArray | None = None,
+    ) -> None:
+        """Odometry for ``robot``, whose lidar sits at ``T_base_lidar`` and IMU at ``R_base_imu``."""
+        self.robot = robot
+        self.odometry = LidarOdometry(config)
+        self.T_base_lidar = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, dtype=float)
+        self._T_lidar_base = lie.inverse(self.T_base_lidar[None])[0]
+        R_base_imu = np.eye(3) if R_base_imu is None else np.asarray(R_base_imu, dtype=float)
+        self._R_lidar_imu = self.T_base_lidar[:3, :3].T @ R_base_imu
+        self._pending: PointCloud | None = None
+        self._imu_end = -math.inf
+        self.estimates: list[LidarOdometryEstimate] = []
+
+    def handle(self, message: SensorMessage) -> list[Odometry]:
+        """Take one message of the robot; the odometry messages it completes (in stamp order)."""
+        out: list[Odometry] = []
+        if isinstance(message, Imu):
+            gyro = self._R_lidar_imu @ np.asarray(message.gyro, dtype=float).reshape(3)
+            if self.odometry.add_imu(Imu(message.robot, message.stamp, gyro, message.accel)):
+                self._imu_end = float(message.stamp)
+            if self._pending is not None and self._imu_end >= _sweep_end(self._pending):
+                out.extend(self._process())
+        elif isinstance(message, PointCloud):
+            if self._pending is not None:
+                out.extend(self._process())
+            self._pending = message
+        return out
+
+    def flush(self) -> list[Odometry]:
+        """Register the sweep still waiting for its IMU readings (at the end of a stream)."""
+        return self._process() if self._pending is not None else []
+
+    def _process(self) -> list[Odometry]:
+        cloud, self._pending = self._pending, None
+        assert cloud is not None
+        estimate = self.odometry.add_cloud(cloud)
+        if estimate is None:
+            return []
+        self.estimates.append(estimate)
+        return [self.message(estimate)]
+
+    def message(self, estimate: LidarOdometryEstimate) -> Odometry:
+        """The estimate as the robot's base pose (a ``lidar`` source; the first one has no increment,
+        so its covariance is zero and the fusion gives it its floor)."""
+        T = self.T_base_lidar @ estimate.T_odom_lidar @ self._T_lidar_base
+        # The covariance is in the lidar frame (a right perturbation); the base's is its adjoint image.
+        adjoint = lie.adjoint(self.T_base_lidar[None])[0]
+        cov = adjoint @ estimate.covariance @ adjoint.T
+        return Odometry(self.robot, estimate.stamp, "lidar", T, cov)
+
+
+def _sweep_end(cloud: PointCloud) -> float:
+    """The stamp of the sweep's last firing."""
+    times = np.asarray(cloud.time_s, dtype=float)
+    finite = times[np.isfinite(times)] if len(times) else times
+    return float(cloud.stamp) + (float(finite.max()) if len(finite) else 0.0)
+
+
+def lidar_odometry_messages(
+    messages: Iterable[SensorMessage],
+    config: LidarOdometryConfig | None = None,
+    T_base_lidar: FloatArray | None = None,
+    R_base_imu: FloatArray | None = None,
+) -> Iterator[Odometry]:
+    """Every robot's lidar odometry from a time-ordered stream of its sweeps and IMU readings."""
+    sources: dict[str, LidarOdometrySource] = {}
+    for message in messages:
+        if not isinstance(message, Imu | PointCloud):
+            continue
+        source = sources.get(message.robot)
+        if source is None:
+            source = sources[message.robot] = LidarOdometrySource(message.robot, config, T_base_lidar, R_base_imu)
+        yield from source.handle(message)
+    for source in sources.values():
+        yield from source.flush()
