@@ -61,9 +61,9 @@ class LidarOdometryConfig(BaseModel):
     """Returns closer than this are the robot itself and are dropped (as the keyed-scan filter does)."""
     neighbours: int = Field(10, ge=5, le=100)
     """Neighbours of a sweep point that shape its covariance."""
-    normal_neighbours: int = Field(40, ge=5, le=1000)
-    """Neighbours of a sweep point whose plane gives its normal for the covariance and the degeneracy
-    check: enough to reach past the point's own scan line."""
+    plane_points: int = Field(300, ge=10, le=100_000)
+    """Sweep points whose planes (from their 40 nearest neighbours) give the covariance's shape and
+    the degeneracy check; an even sample, since the directions the surfaces face need no more."""
     max_iterations: int = Field(20, ge=1, le=200)
     """Gauss-Newton iterations of one registration."""
     model_error_window: int = Field(100, ge=1, le=100_000)
@@ -74,9 +74,10 @@ class LidarOdometryConfig(BaseModel):
     """Map voxels that no sweep has touched for this many sweeps are forgotten (the local map)."""
     min_inlier_share: float = Field(0.3, gt=0.0, le=1.0)
     """A registration in which fewer of the sweep's points found a correspondence has failed."""
-    min_facing_share: float = Field(0.02, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction that less than this share of the sweep's surface faces is degenerate
-    (a third faces each axis of a box room; the axis of a smooth corridor, almost none)."""
+    min_facing_share: float = Field(0.01, gt=0.0, lt=1.0 / 3.0)
+    """A translation direction that less than this share of the sweep's surface faces is degenerate:
+    about a third faces each axis of a box room, one point in a hundred or less the axis of a smooth
+    corridor (a rough tunnel's walls face it more)."""
     deskew: bool = True
     """Undo the motion during the sweep from the per-point times (off: for comparison)."""
     use_imu: bool = True
@@ -132,6 +133,29 @@ def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
     """The largest displacement a pose error makes on a point within ``max_range_m`` (m)."""
     angle = float(lie.rotation_angle(T_error[None])[0])
     return float(np.linalg.norm(T_error[:3, 3])) + 2.0 * max_range_m * math.sin(0.5 * angle)
+
+
+_PLANE_NEIGHBOURS = 40
+"""Neighbours of a plane: enough to reach past a far point's own scan line, whose few nearest
+neighbours lie on one line and leave its "normal" free to point anywhere across the line (along a
+corridor, too), faking information there."""
+
+
+def sampled_planes(points: FloatArray, count: int) -> tuple[FloatArray, FloatArray]:
+    """An even sample of ``count`` of the points and each one's plane normal (its neighbourhood's
+    direction of least spread)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=float)
+    k = min(_PLANE_NEIGHBOURS, len(pts))
+    if k < 3:
+        return pts, np.zeros_like(pts)
+    chosen = np.unique(np.linspace(0, len(pts) - 1, min(count, len(pts))).astype(np.intp))
+    _, neighbours = cKDTree(pts).query(pts[chosen], k)
+    around = pts[neighbours]
+    around -= around.mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
+    return pts[chosen], np.asarray(vectors[:, :, 0], dtype=float)
 
 
 def plane_hessian(points: FloatArray, normals: FloatArray) -> FloatArray:
@@ -336,7 +360,7 @@ class LidarOdometry:
             deskewed = deskew_constant_twist(points, times, _twist(registered, dt, rate))
             result, coarse, source = self._align(deskewed, T, threshold)
             T = _finite_or(result.T_target_source, predicted)
-        estimate = self._estimate(stamp, T, result, source, threshold, deskewed)
+        estimate = self._estimate(stamp, T, result, (coarse, source), threshold, deskewed)
         if estimate.healthy(self.config.min_inlier_share):
             # A failed registration's error says nothing of the prediction's.
             self._model_errors.append(error)
@@ -350,8 +374,9 @@ class LidarOdometry:
 
         assert self.voxel_m is not None
         k = self.config.neighbours
-        coarse, _ = small_gicp.preprocess_points(deskewed, self.config.map_voxels * self.voxel_m, k)
         fine, _ = small_gicp.preprocess_points(deskewed, self.voxel_m, k)
+        # From the fine points: the same voxel means to within a fine voxel, at a tenth of the cost.
+        coarse, _ = small_gicp.preprocess_points(fine.points(), self.config.map_voxels * self.voxel_m, k)
         return coarse, fine
 
     def _insert(self, coarse: Any, fine: Any, T: FloatArray) -> None:
@@ -387,26 +412,26 @@ class LidarOdometry:
         return result, coarse, fine
 
     def _estimate(
-        self, stamp: float, T: FloatArray, result: Any, source: Any, threshold: float, deskewed: FloatArray
+        self,
+        stamp: float,
+        T: FloatArray,
+        result: Any,
+        sources: tuple[Any, Any],
+        threshold: float,
+        deskewed: FloatArray,
     ) -> LidarOdometryEstimate:
         """The sweep's estimate from its registration, with the failure signs counted."""
         assert self.voxel_m is not None
         inliers = int(result.num_inliers)
-        points = int(source.size())
+        _, fine = sources
+        points = int(fine.size())
         converged = bool(result.converged) and bool(np.isfinite(T).all())
         share = inliers / points if points else 0.0
         healthy = converged and share >= self.config.min_inlier_share
-        import small_gicp
-
-        # Normals of wider neighbourhoods than the registration's shapes: a few neighbours of a far
-        # point lie on one scan line, whose "normal" may point anywhere across it (along a corridor,
-        # too) and would fake information there.
-        small_gicp.estimate_normals(source, None, self.config.normal_neighbours)
-        points_l = np.asarray(source.points(), dtype=float)[:, :3]
-        normals = np.asarray(source.normals(), dtype=float)[:, :3]
-        cov = registration_covariance(
-            plane_hessian(points_l, normals), float(result.error), inliers, self.config.map_voxels**2
-        )
+        points_s, normals = sampled_planes(np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points)
+        # Each sampled plane stands for the share of the sweep's points that it was drawn from.
+        hessian = plane_hessian(points_s, normals) * (points / max(len(points_s), 1))
+        cov = registration_covariance(hessian, float(result.error), inliers, self.config.map_voxels**2)
         weak = weak_translation_directions(normals, self.config.min_facing_share)
         signs = {
             "did not converge": not converged,

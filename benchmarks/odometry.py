@@ -1,0 +1,217 @@
+"""openlamp's lidar odometry against KISS-ICP on the same scans (issue 23): drift and frames per second.
+
+For each lidar of ``sim.lidar.LIDAR_MODELS`` (read when the script starts), one robot's full-rate
+mission (every sweep, as ``lamp simulate --lidar NAME --full-rate`` writes it; ``--duration`` s, no
+artifacts) is simulated once; both odometries then run on the same sweeps in this process, one after
+the other, on one thread each (small_gicp's default; KISS-ICP's ``max_num_threads=1``):
+
+- openlamp: ``frontend.lidar_odometry`` with its defaults, fed the sweeps with their per-point times
+  and the IMU (as ``lamp run`` would);
+- KISS-ICP: ``kiss_icp.kiss_icp.KissICP`` with its own defaults (``load_config(None)``: 100 m range,
+  voxel max_range / 100, deskew on), fed each sweep with its point times normalised to [0, 1].
+
+Drift is KITTI's relative translation error (``eval.metrics.segment_drift_percent``): over segments of
+10, 20 and 50 m along the true path, starting every 10th sweep, the translation error of the motion
+over the segment's length, averaged, in percent. fps is sweeps over the wall seconds of the
+odometry alone (no simulation). The ratio columns are openlamp over KISS-ICP: the target is a drift
+ratio <= 1 and an fps ratio >= 1.
+
+Then the real KITTI keyframes (``../shared/data/real_sensors/kitti07_keyframes``, 5 HDL-64E sweeps
+3 to 12 m apart, no point times): both odometries run over the 5 as a sequence, and each consecutive
+pair's relative pose is compared with ``graph.txt``'s (translation error in percent of the pair's
+distance, rotation error in degrees). Skipped when the shared data is absent.
+
+    .venv/bin/python benchmarks/odometry.py [--lidars vlp16,os1-64] [--duration 90] [--seed 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from common import DATA, console, table
+
+from openlamp.core import lie
+from openlamp.core.messages import Imu, PointCloud
+from openlamp.eval.metrics import segment_drift_percent
+from openlamp.frontend.lidar_odometry import LidarOdometry, LidarOdometrySource
+from openlamp.sim.lidar import LIDAR_MODELS
+from openlamp.sim.mission import MissionConfig, simulate_mission
+from openlamp.sim.world import TunnelConfig, procedural_tunnels
+
+SEGMENTS_M = (10.0, 20.0, 50.0)
+
+
+@dataclass
+class Result:
+    """One odometry's poses at the sweeps' stamps and its wall time."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    seconds: float
+
+
+def run_openlamp(messages: list[Imu | PointCloud]) -> tuple[Result, LidarOdometrySource]:
+    """openlamp's odometry over the messages (sweeps and IMU, in time order)."""
+    source = LidarOdometrySource("alpha")
+    out = []
+    start = time.perf_counter()
+    for message in messages:
+        out.extend(source.handle(message))
+    out.extend(source.flush())
+    seconds = time.perf_counter() - start
+    return Result(np.array([o.stamp for o in out]), np.array([o.T_odom_base for o in out]), seconds), source
+
+
+def run_kiss(sweeps: list[PointCloud], deskew: bool = True) -> Result:
+    """KISS-ICP with its defaults over the sweeps (point times normalised to [0, 1] per sweep)."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)
+    config.registration.max_num_threads = 1
+    # Sweeps without point times (the KITTI keyframes) cannot be deskewed: KISS-ICP's deskew of
+    # all-zero times aborts the process.
+    config.data.deskew = deskew
+    odometry = KissICP(config)
+    poses = []
+    start = time.perf_counter()
+    for sweep in sweeps:
+        times = np.asarray(sweep.time_s, dtype=np.float64)
+        span = float(times.max()) if len(times) and times.max() > 0 else 1.0
+        odometry.register_frame(np.asarray(sweep.points, dtype=np.float64), times / span)
+        poses.append(odometry.last_pose.copy())
+    seconds = time.perf_counter() - start
+    return Result(np.array([s.stamp for s in sweeps]), np.array(poses), seconds)
+
+
+def simulated(name: str, duration_s: float, seed: int) -> tuple[list[Imu | PointCloud], object]:
+    """One robot's full-rate mission with lidar ``name``: its sweeps and IMU, and its true trajectory."""
+    config = MissionConfig(
+        robots=1, duration_s=duration_s, seed=seed, full_rate=True, lidar=LIDAR_MODELS[name], artifacts=0
+    )
+    mission = simulate_mission(config, procedural_tunnels(TunnelConfig(), seed))
+    messages = [m for m in mission.messages(workers=0) if isinstance(m, Imu | PointCloud)]
+    return messages, mission.robots["alpha"].trajectory
+
+
+def drift(result: Result, truth: object) -> float:
+    """The KITTI-style drift (%) of a result against the true trajectory at its stamps."""
+    ref = lie.interpolate(truth.stamps, truth.poses, result.stamps)  # type: ignore[attr-defined]
+    return segment_drift_percent(result.poses, ref, SEGMENTS_M, step=10)
+
+
+def simulated_rows(lidars: list[str], duration_s: float, seed: int) -> list[list[str]]:
+    """One row per lidar: drift and fps of both odometries and their ratios."""
+    rows = []
+    for name in lidars:
+        console.print(f"simulating {name} ({duration_s:g} s, full rate)")
+        messages, truth = simulated(name, duration_s, seed)
+        sweeps = [m for m in messages if isinstance(m, PointCloud)]
+        ours, source = run_openlamp(messages)
+        kiss = run_kiss(sweeps)
+        travelled = float(
+            np.sum(np.linalg.norm(np.diff(truth.positions, axis=0), axis=1))  # type: ignore[attr-defined]
+        )
+        d_ours, d_kiss = drift(ours, truth), drift(kiss, truth)
+        fps_ours, fps_kiss = len(ours.stamps) / ours.seconds, len(kiss.stamps) / kiss.seconds
+        failed = ", ".join(f"{k} {v}" for k, v in source.odometry.failed.items()) or "-"
+        rows.append(
+            [
+                name,
+                str(len(sweeps)),
+                f"{travelled:.0f}",
+                f"{d_ours:.2f}",
+                f"{d_kiss:.2f}",
+                f"{d_ours / d_kiss:.2f}",
+                f"{fps_ours:.1f}",
+                f"{fps_kiss:.1f}",
+                f"{fps_ours / fps_kiss:.2f}",
+                failed,
+            ]
+        )
+    return rows
+
+
+def kitti_rows() -> list[list[str]] | None:
+    """Per consecutive keyframe pair: both odometries' relative pose errors against graph.txt."""
+    folder = DATA / "real_sensors" / "kitti07_keyframes"
+    if not folder.is_dir():
+        return None
+    truth = []
+    for line in (folder / "graph.txt").read_text().split("\n"):
+        fields = line.split()
+        if len(fields) == 8:
+            x, y, z, qx, qy, qz, qw = map(float, fields[1:])
+            T = np.eye(4)
+            T[:3, :3] = lie.quaternion_to_rotation(np.array([[qx, qy, qz, qw]]))[0]
+            T[:3, 3] = x, y, z
+            truth.append(T)
+    clouds = [
+        np.fromfile(folder / f"{i:06d}.bin", dtype=np.float32).reshape(-1, 3).astype(np.float64)
+        for i in range(len(truth))
+    ]
+    sweeps = [
+        PointCloud(
+            "car", float(i), c.astype(np.float32), np.zeros(len(c), np.float32), np.zeros(len(c), np.uint16),
+            np.zeros(len(c), np.float32),
+        )
+        for i, c in enumerate(clouds)
+    ]  # fmt: skip
+    ours = LidarOdometry()
+    ours_poses = [e.T_odom_lidar for e in (ours.add_cloud(s) for s in sweeps) if e is not None]
+    kiss = run_kiss(sweeps, deskew=False).poses
+    rows = []
+    for i in range(len(truth) - 1):
+        rel_truth = lie.inverse(truth[i][None])[0] @ truth[i + 1]
+        distance = float(np.linalg.norm(rel_truth[:3, 3]))
+        row = [f"{i}-{i + 1}", f"{distance:.1f}"]
+        for poses in (ours_poses, kiss):
+            if len(poses) <= i + 1:
+                row += ["n/a", "n/a"]
+                continue
+            rel = lie.inverse(poses[i][None])[0] @ poses[i + 1]
+            error = lie.inverse(rel_truth[None])[0] @ rel
+            row += [
+                f"{100 * np.linalg.norm(error[:3, 3]) / distance:.1f}",
+                f"{math.degrees(float(lie.rotation_angle(error[None])[0])):.2f}",
+            ]
+        rows.append(row)
+    return rows
+
+
+def main() -> None:
+    """Measure and print both tables."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--lidars", default=",".join(LIDAR_MODELS))
+    parser.add_argument("--duration", type=float, default=90.0)
+    parser.add_argument("--seed", type=int, default=2)
+    args = parser.parse_args()
+    lidars = [name for name in args.lidars.split(",") if name]
+    unknown = [name for name in lidars if name not in LIDAR_MODELS]
+    if unknown:
+        parser.error(f"unknown lidars {unknown}: the models are {', '.join(LIDAR_MODELS)}")
+    rows = simulated_rows(lidars, args.duration, args.seed)
+    table(
+        f"lidar odometry on full-rate simulated missions ({args.duration:g} s, seed {args.seed}); drift: KITTI "
+        "relative translation error over 10/20/50 m segments",
+        ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
+         "our failure signs (sweeps)"],
+        rows,
+    )  # fmt: skip
+    kitti = kitti_rows()
+    if kitti is None:
+        console.print(f"[yellow]no shared data at {DATA}: the KITTI keyframes are skipped[/]")
+        return
+    table(
+        "real KITTI 07 keyframes (HDL-64E, 3-12 m apart): consecutive relative poses against graph.txt",
+        ["pair", "m", "trans % ours", "rot deg ours", "trans % kiss", "rot deg kiss"],
+        kitti,
+    )
+
+
+if __name__ == "__main__":
+    main()
