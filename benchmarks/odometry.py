@@ -32,8 +32,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from common import DATA, console, table
 
+from common import DATA, console, table
 from openlamp.core import lie
 from openlamp.core.messages import Imu, PointCloud
 from openlamp.eval.metrics import segment_drift_percent
@@ -68,8 +68,8 @@ def run_openlamp(messages: list[Imu | PointCloud]) -> tuple[Result, LidarOdometr
 
 def run_kiss(sweeps: list[PointCloud], deskew: bool = True) -> Result:
     """KISS-ICP with its defaults over the sweeps (point times normalised to [0, 1] per sweep)."""
-    from kiss_icp.config import load_config
-    from kiss_icp.kiss_icp import KissICP
+    from kiss_icp.config import load_config  # type: ignore[import-untyped]
+    from kiss_icp.kiss_icp import KissICP  # type: ignore[import-untyped]
 
     config = load_config(None)
     config.registration.max_num_threads = 1
@@ -196,8 +196,8 @@ def main() -> None:
         parser.error(f"unknown lidars {unknown}: the models are {', '.join(LIDAR_MODELS)}")
     rows = simulated_rows(lidars, args.duration, args.seed)
     table(
-        f"lidar odometry on full-rate simulated missions ({args.duration:g} s, seed {args.seed}); drift: KITTI "
-        "relative translation error over 10/20/50 m segments",
+        f"lidar odometry on full-rate simulated missions ({args.duration:g} s, seed {args.seed}); "
+        "drift: KITTI relative translation error over 10/20/50 m segments",
         ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
          "our failure signs (sweeps)"],
         rows,

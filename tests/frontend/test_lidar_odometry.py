@@ -8,6 +8,8 @@ tests fast.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,7 +63,9 @@ def _corridor() -> World:
     return _boxes([((-200.0, -2.0, -1.0), (200.0, 2.0, 2.0))])
 
 
-def _trajectory(duration_s: float, speed: FloatLike, yaw_rate: FloatLike, x0: float = -8.0) -> Trajectory:
+def _trajectory(
+    duration_s: float, speed: Callable[[float], float], yaw_rate: Callable[[float], float], x0: float = -8.0
+) -> Trajectory:
     """Planar motion from (x0, 0) at the given speed and yaw rate (functions of time), 0.2 m up."""
     t = np.arange(0.0, duration_s + 0.5, 1.0 / RATE_HZ)
     v = np.array([speed(s) for s in t])
@@ -76,9 +80,6 @@ def _trajectory(duration_s: float, speed: FloatLike, yaw_rate: FloatLike, x0: fl
     return Trajectory(t + 1000.0, poses)
 
 
-FloatLike = object  # a callable of time (seconds) giving a float
-
-
 def _stream(world: World, truth: Trajectory, duration_s: float, seed: int = 0) -> list[Imu | PointCloud]:
     """Sweeps cast with the motion during each sweep, and a noise-free gyro, in time order."""
     rng = np.random.default_rng(seed)
@@ -90,7 +91,9 @@ def _stream(world: World, truth: Trajectory, duration_s: float, seed: int = 0) -
         out.append(PointCloud("r", stamp, scan.points, scan.intensity, scan.ring, scan.time_s))
     relative = np.einsum("nji,njk->nik", truth.poses[:-1, :3, :3], truth.poses[1:, :3, :3])
     gyro = lie.so3_log(relative) * RATE_HZ
-    out.extend(Imu("r", float(s), g, np.array([0.0, 0.0, 9.81])) for s, g in zip(truth.stamps, gyro, strict=False))
+    out.extend(
+        Imu("r", float(s), g, np.array([0.0, 0.0, 9.81])) for s, g in zip(truth.stamps, gyro, strict=False)
+    )
     return sorted(out, key=lambda m: m.stamp)
 
 
@@ -110,7 +113,11 @@ def _errors(source: LidarOdometrySource, truth: Trajectory) -> tuple[float, floa
     est = np.array([e.T_odom_lidar for e in source.estimates])
     error = lie.inverse(ref[-1:])[0] @ est[-1]
     travelled = float(np.sum(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1)))
-    return float(np.linalg.norm(error[:3, 3])), math.degrees(float(lie.rotation_angle(error[None])[0])), travelled
+    return (
+        float(np.linalg.norm(error[:3, 3])),
+        math.degrees(float(lie.rotation_angle(error[None])[0])),
+        travelled,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +132,9 @@ def drive(room: World) -> tuple[Trajectory, list[Imu | PointCloud]]:
     return truth, _stream(room, truth, 4.0)
 
 
-def test_drift_stays_within_what_lidar_odometries_reach(drive: tuple[Trajectory, list[Imu | PointCloud]]) -> None:
+def test_drift_stays_within_what_lidar_odometries_reach(
+    drive: tuple[Trajectory, list[Imu | PointCloud]],
+) -> None:
     # 1 % of the distance is the translation drift that LOAM-class lidar odometries reach on KITTI
     # (KISS-ICP and LOAM about 0.5 to 0.6 %); on top, one sweep voxel: the resolution at which the
     # odometry sees the surfaces at all.
@@ -142,7 +151,9 @@ def test_drift_stays_within_what_lidar_odometries_reach(drive: tuple[Trajectory,
 def test_deskewing_measurably_helps_on_sweeps_with_motion(room: World) -> None:
     # Fast and turning (3 m/s, 60 deg/s): each sweep's end is 0.3 m and 6 deg from its start. The
     # robot starts at rest (the first sweep, the map's first, has no motion to undo) and speeds up.
-    truth = _trajectory(3.0, lambda s: min(3.0, max(0.0, 6.0 * (s - 0.3))), lambda s: math.radians(60.0) * (s > 1.0))
+    truth = _trajectory(
+        3.0, lambda s: min(3.0, max(0.0, 6.0 * (s - 0.3))), lambda s: math.radians(60.0) * float(s > 1.0)
+    )
     messages = _stream(room, truth, 3.0, seed=1)
     with_deskew = _errors(_run(messages), truth)
     without = _errors(_run(messages, LidarOdometryConfig(deskew=False)), truth)
@@ -153,7 +164,7 @@ def test_deskewing_measurably_helps_on_sweeps_with_motion(room: World) -> None:
 def test_imu_prediction_helps_on_a_fast_turn(room: World) -> None:
     # A turn in place that starts at once at 180 deg/s: the constant-velocity guess is 18 deg off on
     # the first sweep of it, the gyro's is not.
-    truth = _trajectory(2.0, lambda s: 0.0, lambda s: math.radians(180.0) * (1.0 if s > 0.5 else 0.0), x0=0.0)
+    truth = _trajectory(2.0, lambda s: 0.0, lambda s: math.radians(180.0) * float(s > 0.5), x0=0.0)
     messages = _stream(room, truth, 2.0, seed=2)
     with_imu = _run(messages)
     without = _run(messages, LidarOdometryConfig(use_imu=False))
@@ -192,7 +203,9 @@ def test_bad_input_is_a_counted_rejection(drive: tuple[Trajectory, list[Imu | Po
     sweeps = [m for m in messages if isinstance(m, PointCloud)][:3]
     odometry = LidarOdometry()
     assert odometry.add_cloud(sweeps[0]) is not None
-    empty = PointCloud("r", sweeps[1].stamp, np.zeros((0, 3), np.float32), *(np.zeros(0, d) for d in ("f4", "u2", "f4")))
+    empty = PointCloud(
+        "r", sweeps[1].stamp, np.zeros((0, 3), np.float32), *(np.zeros(0, d) for d in ("f4", "u2", "f4"))
+    )
     assert odometry.add_cloud(empty) is None
     nan = PointCloud(
         "r", sweeps[1].stamp, np.full_like(sweeps[1].points, np.nan), sweeps[1].intensity, sweeps[1].ring,
@@ -219,7 +232,9 @@ def test_odometry_messages_enter_the_fusion_as_a_lidar_source(
 ) -> None:
     truth, messages = drive
     odometry = list(lidar_odometry_messages(messages))
-    assert odometry and all(isinstance(o, Odometry) and o.source == "lidar" and o.robot == "r" for o in odometry)
+    assert odometry and all(
+        isinstance(o, Odometry) and o.source == "lidar" and o.robot == "r" for o in odometry
+    )
     fusion = OdometryFusion()
     assert all(fusion.add_odometry(o) for o in odometry)
     for imu in (m for m in messages if isinstance(m, Imu)):
@@ -231,7 +246,8 @@ def test_odometry_messages_enter_the_fusion_as_a_lidar_source(
     moved = np.eye(4)
     for increment in increments:
         moved = moved @ increment.T
-    true_motion = np.linalg.norm(truth.poses[0, :3, 3] - lie.interpolate(truth.stamps, truth.poses, [odometry[-1].stamp])[0, :3, 3])
+    end = lie.interpolate(truth.stamps, truth.poses, np.array([odometry[-1].stamp]))[0]
+    true_motion = float(np.linalg.norm(np.asarray(truth.poses[0, :3, 3]) - end[:3, 3]))
     assert np.linalg.norm(moved[:3, 3]) == pytest.approx(true_motion, rel=0.05)
 
 
@@ -243,7 +259,14 @@ def test_a_mounted_lidar_gives_base_poses(drive: tuple[Trajectory, list[Imu | Po
     T_base_lidar[:3, 3] = 0.5, 0.0, 0.0
     T_lidar_base = lie.inverse(T_base_lidar[None])[0]
     moved = [
-        PointCloud(m.robot, m.stamp, (np.asarray(m.points, float) @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]).astype(np.float32), m.intensity, m.ring, m.time_s)
+        PointCloud(
+            m.robot,
+            m.stamp,
+            (np.asarray(m.points, float) @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]).astype(np.float32),
+            m.intensity,
+            m.ring,
+            m.time_s,
+        )
         if isinstance(m, PointCloud)
         else m
         for m in messages[: len(messages) // 2]
@@ -265,3 +288,46 @@ def test_constant_twist_deskew_undoes_a_known_motion() -> None:
     rotations = lie.so3_exp(times[:, None] * twist[None, :3])
     seen = np.einsum("nji,nj->ni", rotations, points - times[:, None] * twist[None, 3:])
     np.testing.assert_allclose(deskew_constant_twist(seen, times, twist), points, atol=1e-9)
+
+
+def _rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and translation that best map the points ``a`` onto ``b`` (same order)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    rotation = vt.T @ d @ u.T
+    return rotation, cb - rotation @ ca
+
+
+@pytest.mark.parametrize("sweep", [0, 1, 2])
+def test_the_deskew_model_explains_a_real_deskewed_ouster_sweep(shared_data: Path, sweep: int) -> None:
+    # The Newer College OS1-64 sweeps come raw, with each point's time, and deskewed by the dataset's
+    # own pipeline (in another sensor frame). The three are not consecutive (30 to 40 deg apart), so
+    # no velocity can be taken from a neighbour: what this checks is the deskew itself, its reading of
+    # the times (seconds from the sweep's start) and of the twist. One constant twist (fitted, with the
+    # frame change, on a sample of 1000 points) must bring the whole raw sweep onto the deskewed one,
+    # where no rigid motion alone can.
+    from scipy.optimize import least_squares
+
+    folder = shared_data / "real_sensors" / "newer_college06"
+    raw = np.fromfile(folder / f"raw_{sweep:02d}.bin", np.float32).reshape(-1, 3).astype(float)
+    given = np.fromfile(folder / f"deskewed_{sweep:02d}.bin", np.float32).reshape(-1, 3).astype(float)
+    times = np.fromfile(folder / f"times_{sweep:02d}.bin", np.float32).astype(float)
+    assert times.min() >= 0.0 and times.max() < 0.11
+    rotation, translation = _rigid_fit(raw, given)
+    rigid = float(np.median(np.linalg.norm(raw @ rotation.T + translation - given, axis=1)))
+    sample = np.linspace(0, len(raw) - 1, 1000).astype(np.intp)
+
+    def placed(x: np.ndarray, index: np.ndarray) -> np.ndarray:
+        moved = deskew_constant_twist(raw[index], times[index], x[6:])
+        return np.asarray(moved @ lie.so3_exp(x[:3][None])[0].T + x[3:6])
+
+    start = np.r_[lie.so3_log(rotation[None])[0], translation, np.zeros(6)]
+    fit = least_squares(
+        lambda x: (placed(x, sample) - given[sample]).ravel(), start, loss="soft_l1", f_scale=0.1
+    )
+    everything = np.arange(len(raw))
+    deskewed = float(np.median(np.linalg.norm(placed(fit.x, everything) - given, axis=1)))
+    assert rigid > 0.2  # the sweep is skewed: a handheld turn of up to 100 deg/s
+    assert deskewed < 0.25 * rigid, (deskewed, rigid)
+    assert deskewed < 0.05

@@ -428,7 +428,9 @@ class LidarOdometry:
         converged = bool(result.converged) and bool(np.isfinite(T).all())
         share = inliers / points if points else 0.0
         healthy = converged and share >= self.config.min_inlier_share
-        points_s, normals = sampled_planes(np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points)
+        points_s, normals = sampled_planes(
+            np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points
+        )
         # Each sampled plane stands for the share of the sweep's points that it was drawn from.
         hessian = plane_hessian(points_s, normals) * (points / max(len(points_s), 1))
         cov = registration_covariance(hessian, float(result.error), inliers, self.config.map_voxels**2)
@@ -577,7 +579,9 @@ def lidar_odometry_messages(
             continue
         source = sources.get(message.robot)
         if source is None:
-            source = sources[message.robot] = LidarOdometrySource(message.robot, config, T_base_lidar, R_base_imu)
+            source = sources[message.robot] = LidarOdometrySource(
+                message.robot, config, T_base_lidar, R_base_imu
+            )
         yield from source.handle(message)
     for source in sources.values():
         yield from source.flush()

@@ -25,6 +25,7 @@ from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
+from openlamp.runtime.own_odometry import with_own_lidar_odometry
 from openlamp.runtime.workers import WorkerVerifier
 
 Listener = Callable[[str, StepOutput], None]
@@ -67,6 +68,8 @@ def replay_robots(
     keeps its key prefix there (so do they across such replays); others get the next free one.
     """
     registry = registry if registry is not None else RobotRegistry()
+    # A robot with clouds but no odometry of its own gets openlamp's lidar odometry (one log line).
+    messages = with_own_lidar_odometry(messages, config)
     nodes: dict[str, RobotLamp] = {}
     allowed = None if robots is None else set(robots)
     for name in sorted(allowed or ()):
