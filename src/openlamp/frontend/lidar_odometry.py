@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -74,10 +74,10 @@ class LidarOdometryConfig(BaseModel):
     """Map voxels that no sweep has touched for this many sweeps are forgotten (the local map)."""
     min_inlier_share: float = Field(0.3, gt=0.0, le=1.0)
     """A registration in which fewer of the sweep's points found a correspondence has failed."""
-    min_facing_share: float = Field(0.01, gt=0.0, lt=1.0 / 3.0)
-    """A translation direction that less than this share of the sweep's surface faces is degenerate:
-    about a third faces each axis of a box room, one point in a hundred or less the axis of a smooth
-    corridor (a rough tunnel's walls face it more)."""
+    min_facing_share: float = Field(0.03, gt=0.0, lt=1.0 / 3.0)
+    """A translation direction that less than this share of the sweep's surface faces is degenerate
+    (about ten of the 300 sampled planes' worth): a third faces each axis of a box room, a few hundredths
+    or less the axis of a smooth corridor. Along it the prediction is kept."""
     deskew: bool = True
     """Undo the motion during the sweep from the per-point times (off: for comparison)."""
     use_imu: bool = True
@@ -97,6 +97,8 @@ class LidarOdometryEstimate:
     threshold_m: float
     weak_directions: FloatArray  # (k, 3) unit translation directions in the lidar frame
     deskewed: FloatArray = field(repr=False)  # the sweep's points at its start, lidar frame (N, 3)
+    jumped: bool = False
+    """The registration moved the sweep from the prediction farther than a correspondence reaches."""
 
     @property
     def inlier_share(self) -> float:
@@ -104,8 +106,9 @@ class LidarOdometryEstimate:
         return self.inliers / self.points if self.points else 0.0
 
     def healthy(self, min_inlier_share: float) -> bool:
-        """Whether the registration converged with enough correspondences."""
-        return self.converged and self.inlier_share >= min_inlier_share
+        """Whether the registration found enough correspondences and did not jump. One that ran out of
+        iterations (not converged) is kept: it is close, its last steps small but above the tolerance."""
+        return not self.jumped and self.inlier_share >= min_inlier_share
 
 
 @dataclass
@@ -147,6 +150,7 @@ def sampled_planes(points: FloatArray, count: int) -> tuple[FloatArray, FloatArr
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, dtype=float)
+    pts = pts[np.isfinite(pts).all(axis=1)]
     k = min(_PLANE_NEIGHBOURS, len(pts))
     if k < 3:
         return pts, np.zeros_like(pts)
@@ -234,7 +238,9 @@ class LidarOdometry:
         if not self._model_errors:
             return reach
         recent = np.asarray(self._model_errors[-self.config.model_error_window :])
-        return max(self.config.threshold_sigmas * float(np.sqrt(np.mean(recent**2))), reach)
+        # Beyond the coarse map's voxel no correspondence is found anyway.
+        adaptive = self.config.threshold_sigmas * float(np.sqrt(np.mean(recent**2)))
+        return min(max(adaptive, reach), self.config.map_voxels * reach)
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -361,10 +367,23 @@ class LidarOdometry:
             result, coarse, source = self._align(deskewed, T, threshold)
             T = _finite_or(result.T_target_source, predicted)
         estimate = self._estimate(stamp, T, result, (coarse, source), threshold, deskewed)
+        correction = float(np.linalg.norm((lie.inverse(predicted[None])[0] @ T)[:3, 3]))
+        if correction > self.config.map_voxels**2 * self.voxel_m:
+            # The registration moved the sweep farther than the coarse map's voxel, the farthest a
+            # correspondence reaches: it jumped (to a look-alike stretch of a corridor, typically).
+            self.failed["jumped"] = self.failed.get("jumped", 0) + 1
+            estimate = replace(
+                estimate, jumped=True, covariance=_lost_covariance(threshold, _max_range(points))
+            )
         if estimate.healthy(self.config.min_inlier_share):
             # A failed registration's error says nothing of the prediction's.
             self._model_errors.append(error)
             self._insert(coarse, source, T)
+        else:
+            # A failed registration may have gone anywhere; the prediction has not (and the next one
+            # is made from this pose).
+            T = predicted
+            estimate = replace(estimate, T_odom_lidar=T)
         self._frames = [*self._frames[-1:], _Frame(stamp, T)]
         return estimate
 
@@ -427,7 +446,7 @@ class LidarOdometry:
         points = int(fine.size())
         converged = bool(result.converged) and bool(np.isfinite(T).all())
         share = inliers / points if points else 0.0
-        healthy = converged and share >= self.config.min_inlier_share
+        healthy = share >= self.config.min_inlier_share
         points_s, normals = sampled_planes(
             np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points
         )
