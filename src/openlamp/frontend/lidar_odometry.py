@@ -77,7 +77,7 @@ class LidarOdometryConfig(BaseModel):
     min_facing_share: float = Field(0.03, gt=0.0, lt=1.0 / 3.0)
     """A translation direction that less than this share of the sweep's surface faces is degenerate
     (about ten of the 300 sampled planes' worth): a third faces each axis of a box room, a few hundredths
-    or less the axis of a smooth corridor. Along it the prediction is kept."""
+    or less the axis of a smooth corridor."""
     deskew: bool = True
     """Undo the motion during the sweep from the per-point times (off: for comparison)."""
     use_imu: bool = True
