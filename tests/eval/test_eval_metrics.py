@@ -350,3 +350,15 @@ def test_alignment_of_collinear_or_identical_points_is_degenerate(mode: str) -> 
 def test_umeyama_rejects_mismatched_point_sets() -> None:
     with pytest.raises(DataError, match="equal"):
         umeyama(np.zeros((5, 3)), np.zeros((4, 3)))
+
+
+def test_segment_drift_is_the_share_of_the_distance_the_estimate_is_off() -> None:
+    from openlamp.eval.metrics import segment_drift_percent
+
+    ref = np.tile(np.eye(4), (101, 1, 1))
+    ref[:, 0, 3] = np.arange(101.0)  # 100 m straight, one pose a metre
+    est = ref.copy()
+    est[:, 0, 3] *= 1.02  # 2 % too long everywhere
+    assert segment_drift_percent(ref, ref, (10.0, 50.0)) == pytest.approx(0.0)
+    assert segment_drift_percent(est, ref, (10.0, 50.0)) == pytest.approx(2.0)
+    assert np.isnan(segment_drift_percent(est, ref, (200.0,)))
