@@ -21,7 +21,11 @@ Then the real KITTI keyframes (``../shared/data/real_sensors/kitti07_keyframes``
 pair's relative pose is compared with ``graph.txt``'s (translation error in percent of the pair's
 distance, rotation error in degrees). Skipped when the shared data is absent.
 
-    .venv/bin/python benchmarks/odometry.py [--lidars vlp16,os1-64] [--duration 90] [--seed 2]
+    .venv/bin/python benchmarks/odometry.py [--lidars vlp16,os1-64] [--duration 60] [--seed 2]
+                                            [--world tunnels|mine]
+
+The procedural tunnels' entrance corridor, which every robot drives first, is smooth on purpose (a
+lidar odometry slips there and the fusion must catch it): ``--world mine`` starts in the real mine.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from openlamp.eval.metrics import segment_drift_percent
 from openlamp.frontend.lidar_odometry import LidarOdometry, LidarOdometrySource
 from openlamp.sim.lidar import LIDAR_MODELS
 from openlamp.sim.mission import MissionConfig, simulate_mission
-from openlamp.sim.world import TunnelConfig, procedural_tunnels
+from openlamp.sim.world_loader import load_world
 
 SEGMENTS_M = (10.0, 20.0, 50.0)
 
@@ -88,12 +92,18 @@ def run_kiss(sweeps: list[PointCloud], deskew: bool = True) -> Result:
     return Result(np.array([s.stamp for s in sweeps]), np.array(poses), seconds)
 
 
-def simulated(name: str, duration_s: float, seed: int) -> tuple[list[Imu | PointCloud], object]:
+def simulated(name: str, duration_s: float, seed: int, world: str) -> tuple[list[Imu | PointCloud], object]:
     """One robot's full-rate mission with lidar ``name``: its sweeps and IMU, and its true trajectory."""
     config = MissionConfig(
-        robots=1, duration_s=duration_s, seed=seed, full_rate=True, lidar=LIDAR_MODELS[name], artifacts=0
+        world=world,
+        robots=1,
+        duration_s=duration_s,
+        seed=seed,
+        full_rate=True,
+        lidar=LIDAR_MODELS[name],
+        artifacts=0,
     )
-    mission = simulate_mission(config, procedural_tunnels(TunnelConfig(), seed))
+    mission = simulate_mission(config, load_world(world, config.tunnels, seed))
     messages = [m for m in mission.messages(workers=0) if isinstance(m, Imu | PointCloud)]
     return messages, mission.robots["alpha"].trajectory
 
@@ -104,12 +114,12 @@ def drift(result: Result, truth: object) -> float:
     return segment_drift_percent(result.poses, ref, SEGMENTS_M, step=10)
 
 
-def simulated_rows(lidars: list[str], duration_s: float, seed: int) -> list[list[str]]:
+def simulated_rows(lidars: list[str], duration_s: float, seed: int, world: str) -> list[list[str]]:
     """One row per lidar: drift and fps of both odometries and their ratios."""
     rows = []
     for name in lidars:
-        console.print(f"simulating {name} ({duration_s:g} s, full rate)")
-        messages, truth = simulated(name, duration_s, seed)
+        console.print(f"simulating {name} in {world} ({duration_s:g} s, full rate)")
+        messages, truth = simulated(name, duration_s, seed, world)
         sweeps = [m for m in messages if isinstance(m, PointCloud)]
         ours, source = run_openlamp(messages)
         kiss = run_kiss(sweeps)
@@ -187,17 +197,20 @@ def main() -> None:
     """Measure and print both tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--lidars", default=",".join(LIDAR_MODELS))
-    parser.add_argument("--duration", type=float, default=90.0)
+    parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=2)
+    parser.add_argument(
+        "--world", default="tunnels", help="tunnels (their entrance corridor is smooth) or mine"
+    )
     args = parser.parse_args()
     lidars = [name for name in args.lidars.split(",") if name]
     unknown = [name for name in lidars if name not in LIDAR_MODELS]
     if unknown:
         parser.error(f"unknown lidars {unknown}: the models are {', '.join(LIDAR_MODELS)}")
-    rows = simulated_rows(lidars, args.duration, args.seed)
+    rows = simulated_rows(lidars, args.duration, args.seed, args.world)
     table(
-        f"lidar odometry on full-rate simulated missions ({args.duration:g} s, seed {args.seed}); "
-        "drift: KITTI relative translation error over 10/20/50 m segments",
+        f"lidar odometry on full-rate simulated missions ({args.world}, {args.duration:g} s, "
+        f"seed {args.seed}); drift: KITTI relative translation error over 10/20/50 m segments",
         ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
          "our failure signs (sweeps)"],
         rows,
