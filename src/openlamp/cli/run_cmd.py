@@ -1,6 +1,7 @@
 """``lamp run`` and ``lamp demo``: a mission through every robot and the base station, and its results.
 
 The two commands share their settings options (declared once below) and the way a run is shown.
+``old_flag_sets`` (from ``runs.settings``) is imported here for the callers that always took it here.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from openlamp.cli.app import (
 )
 from openlamp.errors import OpenLampError
 from openlamp.io.bag_open import as_paths, bag_name
-from openlamp.runs.settings import DEMO_PROFILE
+from openlamp.runs.settings import DEMO_PROFILE, old_flag_sets
 
 if TYPE_CHECKING:
     from rich.progress import Progress, TaskID
@@ -89,34 +90,6 @@ SecondOpinionOpt = Annotated[
         help="Deprecated: --set base.gicp.second_opinion_shift_m=M (0: =null, no second opinion).",
     ),
 ]
-
-
-def old_flag_sets(
-    odometry_sigma_scale: float | None = None,
-    odometry_rotation_sigma_scale: float | None = None,
-    max_closure_sigma: float | None = None,
-    second_opinion: float | None = None,
-) -> list[tuple[str, str]]:
-    """The deprecated options given, each with the ``--set`` that does what it did."""
-    given = [
-        ("--odometry-sigma-scale", "robot.odometry_sigma_scale", odometry_sigma_scale),
-        (
-            "--odometry-rotation-sigma-scale",
-            "robot.odometry_rotation_sigma_scale",
-            odometry_rotation_sigma_scale,
-        ),
-        ("--max-closure-sigma", "robot.max_closure_sigma_m", max_closure_sigma),
-        (
-            "--second-opinion",
-            "base.gicp.second_opinion_shift_m",
-            None if second_opinion is None else second_opinion or "null",
-        ),
-    ]
-    return [
-        (flag, f"{key}={value!r}" if isinstance(value, float) else f"{key}={value}")
-        for flag, key, value in given
-        if value is not None
-    ]
 
 
 def settings_from_options(
@@ -194,11 +167,12 @@ def _replay_and_write(
     base_listener: Any,
     processes: int,
     truth: Path | None = None,
+    split: int | None = None,
 ) -> dict[str, Any]:
     """Replay a mission (one bag or several) through robots and base station; write into ``folder``."""
     from openlamp.runs.run_mission import open_mission, replay_run, write_run
 
-    files = open_mission(mission, truth=truth)
+    files = open_mission(mission, truth=truth, split=split)
     with progress_bar(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=span_s, clock="")
         done = replay_run(files, settings, processes, _clock(bar, task), base_listener)
@@ -213,13 +187,14 @@ def _robots_only(
     settings: RunSettings,
     output: Path,
     truth: Path | None = None,
+    split: int | None = None,
 ) -> None:
     """Replay every robot alone over a mission, write each one's results into ``folder`` and show them."""
     from openlamp.cli.reports import print_robots_footer
     from openlamp.cli.tables import robots_table
     from openlamp.runs.run_mission import open_mission, replay_robots_alone, write_robots_alone
 
-    files = open_mission(mission, settings.topics, truth)
+    files = open_mission(mission, settings.topics, truth, split)
     with progress_bar(quiet, "replaying") as bar:
         task = bar.add_task("replay", total=None, clock="")
         done = replay_robots_alone(files, settings, _clock(bar, task, completed=False))
@@ -247,9 +222,9 @@ def run(
     missions: Annotated[
         list[Path],
         typer.Argument(
-            help="A mission folder (with bag/) or a bag of any shape (a rosbag2 folder, an .mcap or .db3 "
-            "file, a ROS 1 bag); several are read as one mission in time order (one per robot, or one "
-            "recording split in time).",
+            help="A mission folder (with bag/), a bag of any shape (a rosbag2 folder, an .mcap or .db3 "
+            "file, a ROS 1 bag) or a KITTI sequence folder; several bags are read as one mission in time "
+            "order (one per robot, or one recording split in time).",
             show_default=False,
             metavar="MISSION",
         ),
@@ -297,6 +272,15 @@ def run(
             "default the one beside a single mission folder, none for several bags.",
         ),
     ] = None,
+    split: Annotated[
+        int | None,
+        typer.Option(
+            "--split",
+            min=1,
+            help="Cut a KITTI sequence into N robots: consecutive stretches overlapping by a tenth, "
+            "driving at once, each from its own unknown start.",
+        ),
+    ] = None,
 ) -> None:
     """Replay a mission through every robot and the base station; write the map, graph and report."""
     from openlamp.cli.reports import print_run_footer
@@ -317,19 +301,20 @@ def run(
         check_run_paths(mission, output, inputs, viz_save)
         staged = StagedFolder(output, "run", inputs, overwrite)
         if strict:
-            from openlamp.io.ros import check_bag
-            from openlamp.runs.run_mission import open_mission
+            from openlamp.runs.run_mission import check_damage
 
-            check_bag(open_mission(mission).bag)
+            check_damage(mission)
         with staged as partial:
             if robots_only:
-                _robots_only(mission, partial, quiet, settings, output, truth)
+                _robots_only(mission, partial, quiet, settings, output, truth, split)
                 return
             live = None
             if viz or viz_save is not None:
                 live = live_view(partial / "live.rrd", viz_save, quiet, shown=output / "live.rrd")
             with live or nullcontext():
-                summary = _replay_and_write(mission, partial, quiet, settings, None, live, processes, truth)
+                summary = _replay_and_write(
+                    mission, partial, quiet, settings, None, live, processes, truth, split
+                )
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:

@@ -13,15 +13,17 @@ from pathlib import Path
 from typing import Any
 
 from openlamp.core.records import GroundTruth
-from openlamp.io.bag_open import as_paths
+from openlamp.errors import DataError
+from openlamp.io.bag_open import as_paths, bag_name
 from openlamp.io.files import json_safe, write_text
 from openlamp.io.ground_truth import read_ground_truth
-from openlamp.io.ros import BagReport, bag_robots, bag_topics, read_bag
+from openlamp.io.kitti import KittiSequence, is_kitti_sequence
+from openlamp.io.ros import BagReport, bag_robots, bag_topics
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runs.run_folders import mission_bags
 from openlamp.runs.run_outputs import write_robot_outputs, write_run_outputs
 from openlamp.runs.settings import FILENAME, RunSettings, write_settings
-from openlamp.runtime.replay import MissionReplay, ReplayReport, replay_bag, replay_robots
+from openlamp.runtime.replay import MissionReplay, ReplayReport, read_messages, replay_bag, replay_robots
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.world_loader import find_mine, load_world
 
@@ -49,22 +51,29 @@ class ReplayedRobots:
 
 @dataclass(frozen=True)
 class MissionFiles:
-    """A mission's bag (a path, or several read as one) and its ground truth, if any."""
+    """A mission's bag (a path, or several read as one) or KITTI sequence, and its ground truth, if any."""
 
-    bag: Path | tuple[Path, ...]
+    bag: Path | tuple[Path, ...] | KittiSequence
     truth: GroundTruth | None
 
 
 def open_mission(
-    mission: Path | Sequence[Path], topics: Mapping[str, str] | None = None, truth: Path | None = None
+    mission: Path | Sequence[Path],
+    topics: Mapping[str, str] | None = None,
+    truth: Path | None = None,
+    split: int | None = None,
 ) -> MissionFiles:
     """The bag of a mission folder (or the bag itself, or several bags) and the ground truth, if any.
 
     The ground truth is ``truth`` (a mission folder or its ground_truth folder) when given, else the
     one beside a single mission folder; several bags have none unless given. A path that is not a
     bag is a DataError now, before any replay starts; with ``topics`` (a settings' topics map, ``{}``
-    for none) so is a bag whose topics name no robot.
+    for none) so is a bag whose topics name no robot. A KITTI sequence folder is one robot, or
+    ``split`` robots (``io.kitti``), its truth from its ``poses.txt`` unless ``truth`` is given.
     """
+    kitti = open_kitti(mission, split)
+    if kitti is not None:
+        return MissionFiles(kitti, kitti.ground_truth() if truth is None else read_ground_truth(truth))
     bag = mission_bags(mission)
     bag_topics(bag)
     if topics is not None:
@@ -73,6 +82,29 @@ def open_mission(
     if truth is None and len(given) == 1 and (given[0] / "ground_truth").is_dir():
         truth = given[0]
     return MissionFiles(bag, None if truth is None else read_ground_truth(truth))
+
+
+def open_kitti(mission: Path | Sequence[Path], split: int | None = None) -> KittiSequence | None:
+    """The KITTI sequence ``mission`` is, checked (None for a bag); ``split`` only for one (a DataError)."""
+    given = as_paths(mission)
+    if len(given) == 1 and is_kitti_sequence(given[0]):
+        sequence = KittiSequence(given[0], split or 1)
+        sequence.check()
+        return sequence
+    if split is not None:
+        raise DataError(
+            f"--split cuts one KITTI sequence (velodyne/ and times.txt): {bag_name(mission)} is not one"
+        )
+    return None
+
+
+def check_damage(mission: Path | Sequence[Path]) -> None:
+    """``--strict``: a DataError at the first damaged part of a mission's bags (a KITTI folder has none)."""
+    from openlamp.io.ros import check_bag
+
+    bag = open_mission(mission).bag
+    if not isinstance(bag, KittiSequence):
+        check_bag(bag)
 
 
 def replay_run(
@@ -114,7 +146,7 @@ def replay_robots_alone(
 ) -> ReplayedRobots:
     """Replay every robot of a mission alone, with no base station."""
     report = BagReport()
-    messages = read_bag(mission.bag, report=report, topics=settings.topics)
+    messages = read_messages(mission.bag, report=report, topics=settings.topics)
     robots, replay = replay_robots(messages, config=settings.robot, progress=progress)
     return ReplayedRobots(robots, replay, mission.truth, report)
 

@@ -429,3 +429,31 @@ def suggest_settings(
             mounts[key] = tuple(round(float(v), 6) for v in value)
             notes.append(f"robot.{key} from /tf_static: {base} to {frame}")
     return chosen.changed(robot=mounts, topics=topics), notes
+
+
+def old_flag_sets(
+    odometry_sigma_scale: float | None = None,
+    odometry_rotation_sigma_scale: float | None = None,
+    max_closure_sigma: float | None = None,
+    second_opinion: float | None = None,
+) -> list[tuple[str, str]]:
+    """The deprecated options given, each with the ``--set`` that does what it did."""
+    given = [
+        ("--odometry-sigma-scale", "robot.odometry_sigma_scale", odometry_sigma_scale),
+        (
+            "--odometry-rotation-sigma-scale",
+            "robot.odometry_rotation_sigma_scale",
+            odometry_rotation_sigma_scale,
+        ),
+        ("--max-closure-sigma", "robot.max_closure_sigma_m", max_closure_sigma),
+        (
+            "--second-opinion",
+            "base.gicp.second_opinion_shift_m",
+            None if second_opinion is None else second_opinion or "null",
+        ),
+    ]
+    return [
+        (flag, f"{key}={value!r}" if isinstance(value, float) else f"{key}={value}")
+        for flag, key, value in given
+        if value is not None
+    ]

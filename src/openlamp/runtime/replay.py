@@ -21,6 +21,7 @@ from openlamp.core.keys import Robot, RobotRegistry
 from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.bag_open import BagPaths, as_paths, bag_name
+from openlamp.io.kitti import KittiSequence
 from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
@@ -247,8 +248,25 @@ def replay_mission(
 # the outputs pickled, then ("done", robots, replay report, bag report) or ("failed", why, ...).
 
 
+MessageSource = BagPaths | KittiSequence
+"""What a replay reads: a bag (or several read as one) or a KITTI sequence (``io.kitti``)."""
+
+
+def read_messages(
+    source: MessageSource,
+    robots: Iterable[str] | None = None,
+    report: BagReport | None = None,
+    topics: Mapping[str, str] | None = None,
+    warn: bool = True,
+) -> Iterable[SensorMessage]:
+    """The messages of ``robots`` (default: all) in stamp order, from a bag or a KITTI sequence."""
+    if isinstance(source, KittiSequence):
+        return source.messages(robots)
+    return read_bag(source, robots, report, topics, warn=warn)
+
+
 def _robot_process(
-    path: list[str],
+    path: list[str] | KittiSequence,
     robots: list[str],
     config: RobotConfig | None,
     step_s: float,
@@ -268,7 +286,7 @@ def _robot_process(
 
     try:
         nodes, report = replay_robots(
-            read_bag(path, robots, bag_report, topics, warn=False),  # the parent's first read warns
+            read_messages(path, robots, bag_report, topics, warn=False),  # the parent's first read warns
             robots,
             config,
             step_s,
@@ -284,7 +302,7 @@ def _robot_process(
 
 
 def replay_bag(
-    path: BagPaths,
+    source: MessageSource,
     processes: int = 2,
     config: RobotConfig | None = None,
     base_config: BaseConfig | None = None,
@@ -305,14 +323,17 @@ def replay_bag(
     in ``replay_mission`` over the same robots, and the same bag always gives the same graph; on
     two cores the robots and the base station run side by side. ``processes=0`` is
     ``replay_mission`` in this process. ``topics`` renames the bag's topics (``io.ros.topic_map``).
+    A KITTI sequence (``io.kitti.KittiSequence``) is replayed the same way, its robots its stretches.
     """
-    path = [str(p) for p in as_paths(path)]  # one bag or several, as a worker process is given them
+    path: list[str] | KittiSequence = (
+        source if isinstance(source, KittiSequence) else [str(p) for p in as_paths(source)]
+    )  # one bag or several, as a worker process is given them
     bag_report = bag_report if bag_report is not None else BagReport()
     rename = topic_map(topics)
-    names = bag_robots(path, rename)
+    names = path.robots if isinstance(path, KittiSequence) else bag_robots(path, rename)
     if processes <= 0:
         return replay_mission(
-            read_bag(path, None, bag_report, rename),
+            read_messages(path, None, bag_report, rename),
             names,
             config,
             base_config,
@@ -322,11 +343,13 @@ def replay_bag(
             base_listener,
             workers,
         )
-    first = next(iter(read_bag(path, names, None, rename)), None)
+    first = next(iter(read_messages(path, names, None, rename)), None)
     if first is None:
-        raise DataError(f"{bag_name(path)}: no message of any robot could be read")
-    # The processes read their robots' topics only: the topics of no robot are counted here, once.
-    bag_report.skipped.update(bare_topics(path, rename))
+        where = path.folder if isinstance(path, KittiSequence) else path
+        raise DataError(f"{bag_name(where)}: no message of any robot could be read")
+    if not isinstance(path, KittiSequence):
+        # The processes read their robots' topics only: the topics of no robot are counted here, once.
+        bag_report.skipped.update(bare_topics(path, rename))
     registry = RobotRegistry()
     for name in names:  # every process must give a robot the prefix this one would
         registry.add_default(name)
