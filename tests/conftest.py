@@ -85,6 +85,50 @@ def own_topic_names() -> Callable[[str], dict[str, str]]:
     return lambda robot: {f"/{robot}/{kind}": name for kind, name in _OWN_NAMES.items()}
 
 
+# A real-looking KITTI calibration (sequences 04 to 12): the lidar's pose in camera 0, 3x4 row-major.
+KITTI_TR = np.array(
+    [
+        [7.967514e-03, -9.999679e-01, -8.462264e-04, -1.377769e-02],
+        [-2.771053e-03, 8.241710e-04, -9.999958e-01, -5.542117e-02],
+        [9.999644e-01, 7.969825e-03, -2.764397e-03, -2.918589e-01],
+    ]
+)
+
+
+def _kitti_sequence(
+    folder: Path, sweeps: list[np.ndarray], times: np.ndarray, T_world_velo: np.ndarray | None = None
+) -> Path:
+    """Write a KITTI odometry sequence: (N, 3) or (N, 4) float sweeps, stamps, the lidar's true poses.
+
+    The poses are re-based on the first (KITTI's start at identity) and written as camera-0 poses
+    through KITTI_TR, so that reading them back undoes the calibration.
+    """
+    (folder / "velodyne").mkdir(parents=True)
+    for index, sweep in enumerate(sweeps):
+        if sweep.shape[1] == 3:
+            sweep = np.hstack([sweep, np.zeros((len(sweep), 1))])
+        sweep.astype(np.float32).tofile(folder / "velodyne" / f"{index:06d}.bin")
+    (folder / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+    Tr = np.vstack([KITTI_TR, [0.0, 0.0, 0.0, 1.0]])
+    zeros = " ".join(["0"] * 12)
+    (folder / "calib.txt").write_text(
+        f"P0: {zeros}\nTr: " + " ".join(f"{v:.6e}" for v in KITTI_TR.ravel()) + "\n"
+    )
+    if T_world_velo is not None:
+        rebased = np.linalg.inv(T_world_velo[0]) @ T_world_velo
+        cam = Tr @ rebased @ np.linalg.inv(Tr)
+        (folder / "poses.txt").write_text(
+            "".join(" ".join(f"{v:.9e}" for v in P[:3].ravel()) + "\n" for P in cam)
+        )
+    return folder
+
+
+@pytest.fixture(scope="session")
+def kitti_sequence() -> Callable[..., Path]:
+    """``kitti_sequence(folder, sweeps, times[, T_world_velo])``: write a KITTI sequence folder."""
+    return _kitti_sequence
+
+
 # ------------------------------------------------------------------------------------------ missions
 # Every simulated mission the tests need, simulated once per session. A mission fixture is shared by
 # every module that asks for it, so its arrays are read-only: a test that wants to change one copies it.

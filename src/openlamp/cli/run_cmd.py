@@ -223,8 +223,9 @@ def run(
         list[Path],
         typer.Argument(
             help="A mission folder (with bag/), a bag of any shape (a rosbag2 folder, an .mcap or .db3 "
-            "file, a ROS 1 bag) or a KITTI sequence folder; several bags are read as one mission in time "
-            "order (one per robot, or one recording split in time).",
+            "file, a ROS 1 bag), a KITTI sequence folder, or a folder of scans named by stamp and a TUM "
+            "trajectory; several bags are read as one mission in time order (one per robot, or one "
+            "recording split in time).",
             show_default=False,
             metavar="MISSION",
         ),

@@ -37,9 +37,11 @@ MAX_SPLIT = 26  # one key prefix letter per robot
 
 
 def is_kitti_sequence(path: str | Path) -> bool:
-    """Whether ``path`` is a folder laid out as a KITTI sequence (``velodyne/`` and ``times.txt``)."""
-    path = Path(path)
-    return (path / "velodyne").is_dir() and (path / "times.txt").is_file()
+    """Whether ``path`` is a folder laid out as a KITTI sequence (it holds ``velodyne/``).
+
+    What else the layout needs (``times.txt`` first) is checked on reading, with an error that says
+    what is missing, rather than taking the folder for a bag."""
+    return (Path(path) / "velodyne").is_dir()
 
 
 def stretches(count: int, split: int, overlap: float = OVERLAP) -> list[tuple[int, int]]:
@@ -156,8 +158,14 @@ class KittiSequence:
         return times
 
     def check(self) -> None:
-        """Read and check everything but the sweeps themselves (a DataError at the first fault)."""
+        """Check everything but the sweeps' values (a DataError at the first fault), before any replay."""
         _ = self.times
+        for scan in self.scans:  # a size is a stat, not a read: a sweep cut short is found here
+            size = scan.stat().st_size
+            if size % 16:
+                raise DataError(
+                    f"{scan}: a KITTI sweep is float32 x,y,z,reflectance: {size} bytes is not 16 a point"
+                )
         self.ground_truth()
 
     def _pieces(self) -> list[tuple[str, int, int, float]]:

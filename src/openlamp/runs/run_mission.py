@@ -19,11 +19,20 @@ from openlamp.io.files import json_safe, write_text
 from openlamp.io.ground_truth import read_ground_truth
 from openlamp.io.kitti import KittiSequence, is_kitti_sequence
 from openlamp.io.ros import BagReport, bag_robots, bag_topics
+from openlamp.io.scan_folder import ScanFolder, is_scan_folder
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runs.run_folders import mission_bags
 from openlamp.runs.run_outputs import write_robot_outputs, write_run_outputs
 from openlamp.runs.settings import FILENAME, RunSettings, write_settings
-from openlamp.runtime.replay import MissionReplay, ReplayReport, read_messages, replay_bag, replay_robots
+from openlamp.runtime.replay import (
+    FOLDER_SOURCES,
+    FolderSource,
+    MissionReplay,
+    ReplayReport,
+    read_messages,
+    replay_bag,
+    replay_robots,
+)
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.world_loader import find_mine, load_world
 
@@ -51,9 +60,9 @@ class ReplayedRobots:
 
 @dataclass(frozen=True)
 class MissionFiles:
-    """A mission's bag (a path, or several read as one) or KITTI sequence, and its ground truth, if any."""
+    """A mission's bag (a path, or several read as one) or folder source, and its ground truth, if any."""
 
-    bag: Path | tuple[Path, ...] | KittiSequence
+    bag: Path | tuple[Path, ...] | FolderSource
     truth: GroundTruth | None
 
 
@@ -69,11 +78,12 @@ def open_mission(
     one beside a single mission folder; several bags have none unless given. A path that is not a
     bag is a DataError now, before any replay starts; with ``topics`` (a settings' topics map, ``{}``
     for none) so is a bag whose topics name no robot. A KITTI sequence folder is one robot, or
-    ``split`` robots (``io.kitti``), its truth from its ``poses.txt`` unless ``truth`` is given.
+    ``split`` robots (``io.kitti``), its truth from its ``poses.txt`` unless ``truth`` is given; a
+    folder of scans and a trajectory is one robot (``io.scan_folder``).
     """
-    kitti = open_kitti(mission, split)
-    if kitti is not None:
-        return MissionFiles(kitti, kitti.ground_truth() if truth is None else read_ground_truth(truth))
+    source = open_folder_source(mission, split)
+    if source is not None:
+        return MissionFiles(source, source.ground_truth() if truth is None else read_ground_truth(truth))
     bag = mission_bags(mission)
     bag_topics(bag)
     if topics is not None:
@@ -84,26 +94,31 @@ def open_mission(
     return MissionFiles(bag, None if truth is None else read_ground_truth(truth))
 
 
-def open_kitti(mission: Path | Sequence[Path], split: int | None = None) -> KittiSequence | None:
-    """The KITTI sequence ``mission`` is, checked (None for a bag); ``split`` only for one (a DataError)."""
+def open_folder_source(mission: Path | Sequence[Path], split: int | None = None) -> FolderSource | None:
+    """The KITTI sequence or scan folder ``mission`` is, checked (None for bags); ``split`` only for
+    a KITTI sequence (a DataError otherwise)."""
     given = as_paths(mission)
+    source: FolderSource | None = None
     if len(given) == 1 and is_kitti_sequence(given[0]):
-        sequence = KittiSequence(given[0], split or 1)
-        sequence.check()
-        return sequence
+        source = KittiSequence(given[0], split or 1)
+    elif len(given) == 1 and split is None and is_scan_folder(given[0]):
+        source = ScanFolder(given[0])
+    if source is not None:
+        source.check()
+        return source
     if split is not None:
         raise DataError(
-            f"--split cuts one KITTI sequence (velodyne/ and times.txt): {bag_name(mission)} is not one"
+            f"--split cuts one KITTI sequence (a folder with velodyne/): {bag_name(mission)} is not one"
         )
     return None
 
 
 def check_damage(mission: Path | Sequence[Path]) -> None:
-    """``--strict``: a DataError at the first damaged part of a mission's bags (a KITTI folder has none)."""
+    """``--strict``: a DataError at the first damaged part of a mission's bags (a folder source has none)."""
     from openlamp.io.ros import check_bag
 
     bag = open_mission(mission).bag
-    if not isinstance(bag, KittiSequence):
+    if not isinstance(bag, FOLDER_SOURCES):
         check_bag(bag)
 
 

@@ -23,6 +23,7 @@ from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.bag_open import BagPaths, as_paths, bag_name
 from openlamp.io.kitti import KittiSequence
 from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
+from openlamp.io.scan_folder import ScanFolder
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
@@ -248,8 +249,12 @@ def replay_mission(
 # the outputs pickled, then ("done", robots, replay report, bag report) or ("failed", why, ...).
 
 
-MessageSource = BagPaths | KittiSequence
-"""What a replay reads: a bag (or several read as one) or a KITTI sequence (``io.kitti``)."""
+FolderSource = KittiSequence | ScanFolder
+"""A folder of sweep files read as robots: a KITTI sequence (``io.kitti``), scans and a trajectory
+(``io.scan_folder``)."""
+FOLDER_SOURCES = (KittiSequence, ScanFolder)
+MessageSource = BagPaths | FolderSource
+"""What a replay reads: a bag (or several read as one), or a folder source."""
 
 
 def read_messages(
@@ -260,13 +265,13 @@ def read_messages(
     warn: bool = True,
 ) -> Iterable[SensorMessage]:
     """The messages of ``robots`` (default: all) in stamp order, from a bag or a KITTI sequence."""
-    if isinstance(source, KittiSequence):
+    if isinstance(source, FOLDER_SOURCES):
         return source.messages(robots)
     return read_bag(source, robots, report, topics, warn=warn)
 
 
 def _robot_process(
-    path: list[str] | KittiSequence,
+    path: list[str] | FolderSource,
     robots: list[str],
     config: RobotConfig | None,
     step_s: float,
@@ -323,14 +328,14 @@ def replay_bag(
     in ``replay_mission`` over the same robots, and the same bag always gives the same graph; on
     two cores the robots and the base station run side by side. ``processes=0`` is
     ``replay_mission`` in this process. ``topics`` renames the bag's topics (``io.ros.topic_map``).
-    A KITTI sequence (``io.kitti.KittiSequence``) is replayed the same way, its robots its stretches.
+    A folder source (a KITTI sequence, a scan folder) is replayed the same way.
     """
-    path: list[str] | KittiSequence = (
-        source if isinstance(source, KittiSequence) else [str(p) for p in as_paths(source)]
+    path: list[str] | FolderSource = (
+        source if isinstance(source, FOLDER_SOURCES) else [str(p) for p in as_paths(source)]
     )  # one bag or several, as a worker process is given them
     bag_report = bag_report if bag_report is not None else BagReport()
     rename = topic_map(topics)
-    names = path.robots if isinstance(path, KittiSequence) else bag_robots(path, rename)
+    names = path.robots if isinstance(path, FOLDER_SOURCES) else bag_robots(path, rename)
     if processes <= 0:
         return replay_mission(
             read_messages(path, None, bag_report, rename),
@@ -345,9 +350,9 @@ def replay_bag(
         )
     first = next(iter(read_messages(path, names, None, rename)), None)
     if first is None:
-        where = path.folder if isinstance(path, KittiSequence) else path
+        where = path.folder if isinstance(path, FOLDER_SOURCES) else path
         raise DataError(f"{bag_name(where)}: no message of any robot could be read")
-    if not isinstance(path, KittiSequence):
+    if not isinstance(path, FOLDER_SOURCES):
         # The processes read their robots' topics only: the topics of no robot are counted here, once.
         bag_report.skipped.update(bare_topics(path, rename))
     registry = RobotRegistry()
