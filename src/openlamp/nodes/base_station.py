@@ -11,9 +11,10 @@ What a step does, in order:
    before it composed with the odometry edge between them, so robots' on-board re-solves never
    make the base's map jump.
 2. Search candidates for every new node that has a scan: the radius search in the current
-   estimate, limited per ordered robot pair by the reclosing matrix P (metres of travel), and the
-   place-recognition search on scan descriptors when one is configured (it does not depend on the
-   estimate, so robots whose frames disagree by more than the radius still meet).
+   estimate, between robots whose frames agree (a gate's, or an accepted closure's:
+   ``loop_closure.frames``) and limited per ordered robot pair by the reclosing matrix P (metres
+   of travel), and the place-recognition search on scan descriptors when one is configured (it
+   does not depend on the estimate, so robots whose frames disagree still meet).
 3. Verify a budget of candidates from a priority queue (``loop_closure.candidate_queue``): pairs
    of robots that have not closed a loop yet come first, then the nearest. When the queue grows
    past its limit the worst candidates are dropped and counted, so several robots driving one
@@ -42,7 +43,7 @@ from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorComma
 from openlamp.core.noise import information_from_covariance
 from openlamp.errors import DataError, OpenLampError
 from openlamp.handlers.robot_graph import RobotGraphHandler
-from openlamp.loop_closure.candidate_queue import CandidateQueue, QueuedCandidate
+from openlamp.loop_closure.candidate_queue import CandidateQueue, QueuedCandidate, robot_pair
 from openlamp.loop_closure.descriptors import (
     DescriptorConfig,
     DescriptorIndex,
@@ -50,6 +51,7 @@ from openlamp.loop_closure.descriptors import (
     initial_guess,
     scan_descriptor,
 )
+from openlamp.loop_closure.frames import FrameGroups
 from openlamp.loop_closure.match_reference import MatchQuality
 from openlamp.loop_closure.search import CandidateSearch, View
 from openlamp.loop_closure.store import ScanStore
@@ -60,7 +62,7 @@ from openlamp.mapping.voxel_map import MapUpdate, VoxelMap
 from openlamp.nodes.config import BaseConfig
 from openlamp.nodes.operator_overrides import OperatorOverrides
 from openlamp.nodes.outputs import BaseCounters, BaseOutput, ClosureKind, ClosureRecord, closure_kind
-from openlamp.nodes.solve import GraphSolver
+from openlamp.nodes.solve import GraphSolver, doubtful_gate_priors
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +92,8 @@ class BaseStationLamp:
         self.handler = RobotGraphHandler()
         self.scans = ScanStore(self.config.gicp, self.config.prepared_cache)
         self.search = CandidateSearch(self.config.search)
+        self._anchored: set[str] = set()  # robots a gate prior put in the world frame
+        self._frames: FrameGroups | None = None  # rebuilt when a closure or a verdict changes
         self._map = VoxelMap(self.config.map)
         self._map_moves: dict[int, FloatArray] = {}
         """Poses the solves moved that the map has not been brought to yet (see ``map``)."""
@@ -234,6 +238,9 @@ class BaseStationLamp:
             self._needs_solve = True
         elif edge.kind in (EdgeKind.PRIOR, EdgeKind.POSITION_FIX):
             self._needs_solve = True
+            if edge.kind == EdgeKind.PRIOR:
+                self._anchored.add(key_prefix(edge.keys[0]))
+                self._frames = None
 
     def _place(self, robot: str, key: int, odometry: Edge | None) -> None:
         """Give a new pose node the base's estimate and its travel."""
@@ -315,7 +322,8 @@ class BaseStationLamp:
             T = self._pose(key)
             position, travel = T[:3, 3], self.travel[key]
             view = View.of(self.scans.points(key), T) if key in self.scans else None
-            others = [p for p in self.robot_names if p != key_prefix(key)]
+            frames = self._frame_groups()
+            others = [p for p in self.robot_names if p != key_prefix(key) and frames.same(p, key_prefix(key))]
             if self.config.intra_robot:
                 others.append(key_prefix(key))
             radius = self.search_radius_m()
@@ -325,12 +333,18 @@ class BaseStationLamp:
             if self.places is not None:
                 self._place_search(key, robot)
 
-    def search_radius_m(self) -> float:
-        """The radius in force: it shrinks as the verification queue fills (at least 40 %).
+    def _frame_groups(self) -> FrameGroups:
+        """The robots whose estimates share a frame now: a gate's, or an accepted closure's."""
+        if self._frames is None:
+            links = (
+                robot_pair(r.key, r.other_key) for r in self.closures if r.accepted and r.kind == "inter"
+            )
+            self._frames = FrameGroups(self._anchored, links, self.config.shared_start_frame)
+        return self._frames
 
-        Several robots in one corridor propose more candidates than the verifier keeps up with; a
-        smaller radius keeps the nearest (most likely true) ones and lets the backlog drain.
-        """
+    def search_radius_m(self) -> float:
+        """The radius in force: it shrinks as the verification queue fills (to 40 %), so that the nearest
+        (most likely true) candidates of several robots in one corridor go first and the backlog drains."""
         return self.config.search.search_radius_m * max(0.4, 1.0 - 0.6 * self.queue.load)
 
     def _place_search(self, key: int, robot: str) -> None:
@@ -375,11 +389,8 @@ class BaseStationLamp:
         return verified, accepted
 
     def verification_jobs(self, limit: int, with_points: bool = False) -> list[VerificationJob]:
-        """Take up to ``limit`` candidates off the queue as registration jobs, best first.
-
-        With ``with_points`` each job carries both scans, so a worker process can run it; hand
-        every result back through ``take_verification``.
-        """
+        """Take up to ``limit`` candidates off the queue as registration jobs, best first (``with_points``:
+        each carries its scans, for a worker process); hand every result back to ``take_verification``."""
         jobs: list[VerificationJob] = []
         for item in self.queue.take(limit, self._admit):
             key, other = item.key, item.other_key
@@ -440,7 +451,7 @@ class BaseStationLamp:
         self._add_record(record)
         self.search.record_closure(key, other)
         self.queue.record_closure(key, other)
-        self._needs_solve = True
+        self._needs_solve, self._frames = True, None
         return True
 
     def _base_index(self, a: int, b: int) -> int:
@@ -539,7 +550,7 @@ class BaseStationLamp:
             self._last_full = self._now
         # Closures the last solves rejected by their residual stay out without a new GNC; a full
         # solve takes back those that fit now, and tests every closure's leverage again.
-        doubtful = self._doubtful_priors(graph) if self.config.doubt_gate_priors else ()
+        doubtful = doubtful_gate_priors(graph) if self.config.doubt_gate_priors else ()
         result = self.solver.solve(
             self.graph, aliases, part=graph, ids=ids, warm=warm, full=full, recheck=full, doubtful=doubtful
         )
@@ -547,7 +558,7 @@ class BaseStationLamp:
             return {}  # logged and counted by the solver; the estimate stays
         self.counters.solves += 1
         self.counters.solve_time_s += result.time_s
-        rejected = self.solver.rejected_edges
+        rejected, self._frames = self.solver.rejected_edges, None  # verdicts change the frames' ties
         for eid, record in self._record_of_edge.items():
             record.accepted, record.reason = self.operator.verdict(
                 eid, record.key, rejected, self.robot_names
@@ -563,17 +574,6 @@ class BaseStationLamp:
         self.search.update_poses({k: T for k, T in moved.items() if k in self.search})
         self._map_moves.update(moved)
         return moved
-
-    def _doubtful_priors(self, graph: PoseGraph) -> list[int]:
-        """Edge ids (in ``graph``) of the gate priors the back-end may judge (``doubt_gate_priors``)."""
-        gates = [i for i in graph.edge_ids(EdgeKind.PRIOR) if graph.edge(i).source == "fiducial"]
-        prefixes = {key_prefix(graph.edge(i).keys[0]) for i in gates}
-        if len(prefixes) < 2:
-            return []
-        if len(prefixes) >= 3:
-            return gates
-        reference = min(prefixes)
-        return [i for i in gates if key_prefix(graph.edge(i).keys[0]) != reference]
 
     @property
     def rejected_edges(self) -> dict[int, str]:

@@ -144,6 +144,12 @@ class BaseConfig(_RenamedSettings):
     """The base station's search for loop-closure candidates between and within the robots."""
     intra_robot: bool = True
     """Also search closures within each robot (the base has every robot's scans)."""
+    shared_start_frame: bool = False
+    """Take every robot to start in one frame, gate or none: the radius search then pairs any robots.
+
+    Without it, robots that no gate put in the world frame are paired by place recognition only,
+    until a closure ties their frames (``loop_closure.frames``). Set it when robots without a gate
+    all started from one spot, facing one way."""
     gicp: GicpConfig = GicpConfig(second_opinion_shift_m=SECOND_OPINION_SHIFT_M)
     """The base station's loop-closure verifier, with a second opinion on every closure it would accept.
 

@@ -35,7 +35,8 @@ import numpy as np
 
 from openlamp.backend.pcm import KeptPcm, PcmResult
 from openlamp.backend.robust import RobustConfig, RobustResult, held_verdicts, robust_optimize
-from openlamp.core.graph import PoseGraph
+from openlamp.core.graph import EdgeKind, PoseGraph
+from openlamp.core.keys import key_prefix
 from openlamp.mapping.artifact_table import (
     Artifact,
     AssociationConfig,
@@ -196,3 +197,19 @@ class GraphSolver:
             self.pcm.reset()
             return None
         return self.pcm.decide(graph, solved, aliases, afresh=full)
+
+
+def doubtful_gate_priors(graph: PoseGraph) -> list[int]:
+    """Edge ids (in ``graph``) of the gate priors the back-end may judge (``doubt_gate_priors``).
+
+    With two gated robots one prior stays trusted (the lower prefix's), so the world frame holds;
+    with three or more the back-end can outvote a wrong one among them.
+    """
+    gates = [i for i in graph.edge_ids(EdgeKind.PRIOR) if graph.edge(i).source == "fiducial"]
+    prefixes = {key_prefix(graph.edge(i).keys[0]) for i in gates}
+    if len(prefixes) < 2:
+        return []
+    if len(prefixes) >= 3:
+        return gates
+    reference = min(prefixes)
+    return [i for i in gates if key_prefix(graph.edge(i).keys[0]) != reference]
