@@ -144,18 +144,24 @@ neighbours lie on one line and leave its "normal" free to point anywhere across 
 corridor, too), faking information there."""
 
 
-def sampled_planes(points: FloatArray, count: int) -> tuple[FloatArray, FloatArray]:
+def sampled_planes(points: FloatArray, count: int, tree: Any = None) -> tuple[FloatArray, FloatArray]:
     """An even sample of ``count`` of the points and each one's plane normal (its neighbourhood's
-    direction of least spread)."""
-    from scipy.spatial import cKDTree
-
+    direction of least spread). ``tree``: small_gicp's KdTree of exactly these points, if built."""
     pts = np.asarray(points, dtype=float)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        pts, tree = pts[finite], None
     k = min(_PLANE_NEIGHBOURS, len(pts))
     if k < 3:
         return pts, np.zeros_like(pts)
     chosen = np.unique(np.linspace(0, len(pts) - 1, min(count, len(pts))).astype(np.intp))
-    _, neighbours = cKDTree(pts).query(pts[chosen], k)
+    if tree is None:
+        from scipy.spatial import cKDTree
+
+        _, neighbours = cKDTree(pts).query(pts[chosen], k)
+    else:
+        neighbours, _ = tree.batch_knn_search(pts[chosen], k)
+        neighbours = neighbours.astype(np.intp)
     around = pts[neighbours]
     around -= around.mean(axis=1, keepdims=True)
     _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
@@ -307,8 +313,8 @@ class LidarOdometry:
             voxel_map.set_lru(horizon=self.config.map_horizon_sweeps, clear_cycle=10)
             maps.append(voxel_map)
         self._maps = (maps[0], maps[1])
-        coarse, source = self._sources(points)
-        self._insert(coarse, source, np.eye(4))
+        source, _ = self._fine(points)
+        self._insert(self._coarse(source), source, np.eye(4))
         self._frames.append(_Frame(stamp, np.eye(4)))
         return LidarOdometryEstimate(
             stamp, np.eye(4), np.zeros((6, 6)), True, source.size(), source.size(), self.threshold_m,
@@ -361,12 +367,13 @@ class LidarOdometry:
         assert self.voxel_m is not None
         if error > self.voxel_m and np.any(times > 0):
             # The prediction was off by more than a voxel: so was the deskew. Once more with the motion
-            # just registered.
+            # just registered, from where the first registration ended: the fine stage alone (the
+            # coarse one caught the prediction's error already).
             registered = lie.inverse(previous.pose[None])[0] @ T
             deskewed = deskew_constant_twist(points, times, _twist(registered, dt, rate))
-            result, coarse, source = self._align(deskewed, T, threshold)
+            result, coarse, source = self._align(deskewed, T, threshold, coarse_stage=False)
             T = _finite_or(result.T_target_source, predicted)
-        estimate = self._estimate(stamp, T, result, (coarse, source), threshold, deskewed)
+        estimate = self._estimate(stamp, T, result, source, threshold, deskewed)
         correction = float(np.linalg.norm((lie.inverse(predicted[None])[0] @ T)[:3, 3]))
         if correction > self.config.map_voxels**2 * self.voxel_m:
             # The registration moved the sweep farther than the coarse map's voxel, the farthest a
@@ -378,7 +385,7 @@ class LidarOdometry:
         if estimate.healthy(self.config.min_inlier_share):
             # A failed registration's error says nothing of the prediction's.
             self._model_errors.append(error)
-            self._insert(coarse, source, T)
+            self._insert(coarse if coarse is not None else self._coarse(source[0]), source[0], T)
         else:
             # A failed registration may have gone anywhere; the prediction has not (and the next one
             # is made from this pose).
@@ -387,40 +394,56 @@ class LidarOdometry:
         self._frames = [*self._frames[-1:], _Frame(stamp, T)]
         return estimate
 
-    def _sources(self, deskewed: FloatArray) -> tuple[Any, Any]:
-        """The sweep voxelised for the coarse and the fine map, with each point's shape covariance."""
+    def _fine(self, deskewed: FloatArray) -> tuple[Any, Any]:
+        """The sweep voxelised for the fine map, with each point's shape covariance, and its KdTree
+        (kept for the covariance's planes)."""
         import small_gicp
 
         assert self.voxel_m is not None
-        k = self.config.neighbours
-        fine, _ = small_gicp.preprocess_points(deskewed, self.voxel_m, k)
+        fine = small_gicp.voxelgrid_sampling(deskewed, self.voxel_m)
+        tree = small_gicp.KdTree(fine)
+        small_gicp.estimate_covariances(fine, tree, num_neighbors=self.config.neighbours)
+        return fine, tree
+
+    def _coarse(self, fine: Any) -> Any:
+        """The sweep voxelised for the coarse map, with each point's shape covariance."""
+        import small_gicp
+
+        assert self.voxel_m is not None
         # From the fine points: the same voxel means to within a fine voxel, at a tenth of the cost.
-        coarse, _ = small_gicp.preprocess_points(fine.points(), self.config.map_voxels * self.voxel_m, k)
-        return coarse, fine
+        coarse = small_gicp.voxelgrid_sampling(fine.points(), self.config.map_voxels * self.voxel_m)
+        small_gicp.estimate_covariances(coarse, num_neighbors=self.config.neighbours)
+        return coarse
 
     def _insert(self, coarse: Any, fine: Any, T: FloatArray) -> None:
         assert self._maps is not None
         self._maps[0].insert(coarse, T)
         self._maps[1].insert(fine, T)
 
-    def _align(self, deskewed: FloatArray, initial: FloatArray, threshold: float) -> tuple[Any, Any, Any]:
+    def _align(
+        self, deskewed: FloatArray, initial: FloatArray, threshold: float, coarse_stage: bool = True
+    ) -> tuple[Any, Any, tuple[Any, Any]]:
         """Register coarse to fine: the coarse map catches a prediction off by up to its voxel (with the
-        adaptive distance), the fine map refines; the fine result and both voxelised sweeps."""
+        adaptive distance), the fine map refines; the fine result, the coarse sweep (None without the
+        coarse stage) and the fine sweep with its KdTree."""
         import small_gicp
 
         assert self.voxel_m is not None and self._maps is not None
-        coarse, fine = self._sources(deskewed)
+        fine, tree = self._fine(deskewed)
         fine_reach = self.config.map_voxels * self.voxel_m
-        first = small_gicp.align(
-            self._maps[0],
-            coarse,
-            init_T_target_source=initial,
-            max_correspondence_distance=min(threshold, self.config.map_voxels * fine_reach),
-            max_iterations=self.config.max_iterations,
-        )
-        start = np.asarray(first.T_target_source, dtype=float)
-        if not np.isfinite(start).all():
-            start = initial
+        start, coarse = initial, None
+        if coarse_stage:
+            coarse = self._coarse(fine)
+            first = small_gicp.align(
+                self._maps[0],
+                coarse,
+                init_T_target_source=initial,
+                max_correspondence_distance=min(threshold, self.config.map_voxels * fine_reach),
+                max_iterations=self.config.max_iterations,
+            )
+            start = np.asarray(first.T_target_source, dtype=float)
+            if not np.isfinite(start).all():
+                start = initial
         result = small_gicp.align(
             self._maps[1],
             fine,
@@ -428,27 +451,27 @@ class LidarOdometry:
             max_correspondence_distance=fine_reach,
             max_iterations=self.config.max_iterations,
         )
-        return result, coarse, fine
+        return result, coarse, (fine, tree)
 
     def _estimate(
         self,
         stamp: float,
         T: FloatArray,
         result: Any,
-        sources: tuple[Any, Any],
+        source: tuple[Any, Any],
         threshold: float,
         deskewed: FloatArray,
     ) -> LidarOdometryEstimate:
         """The sweep's estimate from its registration, with the failure signs counted."""
         assert self.voxel_m is not None
         inliers = int(result.num_inliers)
-        _, fine = sources
+        fine, tree = source
         points = int(fine.size())
         converged = bool(result.converged) and bool(np.isfinite(T).all())
         share = inliers / points if points else 0.0
         healthy = share >= self.config.min_inlier_share
         points_s, normals = sampled_planes(
-            np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points
+            np.asarray(fine.points(), dtype=float)[:, :3], self.config.plane_points, tree
         )
         # Each sampled plane stands for the share of the sweep's points that it was drawn from.
         hessian = plane_hessian(points_s, normals) * (points / max(len(points_s), 1))
@@ -506,10 +529,17 @@ def deskew_constant_twist(points: FloatArray, times: FloatArray, twist: FloatArr
         raise DataError(f"{len(pts)} points but {len(offsets)} firing times")
     if not np.any(offsets) or not np.any(twist):
         return pts.copy()
-    # A sweep has one time per column (or a few thousand): one rotation per distinct time.
-    unique, inverse = np.unique(offsets, return_inverse=True)
-    rotations = lie.so3_exp(unique[:, None] * np.asarray(twist[:3])[None])
-    moved = np.einsum("nij,nj->ni", rotations.take(inverse, axis=0), pts)
+    omega = np.asarray(twist[:3], dtype=np.float64)
+    rate = float(np.linalg.norm(omega))
+    moved = pts.copy()
+    if rate > 0.0:
+        # A constant rate turns about one fixed axis: Rodrigues' formula per point, with the two
+        # products that do not depend on the angle computed once.
+        axis = omega / rate
+        angle = offsets * rate
+        cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        along = (pts @ axis)[:, None] * axis[None]
+        moved = pts * cos + np.cross(axis[None], pts) * sin + along * (1.0 - cos)
     moved += offsets[:, None] * np.asarray(twist[3:])[None]
     return np.asarray(moved, dtype=np.float64)
 
