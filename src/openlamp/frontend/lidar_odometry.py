@@ -96,9 +96,16 @@ class LidarOdometryEstimate:
     points: int
     threshold_m: float
     weak_directions: FloatArray  # (k, 3) unit translation directions in the lidar frame
-    deskewed: FloatArray = field(repr=False)  # the sweep's points at its start, lidar frame (N, 3)
+    sweep: tuple[FloatArray, FloatArray, FloatArray] = field(repr=False)
+    """The sweep's points, their firing times and the twist that deskews them (``deskewed``)."""
     jumped: bool = False
     """The registration moved the sweep from the prediction farther than a correspondence reaches."""
+
+    @property
+    def deskewed(self) -> FloatArray:
+        """The sweep's points at its start, lidar frame (N, 3); made when asked for (the registration
+        itself deskews the voxel means only)."""
+        return deskew_constant_twist(*self.sweep)
 
     @property
     def inlier_share(self) -> float:
@@ -130,6 +137,19 @@ def voxel_for_count(points: FloatArray, target: int) -> float:
         else:
             hi = mid
     return math.exp(0.5 * (lo + hi))
+
+
+def voxel_means(points: FloatArray, times: FloatArray, voxel_m: float) -> tuple[FloatArray, FloatArray]:
+    """The mean point and mean firing time of each voxel of ``voxel_m`` that holds points."""
+    cells = np.floor(points * (1.0 / voxel_m)).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    means = np.empty((len(counts), 3))
+    for axis in range(3):
+        means[:, axis] = np.bincount(inverse, points[:, axis], len(counts)) / counts
+    return means, np.bincount(inverse, times, len(counts)) / counts
 
 
 def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
@@ -313,12 +333,12 @@ class LidarOdometry:
             voxel_map.set_lru(horizon=self.config.map_horizon_sweeps, clear_cycle=10)
             maps.append(voxel_map)
         self._maps = (maps[0], maps[1])
-        source, _ = self._fine(points)
+        source, _ = self._fine(voxel_means(points, np.zeros(len(points)), self.voxel_m)[0])
         self._insert(self._coarse(source), source, np.eye(4))
         self._frames.append(_Frame(stamp, np.eye(4)))
         return LidarOdometryEstimate(
             stamp, np.eye(4), np.zeros((6, 6)), True, source.size(), source.size(), self.threshold_m,
-            np.zeros((0, 3)), points,
+            np.zeros((0, 3)), (points, np.zeros(len(points)), np.zeros(6)),
         )  # fmt: skip
 
     def _predicted(self, stamp: float) -> tuple[FloatArray, FloatArray | None]:
@@ -359,21 +379,26 @@ class LidarOdometry:
         span = float(times.max())
         rate = self._gyro_rate(stamp, stamp + span) if self.config.use_imu and span > 0.0 else None
         predicted = previous.pose @ delta
-        deskewed = deskew_constant_twist(points, times, _twist(delta, dt, rate))
+        assert self.voxel_m is not None
+        # The sweep is voxelised once, as it was measured; the voxel means are deskewed at their
+        # mean firing times (exact for the translation, to first order in the turn within a voxel).
+        means, mean_times = voxel_means(points, times, self.voxel_m)
+        twist = _twist(delta, dt, rate)
         threshold = self.threshold_m
+        deskewed = deskew_constant_twist(means, mean_times, twist)
         result, coarse, source = self._align(deskewed, predicted, threshold)
         T = _finite_or(result.T_target_source, predicted)
         error = model_error_m(lie.inverse(predicted[None])[0] @ T, _max_range(points))
-        assert self.voxel_m is not None
         if error > self.voxel_m and np.any(times > 0):
             # The prediction was off by more than a voxel: so was the deskew. Once more with the motion
             # just registered, from where the first registration ended: the fine stage alone (the
             # coarse one caught the prediction's error already).
             registered = lie.inverse(previous.pose[None])[0] @ T
-            deskewed = deskew_constant_twist(points, times, _twist(registered, dt, rate))
+            twist = _twist(registered, dt, rate)
+            deskewed = deskew_constant_twist(means, mean_times, twist)
             result, coarse, source = self._align(deskewed, T, threshold, coarse_stage=False)
             T = _finite_or(result.T_target_source, predicted)
-        estimate = self._estimate(stamp, T, result, source, threshold, deskewed)
+        estimate = self._estimate(stamp, T, result, source, threshold, (points, times, twist))
         correction = float(np.linalg.norm((lie.inverse(predicted[None])[0] @ T)[:3, 3]))
         if correction > self.config.map_voxels**2 * self.voxel_m:
             # The registration moved the sweep farther than the coarse map's voxel, the farthest a
@@ -394,13 +419,12 @@ class LidarOdometry:
         self._frames = [*self._frames[-1:], _Frame(stamp, T)]
         return estimate
 
-    def _fine(self, deskewed: FloatArray) -> tuple[Any, Any]:
-        """The sweep voxelised for the fine map, with each point's shape covariance, and its KdTree
-        (kept for the covariance's planes)."""
+    def _fine(self, means: FloatArray) -> tuple[Any, Any]:
+        """The sweep's deskewed voxel means for the fine map, with each one's shape covariance, and
+        their KdTree (kept for the covariance's planes)."""
         import small_gicp
 
-        assert self.voxel_m is not None
-        fine = small_gicp.voxelgrid_sampling(deskewed, self.voxel_m)
+        fine = small_gicp.PointCloud(means)
         tree = small_gicp.KdTree(fine)
         small_gicp.estimate_covariances(fine, tree, num_neighbors=self.config.neighbours)
         return fine, tree
@@ -460,7 +484,7 @@ class LidarOdometry:
         result: Any,
         source: tuple[Any, Any],
         threshold: float,
-        deskewed: FloatArray,
+        sweep: tuple[FloatArray, FloatArray, FloatArray],
     ) -> LidarOdometryEstimate:
         """The sweep's estimate from its registration, with the failure signs counted."""
         assert self.voxel_m is not None
@@ -486,8 +510,8 @@ class LidarOdometry:
             if shown:
                 self.failed[sign] = self.failed.get(sign, 0) + 1
         if not healthy or not np.isfinite(cov).all():
-            cov = _lost_covariance(threshold, _max_range(deskewed))
-        return LidarOdometryEstimate(stamp, T, cov, converged, inliers, points, threshold, weak, deskewed)
+            cov = _lost_covariance(threshold, _max_range(sweep[0]))
+        return LidarOdometryEstimate(stamp, T, cov, converged, inliers, points, threshold, weak, sweep)
 
 
 def _finite_or(T: FloatArray, fallback: FloatArray) -> FloatArray:
