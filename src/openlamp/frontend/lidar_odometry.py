@@ -7,10 +7,11 @@ map), at the sensor's rate. The steps of one sweep:
 1. **Prediction** of the motion since the previous sweep: the rotation from the integrated gyro when
    the IMU covers the interval, else from the last motion (constant velocity); the translation from
    the last motion's velocity.
-2. **Deskewing**: every point moved into the sensor frame at the sweep's start (its stamp), by the
-   motion at its own firing time (``PointCloud.time_s``) under a constant twist over the sweep (the
-   gyro's mean rate and the predicted velocity). A sweep whose registration corrected the prediction
-   by more than its voxel is deskewed again with the registered motion and registered again.
+2. **Deskewing**: the sweep is voxelised once as measured (each voxel's mean point and mean firing
+   time, ``PointCloud.time_s``), and every voxel mean is moved into the sensor frame at the sweep's
+   start (its stamp) under a constant twist over the sweep (the gyro's mean rate and the predicted
+   velocity). A sweep whose registration corrected the prediction by more than its voxel is deskewed
+   again with the registered motion and registered again (the fine stage, from the first result).
 3. **Registration** of the deskewed, voxelised sweep to the map from the predicted pose, with a
    correspondence distance that adapts to how wrong the recent predictions were (the idea of
    KISS-ICP: three sigmas of the recent model error, where a model error is the largest displacement
