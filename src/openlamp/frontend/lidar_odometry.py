@@ -459,6 +459,9 @@ class LidarOdometry:
         start, coarse = initial, None
         if coarse_stage:
             coarse = self._coarse(fine)
+        # A coarse sweep of a few points (a sparse or near-empty sweep) is no registration: small_gicp
+        # says so on stderr; the fine stage alone starts from the prediction then.
+        if coarse is not None and coarse.size() >= 2 * self.config.neighbours:
             first = small_gicp.align(
                 self._maps[0],
                 coarse,
