@@ -32,7 +32,7 @@ from openlamp.core.geometry import FloatArray
 from openlamp.core.records import Trajectory
 from openlamp.errors import DataError
 from openlamp.io.ros import BagWriter
-from openlamp.io.ros_codec import header_msg, point_msg, pose_msg
+from openlamp.io.ros_codec import cloud2_msg, header_msg, point_msg, pose_msg
 
 FILENAME = "results.mcap"
 FRAME = "map"
@@ -142,7 +142,6 @@ def _path(store: Any, trajectory: Trajectory, end_s: float) -> Any:
 
 def _cloud(store: Any, xyz: FloatArray, robot: np.ndarray, end_s: float) -> Any:
     """A PointCloud2 of x, y, z (float32) and robot (uint8), 16 bytes a point so the floats stay aligned."""
-    types = store.types
     layout = np.dtype(
         {
             "names": ["x", "y", "z", "robot"],
@@ -155,27 +154,7 @@ def _cloud(store: Any, xyz: FloatArray, robot: np.ndarray, end_s: float) -> Any:
     for i, axis in enumerate("xyz"):
         points[axis] = xyz[:, i]
     points["robot"] = robot
-    field_type = types["sensor_msgs/msg/PointField"]
-    fields = [
-        field_type(name=name, offset=offset, datatype=kind, count=1)
-        for name, offset, kind in (
-            ("x", 0, field_type.FLOAT32),
-            ("y", 4, field_type.FLOAT32),
-            ("z", 8, field_type.FLOAT32),
-            ("robot", 12, field_type.UINT8),
-        )
-    ]
-    return types[CLOUD_TYPE](
-        header=header_msg(store, end_s, FRAME),
-        height=1,
-        width=len(points),
-        fields=fields,
-        is_bigendian=False,
-        point_step=layout.itemsize,
-        row_step=layout.itemsize * len(points),
-        data=np.frombuffer(points.tobytes(), dtype=np.uint8),
-        is_dense=True,
-    )
+    return cloud2_msg(store, header_msg(store, end_s, FRAME), points, CLOUD_TYPE)
 
 
 def _marker(store: Any, end_s: float, namespace: str, index: int, kind: int, **values: Any) -> Any:

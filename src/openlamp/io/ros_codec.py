@@ -296,33 +296,46 @@ def encode(store: Any, message: SensorMessage) -> tuple[str, str, Any]:
 
 def _cloud_msg(store: Any, message: PointCloud, msgtype: str) -> Any:
     """A PointCloud2 of x, y, z, intensity (float32), ring (uint16) and time (float32, seconds)."""
-    types = store.types
-    n = len(message.points)
-    cloud = np.zeros(n, dtype=_CLOUD_DTYPE)
+    cloud = np.zeros(len(message.points), dtype=_CLOUD_DTYPE)
     for i, axis in enumerate("xyz"):
         cloud[axis] = message.points[:, i]
     cloud["intensity"], cloud["ring"], cloud["time"] = message.intensity, message.ring, message.time_s
+    return cloud2_msg(store, _header(store, message.stamp, f"{message.robot}/lidar"), cloud, msgtype)
+
+
+CLOUD2_TYPE = "sensor_msgs/msg/PointCloud2"
+
+_FIELD_TYPES = {
+    "f4": "FLOAT32",
+    "f8": "FLOAT64",
+    "u1": "UINT8",
+    "u2": "UINT16",
+    "u4": "UINT32",
+    "i4": "INT32",
+}
+"""PointField datatypes of the numpy field kinds openlamp writes."""
+
+
+def cloud2_msg(store: Any, header: Any, points: np.ndarray, msgtype: str = CLOUD2_TYPE) -> Any:
+    """A PointCloud2 of a structured little-endian array: one PointField per field of its dtype."""
+    types = store.types
     field_type = types["sensor_msgs/msg/PointField"]
+    layout = points.dtype
     fields = [
-        field_type(name=name, offset=offset, datatype=kind, count=1)
-        for name, offset, kind in (
-            ("x", 0, field_type.FLOAT32),
-            ("y", 4, field_type.FLOAT32),
-            ("z", 8, field_type.FLOAT32),
-            ("intensity", 12, field_type.FLOAT32),
-            ("ring", 16, field_type.UINT16),
-            ("time", 18, field_type.FLOAT32),
+        field_type(
+            name=name, offset=offset, datatype=getattr(field_type, _FIELD_TYPES[kind.str[1:]]), count=1
         )
+        for name, (kind, offset, *_) in (layout.fields or {}).items()
     ]
     return types[msgtype](
-        header=_header(store, message.stamp, f"{message.robot}/lidar"),
+        header=header,
         height=1,
-        width=n,
+        width=len(points),
         fields=fields,
         is_bigendian=False,
-        point_step=_CLOUD_DTYPE.itemsize,
-        row_step=_CLOUD_DTYPE.itemsize * n,
-        data=np.frombuffer(cloud.tobytes(), dtype=np.uint8),
+        point_step=layout.itemsize,
+        row_step=layout.itemsize * len(points),
+        data=np.frombuffer(points.tobytes(), dtype=np.uint8),
         is_dense=True,
     )
 
