@@ -102,11 +102,9 @@ class BaseStationLamp:
         self.last_map_update: MapUpdate | None = None
         self.counters = BaseCounters()
         self.closures: list[ClosureRecord] = []
-        self.robot_names: dict[str, str] = {}
-        """Pose-key prefix -> robot name."""
+        self.robot_names: dict[str, str] = {}  # pose-key prefix -> robot name
         self.travel: dict[int, float] = {}
-        self.operator = OperatorOverrides()
-        """Closures the operator rejected and robots the operator ignores."""
+        self.operator = OperatorOverrides()  # closures the operator rejected, robots it ignores
         self.solver = GraphSolver(
             "base station",
             self.config.robust,
@@ -114,19 +112,15 @@ class BaseStationLamp:
             keep_pcm=self.config.experiments.incremental_pcm,
             failures=self.counters.rejected,
             robot_of=self._robot_of,
-        )
-        """The solve: verdicts, kept PCM and artifact aliases carried between solves."""
+        )  # the solve: verdicts, kept PCM and artifact aliases carried between solves
         self._inbox: list[GraphUpdate | ManualLoopClosure | OperatorCommand] = []
         self._scan_inbox: list[tuple[str, int, float, np.ndarray, MatchQuality | None]] = []
         self._last_key: dict[str, int] = {}
         self._searchable: list[int] = []
-        self.queue = CandidateQueue(self.config.queue_limit)
-        """Candidates waiting for registration, best first (``loop_closure.candidate_queue``)."""
+        self.queue = CandidateQueue(self.config.queue_limit)  # candidates waiting, best first
         self._record_of_edge: dict[int, ClosureRecord] = {}
-        self._needs_solve = False
-        self._new_data = False
-        self._last_solve = -np.inf
-        self._last_full = -np.inf
+        self._needs_solve = self._new_data = False
+        self._last_solve = self._last_full = -np.inf
         self._now = -np.inf
 
     # ----------------------------------------------------------------- input
