@@ -22,6 +22,7 @@ from openlamp.core.messages import GraphUpdate, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.bag_open import BagPaths, as_paths, bag_name
 from openlamp.io.kitti import KittiSequence
+from openlamp.io.lamp_format import is_lamp_bag, read_lamp_bag
 from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
 from openlamp.io.scan_folder import ScanFolder
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
@@ -334,6 +335,10 @@ def replay_bag(
         source if isinstance(source, FOLDER_SOURCES) else [str(p) for p in as_paths(source)]
     )  # one bag or several, as a worker process is given them
     bag_report = bag_report if bag_report is not None else BagReport()
+    if not isinstance(path, FOLDER_SOURCES) and is_lamp_bag(
+        path
+    ):  # LAMP's dataset: what its base station received, no robots to run
+        return replay_lamp_bag(path, base_config, base_step_s, progress, base_listener, workers, bag_report)
     rename = topic_map(topics)
     names = path.robots if isinstance(path, FOLDER_SOURCES) else bag_robots(path, rename)
     if processes <= 0:
@@ -447,3 +452,39 @@ def _add_report(total: ReplayReport, part: ReplayReport) -> None:
     total.unknown_robots.update(part.unknown_robots)
     total.out_of_order += part.out_of_order
     total.end_s = max(total.end_s, part.end_s)
+
+
+def replay_lamp_bag(
+    path: BagPaths,
+    base_config: BaseConfig | None = None,
+    base_step_s: float = 1.0,
+    progress: Callable[[float], None] | None = None,
+    base_listener: BaseListener | None = None,
+    workers: int = 0,
+    bag_report: BagReport | None = None,
+) -> MissionReplay:
+    """Run the base station on a bag in LAMP's format (``io.lamp_format``): the robots' graphs come
+    ready-made, each delivered at its record time, the base station stepping on that clock."""
+    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
+    report = ReplayReport()
+    started = time.perf_counter()
+    first: float | None = None
+    try:
+        for stamp, item in read_lamp_bag(path, bag_report):
+            first = stamp if first is None else first
+            report.messages[item.robot] += 1
+            feed.stamps[item.robot] = max(stamp, feed.stamps.get(item.robot, stamp))
+            if isinstance(item, GraphUpdate):
+                feed.base.handle(item)
+            else:
+                feed.base.handle_scan(item.robot, item.key, item.stamp, item.points, item.match)
+            feed.tick(stamp)
+            report.end_s = stamp
+        if first is None:
+            raise DataError(f"{bag_name(path)}: no LAMP pose graph or keyed scan could be read")
+        feed.finish()
+    finally:
+        feed.close()
+    report.wall_s = time.perf_counter() - started
+    report.span_s = report.end_s - first
+    return MissionReplay({}, feed.base, report, 0.0, feed.base_s)
