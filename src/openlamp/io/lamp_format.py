@@ -31,7 +31,7 @@ from openlamp.core.messages import GraphUpdate, KeyedScan
 from openlamp.errors import DataError, KeyFormatError
 from openlamp.io.bag_open import BagPaths
 from openlamp.io.ros import BagReport, bag_topics, open_bags
-from openlamp.io.ros_codec import quat_xyzw, transform_matrix, typestore
+from openlamp.io.ros_codec import decode_cloud, header_msg, pose_msg, transform_matrix, typestore
 
 GRAPH_TYPE = "pose_graph_msgs/msg/PoseGraph"
 SCAN_TYPE = "pose_graph_msgs/msg/KeyedScan"
@@ -255,32 +255,9 @@ class LampDecoder:
         """The KeyedScan of one LAMP ``KeyedScan`` message (its points in the node's frame)."""
         cloud = msg.scan
         stamp = cloud.header.stamp.sec + cloud.header.stamp.nanosec * 1e-9
-        return KeyedScan(robot, int(msg.key), stamp, _xyz(cloud))
-
-
-def _xyz(cloud: Any) -> FloatArray:
-    """The finite x, y, z of a little-endian PointCloud2 of any layout."""
-    if cloud.is_bigendian:
-        raise DataError("big-endian PointCloud2 is not supported")
-    kinds = {7: "<f4", 8: "<f8"}
-    fields = {f.name: f for f in cloud.fields}
-    if not {"x", "y", "z"} <= set(fields) or any(fields[n].datatype not in kinds for n in "xyz"):
-        raise DataError("a keyed scan's cloud has no float x, y, z fields")
-    dtype = np.dtype(
-        {
-            "names": ["x", "y", "z"],
-            "formats": [kinds[fields[n].datatype] for n in "xyz"],
-            "offsets": [fields[n].offset for n in "xyz"],
-            "itemsize": cloud.point_step,
-        }
-    )
-    count = cloud.width * cloud.height
-    data = np.asarray(cloud.data, dtype=np.uint8)
-    if data.size < count * cloud.point_step:
-        raise DataError(f"a keyed scan's cloud holds {data.size} bytes for {count} points")
-    points = np.frombuffer(data[: count * cloud.point_step].tobytes(), dtype=dtype)
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(float)
-    return np.asarray(xyz[np.all(np.isfinite(xyz), axis=1)], dtype=float)
+        return KeyedScan(
+            robot, int(msg.key), stamp, np.asarray(decode_cloud(robot, stamp, cloud).points, dtype=float)
+        )
 
 
 def read_lamp_bag(
@@ -332,23 +309,6 @@ def _deserialize(reader: Any, fallback: Any, raw: bytes, connection: Any) -> Any
 
 
 # ------------------------------------------------------------------------------------------ encode
-def _pose_msg(store: Any, T: FloatArray) -> Any:
-    types = store.types
-    x, y, z, w = quat_xyzw(T[:3, :3])
-    return types["geometry_msgs/msg/Pose"](
-        types["geometry_msgs/msg/Point"](*map(float, T[:3, 3])),
-        types["geometry_msgs/msg/Quaternion"](x, y, z, w),
-    )
-
-
-def _header(store: Any, stamp: float) -> Any:
-    types = store.types
-    sec = math.floor(stamp)
-    return types["std_msgs/msg/Header"](
-        types["builtin_interfaces/msg/Time"](sec, round((stamp - sec) * 1e9) % 1_000_000_000), ""
-    )
-
-
 def _as_matrix(estimate: Any) -> FloatArray:
     if isinstance(estimate, gtsam.Pose3):
         return pose_to_matrix(estimate)
@@ -375,15 +335,15 @@ def encode_graph(store: Any, update: GraphUpdate, labels: dict[int, str]) -> tup
             edges.append(msg)
     nodes = [
         types["pose_graph_msgs/msg/PoseGraphNode"](
-            _header(store, node.stamp if node.stamp is not None else update.stamp),
+            header_msg(store, node.stamp if node.stamp is not None else update.stamp, ""),
             node.key,
             labels.get(node.key, "") if is_landmark(node.key) else "odom_node",
-            _pose_msg(store, _as_matrix(node.estimate)),
+            pose_msg(store, _as_matrix(node.estimate)),
             np.zeros(36),
         )
         for node in inc.nodes
     ]
-    return types[GRAPH_TYPE](_header(store, update.stamp), True, nodes, edges), skipped
+    return types[GRAPH_TYPE](header_msg(store, update.stamp, ""), True, nodes, edges), skipped
 
 
 def _edge_msg(store: Any, edge: Edge) -> Any | None:
@@ -408,7 +368,7 @@ def _edge_msg(store: Any, edge: Edge) -> Any | None:
         cov[:3, :3] = np.eye(3) * UNKNOWN_ROTATION_SIGMA**2
         cov[3:, 3:] = np.linalg.inv(edge.information)
     return store.types["pose_graph_msgs/msg/PoseGraphEdge"](
-        a, b, lamp_type, _pose_msg(store, T), cov.reshape(36), value, error
+        a, b, lamp_type, pose_msg(store, T), cov.reshape(36), value, error
     )
 
 
@@ -419,7 +379,7 @@ def encode_scan(store: Any, scan: KeyedScan) -> Any:
     field_type = types["sensor_msgs/msg/PointField"]
     fields = [field_type(name, 4 * i, 7, 1) for i, name in enumerate("xyz")]
     cloud = types["sensor_msgs/msg/PointCloud2"](
-        _header(store, scan.stamp),
+        header_msg(store, scan.stamp, ""),
         1,
         len(points),
         fields,

@@ -231,6 +231,11 @@ def pose_msg(store: Any, T: FloatArray) -> Any:
     return _pose_msg(store, T)
 
 
+def decode_cloud(robot: str, stamp: float, msg: Any) -> PointCloud:
+    """A PointCloud2 of any layout as openlamp's PointCloud, for readers of other messages that hold one."""
+    return _decode_cloud(robot, stamp, msg)
+
+
 def point_msg(store: Any, p: FloatArray) -> Any:
     """A ``geometry_msgs/Point`` of a 3-vector, for writers of other messages."""
     return _point(store, p)
