@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
+from collections import Counter
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,7 @@ from openlamp.core.messages import Imu
 from openlamp.errors import DataError
 from openlamp.io.bag_inspect import summarize_bag
 from openlamp.io.bag_open import bag_files
-from openlamp.io.ros import BagWriter, bag_topics, read_bag
+from openlamp.io.ros import BagWriter, bag_damage, bag_topics, check_bag, open_bags, read_bag
 from openlamp.io.ros_codec import robot_of_topic, typestore
 from openlamp.sim.mission import Mission
 from openlamp.sim.recording import write_mission
@@ -76,13 +78,16 @@ def bare_storage(folder: Path, target: Path) -> Path:
     return target
 
 
-def copy_ros1(source: Path, target: Path, compression: str = "") -> Path:
-    """A ROS 1 bag file at ``target`` with ``source``'s messages (ROS 1 serialised; bz2 or lz4 chunks)."""
+def copy_ros1(source: Path, target: Path, compression: str = "", chunk_bytes: int = 0) -> Path:
+    """A ROS 1 bag file at ``target`` with ``source``'s messages (ROS 1 serialised; bz2 or lz4 chunks;
+    chunks of about ``chunk_bytes`` when given, rosbags' 1 MiB otherwise)."""
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag1 import Writer
 
     store = typestore()
     writer = Writer(target)
+    if chunk_bytes:
+        writer.chunk_threshold = chunk_bytes
     if compression:
         writer.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
     with AnyReader([source], default_typestore=store) as reader, writer:
@@ -466,18 +471,65 @@ def test_the_real_ros1_bag_is_inspected_and_runs_through_the_proposed_settings(
     summary = _run([str(bag)], tmp_path / "run", "--settings", str(settings), "--processes", "0")
     assert summary["messages"] == 10  # its five clouds and five odometry messages
     assert summary["skipped_by_reason"] == {"/base_scan: type sensor_msgs/msg/LaserScan not used": 5}
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(bag.read_bytes()[: int(bag.stat().st_size * 0.7)])
+    damaged = _inspect([str(cut)])
+    assert [d["where"] for d in damaged["damage"]] and "no index" in damaged["damage"][0]["where"]
+    read = {t["topic"]: t["read"] for t in damaged["topics"]}
+    assert 0 < read["/luminar_pointcloud"] < 5
 
 
-def test_a_ros1_bag_cut_short_is_one_line_saying_why_it_cannot_be_read(
+@pytest.mark.parametrize("compression", ["", "bz2", "lz4"])
+def test_a_ros1_bag_cut_short_is_read_up_to_its_last_whole_chunk(
+    compression: str, small_bag: Path, tmp_path: Path
+) -> None:
+    ros1 = copy_ros1(small_bag, tmp_path / "whole.bag", compression, chunk_bytes=16_384)
+    whole = Counter(c.topic for c, _, _ in _raw(ros1))
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(ros1.read_bytes()[: int(ros1.stat().st_size * 0.6)])
+    got = _raw(cut)
+    assert 0.4 * whole.total() < len(got) < 0.65 * whole.total()
+    want = _raw(ros1)[: len(got)]  # what was read is the bag's first messages, bit for bit
+    assert [(c.topic, t, raw) for c, t, raw in got] == [(c.topic, t, raw) for c, t, raw in want]
+    (damage,) = bag_damage(cut)
+    assert "cut.bag: no index (a ROS 1 bag cut short or never closed), read up to byte" in damage.where
+    report = _inspect([str(cut)])
+    assert [d["where"] for d in report["damage"]] == [damage.where]
+    assert sum(t["read"] for t in report["topics"]) == len(got)
+    with pytest.raises(DataError, match="no index"):
+        check_bag(cut)
+
+
+def test_a_ros1_bag_its_recorder_never_closed_is_read_whole(small_bag: Path, tmp_path: Path) -> None:
+    ros1 = copy_ros1(small_bag, tmp_path / "whole.bag", chunk_bytes=16_384)
+    data = ros1.read_bytes()
+    # A recorder that died leaves index_pos 0 in the bag header and nothing after its last chunk.
+    index_pos = data.index(b"index_pos=") + len(b"index_pos=")
+    (end,) = struct.unpack_from("<Q", data, index_pos)
+    unclosed = tmp_path / "unclosed.bag"
+    unclosed.write_bytes(data[:index_pos] + bytes(8) + data[index_pos + 8 : end])
+    got = _raw(unclosed)
+    assert [(c.topic, t, raw) for c, t, raw in got] == [(c.topic, t, raw) for c, t, raw in _raw(ros1)]
+    (damage,) = bag_damage(unclosed)
+    assert "its index is missing" in damage.where
+
+
+def test_a_ros1_bag_cut_in_its_first_chunk_is_one_line_saying_why_it_cannot_be_read(
     small_bag: Path, tmp_path: Path
 ) -> None:
     ros1 = copy_ros1(small_bag, tmp_path / "whole.bag")
     cut = tmp_path / "cut.bag"
     cut.write_bytes(ros1.read_bytes()[: ros1.stat().st_size // 2])
-    with pytest.raises(DataError, match=r"cut\.bag: cannot open as a ROS bag: .*rosbag reindex"):
+    with pytest.raises(DataError, match=r"cut\.bag: cannot open as a ROS bag: .*no whole chunk"):
         list(read_bag(cut))
     result = runner.invoke(app, ["inspect", str(cut)], env={"COLUMNS": "300"})
     assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+
+
+def _raw(bag: Path) -> list[tuple[Any, int, bytes]]:
+    """Every message of a bag as read (connection, stamp, raw bytes)."""
+    with open_bags(bag) as reader:
+        return list(reader.messages())
 
 
 def test_lamp_inspect_lists_a_chunk_failing_its_crc_and_counts_what_is_still_read(

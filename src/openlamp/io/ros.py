@@ -34,6 +34,7 @@ from openlamp.io.bag_open import (
     file_kind,
     open_one,
 )
+from openlamp.io.ros1_salvage import salvage_ros1
 from openlamp.io.ros_codec import (
     TOPICS,
     USED_TYPES,
@@ -314,7 +315,7 @@ def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
         return out
 
 
-_ROS1_CUT = " (a ROS 1 bag keeps its index at its end: one cut short needs `rosbag reindex` first)"
+_ROS1_CUT = " (a ROS 1 bag keeps its index at its end, and no whole chunk was found before the damage)"
 
 
 @contextmanager
@@ -409,6 +410,8 @@ def _open_cut(bag: BagFile, spare: Path, damage: list[BagDamage]) -> Any:
     without summary) so that rosbags reads them by scanning; the cut goes into ``damage``.
     """
     path = bag.path
+    if bag.kind == "ros1":
+        return _open_salvaged_ros1(path, spare, damage)
     if bag.kind == "mcap":
         files = [path]
     elif bag.kind == "rosbag2":
@@ -431,6 +434,21 @@ def _open_cut(bag: BagFile, spare: Path, damage: list[BagDamage]) -> Any:
         return None
     lost = _lost_after_cut(path, reader)
     damage.append(BagDamage(cut.where(), lost))
+    return reader
+
+
+def _open_salvaged_ros1(path: Path, spare: Path, damage: list[BagDamage]) -> Any:
+    """A reader of the whole chunks of a ROS 1 bag without its index (``ros1_salvage``), or None."""
+    copy = spare / (path.stem + ".bag")
+    try:
+        found = salvage_ros1(path, copy)
+        if found is None:
+            return None
+        reader = open_one(BagFile(copy, "ros1"), typestore())
+    except Exception:  # the part before the damage is no bag either
+        return None
+    # The counts of what came after the damage were in the lost index.
+    damage.append(BagDamage(found.where(path), Counter()))
     return reader
 
 
