@@ -129,6 +129,22 @@ def kitti_sequence() -> Callable[..., Path]:
     return _kitti_sequence
 
 
+@pytest.fixture(scope="session")
+def kitti07_keyframes(shared_data: Path) -> tuple[list[np.ndarray], np.ndarray]:
+    """The five real HDL-64E keyframes of KITTI 07 (``real_sensors/kitti07_keyframes``): their (N, 3)
+    sweeps and their poses from ``graph.txt`` (``vN x y z qx qy qz qw``), in the order of their files."""
+    from scipy.spatial.transform import Rotation
+
+    source = shared_data / "real_sensors" / "kitti07_keyframes"
+    rows = [line.split() for line in (source / "graph.txt").read_text().splitlines() if line.strip()]
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for pose, row in zip(poses, rows, strict=True):
+        pose[:3, 3] = [float(v) for v in row[1:4]]
+        pose[:3, :3] = Rotation.from_quat([float(v) for v in row[4:8]]).as_matrix()
+    sweeps = [np.fromfile(source / f"{i:06d}.bin", np.float32).reshape(-1, 3) for i in range(len(rows))]
+    return sweeps, poses
+
+
 # ------------------------------------------------------------------------------------------ missions
 # Every simulated mission the tests need, simulated once per session. A mission fixture is shared by
 # every module that asks for it, so its arrays are read-only: a test that wants to change one copies it.

@@ -15,7 +15,7 @@ from rich.table import Table
 from openlamp.cli.app import console, fail
 from openlamp.cli.run_cmd import settings_from_options
 from openlamp.cli.tables import key_value_table
-from openlamp.errors import OpenLampError
+from openlamp.errors import DataError, OpenLampError
 from openlamp.io.ros_codec import USED_TYPES
 
 
@@ -23,8 +23,9 @@ def inspect(
     bags: Annotated[
         list[Path],
         typer.Argument(
-            help="A bag of any shape (a rosbag2 folder by any name, an .mcap or .db3 file, a ROS 1 bag) or "
-            "a mission folder; several are inspected as the one mission lamp run would read.",
+            help="A bag of any shape (a rosbag2 folder by any name, an .mcap or .db3 file, a ROS 1 bag), "
+            "a mission folder, a KITTI sequence or a folder of stamped scans with a TUM trajectory; "
+            "several bags are inspected as the one mission lamp run would read.",
             show_default=False,
             metavar="BAG",
         ),
@@ -46,21 +47,37 @@ def inspect(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the report as JSON instead of tables.")
     ] = False,
+    split: Annotated[
+        int,
+        typer.Option(
+            "--split", min=1, help="A KITTI sequence cut into this many robots, as lamp run --split cuts it."
+        ),
+    ] = 1,
 ) -> None:
     """Show a bag's topics, types, counts, rates, span, gaps, static tf tree and damage, and what
     openlamp would read from it."""
     from openlamp.runs.bag_inspection import inspect_bag
+    from openlamp.runs.folder_inspection import inspect_folder, is_folder_input
     from openlamp.runs.run_folders import mission_bags
 
     try:
-        settings = settings_from_options(None, settings_file, None)
-        report = inspect_bag(mission_bags(bags), settings, robot, gap_factor)
+        if len(bags) == 1 and is_folder_input(bags[0]):
+            report = inspect_folder(bags[0], split, gap_factor)
+        elif split != 1:
+            raise DataError("--split is for a KITTI sequence (a folder with velodyne/)")
+        else:
+            settings = settings_from_options(None, settings_file, None)
+            report = inspect_bag(mission_bags(bags), settings, robot, gap_factor)
     except OpenLampError as err:
         raise fail(err) from None
     if as_json:
         sys.stdout.write(json.dumps(report, indent=2) + "\n")
         return
     print_report(report)
+
+
+_NO_DATE_S = 3e8
+"""Stamps below this (1979) are a clock started at power-on or at 0 (KITTI's), not a date."""
 
 
 def _seconds(value: float | None, digits: int = 2) -> str:
@@ -85,13 +102,15 @@ def print_report(report: dict[str, Any]) -> None:
                 else ""
             )
             console.print(f"gaps on {t['topic']}{more}: {listed}")
+    for note in report.get("notes", []):
+        console.print(f"note: {note}")
     if report["static_tf"]:
         console.print("static transforms (/tf_static), parent -> child: xyz (m), roll pitch yaw (deg)")
         for t in report["static_tf"]:
             xyz = " ".join(f"{v:.3f}" for v in t["xyz_m"])
             rpy = " ".join(f"{v:.1f}" for v in t["rpy_deg"])
             console.print(f"  {t['parent']} -> {t['child']}: {xyz}; {rpy}")
-    else:
+    elif report["static_tf"] is not None:  # None: a folder of sweeps, which has no tf tree
         console.print("static transforms: none (no /tf_static)")
     for part in report["damage"]:
         lost = sum(part["lost"].values())
@@ -106,7 +125,9 @@ def print_report(report: dict[str, Any]) -> None:
 def _summary_table(report: dict[str, Any]) -> Table:
     """The bags, their span, their message count and the robots a run would replay."""
     rows = [(b["kind"], b["path"]) for b in report["bags"]]
-    if report["start_s"] is not None:
+    if report["start_s"] is not None and report["start_s"] < _NO_DATE_S:
+        rows.append(("span", f"{_seconds(report['duration_s'], 1)} from {report['start_s']:.3f} s"))
+    elif report["start_s"] is not None:
         start = datetime.fromtimestamp(report["start_s"], UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
         rows.append(("span", f"{_seconds(report['duration_s'], 1)} from {start}"))
     rows.append(("messages", f"{report['messages']:,} on {len(report['topics'])} topics"))

@@ -82,7 +82,7 @@ def summarize_bag(path: BagPaths, gap_factor: float = GAP_FACTOR) -> BagSummary:
         if reader.connections:
             _read_stamps(reader, stamps, tree, bag_name(path))
     topics = [
-        _topic_summary(topic, msgtype, count, np.frombuffer(stamps[topic], dtype=np.int64), gap_factor)
+        topic_summary(topic, msgtype, count, np.frombuffer(stamps[topic], dtype=np.int64), gap_factor)
         for topic, (msgtype, count) in sorted(counts.items())
     ]
     starts = [t.start_s for t in topics if t.start_s is not None]
@@ -103,7 +103,7 @@ def _read_stamps(
             add_static_transforms(tree, reader.deserialize(raw, connection), name)
 
 
-def _topic_summary(topic: str, msgtype: str, count: int, ns: np.ndarray, gap_factor: float) -> TopicSummary:
+def topic_summary(topic: str, msgtype: str, count: int, ns: np.ndarray, gap_factor: float) -> TopicSummary:
     """A topic's rate, span and silences from its messages' record times (ns, in time order)."""
     out = TopicSummary(topic, msgtype, count, read=len(ns))
     if len(ns) == 0:

@@ -168,7 +168,7 @@ class KittiSequence:
                 )
         self.ground_truth()
 
-    def _pieces(self) -> list[tuple[str, int, int, float]]:
+    def pieces(self) -> list[tuple[str, int, int, float]]:
         """Each robot: its name, its sweeps ``[start, end)``, the shift that starts its clock."""
         times = self.times
         return [
@@ -183,7 +183,7 @@ class KittiSequence:
         wanted = None if robots is None else set(robots)
         streams = [
             self._sweeps(name, start, end, shift)
-            for name, start, end, shift in self._pieces()
+            for name, start, end, shift in self.pieces()
             if wanted is None or name in wanted
         ]
         return heapq.merge(*streams, key=lambda m: m.stamp)
@@ -219,6 +219,6 @@ class KittiSequence:
         T_world_velo = np.linalg.inv(T_cam_velo) @ P @ T_cam_velo
         trajectories = {
             name: Trajectory(self.times[start:end] - shift, T_world_velo[start:end])
-            for name, start, end, shift in self._pieces()
+            for name, start, end, shift in self.pieces()
         }
         return GroundTruth(trajectories, [])

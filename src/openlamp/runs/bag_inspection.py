@@ -43,7 +43,7 @@ def inspect_bag(
         use = topic_use(t.topic, t.msgtype, settings.topics)
         topics.append(
             {
-                **_topic(t, start),
+                **report_topic(t, start),
                 "robot": use.robot or None,
                 "reads_as": use.kind or None,
                 "skipped": use.why or None,
@@ -93,7 +93,7 @@ def _silence(silence: Silence | None, start: float | None) -> dict[str, float | 
     }
 
 
-def _topic(t: TopicSummary, start: float | None) -> dict[str, Any]:
+def report_topic(t: TopicSummary, start: float | None) -> dict[str, Any]:
     """A topic's numbers; times both as record times (s) and as seconds after the bag's first message."""
     return {
         "topic": t.topic,
