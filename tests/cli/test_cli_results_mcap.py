@@ -17,6 +17,8 @@ from openlamp.io.ros import bag_topics, open_bags
 from openlamp.io.ros_codec import transform_matrix
 from openlamp.io.trajectory import read_tum
 
+runner = CliRunner()
+
 
 def _messages(path: Path) -> dict[str, tuple[int, Any]]:
     """Each topic's one message, decoded with its log time."""
@@ -132,7 +134,7 @@ def test_closure_lines_match_loop_closures_csv(full_run: Any) -> None:
 
 def test_robots_only_run_has_a_results_file_per_robot(mission_folder: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    result = CliRunner().invoke(app, ["run", str(mission_folder), "-o", str(out), "--robots-only"])
+    result = runner.invoke(app, ["run", str(mission_folder), "-o", str(out), "--robots-only"])
     assert result.exit_code == 0, result.output
     for folder in sorted((out / "robots").iterdir()):
         robot = folder.name
@@ -150,3 +152,21 @@ def test_robots_only_run_has_a_results_file_per_robot(mission_folder: Path, tmp_
         summary = json.loads((folder / "summary.json").read_text())
         spheres = [m for m in messages["/artifacts"][1].markers if m.ns == "artifacts"]
         assert len(spheres) == len(summary["artifacts"])
+
+
+def test_a_results_file_is_shown_as_results_and_refused_as_a_recording(full_run: Any, tmp_path: Path) -> None:
+    results = full_run.folder / "results.mcap"
+    inspected = runner.invoke(app, ["inspect", str(results), "--json"])
+    assert inspected.exit_code == 0, inspected.output
+    report = json.loads(inspected.output)
+    assert report["proposed"] is None  # its /map is no robot's lidar
+    assert report["notes"] and "a run's results file" in report["notes"][0]
+    for command in (
+        ["run", str(results), "-o", str(tmp_path / "again")],
+        ["settings", "--bag", str(results)],
+    ):
+        refused = runner.invoke(app, command, env={"COLUMNS": "300"})
+        assert refused.exit_code == 1
+        lines = [line for line in refused.output.splitlines() if line.startswith("error: ")]
+        assert len(lines) == 1 and "not a recording: open it in Foxglove or RViz" in lines[0]
+    assert not (tmp_path / "again").exists()

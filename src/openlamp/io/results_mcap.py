@@ -50,6 +50,24 @@ TOPIC_TYPES = {
 }
 """Every topic of a results file and its type."""
 
+NOT_A_RECORDING = (
+    "a run's results file (paths, map, artifacts and closures, as lamp run writes them into "
+    "OUT/results.mcap), not a recording: open it in Foxglove or RViz"
+)
+
+
+def is_results_bag(topics: Mapping[str, tuple[str, int]]) -> bool:
+    """Whether a bag's topics (``io.ros.bag_topics``: type and count each) are those of a results file."""
+
+    def known(topic: str, msgtype: str) -> bool:
+        parts = topic.split("/")
+        if len(parts) == 3 and parts[0] == "" and parts[2] in ("path", "odometry_path"):
+            return msgtype == PATH_TYPE
+        return TOPIC_TYPES.get(topic) == msgtype
+
+    return bool(topics) and all(known(topic, msgtype) for topic, (msgtype, _) in topics.items())
+
+
 _ARTIFACT_M = 1.0
 """Diameter of an artifact's sphere: big enough to find in a map of 0.2 m voxels."""
 _LINE_M = {"inter": 0.15, "intra": 0.08}

@@ -17,6 +17,7 @@ from openlamp.core.geometry import FloatArray
 from openlamp.errors import DataError
 from openlamp.io.bag_inspect import GAP_FACTOR, Silence, TopicSummary, summarize_bag
 from openlamp.io.bag_open import BagPaths
+from openlamp.io.results_mcap import NOT_A_RECORDING, is_results_bag
 from openlamp.io.ros import bag_robots, topic_use
 from openlamp.io.ros_codec import USED_TYPES
 from openlamp.runs.settings import RunSettings, suggest_settings
@@ -58,6 +59,7 @@ def inspect_bag(
         for t in summary.topics
         if t.msgtype in USED_TYPES and not topic_use(t.topic, t.msgtype, settings.topics).robot
     ]
+    results = is_results_bag({t.topic: (t.msgtype, t.count) for t in summary.topics})
     return {
         "bags": [{"path": str(b.path), "kind": b.kind} for b in summary.bags],
         "start_s": start,
@@ -75,7 +77,8 @@ def inspect_bag(
             {"where": d.where, "lost": {f"{topic} ({msgtype})": n for (topic, msgtype), n in d.lost.items()}}
             for d in summary.damage
         ],
-        "proposed": _proposed(path, robot, settings) if unnamed else None,
+        "proposed": _proposed(path, robot, settings) if unnamed and not results else None,
+        "notes": [NOT_A_RECORDING] if results else [],
     }
 
 

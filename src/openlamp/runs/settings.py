@@ -32,7 +32,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from openlamp.errors import ConfigError, DataError
-from openlamp.io.bag_open import BagPaths
+from openlamp.io.bag_open import BagPaths, bag_name
 from openlamp.io.commented_yaml import Entry, commented_yaml
 from openlamp.io.files import load_yaml, read_text, validated, write_text
 from openlamp.io.ros import topic_map
@@ -400,8 +400,11 @@ def suggest_settings(
     """
     from scipy.spatial.transform import Rotation
 
-    from openlamp.io.ros import frame_ids, static_transforms, transform_between
+    from openlamp.io.results_mcap import NOT_A_RECORDING, is_results_bag
+    from openlamp.io.ros import bag_topics, frame_ids, static_transforms, transform_between
 
+    if is_results_bag(bag_topics(path)):
+        raise DataError(f"{bag_name(path)}: {NOT_A_RECORDING}")
     topics, notes = suggest_topics(path, robot)
     chosen = defaults or RunSettings()
     by_kind = {target.split("/", 2)[2]: source for source, target in topics.items()}

@@ -23,7 +23,8 @@ from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.bag_open import BagPaths, as_paths, bag_name
 from openlamp.io.kitti import KittiSequence
 from openlamp.io.lamp_format import is_lamp_bag, read_lamp_bag
-from openlamp.io.ros import BagReport, bag_robots, bare_topics, read_bag, topic_map
+from openlamp.io.results_mcap import NOT_A_RECORDING, is_results_bag
+from openlamp.io.ros import BagReport, bag_robots, bag_topics, bare_topics, read_bag, topic_map
 from openlamp.io.scan_folder import ScanFolder
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
@@ -339,6 +340,8 @@ def replay_bag(
         path
     ):  # LAMP's dataset: what its base station received, no robots to run
         return replay_lamp_bag(path, base_config, base_step_s, progress, base_listener, workers, bag_report)
+    if not isinstance(path, FOLDER_SOURCES) and is_results_bag(bag_topics(path)):
+        raise DataError(f"{bag_name(path)}: {NOT_A_RECORDING}")
     rename = topic_map(topics)
     names = path.robots if isinstance(path, FOLDER_SOURCES) else bag_robots(path, rename)
     if processes <= 0:
