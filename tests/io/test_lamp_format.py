@@ -42,10 +42,7 @@ def outputs(two_robots_40s: Mission) -> Outputs:
         got.append((stamps[name], name, out))
 
     replay_robots(two_robots_40s.messages(workers=0), listener=listen)
-    # The first 20 s: both robots and their first closures. Over the whole 40 s the LAMP bag's base station
-    # accepts one loop closure more than the reference (8 against 7): not yet explained (see the report).
-    end = two_robots_40s.start_s + 20.0
-    return [o for o in got if (len(o[2].graph) or o[2].scans) and o[0] <= end]
+    return [o for o in got if len(o[2].graph) or o[2].scans]
 
 
 def _write_lamp(outputs: Outputs, path: Path, corrupt: dict[str, Any] | None = None) -> Counter[str]:
@@ -78,7 +75,13 @@ def _write_lamp(outputs: Outputs, path: Path, corrupt: dict[str, Any] | None = N
 
 
 def _reference(outputs: Outputs) -> BaseStationLamp:
-    """The base station on openlamp's own messages of the same outputs, as the LAMP bag delivers them."""
+    """The base station on openlamp's own messages of the same outputs, as the LAMP bag delivers them:
+    the graph and each scan one message at a time, the base's clock ticking after each.
+
+    (Ticked once per robot step instead, the base sometimes steps before a node's scan has come rather
+    than after: over these 40 s that makes 63 candidates verified instead of 66, and 7 closures in the
+    graph instead of 8. The bag is right to tick per message: LAMP's topics arrive one by one.)
+    """
     feed = _BaseFeed(None, 1.0, None, None, 0)
     for stamp, name, out in outputs:
         feed.stamps[name] = stamp
@@ -86,10 +89,11 @@ def _reference(outputs: Outputs) -> BaseStationLamp:
             inc = out.graph
             edges = tuple(e for e in inc.edges if e.kind in TYPE_OF_KIND)  # as a LAMP bag carries them
             feed.base.handle(GraphUpdate(name, stamp, replace(inc, edges=edges)))
+            feed.tick(stamp)
         for scan in out.scans:  # LAMP's KeyedScan carries no match quality
             points = np.asarray(scan.points, dtype=np.float32).astype(float)  # a PointCloud2's float32
             feed.base.handle_scan(scan.robot, scan.key, scan.stamp, points, None)
-        feed.tick(stamp)
+            feed.tick(stamp)
     feed.finish()
     return feed.base
 
