@@ -1,0 +1,357 @@
+"""The robot's durable outbox: numbering, acks, compaction, reopening, torn tails, refusals, kill -9."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import logging
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from openlamp.errors import DataError
+from openlamp.runtime.outbox import Outbox
+from openlamp.runtime.segment_files import HEADER, MAGIC
+from openlamp.runtime.session_log import SessionLog
+
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+
+def payload(seq: int) -> bytes:
+    """A payload that says which seq it is, of a size that varies with it (up to a big scan's)."""
+    size = random.Random(seq).choice([0, 7, 300, 4_000, 40_000, 250_000])
+    return (seq.to_bytes(8, "little") * (size // 8 + 1))[:size]
+
+
+def segments(folder: Path) -> list[Path]:
+    return sorted(folder.glob("*.seg"))
+
+
+def filled(folder: Path, count: int, **kwargs: int) -> Outbox:
+    box = Outbox(folder, "a", **kwargs)
+    for seq in range(1, count + 1):
+        assert box.append(payload(seq)) == seq
+    return box
+
+
+def test_appended_items_come_back_in_seq_order_after_a_reopen(tmp_path: Path) -> None:
+    box = filled(tmp_path / "out", 5)
+    assert (box.next_seq, box.acked_upto, box.backlog) == (6, 0, 5)
+    box.close()
+    with Outbox(tmp_path / "out", "a") as again:
+        assert again.unacked() == [(s, payload(s)) for s in range(1, 6)]
+        assert again.append(b"more") == 6
+        assert again.unacked(limit=2) == [(1, payload(1)), (2, payload(2))]
+        assert again.robot == "a"
+
+
+def test_an_ack_drops_items_is_idempotent_and_ignores_an_older_ack(tmp_path: Path) -> None:
+    box = filled(tmp_path / "out", 6)
+    box.ack(3)
+    box.ack(3)
+    box.ack(1)
+    assert box.acked_upto == 3
+    assert [s for s, _ in box.unacked()] == [4, 5, 6]
+    box.close()
+    with Outbox(tmp_path / "out", "a") as again:
+        assert again.acked_upto == 3
+        assert [s for s, _ in again.unacked()] == [4, 5, 6]
+
+
+def test_an_ack_beyond_the_last_seq_is_counted_logged_and_cut(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    box = filled(tmp_path / "out", 3)
+    with caplog.at_level(logging.WARNING):
+        box.ack(10)
+    assert box.acked_upto == 3 and box.unacked() == [] and box.next_seq == 4
+    assert box.counts["ack_beyond_appended"] == 1
+    assert "only 3 items were ever appended" in caplog.text
+    box.ack(11)  # nothing left to ack: counted, nothing written
+    assert box.counts["ack_beyond_appended"] == 2 and box.acked_upto == 3
+
+
+def test_compaction_removes_acked_segments_and_numbering_survives_an_empty_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    box = filled(folder, 12, segment_bytes=300)  # every record of ~300 bytes or more starts a segment
+    before = len(segments(folder))
+    assert before == box.segment_count > 3
+    box.ack(7)
+    assert len(segments(folder)) < before
+    assert [s for s, _ in box.unacked()] == list(range(8, 13))
+    box.ack(12)
+    box.close()
+    with Outbox(folder, "a", segment_bytes=300) as again:
+        assert again.next_seq == 13 and again.backlog == 0
+        assert again.append(b"x") == 13
+    assert not list(folder.glob("*.trash")) and not list(folder.glob("*.tmp"))
+
+
+def test_a_compaction_cut_short_is_finished_at_the_next_open(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    box = filled(folder, 8, segment_bytes=1)  # one record per segment
+    box.close()
+    # What a process killed between writing the ack and removing the files leaves behind.
+    (folder / "acked.json").write_text(json.dumps({"acked_upto": 5}))
+    first = segments(folder)[0]
+    first.rename(first.with_name(first.name + ".trash"))
+    with Outbox(folder, "a", segment_bytes=1) as again:
+        assert [s for s, _ in again.unacked()] == [6, 7, 8]
+    assert len(segments(folder)) == 3 and not list(folder.glob("*.trash"))
+
+
+@pytest.mark.parametrize("cut", [1, HEADER.size - 1, HEADER.size, HEADER.size + 5, -1])
+def test_a_torn_last_record_is_dropped_with_one_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, cut: int
+) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 3).close()
+    last = segments(folder)[-1]
+    record = HEADER.size + len(payload(3))
+    size = last.stat().st_size
+    os.truncate(last, size - record + (cut if cut > 0 else record + cut))
+    with caplog.at_level(logging.WARNING), Outbox(folder, "a") as again:
+        assert again.unacked() == [(1, payload(1)), (2, payload(2))]
+        assert again.counts["torn_tail"] == 1
+        assert again.append(b"after") == 3
+    assert len([r for r in caplog.records if r.levelno == logging.WARNING]) == 1
+    assert "being written when the process stopped" in caplog.text
+    with Outbox(folder, "a") as third:
+        assert third.unacked()[-1] == (3, b"after") and third.counts["torn_tail"] == 0
+
+
+def test_a_last_segment_cut_at_any_byte_reopens_to_the_records_before_the_cut(tmp_path: Path) -> None:
+    sizes = [3, 0, 11, 5]
+    base = tmp_path / "whole"
+    with Outbox(base, "a") as box:
+        for size in sizes:
+            box.append(bytes([size]) * size)
+    data = segments(base)[0].read_bytes()
+    ends = [len(MAGIC)]
+    for size in sizes:
+        ends.append(ends[-1] + HEADER.size + size)
+    assert ends[-1] == len(data)
+    for cut in range(len(MAGIC), len(data)):
+        folder = tmp_path / f"cut{cut}"
+        folder.mkdir()
+        (folder / "manifest.json").write_bytes((base / "manifest.json").read_bytes())
+        (folder / segments(base)[0].name).write_bytes(data[:cut])
+        with Outbox(folder, "a") as box:
+            whole = sum(end <= cut for end in ends[1:])
+            assert [len(p) for _, p in box.unacked()] == sizes[:whole]
+            assert box.counts["torn_tail"] == (cut not in ends)
+            assert box.next_seq == whole + 1
+
+
+def test_a_tail_of_zeros_from_a_power_cut_is_dropped(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 2).close()
+    with segments(folder)[-1].open("ab") as handle:
+        handle.write(bytes(5000))
+    with Outbox(folder, "a") as again:
+        assert [s for s, _ in again.unacked()] == [1, 2] and again.counts["torn_tail"] == 1
+
+
+def test_a_segment_cut_inside_its_magic_is_removed(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 2, segment_bytes=1).close()
+    os.truncate(segments(folder)[-1], 3)
+    with Outbox(folder, "a", segment_bytes=1) as again:
+        assert [s for s, _ in again.unacked()] == [1] and again.next_seq == 2
+        assert again.append(b"b") == 2
+
+
+def test_corruption_in_the_middle_of_a_segment_is_a_one_line_error_with_file_and_offset(
+    tmp_path: Path,
+) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 3).close()
+    path = segments(folder)[0]
+    data = bytearray(path.read_bytes())
+    data[len(MAGIC) + HEADER.size] ^= 0xFF  # first payload byte of record 1
+    path.write_bytes(bytes(data))
+    with pytest.raises(
+        DataError, match=rf"{path.name}: corrupt record at byte {len(MAGIC)} \(a CRC mismatch\)"
+    ):
+        Outbox(folder, "a")
+
+
+def test_a_bad_record_at_the_end_of_an_earlier_segment_is_corruption_not_a_torn_tail(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 3, segment_bytes=1).close()
+    first = segments(folder)[0]
+    os.truncate(first, first.stat().st_size - 1)
+    with pytest.raises(DataError, match="corrupt record at byte 8"):
+        Outbox(folder, "a")
+
+
+def test_a_missing_segment_is_reported(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 3, segment_bytes=1).close()
+    segments(folder)[1].unlink()
+    with pytest.raises(DataError, match="starts at seq 3 but the segment before it ends at 1"):
+        Outbox(folder, "a")
+    segments(folder)[0].unlink()
+    with pytest.raises(DataError, match=r"items 1\.\.2 are missing"):
+        Outbox(folder, "a")
+
+
+def test_records_that_disagree_with_their_segment_name_are_reported(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    filled(folder, 2).close()
+    segments(folder)[0].rename(folder / "00000000000000000005.seg")
+    with pytest.raises(DataError, match="record at byte 8 has seq 1, expected 5"):
+        Outbox(folder, "a")
+
+
+@pytest.mark.parametrize(
+    ("setup", "message"),
+    [
+        (
+            lambda f: (f / "notes.txt").write_text("x"),
+            r"holds other files \(notes.txt\) and no manifest.json",
+        ),
+        (lambda f: SessionLog(f).close(), "holds an openlamp 'session log', not a outbox"),
+        (lambda f: Outbox(f, "b").close(), "this is robot 'b''s outbox, not 'a''s"),
+        (
+            lambda f: (f / "manifest.json").write_text('{"kind": "outbox", "robot": "a", "format": 9}'),
+            "outbox format 9; this openlamp reads 1",
+        ),
+        (lambda f: (f / "manifest.json").write_text("{not json"), "manifest.json: unreadable"),
+    ],
+    ids=["other files", "a session log", "another robot", "a newer format", "a broken manifest"],
+)
+def test_a_folder_of_other_data_is_refused(tmp_path: Path, setup: object, message: str) -> None:
+    folder = tmp_path / "out"
+    folder.mkdir()
+    setup(folder)  # type: ignore[operator]
+    with pytest.raises(DataError, match=message):
+        Outbox(folder, "a")
+
+
+def test_a_file_in_place_of_the_folder_and_a_bad_ack_file_are_refused(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DataError, match="not a folder"):
+        Outbox(tmp_path / "file", "a")
+    filled(tmp_path / "out", 1).close()
+    (tmp_path / "out" / "acked.json").write_text('{"acked_upto": -2}')
+    with pytest.raises(DataError, match="acked_upto must be a whole number"):
+        Outbox(tmp_path / "out", "a")
+
+
+def test_a_second_process_cannot_open_an_open_outbox(tmp_path: Path) -> None:
+    box = filled(tmp_path / "out", 1)
+    with pytest.raises(DataError, match="open in another process"):
+        Outbox(tmp_path / "out", "a")
+    box.close()
+    Outbox(tmp_path / "out").close()  # no robot given: any robot's outbox opens
+
+
+def test_a_payload_must_be_bytes(tmp_path: Path) -> None:
+    with Outbox(tmp_path / "out", "a") as box:
+        with pytest.raises(TypeError, match="must be bytes, got str"):
+            box.append("text")  # type: ignore[arg-type]
+        assert box.append(bytearray(b"ok")) == 1
+
+
+def test_appends_and_acks_from_several_threads_lose_nothing(tmp_path: Path) -> None:
+    box = Outbox(tmp_path / "out", "a", segment_bytes=2_000)
+    got: list[int] = []
+
+    def producer() -> None:
+        for _ in range(20):
+            got.append(box.append(b"p" * 100))
+
+    threads = [threading.Thread(target=producer) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for upto in range(0, 50, 5):
+        box.ack(min(upto, box.next_seq - 1))
+    for thread in threads:
+        thread.join()
+    assert sorted(got) == list(range(1, 61))
+    seqs = [s for s, _ in box.unacked()]
+    assert seqs == list(range(box.acked_upto + 1, 61))
+    box.close()
+
+
+# -- kill -9 -------------------------------------------------------------------------------------------
+CHILD_HEAD = """
+import os, random, sys
+from pathlib import Path
+from openlamp.runtime.outbox import Outbox
+"""
+CHILD = (
+    CHILD_HEAD
+    + inspect.getsource(payload)
+    + """
+folder, seed, fd = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+rng = random.Random(seed)
+box = Outbox(folder, "a", segment_bytes=200_000)
+os.write(fd, b"ready\\n")
+while True:
+    seq = box.append(payload(box.next_seq))
+    os.write(fd, f"a {seq}\\n".encode())
+    if rng.random() < 0.2:
+        upto = rng.randint(box.acked_upto, seq)
+        box.ack(upto)
+        os.write(fd, f"k {upto}\\n".encode())
+"""
+)
+
+
+def run_and_kill(script: str, args: list[str], delay: float) -> list[str]:
+    """Run ``script`` in a new Python, SIGKILL it ``delay`` s after it says ready; the lines it wrote."""
+    read_end, write_end = os.pipe()
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    child = subprocess.Popen(
+        [sys.executable, "-c", script, *args, str(write_end)],
+        pass_fds=[write_end],
+        env=env,
+    )
+    os.close(write_end)
+    reader = os.fdopen(read_end, "rb")
+    try:
+        first = reader.readline()
+        assert first == b"ready\n", f"the child did not start: {first!r}"
+        time.sleep(delay)
+        child.send_signal(signal.SIGKILL)
+        assert child.wait(timeout=10) == -signal.SIGKILL
+        # Each line is one small write to a pipe, so a line is never cut by the kill.
+        return reader.read().decode().splitlines()
+    finally:
+        reader.close()
+        if child.poll() is None:
+            child.kill()
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_every_item_whose_append_returned_survives_kill_9_exactly_once_in_order(
+    tmp_path: Path, seed: int
+) -> None:
+    rng = random.Random(seed)
+    folder = tmp_path / "out"
+    appended, acked = 0, 0
+    for _ in range(2):
+        lines = run_and_kill(CHILD, [str(folder), str(rng.randrange(1 << 30))], rng.uniform(0.02, 0.15))
+        for line in lines:
+            what, value = line.split()
+            if what == "a":
+                appended = max(appended, int(value))
+            else:
+                acked = max(acked, int(value))
+        with Outbox(folder, "a") as box:
+            assert box.acked_upto >= acked
+            items = box.unacked()
+            seqs = [s for s, _ in items]
+            assert seqs == list(range(box.acked_upto + 1, box.next_seq))
+            assert box.next_seq - 1 >= appended
+            assert all(data == payload(s) for s, data in items)
+    assert appended > 0
