@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import errno
 import inspect
-import json
 import logging
 import os
 import random
@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from openlamp.errors import DataError
-from openlamp.runtime.outbox import Outbox
+from openlamp.runtime import segment_files
+from openlamp.runtime.outbox import Outbox, _slot
 from openlamp.runtime.segment_files import HEADER, MAGIC
 from openlamp.runtime.session_log import SessionLog
 
@@ -99,7 +100,7 @@ def test_a_compaction_cut_short_is_finished_at_the_next_open(tmp_path: Path) -> 
     box = filled(folder, 8, segment_bytes=1)  # one record per segment
     box.close()
     # What a process killed between writing the ack and removing the files leaves behind.
-    (folder / "acked.json").write_text(json.dumps({"acked_upto": 5}))
+    (folder / "acked").write_bytes(_slot(5) + _slot(2))
     first = segments(folder)[0]
     first.rename(first.with_name(first.name + ".trash"))
     with Outbox(folder, "a", segment_bytes=1) as again:
@@ -236,14 +237,51 @@ def test_a_folder_of_other_data_is_refused(tmp_path: Path, setup: object, messag
         Outbox(folder, "a")
 
 
-def test_a_file_in_place_of_the_folder_and_a_bad_ack_file_are_refused(tmp_path: Path) -> None:
+def test_a_file_in_place_of_the_folder_is_refused(tmp_path: Path) -> None:
     (tmp_path / "file").write_text("x")
     with pytest.raises(DataError, match="not a folder"):
         Outbox(tmp_path / "file", "a")
-    filled(tmp_path / "out", 1).close()
-    (tmp_path / "out" / "acked.json").write_text('{"acked_upto": -2}')
-    with pytest.raises(DataError, match="acked_upto must be a whole number"):
-        Outbox(tmp_path / "out", "a")
+
+
+def test_the_ack_survives_a_torn_copy_and_both_copies_torn_is_an_error(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    box = filled(folder, 5)
+    for upto in (1, 2, 3):
+        box.ack(upto)
+    box.close()
+    data = bytearray((folder / "acked").read_bytes())
+    assert len(data) == 24
+    data[0] ^= 0xFF  # the copy written last (slot 0: acks 1 and 3)
+    (folder / "acked").write_bytes(bytes(data))
+    with Outbox(folder, "a") as again:
+        assert again.acked_upto == 2 and again.unacked()[0][0] == 3
+        again.ack(4)
+    data = bytearray((folder / "acked").read_bytes())
+    data[4] ^= 1
+    data[20] ^= 1
+    (folder / "acked").write_bytes(bytes(data))
+    with pytest.raises(DataError, match="both copies of the acknowledged seq are corrupt"):
+        Outbox(folder, "a")
+
+
+def test_a_failed_write_is_cut_off_so_the_next_append_follows_good_data(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    box = filled(tmp_path / "out", 2)
+    real_write = os.write
+
+    def half_then_full(fd: int, data: bytes) -> int:
+        real_write(fd, bytes(data[: len(data) // 2]))
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(segment_files.os, "write", half_then_full)
+    with pytest.raises(OSError, match="No space left"):
+        box.append(b"x" * 100)
+    monkeypatch.undo()
+    assert box.append(b"y") == 3
+    box.close()
+    with Outbox(tmp_path / "out", "a") as again:
+        assert again.unacked()[-1] == (3, b"y") and again.counts["torn_tail"] == 0
 
 
 def test_a_second_process_cannot_open_an_open_outbox(tmp_path: Path) -> None:
@@ -286,7 +324,8 @@ def test_appends_and_acks_from_several_threads_lose_nothing(tmp_path: Path) -> N
 CHILD_HEAD = """
 import os, random, sys
 from pathlib import Path
-from openlamp.runtime.outbox import Outbox
+from openlamp.runtime import segment_files
+from openlamp.runtime.outbox import Outbox, _slot
 """
 CHILD = (
     CHILD_HEAD

@@ -2,17 +2,21 @@
 
 ``append`` numbers an item (1, 2, 3, ... with no gaps, for the life of the folder) and returns only
 once it is on the disk, so an item the robot node handed over survives ``kill -9`` and a power cut.
-``ack(n)`` says the base has durably logged 1..n: the ack is written first (``acked.json``, atomically),
-then the segment files that hold only acknowledged items are removed. Reopening the folder gives back
+``ack(n)`` says the base has durably logged 1..n: it is written to ``acked`` at once (so it survives
+``kill -9``) and synced to the disk before any segment file holding only acknowledged items is
+removed (so it survives a power cut whenever it matters: an ack lost to a power cut only makes the
+robot resend items the base already has, which the base drops as duplicates). Reopening the folder gives back
 exactly the unacknowledged items, in order, and numbering goes on after the highest seq ever handed
 out, so a seq is never reused even when every segment was compacted away. docs/durability.md.
 """
 
 from __future__ import annotations
 
-import json
 import logging
+import os
+import struct
 import threading
+import zlib
 from collections import Counter
 from pathlib import Path
 
@@ -21,14 +25,61 @@ from openlamp.runtime.segment_files import (
     DEFAULT_SEGMENT_BYTES,
     SegmentLog,
     as_payload,
-    read_json,
     write_durably,
 )
 
 log = logging.getLogger(__name__)
 
 KIND = "outbox"
-ACKED = "acked.json"
+ACKED = "acked"
+_SLOT = struct.Struct("<QI")  # acked seq, CRC32 of it; two slots written in turn, so a torn write
+# of one leaves the other: the valid slot with the higher seq is the ack.
+
+
+class _AckFile:
+    """The acknowledged seq of an outbox, in two checksummed slots of one small file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        if not path.exists():
+            write_durably(path, _slot(0) * 2)
+        data = path.read_bytes()
+        values = [_read_slot(data, i) for i in range(2)]
+        if values == [None, None]:
+            raise DataError(f"{path}: both copies of the acknowledged seq are corrupt; move the folder aside")
+        self.value = max(v for v in values if v is not None)
+        self._next_slot = 0 if values[0] is None or (values[1] is not None and values[0] <= values[1]) else 1
+        self._fd = os.open(path, os.O_WRONLY)
+        self.synced = True
+
+    def write(self, value: int) -> None:
+        """Record ``value``: in the OS at once (survives kill -9), on the disk at the next ``sync``."""
+        os.pwrite(self._fd, _slot(value), self._next_slot * _SLOT.size)
+        self._next_slot ^= 1
+        self.value = value
+        self.synced = False
+
+    def sync(self) -> None:
+        """Put the last written value on the disk."""
+        if not self.synced:
+            os.fsync(self._fd)
+            self.synced = True
+
+    def close(self) -> None:
+        """Close the file."""
+        os.close(self._fd)
+
+
+def _slot(value: int) -> bytes:
+    raw = value.to_bytes(8, "little")
+    return _SLOT.pack(value, zlib.crc32(raw))
+
+
+def _read_slot(data: bytes, index: int) -> int | None:
+    if len(data) < (index + 1) * _SLOT.size:
+        return None
+    value, crc = _SLOT.unpack_from(data, index * _SLOT.size)
+    return int(value) if zlib.crc32(value.to_bytes(8, "little")) == crc else None
 
 
 class Outbox:
@@ -46,7 +97,8 @@ class Outbox:
         self._lock = threading.Lock()
         self._store = SegmentLog(Path(folder), KIND, robot, self.counts, segment_bytes)
         try:
-            self._acked = self._read_acked()
+            self._ack_file = _AckFile(self._store.folder / ACKED)
+            self._acked = self._ack_file.value
             self._items: dict[int, bytes] = {}
             first = 0
             for record in self._store.recover():
@@ -62,21 +114,14 @@ class Outbox:
             self._store.drop_through(self._acked)  # a compaction the last process did not finish
         except BaseException:
             self._store.close()
+            if hasattr(self, "_ack_file"):
+                self._ack_file.close()
             raise
 
     @property
     def robot(self) -> str:
         """The robot named in the manifest ("" when the outbox was made without one)."""
         return str(self._store.manifest.get("robot", ""))
-
-    def _read_acked(self) -> int:
-        path = self._store.folder / ACKED
-        if not path.exists():
-            return 0
-        value = read_json(path).get("acked_upto")
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise DataError(f"{path}: acked_upto must be a whole number >= 0, got {value!r}")
-        return value
 
     def append(self, payload: bytes) -> int:
         """Store ``payload`` under the next seq and return it, once it is flushed and synced to the disk."""
@@ -117,13 +162,13 @@ class Outbox:
                 upto = self._next - 1
                 if upto <= self._acked:
                     return
-            # The ack goes to the disk before any segment is removed: numbering resumes after it even
-            # when the compaction leaves no segment behind.
-            write_durably(self._store.folder / ACKED, json.dumps({"acked_upto": upto}).encode() + b"\n")
+            self._ack_file.write(upto)
             self._acked = upto
             for seq in range(min(self._items, default=upto + 1), upto + 1):
                 self._items.pop(seq, None)
-            self._store.drop_through(upto)
+            # The ack is on the disk before any segment goes: numbering resumes after it even when
+            # the compaction leaves no segment behind, so a seq is never handed out twice.
+            self._store.drop_through(upto, before=self._ack_file.sync)
 
     @property
     def next_seq(self) -> int:
@@ -149,6 +194,7 @@ class Outbox:
         """Release the folder; everything appended is already on disk, so nothing is written."""
         with self._lock:
             self._store.close()
+            self._ack_file.close()
 
     def __enter__(self) -> Outbox:
         return self

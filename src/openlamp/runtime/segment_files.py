@@ -24,7 +24,7 @@ import os
 import struct
 import zlib
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -323,9 +323,15 @@ class SegmentLog:
             self._start_segment(seq)
         assert self._fd is not None
         record = encode_record(seq, payload)
-        _write_all(self._fd, record)
-        os.fsync(self._fd)
         segment = self._segments[-1]
+        try:
+            _write_all(self._fd, record)
+            os.fsync(self._fd)
+        except OSError:
+            # A full disk or an I/O error: cut the half-written record off again, or the next append
+            # would follow it and turn a torn tail into corruption in the middle of the file.
+            os.ftruncate(self._fd, segment.size)
+            raise
         segment.size += len(record)
         segment.last_seq = seq
 
@@ -346,12 +352,13 @@ class SegmentLog:
         self._fd = fd
         self._segments.append(_Segment(path, first_seq, first_seq - 1, len(MAGIC)))
 
-    def drop_through(self, seq: int) -> int:
+    def drop_through(self, seq: int, before: Callable[[], None] | None = None) -> int:
         """Delete the segments whose records all have seqs <= ``seq``; return how many.
 
         The segment being appended to stays unless it is full. Each goes by a rename to ``.trash``
         first, then the folder is synced, then the files are removed: a crash halfway leaves whole
-        segments or trash that the next open removes, never a half-deleted file.
+        segments or trash that the next open removes, never a half-deleted file. ``before`` runs
+        first when anything is to go (the outbox syncs its ack there).
         """
         done = [
             s
@@ -360,6 +367,8 @@ class SegmentLog:
         ]
         if not done:
             return 0
+        if before is not None:
+            before()
         if done[-1] is self._segments[-1] and self._fd is not None:
             os.close(self._fd)
             self._fd = None
