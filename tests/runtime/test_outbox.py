@@ -18,8 +18,8 @@ import pytest
 
 from openlamp.errors import DataError
 from openlamp.runtime import segment_files
-from openlamp.runtime.outbox import Outbox, _slot
-from openlamp.runtime.segment_files import HEADER, MAGIC
+from openlamp.runtime.outbox import Outbox, _slot, read_acked
+from openlamp.runtime.segment_files import HEADER, MAGIC, summarize
 from openlamp.runtime.session_log import SessionLog
 
 SRC = Path(__file__).resolve().parents[2] / "src"
@@ -325,7 +325,7 @@ CHILD_HEAD = """
 import os, random, sys
 from pathlib import Path
 from openlamp.runtime import segment_files
-from openlamp.runtime.outbox import Outbox, _slot
+from openlamp.runtime.outbox import Outbox, _slot, read_acked
 """
 CHILD = (
     CHILD_HEAD
@@ -394,3 +394,21 @@ def test_every_item_whose_append_returned_survives_kill_9_exactly_once_in_order(
             assert box.next_seq - 1 >= appended
             assert all(data == payload(s) for s, data in items)
     assert appended > 0
+
+
+def test_a_summary_reads_the_folder_without_changing_it(tmp_path: Path) -> None:
+    folder = tmp_path / "out"
+    box = filled(folder, 4, segment_bytes=1)
+    box.ack(2)
+    box.close()
+    last = segments(folder)[-1]
+    os.truncate(last, last.stat().st_size - 3)
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    summary = summarize(folder)
+    assert (summary.kind, summary.robot, summary.segments) == ("outbox", "a", 2)
+    assert (summary.records, summary.first_seq, summary.last_seq) == (1, 3, 3)
+    assert summary.torn_tail_bytes == HEADER.size + len(payload(4)) - 3
+    assert read_acked(folder) == 2
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    with pytest.raises(DataError, match=r"no manifest\.json"):
+        summarize(tmp_path)

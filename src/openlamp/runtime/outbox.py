@@ -43,11 +43,9 @@ class _AckFile:
         self.path = path
         if not path.exists():
             write_durably(path, _slot(0) * 2)
+        self.value = read_acked(path.parent)
         data = path.read_bytes()
         values = [_read_slot(data, i) for i in range(2)]
-        if values == [None, None]:
-            raise DataError(f"{path}: both copies of the acknowledged seq are corrupt; move the folder aside")
-        self.value = max(v for v in values if v is not None)
         self._next_slot = 0 if values[0] is None or (values[1] is not None and values[0] <= values[1]) else 1
         self._fd = os.open(path, os.O_WRONLY)
         self.synced = True
@@ -68,6 +66,18 @@ class _AckFile:
     def close(self) -> None:
         """Close the file."""
         os.close(self._fd)
+
+
+def read_acked(folder: Path) -> int:
+    """The acknowledged seq of the outbox in ``folder``, read without opening it (0 before any ack)."""
+    path = Path(folder) / ACKED
+    if not path.exists():
+        return 0
+    data = path.read_bytes()
+    values = [v for v in (_read_slot(data, 0), _read_slot(data, 1)) if v is not None]
+    if not values:
+        raise DataError(f"{path}: both copies of the acknowledged seq are corrupt; move the folder aside")
+    return max(values)
 
 
 def _slot(value: int) -> bytes:

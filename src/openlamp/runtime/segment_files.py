@@ -416,3 +416,50 @@ class SegmentLog:
             with contextlib.suppress(OSError):
                 os.close(self._lock_fd)
             self._lock_fd = None
+
+
+@dataclass(frozen=True)
+class StoreSummary:
+    """What a store folder holds, read without opening it (no lock, nothing changed)."""
+
+    folder: Path
+    kind: str
+    robot: str
+    segments: int
+    records: int
+    first_seq: int  # 0 when there is no record
+    last_seq: int
+    size_bytes: int
+    torn_tail_bytes: int  # what the next open will drop from the last segment
+
+
+def summarize(folder: Path) -> StoreSummary:
+    """Summarise a store folder read-only; a DataError if it is not one or is corrupt in the middle."""
+    folder = Path(folder)
+    manifest_path = folder / MANIFEST
+    if not manifest_path.is_file():
+        raise DataError(f"{folder}: no {MANIFEST}: not an openlamp outbox or session log")
+    manifest = read_json(manifest_path)
+    paths = sorted(p for p in folder.iterdir() if p.name.endswith(SEGMENT_SUFFIX))
+    records = first = last_seq = size = torn = 0
+    for index, path in enumerate(paths):
+        data = path.read_bytes()
+        size += len(data)
+        try:
+            for _, seq, _ in _parse(path, data, last=index == len(paths) - 1):
+                records += 1
+                first = first or seq
+                last_seq = seq
+        except _Torn as cut:
+            torn = len(data) - cut.offset
+    return StoreSummary(
+        folder,
+        str(manifest.get("kind", "")),
+        str(manifest.get("robot", "")),
+        len(paths),
+        records,
+        first,
+        last_seq,
+        size,
+        torn,
+    )
