@@ -25,6 +25,18 @@ from openlamp.runtime.session_log import SessionLog
 SRC = Path(__file__).resolve().parents[2] / "src"
 
 
+@pytest.fixture(autouse=True)
+def syncs(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count fsyncs instead of waiting for the disk (seconds over a suite on a shared machine).
+
+    What the unit tests check does not depend on the disk's cache; the kill -9 tests run their
+    children with the real fsync all the same.
+    """
+    calls: list[int] = []
+    monkeypatch.setattr(os, "fsync", calls.append)
+    return calls
+
+
 def payload(seq: int) -> bytes:
     """A payload that says which seq it is, of a size that varies with it (up to a big scan's)."""
     size = random.Random(seq).choice([0, 7, 300, 4_000, 40_000, 250_000])
@@ -412,3 +424,52 @@ def test_a_summary_reads_the_folder_without_changing_it(tmp_path: Path) -> None:
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
     with pytest.raises(DataError, match=r"no manifest\.json"):
         summarize(tmp_path)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_appends_acks_and_reopens_match_a_list(tmp_path: Path, seed: int) -> None:
+    rng = random.Random(seed)
+    folder = tmp_path / "out"
+    model: list[tuple[int, bytes]] = []
+    acked, last = 0, 0
+    box = Outbox(folder, "a", segment_bytes=rng.choice([1, 50, 400]))
+    for _ in range(150):
+        op = rng.random()
+        if op < 0.6:
+            data = rng.randbytes(rng.randrange(0, 120))
+            last = box.append(data)
+            model.append((last, data))
+        elif op < 0.85:
+            upto = rng.randint(0, last + 3)
+            box.ack(upto)
+            acked = max(acked, min(upto, last))
+            model = [(s, d) for s, d in model if s > acked]
+        else:
+            box.close()
+            box = Outbox(folder, "a", segment_bytes=rng.choice([1, 50, 400]))
+        assert box.unacked() == model
+        assert (box.acked_upto, box.next_seq) == (acked, last + 1)
+    box.close()
+
+
+def test_an_append_is_synced_before_it_returns_and_a_new_segment_with_its_folder(
+    tmp_path: Path, syncs: list[int]
+) -> None:
+    box = Outbox(tmp_path / "out", "a", segment_bytes=1)
+    syncs.clear()
+    box.append(b"first")  # a new segment: its file, the folder, then the record
+    assert len(syncs) == 3
+    syncs.clear()
+    box.append(b"second")
+    assert len(syncs) == 3
+    box.close()
+    with Outbox(tmp_path / "out", "a") as again:
+        syncs.clear()
+        again.append(b"third")  # the last segment is not full: the record alone
+        assert len(syncs) == 1
+        syncs.clear()
+        again.ack(1)  # the first segment goes: the ack synced first, then the folder twice
+        assert len(syncs) == 3
+        syncs.clear()
+        again.ack(2)  # the last segment still holds item 3: the ack is written, not synced
+        assert syncs == []

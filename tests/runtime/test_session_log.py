@@ -22,6 +22,18 @@ from openlamp.runtime.session_log import SessionLog
 SRC = Path(__file__).resolve().parents[2] / "src"
 
 
+@pytest.fixture(autouse=True)
+def syncs(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count fsyncs instead of waiting for the disk (seconds over a suite on a shared machine).
+
+    What the unit tests check does not depend on the disk's cache; the kill -9 tests run their
+    children with the real fsync all the same.
+    """
+    calls: list[int] = []
+    monkeypatch.setattr(os, "fsync", calls.append)
+    return calls
+
+
 def item(robot: str, seq: int) -> bytes:
     """A payload that says whose item it is."""
     return f"{robot}:{seq}:".encode() * (1 + seq % 7)
@@ -265,3 +277,36 @@ def test_every_accepted_item_survives_kill_9_and_replays_in_the_order_it_was_del
         assert all(p == item(r, s) for r, s, p in replay if r)
         assert set(operators) <= {p for r, _, p in replay if not r}
     assert accepted
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_accepts_and_reopens_match_a_simple_model(tmp_path: Path, seed: int) -> None:
+    rng = random.Random(seed)
+    folder = tmp_path / "log"
+    log = SessionLog(folder, segment_bytes=rng.choice([1, 200]))
+    received: dict[str, set[int]] = {"a": set(), "b": set()}
+    order: list[tuple[str, int]] = []
+    for step in range(200):
+        if rng.random() < 0.1:
+            log.close()
+            log = SessionLog(folder, segment_bytes=rng.choice([1, 200]))
+            continue
+        if rng.random() < 0.05:
+            log.log_operator(f"op{step}".encode())
+            order.append(("", 0))
+            continue
+        robot = rng.choice("ab")
+        acked = log.acked_upto(robot)
+        seq = rng.randint(max(1, acked - 2), acked + 4)
+        out = log.accept(robot, seq, item(robot, seq))
+        received[robot].add(seq)
+        contiguous = 0
+        while contiguous + 1 in received[robot]:
+            contiguous += 1
+        assert [s for s, _ in out] == list(range(acked + 1, contiguous + 1))
+        assert all(p == item(robot, s) for s, p in out)
+        order += [(robot, s) for s, _ in out]
+        assert log.acked_upto(robot) == contiguous
+        assert log.held(robot) == sorted(s for s in received[robot] if s > contiguous)
+    assert [(r, s) for r, s, _ in log.delivered()] == order
+    log.close()

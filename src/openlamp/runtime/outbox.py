@@ -68,7 +68,7 @@ class _AckFile:
         os.close(self._fd)
 
 
-def read_acked(folder: Path) -> int:
+def read_acked(folder: Path | str) -> int:
     """The acknowledged seq of the outbox in ``folder``, read without opening it (0 before any ack)."""
     path = Path(folder) / ACKED
     if not path.exists():

@@ -433,7 +433,7 @@ class StoreSummary:
     torn_tail_bytes: int  # what the next open will drop from the last segment
 
 
-def summarize(folder: Path) -> StoreSummary:
+def summarize(folder: Path | str) -> StoreSummary:
     """Summarise a store folder read-only; a DataError if it is not one or is corrupt in the middle."""
     folder = Path(folder)
     manifest_path = folder / MANIFEST
