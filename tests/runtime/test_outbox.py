@@ -298,7 +298,7 @@ def test_a_failed_write_is_cut_off_so_the_next_append_follows_good_data(
 
 def test_a_second_process_cannot_open_an_open_outbox(tmp_path: Path) -> None:
     box = filled(tmp_path / "out", 1)
-    with pytest.raises(DataError, match="open in another process"):
+    with pytest.raises(DataError, match=r"already open \(in another process, or in this one\)"):
         Outbox(tmp_path / "out", "a")
     box.close()
     Outbox(tmp_path / "out").close()  # no robot given: any robot's outbox opens

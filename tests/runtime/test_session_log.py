@@ -118,6 +118,8 @@ def test_an_item_far_ahead_is_refused_and_counted(tmp_path: Path, caplog: pytest
         assert log.accept("a", 12, b"x") == []
         assert log.counts["too_far_ahead"] == 1 and log.held("a") == []
         assert "more than 10 past its acked seq" in caplog.text
+        assert log.accept("a", 13, b"x") == []  # counted again, not logged again
+        assert log.counts["too_far_ahead"] == 2 and len(caplog.records) == 1
         assert log.accept("a", 10, b"x") == [] and log.held("a") == [10]
 
 

@@ -247,7 +247,9 @@ class SegmentLog:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             os.close(fd)
-            raise DataError(f"{self.folder}: the {self.kind} is open in another process") from None
+            raise DataError(
+                f"{self.folder}: the {self.kind} is already open (in another process, or in this one)"
+            ) from None
         self._lock_fd = fd
 
     def recover(self) -> Iterator[Record]:

@@ -127,7 +127,9 @@ class SessionLog:
                 return []
             if seq > self._state.acked.get(robot, 0) + self.max_ahead:
                 self.counts["too_far_ahead"] += 1
-                log.warning(
+                # Once as a warning: a hostile peer must not flood the log (the count keeps the rest).
+                report = log.warning if self.counts["too_far_ahead"] == 1 else log.debug
+                report(
                     "robot %r: item %d is more than %d past its acked seq; refused",
                     robot,
                     seq,
