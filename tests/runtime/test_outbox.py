@@ -473,3 +473,10 @@ def test_an_append_is_synced_before_it_returns_and_a_new_segment_with_its_folder
         syncs.clear()
         again.ack(2)  # the last segment still holds item 3: the ack is written, not synced
         assert syncs == []
+
+
+def test_an_outbox_dropped_without_close_releases_its_folder(tmp_path: Path) -> None:
+    box = filled(tmp_path / "out", 2)
+    del box
+    with Outbox(tmp_path / "out", "a") as again:
+        assert again.backlog == 2

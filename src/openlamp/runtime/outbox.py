@@ -12,6 +12,7 @@ out, so a seq is never reused even when every segment was compacted away. docs/d
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
@@ -64,8 +65,14 @@ class _AckFile:
             self.synced = True
 
     def close(self) -> None:
-        """Close the file."""
-        os.close(self._fd)
+        """Close the file (again is harmless)."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
 
 
 def read_acked(folder: Path | str) -> int:

@@ -419,6 +419,12 @@ class SegmentLog:
                 os.close(self._lock_fd)
             self._lock_fd = None
 
+    def __del__(self) -> None:
+        # A store dropped without close() releases its folder too (at once in CPython), so a test or
+        # a restarted loop in the same process can open it again.
+        with contextlib.suppress(Exception):
+            self.close()
+
 
 @dataclass(frozen=True)
 class StoreSummary:
