@@ -480,3 +480,59 @@ def test_an_outbox_dropped_without_close_releases_its_folder(tmp_path: Path) -> 
     del box
     with Outbox(tmp_path / "out", "a") as again:
         assert again.backlog == 2
+
+
+def test_a_compaction_syncs_the_ack_before_it_renames_and_removes_segments(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    box = filled(tmp_path / "out", 3, segment_bytes=1)
+    events: list[str] = []
+    real_rename, real_unlink = os.rename, Path.unlink
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: events.append("sync " + Path(os.readlink(f"/proc/self/fd/{fd}")).name)
+    )
+    monkeypatch.setattr(
+        os, "rename", lambda a, b: (events.append(f"rename {Path(b).name}"), real_rename(a, b))[1]
+    )
+    monkeypatch.setattr(
+        Path, "unlink", lambda p, **k: (events.append(f"unlink {p.name}"), real_unlink(p, **k))[1]
+    )
+    box.ack(2)
+    assert events == [
+        "sync acked",
+        "rename 00000000000000000001.seg.trash",
+        "rename 00000000000000000002.seg.trash",
+        "sync out",
+        "unlink 00000000000000000001.seg.trash",
+        "unlink 00000000000000000002.seg.trash",
+        "sync out",
+    ]
+    box.close()
+
+
+def test_a_new_segment_is_synced_renamed_and_its_folder_synced_before_its_first_record(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    box = Outbox(tmp_path / "out", "a")
+    events: list[str] = []
+    real_rename, real_write = os.rename, os.write
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: events.append("sync " + Path(os.readlink(f"/proc/self/fd/{fd}")).name)
+    )
+    monkeypatch.setattr(
+        os, "rename", lambda a, b: (events.append(f"rename {Path(b).name}"), real_rename(a, b))[1]
+    )
+    monkeypatch.setattr(
+        os, "write", lambda fd, data: (events.append(f"write {len(data)}"), real_write(fd, data))[1]
+    )
+    box.append(b"abc")
+    name = "00000000000000000001.seg"
+    assert events == [
+        f"write {len(MAGIC)}",
+        f"sync {name}.tmp",
+        f"rename {name}",
+        "sync out",
+        f"write {HEADER.size + 3}",
+        f"sync {name}",
+    ]
+    box.close()
