@@ -11,10 +11,12 @@ keyed scan and one graph update, per metre it travels: a few items per second).
 Each rate is the median of five runs (the machine is shared and fsync times vary a lot). Rows: a
 keyed scan of 3,000 points (~40 KB) and a small item (200 bytes, a graph update's size); for each,
 the outbox appending, the outbox appending with an ack after each append (what a base that acks
-every item makes the robot do), the session log accepting in order, and reopening an outbox of
-``--count`` unacknowledged items (reading and checking every record) against reading the
-baseline's file back. ``--dir``: where the files go (by default a temporary folder on the disk of
-``/tmp``; give a folder on the disk the robots will use).
+every item makes the robot do), the session log accepting in order, both in batches of 10
+(``append_many``, ``accept_many``: one sync a batch); then reopening an outbox of
+``--count`` unacknowledged items (reading and checking every record), and reopening a session log
+and replaying it (``delivered()``, which reads every record a second time), both against reading
+the baseline's file back. ``--dir``: where the files go (by default a temporary folder on the disk
+of ``/tmp``; give a folder on the disk the robots will use).
 """
 
 from __future__ import annotations
@@ -73,6 +75,24 @@ def outbox_appends(folder: Path, items: list[bytes], ack_each: bool) -> None:
                 box.ack(seq)
 
 
+BATCH = 10
+
+
+def outbox_batches(folder: Path, items: list[bytes]) -> None:
+    """Append the payloads ``BATCH`` at a time (``Outbox.append_many``: one sync a batch)."""
+    with Outbox(folder, "a") as box:
+        for start in range(0, len(items), BATCH):
+            box.append_many(items[start : start + BATCH])
+
+
+def session_batches(folder: Path, items: list[bytes]) -> None:
+    """Accept the payloads ``BATCH`` at a time (``SessionLog.accept_many``: one sync a batch)."""
+    with SessionLog(folder) as log:
+        for start in range(0, len(items), BATCH):
+            batch = items[start : start + BATCH]
+            log.accept_many([("a", start + i + 1, data) for i, data in enumerate(batch)])
+
+
 def session_accepts(folder: Path, items: list[bytes]) -> None:
     """Accept every payload, in order, into a new session log."""
     with SessionLog(folder) as log:
@@ -84,6 +104,12 @@ def reopen(folder: Path, count: int) -> None:
     """Reopen an outbox and check it gives back ``count`` items."""
     with Outbox(folder, "a") as box:
         assert box.backlog == count
+
+
+def replay(folder: Path, count: int) -> None:
+    """Reopen a session log and replay its ``count`` items, as a restarted base does."""
+    with SessionLog(folder) as log:
+        assert sum(1 for _ in log.delivered()) == count
 
 
 def measure(root: Path, label: str, size: int, count: int) -> list[list[str]]:
@@ -101,9 +127,15 @@ def measure(root: Path, label: str, size: int, count: int) -> list[list[str]]:
     row("outbox append + ack each", acked, base)
     accepts = rate(count, lambda i: session_accepts(root / f"{label}.log{i}", items))
     row("session log accept", accepts, base)
+    batched = rate(count, lambda i: outbox_batches(root / f"{label}.batch{i}", items))
+    row(f"outbox append_many ({BATCH} a batch)", batched, base)
+    batched = rate(count, lambda i: session_batches(root / f"{label}.logbatch{i}", items))
+    row(f"session log accept_many ({BATCH} a batch)", batched, base)
     read = rate(count, lambda i: (root / f"{label}.plain{i}").read_bytes() and None)
     reopens = rate(count, lambda i: reopen(root / f"{label}.box{i}", count))
     row("outbox reopen (items read back)", reopens, read)
+    replays = rate(count, lambda i: replay(root / f"{label}.log{i}", count))
+    row("session log reopen + delivered()", replays, read)
     return rows
 
 

@@ -536,3 +536,21 @@ def test_a_new_segment_is_synced_renamed_and_its_folder_synced_before_its_first_
         f"sync {name}",
     ]
     box.close()
+
+
+def test_a_batch_of_appends_takes_one_sync_and_fails_whole(
+    tmp_path: Path, syncs: list[int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    box = filled(tmp_path / "out", 1)
+    syncs.clear()
+    assert box.append_many([b"b", b"c", b"d"]) == [2, 3, 4]
+    assert len(syncs) == 1
+    monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "I/O error")))
+    with pytest.raises(OSError, match="I/O error"):
+        box.append_many([b"e", b"f"])
+    monkeypatch.undo()
+    assert box.next_seq == 5 and [s for s, _ in box.unacked()] == [1, 2, 3, 4]
+    assert box.append_many([]) == []
+    box.close()
+    with Outbox(tmp_path / "out", "a") as again:
+        assert again.unacked()[1:] == [(2, b"b"), (3, b"c"), (4, b"d")]

@@ -312,3 +312,29 @@ def test_random_accepts_and_reopens_match_a_simple_model(tmp_path: Path, seed: i
         assert log.held(robot) == sorted(s for s in received[robot] if s > contiguous)
     assert [(r, s) for r, s, _ in log.delivered()] == order
     log.close()
+
+
+def test_a_batch_of_accepts_is_one_sync_and_the_same_as_one_by_one(tmp_path: Path, syncs: list[int]) -> None:
+    items = [
+        ("a", 2, b"a2"),
+        ("b", 1, b"b1"),
+        ("a", 2, b"a2"),
+        ("a", 1, b"a1"),
+        ("b", 1, b"b1"),
+        ("a", 4, b"a4"),
+    ]
+    with SessionLog(tmp_path / "one") as one:
+        singly = [(r, s, p) for r, q, d in items for s, p in one.accept(r, q, d)]
+        counts = one.counts.copy()
+    with SessionLog(tmp_path / "many") as many:
+        syncs.clear()
+        assert many.accept_many(items) == singly == [("b", 1, b"b1"), ("a", 1, b"a1"), ("a", 2, b"a2")]
+        assert len(syncs) == 3  # the new segment's file and folder, then the whole batch
+        syncs.clear()
+        many.accept_many([("b", 2, b"b2"), ("b", 3, b"b3")])
+        assert len(syncs) == 1
+        assert many.counts == counts and many.held("a") == [4]
+        assert list(many.delivered()) == [*singly, ("b", 2, b"b2"), ("b", 3, b"b3")]
+        with pytest.raises(DataError, match="needs a seq"):
+            many.accept_many([("a", 5, b"x"), ("a", -1, b"y")])
+        assert many.held("a") == [4]  # a bad item refuses the whole batch before anything is written

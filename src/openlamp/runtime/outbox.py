@@ -142,13 +142,17 @@ class Outbox:
 
     def append(self, payload: bytes) -> int:
         """Store ``payload`` under the next seq and return it, once it is flushed and synced to the disk."""
-        data = as_payload(payload)
+        return self.append_many([payload])[0]
+
+    def append_many(self, payloads: list[bytes]) -> list[int]:
+        """Store several payloads under the next seqs with one sync (all or none); return their seqs."""
+        data = [as_payload(p) for p in payloads]
         with self._lock:
-            seq = self._next
-            self._store.append(seq, data)
-            self._items[seq] = data
-            self._next = seq + 1
-            return seq
+            seqs = list(range(self._next, self._next + len(data)))
+            self._store.append_many(list(zip(seqs, data, strict=True)))
+            self._items.update(zip(seqs, data, strict=True))
+            self._next += len(data)
+            return seqs
 
     def unacked(self, limit: int | None = None) -> list[tuple[int, bytes]]:
         """The items the base has not acknowledged, in seq order (the first ``limit`` of them if given)."""

@@ -317,25 +317,36 @@ class SegmentLog:
     # -- writing -------------------------------------------------------------------------------------
     def append(self, seq: int, payload: bytes) -> None:
         """Write one record and sync it to the disk before returning."""
-        if len(payload) > MAX_RECORD_BYTES:
-            raise DataError(
-                f"a payload of {len(payload)} bytes; the {self.kind} stores at most {MAX_RECORD_BYTES}"
-            )
+        self.append_many([(seq, payload)])
+
+    def append_many(self, records: list[tuple[int, bytes]]) -> None:
+        """Write records of consecutive seqs with one write and one sync, before returning.
+
+        They go into one segment (a batch may take it past ``segment_bytes``), so a failure cuts the
+        whole batch off again and none of it is half there.
+        """
+        if not records:
+            return
+        for _, payload in records:
+            if len(payload) > MAX_RECORD_BYTES:
+                raise DataError(
+                    f"a payload of {len(payload)} bytes; the {self.kind} stores at most {MAX_RECORD_BYTES}"
+                )
         if self._fd is None or self._segments[-1].size >= self.segment_bytes:
-            self._start_segment(seq)
+            self._start_segment(records[0][0])
         assert self._fd is not None
-        record = encode_record(seq, payload)
+        data = b"".join(encode_record(seq, payload) for seq, payload in records)
         segment = self._segments[-1]
         try:
-            _write_all(self._fd, record)
+            _write_all(self._fd, data)
             os.fsync(self._fd)
         except OSError:
-            # A full disk or an I/O error: cut the half-written record off again, or the next append
+            # A full disk or an I/O error: cut the half-written batch off again, or the next append
             # would follow it and turn a torn tail into corruption in the middle of the file.
             os.ftruncate(self._fd, segment.size)
             raise
-        segment.size += len(record)
-        segment.last_seq = seq
+        segment.size += len(data)
+        segment.last_seq = records[-1][0]
 
     def _start_segment(self, first_seq: int) -> None:
         path = self.folder / _segment_name(first_seq)

@@ -117,30 +117,49 @@ class SessionLog:
         Durable before it returns. [] for a duplicate (nothing is written), for an item held ahead
         of a gap, and for an item more than ``max_ahead`` past the acked seq (refused, counted).
         """
-        _check_robot(robot)
-        if isinstance(seq, bool) or not isinstance(seq, int) or seq < 1:
-            raise DataError(f"robot {robot!r}: a stream item needs a seq >= 1, got {seq!r}")
-        data = as_payload(payload)
+        return [(s, p) for _, s, p in self.accept_many([(robot, seq, payload)])]
+
+    def accept_many(self, items: list[tuple[str, int, bytes]]) -> list[tuple[str, int, bytes]]:
+        """``accept`` for several items (robot, seq, payload) with one sync; the deliverable ones, in order.
+
+        The same as accepting them one by one, except that ``max_ahead`` is judged against the
+        acked seqs before the batch.
+        """
+        checked = [(robot, seq, as_payload(payload)) for robot, seq, payload in items]
+        for robot, seq, _ in checked:
+            _check_item(robot, seq)
         with self._lock:
-            if self._state.is_known(robot, seq):
-                self.counts["duplicate"] += 1
-                return []
-            if seq > self._state.acked.get(robot, 0) + self.max_ahead:
-                self.counts["too_far_ahead"] += 1
-                # Once as a warning: a hostile peer must not flood the log (the count keeps the rest).
-                report = log.warning if self.counts["too_far_ahead"] == 1 else log.debug
-                report(
-                    "robot %r: item %d is more than %d past its acked seq; refused",
-                    robot,
-                    seq,
-                    self.max_ahead,
-                )
-                return []
-            self._store.append(self._store.last_seq + 1, _encode(ITEM, robot, seq, data))
-            out = self._state.offer(robot, seq, data)
-            if not out:
-                self.counts["held"] += 1
+            fresh: list[tuple[str, int, bytes]] = []
+            seen: set[tuple[str, int]] = set()
+            for robot, seq, data in checked:
+                if self._admits(robot, seq, seen):
+                    seen.add((robot, seq))
+                    fresh.append((robot, seq, data))
+            first = self._store.last_seq + 1
+            self._store.append_many(
+                [(first + i, _encode(ITEM, robot, seq, data)) for i, (robot, seq, data) in enumerate(fresh)]
+            )
+            out = []
+            for robot, seq, data in fresh:
+                ready = self._state.offer(robot, seq, data)
+                if not ready:
+                    self.counts["held"] += 1
+                out += [(robot, s, p) for s, p in ready]
             return out
+
+    def _admits(self, robot: str, seq: int, seen: set[tuple[str, int]]) -> bool:
+        if self._state.is_known(robot, seq) or (robot, seq) in seen:
+            self.counts["duplicate"] += 1
+            return False
+        if seq > self._state.acked.get(robot, 0) + self.max_ahead:
+            self.counts["too_far_ahead"] += 1
+            # Once as a warning: a hostile peer must not flood the log (the count keeps the rest).
+            report = log.warning if self.counts["too_far_ahead"] == 1 else log.debug
+            report(
+                "robot %r: item %d is more than %d past its acked seq; refused", robot, seq, self.max_ahead
+            )
+            return False
+        return True
 
     def log_operator(self, payload: bytes) -> None:
         """Log an operator command; ``delivered()`` replays it in order with the robots' items."""
@@ -198,8 +217,10 @@ class SessionLog:
         self.close()
 
 
-def _check_robot(robot: str) -> None:
+def _check_item(robot: str, seq: int) -> None:
     if not isinstance(robot, str) or not robot:
         raise DataError(f"a stream item needs a robot name, got {robot!r}")
     if len(robot.encode()) > MAX_ROBOT_NAME_BYTES:
         raise DataError(f"robot name {robot[:20]!r}...: longer than {MAX_ROBOT_NAME_BYTES} bytes")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 1:
+        raise DataError(f"robot {robot!r}: a stream item needs a seq >= 1, got {seq!r}")
