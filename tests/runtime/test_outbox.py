@@ -554,3 +554,33 @@ def test_a_batch_of_appends_takes_one_sync_and_fails_whole(
     box.close()
     with Outbox(tmp_path / "out", "a") as again:
         assert again.unacked()[1:] == [(2, b"b"), (3, b"c"), (4, b"d")]
+
+
+BIG_CHILD = (
+    CHILD_HEAD
+    + """
+folder, seed, fd = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+box = Outbox(folder, "a", segment_bytes=1 << 30)
+os.write(fd, b"ready\\n")
+while True:  # 8 MB in one write: a kill lands inside it often enough to tear its last record
+    first = box.next_seq
+    seqs = box.append_many([seq.to_bytes(8, "little") * (1 << 17) for seq in range(first, first + 8)])
+    os.write(fd, f"a {seqs[-1]}\\n".encode())
+"""
+)
+
+
+@pytest.mark.slow  # 3 kills and ~100 MB written: a second or two
+def test_a_kill_inside_a_big_write_tears_at_most_its_last_record(tmp_path: Path) -> None:
+    rng = random.Random(7)
+    torn = 0
+    for run in range(3):
+        folder = tmp_path / f"out{run}"
+        lines = run_and_kill(BIG_CHILD, [str(folder), "0"], rng.uniform(0.05, 0.25))
+        returned = max((int(line.split()[1]) for line in lines), default=0)
+        with Outbox(folder, "a") as box:
+            items = box.unacked()
+            assert [s for s, _ in items] == list(range(1, box.next_seq)) and box.next_seq - 1 >= returned
+            assert all(data == s.to_bytes(8, "little") * (1 << 17) for s, data in items)
+            torn += box.counts["torn_tail"]
+    print(f"torn tails: {torn} of 3 kills")  # how often a kill landed inside a write, for the record

@@ -145,7 +145,11 @@ class Outbox:
         return self.append_many([payload])[0]
 
     def append_many(self, payloads: list[bytes]) -> list[int]:
-        """Store several payloads under the next seqs with one sync (all or none); return their seqs."""
+        """Store several payloads under the next seqs with one sync; return their seqs.
+
+        A failed write leaves none of them; a process killed inside the write may leave the first
+        ones whole (the next open drops the torn one), as if they had been appended one by one.
+        """
         data = [as_payload(p) for p in payloads]
         with self._lock:
             seqs = list(range(self._next, self._next + len(data)))

@@ -322,8 +322,9 @@ class SegmentLog:
     def append_many(self, records: list[tuple[int, bytes]]) -> None:
         """Write records of consecutive seqs with one write and one sync, before returning.
 
-        They go into one segment (a batch may take it past ``segment_bytes``), so a failure cuts the
-        whole batch off again and none of it is half there.
+        They go into one segment (a batch may take it past ``segment_bytes``), so a failed write cuts
+        the whole batch off again. A kill inside the write can leave the first records whole and the
+        next one torn: the next open drops the torn one, as for a single record.
         """
         if not records:
             return
