@@ -12,11 +12,12 @@ Each rate is the median of five runs (the machine is shared and fsync times vary
 keyed scan of 3,000 points (~40 KB) and a small item (200 bytes, a graph update's size); for each,
 the outbox appending, the outbox appending with an ack after each append (what a base that acks
 every item makes the robot do), the session log accepting in order, both in batches of 10
-(``append_many``, ``accept_many``: one sync a batch); then reopening an outbox of
-``--count`` unacknowledged items (reading and checking every record), and reopening a session log
-and replaying it (``delivered()``, which reads every record a second time), both against reading
-the baseline's file back. ``--dir``: where the files go (by default a temporary folder on the disk
-of ``/tmp``; give a folder on the disk the robots will use).
+(``append_many``, ``accept_many``: one sync a batch); then reopening an outbox of ``--count``
+unacknowledged items and reading them back (the open reads and checks every record, ``unacked()``
+reads the payloads again), and reopening a session log and replaying it (``delivered()`` reads
+every record a second time), both against reading the baseline's file back. ``--dir``: where the
+files go (by default a temporary folder on the disk of ``/tmp``; give a folder on the disk the
+robots will use).
 """
 
 from __future__ import annotations
@@ -101,9 +102,9 @@ def session_accepts(folder: Path, items: list[bytes]) -> None:
 
 
 def reopen(folder: Path, count: int) -> None:
-    """Reopen an outbox and check it gives back ``count`` items."""
+    """Reopen an outbox and read back its ``count`` items, as a restarted robot does."""
     with Outbox(folder, "a") as box:
-        assert box.backlog == count
+        assert len(box.unacked()) == count
 
 
 def replay(folder: Path, count: int) -> None:
@@ -133,7 +134,7 @@ def measure(root: Path, label: str, size: int, count: int) -> list[list[str]]:
     row(f"session log accept_many ({BATCH} a batch)", batched, base)
     read = rate(count, lambda i: (root / f"{label}.plain{i}").read_bytes() and None)
     reopens = rate(count, lambda i: reopen(root / f"{label}.box{i}", count))
-    row("outbox reopen (items read back)", reopens, read)
+    row("outbox reopen + unacked()", reopens, read)
     replays = rate(count, lambda i: replay(root / f"{label}.log{i}", count))
     row("session log reopen + delivered()", replays, read)
     return rows

@@ -584,3 +584,12 @@ def test_a_kill_inside_a_big_write_tears_at_most_its_last_record(tmp_path: Path)
             assert all(data == s.to_bytes(8, "little") * (1 << 17) for s, data in items)
             torn += box.counts["torn_tail"]
     print(f"torn tails: {torn} of 3 kills")  # how often a kill landed inside a write, for the record
+
+
+def test_unacked_with_a_limit_reads_only_that_many(tmp_path: Path) -> None:
+    with filled(tmp_path / "out", 4) as box:
+        assert box.unacked(limit=0) == []
+        assert box.unacked(limit=-1) == []
+        assert box.unacked(limit=10) == box.unacked()
+        box.ack(4)
+        assert box.unacked(limit=1) == [] == box.unacked()

@@ -13,6 +13,7 @@ out, so a seq is never reused even when every segment was compacted away. docs/d
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import os
 import struct
@@ -24,6 +25,7 @@ from pathlib import Path
 from openlamp.errors import DataError
 from openlamp.runtime.segment_files import (
     DEFAULT_SEGMENT_BYTES,
+    Location,
     SegmentLog,
     as_payload,
     write_durably,
@@ -116,12 +118,14 @@ class Outbox:
         try:
             self._ack_file = _AckFile(self._store.folder / ACKED)
             self._acked = self._ack_file.value
-            self._items: dict[int, bytes] = {}
+            # Where each unacknowledged payload lies, not the payload: a robot cut off for an hour
+            # keeps its keyed scans on the disk, not in memory.
+            self._items: dict[int, Location] = {}
             first = 0
             for record in self._store.recover():
                 first = first or record.seq
                 if record.seq > self._acked:
-                    self._items[record.seq] = record.payload
+                    self._items[record.seq] = record.location
             if first > self._acked + 1:
                 raise DataError(
                     f"{self._store.folder}: items {self._acked + 1}..{first - 1} are missing (acked up to "
@@ -153,18 +157,21 @@ class Outbox:
         data = [as_payload(p) for p in payloads]
         with self._lock:
             seqs = list(range(self._next, self._next + len(data)))
-            self._store.append_many(list(zip(seqs, data, strict=True)))
-            self._items.update(zip(seqs, data, strict=True))
+            locations = self._store.append_many(list(zip(seqs, data, strict=True)))
+            self._items.update(zip(seqs, locations, strict=True))
             self._next += len(data)
             return seqs
 
     def unacked(self, limit: int | None = None) -> list[tuple[int, bytes]]:
-        """The items the base has not acknowledged, in seq order (the first ``limit`` of them if given)."""
+        """The items the base has not acknowledged, in seq order (the first ``limit`` of them if given).
+
+        Read back from the disk: ask for a ``limit`` at a time to keep a long backlog out of memory.
+        """
         with self._lock:
-            items = iter(self._items.items())
-            if limit is None:
-                return list(items)
-            return [item for _, item in zip(range(max(limit, 0)), items, strict=False)]
+            items = self._items.items()
+            chosen = list(items) if limit is None else list(itertools.islice(items, max(limit, 0)))
+            payloads = self._store.read_at([where for _, where in chosen])
+            return [(seq, data) for (seq, _), data in zip(chosen, payloads, strict=True)]
 
     def ack(self, upto: int) -> None:
         """Drop every item with seq <= ``upto``: idempotent, an ack below the acked seq is ignored.

@@ -51,6 +51,19 @@ DEFAULT_SEGMENT_BYTES = 8 * 1024 * 1024
 
 
 @dataclass(frozen=True)
+class Location:
+    """Where bytes of a payload lie in a segment file, to read them back when they are needed."""
+
+    path: Path
+    offset: int
+    length: int
+
+    def part(self, skip: int) -> Location:
+        """The same payload without its first ``skip`` bytes."""
+        return Location(self.path, self.offset + skip, self.length - skip)
+
+
+@dataclass(frozen=True)
 class Record:
     """One record read back from a segment: its seq, payload, and where it was found."""
 
@@ -58,6 +71,11 @@ class Record:
     payload: bytes
     path: Path
     offset: int
+
+    @property
+    def location(self) -> Location:
+        """Where the payload lies."""
+        return Location(self.path, self.offset + HEADER.size, len(self.payload))
 
 
 @dataclass
@@ -315,11 +333,11 @@ class SegmentLog:
             self._fd = os.open(self._segments[-1].path, os.O_WRONLY | os.O_APPEND)
 
     # -- writing -------------------------------------------------------------------------------------
-    def append(self, seq: int, payload: bytes) -> None:
-        """Write one record and sync it to the disk before returning."""
-        self.append_many([(seq, payload)])
+    def append(self, seq: int, payload: bytes) -> Location:
+        """Write one record and sync it to the disk before returning; where its payload lies."""
+        return self.append_many([(seq, payload)])[0]
 
-    def append_many(self, records: list[tuple[int, bytes]]) -> None:
+    def append_many(self, records: list[tuple[int, bytes]]) -> list[Location]:
         """Write records of consecutive seqs with one write and one sync, before returning.
 
         They go into one segment (a batch may take it past ``segment_bytes``), so a failed write cuts
@@ -327,7 +345,7 @@ class SegmentLog:
         next one torn: the next open drops the torn one, as for a single record.
         """
         if not records:
-            return
+            return []
         for _, payload in records:
             if len(payload) > MAX_RECORD_BYTES:
                 raise DataError(
@@ -346,8 +364,31 @@ class SegmentLog:
             # would follow it and turn a torn tail into corruption in the middle of the file.
             os.ftruncate(self._fd, segment.size)
             raise
+        locations = []
+        offset = segment.size
+        for _, payload in records:
+            locations.append(Location(segment.path, offset + HEADER.size, len(payload)))
+            offset += HEADER.size + len(payload)
         segment.size += len(data)
         segment.last_seq = records[-1][0]
+        return locations
+
+    def read_at(self, locations: list[Location]) -> list[bytes]:
+        """The payloads at ``locations`` (each file opened once), read back from the disk."""
+        out = []
+        handles: dict[Path, int] = {}
+        try:
+            for where in locations:
+                if where.path not in handles:
+                    handles[where.path] = os.open(where.path, os.O_RDONLY)
+                data = os.pread(handles[where.path], where.length, where.offset)
+                if len(data) != where.length:
+                    raise DataError(f"{where.path}: cut short at byte {where.offset} while it was open")
+                out.append(data)
+        finally:
+            for fd in handles.values():
+                os.close(fd)
+        return out
 
     def _start_segment(self, first_seq: int) -> None:
         path = self.folder / _segment_name(first_seq)

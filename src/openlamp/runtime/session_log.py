@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from openlamp.errors import DataError
-from openlamp.runtime.segment_files import DEFAULT_SEGMENT_BYTES, Record, SegmentLog, as_payload
+from openlamp.runtime.segment_files import DEFAULT_SEGMENT_BYTES, Location, Record, SegmentLog, as_payload
 
 log = logging.getLogger(__name__)
 
@@ -33,25 +33,32 @@ MAX_ROBOT_NAME_BYTES = 255
 DEFAULT_MAX_AHEAD = 100_000  # an item further ahead of the acked seq is refused: it would be held forever
 
 
+Payload = bytes | Location
+"""An item's payload, or where it lies on the disk (held items: kept out of memory)."""
+
+
 class _Sequencer:
-    """Per robot: the contiguous acked seq and the items held ahead of a gap."""
+    """Per robot: the contiguous acked seq and where the items held ahead of a gap lie."""
 
     def __init__(self) -> None:
         self.acked: dict[str, int] = {}
-        self.held: dict[str, dict[int, bytes]] = {}
+        self.held: dict[str, dict[int, Location]] = {}
 
     def is_known(self, robot: str, seq: int) -> bool:
         return seq <= self.acked.get(robot, 0) or seq in self.held.get(robot, {})
 
-    def offer(self, robot: str, seq: int, payload: bytes) -> list[tuple[int, bytes]]:
-        """Take a new item; return the items of ``robot`` it makes deliverable, in seq order."""
+    def offer(self, robot: str, seq: int, payload: bytes, where: Location) -> list[tuple[int, Payload]]:
+        """Take a new item; return the items of ``robot`` it makes deliverable, in seq order.
+
+        The new item comes back as its bytes, the held ones it unblocks as their locations.
+        """
         if self.is_known(robot, seq):  # never written twice; a replay stays safe all the same
             return []
         acked = self.acked.get(robot, 0)
         if seq != acked + 1:
-            self.held.setdefault(robot, {})[seq] = payload
+            self.held.setdefault(robot, {})[seq] = where
             return []
-        out = [(seq, payload)]
+        out: list[tuple[int, Payload]] = [(seq, payload)]
         held = self.held.get(robot, {})
         while seq + 1 in held:
             seq += 1
@@ -65,7 +72,8 @@ def _encode(kind: int, robot: str, seq: int, payload: bytes) -> bytes:
     return _ENTRY.pack(kind, len(name)) + name + _SEQ.pack(seq) + payload
 
 
-def _decode(record: Record) -> tuple[int, str, int, bytes]:
+def _decode(record: Record) -> tuple[int, str, int, int]:
+    """An entry's type, robot, seq, and where in the record its payload starts."""
     data = record.payload
     try:
         kind, size = _ENTRY.unpack_from(data)
@@ -76,7 +84,7 @@ def _decode(record: Record) -> tuple[int, str, int, bytes]:
         kind = 0
     if kind not in (ITEM, OPERATOR) or (kind == ITEM) != bool(robot) or (kind == ITEM) != (seq > 0):
         raise DataError(f"{record.path}: record at byte {record.offset} is not a session-log entry")
-    return kind, robot, seq, data[name_end + _SEQ.size :]
+    return kind, robot, seq, name_end + _SEQ.size
 
 
 class SessionLog:
@@ -102,9 +110,9 @@ class SessionLog:
                 if first and record.seq != 1:  # the store checks that the records run on from there
                     raise DataError(f"{record.path}: the session log starts at record {record.seq}, not 1")
                 first = False
-                kind, robot, seq, payload = _decode(record)
+                kind, robot, seq, start = _decode(record)
                 if kind == ITEM:
-                    self._state.offer(robot, seq, payload)
+                    self._state.offer(robot, seq, b"", record.location.part(start))
                 else:
                     self._operator_entries += 1
         except BaseException:
@@ -136,16 +144,21 @@ class SessionLog:
                     seen.add((robot, seq))
                     fresh.append((robot, seq, data))
             first = self._store.last_seq + 1
-            self._store.append_many(
-                [(first + i, _encode(ITEM, robot, seq, data)) for i, (robot, seq, data) in enumerate(fresh)]
-            )
-            out = []
-            for robot, seq, data in fresh:
-                ready = self._state.offer(robot, seq, data)
+            entries = [_encode(ITEM, robot, seq, data) for robot, seq, data in fresh]
+            places = self._store.append_many([(first + i, entry) for i, entry in enumerate(entries)])
+            out: list[tuple[str, int, Payload]] = []
+            for (robot, seq, data), entry, where in zip(fresh, entries, places, strict=True):
+                ready = self._state.offer(robot, seq, data, where.part(len(entry) - len(data)))
                 if not ready:
                     self.counts["held"] += 1
                 out += [(robot, s, p) for s, p in ready]
-            return out
+            return self._resolved(out)
+
+    def _resolved(self, items: list[tuple[str, int, Payload]]) -> list[tuple[str, int, bytes]]:
+        """``items`` with every location read back from the disk."""
+        places = [p for _, _, p in items if isinstance(p, Location)]
+        read = iter(self._store.read_at(places))
+        return [(r, s, p if isinstance(p, bytes) else next(read)) for r, s, p in items]
 
     def _admits(self, robot: str, seq: int, seen: set[tuple[str, int]]) -> bool:
         if self._state.is_known(robot, seq) or (robot, seq) in seen:
@@ -198,12 +211,13 @@ class SessionLog:
             snapshot = self._store.snapshot()
         state = _Sequencer()
         for record in self._store.read(snapshot):
-            kind, robot, seq, payload = _decode(record)
+            kind, robot, seq, start = _decode(record)
+            payload = record.payload[start:]
             if kind == OPERATOR:
                 yield "", 0, payload
                 continue
-            for item_seq, item in state.offer(robot, seq, payload):
-                yield robot, item_seq, item
+            ready = state.offer(robot, seq, payload, record.location.part(start))
+            yield from self._resolved([(robot, s, p) for s, p in ready])
 
     def close(self) -> None:
         """Release the folder; every accepted item is already on disk, so nothing is written."""
