@@ -231,7 +231,7 @@ def test_records_that_disagree_with_their_segment_name_are_reported(tmp_path: Pa
             lambda f: (f / "notes.txt").write_text("x"),
             r"holds other files \(notes.txt\) and no manifest.json",
         ),
-        (lambda f: SessionLog(f).close(), "holds an openlamp 'session log', not a outbox"),
+        (lambda f: SessionLog(f).close(), "holds an openlamp 'session log', not an outbox"),
         (lambda f: Outbox(f, "b").close(), "this is robot 'b''s outbox, not 'a''s"),
         (
             lambda f: (f / "manifest.json").write_text('{"kind": "outbox", "robot": "a", "format": 9}'),

@@ -134,6 +134,10 @@ def _write_all(fd: int, data: bytes | memoryview) -> None:
         view = view[os.write(fd, view) :]
 
 
+def _a(noun: str) -> str:
+    return f"{'an' if noun[:1] in 'aeiou' else 'a'} {noun}"
+
+
 def _segment_name(first_seq: int) -> str:
     return f"{first_seq:020d}{SEGMENT_SUFFIX}"
 
@@ -244,7 +248,7 @@ class SegmentLog:
         where = self.folder / MANIFEST
         if manifest.get("kind") != self.kind:
             raise DataError(
-                f"{where}: this folder holds an openlamp {manifest.get('kind')!r}, not a {self.kind}"
+                f"{where}: this folder holds an openlamp {manifest.get('kind')!r}, not {_a(self.kind)}"
             )
         if manifest.get("format") != FORMAT_VERSION:
             raise DataError(
