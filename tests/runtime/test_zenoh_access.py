@@ -1,0 +1,531 @@
+"""Access control on the Zenoh link: security files checked, and real sessions on loopback refusing strangers.
+
+The certificates are made here with ``cryptography`` (a CA, the base's, a robot's, and a stranger's
+from another CA), never with openssl. Every session test is bounded by deadlines and closes its
+sessions itself.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import socket
+import statistics
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+x509 = pytest.importorskip("cryptography.x509")
+
+from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
+from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
+
+from openlamp.errors import ConfigError  # noqa: E402
+from openlamp.runtime.zenoh_access import (  # noqa: E402
+    LinkSecurity,
+    TlsFiles,
+    UserPassword,
+    apply_security,
+    check_config,
+    describe,
+    endpoints,
+    read_credentials,
+)
+
+# ---- certificates ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Pki:
+    """The files of a test's certificates."""
+
+    ca: Path
+    other_ca: Path
+    base: tuple[Path, Path]
+    robot: tuple[Path, Path]
+    stranger: tuple[Path, Path]
+
+
+def _name(common_name: str) -> Any:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _validity(builder: Any) -> Any:
+    now = datetime.datetime.now(datetime.UTC)
+    return builder.not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(
+        now + datetime.timedelta(days=2)
+    )
+
+
+def _ca(common_name: str) -> tuple[Any, Any]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(_name(common_name))
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+    )
+    return key, _validity(builder).sign(key, hashes.SHA256())
+
+
+def _leaf(common_name: str, ca_key: Any, ca_cert: Any) -> tuple[Any, Any]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    names = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    usage = [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .add_extension(x509.SubjectAlternativeName(names), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+    )
+    return key, _validity(builder).sign(ca_key, hashes.SHA256())
+
+
+def _write_cert(path: Path, cert: Any) -> Path:
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return path
+
+
+def _write_key(path: Path, key: Any, password: bytes | None = None) -> Path:
+    encryption = (
+        serialization.NoEncryption() if password is None else serialization.BestAvailableEncryption(password)
+    )
+    path.write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, encryption)
+    )
+    path.chmod(0o600)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    folder = tmp_path_factory.mktemp("pki")
+    ca_key, ca_cert = _ca("openlamp test CA")
+    other_key, other_cert = _ca("someone else's CA")
+    pairs = {}
+    for name, (issuer_key, issuer_cert) in {
+        "base": (ca_key, ca_cert),
+        "robot": (ca_key, ca_cert),
+        "stranger": (other_key, other_cert),
+    }.items():
+        key, cert = _leaf(name, issuer_key, issuer_cert)
+        pairs[name] = (_write_cert(folder / f"{name}.pem", cert), _write_key(folder / f"{name}-key.pem", key))
+    return Pki(
+        ca=_write_cert(folder / "ca.pem", ca_cert),
+        other_ca=_write_cert(folder / "other-ca.pem", other_cert),
+        base=pairs["base"],
+        robot=pairs["robot"],
+        stranger=pairs["stranger"],
+    )
+
+
+def _tls(pki: Pki, pair: tuple[Path, Path] | None, mutual: bool = True) -> LinkSecurity:
+    cert, key = pair if pair is not None else (None, None)
+    return LinkSecurity(tls=TlsFiles(ca=pki.ca, certificate=cert, private_key=key, mutual=mutual))
+
+
+# ---- configs and sessions -------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def session_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
+    """A zenoh.Config as the live processes build one: a mode, endpoints, no multicast scouting."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def secured(mode: str, security: LinkSecurity | None, **where: list[str]) -> Any:
+    config = session_config(mode, **where)
+    apply_security(config, security)
+    return config
+
+
+def raw(config: Any, values: dict[str, Any]) -> Any:
+    """An intruder's config: keys written straight into zenoh, past every check of ours."""
+    config.insert_json5("scouting/delay", "0")  # a peer opens at once instead of scouting 500 ms first
+    for key, value in values.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+class Inbox:
+    """What a subscriber received, thread-safe (zenoh calls back in its own threads)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.items: list[bytes] = []
+
+    def __call__(self, sample: Any) -> None:
+        with self._lock:
+            self.items.append(bytes(sample.payload.to_bytes()))
+
+    def starting(self, prefix: bytes) -> list[bytes]:
+        with self._lock:
+            return [item for item in self.items if item.startswith(prefix)]
+
+
+@pytest.fixture
+def sessions() -> Iterator[list[Any]]:
+    """Every session a test opens, closed at its end whatever happens."""
+    opened: list[Any] = []
+    yield opened
+    for session in reversed(opened):
+        session.close()
+
+
+def open_session(opened: list[Any], config: Any) -> Any:
+    session = zenoh.open(config)
+    opened.append(session)
+    return session
+
+
+def wait_for(condition: Callable[[], bool], seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return condition()
+
+
+def publish_until(publishers: dict[bytes, Any], done: Callable[[], bool], seconds: float) -> None:
+    """Every publisher puts a numbered message every 50 ms until ``done()`` or the time is up."""
+    deadline = time.monotonic() + seconds
+    number = 0
+    while time.monotonic() < deadline and not done():
+        for label, publisher in publishers.items():
+            publisher.put(label + b" %d" % number)
+        number += 1
+        time.sleep(0.05)
+
+
+def refused(config: Any) -> float:
+    """Seconds a client took to give up on a link that refuses it (fails the test if it was let in)."""
+    start = time.monotonic()
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(config).close()
+    return time.monotonic() - start
+
+
+STREAM = "openlamp/a/stream"
+ACK = "openlamp/a/ack"
+
+
+# ---- the security file and the checks -------------------------------------------------------------
+
+
+def test_a_security_file_loads_with_its_paths_taken_from_its_folder(tmp_path: Path) -> None:
+    (tmp_path / "robot.yaml").write_text(
+        "# robot a\ntls:\n  ca: tls/ca.pem\n  certificate: tls/a.pem\n  private_key: tls/a-key.pem\n"
+        "auth:\n  credentials: /etc/openlamp/a.credentials\n"
+    )
+    security = LinkSecurity.load(tmp_path / "robot.yaml")
+    assert security.tls is not None and security.auth is not None
+    assert security.tls.ca == tmp_path / "tls" / "ca.pem"
+    assert security.tls.private_key == tmp_path / "tls" / "a-key.pem"
+    assert security.tls.mutual and security.tls.verify_name
+    assert security.auth.credentials == Path("/etc/openlamp/a.credentials")
+    assert describe(security) == "mutual TLS + user/password"
+    (tmp_path / "empty.yaml").write_text("")
+    assert describe(LinkSecurity.load(tmp_path / "empty.yaml")) == "no access control"
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("tls:\n  ca: ca.pem\n  certifcate: a.pem\n", "certifcate"),
+        ("tls:\n  ca: ca.pem\n  certificate: a.pem\n", "both certificate and private_key"),
+        ("auth: {}\n", "credentials .to connect., dictionary"),
+        ("tls: [\n", "not valid YAML"),
+        ("- tls\n", "does not hold a mapping"),
+    ],
+)
+def test_a_bad_security_file_is_one_line_naming_what_to_fix(tmp_path: Path, text: str, match: str) -> None:
+    (tmp_path / "security.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=match) as err:
+        LinkSecurity.load(tmp_path / "security.yaml")
+    assert "\n" not in str(err.value)
+
+
+def test_a_missing_security_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read the security file"):
+        LinkSecurity.load(tmp_path / "nope.yaml")
+
+
+def test_a_tls_endpoint_without_certificates_is_refused_before_zenoh_opens() -> None:
+    with pytest.raises(ConfigError, match=r"tls/127.0.0.1:7447 needs transport/link/tls/listen_certificate"):
+        apply_security(session_config("peer", listen=["tls/127.0.0.1:7447"]), None)
+    with pytest.raises(ConfigError, match=r"tls/127.0.0.1:7447 needs transport/link/tls/root_ca_certificate"):
+        apply_security(session_config("client", connect=["tls/127.0.0.1:7447"]), None)
+
+
+def test_a_robot_without_its_own_pair_cannot_ask_for_mutual_tls(pki: Pki) -> None:
+    config = session_config("client", connect=["tls/127.0.0.1:7447"])
+    with pytest.raises(ConfigError, match="needs transport/link/tls/connect_certificate"):
+        apply_security(config, _tls(pki, None))
+
+
+def test_a_plain_endpoint_next_to_tls_is_refused(pki: Pki) -> None:
+    with pytest.raises(ConfigError, match=r"tcp/0.0.0.0:7447 is not a tls/ endpoint.*use tls/0.0.0.0:7447"):
+        apply_security(session_config("peer", listen=["tcp/0.0.0.0:7447"]), _tls(pki, pki.base))
+    # A peer given no listen endpoint listens on zenoh's default tcp/[::]:0: open to anyone.
+    config = session_config("peer", connect=["tls/127.0.0.1:7447"])
+    assert endpoints(config, "listen") == ["tcp/[::]:0"]
+    with pytest.raises(ConfigError, match=r"tcp/\[::\]:0 is not a tls/ endpoint"):
+        apply_security(config, _tls(pki, pki.robot))
+
+
+def test_missing_or_wrong_files_are_named(pki: Pki, tmp_path: Path) -> None:
+    listen = {"listen": ["tls/127.0.0.1:7447"]}
+    gone = LinkSecurity(tls=TlsFiles(ca=pki.ca, certificate=tmp_path / "gone.pem", private_key=pki.base[1]))
+    with pytest.raises(ConfigError, match=r"listen_certificate: the file .*gone.pem does not exist"):
+        apply_security(session_config("peer", **listen), gone)
+    swapped = LinkSecurity(tls=TlsFiles(ca=pki.ca, certificate=pki.base[1], private_key=pki.base[0]))
+    with pytest.raises(ConfigError, match="holds no PEM BEGIN CERTIFICATE block"):
+        apply_security(session_config("peer", **listen), swapped)
+
+
+def test_an_encrypted_key_is_refused_and_a_world_readable_one_is_a_warning(pki: Pki, tmp_path: Path) -> None:
+    key = _write_key(tmp_path / "locked.pem", ec.generate_private_key(ec.SECP256R1()), b"passphrase")
+    locked = LinkSecurity(tls=TlsFiles(ca=pki.ca, certificate=pki.base[0], private_key=key))
+    with pytest.raises(ConfigError, match="encrypted and zenoh reads no passphrase"):
+        apply_security(session_config("peer", listen=["tls/127.0.0.1:7447"]), locked)
+    open_key = tmp_path / "open-key.pem"
+    open_key.write_bytes(pki.base[1].read_bytes())
+    open_key.chmod(0o644)
+    security = LinkSecurity(tls=TlsFiles(ca=pki.ca, certificate=pki.base[0], private_key=open_key))
+    warnings = apply_security(session_config("peer", listen=["tls/127.0.0.1:7447"]), security)
+    assert warnings == [
+        f"the private key {open_key} is readable by every user of this machine: chmod 600 {open_key}"
+    ]
+
+
+def test_the_keys_written_are_zenoh_1x_ones(pki: Pki) -> None:
+    config = session_config("peer", listen=["tls/0.0.0.0:7447"])
+    assert apply_security(config, _tls(pki, pki.base)) == []
+    tls = json.loads(config.get_json("transport/link/tls"))
+    assert tls["root_ca_certificate"] == str(pki.ca)
+    assert tls["listen_certificate"] == tls["connect_certificate"] == str(pki.base[0])
+    assert tls["listen_private_key"] == tls["connect_private_key"] == str(pki.base[1])
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
+    assert json.loads(config.get_json("transport/link/protocols")) == ["tls", "quic"]
+
+
+def _secret(path: Path, text: str) -> Path:
+    path.write_text(text)
+    path.chmod(0o600)
+    return path
+
+
+def test_credentials_and_dictionary_files_are_checked_without_echoing_a_password(tmp_path: Path) -> None:
+    assert read_credentials(_secret(tmp_path / "a.cred", "\n robot-a : pa:ss \n")) == ("robot-a", "pa:ss")
+    with pytest.raises(ConfigError, match=r"exactly one line user:password \(2 found\)"):
+        read_credentials(_secret(tmp_path / "two.cred", "a:b\nc:d\n"))
+    with pytest.raises(ConfigError, match="a line without a colon"):
+        read_credentials(_secret(tmp_path / "bare.cred", "hunter2\n"))
+    with pytest.raises(ConfigError, match=r"credentials file .* does not exist"):
+        read_credentials(tmp_path / "none.cred")
+    bad = _secret(tmp_path / "users.txt", "robot-a:s3cret\nrobot-b:\n")
+    config = session_config("peer", listen=["tcp/127.0.0.1:7447"])
+    with pytest.raises(ConfigError, match=r"users.txt line 2: an empty user or password") as err:
+        apply_security(config, LinkSecurity(auth=UserPassword(dictionary=bad)))
+    assert "s3cret" not in str(err.value)
+
+
+def test_user_password_roles_and_a_plain_link_warning(tmp_path: Path) -> None:
+    users = _secret(tmp_path / "users.txt", "robot-a:s3cret\n")
+    cred = _secret(tmp_path / "a.cred", "robot-a:s3cret\n")
+    with pytest.raises(ConfigError, match="needs a dictionary"):
+        apply_security(
+            session_config("peer", listen=["tcp/127.0.0.1:7447"]),
+            LinkSecurity(auth=UserPassword(credentials=cred)),
+        )
+    with pytest.raises(ConfigError, match="needs a credentials file"):
+        apply_security(
+            session_config("client", connect=["tcp/127.0.0.1:7447"]),
+            LinkSecurity(auth=UserPassword(dictionary=users)),
+        )
+    config = session_config("client", connect=["tcp/127.0.0.1:7447"])
+    users.chmod(0o644)
+    warnings = apply_security(config, LinkSecurity(auth=UserPassword(credentials=cred, dictionary=users)))
+    assert any("readable by every user" in w and "users.txt" in w for w in warnings)
+    assert any(w.startswith("user/password over the plain link tcp/127.0.0.1:7447") for w in warnings)
+    assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "robot-a"
+
+
+def test_a_users_own_zenoh_config_file_passes_through_and_is_checked(pki: Pki, tmp_path: Path) -> None:
+    own = tmp_path / "zenoh.json5"
+    own.write_text(
+        "// my own zenoh set-up\n{ transport: { link: { tls: {\n"
+        f'  root_ca_certificate: "{pki.ca}", listen_certificate: "{pki.base[0]}",\n'
+        f'  listen_private_key: "{pki.base[1]}", enable_mtls: true' + " } },\n"
+        "  unicast: { max_sessions: 12 } } }\n"
+    )
+    config = zenoh.Config.from_file(str(own))
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("listen/endpoints", '["tls/127.0.0.1:7447"]')
+    assert apply_security(config, None) == []
+    assert json.loads(config.get_json("transport/unicast/max_sessions")) == 12
+    assert check_config(config) == []
+    broken = zenoh.Config.from_json5(
+        '{ transport: { link: { tls: { listen_certificate: "/nowhere/cert.pem" } } } }'
+    )
+    broken.insert_json5("listen/endpoints", '["tls/127.0.0.1:7447"]')
+    with pytest.raises(ConfigError, match="listen_private_key"):
+        apply_security(broken, None)
+
+
+# ---- real sessions on loopback --------------------------------------------------------------------
+
+
+def test_base_and_robot_with_certificates_of_the_ca_exchange_messages_over_tls(
+    pki: Pki, sessions: list[Any]
+) -> None:
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    base = open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
+    robot = open_session(sessions, secured("client", _tls(pki, pki.robot), connect=[endpoint]))
+    at_base, at_robot = Inbox(), Inbox()
+    subscribers = [base.declare_subscriber(STREAM, at_base), robot.declare_subscriber(ACK, at_robot)]
+    stream, ack = robot.declare_publisher(STREAM), base.declare_publisher(ACK)
+    publish_until({b"item": stream, b"ack": ack}, lambda: bool(at_base.items and at_robot.items), 10)
+    assert at_base.starting(b"item") and at_robot.starting(b"ack")
+    assert len(subscribers) == 2
+
+
+def intruders(pki: Pki, endpoint: str) -> dict[str, dict[str, Any]]:
+    """The ways a peer without the fleet's credentials may try the base's TLS endpoint."""
+    port = endpoint.rpartition(":")[2]
+    tls = "transport/link/tls"
+    stranger = {
+        f"{tls}/connect_certificate": str(pki.stranger[0]),
+        f"{tls}/connect_private_key": str(pki.stranger[1]),
+    }
+    return {
+        "no certificate": {f"{tls}/root_ca_certificate": str(pki.ca)},
+        "no certificate, mTLS asked": {f"{tls}/root_ca_certificate": str(pki.ca), f"{tls}/enable_mtls": True},
+        "a stranger's certificate": {
+            f"{tls}/root_ca_certificate": str(pki.ca),
+            f"{tls}/enable_mtls": True,
+            **stranger,
+        },
+        "a stranger trusting its own CA": {
+            f"{tls}/root_ca_certificate": str(pki.other_ca),
+            f"{tls}/enable_mtls": True,
+            **stranger,
+        },
+        "plain tcp to the tls port": {"connect/endpoints": [f"tcp/127.0.0.1:{port}"]},
+    }
+
+
+def test_a_peer_without_credentials_is_refused(pki: Pki, sessions: list[Any]) -> None:
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    base = open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
+    inbox = Inbox()
+    _subscriber = base.declare_subscriber("openlamp/**", inbox)
+    ways = intruders(pki, endpoint)
+    # As clients, zenoh.open itself fails: no session, nothing to publish with.
+    for name, values in ways.items():
+        refused(raw(session_config("client", connect=[endpoint]), values))
+        assert not inbox.items, name
+    # As peers, they keep retrying in the background and publish all along, while a robot of the fleet
+    # publishes on the same base: the base hears the robot, never one of them.
+    publishers = {}
+    zids = {}
+    for number, (name, values) in enumerate(ways.items()):
+        config = raw(
+            session_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint]), values
+        )
+        intruder = open_session(sessions, config)
+        zids[str(intruder.info.zid())] = name
+        publishers[b"intruder%d" % number] = intruder.declare_publisher(f"openlamp/{number}/stream")
+    robot = open_session(sessions, secured("client", _tls(pki, pki.robot), connect=[endpoint]))
+    publishers[b"robot"] = robot.declare_publisher(STREAM)
+    publish_until(publishers, lambda: len(inbox.starting(b"robot")) >= 20, 10)
+    time.sleep(1.5)  # the intruders' retries (zenoh waits 1 s, then 2 s, ...) get another try meanwhile
+    assert len(inbox.starting(b"robot")) >= 20
+    assert inbox.starting(b"intruder") == []
+    assert not {str(zid) for zid in base.info.peers_zid()} & set(zids), (
+        "an intruder became a peer of the base"
+    )
+
+
+@pytest.mark.parametrize("over", ["tcp", "tls without mutual authentication"])
+def test_with_user_password_a_wrong_password_delivers_nothing_and_the_right_one_does(
+    pki: Pki, sessions: list[Any], tmp_path: Path, over: str
+) -> None:
+    users = _secret(tmp_path / "users.txt", "robot-a:correct horse\nrobot-b:battery staple\n")
+    right = _secret(tmp_path / "right.cred", "robot-a:correct horse\n")
+    wrong = _secret(tmp_path / "wrong.cred", "robot-a:battery staple\n")
+    base_tls = robot_tls = None
+    if over != "tcp":
+        base_tls = TlsFiles(ca=pki.ca, certificate=pki.base[0], private_key=pki.base[1], mutual=False)
+        robot_tls = TlsFiles(ca=pki.ca, mutual=False)
+    scheme = "tcp" if base_tls is None else "tls"
+    endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+    base_security = LinkSecurity(tls=base_tls, auth=UserPassword(dictionary=users))
+    base = open_session(sessions, secured("peer", base_security, listen=[endpoint]))
+    inbox = Inbox()
+    _subscriber = base.declare_subscriber("openlamp/**", inbox)
+
+    def robot(cred: Path | None) -> Any:
+        auth = None if cred is None else UserPassword(credentials=cred)
+        return secured("client", LinkSecurity(tls=robot_tls, auth=auth), connect=[endpoint])
+
+    refused(robot(wrong))
+    refused(robot(None))
+    # A peer keeps retrying with its wrong password and publishes all along, beside a robot with the
+    # right one.
+    liar_values = {
+        "transport/auth/usrpwd/user": "robot-a",
+        "transport/auth/usrpwd/password": "battery staple",
+    }
+    if robot_tls is not None:
+        liar_values["transport/link/tls/root_ca_certificate"] = str(pki.ca)
+    liar_config = session_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint])
+    liar = open_session(sessions, raw(liar_config, liar_values))
+    good = open_session(sessions, robot(right))
+    publishers = {b"wrong": liar.declare_publisher(STREAM), b"right": good.declare_publisher(STREAM)}
+    publish_until(publishers, lambda: len(inbox.starting(b"right")) >= 20, 10)
+    time.sleep(1.5)  # the liar's retries get another try meanwhile
+    assert len(inbox.starting(b"right")) >= 20
+    assert inbox.starting(b"wrong") == []
+
+
+def test_a_refused_connection_gives_up_within_a_second(pki: Pki, sessions: list[Any], tmp_path: Path) -> None:
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
+    ways = intruders(pki, endpoint)
+    times = {
+        name: [refused(raw(session_config("client", connect=[endpoint]), values)) for _ in range(5)]
+        for name, values in ways.items()
+    }
+    for name, seconds in times.items():
+        median, worst = statistics.median(seconds) * 1000, max(seconds) * 1000
+        print(f"refused ({name}): median {median:.0f} ms, max {worst:.0f} ms")
+    assert max(max(seconds) for seconds in times.values()) < 1.0
