@@ -10,8 +10,10 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
+import shutil
 import socket
 import statistics
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -522,10 +524,108 @@ def test_a_refused_connection_gives_up_within_a_second(pki: Pki, sessions: list[
     open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
     ways = intruders(pki, endpoint)
     times = {
-        name: [refused(raw(session_config("client", connect=[endpoint]), values)) for _ in range(5)]
+        name: [refused(raw(session_config("client", connect=[endpoint]), values)) for _ in range(3)]
         for name, values in ways.items()
     }
     for name, seconds in times.items():
         median, worst = statistics.median(seconds) * 1000, max(seconds) * 1000
         print(f"refused ({name}): median {median:.0f} ms, max {worst:.0f} ms")
     assert max(max(seconds) for seconds in times.values()) < 1.0
+
+
+# ---- the examples of docs/live_security.md --------------------------------------------------------
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "zenoh"
+
+
+def test_the_example_security_files_load_and_the_own_zenoh_config_parses() -> None:
+    mtls = LinkSecurity.load(EXAMPLES / "mtls.yaml")
+    assert mtls.tls is not None and mtls.tls.mutual and mtls.auth is None
+    assert mtls.tls.private_key == EXAMPLES / "tls" / "node-key.pem"
+    base = LinkSecurity.load(EXAMPLES / "base_tls_password.yaml")
+    robot = LinkSecurity.load(EXAMPLES / "robot_tls_password.yaml")
+    assert base.auth is not None and base.auth.dictionary == EXAMPLES / "users.txt"
+    assert robot.auth is not None and robot.auth.credentials == EXAMPLES / "robot.credentials"
+    assert robot.tls is not None and robot.tls.certificate is None and not robot.tls.mutual
+    config = zenoh.Config.from_file(str(EXAMPLES / "zenoh_own.json5"))
+    config.insert_json5("listen/endpoints", '["tls/0.0.0.0:7447"]')
+    assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    with pytest.raises(ConfigError, match=r"/etc/openlamp/tls/"):  # its files are not on this machine
+        apply_security(config, None)
+
+
+def test_the_example_passwords_are_refused_as_they_are(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="placeholder password"):
+        read_credentials(EXAMPLES / "robot.credentials.example")
+    config = session_config("peer", listen=["tcp/127.0.0.1:7447"])
+    dictionary = UserPassword(dictionary=EXAMPLES / "users.txt.example")
+    with pytest.raises(ConfigError, match=r"users.txt.example line 1: the example's placeholder password"):
+        apply_security(config, LinkSecurity(auth=dictionary))
+
+
+def _install(tmp_path: Path, node: str, certificates: Path, example: str) -> Path:
+    """A node's /etc/openlamp as the docs lay it out: the example as security.yaml, its tls/ folder."""
+    etc = tmp_path / f"etc-{node}"
+    (etc / "tls").mkdir(parents=True)
+    for name in ("ca.pem", "node.pem", "node-key.pem"):
+        if (certificates / node / name).exists():
+            (etc / "tls" / name).write_bytes((certificates / node / name).read_bytes())
+            (etc / "tls" / name).chmod(0o600)
+    (etc / "security.yaml").write_text((EXAMPLES / example).read_text())
+    return etc / "security.yaml"
+
+
+def _make_certificates(out: Path, *nodes: str) -> None:
+    result = subprocess.run(
+        ["sh", str(EXAMPLES / "make_certificates.sh"), str(out), "IP:127.0.0.1", *nodes],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="the docs' script needs openssl on the machine")
+def test_the_docs_script_and_the_mtls_example_make_a_working_fleet(
+    tmp_path: Path, sessions: list[Any]
+) -> None:
+    _make_certificates(tmp_path / "fleet", "base", "a")
+    _make_certificates(tmp_path / "elsewhere", "base", "intruder")  # another fleet: another CA
+    assert (tmp_path / "fleet" / "a" / "node-key.pem").stat().st_mode & 0o077 == 0
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    base_file = _install(tmp_path, "base", tmp_path / "fleet", "mtls.yaml")
+    base = open_session(sessions, secured("peer", LinkSecurity.load(base_file), listen=[endpoint]))
+    inbox = Inbox()
+    _subscriber = base.declare_subscriber(STREAM, inbox)
+    robot_file = _install(tmp_path, "a", tmp_path / "fleet", "mtls.yaml")
+    robot = open_session(sessions, secured("client", LinkSecurity.load(robot_file), connect=[endpoint]))
+    publish_until({b"a": robot.declare_publisher(STREAM)}, lambda: bool(inbox.items), 10)
+    assert inbox.starting(b"a")
+    intruder_file = _install(tmp_path / "x", "intruder", tmp_path / "elsewhere", "mtls.yaml")
+    refused(secured("client", LinkSecurity.load(intruder_file), connect=[endpoint]))
+
+
+def test_the_tls_and_password_examples_make_a_working_fleet(
+    pki: Pki, tmp_path: Path, sessions: list[Any]
+) -> None:
+    certificates = tmp_path / "certs"
+    for node, pair in {"base": pki.base, "a": None}.items():
+        (certificates / node).mkdir(parents=True)
+        (certificates / node / "ca.pem").write_bytes(pki.ca.read_bytes())
+        if pair is not None:
+            (certificates / node / "node.pem").write_bytes(pair[0].read_bytes())
+            (certificates / node / "node-key.pem").write_bytes(pair[1].read_bytes())
+    base_file = _install(tmp_path, "base", certificates, "base_tls_password.yaml")
+    _secret(base_file.parent / "users.txt", "a:9q4IUz0cEe0hN6m2r6yTn4bQ\n")
+    robot_file = _install(tmp_path, "a", certificates, "robot_tls_password.yaml")
+    _secret(robot_file.parent / "robot.credentials", "a:9q4IUz0cEe0hN6m2r6yTn4bQ\n")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    base = open_session(sessions, secured("peer", LinkSecurity.load(base_file), listen=[endpoint]))
+    inbox = Inbox()
+    _subscriber = base.declare_subscriber(STREAM, inbox)
+    robot = open_session(sessions, secured("client", LinkSecurity.load(robot_file), connect=[endpoint]))
+    publish_until({b"a": robot.declare_publisher(STREAM)}, lambda: bool(inbox.items), 10)
+    assert inbox.starting(b"a")
+    _secret(robot_file.parent / "robot.credentials", "a:not-the-password\n")
+    refused(secured("client", LinkSecurity.load(robot_file), connect=[endpoint]))

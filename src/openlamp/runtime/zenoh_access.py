@@ -36,6 +36,8 @@ TLS = "transport/link/tls"
 USRPWD = "transport/auth/usrpwd"
 # quic/ carries TLS too and reads the same transport/link/tls keys.
 SECURE_PROTOCOLS = ("tls", "quic")
+# What the passwords of examples/zenoh/ say, so that a copied example never becomes a real password.
+PLACEHOLDER = "REPLACE-with"
 
 
 class TlsFiles(BaseModel):
@@ -187,6 +189,8 @@ def _user_password(line: str, where: str) -> tuple[str, str]:
         raise ConfigError(f"{where}: a line without a colon (write user:password)")
     if not user.strip() or not password.strip():
         raise ConfigError(f"{where}: an empty user or password (write user:password)")
+    if PLACEHOLDER in password:
+        raise ConfigError(f"{where}: the example's placeholder password (make one: openssl rand -base64 24)")
     return user.strip(), password.strip()
 
 
