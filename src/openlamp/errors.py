@@ -13,6 +13,18 @@ class DataError(OpenLampError):
     """Input data (a file, a message, a number) is malformed or not finite."""
 
 
+class WireError(DataError):
+    """A message of the robots' link could not be read or written; ``reason`` is a short fixed code.
+
+    The codes (``bad_magic``, ``version``, ``truncated``, ``oversized``, ``checksum``, ``schema``,
+    ``non_finite``) are what a base station counts its refusals under (``openlamp.io.wire``).
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"wire message refused ({reason}): {message}")
+        self.reason = reason
+
+
 class KeyFormatError(OpenLampError):
     """A key string or prefix does not follow the robot key conventions."""
 

@@ -219,4 +219,14 @@ class OperatorCommand:
     robot: str | None = None
 
 
+# ---- out of the base station ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Ack:
+    """The base station's acknowledgement to ``robot``: it has durably logged every item 1..``upto``
+    of that robot's sequenced stream, so the robot may drop them from its outbox."""
+
+    robot: str
+    upto: int
+
+
 BaseMessage = GraphUpdate | ManualLoopClosure | OperatorCommand
