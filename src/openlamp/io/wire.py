@@ -18,6 +18,7 @@ code to count (``docs/wire.md`` lists them): it never raises anything else, what
 
 from __future__ import annotations
 
+import itertools
 import json
 import struct
 import zlib
@@ -531,26 +532,41 @@ def _decode_edges(body: dict[str, Any], arrays: list[np.ndarray]) -> tuple[Edge,
     sources = body["sources"]
     if not isinstance(sources, list) or len(sources) != m:
         _fail("schema", "one source per edge")
-    if not all(isinstance(x, str) and len(x) <= MAX_NAME_CHARS for x in sources):
+    if set(map(type, sources)) - {str} or max(map(len, sources), default=0) > MAX_NAME_CHARS:
         _fail("schema", "an edge source that is not a short string")
-    keys = _keys(a["keys"])
-    key_ends = _offsets(a["arity"], len(keys), "edge keys").tolist()
     measurements = _values_of(a["codes"], a["meas"], _offsets(a["lens"], len(a["meas"]), "measurements"))
-    dims = a["dims"].astype(np.int64)
-    info_ends = _offsets(dims**2, len(a["info"]), "information matrices").tolist()
-    info, kinds = a["info"], [_EDGE_KINDS[k] for k in a["kinds"].tolist()]
+    kinds = [_EDGE_KINDS[k] for k in a["kinds"].tolist()]
     return tuple(
-        Edge(
-            kinds[i],
-            tuple(keys[key_ends[i] : key_ends[i + 1]]),
-            measurements[i],
-            info[info_ends[i] : info_ends[i + 1]].reshape(d, d),
-            index,
-            stamps[i],
-            sources[i],
+        map(
+            Edge,
+            kinds,
+            _split_keys(a["keys"], a["arity"]),
+            measurements,
+            _split_information(a["info"], a["dims"]),
+            a["index"].tolist(),
+            stamps,
+            sources,
         )
-        for i, (d, index) in enumerate(zip(dims.tolist(), a["index"].tolist(), strict=True))
     )
+
+
+def _split_keys(keys: np.ndarray, arity: np.ndarray) -> list[tuple[int, ...]]:
+    """Each edge's keys as a tuple (every edge binary, the common case, without a loop of slices)."""
+    flat = _keys(keys)
+    ends = _offsets(arity, len(flat), "edge keys").tolist()
+    if np.all(arity == 2):
+        return list(zip(flat[0::2], flat[1::2], strict=True))
+    return [tuple(flat[a:b]) for a, b in itertools.pairwise(ends)]
+
+
+def _split_information(info: np.ndarray, dims: np.ndarray) -> list[np.ndarray]:
+    """Each edge's information matrix, a view of the message's copy (one reshape when all share a size)."""
+    sizes = dims.astype(np.int64)
+    ends = _offsets(sizes**2, len(info), "information matrices").tolist()
+    if len(sizes) and np.all(sizes == sizes[0]):
+        d = int(sizes[0])
+        return list(info.reshape(-1, d, d))
+    return [info[a:b].reshape(d, d) for a, b, d in zip(ends[:-1], ends[1:], sizes.tolist(), strict=True)]
 
 
 def _decode_graph(body: dict[str, Any], arrays: list[np.ndarray], robot: str) -> GraphUpdate:
