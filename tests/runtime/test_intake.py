@@ -383,6 +383,23 @@ def test_a_robot_registry_names_the_robots_and_limits_must_be_positive() -> None
         IntakeLimits(max_scan_points=0)
 
 
+def test_a_restarted_intake_that_notes_the_logged_items_refuses_as_before() -> None:
+    base = BaseStationLamp(BaseConfig())
+    first = Intake(ROBOTS, IntakeLimits(max_keys_ahead=50))
+    logged = [Envelope("graph_update", "alpha", 1, _update("alpha", "a", 0, 3))]
+    assert first.admit(logged[0], base) is None
+    again = Intake(ROBOTS, IntakeLimits(max_keys_ahead=50))
+    for envelope in logged:
+        again.note(envelope)
+    moved = Envelope("graph_update", "alpha", 2, _update("alpha", "a", 2, 1, stamp=102.0))
+    assert moved.body.increment.nodes[0].stamp == 102.0  # a2's stamp, with another pose
+    far = Envelope("graph_update", "alpha", 2, _update("alpha", "a", 90, 1))
+    for intake in (first, again):
+        assert intake.admit(moved, base) == "conflict"
+        assert intake.admit(far, base) == "future"
+    assert Intake(ROBOTS, IntakeLimits(max_keys_ahead=50)).admit(moved, base) is None  # knew nothing
+
+
 def test_receive_counts_the_codecs_refusals() -> None:
     intake = Intake(ROBOTS)
     base = BaseStationLamp(BaseConfig())

@@ -98,7 +98,7 @@ class Intake:
             self._prefixes[name] = frozenset({pose, landmark, UWB_PREFIX})
         self._newest: dict[str, float] = {}
         self._highest: dict[str, int] = {}  # key prefix -> highest index admitted
-        self._sent: dict[int, tuple[float | None, bytes]] = {}  # node key -> what its robot sent
+        self._sent: dict[int, tuple[float | None, int]] = {}  # node key -> what its robot sent
 
     # ----------------------------------------------------------------------------------- checks
     def receive(self, data: bytes, base: BaseStationLamp) -> Envelope | None:
@@ -118,6 +118,11 @@ class Intake:
         else:
             self.counts[reason] += 1
         return reason
+
+    def note(self, envelope: Envelope) -> None:
+        """Take in what an item admitted before tells (stamps, keys, nodes) without checking it again:
+        a restarted base replaying its session log does this, so later checks hold as before."""
+        self._remember(envelope)
 
     def _judge(self, envelope: Envelope, base: BaseStationLamp) -> str | None:
         kind, body = envelope.kind, envelope.body
@@ -276,9 +281,10 @@ def _values(value: object) -> np.ndarray:
     return np.asarray(value, dtype=float)
 
 
-def _fingerprint(node: Node) -> tuple[float | None, bytes]:
-    """What identifies a node as its robot sent it: its stamp and its estimate's exact values."""
-    return node.stamp, _values(node.estimate).tobytes()
+def _fingerprint(node: Node) -> tuple[float | None, int]:
+    """What identifies a node as its robot sent it: its stamp and a hash of its estimate's exact values
+    (a hash, not the bytes: the intake keeps one per node of the mission)."""
+    return node.stamp, hash(_values(node.estimate).tobytes())
 
 
 def _finite(body: object) -> bool:
