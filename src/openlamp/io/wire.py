@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import struct
 import zlib
 from collections.abc import Callable
@@ -361,7 +362,7 @@ def _read_arrays(specs: Any, blob: memoryview) -> list[np.ndarray]:
         dtype = _DTYPES[dtype_name]
         if not isinstance(shape, list) or len(shape) > 3 or not all(_count(n) for n in shape):
             _fail("schema", f"array shape {shape!r} is not a list of up to 3 counts")
-        size = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        size = math.prod(shape) * dtype.itemsize
         if size > blob.nbytes - offset:
             _fail("schema", "the arrays announce more bytes than the message holds")
         arr = np.frombuffer(blob, dtype=dtype, count=size // dtype.itemsize, offset=offset)
@@ -381,9 +382,10 @@ def _array(arrays: list[np.ndarray], index: Any, dtype: str, shape: tuple[int | 
     arr = arrays[_int(index, len(arrays))]
     if arr.dtype != _DTYPES[dtype] or len(arr.shape) != len(shape):
         _fail("schema", f"array {index} is {arr.dtype}{arr.shape}, expected {dtype} of {len(shape)} dims")
-    if any(want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)):
-        _fail("schema", f"array {index} has shape {arr.shape}, expected {shape}")
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+    for got, want in zip(arr.shape, shape, strict=True):
+        if want is not None and got != want:
+            _fail("schema", f"array {index} has shape {arr.shape}, expected {shape}")
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         _fail("non_finite", f"array {index} holds NaN or infinite values")
     return arr
 
