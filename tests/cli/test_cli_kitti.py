@@ -111,20 +111,24 @@ def test_a_split_simulated_sequence_runs_three_robots_from_unknown_starts(
     first = summary["robots"]["kitti0"]
     # The first robot's frame is the truth's: its own drive scores as an odometry does.
     assert first["ate_m"] < 0.02 * first["distance_m"] + 0.2, first
-    # Where one robot's end covers the next one's start, the base station's place recognition finds
-    # the true match between robots whose frames disagree by tens of metres. (Its robust back-end
-    # refuses them today, by the GNC threshold or PCM: their acceptance is not asserted.)
+    # The base station's place recognition finds true matches between robots whose frames disagree by
+    # tens of metres. Such closures are held until three from distinct places agree on where one frame
+    # lies in the other (loop_closure.frame_ties); kitti1 drives back over kitti0's route, so their
+    # frames tie, kitti1 moves onto kitti0's frame and the closures go to the back-end, which keeps them.
+    # (Before, the back-end refused every true one: measured against estimates tens of metres apart.)
     with (out / "loop_closures.csv").open() as rows:
-        found = [
-            row
-            for row in csv.DictReader(rows)
-            if row["type"] == "inter" and row["true_error_m"] and float(row["true_error_m"]) < 0.5
-        ]
-    assert found, "no true inter-robot match was proposed and registered"
-    # No gate put the robots in one frame: near in the estimate is not near in the world, so the
-    # radius search pairs no two robots before a closure ties them (place recognition does), and no
-    # false closure gets in (four did, 7 to 35 m off, when the radius search took the frames as one).
+        inter = [row for row in csv.DictReader(rows) if row["type"] == "inter"]
+    accepted = [row for row in inter if row["accepted"] == "True"]
+    assert len(accepted) >= 3, inter
+    assert ("a", "b") in {tuple(sorted((row["from"][0], row["to"][0]))) for row in accepted}
+    # Scored against poses.txt, every accepted closure is true (none 0.5 m off), and no false one got in.
+    assert max(float(row["true_error_m"]) for row in accepted) < 0.5, accepted
     assert summary["loop_closures"]["false_accepted"] == 0, summary["loop_closures"]
+    second = summary["robots"]["kitti1"]
+    assert second["ate_m"] < 0.02 * second["distance_m"] + 0.3 < second["ate_odometry_m"], second
+    # Look-alike places gave matches tens of metres off (a-c, b-c): each held, none tied a frame.
+    held = [row for row in inter if row["reason"].startswith("frame tie:")]
+    assert any(float(row["true_error_m"] or 0) > 10 for row in held), held
 
 
 def _one_error_line(args: list[str]) -> str:

@@ -49,6 +49,14 @@ class FrameGroups:
             child, root = (ra, rb) if rb == self._WORLD or (ra != self._WORLD and ra > rb) else (rb, ra)
             self._parent[child] = root
 
+    def root(self, robot: str) -> str:
+        """The name of ``robot``'s group: "" (sorted first) for the world's, else its smallest prefix."""
+        return self._find(robot)
+
+    def group(self, robot: str, robots: Iterable[str]) -> list[str]:
+        """Those of ``robots`` whose estimates share ``robot``'s frame."""
+        return [r for r in robots if self.same(robot, r)]
+
     def same(self, a: str, b: str) -> bool:
         """Whether robots ``a`` and ``b`` (key prefixes) have estimates in one frame."""
         return self.shared or a == b or self._find(a) == self._find(b)

@@ -11,10 +11,13 @@ What a step does, in order:
    before it composed with the odometry edge between them, so robots' on-board re-solves never
    make the base's map jump.
 2. Search candidates for every new node that has a scan: the radius search in the current
-   estimate, between robots whose frames agree (a gate's, or an accepted closure's:
-   ``loop_closure.frames``) and limited per ordered robot pair by the reclosing matrix P (metres
-   of travel), and the place-recognition search on scan descriptors when one is configured (it
-   does not depend on the estimate, so robots whose frames disagree still meet).
+   estimate, between robots whose frames agree (a gate's, or a tie's: ``loop_closure.frames``)
+   and limited per ordered robot pair by the reclosing matrix P (metres of travel), and the
+   place-recognition search on scan descriptors when one is configured (it does not depend on
+   the estimate, so robots whose frames disagree still meet). A closure between robots whose
+   frames are not tied is held, not solved, until closures from enough distinct places agree on
+   where one frame lies in the other (``loop_closure.frame_ties``): then the joined robots move
+   onto the other frame and the agreeing closures go to the back-end.
 3. Verify a budget of candidates from a priority queue (``loop_closure.candidate_queue``): pairs
    of robots that have not closed a loop yet come first, then the nearest. When the queue grows
    past its limit the worst candidates are dropped and counted, so several robots driving one
@@ -30,7 +33,6 @@ What a step does, in order:
 from __future__ import annotations
 
 import logging
-from collections import Counter
 
 import numpy as np
 
@@ -40,7 +42,6 @@ from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, Node, PoseGraph
 from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
-from openlamp.core.noise import information_from_covariance
 from openlamp.errors import DataError, OpenLampError
 from openlamp.handlers.robot_graph import RobotGraphHandler
 from openlamp.loop_closure.candidate_queue import CandidateQueue, QueuedCandidate, robot_pair
@@ -51,6 +52,7 @@ from openlamp.loop_closure.descriptors import (
     initial_guess,
     scan_descriptor,
 )
+from openlamp.loop_closure.frame_ties import HELD, FrameTies, HeldClosure
 from openlamp.loop_closure.frames import FrameGroups
 from openlamp.loop_closure.match_reference import MatchQuality
 from openlamp.loop_closure.search import CandidateSearch, View
@@ -60,8 +62,17 @@ from openlamp.loop_closure.verify import Verification
 from openlamp.mapping.artifact_table import Artifact
 from openlamp.mapping.voxel_map import MapUpdate, VoxelMap
 from openlamp.nodes.config import BaseConfig
-from openlamp.nodes.operator_overrides import OperatorOverrides
-from openlamp.nodes.outputs import BaseCounters, BaseOutput, ClosureKind, ClosureRecord, closure_kind
+from openlamp.nodes.operator_overrides import OperatorOverrides, manual_guess
+from openlamp.nodes.outputs import (
+    BaseCounters,
+    BaseOutput,
+    ClosureKind,
+    ClosureRecord,
+    closure_counts,
+    closure_information,
+    closure_kind,
+    describe_base,
+)
 from openlamp.nodes.solve import GraphSolver, doubtful_gate_priors
 
 log = logging.getLogger(__name__)
@@ -94,6 +105,8 @@ class BaseStationLamp:
         self.search = CandidateSearch(self.config.search)
         self._anchored: set[str] = set()  # robots a gate prior put in the world frame
         self._frames: FrameGroups | None = None  # rebuilt when a closure or a verdict changes
+        # Closures between robots in unrelated frames, held until enough agree (loop_closure.frame_ties).
+        self.ties: FrameTies[tuple[ClosureRecord, Edge]] = FrameTies(self.config.frame_ties)
         self._map = VoxelMap(self.config.map)
         self._map_moves: dict[int, FloatArray] = {}
         """Poses the solves moved that the map has not been brought to yet (see ``map``)."""
@@ -179,6 +192,8 @@ class BaseStationLamp:
             v, a = self._verify_budget()
             out.verified += v
             out.accepted += a
+        self._tie_frames([])  # what a tie made otherwise (a manual closure) left held is judged
+        self._tie_frames(self.ties.unconfirmed(self.graph, self.travel))  # the rest never saw a tie
         out.moved = self.solve(full=True, warm=not self.config.experiments.cold_final_solve)
         out.solved = True
         return out
@@ -434,19 +449,45 @@ class BaseStationLamp:
             EdgeKind.LOOP_CLOSURE,
             (other, key),
             pose_from_matrix(result.T_target_source),
-            _closure_information(result.covariance),
+            closure_information(result.covariance),
             # Indices from BASE_EDGE_INDEX on: a robot may later send its own closure of the same
             # pair with index 0, which must not clash with the base's.
             self._base_index(other, key),
             record.stamp,
             how,
         )
-        record.edge_id = self.graph.add_edge(edge)
-        self._add_record(record)
-        self.search.record_closure(key, other)
-        self.queue.record_closure(key, other)
-        self._needs_solve, self._frames = True, None
+        joined = how == "manual" or self._frame_groups().same(*robot_pair(key, other))
+        if record.kind == "inter" and not joined:  # held until enough agree (loop_closure.frame_ties)
+            T, cov = (np.array(m, dtype=float) for m in (result.T_target_source, result.covariance))
+            record.accepted, record.refused_pose, record.reason = False, T, HELD
+            self.closures.append(record)
+            self._tie_frames(self.ties.hold(HeldClosure(key, other, T, cov, (record, edge))))
+            return False
+        self._accept(record, edge)
         return True
+
+    def _accept(self, record: ClosureRecord, edge: Edge) -> None:
+        """Add an accepted closure's edge (held ones too, once their frames are tied)."""
+        if record.refused_pose is None:  # a held closure's record is in the list already
+            self.closures.append(record)
+        record.accepted, record.reason, record.refused_pose = True, "accepted", None
+        record.edge_id = self.graph.add_edge(edge)
+        if record.edge_id is not None:
+            self._record_of_edge[record.edge_id] = record
+        self.search.record_closure(record.key, record.other_key)
+        self.queue.record_closure(record.key, record.other_key)
+        self._needs_solve, self._frames = True, None
+
+    def _tie_frames(self, refused: list[tuple[tuple[ClosureRecord, Edge], str]]) -> None:
+        """Tie the frames the held closures agree on (``FrameTies.settle``); the search and the map follow."""
+        refused += self.ties.settle(
+            self.graph, self.travel, self.robot_names, self._frame_groups, lambda held: self._accept(*held)
+        )
+        for (record, _), why in refused:
+            record.reason = why
+        moved, self.ties.moved = self.ties.moved, {}
+        self.search.update_poses({k: T for k, T in moved.items() if k in self.search})
+        self._map_moves.update(moved)
 
     def _base_index(self, a: int, b: int) -> int:
         """The first free parallel index from BASE_EDGE_INDEX on for a base closure of (a, b)."""
@@ -462,26 +503,10 @@ class BaseStationLamp:
 
     # -------------------------------------------------------------- operator
     def _manual(self, message: ManualLoopClosure) -> None:
-        for key in (message.key, message.other_key):
-            if key not in self.graph or key not in self.travel:
-                self.counters.rejected[f"manual loop closure: unknown pose node {format_key(key)}"] += 1
-                return
-        if message.key == message.other_key:
-            self.counters.rejected["manual loop closure: a node with itself"] += 1
-            return
-        if message.T_other_key is not None:
-            T = np.asarray(message.T_other_key, dtype=float)
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                self.counters.rejected["manual loop closure: the relative pose is not a finite 4x4"] += 1
-                return
-            guess = T
-        else:
-            # "Same place": the operator knows the places match, not how the robots were turned.
-            current = lie.inverse(self._pose(message.other_key)[None])[0] @ self._pose(message.key)
-            near = np.linalg.norm(current[:3, 3]) < self.config.gicp.max_correction_m
-            guess = current if near else np.eye(4)
-        if message.key not in self.scans or message.other_key not in self.scans:
-            self.counters.rejected["manual loop closure: a node has no keyed scan"] += 1
+        known = [k for k in (message.key, message.other_key) if k in self.graph and k in self.travel]
+        guess = manual_guess(message, known, self._pose, self.config.gicp.max_correction_m, self.scans)
+        if isinstance(guess, str):
+            self.counters.rejected[f"manual loop closure: {guess}"] += 1
             return
         job = VerificationJob(message.key, message.other_key, "manual", guess)
         self.queue.mark_attempted(job.key, job.other_key)
@@ -668,27 +693,8 @@ class BaseStationLamp:
 
     def closure_counts(self) -> dict[str, int]:
         """Loop closures by verdict and kind: accepted/rejected, intra/inter (every key, zeros too)."""
-        out: Counter[str] = Counter(
-            {f"{v}{k}": 0 for v in ("accepted", "rejected") for k in ("", "_intra", "_inter")}
-        )
-        for record in self.closures:
-            verdict = "accepted" if record.accepted else "rejected"
-            out[f"{verdict}_{record.kind}"] += 1
-            out[verdict] += 1
-        out["total"] = len(self.closures)
-        return dict(out)
+        return closure_counts(self.closures)
 
     def describe(self) -> str:
         """A one-line summary for logs."""
-        counts = self.closure_counts()
-        return (
-            f"base: {len(self.robot_names)} robots, {len(self.travel)} pose nodes, "
-            f"{counts.get('accepted_inter', 0)} inter-robot and {counts.get('accepted_intra', 0)} "
-            f"intra-robot closures accepted, {self.counters.solves} solves"
-        )
-
-
-def _closure_information(covariance: FloatArray) -> FloatArray:
-    """Information of a registration covariance, symmetrised and floored so that it inverts."""
-    cov = np.asarray(covariance, dtype=float)
-    return information_from_covariance(0.5 * (cov + cov.T) + np.eye(cov.shape[0]) * 1e-9)
+        return describe_base(len(self.robot_names), len(self.travel), self.closures, self.counters.solves)

@@ -24,6 +24,7 @@ from openlamp.core.ranges import AngleDeg, OffsetM
 from openlamp.frontend.fusion import FusionConfig
 from openlamp.frontend.scan_filter import ScanFilterConfig
 from openlamp.loop_closure.descriptors import DescriptorConfig
+from openlamp.loop_closure.frame_ties import FrameTieConfig
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.loop_closure.verify import GicpConfig
 from openlamp.mapping.artifact_table import AssociationConfig
@@ -150,6 +151,13 @@ class BaseConfig(_RenamedSettings):
     Without it, robots that no gate put in the world frame are paired by place recognition only,
     until a closure ties their frames (``loop_closure.frames``). Set it when robots without a gate
     all started from one spot, facing one way."""
+    frame_ties: FrameTieConfig = FrameTieConfig()
+    """When closures between robots in unrelated frames (no gate, no tie yet) tie the two frames.
+
+    Such closures are held, not solved: measured against estimates tens of metres apart, the
+    first one's residual was so large that the back-end refused every true one on a split KITTI
+    sequence, and moving a robot on one closure let a false descriptor match (34 m off) carry a
+    robot and draw four false radius closures after it (``loop_closure.frame_ties``)."""
     gicp: GicpConfig = GicpConfig(second_opinion_shift_m=SECOND_OPINION_SHIFT_M)
     """The base station's loop-closure verifier, with a second opinion on every closure it would accept.
 

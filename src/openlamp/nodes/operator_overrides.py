@@ -9,13 +9,46 @@ is ignored or restored.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Container, Mapping, Sequence
 
+import numpy as np
+
+from openlamp.core import lie
+from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, key_prefix
-from openlamp.core.messages import OperatorCommand
+from openlamp.core.messages import ManualLoopClosure, OperatorCommand
 
-__all__ = ["OperatorOverrides"]
+__all__ = ["OperatorOverrides", "manual_guess"]
+
+
+def manual_guess(
+    message: ManualLoopClosure,
+    known: Sequence[int],
+    pose: Callable[[int], FloatArray],
+    max_correction_m: float,
+    scans: Container[int],
+) -> FloatArray | str:
+    """The registration's start for an operator's closure (``T_other_key``), or what is wrong with it.
+
+    ``known``: those of its two keys that are pose nodes of the base; ``scans``: the keys with a keyed scan.
+    """
+    for key in (message.key, message.other_key):
+        if key not in known:
+            return f"unknown pose node {format_key(key)}"
+    if message.key == message.other_key:
+        return "a node with itself"
+    if message.T_other_key is not None:
+        guess = np.asarray(message.T_other_key, dtype=float)
+        if guess.shape != (4, 4) or not np.all(np.isfinite(guess)):
+            return "the relative pose is not a finite 4x4"
+    else:
+        # "Same place": the operator knows the places match, not how the robots were turned.
+        current = lie.inverse(pose(message.other_key)[None])[0] @ pose(message.key)
+        guess = current if np.linalg.norm(current[:3, 3]) < max_correction_m else np.eye(4)
+    if message.key not in scans or message.other_key not in scans:
+        return "a node has no keyed scan"
+    return guess
 
 
 class OperatorOverrides:

@@ -11,10 +11,13 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
+
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import IncrementalGraph
 from openlamp.core.keys import key_prefix
 from openlamp.core.messages import KeyedScan, RobotPose
+from openlamp.core.noise import information_from_covariance
 from openlamp.handlers.robot_graph import Gap
 
 __all__ = [
@@ -24,7 +27,10 @@ __all__ = [
     "ClosureRecord",
     "LoopClosureRecord",
     "StepOutput",
+    "closure_counts",
+    "closure_information",
     "closure_kind",
+    "describe_base",
 ]
 
 ClosureKind = Literal["intra", "inter"]
@@ -94,6 +100,35 @@ class BaseCounters:
     verified: int = 0
     solves: int = 0
     solve_time_s: float = 0.0
+
+
+def closure_counts(closures: list[ClosureRecord]) -> dict[str, int]:
+    """Loop closures by verdict and kind: accepted/rejected, intra/inter (every key, zeros too)."""
+    out: Counter[str] = Counter(
+        {f"{v}{k}": 0 for v in ("accepted", "rejected") for k in ("", "_intra", "_inter")}
+    )
+    for record in closures:
+        verdict = "accepted" if record.accepted else "rejected"
+        out[f"{verdict}_{record.kind}"] += 1
+        out[verdict] += 1
+    out["total"] = len(closures)
+    return dict(out)
+
+
+def describe_base(robots: int, nodes: int, closures: list[ClosureRecord], solves: int) -> str:
+    """The base station's one-line summary for logs."""
+    counts = closure_counts(closures)
+    return (
+        f"base: {robots} robots, {nodes} pose nodes, "
+        f"{counts.get('accepted_inter', 0)} inter-robot and {counts.get('accepted_intra', 0)} "
+        f"intra-robot closures accepted, {solves} solves"
+    )
+
+
+def closure_information(covariance: FloatArray) -> FloatArray:
+    """Information of a registration covariance, symmetrised and floored so that it inverts."""
+    cov = np.asarray(covariance, dtype=float)
+    return information_from_covariance(0.5 * (cov + cov.T) + np.eye(cov.shape[0]) * 1e-9)
 
 
 def closure_kind(a: int, b: int) -> ClosureKind:
