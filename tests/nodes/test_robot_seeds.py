@@ -10,7 +10,7 @@ from openlamp.core.geometry import pose_to_matrix
 from openlamp.core.graph import EdgeKind
 from openlamp.core.keys import Robot
 from openlamp.core.messages import LoopSeed, SensorMessage
-from openlamp.nodes.robot import LoopClosureRecord, RobotLamp
+from openlamp.nodes.robot import SEED_FORWARDED, LoopClosureRecord, RobotLamp
 from openlamp.sim.mission import Mission
 
 
@@ -50,10 +50,12 @@ def seeded(
     ]
     messages: list[SensorMessage] = sorted([*mission.messages(workers=0), *ours, *bad], key=lambda m: m.stamp)
     robot = RobotLamp(Robot("alpha", "a", "A"))
+    handed_on: list[LoopSeed] = []
     for message in messages:
         robot.handle(message)
-        robot.step(message.stamp)
-    robot.finish()
+        handed_on += robot.step(message.stamp).seeds
+    handed_on += robot.finish().seeds
+    assert handed_on == [bad[0]]  # another robot's place: for the base station, which has its scans
     # Every good seed is tried once, in stamp order: the seed records follow them one to one.
     good = sorted([*(s.seed for s in mission.seeds), *ours], key=lambda s: s.stamp)
     records = [r for r in robot.loop_closures if r.proposed_by == "seed"]
@@ -95,7 +97,7 @@ def test_false_seeds_are_rejected_by_the_verifier(seeded) -> None:
 def test_bad_seeds_are_counted_and_make_no_closure(seeded) -> None:
     robot, tried, _, _ = seeded
     rejected = robot.counters.rejected
-    assert rejected["LoopSeed: another robot's place (for the base station)"] == 1
+    assert robot.counters.messages[SEED_FORWARDED] == 1 and not any("another robot" in r for r in rejected)
     assert rejected["LoopSeed: the two places are odometry neighbours"] == 1
     assert rejected["LoopSeed: non-finite stamp of the other place"] == 1
     assert sum(1 for r in robot.loop_closures if r.proposed_by == "seed") == len(tried)

@@ -251,9 +251,9 @@ class PoseGraph:
         self._by_identity[edge.identity] = len(self._edges) - 1
         return len(self._edges) - 1
 
-    def next_parallel_index(self, kind: EdgeKind, keys: tuple[int, ...]) -> int:
-        """Return the first free parallel index for a new edge of ``kind`` between ``keys``."""
-        index = 0
+    def next_parallel_index(self, kind: EdgeKind, keys: tuple[int, ...], start: int = 0) -> int:
+        """Return the first free parallel index from ``start`` on for an edge of ``kind`` between ``keys``."""
+        index = start
         while (kind, keys, index) in self._by_identity:
             index += 1
         return index

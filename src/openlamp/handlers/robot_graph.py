@@ -11,11 +11,13 @@ dropped: a bad node or edge inside an update is rejected and counted by the grap
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable, Container, Iterable, MutableMapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from openlamp.core.graph import IncrementalGraph
+from openlamp.core.geometry import FloatArray
+from openlamp.core.graph import EdgeKind, IncrementalGraph, Node
 from openlamp.core.keys import RESERVED_PREFIXES, format_key, key_prefix
 from openlamp.core.messages import GraphUpdate
 
@@ -102,3 +104,27 @@ class RobotGraphHandler:
     def held_scans(self) -> int:
         """Keyed scans waiting for their node."""
         return len(self._early_scans)
+
+
+def first_sighting(
+    key: int, increment: IncrementalGraph, placed: Container[int], pose: Callable[[int], FloatArray]
+) -> FloatArray | None:
+    """Where a landmark or beacon of ``increment`` lies by its first observation, when that was made from
+    a pose node the base station has ``placed`` (``pose`` gives its estimate); None otherwise."""
+    for edge in increment.edges:
+        if edge.kind in (EdgeKind.LANDMARK, EdgeKind.UWB_DROP) and edge.keys[1] == key:
+            if edge.keys[0] not in placed:
+                return None
+            T = pose(edge.keys[0])
+            return np.asarray(T[:3, :3] @ np.asarray(edge.measurement, dtype=float) + T[:3, 3], dtype=float)
+    return None
+
+
+def claim_prefixes(robot: str, pose_nodes: Iterable[Node], owners: MutableMapping[str, str]) -> str | None:
+    """Let ``robot`` claim its pose keys' prefixes in ``owners`` (prefix -> robot: the first robot to use a
+    prefix owns it); None when every key is its own, else the refusal of a key of another robot's prefix."""
+    for node in pose_nodes:
+        owner = owners.setdefault(key_prefix(node.key), robot)
+        if owner != robot:
+            return f"{robot}: key {format_key(node.key)} belongs to {owner}"
+    return None

@@ -39,11 +39,11 @@ import numpy as np
 from openlamp.backend.robust import RobustResult
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
-from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, Node, PoseGraph
+from openlamp.core.graph import Edge, EdgeKind, IncrementalGraph, PoseGraph
 from openlamp.core.keys import format_key, is_landmark, key_index, key_prefix
-from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
+from openlamp.core.messages import GraphUpdate, LoopSeed, ManualLoopClosure, OperatorCommand
 from openlamp.errors import DataError, OpenLampError
-from openlamp.handlers.robot_graph import RobotGraphHandler
+from openlamp.handlers.robot_graph import RobotGraphHandler, claim_prefixes, first_sighting
 from openlamp.loop_closure.candidate_queue import CandidateQueue, QueuedCandidate, robot_pair
 from openlamp.loop_closure.descriptors import (
     DescriptorConfig,
@@ -56,6 +56,7 @@ from openlamp.loop_closure.frame_ties import HELD, FrameTies, HeldClosure
 from openlamp.loop_closure.frames import FrameGroups
 from openlamp.loop_closure.match_reference import MatchQuality
 from openlamp.loop_closure.search import CandidateSearch, View
+from openlamp.loop_closure.seeds import RECLOSED, SEED, SeedBook, SeedView
 from openlamp.loop_closure.store import ScanStore
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
@@ -131,15 +132,19 @@ class BaseStationLamp:
         self._last_key: dict[str, int] = {}
         self._searchable: list[int] = []
         self.queue = CandidateQueue(self.config.queue_limit)  # candidates waiting, best first
+        self.seeds = SeedBook(self.config.seeds)  # robots' seeds naming another robot's place
         self._record_of_edge: dict[int, ClosureRecord] = {}
         self._needs_solve = self._new_data = False
         self._last_solve = self._last_full = -np.inf
         self._now = -np.inf
 
     # ----------------------------------------------------------------- input
-    def handle(self, message: GraphUpdate | ManualLoopClosure | OperatorCommand) -> None:
-        """Buffer a graph update or an operator message."""
-        self._inbox.append(message)
+    def handle(self, message: GraphUpdate | ManualLoopClosure | OperatorCommand | LoopSeed) -> None:
+        """Buffer a graph update, an operator message or a robot's loop seed naming another robot's place."""
+        if isinstance(message, LoopSeed):
+            self.seeds.add(message, self._now)
+        else:
+            self._inbox.append(message)
 
     def handle_scan(
         self, robot: str, key: int, stamp: float, points: FloatArray, match: MatchQuality | None = None
@@ -161,6 +166,7 @@ class BaseStationLamp:
             else:
                 operator.append(message)
         self._take_scans()
+        self._take_seeds()
         for message in operator:
             if isinstance(message, ManualLoopClosure):
                 self._manual(message)
@@ -187,6 +193,7 @@ class BaseStationLamp:
     def finish(self, now: float = np.inf) -> BaseOutput:
         """Verify every waiting candidate and solve once more (the end of a mission)."""
         out = self.step(now if np.isfinite(now) else self._now)
+        self._take_seeds(final=True)
         while (self.queue or self._searchable) and self.config.inline_verification:
             self._search_new()
             v, a = self._verify_budget()
@@ -201,7 +208,9 @@ class BaseStationLamp:
     # ----------------------------------------------------------------- merge
     def _merge(self, robot: str, increment: IncrementalGraph) -> None:
         pose_nodes = [n for n in increment.nodes if not is_landmark(n.key) and key_prefix(n.key) != "u"]
-        if not self._owns(robot, pose_nodes):
+        problem = claim_prefixes(robot, pose_nodes, self.robot_names)
+        if problem is not None:  # a key of another robot's prefix: the increment is refused
+            self.counters.rejected[problem] += 1
             return
         report = self.graph.merge(increment)
         for reason in report.rejected:
@@ -214,22 +223,12 @@ class BaseStationLamp:
             if node.key in self.travel:
                 continue
             self._place(robot, node.key, odometry.get(node.key))
-        for node in increment.nodes:
-            if is_landmark(node.key) or key_prefix(node.key) == "u":
-                self._place_point(node.key, increment)
+        for key in [n.key for n in increment.nodes if is_landmark(n.key) or key_prefix(n.key) == "u"]:
+            position = first_sighting(key, increment, self.travel, self._pose)  # None: not placed yet
+            if position is not None:
+                self.graph.update_estimates({key: position})
         for edge in increment.edges:
             self._take_robot_edge(edge)
-
-    def _owns(self, robot: str, pose_nodes: list[Node]) -> bool:
-        """Whether every pose key of an increment has ``robot``'s prefix (the first robot to use a
-        prefix owns it); a key of another robot's prefix is counted and the increment refused."""
-        for node in pose_nodes:
-            prefix = key_prefix(node.key)
-            owner = self.robot_names.setdefault(prefix, robot)
-            if owner != robot:
-                self.counters.rejected[f"{robot}: key {format_key(node.key)} belongs to {owner}"] += 1
-                return False
-        return True
 
     def _take_robot_edge(self, edge: Edge) -> None:
         """Record a robot's own loop closure as accepted; ask for a solve on it or on absolute information."""
@@ -263,6 +262,7 @@ class BaseStationLamp:
         else:
             # A robot's first node (or one after a break in its chain) keeps the robot's estimate.
             self.travel[key] = self.travel[prev] if prev is not None else 0.0
+        self.seeds.add_node(robot, key, self.graph.node(key).stamp)
         if prev is None or key_index(key) > key_index(prev):
             self._last_key[robot] = key
         if key in self.scans:
@@ -279,17 +279,6 @@ class BaseStationLamp:
         """Put a node's keyed scan in the map at its current pose (so no move of it is pending)."""
         self._map_moves.pop(key, None)
         self._map.insert(key, robot, self.scans.points(key), self._pose(key))
-
-    def _place_point(self, key: int, increment: IncrementalGraph) -> None:
-        """Place a landmark or beacon by its first observation from a pose the base has placed."""
-        for edge in increment.edges:
-            if edge.kind in (EdgeKind.LANDMARK, EdgeKind.UWB_DROP) and edge.keys[1] == key:
-                pose = edge.keys[0]
-                if pose in self.travel:
-                    T = self._pose(pose)
-                    local = np.asarray(edge.measurement, dtype=float)
-                    self.graph.update_estimates({key: T[:3, :3] @ local + T[:3, 3]})
-                return
 
     def _take_scans(self) -> None:
         inbox, self._scan_inbox = self._scan_inbox, []
@@ -373,6 +362,20 @@ class BaseStationLamp:
                 self._enqueue(key, match.key, "base:descriptor", self.config.search.search_radius_m, match)
         self.places.add(key, descriptor, robot)
 
+    def _take_seeds(self, final: bool = False) -> None:
+        """Queue the loop seeds whose two places have arrived, with their guesses (``loop_closure.seeds``)."""
+        view = SeedView(
+            self.scans.__contains__,
+            self._pose,
+            self.scans.points,
+            lambda a, b: self._frame_groups().same(*robot_pair(a, b)),
+            self.queue.attempted,
+            self.config.search.search_radius_m,
+            self.places_config or DescriptorConfig(),
+        )
+        for found in self.seeds.ready(self._now, view, final):
+            self._enqueue(found.key, found.other_key, SEED, found.distance_m, found.match)
+
     def _enqueue(
         self, key: int, other: int, how: str, distance_m: float, match: PlaceMatch | None = None
     ) -> None:
@@ -427,7 +430,10 @@ class BaseStationLamp:
             self.counters.rejected[f"{item.how}: a node has no keyed scan"] += 1
             return False
         # A closure found since it was queued can make this one redundant.
-        return self.search.reclosing.allows(key_prefix(key), key_prefix(other), self.travel[key])
+        allowed = self.search.reclosing.allows(key_prefix(key), key_prefix(other), self.travel[key])
+        if not allowed and item.how == SEED:
+            self.seeds.counts[f"refused: {RECLOSED}"] += 1
+        return allowed
 
     def take_verification(self, job: VerificationJob, result: Verification) -> bool:
         """Record a registration's verdict; add the closure edge when it was accepted."""
@@ -452,7 +458,7 @@ class BaseStationLamp:
             closure_information(result.covariance),
             # Indices from BASE_EDGE_INDEX on: a robot may later send its own closure of the same
             # pair with index 0, which must not clash with the base's.
-            self._base_index(other, key),
+            self.graph.next_parallel_index(EdgeKind.LOOP_CLOSURE, (other, key), BASE_EDGE_INDEX),
             record.stamp,
             how,
         )
@@ -488,13 +494,6 @@ class BaseStationLamp:
         moved, self.ties.moved = self.ties.moved, {}
         self.search.update_poses({k: T for k, T in moved.items() if k in self.search})
         self._map_moves.update(moved)
-
-    def _base_index(self, a: int, b: int) -> int:
-        """The first free parallel index from BASE_EDGE_INDEX on for a base closure of (a, b)."""
-        index = BASE_EDGE_INDEX
-        while self.graph.find_edge(EdgeKind.LOOP_CLOSURE, (a, b), index) is not None:
-            index += 1
-        return index
 
     def _add_record(self, record: ClosureRecord) -> None:
         self.closures.append(record)

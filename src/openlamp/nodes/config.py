@@ -26,6 +26,7 @@ from openlamp.frontend.scan_filter import ScanFilterConfig
 from openlamp.loop_closure.descriptors import DescriptorConfig
 from openlamp.loop_closure.frame_ties import FrameTieConfig
 from openlamp.loop_closure.search import SearchConfig
+from openlamp.loop_closure.seeds import SeedWaitConfig
 from openlamp.loop_closure.verify import GicpConfig
 from openlamp.mapping.artifact_table import AssociationConfig
 from openlamp.mapping.voxel_map import VoxelMapConfig
@@ -182,6 +183,8 @@ class BaseConfig(_RenamedSettings):
     """Place recognition between robots on keyed-scan descriptors (None: radius search only)."""
     descriptor_candidates: int = Field(2, ge=1, le=10_000)
     """Best descriptor matches per new node that are queued for registration."""
+    seeds: SeedWaitConfig = SeedWaitConfig()
+    """How long the loop seeds naming another robot's place wait for their places (``loop_closure.seeds``)."""
     max_closure_sigma_m: float = Field(0.5, gt=0.0, le=10_000.0)
     """A registration leaving a translation direction more uncertain than this (m) is refused as a closure.
 

@@ -16,7 +16,7 @@ import numpy as np
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import IncrementalGraph
 from openlamp.core.keys import key_prefix
-from openlamp.core.messages import KeyedScan, RobotPose
+from openlamp.core.messages import KeyedScan, LoopSeed, RobotPose
 from openlamp.core.noise import information_from_covariance
 from openlamp.handlers.robot_graph import Gap
 
@@ -51,11 +51,13 @@ class LoopClosureRecord:
 
 @dataclass
 class StepOutput:
-    """What one robot step produced: the new part of the graph, new keyed scans, the current pose."""
+    """What one robot step produced: the new part of the graph, new keyed scans, the current pose, and
+    the loop seeds naming another robot's place (the base station verifies those)."""
 
     graph: IncrementalGraph
     scans: list[KeyedScan]
     pose: RobotPose | None
+    seeds: list[LoopSeed] = field(default_factory=list)
 
 
 # ----------------------------------------------------------- base station

@@ -25,7 +25,6 @@ from __future__ import annotations
 import bisect
 import logging
 from collections import Counter
-from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -74,11 +73,16 @@ from openlamp.mapping.artifact_table import Artifact, LandmarkEstimate, artifact
 from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.odometry_calibration import OdometryCalibration
 from openlamp.nodes.outputs import LoopClosureRecord, StepOutput
+from openlamp.nodes.robot_context import RobotContext
 from openlamp.nodes.solve import GraphSolver
 
 log = logging.getLogger(__name__)
 
+SEED_FORWARDED = "LoopSeed: another robot's place, handed on to the base station"
+"""The count (``counters.messages``) of seeds the robot hands on in ``StepOutput.seeds``."""
+
 __all__ = [
+    "SEED_FORWARDED",
     "UWB_PREFIX",
     "KeyedScan",
     "LoopClosureRecord",
@@ -154,7 +158,7 @@ class RobotLamp:
         self._labels: dict[int, str] = {}
         self._landmark_count = 0
         self._still_ticks = 0
-        self._context = _Context(self)
+        self._context = RobotContext(self)
         self._gravity = GravityHandler()
         self._handlers: dict[type, Handler[Any]] = {
             ArtifactDetection: ArtifactHandler(self.config.artifact_gate_m),
@@ -167,6 +171,7 @@ class RobotLamp:
         }
         self._version = 0
         self._new_scans: list[KeyedScan] = []
+        self._new_seeds: list[LoopSeed] = []  # seeds naming another robot's place, for the base station
         self._needs_solve = False
         self._solve_due = False
         self._last_solve = -np.inf
@@ -220,7 +225,8 @@ class RobotLamp:
         diff = self.graph.diff(self._version)
         self._version = self.graph.version
         scans, self._new_scans = self._new_scans, []
-        return StepOutput(diff, scans, self.current_pose())
+        seeds, self._new_seeds = self._new_seeds, []
+        return StepOutput(diff, scans, self.current_pose(), seeds)
 
     def finish(self) -> StepOutput:
         """Flush everything at the end of a mission (the streams will not go on)."""
@@ -524,8 +530,9 @@ class RobotLamp:
                 break
 
     def _on_seed(self, seed: LoopSeed) -> None:
-        if seed.other_robot != self.robot.name:
-            self.counters.rejected["LoopSeed: another robot's place (for the base station)"] += 1
+        if seed.other_robot != self.robot.name:  # the base station has the other robot's scans
+            self.counters.messages[SEED_FORWARDED] += 1
+            self._new_seeds.append(seed)
             return
         if not np.isfinite(seed.other_stamp):
             self.counters.rejected["LoopSeed: non-finite stamp of the other place"] += 1
@@ -638,62 +645,3 @@ def _weak_directions(normals: FloatArray, threshold: float) -> FloatArray:
     """Unit directions the scan's surfaces do not constrain (empty when it is well conditioned)."""
     values, vectors = translation_observability(normals)
     return np.asarray(vectors[:, values < threshold].T, dtype=float)
-
-
-class _Context:
-    """The read-only view of a RobotLamp that its handlers get (``handlers.handler.HandlerContext``)."""
-
-    def __init__(self, lamp: RobotLamp) -> None:
-        self._lamp = lamp
-        self._by_key: dict[int, _Node] = {}
-
-    def _node(self, key: int) -> _Node:
-        nodes = self._lamp._nodes
-        if len(self._by_key) != len(nodes):
-            self._by_key.update((n.key, n) for n in nodes[len(self._by_key) :])
-        return self._by_key[key]
-
-    def node_before(self, stamp: float) -> int | None:
-        """Return the last pose node at or before ``stamp`` (the first node before it all)."""
-        return self._lamp._node_before(stamp).key if self._lamp._nodes else None
-
-    def nearest_node(self, stamp: float) -> int | None:
-        """Return the pose node nearest in time to ``stamp``."""
-        return self._lamp._nearest_node(stamp).key if self._lamp._nodes else None
-
-    def offset(self, key: int, stamp: float) -> FloatArray:
-        """Return T_node_t along the fused odometry."""
-        return self._lamp._offset(self._node(key), stamp)
-
-    def pose(self, key: int) -> FloatArray:
-        """Return the current estimate T_map_node."""
-        return self._lamp._pose(key)
-
-    def has_key(self, key: int) -> bool:
-        """Return True when the graph holds ``key``."""
-        return key in self._lamp.graph
-
-    def has_edge(self, kind: EdgeKind, keys: tuple[int, ...], index: int = 0) -> bool:
-        """Return True when the graph holds this edge."""
-        return self._lamp.graph.find_edge(kind, keys, index) is not None
-
-    def next_parallel_index(self, kind: EdgeKind, keys: tuple[int, ...]) -> int:
-        """Return the first free parallel index between ``keys``."""
-        return self._lamp.graph.next_parallel_index(kind, keys)
-
-    def landmarks(self, label: str) -> Mapping[int, FloatArray]:
-        """Return the current positions of this class's landmarks."""
-        # An aliased landmark stands for its artifact: a new sighting goes to the canonical node,
-        # even one of another class (a misclassification the association absorbed), so that a
-        # repeated misreading does not start a landmark each time.
-        graph, aliases = self._lamp.graph, self._lamp.aliases
-        out: dict[int, FloatArray] = {}
-        for key in self._lamp._landmarks.get(label, []):
-            canonical = aliases.get(key, key)
-            if canonical not in out:
-                out[canonical] = np.asarray(graph.estimate(canonical), dtype=float)
-        return out
-
-    def next_landmark_key(self) -> int:
-        """Return the key of the robot's next landmark."""
-        return self._lamp.robot.landmark_key(self._lamp._landmark_count)

@@ -38,7 +38,8 @@ from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import write_session
 from openlamp.io.trajectory import write_tum
 from openlamp.loop_closure.match_reference import PRIOR, thresholds
-from openlamp.nodes.robot import RobotLamp
+from openlamp.loop_closure.seeds import SEED
+from openlamp.nodes.robot import SEED_FORWARDED, RobotLamp
 
 if TYPE_CHECKING:
     from openlamp.mapping.artifact_table import Artifact
@@ -346,6 +347,7 @@ def _base_summary(run: MissionReplay, artifacts_reported: int, map_points: int) 
             ),
             "dropped_for_budget": base.counters.dropped_candidates,
             "second_opinion_shift_m": base.config.gicp.second_opinion_shift_m,
+            "seeds": seed_summary(run),
         },
         "artifacts_reported": artifacts_reported,
         "map_points": map_points,
@@ -359,6 +361,24 @@ def _base_summary(run: MissionReplay, artifacts_reported: int, map_points: int) 
         "rejected": dict(base.counters.rejected),
         "gate_priors_rejected": base.rejected_gate_priors(),
         "gaps": [g.__dict__ for g in base.handler.gaps()],
+    }
+
+
+def seed_summary(run: MissionReplay) -> dict[str, Any]:
+    """The loop seeds naming another robot's place: handed on by each robot, and what the base made of
+    them (``received``, ``queued``, ``refused`` by reason; of those registered, accepted and not)."""
+    base = run.base
+    records = [r for r in base.closures if r.proposed_by == SEED]
+    counts = base.seeds.counts
+    return {
+        "forwarded": {name: robot.counters.messages[SEED_FORWARDED] for name, robot in run.robots.items()},
+        "received": counts["received"],
+        "queued": counts["queued"],
+        "waiting": len(base.seeds),
+        "refused": {k.removeprefix("refused: "): n for k, n in counts.items() if k.startswith("refused: ")},
+        "registered": len(records),
+        "accepted": sum(1 for r in records if r.accepted),
+        "rejected_by_reason": dict(Counter(reason_kind(r.reason) for r in records if not r.accepted)),
     }
 
 

@@ -220,7 +220,7 @@ class Intake:
 def hand_to_base(envelope: Envelope, base: BaseStationLamp) -> bool:
     """Give an admitted message to the base station node; False for kinds the node does not take."""
     body = envelope.body
-    if isinstance(body, GraphUpdate | ManualLoopClosure | OperatorCommand):
+    if isinstance(body, GraphUpdate | ManualLoopClosure | OperatorCommand | LoopSeed):
         base.handle(body)
         return True
     if isinstance(body, KeyedScan):

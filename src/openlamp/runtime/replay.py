@@ -179,9 +179,11 @@ class _BaseFeed:
         self.stamps: dict[str, float] = {}
 
     def deliver(self, name: str, out: StepOutput) -> None:
-        """Hand one robot step's output to the base station: its graph increment and its scans."""
+        """Hand one robot step's output to the base station: its graph increment, scans and seeds."""
         stamp = out.pose.stamp if out.pose is not None else self.stamps.get(name, 0.0)
         self.stamps[name] = stamp
+        for seed in out.seeds:  # seeds naming another robot's place, verified at the base
+            self.base.handle(seed)
         if len(out.graph):
             self.base.handle(GraphUpdate(name, stamp, out.graph))
         for scan in out.scans:

@@ -57,7 +57,7 @@ EPOCH_S = 1_700_000_000.0
 """Simulated time starts here (2023-11-14), so that stamps look like the real ones tools expect."""
 
 # Stream numbers for the per-robot random generators.
-_ODOMETRY, _IMU, _CAMERA, _UWB, _STATION, _GATE, _SEEDS, _SCAN = range(8)
+_ODOMETRY, _IMU, _CAMERA, _UWB, _STATION, _GATE, _SEEDS, _SCAN, _OTHERS_SEEDS = range(9)
 _ScanJob = tuple[str, int, int, float, FloatArray, FloatArray, int]
 """A sweep to cast: robot name, robot index, scan index, start stamp, route slice, sweep number."""
 
@@ -78,6 +78,11 @@ class SeedConfig(BaseModel):
     """Travel between two seeds of one robot."""
     false_per_100m: float = Field(0.5, ge=0.0, le=1000.0)
     """False proposals per 100 m, half of them between look-alike junctions."""
+    between_robots: bool = False
+    """Also recognise places another robot passed before: seeds between robots, true and false.
+
+    At the same recall, spacing and false rate as a robot's own (each robot has both kinds). Off, a
+    mission's seeds are what they were before seeds between robots existed."""
 
 
 class MissionConfig(BaseModel):
@@ -314,6 +319,10 @@ def simulate_mission(
         robots[name] = _sense(
             world, config, index, name, trajectory, (artifacts, beacons), sightings, light, seeds
         )
+    if config.seeds.between_robots:
+        between = _seeds_between_robots(world, trajectories, config.seeds, config.seed)
+        seeds.extend(between)
+        light.extend(s.seed for s in between)
     for beacon in beacons:
         truth = trajectories[beacon.robot]
         pose = lie.interpolate(truth.stamps, truth.poses, np.array([beacon.stamp]))[0]
@@ -599,3 +608,60 @@ def _loop_seeds(
         out.append(SeedTruth(LoopSeed(robot, float(stamps[i]), robot, float(stamps[j]), 0.6), False, gap))
     out.sort(key=lambda s: s.seed.stamp)
     return out
+
+
+def _places(trajectory: Trajectory) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One place per metre of travel along a route: travel (m), stamps, positions, headings."""
+    positions = trajectory.positions
+    step = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))]
+    marks = np.searchsorted(step, np.arange(0.0, step[-1], 1.0))
+    return step[marks], trajectory.stamps[marks], positions[marks], trajectory.poses[marks, :3, 0]
+
+
+def _seeds_between_robots(
+    world: World, trajectories: dict[str, Trajectory], config: SeedConfig, mission_seed: int
+) -> list[SeedTruth]:
+    """Place-recogniser proposals naming a place another robot passed before: true ones where it did
+    (within ``revisit_radius_m``, facing alike), false ones anywhere else it was, more than 20 m away."""
+    places = {name: _places(t) for name, t in trajectories.items()}
+    junctions = network_graph(world)[0] if world.segments else np.zeros((0, 2))
+    cos_max = np.cos(np.radians(config.max_heading_deg))
+    out: list[SeedTruth] = []
+    for index, (name, (travel, stamps, where, heading)) in enumerate(places.items()):
+        rng = _rng(mission_seed, index, _OTHERS_SEEDS)
+        others = [(other, p) for other, p in places.items() if other != name]
+        last_seed = -np.inf
+        for i in range(len(stamps) if others else 0):
+            if travel[i] - last_seed < config.spacing_m:
+                continue
+            found: list[tuple[float, str, float]] = []
+            for other, (_, o_stamps, o_where, o_heading) in others:
+                gaps = np.linalg.norm(o_where - where[i], axis=1)
+                match = np.flatnonzero((o_stamps < stamps[i]) & (o_heading @ heading[i] >= cos_max))
+                match = match[gaps[match] < config.revisit_radius_m]
+                if len(match):
+                    j = int(match[np.argmin(gaps[match])])
+                    found.append((float(gaps[j]), other, float(o_stamps[j])))
+            if found and rng.random() < config.recall:
+                gap, other, other_stamp = min(found)
+                out.append(SeedTruth(LoopSeed(name, float(stamps[i]), other, other_stamp, 0.8), True, gap))
+                last_seed = travel[i]
+        for _ in range(int(rng.poisson(config.false_per_100m * float(travel[-1]) / 100.0)) if others else 0):
+            i = int(rng.integers(len(stamps)))
+            other, (_, o_stamps, o_where, _) = others[int(rng.integers(len(others)))]
+            gaps = np.linalg.norm(o_where - where[i], axis=1)
+            far = (o_stamps < stamps[i]) & (gaps > 20.0)
+            if len(junctions) and _near(junctions, where[i : i + 1])[0] and rng.random() < 0.5:
+                far &= _near(junctions, o_where)  # the look-alike junction: the hard false seed
+            pool = np.flatnonzero(far)
+            if len(pool):
+                j = int(pool[rng.integers(len(pool))])
+                seed = LoopSeed(name, float(stamps[i]), other, float(o_stamps[j]), 0.6)
+                out.append(SeedTruth(seed, False, float(gaps[j])))
+    out.sort(key=lambda s: s.seed.stamp)
+    return out
+
+
+def _near(junctions: FloatArray, where: FloatArray) -> np.ndarray:
+    """Which places lie within 5 m of a junction of the tunnel network."""
+    return np.asarray(np.min(np.linalg.norm(where[:, None, :2] - junctions[None], axis=2), axis=1) < 5.0)
