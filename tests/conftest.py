@@ -185,6 +185,10 @@ TWO_ROBOTS_240S_SEEDED = MissionConfig(
     lidar=LidarConfig(azimuth_resolution_deg=1.0),
     seeds=SeedConfig(recall=1.0, max_heading_deg=180.0, false_per_100m=5.0),
 )
+# The same two robots, whose recogniser also names places the other robot passed before (true and false).
+TWO_ROBOTS_240S_BETWEEN = TWO_ROBOTS_240S_SEEDED.model_copy(
+    update={"seeds": TWO_ROBOTS_240S_SEEDED.seeds.model_copy(update={"between_robots": True})}
+)
 # The CLI's mission: two robots through `lamp run`.
 TWO_ROBOTS_80S = MissionConfig(robots=2, duration_s=80, seed=4, lidar=LidarConfig(azimuth_resolution_deg=0.5))
 # The live view's mission: the second robot starts 10 s after the first, so 40 s is enough for both to move.
@@ -292,6 +296,12 @@ def two_robots_120s() -> Mission:
 def two_robots_240s_seeded() -> Mission:
     """Two robots for 240 s (seed 3) with beacons, odometry failures and many true and false loop seeds."""
     return _simulate(TWO_ROBOTS_240S_SEEDED)
+
+
+@pytest.fixture(scope="session")
+def two_robots_240s_between() -> Mission:
+    """``two_robots_240s_seeded`` with loop seeds between the robots too (``SeedConfig.between_robots``)."""
+    return _simulate(TWO_ROBOTS_240S_BETWEEN)
 
 
 @pytest.fixture(scope="session")

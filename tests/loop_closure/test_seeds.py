@@ -28,7 +28,7 @@ def _view(
 
 
 def _book(**settings: float) -> SeedBook:
-    book = SeedBook(SeedWaitConfig(**settings))  # type: ignore[arg-type]
+    book = SeedBook(SeedWaitConfig(**settings))
     for i in range(5):
         book.add_node("alpha", make_key("a", i), 100.0 + 10.0 * i)
         book.add_node("bravo", make_key("b", i), 200.0 + 10.0 * i)
