@@ -1,0 +1,174 @@
+"""The Zenoh link of the live processes: a session, bytes out on keys, bytes in through a queue.
+
+``lamp base``, ``lamp robot``, ``lamp status`` and ``lamp operator`` each open one ``ZenohLink``.
+It knows nothing of the messages (``openlamp.io.wire`` turns them into bytes): it publishes bytes on
+a key, hands every sample of the keys it subscribed to into a thread-safe queue (Zenoh calls back in
+its own threads; the process's loop reads the queue when it wants, so the link never blocks it), and
+tells whether a peer is there through Zenoh's liveliness tokens: every process declares
+``openlamp/alive/<name>`` and watches the tokens of the others. Multicast scouting is off, so that
+processes find each other only through the endpoints they are given (a test's processes never meet
+another test's). zenoh is imported here only: it is the ``live`` extra.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from collections.abc import Sequence
+from typing import Any, Literal
+
+from openlamp.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+ALIVE = "openlamp/alive"
+
+
+def stream_key(robot: str) -> str:
+    """Robot -> base: the robot's sequenced items."""
+    return f"openlamp/{robot}/stream"
+
+
+def pose_key(robot: str) -> str:
+    """Robot -> base: the robot's current pose (best effort)."""
+    return f"openlamp/{robot}/pose"
+
+
+def ack_key(robot: str) -> str:
+    """Base -> robot: the highest contiguous seq the base logged."""
+    return f"openlamp/{robot}/ack"
+
+
+OPERATOR_KEY = "openlamp/operator"
+STATUS_KEY = "openlamp/status"
+
+
+def default_mode(listen: Sequence[str], connect: Sequence[str]) -> Mode:
+    """A process that listens is a peer; one that only connects is a client of what it connects to."""
+    return "peer" if listen else "client"
+
+
+def zenoh_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    mode: Mode | None = None,
+    config_file: str | None = None,
+) -> Any:
+    """A zenoh.Config: ``config_file`` (Zenoh's JSON5: TLS, user/password) with the endpoints over it."""
+    import zenoh
+
+    if not listen and not connect and config_file is None:
+        raise ConfigError("give --listen or --connect (a Zenoh endpoint such as tcp/127.0.0.1:7447)")
+    try:
+        config = zenoh.Config.from_file(config_file) if config_file is not None else zenoh.Config()
+        config.insert_json5("mode", json.dumps(mode or default_mode(listen, connect)))
+        if listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        # Found only through the endpoints given: no process of another session joins by multicast.
+        config.insert_json5("scouting/multicast/enabled", "false")
+    except (zenoh.ZError, OSError, ValueError) as err:
+        raise ConfigError(f"bad Zenoh configuration: {err}") from None
+    return config
+
+
+class ZenohLink:
+    """One Zenoh session: publish bytes, queue what arrives, see which peers' tokens are alive."""
+
+    def __init__(
+        self,
+        name: str,
+        listen: Sequence[str] = (),
+        connect: Sequence[str] = (),
+        mode: Mode | None = None,
+        config_file: str | None = None,
+        inbox_size: int = 100_000,
+    ) -> None:
+        """Open a session as ``name`` (its liveliness token is ``openlamp/alive/<name>``)."""
+        import zenoh
+
+        config = zenoh_config(listen, connect, mode, config_file)
+        try:
+            self._session: Any = zenoh.open(config)
+        except zenoh.ZError as err:
+            where = ", ".join([*listen, *connect])
+            raise ConfigError(f"cannot open the Zenoh link ({where}): {err}") from None
+        self.name = name
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(inbox_size)
+        self.dropped = 0
+        """Samples that found the inbox full (the loop fell that far behind)."""
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._publishers: dict[str, Any] = {}
+        self._subscribers: list[Any] = []
+        self._closed = False
+        self._token = self._session.liveliness().declare_token(f"{ALIVE}/{name}")
+        self._watch = self._session.liveliness().declare_subscriber(
+            f"{ALIVE}/**", self._on_token, history=True
+        )
+
+    def _on_token(self, sample: Any) -> None:
+        import zenoh
+
+        peer = str(sample.key_expr).removeprefix(f"{ALIVE}/")
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(peer)
+            else:
+                self._alive.discard(peer)
+
+    def alive(self, peer: str) -> bool:
+        """Whether ``peer``'s liveliness token is seen now (its process is up and linked to this one)."""
+        with self._lock:
+            return peer in self._alive
+
+    def peers(self) -> set[str]:
+        """The names of every process whose token is seen now (this one's included)."""
+        with self._lock:
+            return set(self._alive)
+
+    def publish(self, key: str, data: bytes) -> None:
+        """Send ``data`` on ``key``; never blocks: with no route it is dropped (the outbox resends)."""
+        if self._closed:
+            return
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self._session.declare_publisher(key)
+        publisher.put(data)
+
+    def subscribe(self, key_expr: str) -> None:
+        """Queue every sample on ``key_expr`` (wildcards allowed) as (key, bytes) into ``inbox``."""
+        self._subscribers.append(self._session.declare_subscriber(key_expr, self._on_sample))
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            self.inbox.put_nowait((str(sample.key_expr), bytes(sample.payload.to_bytes())))
+        except queue.Full:
+            self.dropped += 1  # sequenced items come again from the outbox; a pose is only the latest
+
+    def receive(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+        """The next (key, bytes) that arrived, waiting up to ``timeout`` seconds (None: nothing came)."""
+        try:
+            return self.inbox.get(timeout=timeout) if timeout else self.inbox.get_nowait()
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._session.close()
+        except Exception as err:  # a session that fails to close is still gone for this process
+            log.warning("closing the Zenoh session: %s", err)
+
+    def __enter__(self) -> ZenohLink:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()

@@ -1,0 +1,97 @@
+"""The Zenoh link between real processes on loopback: bytes both ways, liveliness, a clean close."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from openlamp.errors import ConfigError
+from openlamp.runtime.zenoh_link import ZenohLink, ack_key, stream_key, zenoh_config
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+# A robot-like process: connects, publishes 20 items on its stream, waits for the echo on its ack key.
+ECHO_CLIENT = textwrap.dedent(
+    """
+    import sys, time
+    from openlamp.runtime.zenoh_link import ZenohLink, ack_key, stream_key
+    link = ZenohLink("r1", connect=[sys.argv[1]])
+    link.subscribe(ack_key("r1"))
+    deadline = time.monotonic() + 15
+    while not link.alive("base") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    got = set()
+    while len(got) < 20 and time.monotonic() < deadline:
+        for i in range(20):
+            if i not in got:
+                link.publish(stream_key("r1"), b"item %d" % i)
+        item = link.receive(0.3)
+        while item is not None:
+            got.add(int(item[1].split()[1]))
+            item = link.receive()
+    link.close()
+    sys.exit(0 if len(got) == 20 else 3)
+    """
+)
+
+
+def test_two_processes_exchange_bytes_and_see_each_other() -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with ZenohLink("base", listen=[endpoint]) as base:
+        base.subscribe("openlamp/*/stream")
+        child = subprocess.Popen([sys.executable, "-c", ECHO_CLIENT, endpoint])
+        try:
+            deadline = time.monotonic() + 20
+            seen: set[bytes] = set()
+            while child.poll() is None and time.monotonic() < deadline:
+                item = base.receive(0.2)
+                if item is None:
+                    continue
+                key, data = item
+                assert key == stream_key("r1")
+                seen.add(data)
+                base.publish(ack_key("r1"), data)  # echoed back: the robot counts what came home
+            assert base.alive("base")
+            assert child.wait(timeout=5) == 0
+        finally:
+            if child.poll() is None:
+                child.kill()
+        assert len(seen) == 20
+        # The robot's token went with its session.
+        deadline = time.monotonic() + 5
+        while base.alive("r1") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not base.alive("r1")
+
+
+def test_publishing_with_no_peer_never_blocks() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohLink("lonely", listen=[endpoint]) as link:
+        started = time.monotonic()
+        for _ in range(200):
+            link.publish(stream_key("lonely"), bytes(100_000))
+        assert time.monotonic() - started < 2.0
+        assert link.receive() is None
+    link.publish(stream_key("lonely"), b"after close")  # ignored, not an error
+
+
+def test_no_endpoint_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="--listen or --connect"):
+        zenoh_config()
+
+
+def test_a_bad_endpoint_is_a_config_error() -> None:
+    with pytest.raises(ConfigError):
+        ZenohLink("x", listen=["nonsense/::"])
