@@ -25,7 +25,7 @@ from openlamp.io.lamp_format import (
 from openlamp.io.ros import BagReport
 from openlamp.nodes.base_station import BaseStationLamp
 from openlamp.nodes.robot import StepOutput
-from openlamp.runtime.replay import _BaseFeed, replay_bag, replay_robots
+from openlamp.runtime.replay import BaseFeed, replay_bag, replay_robots
 from openlamp.sim.mission import Mission
 
 Outputs = list[tuple[float, str, StepOutput]]
@@ -82,7 +82,7 @@ def _reference(outputs: Outputs) -> BaseStationLamp:
     than after: over these 40 s that makes 63 candidates verified instead of 66, and 7 closures in the
     graph instead of 8. The bag is right to tick per message: LAMP's topics arrive one by one.)
     """
-    feed = _BaseFeed(None, 1.0, None, None, 0)
+    feed = BaseFeed(None, 1.0, None, None, 0)
     for stamp, name, out in outputs:
         feed.stamps[name] = stamp
         if len(out.graph):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from openlamp.core.keys import Robot, RobotRegistry
-from openlamp.core.messages import GraphUpdate, SensorMessage
+from openlamp.core.messages import GraphUpdate, KeyedScan, SensorMessage
 from openlamp.errors import DataError, KeyFormatError, ReplayError
 from openlamp.io.bag_open import BagPaths, as_paths, bag_name
 from openlamp.io.kitti import KittiSequence
@@ -156,7 +156,7 @@ class MissionReplay:
     base_wall_s: float = 0.0
 
 
-class _BaseFeed:
+class BaseFeed:
     """The base-station side of a replay: robot outputs in as over the link, steps on the mission clock."""
 
     def __init__(
@@ -183,9 +183,16 @@ class _BaseFeed:
         stamp = out.pose.stamp if out.pose is not None else self.stamps.get(name, 0.0)
         self.stamps[name] = stamp
         if len(out.graph):
-            self.base.handle(GraphUpdate(name, stamp, out.graph))
+            self.take(GraphUpdate(name, stamp, out.graph))
         for scan in out.scans:
-            self.base.handle_scan(scan.robot, scan.key, scan.stamp, scan.points, scan.match)
+            self.take(scan)
+
+    def take(self, item: GraphUpdate | KeyedScan) -> None:
+        """Hand one item as it came over the link to the base station: a graph update or a keyed scan."""
+        if isinstance(item, GraphUpdate):
+            self.base.handle(item)
+        else:
+            self.base.handle_scan(item.robot, item.key, item.stamp, item.points, item.match)
 
     def tick(self, stamp: float) -> None:
         """The robots have stepped to ``stamp``: step the base station for every period passed."""
@@ -235,7 +242,7 @@ def replay_mission(
     With ``workers`` > 0 its registrations run in that many worker processes (real-time mode, not
     deterministic); with 0 they run inline and the same bag always gives the same graph.
     """
-    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
+    feed = BaseFeed(base_config, base_step_s, progress, base_listener, workers)
     started = time.perf_counter()
     try:
         nodes, report = replay_robots(messages, robots, config, step_s, feed.deliver, feed.tick)
@@ -377,7 +384,7 @@ def replay_bag(
         )
         for group, queue in zip(groups, queues, strict=True)
     ]
-    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
+    feed = BaseFeed(base_config, base_step_s, progress, base_listener, workers)
     started = time.perf_counter()
     report = ReplayReport()
     try:
@@ -398,7 +405,7 @@ def replay_bag(
     return MissionReplay(nodes, feed.base, report, robots_s, feed.base_s)
 
 
-def _pump(queues: list[Any], children: list[Any], feed: _BaseFeed) -> None:
+def _pump(queues: list[Any], children: list[Any], feed: BaseFeed) -> None:
     """Hand the robot processes' step outputs to the base station until every process has ended."""
     ended = [False] * len(queues)
     while not all(ended):
@@ -468,7 +475,7 @@ def replay_lamp_bag(
 ) -> MissionReplay:
     """Run the base station on a bag in LAMP's format (``io.lamp_format``): the robots' graphs come
     ready-made, each delivered at its record time, the base station stepping on that clock."""
-    feed = _BaseFeed(base_config, base_step_s, progress, base_listener, workers)
+    feed = BaseFeed(base_config, base_step_s, progress, base_listener, workers)
     report = ReplayReport()
     started = time.perf_counter()
     first: float | None = None
@@ -477,10 +484,7 @@ def replay_lamp_bag(
             first = stamp if first is None else first
             report.messages[item.robot] += 1
             feed.stamps[item.robot] = max(stamp, feed.stamps.get(item.robot, stamp))
-            if isinstance(item, GraphUpdate):
-                feed.base.handle(item)
-            else:
-                feed.base.handle_scan(item.robot, item.key, item.stamp, item.points, item.match)
+            feed.take(item)
             feed.tick(stamp)
             report.end_s = stamp
         if first is None:
