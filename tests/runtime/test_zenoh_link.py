@@ -95,3 +95,21 @@ def test_no_endpoint_is_a_config_error() -> None:
 def test_a_bad_endpoint_is_a_config_error() -> None:
     with pytest.raises(ConfigError):
         ZenohLink("x", listen=["nonsense/::"])
+
+
+def test_a_client_started_before_its_peer_links_once_the_peer_is_up() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohLink("early", connect=[endpoint], retry_s=0.1) as early:
+        assert not early.is_open
+        early.subscribe(ack_key("early"))
+        early.publish(stream_key("early"), b"dropped")  # no session yet: dropped, not an error
+        with ZenohLink("base", listen=[endpoint]) as base:
+            deadline = time.monotonic() + 10
+            while not early.alive("base") and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert early.is_open and early.alive("base")
+            got = None
+            while got is None and time.monotonic() < deadline:  # until its subscription has reached the base
+                base.publish(ack_key("early"), b"hello")
+                got = early.receive(0.2)
+            assert got == (ack_key("early"), b"hello")

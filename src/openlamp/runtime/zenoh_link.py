@@ -47,7 +47,12 @@ STATUS_KEY = "openlamp/status"
 
 
 def default_mode(listen: Sequence[str], connect: Sequence[str]) -> Mode:
-    """A process that listens is a peer; one that only connects is a client of what it connects to."""
+    """A process that listens is a peer; one that only connects is a client of what it connects to.
+
+    Clients, because Zenoh's peers linked through a router reach each other directly (gossip): a
+    client's traffic goes through what it connects to, so a router between robots and base is the
+    one path, as a radio link would be.
+    """
     return "peer" if listen else "client"
 
 
@@ -77,7 +82,13 @@ def zenoh_config(
 
 
 class ZenohLink:
-    """One Zenoh session: publish bytes, queue what arrives, see which peers' tokens are alive."""
+    """One Zenoh session: publish bytes, queue what arrives, see which peers' tokens are alive.
+
+    A peer (one that listens) opens at once. A client (one that only connects) whose endpoint does
+    not answer yet keeps trying in a background thread, every ``retry_s``: a robot may start before
+    the base or its router, and its loop runs meanwhile (what it publishes is dropped, and sent
+    again from the outbox). Once open, Zenoh itself reconnects after the link drops.
+    """
 
     def __init__(
         self,
@@ -87,16 +98,9 @@ class ZenohLink:
         mode: Mode | None = None,
         config_file: str | None = None,
         inbox_size: int = 100_000,
+        retry_s: float = 0.5,
     ) -> None:
         """Open a session as ``name`` (its liveliness token is ``openlamp/alive/<name>``)."""
-        import zenoh
-
-        config = zenoh_config(listen, connect, mode, config_file)
-        try:
-            self._session: Any = zenoh.open(config)
-        except zenoh.ZError as err:
-            where = ", ".join([*listen, *connect])
-            raise ConfigError(f"cannot open the Zenoh link ({where}): {err}") from None
         self.name = name
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(inbox_size)
         self.dropped = 0
@@ -104,12 +108,57 @@ class ZenohLink:
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._publishers: dict[str, Any] = {}
-        self._subscribers: list[Any] = []
-        self._closed = False
-        self._token = self._session.liveliness().declare_token(f"{ALIVE}/{name}")
-        self._watch = self._session.liveliness().declare_subscriber(
-            f"{ALIVE}/**", self._on_token, history=True
-        )
+        self._wanted: list[str] = []
+        self._declared: list[Any] = []
+        self._session: Any = None
+        self._closed = threading.Event()
+        self._where = ", ".join([*listen, *connect])
+        chosen = mode or default_mode(listen, connect)
+        self._config = zenoh_config(listen, connect, chosen, config_file)
+        if not self._try_open(retry=chosen == "client"):
+            log.info("%s: %s does not answer yet; trying again every %g s", name, self._where, retry_s)
+            threading.Thread(target=self._keep_trying, args=(retry_s,), daemon=True).start()
+
+    def _try_open(self, retry: bool) -> bool:
+        """Open the session; False when its endpoint does not answer and ``retry`` allows a retry."""
+        import zenoh
+
+        try:
+            session = zenoh.open(self._config)
+        except zenoh.ZError as err:
+            if retry and "Unable to connect" in str(err):
+                return False
+            raise ConfigError(f"cannot open the Zenoh link ({self._where}): {err}") from None
+        self._declare(session)
+        return True
+
+    def _keep_trying(self, retry_s: float) -> None:
+        while not self._closed.wait(retry_s):
+            try:
+                if self._try_open(retry=True):
+                    return
+            except ConfigError as err:  # not a missing peer: nothing to wait for
+                log.error("%s", err)
+                return
+
+    def _declare(self, session: Any) -> None:
+        """The token, the token watch and every subscription asked for so far, on ``session``."""
+        with self._lock:
+            if self._closed.is_set():
+                session.close()
+                return
+            self._session = session
+            self._declared.append(session.liveliness().declare_token(f"{ALIVE}/{self.name}"))
+            self._declared.append(
+                session.liveliness().declare_subscriber(f"{ALIVE}/**", self._on_token, history=True)
+            )
+            for key_expr in self._wanted:
+                self._declared.append(session.declare_subscriber(key_expr, self._on_sample))
+
+    @property
+    def is_open(self) -> bool:
+        """Whether the session is open (a client may still be trying its endpoint)."""
+        return self._session is not None and not self._closed.is_set()
 
     def _on_token(self, sample: Any) -> None:
         import zenoh
@@ -133,16 +182,20 @@ class ZenohLink:
 
     def publish(self, key: str, data: bytes) -> None:
         """Send ``data`` on ``key``; never blocks: with no route it is dropped (the outbox resends)."""
-        if self._closed:
+        session = self._session
+        if session is None or self._closed.is_set():
             return
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = self._publishers[key] = self._session.declare_publisher(key)
+            publisher = self._publishers[key] = session.declare_publisher(key)
         publisher.put(data)
 
     def subscribe(self, key_expr: str) -> None:
         """Queue every sample on ``key_expr`` (wildcards allowed) as (key, bytes) into ``inbox``."""
-        self._subscribers.append(self._session.declare_subscriber(key_expr, self._on_sample))
+        with self._lock:
+            self._wanted.append(key_expr)
+            if self._session is not None:
+                self._declared.append(self._session.declare_subscriber(key_expr, self._on_sample))
 
     def _on_sample(self, sample: Any) -> None:
         try:
@@ -159,11 +212,15 @@ class ZenohLink:
 
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""
-        if self._closed:
+        with self._lock:
+            if self._closed.is_set():
+                return
+            self._closed.set()
+            session, self._session = self._session, None
+        if session is None:
             return
-        self._closed = True
         try:
-            self._session.close()
+            session.close()
         except Exception as err:  # a session that fails to close is still gone for this process
             log.warning("closing the Zenoh session: %s", err)
 
