@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
@@ -113,3 +114,44 @@ def test_a_client_started_before_its_peer_links_once_the_peer_is_up() -> None:
                 base.publish(ack_key("early"), b"hello")
                 got = early.receive(0.2)
             assert got == (ack_key("early"), b"hello")
+
+
+def test_with_user_password_authentication_a_peer_without_credentials_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "credentials.txt").write_text("alpha:alpha-secret\nbase:base-secret\n")
+    configs = {
+        "base": f'user: "base", password: "base-secret", dictionary_file: "{tmp_path / "credentials.txt"}"',
+        "alpha": 'user: "alpha", password: "alpha-secret"',
+        "intruder": 'user: "alpha", password: "guessed"',
+    }
+    for name, usrpwd in configs.items():
+        (tmp_path / f"{name}.json5").write_text(
+            f"{{ transport: {{ auth: {{ usrpwd: {{ {usrpwd} }} }} }} }}\n"
+        )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ZenohLink("base", listen=[endpoint], config_file=str(tmp_path / "base.json5")) as base:
+        base.subscribe("openlamp/*/stream")
+        peers = {
+            "alpha": ZenohLink("alpha", connect=[endpoint], config_file=str(tmp_path / "alpha.json5")),
+            "intruder": ZenohLink(
+                "intruder", connect=[endpoint], config_file=str(tmp_path / "intruder.json5")
+            ),
+            "anonymous": ZenohLink("anonymous", connect=[endpoint]),
+        }
+        try:
+            deadline = time.monotonic() + 10
+            while not base.alive("alpha") and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert base.alive("alpha")
+            heard = set()
+            until = time.monotonic() + 3.0  # time enough for the others to be let in, were they
+            while time.monotonic() < until:
+                for name, link in peers.items():
+                    link.publish(stream_key(name), name.encode())
+                while (item := base.receive(0.1)) is not None:
+                    heard.add(item[1])
+            assert b"alpha" in heard
+            assert not base.alive("intruder") and not base.alive("anonymous")
+            assert b"intruder" not in heard and b"anonymous" not in heard
+        finally:
+            for link in peers.values():
+                link.close()
