@@ -155,3 +155,10 @@ def test_with_user_password_authentication_a_peer_without_credentials_is_refused
         finally:
             for link in peers.values():
                 link.close()
+
+
+def test_the_security_file_is_applied_and_checked_before_the_link_opens(tmp_path: Path) -> None:
+    security = tmp_path / "security.yaml"
+    security.write_text("tls:\n  ca: missing-ca.pem\n")
+    with pytest.raises(ConfigError):  # a TLS set-up with no CA file, next to a plain tcp/ endpoint
+        ZenohLink("base", listen=[f"tcp/127.0.0.1:{free_port()}"], security=security)

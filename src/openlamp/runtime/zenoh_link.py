@@ -17,9 +17,13 @@ import logging
 import queue
 import threading
 from collections.abc import Sequence
-from typing import Any, Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
 from openlamp.errors import ConfigError
+
+if TYPE_CHECKING:
+    from openlamp.runtime.zenoh_access import LinkSecurity
 
 log = logging.getLogger(__name__)
 
@@ -61,9 +65,13 @@ def zenoh_config(
     connect: Sequence[str] = (),
     mode: Mode | None = None,
     config_file: str | None = None,
+    security: LinkSecurity | str | Path | None = None,
 ) -> Any:
-    """A zenoh.Config: ``config_file`` (Zenoh's JSON5: TLS, user/password) with the endpoints over it."""
+    """A zenoh.Config: ``config_file`` (Zenoh's own JSON5), the mode and endpoints over it, then the
+    security file over those (``runtime.zenoh_access.apply_security``: TLS, user/password), checked."""
     import zenoh
+
+    from openlamp.runtime.zenoh_access import apply_security
 
     if not listen and not connect and config_file is None:
         raise ConfigError("give --listen or --connect (a Zenoh endpoint such as tcp/127.0.0.1:7447)")
@@ -78,6 +86,7 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", "false")
     except (zenoh.ZError, OSError, ValueError) as err:
         raise ConfigError(f"bad Zenoh configuration: {err}") from None
+    apply_security(config, security)
     return config
 
 
@@ -99,8 +108,10 @@ class ZenohLink:
         config_file: str | None = None,
         inbox_size: int = 100_000,
         retry_s: float = 0.5,
+        security: LinkSecurity | str | Path | None = None,
     ) -> None:
-        """Open a session as ``name`` (its liveliness token is ``openlamp/alive/<name>``)."""
+        """Open a session as ``name`` (its liveliness token is ``openlamp/alive/<name>``), secured by
+        ``security`` (a LinkSecurity or its file; docs/live_security.md)."""
         self.name = name
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(inbox_size)
         self.dropped = 0
@@ -114,7 +125,7 @@ class ZenohLink:
         self._closed = threading.Event()
         self._where = ", ".join([*listen, *connect])
         chosen = mode or default_mode(listen, connect)
-        self._config = zenoh_config(listen, connect, chosen, config_file)
+        self._config = zenoh_config(listen, connect, chosen, config_file, security)
         if not self._try_open(retry=chosen == "client"):
             log.info("%s: %s does not answer yet; trying again every %g s", name, self._where, retry_s)
             threading.Thread(target=self._keep_trying, args=(retry_s,), daemon=True).start()
