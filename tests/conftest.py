@@ -193,6 +193,11 @@ TWO_ROBOTS_40S = MissionConfig(
 )
 # Three robots: a gate outvoted two to one, and robots replayed in two processes.
 THREE_ROBOTS_90S = MissionConfig(robots=3, duration_s=90, seed=4, lidar=FINE)
+# The live links' mission: three robots starting 10 s apart, coarse sweeps, short enough to run through
+# `lamp run` and several times through `lamp base` and three `lamp robot` processes.
+THREE_ROBOTS_50S = MissionConfig(
+    robots=3, duration_s=50, start_interval_s=10, seed=4, lidar=LidarConfig(azimuth_resolution_deg=2.0)
+)
 
 
 @functools.cache
@@ -316,3 +321,9 @@ def three_robots_90s() -> Mission:
 def three_robots_90s_bag(three_robots_90s: Mission, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The bag of ``three_robots_90s``."""
     return _bag(three_robots_90s, tmp_path_factory, "three_robots_90s")
+
+
+@pytest.fixture(scope="session")
+def three_robots_50s_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three robots for 50 s, 10 s apart (seed 4, coarse sweeps), as a bag: the live links' mission."""
+    return _bag(_simulate(THREE_ROBOTS_50S), tmp_path_factory, "three_robots_50s")

@@ -9,6 +9,8 @@ from __future__ import annotations
 from openlamp.cli.app import app, version
 from openlamp.cli.evaluate_cmd import evaluate
 from openlamp.cli.inspect_cmd import inspect
+from openlamp.cli.live_cmd import base, robot
+from openlamp.cli.live_ops_cmd import operator, status
 from openlamp.cli.metrics_cmd import metrics_app
 from openlamp.cli.optimize_cmd import optimize
 from openlamp.cli.resection_cmd import resection
@@ -30,6 +32,10 @@ app.command()(survey)
 app.command()(evaluate)
 app.command()(resection)
 app.command()(view)
+app.command()(base)
+app.command()(robot)
+app.command()(status)
+app.command()(operator)
 
 __all__ = ["app"]
 

@@ -230,7 +230,15 @@ class ZenohLink:
             session, self._session = self._session, None
         if session is None:
             return
+        # Each entity undeclared now, while the interpreter is whole: the threads zenoh runs the
+        # callbacks in end here, not during the interpreter's shutdown (where a thread still taking
+        # the GIL aborts the process: "FATAL: exception not rethrown").
+        entities = [*self._publishers.values(), *reversed(self._declared)]
+        self._publishers.clear()
+        self._declared.clear()
         try:
+            for entity in entities:
+                entity.undeclare()
             session.close()
         except Exception as err:  # a session that fails to close is still gone for this process
             log.warning("closing the Zenoh session: %s", err)

@@ -1,0 +1,346 @@
+"""``lamp base``: the base station fed live over Zenoh, its session log written before every ack.
+
+Each robot sends one sequenced stream (``openlamp/<robot>/stream``). An item is decoded
+(``io.wire``), checked against the base's state (``runtime.intake``), logged durably
+(``runtime.session_log``), and only then handed to the base station, in each robot's seq order,
+through the same feed the replay uses (``runtime.replay.BaseFeed``). The base acknowledges per robot
+the highest contiguous seq it logged, after every batch and every second (a robot back from an
+outage hears it even if it sends nothing new). Refused input is counted by reason and never
+touches the graph.
+
+The base station steps on the mission clock of what arrived (as in a replay: one step per
+``base_step_s`` of mission time), the steps run on a wall-clock cadence, and after every solve the
+caller's ``write`` puts ``lamp run``'s outputs into the folder. Restarted on the same folder, it
+rebuilds the base station from the session log's delivered items, in the order they were first
+delivered, and goes on: the robots resend what it had not acknowledged.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from threading import Event
+from typing import Any
+
+from openlamp.core.keys import Robot, format_key, is_landmark
+from openlamp.core.messages import (
+    Ack,
+    GraphUpdate,
+    KeyedScan,
+    LoopSeed,
+    ManualLoopClosure,
+    OperatorCommand,
+    RobotPose,
+)
+from openlamp.errors import WireError
+from openlamp.io import wire
+from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
+from openlamp.nodes.config import BaseConfig
+from openlamp.runtime.intake import Intake
+from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
+from openlamp.runtime.session_log import SessionLog
+from openlamp.runtime.zenoh_link import OPERATOR_KEY, STATUS_KEY, ZenohLink, ack_key
+
+log = logging.getLogger(__name__)
+
+LOG_FOLDER = "session_log"
+"""The session log's folder inside the base's output folder."""
+STREAM_KINDS = ("graph_update", "keyed_scan", "loop_seed")
+OPERATOR_KINDS = ("manual_loop_closure", "operator_command")
+
+Writer = Callable[[MissionReplay, bool], None]
+"""Writes a run's outputs (``final``: the last time, with the report's figures)."""
+
+
+@dataclass
+class RobotView:
+    """What the base knows of one robot's link: seqs heard and logged, its last node, its pose."""
+
+    heard_upto: int = 0
+    acked: int = 0
+    items: int = 0
+    scans: int = 0
+    last_node: str = ""
+    last_heard: float = 0.0
+    """time.monotonic() of the last sample from the robot (0: none yet)."""
+    position: list[float] | None = None
+    pose_stamp: float | None = None
+
+
+@dataclass
+class BaseStats:
+    """The base's counters beyond the base station's own: refusals by reason, operator commands."""
+
+    refused: Counter[str] = field(default_factory=Counter)
+    operator: int = 0
+    recent_operator: list[float] = field(default_factory=list)
+    """The stamps of the last operator commands taken (an operator waits to see its own)."""
+
+
+class LiveBase:
+    """The base station over a Zenoh link, with its durable session log in ``folder``."""
+
+    def __init__(
+        self,
+        config: BaseConfig,
+        robots: Mapping[str, Robot],
+        folder: Path,
+        link: ZenohLink,
+        write: Writer,
+        workers: int = 0,
+        base_step_s: float = 1.0,
+        cadence_s: float = 0.2,
+    ) -> None:
+        """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
+        replay) the session log in ``folder`` and listen on ``link``."""
+        self.folder = folder
+        self.link = link
+        self.write = write
+        self.cadence_s = cadence_s
+        self.intake = Intake(robots)
+        self.stats = BaseStats()
+        self.robots: dict[str, RobotView] = {}
+        self.feed = BaseFeed(config, base_step_s, None, self._on_step, workers)
+        self.report = ReplayReport()
+        self._started = time.perf_counter()
+        self._first: float | None = None
+        self._solved = False
+        self._seen_operator: set[bytes] = set()
+        self.session = SessionLog(folder / LOG_FOLDER)
+        self.rebuilt = self._rebuild()
+        link.subscribe("openlamp/*/stream")
+        link.subscribe("openlamp/*/pose")
+        link.subscribe(OPERATOR_KEY)
+
+    @property
+    def base(self) -> BaseStationLamp:
+        """The base station."""
+        return self.feed.base
+
+    # ------------------------------------------------------------------ restart
+    def _rebuild(self) -> int:
+        """Feed the base station every item the log delivered before a restart; return how many."""
+        count = 0
+        for robot, seq, payload in self.session.delivered():
+            if seq <= 0:
+                self._operator(payload, replaying=True)
+            else:
+                self._readmit(payload)
+                self._deliver(robot, seq, payload)
+                view = self._view(robot)
+                view.heard_upto = max(view.heard_upto, seq)
+            count += 1
+            self._tick()
+        for robot, view in self.robots.items():
+            view.acked = self.session.acked_upto(robot)
+        self._solved = False  # the outputs are written once the rebuild is done, by the caller
+        if count:
+            log.info("session log: %d items replayed into the base station", count)
+        return count
+
+    def _readmit(self, payload: bytes) -> None:
+        """Let the intake see again an item it admitted before the restart (it remembers keys and stamps)."""
+        reason = self.intake.admit(wire.decode(payload), self.base)
+        if reason is not None:  # judged against a later state than when it came: it was admitted then
+            self.intake.counts[reason] -= 1
+
+    # --------------------------------------------------------------------- loop
+    def serve(self, stop: Event, idle_s: float = 0.05) -> None:
+        """Take what arrives, ack, step and write, until ``stop`` is set."""
+        next_tick = next_status = next_acks = time.monotonic()
+        while not stop.is_set():
+            touched = self._drain(self.link.receive(idle_s), budget_s=0.1)
+            now = time.monotonic()
+            if now >= next_acks:
+                touched |= set(self.robots)
+                next_acks = now + 1.0
+            for robot in sorted(touched):
+                self._ack(robot)
+            if now >= next_tick:
+                self.step()
+                next_tick = now + self.cadence_s
+            if now >= next_status:
+                self.link.publish(STATUS_KEY, wire.encode(self.status(), ""))
+                next_status = now + 1.0
+
+    def _drain(self, first: tuple[str, bytes] | None, budget_s: float) -> set[str]:
+        """Handle ``first`` and what else waits, for up to ``budget_s``; return the robots to ack."""
+        touched: set[str] = set()
+        item, until = first, time.monotonic() + budget_s
+        while item is not None:
+            key, data = item
+            robot = self.take(key, data)
+            if robot is not None:
+                touched.add(robot)
+            if time.monotonic() > until:
+                break
+            item = self.link.receive()
+        return touched
+
+    def step(self) -> None:
+        """Step the base station up to the latest mission time heard; write the outputs after a solve."""
+        self._tick()
+        if self._solved:
+            self._solved = False
+            self.write(self.run(), False)
+
+    def finish(self) -> None:
+        """Verify what waits, solve a last time and write the outputs with the figures."""
+        self.feed.finish()
+        self.write(self.run(), True)
+
+    def close(self) -> None:
+        """Stop the verification workers and release the session log."""
+        self.feed.close()
+        self.session.close()
+
+    def run(self) -> MissionReplay:
+        """The base station and what it took, as a replay (what the run writers read)."""
+        self.report.wall_s = time.perf_counter() - self._started
+        first = self._first if self._first is not None else 0.0
+        self.report.end_s = max(self.feed.stamps.values(), default=first)
+        self.report.span_s = self.report.end_s - first
+        return MissionReplay({}, self.feed.base, self.report, 0.0, self.feed.base_s)
+
+    def _tick(self) -> None:
+        if self.feed.stamps:
+            self.feed.tick(max(self.feed.stamps.values()))
+
+    def _on_step(self, _stamp: float, _base: BaseStationLamp, out: BaseOutput) -> None:
+        self._solved = self._solved or out.solved
+
+    # ------------------------------------------------------------------- input
+    def take(self, key: str, data: bytes) -> str | None:
+        """One sample from the link; return the robot to acknowledge (None: no stream item)."""
+        parts = key.split("/")
+        if key == OPERATOR_KEY:
+            self._operator(data)
+            return None
+        if len(parts) != 3 or parts[0] != "openlamp" or parts[2] not in ("stream", "pose"):
+            self.stats.refused["key"] += 1
+            return None
+        try:
+            envelope = wire.decode(data)
+        except WireError as err:
+            self.stats.refused[err.reason] += 1
+            return None
+        if envelope.robot != parts[1]:
+            self.stats.refused["wrong_key"] += 1  # a robot speaks on its own keys only
+            return None
+        if self.intake.admit(envelope, self.base) is not None:
+            return None  # counted by the intake
+        if parts[2] == "pose":
+            self._pose(envelope)
+            return None
+        return self._stream(envelope, data)
+
+    def _stream(self, envelope: wire.Envelope, data: bytes) -> str | None:
+        if envelope.kind not in STREAM_KINDS or envelope.seq < 1:
+            self.stats.refused["not_sequenced"] += 1
+            return None
+        robot = envelope.robot
+        view = self._view(robot)
+        view.last_heard = time.monotonic()
+        view.heard_upto = max(view.heard_upto, envelope.seq)
+        for seq, payload in self.session.accept(robot, envelope.seq, data):
+            self._deliver(robot, seq, payload)
+        view.acked = self.session.acked_upto(robot)
+        return robot
+
+    def _deliver(self, robot: str, seq: int, payload: bytes) -> None:
+        """Hand one logged item, in its robot's seq order, to the base station."""
+        body = wire.decode(payload).body
+        view = self._view(robot)
+        view.items += 1
+        self.report.messages[robot] += 1
+        if isinstance(body, GraphUpdate | KeyedScan):
+            self.feed.take(body)
+            self._first = body.stamp if self._first is None else min(self._first, body.stamp)
+            self.feed.stamps[robot] = max(body.stamp, self.feed.stamps.get(robot, body.stamp))
+        if isinstance(body, KeyedScan):
+            view.scans += 1
+        elif isinstance(body, GraphUpdate):
+            poses = [n.key for n in body.increment.nodes if not is_landmark(n.key)]
+            if poses:
+                view.last_node = format_key(max(poses))
+        elif isinstance(body, LoopSeed):
+            self.stats.refused["loop_seed_unused"] += 1  # the base station has no seed input yet
+        else:
+            log.warning("%s item %d: a %s is not a stream item", robot, seq, type(body).__name__)
+
+    def _pose(self, envelope: wire.Envelope) -> None:
+        body = envelope.body
+        if not isinstance(body, RobotPose):
+            self.stats.refused["not_a_pose"] += 1
+            return
+        view = self._view(envelope.robot)
+        view.last_heard = time.monotonic()
+        view.position = [float(v) for v in body.T_map_base[:3, 3]]
+        view.pose_stamp = body.stamp
+
+    def _operator(self, data: bytes, replaying: bool = False) -> None:
+        """An operator's command: logged, then given to the base station (a repeat is dropped)."""
+        if data in self._seen_operator:
+            return  # the operator sends again until its command shows in the status
+        try:
+            envelope = wire.decode(data)
+        except WireError as err:
+            self.stats.refused[err.reason] += 1
+            return
+        body = envelope.body
+        if envelope.kind not in OPERATOR_KINDS or not isinstance(body, ManualLoopClosure | OperatorCommand):
+            self.stats.refused["not_operator"] += 1
+            return
+        if not replaying and self.intake.admit(envelope, self.base) is not None:
+            return  # counted by the intake
+        if not replaying:
+            self.session.log_operator(data)
+        self._seen_operator.add(data)
+        self.base.handle(body)
+        self.stats.operator += 1
+        self.stats.recent_operator = [*self.stats.recent_operator[-19:], body.stamp]
+
+    def _ack(self, robot: str) -> None:
+        upto = self.session.acked_upto(robot)
+        self.link.publish(ack_key(robot), wire.encode(Ack(robot, upto), ""))
+
+    def _view(self, robot: str) -> RobotView:
+        view = self.robots.get(robot)
+        if view is None:
+            view = self.robots[robot] = RobotView()
+        return view
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """What ``lamp status`` shows: per robot its link, backlog and last node; the counted refusals."""
+        now = time.monotonic()
+        robots = {}
+        for name, view in sorted(self.robots.items()):
+            robots[name] = {
+                "last_node": view.last_node,
+                "acked": view.acked,
+                "backlog": max(view.heard_upto - view.acked, 0),
+                "items": view.items,
+                "keyed_scans": view.scans,
+                "linked": self.link.alive(name),
+                "heard_s_ago": None if not view.last_heard else round(now - view.last_heard, 1),
+                "position": view.position,
+                "pose_stamp": view.pose_stamp,
+            }
+        refused = Counter(self.stats.refused)
+        refused.update(self.intake.refusals(self.base))
+        refused["too_far_ahead"] += self.session.counts["too_far_ahead"]
+        refused = +refused  # the reasons counted at least once
+        return {
+            "robots": robots,
+            "refused": dict(refused),
+            "nodes": len(self.base.travel),
+            "solves": self.base.counters.solves,
+            "operator_commands": self.stats.operator,
+            "operator_stamps": list(self.stats.recent_operator),
+            "rebuilt_items": self.rebuilt,
+        }
