@@ -11,6 +11,7 @@ radius. Results arrive when they are done, so two runs need not give the same gr
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
@@ -29,8 +30,11 @@ class WorkerVerifier:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.base = base
         self.in_flight = in_flight or 2 * workers
-        # Spawned, not forked: small_gicp's and GTSAM's threads do not survive a fork.
-        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        # Spawned, not forked: small_gicp's and GTSAM's threads do not survive a fork. Deaf to Ctrl-C,
+        # which the terminal sends the whole process group: the parent decides when they stop.
+        self._pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
+        )
         self._pending: dict[Future[Verification], VerificationJob] = {}
         self.submitted = 0
         self.failed = 0
@@ -86,3 +90,8 @@ class WorkerVerifier:
                 self.base.counters.rejected[f"{job.how}: worker failed: {type(err).__name__}"] += 1
                 continue
             self.base.take_verification(job, result)
+
+
+def _ignore_interrupt() -> None:
+    """In a worker: leave SIGINT to the parent process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
