@@ -595,6 +595,7 @@ class LidarOdometrySource:
         R_base_imu = np.eye(3) if R_base_imu is None else np.asarray(R_base_imu, dtype=float)
         self._R_lidar_imu = self.T_base_lidar[:3, :3].T @ R_base_imu
         self._pending: PointCloud | None = None
+        self._pending_end = math.inf  # the stamp of the waiting sweep's last firing (once per sweep)
         self._imu_end = -math.inf
         self.estimates: list[LidarOdometryEstimate] = []
 
@@ -605,12 +606,12 @@ class LidarOdometrySource:
             gyro = self._R_lidar_imu @ np.asarray(message.gyro, dtype=float).reshape(3)
             if self.odometry.add_imu(Imu(message.robot, message.stamp, gyro, message.accel)):
                 self._imu_end = float(message.stamp)
-            if self._pending is not None and self._imu_end >= _sweep_end(self._pending):
+            if self._pending is not None and self._imu_end >= self._pending_end:
                 out.extend(self._process())
         elif isinstance(message, PointCloud):
             if self._pending is not None:
                 out.extend(self._process())
-            self._pending = message
+            self._pending, self._pending_end = message, _sweep_end(message)
         return out
 
     def flush(self) -> list[Odometry]:
