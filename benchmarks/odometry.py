@@ -13,8 +13,9 @@ the other, on one thread each (small_gicp's default; KISS-ICP's ``max_num_thread
 Drift is KITTI's relative translation error (``eval.metrics.segment_drift_percent``): over segments of
 10, 20 and 50 m along the true path, starting every 10th sweep, the translation error of the motion
 over the segment's length, averaged, in percent. fps is sweeps over the wall seconds of the
-odometry alone (no simulation). The ratio columns are openlamp over KISS-ICP: the target is a drift
-ratio <= 1 and an fps ratio >= 1.
+odometry alone (no simulation); cpu fps over the process's CPU seconds, which other programs on a
+shared machine disturb less (both odometries run on one thread, so the two agree on an idle machine).
+The ratio columns are openlamp over KISS-ICP: the target is a drift ratio <= 1 and an fps ratio >= 1.
 
 Then the real KITTI keyframes (``../shared/data/real_sensors/kitti07_keyframes``, 5 HDL-64E sweeps
 3 to 12 m apart, no point times): both odometries run over the 5 as a sequence, and each consecutive
@@ -51,23 +52,25 @@ SEGMENTS_M = (10.0, 20.0, 50.0)
 
 @dataclass
 class Result:
-    """One odometry's poses at the sweeps' stamps and its wall time."""
+    """One odometry's poses at the sweeps' stamps, its wall time and its process CPU time."""
 
     stamps: np.ndarray
     poses: np.ndarray
     seconds: float
+    cpu_seconds: float
 
 
 def run_openlamp(messages: list[Imu | PointCloud]) -> tuple[Result, LidarOdometrySource]:
     """openlamp's odometry over the messages (sweeps and IMU, in time order)."""
     source = LidarOdometrySource("alpha")
     out = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for message in messages:
         out.extend(source.handle(message))
     out.extend(source.flush())
-    seconds = time.perf_counter() - start
-    return Result(np.array([o.stamp for o in out]), np.array([o.T_odom_base for o in out]), seconds), source
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
+    stamps, poses = np.array([o.stamp for o in out]), np.array([o.T_odom_base for o in out])
+    return Result(stamps, poses, seconds, cpu_seconds), source
 
 
 def run_kiss(sweeps: list[PointCloud], deskew: bool = True) -> Result:
@@ -82,14 +85,14 @@ def run_kiss(sweeps: list[PointCloud], deskew: bool = True) -> Result:
     config.data.deskew = deskew
     odometry = KissICP(config)
     poses = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for sweep in sweeps:
         times = np.asarray(sweep.time_s, dtype=np.float64)
         span = float(times.max()) if len(times) and times.max() > 0 else 1.0
         odometry.register_frame(np.asarray(sweep.points, dtype=np.float64), times / span)
         poses.append(odometry.last_pose.copy())
-    seconds = time.perf_counter() - start
-    return Result(np.array([s.stamp for s in sweeps]), np.array(poses), seconds)
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
+    return Result(np.array([s.stamp for s in sweeps]), np.array(poses), seconds, cpu_seconds)
 
 
 def simulated(name: str, duration_s: float, seed: int, world: str) -> tuple[list[Imu | PointCloud], object]:
@@ -128,6 +131,7 @@ def simulated_rows(lidars: list[str], duration_s: float, seed: int, world: str) 
         )
         d_ours, d_kiss = drift(ours, truth), drift(kiss, truth)
         fps_ours, fps_kiss = len(ours.stamps) / ours.seconds, len(kiss.stamps) / kiss.seconds
+        cpu_ours, cpu_kiss = len(ours.stamps) / ours.cpu_seconds, len(kiss.stamps) / kiss.cpu_seconds
         failed = ", ".join(f"{k} {v}" for k, v in source.odometry.failed.items()) or "-"
         rows.append(
             [
@@ -140,6 +144,9 @@ def simulated_rows(lidars: list[str], duration_s: float, seed: int, world: str) 
                 f"{fps_ours:.1f}",
                 f"{fps_kiss:.1f}",
                 f"{fps_ours / fps_kiss:.2f}",
+                f"{cpu_ours:.1f}",
+                f"{cpu_kiss:.1f}",
+                f"{cpu_ours / cpu_kiss:.2f}",
                 failed,
             ]
         )
@@ -212,7 +219,7 @@ def main() -> None:
         f"lidar odometry on full-rate simulated missions ({args.world}, {args.duration:g} s, "
         f"seed {args.seed}); drift: KITTI relative translation error over 10/20/50 m segments",
         ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
-         "our failure signs (sweeps)"],
+         "cpu fps ours", "cpu fps kiss", "ratio", "our failure signs (sweeps)"],
         rows,
     )  # fmt: skip
     kitti = kitti_rows()

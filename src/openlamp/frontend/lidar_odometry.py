@@ -313,9 +313,9 @@ class LidarOdometry:
         times = np.asarray(cloud.time_s, dtype=np.float64).reshape(-1)
         if len(times) != len(pts) or not self.config.deskew:
             times = np.zeros(len(pts))
-        x, y, z = pts.T
-        distance = np.sqrt(x * x + y * y + z * z)
-        keep = np.isfinite(distance) & np.isfinite(times) & (distance >= self.config.min_range_m)
+        # Squared ranges: the same test without a square root of every return.
+        squared = np.einsum("ij,ij->i", pts, pts)
+        keep = np.isfinite(squared) & np.isfinite(times) & (squared >= self.config.min_range_m**2)
         pts, times = pts[keep], times[keep]
         # Fewer points than a registration's neighbourhoods need cannot be registered (nor start a map).
         if len(pts) < 2 * self.config.neighbours:
