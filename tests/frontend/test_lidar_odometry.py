@@ -24,6 +24,7 @@ from openlamp.frontend.lidar_odometry import (
     LidarOdometrySource,
     deskew_constant_twist,
     lidar_odometry_messages,
+    voxel_means,
 )
 from openlamp.sim.lidar import LidarConfig, simulate_scan, sweep_poses
 from openlamp.sim.world import World
@@ -288,6 +289,24 @@ def test_constant_twist_deskew_undoes_a_known_motion() -> None:
     rotations = lie.so3_exp(times[:, None] * twist[None, :3])
     seen = np.einsum("nji,nj->ni", rotations, points - times[:, None] * twist[None, 3:])
     np.testing.assert_allclose(deskew_constant_twist(seen, times, twist), points, atol=1e-9)
+
+
+def test_voxel_means_are_each_voxels_mean_point_and_time() -> None:
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-3.0, 3.0, (400, 3))
+    times = rng.uniform(0.0, 0.1, 400)
+    means, mean_times = voxel_means(points, times, 1.0)
+    # Each voxel by itself: its points' mean and their times' mean, one row per occupied voxel.
+    cells = {tuple(c) for c in np.floor(points).astype(int)}
+    assert len(means) == len(cells)
+    expected = {}
+    for cell in cells:
+        inside = np.all(np.floor(points).astype(int) == cell, axis=1)
+        expected[cell] = (points[inside].mean(axis=0), times[inside].mean())
+    for mean, mean_time in zip(means, mean_times, strict=True):
+        point, time = expected[tuple(np.floor(mean).astype(int))]
+        np.testing.assert_allclose(mean, point, atol=1e-12)
+        assert mean_time == pytest.approx(time, abs=1e-12)
 
 
 def _rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -146,11 +146,20 @@ def voxel_means(points: FloatArray, times: FloatArray, voxel_m: float) -> tuple[
     cells -= cells.min(axis=0)
     dims = cells.max(axis=0) + 1
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    means = np.empty((len(counts), 3))
+    # np.unique's inverse, in voxel-key order, without its extra passes: sort once, number the runs.
+    order = np.argsort(key)
+    ordered = key[order]
+    starts = np.empty(len(key), dtype=bool)
+    starts[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=starts[1:])
+    inverse = np.empty(len(key), dtype=np.intp)
+    inverse[order] = np.cumsum(starts) - 1
+    count = int(np.count_nonzero(starts))
+    counts = np.bincount(inverse, minlength=count)
+    means = np.empty((count, 3))
     for axis in range(3):
-        means[:, axis] = np.bincount(inverse, points[:, axis], len(counts)) / counts
-    return means, np.bincount(inverse, times, len(counts)) / counts
+        means[:, axis] = np.bincount(inverse, points[:, axis], count) / counts
+    return means, np.bincount(inverse, times, count) / counts
 
 
 def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
