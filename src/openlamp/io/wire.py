@@ -108,7 +108,7 @@ def _fail(reason: str, message: str) -> NoReturn:
 
 def kind_of(body: object) -> WireKind:
     """The wire kind of a message; a WireError (``schema``) for anything the link does not carry."""
-    for kind, cls in _BODY_TYPES.items():
+    for kind, cls in BODY_TYPES.items():
         if isinstance(body, cls):
             return kind
     return _fail("schema", f"the link carries no {type(body).__name__}")
@@ -630,7 +630,7 @@ def _decode_status(body: dict[str, Any], arrays: list[np.ndarray], robot: str) -
     return body
 
 
-_BODY_TYPES: dict[WireKind, type] = {
+BODY_TYPES: dict[WireKind, type] = {
     "graph_update": GraphUpdate,
     "keyed_scan": KeyedScan,
     "robot_pose": RobotPose,
@@ -640,6 +640,7 @@ _BODY_TYPES: dict[WireKind, type] = {
     "ack": Ack,
     "status": dict,
 }
+"""The message type each kind of envelope carries (a dict for the base's status)."""
 _ENCODERS: dict[WireKind, Callable[[Any, _Arrays], dict[str, Any]]] = {
     "graph_update": _encode_graph,
     "keyed_scan": _encode_scan,

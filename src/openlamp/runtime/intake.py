@@ -23,7 +23,6 @@ import numpy as np
 from openlamp.core.graph import Edge, IncrementalGraph, Node
 from openlamp.core.keys import UWB_PREFIX, Robot, key_index, key_prefix
 from openlamp.core.messages import (
-    Ack,
     GraphUpdate,
     KeyedScan,
     LoopSeed,
@@ -32,7 +31,7 @@ from openlamp.core.messages import (
     RobotPose,
 )
 from openlamp.errors import ConfigError, WireError
-from openlamp.io.wire import Envelope, decode
+from openlamp.io.wire import BODY_TYPES, Envelope, decode
 from openlamp.nodes.base_station import BaseStationLamp
 
 INTAKE_REASONS = (
@@ -52,16 +51,6 @@ INTAKE_REASONS = (
 _STREAM_KINDS = frozenset({"graph_update", "keyed_scan", "loop_seed"})
 _ROBOT_KINDS = _STREAM_KINDS | {"robot_pose"}
 _OPERATOR_KINDS = frozenset({"manual_loop_closure", "operator_command"})
-_BODY_OF_KIND: dict[str, type] = {
-    "graph_update": GraphUpdate,
-    "keyed_scan": KeyedScan,
-    "robot_pose": RobotPose,
-    "loop_seed": LoopSeed,
-    "manual_loop_closure": ManualLoopClosure,
-    "operator_command": OperatorCommand,
-    "ack": Ack,
-    "status": dict,
-}
 
 
 @dataclass(frozen=True)
@@ -128,7 +117,7 @@ class Intake:
         kind, body = envelope.kind, envelope.body
         if kind not in _ROBOT_KINDS | _OPERATOR_KINDS:
             return "unexpected_kind"  # acks and status go out of the base, never in
-        if not isinstance(body, _BODY_OF_KIND[kind]):
+        if not isinstance(body, BODY_TYPES[kind]):
             return "schema"
         if kind in _OPERATOR_KINDS:
             return None if _finite(body) else "non_finite"
