@@ -17,6 +17,9 @@ robot's items were all acknowledged.
 
     .venv/bin/python benchmarks/live.py [--robots 8] [--duration 120] [--rates 1,3] [--solve-period 1]
 
+``--scenario outages`` (``benchmarks/live_outages.py``) runs instead a 3-robot mission through link
+outages and hostile traffic and compares its final graph with ``lamp run``'s.
+
 ``--solve-period`` is the base's ``solve_period_s`` and ``min_solve_gap_s`` (mission seconds):
 the default settings solve every 30 s, which alone would make the latency about 15 s. The base
 verifies inline (``--workers 0``, as on a 2-core machine with the publishers beside it).
@@ -270,5 +273,13 @@ if __name__ == "__main__":
         publish(sys.argv[2:])
     elif len(sys.argv) > 1 and sys.argv[1] == "record":
         record(Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))
+    elif len(sys.argv) > 1 and sys.argv[1] == "hostile":
+        from live_outages import hostile
+
+        hostile(sys.argv[2:])
+    elif option(sys.argv[1:], "--scenario", "load") == "outages":
+        from live_outages import run_outages
+
+        run_outages(sys.argv[1:])
     else:
         main(sys.argv[1:])
