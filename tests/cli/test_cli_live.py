@@ -203,6 +203,21 @@ def test_three_robots_through_a_live_base_give_lamp_run_s_graph(
     assert "bad_magic" in table and "unknown_robot" in table
     command = procs.lamp("operator", "operator", "ignore", "nobody", "--connect", endpoint)
     assert command.wait(timeout=30) == 0, procs.log("operator")
+    snapshot = tmp_path / "snapshot"
+    command = procs.lamp(
+        "snap", "operator", "snapshot", str(snapshot), "--connect", endpoint, "--timeout", "60"
+    )
+    assert command.wait(timeout=90) == 0, procs.log("snap")
+    assert f"into {snapshot}" in procs.log("snap")
+    (nodes, edges), (ref_nodes, ref_edges) = graph_of(snapshot), graph_of(reference)
+    assert nodes and set(nodes) <= set(ref_nodes) and set(edges) <= set(ref_edges)  # the base's graph of then
+    assert (snapshot / "summary.json").is_file() and not list(tmp_path.glob(".snapshot.partial-*"))
+    command = procs.lamp(
+        "again", "operator", "snapshot", str(snapshot), "--connect", endpoint, "--timeout", "60"
+    )
+    assert command.wait(timeout=90) == 1  # not an empty folder: refused by the base, in one line
+    errors = [line for line in procs.log("again").splitlines() if line.strip()]
+    assert len(errors) == 1 and "not a new or empty folder" in errors[0], procs.log("again")
     assert stop_base(base) == 0, procs.log("base")
     assert_same_graph(out, reference)
     summary = json.loads((out / "summary.json").read_text())
@@ -312,3 +327,11 @@ def test_an_operator_with_no_base_says_so_in_one_line() -> None:
     )
     assert result.exit_code == 1
     assert "did not confirm" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_a_snapshot_needs_an_absolute_folder_in_one_line() -> None:
+    result = CliRunner().invoke(
+        app, ["operator", "snapshot", "here", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "1"]
+    )
+    assert result.exit_code == 1
+    assert "absolute path" in result.output and len(result.output.strip().splitlines()) == 1

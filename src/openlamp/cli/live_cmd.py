@@ -155,7 +155,9 @@ def base(
             stop_on_signals() as stop,
             ZenohLink("base", listen or [], connect or [], config_file=config, security=security) as link,
         ):
-            live = LiveBase(settings.base, dict(registry), output, link, _writer(output), workers)
+            live = LiveBase(
+                settings.base, dict(registry), output, link, _writer(output), workers, snapshot=_snapshot
+            )
             try:
                 if not quiet:
                     where = ", ".join([*(listen or []), *(connect or [])])
@@ -193,6 +195,11 @@ def _writer(output: Path) -> Callable[[MissionReplay, bool], None]:
         write_text(output / "live_scans.json", json.dumps(json_safe({"keyed_scans": keys})) + "\n")
 
     return write
+
+
+def _snapshot(run: MissionReplay, folder: Path) -> None:
+    """An operator's snapshot: lamp run's outputs of now, without the report's figures (they take long)."""
+    _writer(folder)(run, False)
 
 
 def robot(

@@ -3,7 +3,8 @@
 Both connect to the base (or to the Zenoh router between them). The base publishes its status every
 second on ``openlamp/status``; an operator command goes out on ``openlamp/operator`` again every
 half second until the base's status lists its stamp (then it was logged and applied) or the time
-runs out.
+runs out. ``snapshot DIR`` goes out the same way on ``openlamp/snapshot``; the status then says
+whether the base wrote ``lamp run``'s outputs of now into DIR, or why not.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ TimeoutOpt = Annotated[
     float, typer.Option("--timeout", min=0.1, help="Seconds to wait for the base's status.")
 ]
 ACTIONS = ("close", "reject", "restore", "ignore", "restore-robot")
+"""The actions that are messages to the base station (``snapshot`` is one to the live base)."""
 
 
 def _link(connect: list[str] | None, zenoh_config: Path | None, security: Path | None, role: str) -> Any:
@@ -125,13 +127,53 @@ def operator_message(action: str, args: list[str], stamp: float) -> Any:
     return OperatorCommand(stamp, "reject" if action == "reject" else "restore", key, other)
 
 
+def send_until_answered(
+    link: Any, key: str, payload: bytes, answered: Any, timeout_s: float, what: str
+) -> dict[str, Any]:
+    """Publish ``payload`` on ``key`` every half second or so until a status makes ``answered`` true;
+    that status (ConfigError after ``timeout_s``)."""
+    until = time.monotonic() + timeout_s
+    while time.monotonic() < until:
+        link.publish(key, payload)
+        try:
+            current = next_status(link, min(1.5, max(until - time.monotonic(), 0.1)))
+        except ConfigError:
+            continue
+        if answered(current):
+            return current
+    raise ConfigError(f"the base did not confirm the {what} within {timeout_s:g} s")
+
+
+def snapshot(link: Any, folder: Path, timeout_s: float) -> str:
+    """Ask the base to write its outputs of now into ``folder`` (on its computer); where it wrote them
+    (ConfigError with the base's reason when it would not, or after ``timeout_s``)."""
+    from openlamp.io import wire
+    from openlamp.runtime.zenoh_link import SNAPSHOT_KEY
+
+    if not folder.is_absolute():
+        raise ConfigError(f"snapshot takes an absolute path on the base's computer, not {folder}")
+    stamp = time.time()  # the request's name: the base lists the answers by stamp
+    payload = wire.encode({"snapshot": str(folder), "stamp": stamp}, "")
+
+    def answer(current: dict[str, Any]) -> list[Any] | None:
+        return next((item for item in current.get("snapshots", []) if item[0] == stamp), None)
+
+    current = send_until_answered(link, SNAPSHOT_KEY, payload, answer, timeout_s, "snapshot")
+    _, done, what = answer(current) or (stamp, False, "no answer")
+    if not done:
+        raise ConfigError(f"the base wrote no snapshot: {what}")
+    return str(what)
+
+
 def operator(
-    action: Annotated[str, typer.Argument(help=f"One of {', '.join(ACTIONS)}.", show_default=False)],
+    action: Annotated[
+        str, typer.Argument(help=f"One of {', '.join(ACTIONS)}, snapshot.", show_default=False)
+    ],
     args: Annotated[
         list[str],
         typer.Argument(
             help="close KEY_A KEY_B | reject EDGE | restore EDGE (EDGE: KEY_A-KEY_B) | ignore ROBOT | "
-            "restore-robot ROBOT",
+            "restore-robot ROBOT | snapshot DIR (an absolute path on the base's computer, new or empty)",
             show_default=False,
         ),
     ],
@@ -146,21 +188,25 @@ def operator(
     from openlamp.runtime.zenoh_link import OPERATOR_KEY
 
     try:
+        if action == "snapshot":
+            if len(args) != 1:
+                raise ConfigError("snapshot takes one folder")
+            with _link(connect, zenoh_config, security, "operator") as link:
+                where = snapshot(link, Path(args[0]), timeout)
+            if not quiet:
+                console.print(f"lamp operator: the base wrote its outputs of now into {where}")
+            return
         stamp = time.time()  # also the command's name: the base lists the stamps it took
         payload = wire.encode(operator_message(action, args, stamp), "")
         with _link(connect, zenoh_config, security, "operator") as link:
-            until = time.monotonic() + timeout
-            taken = None
-            while taken is None and time.monotonic() < until:
-                link.publish(OPERATOR_KEY, payload)
-                try:
-                    current = next_status(link, min(1.5, max(until - time.monotonic(), 0.1)))
-                except ConfigError:
-                    continue
-                if stamp in current.get("operator_stamps", []):
-                    taken = current
-            if taken is None:
-                raise ConfigError(f"the base did not confirm the command within {timeout:g} s")
+            send_until_answered(
+                link,
+                OPERATOR_KEY,
+                payload,
+                lambda s: stamp in s.get("operator_stamps", []),
+                timeout,
+                "command",
+            )
     except OpenLampError as err:
         raise fail(err) from None
     if not quiet:

@@ -18,6 +18,9 @@ delivered, and goes on: the robots resend what it had not acknowledged.
 from __future__ import annotations
 
 import logging
+import math
+import shutil
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -36,14 +39,14 @@ from openlamp.core.messages import (
     OperatorCommand,
     RobotPose,
 )
-from openlamp.errors import WireError
+from openlamp.errors import OpenLampError, WireError
 from openlamp.io import wire
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig
 from openlamp.runtime.intake import Intake
 from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
 from openlamp.runtime.session_log import SessionLog
-from openlamp.runtime.zenoh_link import OPERATOR_KEY, STATUS_KEY, ZenohLink, ack_key
+from openlamp.runtime.zenoh_link import OPERATOR_KEY, SNAPSHOT_KEY, STATUS_KEY, ZenohLink, ack_key
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +57,8 @@ OPERATOR_KINDS = ("manual_loop_closure", "operator_command")
 
 Writer = Callable[[MissionReplay, bool], None]
 """Writes a run's outputs (``final``: the last time, with the report's figures)."""
+SnapshotWriter = Callable[[MissionReplay, Path], None]
+"""Writes a run's outputs into the folder given (a snapshot's)."""
 
 
 @dataclass
@@ -79,6 +84,8 @@ class BaseStats:
     operator: int = 0
     recent_operator: list[float] = field(default_factory=list)
     """The stamps of the last operator commands taken (an operator waits to see its own)."""
+    snapshots: dict[float, tuple[bool, str]] = field(default_factory=dict)
+    """Each snapshot request's stamp: whether it was written, and where or why not."""
 
 
 class LiveBase:
@@ -94,12 +101,15 @@ class LiveBase:
         workers: int = 0,
         base_step_s: float = 1.0,
         cadence_s: float = 0.2,
+        snapshot: SnapshotWriter | None = None,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
-        replay) the session log in ``folder`` and listen on ``link``."""
+        replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
+        operator's snapshot asks for (None: they are refused)."""
         self.folder = folder
         self.link = link
         self.write = write
+        self.snapshot_writer = snapshot
         self.cadence_s = cadence_s
         self.intake = Intake(robots)
         self.stats = BaseStats()
@@ -115,6 +125,7 @@ class LiveBase:
         link.subscribe("openlamp/*/stream")
         link.subscribe("openlamp/*/pose")
         link.subscribe(OPERATOR_KEY)
+        link.subscribe(SNAPSHOT_KEY)
 
     @property
     def base(self) -> BaseStationLamp:
@@ -220,6 +231,9 @@ class LiveBase:
         if key == OPERATOR_KEY:
             self._operator(data)
             return None
+        if key == SNAPSHOT_KEY:
+            self._snapshot(data)
+            return None
         if len(parts) != 3 or parts[0] != "openlamp" or parts[2] not in ("stream", "pose"):
             self.stats.refused["key"] += 1
             return None
@@ -304,6 +318,49 @@ class LiveBase:
         self.stats.operator += 1
         self.stats.recent_operator = [*self.stats.recent_operator[-19:], body.stamp]
 
+    def _snapshot(self, data: bytes) -> None:
+        """An operator's snapshot request: write the outputs of now into its folder (a repeat is dropped)."""
+        try:
+            body = wire.decode(data).body
+        except WireError as err:
+            self.stats.refused[err.reason] += 1
+            return
+        folder, stamp = (body.get("snapshot"), body.get("stamp")) if isinstance(body, dict) else (None, None)
+        if not isinstance(folder, str) or not isinstance(stamp, float) or not math.isfinite(stamp):
+            self.stats.refused["not_snapshot"] += 1
+            return
+        if stamp in self.stats.snapshots:
+            return  # the operator sends again until the status shows the answer
+        self.stats.snapshots[stamp] = self.write_snapshot(Path(folder))
+        log.info("snapshot %s: %s", folder, self.stats.snapshots[stamp][1])
+        while len(self.stats.snapshots) > 20:
+            del self.stats.snapshots[next(iter(self.stats.snapshots))]
+
+    def write_snapshot(self, target: Path) -> tuple[bool, str]:
+        """Write ``lamp run``'s outputs of now into ``target`` (new or empty), whole or not at all:
+        they are written beside it and moved in. Whether it was written, and where or why not."""
+        if self.snapshot_writer is None:
+            return False, "this base writes no snapshots"
+        if not target.is_absolute():
+            return False, f"{target} is not an absolute path"
+        if target.exists() and (not target.is_dir() or any(target.iterdir())):
+            return False, f"{target} is not a new or empty folder"
+        if not len(self.base.travel):
+            return False, "nothing merged yet"
+        temp: Path | None = None
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            temp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+            self.snapshot_writer(self.run(), temp)
+            if target.exists():
+                target.rmdir()  # empty, checked above
+            temp.rename(target)
+        except (OSError, OpenLampError) as err:
+            if temp is not None:
+                shutil.rmtree(temp, ignore_errors=True)
+            return False, f"cannot write {target}: {err}"
+        return True, str(target)
+
     def _ack(self, robot: str) -> None:
         upto = self.session.acked_upto(robot)
         self.link.publish(ack_key(robot), wire.encode(Ack(robot, upto), ""))
@@ -343,4 +400,5 @@ class LiveBase:
             "operator_commands": self.stats.operator,
             "operator_stamps": list(self.stats.recent_operator),
             "rebuilt_items": self.rebuilt,
+            "snapshots": [[stamp, done, what] for stamp, (done, what) in self.stats.snapshots.items()],
         }

@@ -47,6 +47,8 @@ def ack_key(robot: str) -> str:
 
 
 OPERATOR_KEY = "openlamp/operator"
+SNAPSHOT_KEY = "openlamp/snapshot"
+"""Operator -> base: write the outputs of now into a folder (a status-kind body: folder and stamp)."""
 STATUS_KEY = "openlamp/status"
 
 
