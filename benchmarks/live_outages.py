@@ -139,7 +139,7 @@ def live_closure_scores(run: Path, mission: Path) -> tuple[int, int, int]:
 
 # ------------------------------------------------------------------------------ hostile traffic
 def hostile_messages(count: int, names: list[str], seed: int) -> list[tuple[str, bytes]]:
-    """``count`` (key, bytes) messages, each refused by the base under one reason, of ten kinds."""
+    """``count`` (key, bytes) messages, each refused by the base under one reason, of twelve kinds."""
     from openlamp.core.messages import KeyedScan, ManualLoopClosure, RobotPose
     from openlamp.io import wire
     from openlamp.runtime.zenoh_link import OPERATOR_KEY, pose_key, stream_key
@@ -152,7 +152,7 @@ def hostile_messages(count: int, names: list[str], seed: int) -> list[tuple[str,
         prefix = chr(ord("a") + names.index(name))
         points = rng.normal(size=(20, 3))
         scan = KeyedScan(name, make_key(prefix, 0), 1.0 + i * 1e-6, points)
-        kind = i % 10
+        kind = i % 12
         if kind == 0:  # bytes that are no message
             out.append((stream_key(name), rng.bytes(int(rng.integers(1, 200)))))
         elif kind == 1:  # a message cut short
@@ -185,12 +185,23 @@ def hostile_messages(count: int, names: list[str], seed: int) -> list[tuple[str,
         elif kind == 7:  # a key far in the future
             future = KeyedScan(name, make_key(prefix, 10**6 + i), 1.0, points)
             out.append((stream_key(name), wire.encode(future, name, far + i)))
+        elif kind == 10:  # a scan whose points are not (N, 3)
+            flat = KeyedScan(name, make_key(prefix, 0), 1.0, points[:, :2])
+            out.append((stream_key(name), wire.encode(flat, name, far + i)))
+        elif kind == 11:  # another robot's key prefix
+            other = chr(ord("a") + (names.index(name) + 1) % len(names))
+            out.append(
+                (
+                    stream_key(name),
+                    wire.encode(KeyedScan(name, make_key(other, 0), 1.0, points), name, far + i),
+                )
+            )
         elif kind == 8:  # an infinite pose
             pose = np.eye(4)
             pose[0, 3] = np.inf
             out.append((pose_key(name), wire.encode(RobotPose(name, 1.0 + i, pose, np.eye(4)), name)))
         else:  # the operator's key: a NaN closure, or a robot's message
-            if i % 20 == 9:
+            if (i // 12) % 2:
                 body = ManualLoopClosure(
                     float(i), make_key("a", 1), make_key("b", 1), np.full((4, 4), np.nan)
                 )
