@@ -146,11 +146,20 @@ def voxel_means(points: FloatArray, times: FloatArray, voxel_m: float) -> tuple[
     cells -= cells.min(axis=0)
     dims = cells.max(axis=0) + 1
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    means = np.empty((len(counts), 3))
+    # np.unique's inverse, in voxel-key order, without its extra passes: sort once, number the runs.
+    order = np.argsort(key)
+    ordered = key[order]
+    starts = np.empty(len(key), dtype=bool)
+    starts[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=starts[1:])
+    inverse = np.empty(len(key), dtype=np.intp)
+    inverse[order] = np.cumsum(starts) - 1
+    count = int(np.count_nonzero(starts))
+    counts = np.bincount(inverse, minlength=count)
+    means = np.empty((count, 3))
     for axis in range(3):
-        means[:, axis] = np.bincount(inverse, points[:, axis], len(counts)) / counts
-    return means, np.bincount(inverse, times, len(counts)) / counts
+        means[:, axis] = np.bincount(inverse, points[:, axis], count) / counts
+    return means, np.bincount(inverse, times, count) / counts
 
 
 def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
@@ -313,9 +322,9 @@ class LidarOdometry:
         times = np.asarray(cloud.time_s, dtype=np.float64).reshape(-1)
         if len(times) != len(pts) or not self.config.deskew:
             times = np.zeros(len(pts))
-        x, y, z = pts.T
-        distance = np.sqrt(x * x + y * y + z * z)
-        keep = np.isfinite(distance) & np.isfinite(times) & (distance >= self.config.min_range_m)
+        # Squared ranges: the same test without a square root of every return.
+        squared = np.einsum("ij,ij->i", pts, pts)
+        keep = np.isfinite(squared) & np.isfinite(times) & (squared >= self.config.min_range_m**2)
         pts, times = pts[keep], times[keep]
         # Fewer points than a registration's neighbourhoods need cannot be registered (nor start a map).
         if len(pts) < 2 * self.config.neighbours:
@@ -595,6 +604,7 @@ class LidarOdometrySource:
         R_base_imu = np.eye(3) if R_base_imu is None else np.asarray(R_base_imu, dtype=float)
         self._R_lidar_imu = self.T_base_lidar[:3, :3].T @ R_base_imu
         self._pending: PointCloud | None = None
+        self._pending_end = math.inf  # the stamp of the waiting sweep's last firing (once per sweep)
         self._imu_end = -math.inf
         self.estimates: list[LidarOdometryEstimate] = []
 
@@ -605,12 +615,12 @@ class LidarOdometrySource:
             gyro = self._R_lidar_imu @ np.asarray(message.gyro, dtype=float).reshape(3)
             if self.odometry.add_imu(Imu(message.robot, message.stamp, gyro, message.accel)):
                 self._imu_end = float(message.stamp)
-            if self._pending is not None and self._imu_end >= _sweep_end(self._pending):
+            if self._pending is not None and self._imu_end >= self._pending_end:
                 out.extend(self._process())
         elif isinstance(message, PointCloud):
             if self._pending is not None:
                 out.extend(self._process())
-            self._pending = message
+            self._pending, self._pending_end = message, _sweep_end(message)
         return out
 
     def flush(self) -> list[Odometry]:
