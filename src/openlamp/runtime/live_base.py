@@ -282,7 +282,7 @@ class LiveBase:
             if poses:
                 view.last_node = format_key(max(poses))
         elif isinstance(body, LoopSeed):
-            self.stats.refused["loop_seed_unused"] += 1  # the base station has no seed input yet
+            self.feed.base.handle(body)  # verified at the base (loop_closure.seeds)
         else:
             log.warning("%s item %d: a %s is not a stream item", robot, seq, type(body).__name__)
 

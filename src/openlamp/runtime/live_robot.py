@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 import numpy as np
 
 from openlamp.core.keys import RobotRegistry
-from openlamp.core.messages import Ack, GraphUpdate, KeyedScan, SensorMessage
+from openlamp.core.messages import Ack, GraphUpdate, KeyedScan, LoopSeed, SensorMessage
 from openlamp.errors import DataError, WireError
 from openlamp.io import wire
 from openlamp.io.bag_open import as_paths, bag_name
@@ -182,10 +182,11 @@ class LiveRobot:
     def _listen(self, _name: str, out: StepOutput) -> None:
         """One step's outputs: each sequenced item into the outbox and out; the pose, best effort."""
         stamp = out.pose.stamp if out.pose is not None else None
-        items: list[GraphUpdate | KeyedScan] = []
+        items: list[GraphUpdate | KeyedScan | LoopSeed] = []
         if len(out.graph):
             items.append(GraphUpdate(self.name, stamp if stamp is not None else 0.0, out.graph))
         items.extend(out.scans)
+        items.extend(out.seeds)  # seeds naming another robot's place: the base verifies them
         for item in items:
             self.send(item)
         now = time.monotonic()
@@ -193,7 +194,7 @@ class LiveRobot:
             self._last_pose = now
             self.link.publish(pose_key(self.name), wire.encode(out.pose, self.name))
 
-    def send(self, item: GraphUpdate | KeyedScan) -> bool:
+    def send(self, item: GraphUpdate | KeyedScan | LoopSeed) -> bool:
         """Append ``item`` to the outbox and publish it; False when a run before a restart made it."""
         self.stats.made += 1
         seq = self.stats.made
