@@ -125,7 +125,18 @@ def test_a_split_simulated_sequence_runs_three_robots_from_unknown_starts(
     assert max(float(row["true_error_m"]) for row in accepted) < 0.5, accepted
     assert summary["loop_closures"]["false_accepted"] == 0, summary["loop_closures"]
     second = summary["robots"]["kitti1"]
-    assert second["ate_m"] < 0.02 * second["distance_m"] + 0.3 < second["ate_odometry_m"], second
+    assert second["ate_m"] < 0.02 * second["distance_m"] + 0.3, second
+    # kitti1's frame was tied to the map's: the base's estimate of it is scored as it is, its own graph
+    # and odometry (in the frame it started in) from their first poses.
+    assert (first["frame"], second["frame"]) == ("map", "map")
+    assert first["ate_alignment"] == {"base": "none", "robot_only": "none", "odometry": "none"}
+    assert second["ate_alignment"] == {"base": "none", "robot_only": "origin", "odometry": "origin"}
+    # A robot whose frame was never tied is scored from its first pose too: an ATE is then its drift,
+    # not the offset between its frame and the truth's (tens of metres).
+    for robot in summary["robots"].values():
+        if robot["frame"] == "own":
+            assert robot["ate_alignment"]["base"] == "origin"
+            assert robot["ate_m"] < 0.05 * robot["distance_m"] + 1.0, robot
     # Look-alike places gave matches tens of metres off (a-c, b-c): each held, none tied a frame.
     held = [row for row in inter if row["reason"].startswith("frame tie:")]
     assert any(float(row["true_error_m"] or 0) > 10 for row in held), held

@@ -320,7 +320,7 @@ class BaseStationLamp:
             T = self._pose(key)
             position, travel = T[:3, 3], self.travel[key]
             view = View.of(self.scans.points(key), T) if key in self.scans else None
-            frames = self._frame_groups()
+            frames = self.frame_groups()
             others = [p for p in self.robot_names if p != key_prefix(key) and frames.same(p, key_prefix(key))]
             if self.config.intra_robot:
                 others.append(key_prefix(key))
@@ -331,7 +331,7 @@ class BaseStationLamp:
             if self.places is not None:
                 self._place_search(key, robot)
 
-    def _frame_groups(self) -> FrameGroups:
+    def frame_groups(self) -> FrameGroups:
         """The robots whose estimates share a frame now: a gate's, or an accepted closure's."""
         if self._frames is None:
             links = (
@@ -368,7 +368,7 @@ class BaseStationLamp:
             self.scans.__contains__,
             self._pose,
             self.scans.points,
-            lambda a, b: self._frame_groups().same(*robot_pair(a, b)),
+            lambda a, b: self.frame_groups().same(*robot_pair(a, b)),
             self.queue.attempted,
             self.config.search.search_radius_m,
             self.places_config or DescriptorConfig(),
@@ -462,7 +462,7 @@ class BaseStationLamp:
             record.stamp,
             how,
         )
-        joined = how == "manual" or self._frame_groups().same(*robot_pair(key, other))
+        joined = how == "manual" or self.frame_groups().same(*robot_pair(key, other))
         if record.kind == "inter" and not joined:  # held until enough agree (loop_closure.frame_ties)
             T, cov = (np.array(m, dtype=float) for m in (result.T_target_source, result.covariance))
             record.accepted, record.refused_pose, record.reason = False, T, HELD
@@ -487,7 +487,7 @@ class BaseStationLamp:
     def _tie_frames(self, refused: list[tuple[tuple[ClosureRecord, Edge], str]]) -> None:
         """Tie the frames the held closures agree on (``FrameTies.settle``); the search and the map follow."""
         refused += self.ties.settle(
-            self.graph, self.travel, self.robot_names, self._frame_groups, lambda held: self._accept(*held)
+            self.graph, self.travel, self.robot_names, self.frame_groups, lambda held: self._accept(*held)
         )
         for (record, _), why in refused:
             record.reason = why

@@ -8,6 +8,7 @@ import json
 import logging
 import re
 from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -197,9 +198,11 @@ def write_run_outputs(
     summary = _base_summary(run, len(artifacts), len(xyz))
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]] = {}
     consistency: dict[str, OdometryConsistency] = {}
+    frame_of = _frames_of(base, run.robots)
     for name, robot in run.robots.items():
         reference = None if truth is None else truth.trajectories.get(name)
-        summary["robots"][name] = _robot_entry(robot, trajectories.get(name), reference, curves, consistency)
+        entry = _robot_entry(robot, trajectories.get(name), reference, curves, consistency, frame_of[name])
+        summary["robots"][name] = entry
     true_artifacts: list[tuple[str, FloatArray]] = []
     if truth is not None:
         true_artifacts = [(label, xyz_) for _, label, xyz_ in truth.artifacts]
@@ -382,16 +385,47 @@ def seed_summary(run: MissionReplay) -> dict[str, Any]:
     }
 
 
+_FRAMES = {
+    "world": "the world's: a gate put it there",
+    "map": "the map's: it started in it, or agreeing closures tied its frame to the map's",
+    "own": "its own: no gate, and no agreeing closures tied it to the map's frame",
+}
+"""What each ``frame`` of a robot's summary entry means."""
+
+
+def _frames_of(base: BaseStationLamp, robots: Mapping[str, RobotLamp]) -> dict[str, tuple[str, bool]]:
+    """Each robot's frame at the end, ``world`` (a gate's), ``map`` (without a gate: the frame of the
+    robot with the first prefix, or tied to it) or ``own`` (never tied to the map's), and whether the
+    robot itself started in the map's frame (a gate's robots, and that first robot)."""
+    frames = base.frame_groups()
+    prefixes = {name: robot.robot.pose_prefix for name, robot in robots.items()}
+    map_root = min((frames.root(p) for p in prefixes.values()), default="")
+    out = {}
+    for name, prefix in prefixes.items():
+        root = frames.root(prefix)
+        frame = "world" if root == "" else "map" if root == map_root else "own"
+        out[name] = (frame, frame == "world" or prefix == map_root)
+    return out
+
+
 def _robot_entry(
     robot: RobotLamp,
     estimate: Trajectory | None,
     reference: Trajectory | None,
     curves: dict[str, dict[str, tuple[FloatArray, FloatArray]]],
     consistency: dict[str, OdometryConsistency],
+    frame: tuple[str, bool] = ("world", True),
 ) -> dict[str, Any]:
-    """One robot's entry of a full run's summary; with truth, its ATEs, error curves and consistency."""
+    """One robot's entry of a full run's summary; with truth, its ATEs, error curves and consistency.
+
+    The truth is in the map's frame. A robot that no gate put there started in a frame of its own:
+    its odometry and its own graph are then compared with the truth from their first poses
+    (``origin`` alignment), and so is the base's estimate of it while its frame was never tied to
+    the map's; otherwise an ATE would be the two frames' offset, not an error of the trajectory.
+    """
     name = robot.robot.name
     entry: dict[str, Any] = {
+        "frame": frame[0],
         "distance_m": robot.travelled_m,
         "nodes": len(robot.node_keys()),
         **_robot_settings(robot),
@@ -403,9 +437,12 @@ def _robot_entry(
         return entry
     odom = Trajectory(*robot.odometry_trajectory())
     own = Trajectory(*robot.node_trajectory())
-    entry["ate_m"] = ate(estimate, reference, align="none", max_diff_s=0.06).rmse
-    entry["ate_robot_only_m"] = ate(own, reference, align="none", max_diff_s=0.06).rmse
-    entry["ate_odometry_m"] = ate(odom, reference, align="none", max_diff_s=0.06).rmse
+    own_align = "none" if frame[1] else "origin"
+    base_align = "origin" if frame[0] == "own" else "none"
+    entry["ate_alignment"] = {"base": base_align, "robot_only": own_align, "odometry": own_align}
+    entry["ate_m"] = ate(estimate, reference, align=base_align, max_diff_s=0.06).rmse
+    entry["ate_robot_only_m"] = ate(own, reference, align=own_align, max_diff_s=0.06).rmse
+    entry["ate_odometry_m"] = ate(odom, reference, align=own_align, max_diff_s=0.06).rmse
     entry["ate_percent"] = 100.0 * entry["ate_m"] / max(robot.travelled_m, 1e-9)
     consistency[name] = odometry_consistency(robot.graph, robot.node_keys(), reference)
     entry["odometry_consistency"] = _consistency_summary(consistency[name])
