@@ -16,6 +16,7 @@ third of the run (bounded when the last third's is not above the first's); and w
 robot's items were all acknowledged.
 
     .venv/bin/python benchmarks/live.py [--robots 8] [--duration 120] [--rates 1,3] [--solve-period 1]
+        [--write-period S]
 
 ``--scenario outages`` (``benchmarks/live_outages.py``) runs instead a 3-robot mission through link
 outages and hostile traffic and compares its final graph with ``lamp run``'s.
@@ -23,6 +24,10 @@ outages and hostile traffic and compares its final graph with ``lamp run``'s.
 ``--solve-period`` is the base's ``solve_period_s`` and ``min_solve_gap_s`` (mission seconds):
 the default settings solve every 30 s, which alone would make the latency about 15 s. The base
 verifies inline (``--workers 0``, as on a 2-core machine with the publishers beside it).
+
+``--write-period S`` has the base write ``lamp run``'s outputs into its folder as ``lamp base`` does
+(``lamp base --write-period S``; 0: after every solve) and reports the wall seconds those writes took;
+without it the base writes nothing, so the table measures merging, verifying and solving alone.
 """
 
 from __future__ import annotations
@@ -146,8 +151,11 @@ class SolveLog:
                 self.solved.setdefault(key, now)
 
 
-def run_rate(folder: Path, names: list[str], rate: float, solve_period: float) -> dict[str, Any]:
+def run_rate(
+    folder: Path, names: list[str], rate: float, solve_period: float, write_period: float | None
+) -> dict[str, Any]:
     """One run: the base here, a publisher process per robot at ``rate``; what was measured."""
+    from openlamp.cli.live_cmd import output_writer
     from openlamp.runtime.zenoh_link import ZenohLink
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -158,7 +166,11 @@ def run_rate(folder: Path, names: list[str], rate: float, solve_period: float) -
     work = Path(tempfile.mkdtemp(prefix=f"rate{rate:g}-", dir=folder))
     log = SolveLog()
     with ZenohLink("base", listen=[endpoint]) as link:
-        live = LiveBase(config, dict(registry), work / "base", link, lambda _run, _final: None)
+        if write_period is None:
+            live = LiveBase(config, dict(registry), work / "base", link, lambda _run, _final: None)
+        else:
+            write = output_writer(work / "base")
+            live = LiveBase(config, dict(registry), work / "base", link, write, write_period_s=write_period)
         solved = live.feed.listener  # the live base's own (it writes after a solve) and the log's
 
         def both(stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
@@ -202,7 +214,7 @@ def run_rate(folder: Path, names: list[str], rate: float, solve_period: float) -
         live.finish()
         live.close()
     wall = time.time() - started
-    return summarise(work, names, log, wall)
+    return {**summarise(work, names, log, wall), "writes": live.writes, "write_s": live.write_s}
 
 
 def summarise(work: Path, names: list[str], log: SolveLog, wall: float) -> dict[str, Any]:
@@ -237,6 +249,8 @@ def main(argv: list[str]) -> None:
     duration = float(option(argv, "--duration", "120"))
     rates = [float(r) for r in option(argv, "--rates", "1,3").split(",")]
     solve_period = float(option(argv, "--solve-period", "1"))
+    write_text = option(argv, "--write-period", "")
+    write_period = float(write_text) if write_text else None
     folder = Path(tempfile.mkdtemp(prefix="lamp-live-bench-"))
     console.print(f"recording {robots} robots over {duration:g} s in {folder}")
     # Recorded in a process of its own, so this one's peak memory is the base's.
@@ -244,7 +258,7 @@ def main(argv: list[str]) -> None:
     names, span = json.loads((folder / "recording.json").read_text())
     rows = []
     for rate in rates:
-        result = run_rate(folder, names, rate, solve_period)
+        result = run_rate(folder, names, rate, solve_period, write_period)
         console.print(f"{rate:g}x: {result}")
         rows.append(
             [
@@ -258,12 +272,14 @@ def main(argv: list[str]) -> None:
                 "yes" if result["bounded"] else "no",
                 "yes" if result["acked"] else "no",
                 f"{result['wall_s']:.0f} (mission {span / rate:.0f})",
+                f"{result['writes']} / {result['write_s']:.1f}" if write_period is not None else "-",
             ]
         )
+    writes = "no writes" if write_period is None else f"write period {write_period:g} s"
     table(
-        f"lamp base under {len(names)} robots (solve period {solve_period:g} s)",
+        f"lamp base under {len(names)} robots (solve period {solve_period:g} s, {writes})",
         ["rate", "nodes", "p50 s", "p95 s", "max s", "base MB (peak so far)", "backlog peak first/last third",
-         "bounded", "all acked", "wall s"],
+         "bounded", "all acked", "wall s", "writes / s"],
         rows,
     )  # fmt: skip
 

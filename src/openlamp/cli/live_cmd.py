@@ -129,6 +129,16 @@ def base(
         int,
         typer.Option("--workers", min=0, help="Worker processes for the registrations (0: inline)."),
     ] = 2,
+    write_period: Annotated[
+        float | None,
+        typer.Option(
+            "--write-period",
+            min=0.0,
+            metavar="S",
+            help="Rewrite the outputs after a solve at most every S wall seconds (default 5; 0: after every "
+            "solve); the last solve and a snapshot are always written.",
+        ),
+    ] = None,
     profile: ProfileOpt = None,
     settings_file: SettingsOpt = None,
     sets: SetOpt = None,
@@ -141,7 +151,7 @@ def base(
     SIGTERM (or Ctrl-C) solves a last time, writes the outputs and exits 0. Restarted on the same
     -o, it rebuilds from its session log and resumes."""
     from openlamp.runs.settings import FILENAME, write_settings
-    from openlamp.runtime.live_base import LiveBase
+    from openlamp.runtime.live_base import DEFAULT_WRITE_PERIOD_S, LiveBase
     from openlamp.runtime.zenoh_link import ZenohLink
 
     try:
@@ -156,7 +166,14 @@ def base(
             ZenohLink("base", listen or [], connect or [], config_file=config, security=security) as link,
         ):
             live = LiveBase(
-                settings.base, dict(registry), output, link, _writer(output), workers, snapshot=_snapshot
+                settings.base,
+                dict(registry),
+                output,
+                link,
+                output_writer(output),
+                workers,
+                snapshot=_snapshot,
+                write_period_s=DEFAULT_WRITE_PERIOD_S if write_period is None else write_period,
             )
             try:
                 if not quiet:
@@ -180,7 +197,7 @@ def base(
         )
 
 
-def _writer(output: Path) -> Callable[[MissionReplay, bool], None]:
+def output_writer(output: Path) -> Callable[[MissionReplay, bool], None]:
     """Write lamp run's outputs of the base station so far into ``output`` (each file whole)."""
     import json
 
@@ -199,7 +216,7 @@ def _writer(output: Path) -> Callable[[MissionReplay, bool], None]:
 
 def _snapshot(run: MissionReplay, folder: Path) -> None:
     """An operator's snapshot: lamp run's outputs of now, without the report's figures (they take long)."""
-    _writer(folder)(run, False)
+    output_writer(folder)(run, False)
 
 
 def robot(

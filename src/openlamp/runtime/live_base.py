@@ -10,7 +10,12 @@ touches the graph.
 
 The base station steps on the mission clock of what arrived (as in a replay: one step per
 ``base_step_s`` of mission time), the steps run on a wall-clock cadence, and after every solve the
-caller's ``write`` puts ``lamp run``'s outputs into the folder. Restarted on the same folder, it
+caller's ``write`` puts ``lamp run``'s outputs into the folder. The clock is the newest stamp heard;
+while it stands still but items still arrive (the robot ahead has ended, the others go on), it
+goes on at wall speed, so what arrives late is solved within a step, not only at the end. The
+outputs are rewritten at most every ``write_period_s`` of wall time (they grow with the map and the
+solves wait while they are written): a solve in between is written at the first step after the
+period; the last solve, and a snapshot, are always written. Restarted on the same folder, it
 rebuilds the base station from the session log's delivered items, in the order they were first
 delivered, and goes on: the robots resend what it had not acknowledged.
 """
@@ -54,6 +59,8 @@ LOG_FOLDER = "session_log"
 """The session log's folder inside the base's output folder."""
 STREAM_KINDS = ("graph_update", "keyed_scan", "loop_seed")
 OPERATOR_KINDS = ("manual_loop_closure", "operator_command")
+DEFAULT_WRITE_PERIOD_S = 5.0
+"""Wall seconds between two writes of the outputs at most (``lamp base --write-period``)."""
 
 Writer = Callable[[MissionReplay, bool], None]
 """Writes a run's outputs (``final``: the last time, with the report's figures)."""
@@ -102,15 +109,24 @@ class LiveBase:
         base_step_s: float = 1.0,
         cadence_s: float = 0.2,
         snapshot: SnapshotWriter | None = None,
+        write_period_s: float = DEFAULT_WRITE_PERIOD_S,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
         replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
-        operator's snapshot asks for (None: they are refused)."""
+        operator's snapshot asks for (None: they are refused); ``write`` runs after a solve, at most
+        every ``write_period_s`` wall seconds (0: after every solve)."""
+        if not math.isfinite(write_period_s) or write_period_s < 0:
+            raise OpenLampError(f"the write period must be 0 or more seconds, not {write_period_s}")
         self.folder = folder
         self.link = link
         self.write = write
         self.snapshot_writer = snapshot
         self.cadence_s = cadence_s
+        self.write_period_s = write_period_s
+        self.write_s = 0.0
+        """Wall seconds spent in ``write`` (all calls)."""
+        self.writes = 0
+        self._next_write = -math.inf
         self.intake = Intake(robots)
         self.stats = BaseStats()
         self.robots: dict[str, RobotView] = {}
@@ -119,6 +135,13 @@ class LiveBase:
         self._started = time.perf_counter()
         self._first: float | None = None
         self._solved = False
+        self._clock = -math.inf
+        """The mission time the base station is stepped to (see ``_tick``)."""
+        self._clock_wall = 0.0
+        """time.monotonic() when ``_clock`` last moved."""
+        self._fresh = False
+        """Whether items were delivered since ``_clock`` last moved."""
+        self._rebuilding = True
         self._seen_operator: set[bytes] = set()
         self.session = SessionLog(folder / LOG_FOLDER)
         self.rebuilt = self._rebuild()
@@ -149,6 +172,7 @@ class LiveBase:
         for robot, view in self.robots.items():
             view.acked = self.session.acked_upto(robot)
         self._solved = False  # the outputs are written once the rebuild is done, by the caller
+        self._rebuilding = False
         if count:
             log.info("session log: %d items replayed into the base station", count)
         return count
@@ -195,14 +219,21 @@ class LiveBase:
     def step(self) -> None:
         """Step the base station up to the latest mission time heard; write the outputs after a solve."""
         self._tick()
-        if self._solved:
-            self._solved = False
-            self.write(self.run(), False)
+        if self._solved and time.monotonic() >= self._next_write:
+            self._solved = False  # a solve since is written at the first step after the period
+            self._write(final=False)
 
     def finish(self) -> None:
         """Verify what waits, solve a last time and write the outputs with the figures."""
         self.feed.finish()
-        self.write(self.run(), True)
+        self._write(final=True)
+
+    def _write(self, final: bool) -> None:
+        started = time.monotonic()
+        self.write(self.run(), final)
+        self.write_s += time.monotonic() - started
+        self.writes += 1
+        self._next_write = started + self.write_period_s
 
     def close(self) -> None:
         """Stop the verification workers and release the session log."""
@@ -218,8 +249,22 @@ class LiveBase:
         return MissionReplay({}, self.feed.base, self.report, 0.0, self.feed.base_s)
 
     def _tick(self) -> None:
-        if self.feed.stamps:
-            self.feed.tick(max(self.feed.stamps.values()))
+        """Step the base station to its clock: the newest stamp heard, or, while that stands still and
+        items still arrive, on at wall speed (never while rebuilding: that would depend on its speed)."""
+        if not self.feed.stamps:
+            return
+        heard, waited = max(self.feed.stamps.values()), time.monotonic() - self._clock_wall
+        if heard > self._clock:
+            self._clock = heard
+        elif self._fresh and not self._rebuilding and waited >= self.feed.base_step_s:
+            # Robots' clocks need not agree (robots started at once on a recorded mission, or one ahead of
+            # the rest): pacing the base by the one ahead alone would leave the others' nodes unsolved.
+            self._clock += waited
+        else:
+            return
+        self._fresh = False
+        self.feed.tick(self._clock)
+        self._clock_wall = time.monotonic()  # counted from the step's end: a long catch-up is no wait
 
     def _on_step(self, _stamp: float, _base: BaseStationLamp, out: BaseOutput) -> None:
         self._solved = self._solved or out.solved
@@ -270,6 +315,7 @@ class LiveBase:
         body = wire.decode(payload).body
         view = self._view(robot)
         view.items += 1
+        self._fresh = True
         self.report.messages[robot] += 1
         if isinstance(body, GraphUpdate | KeyedScan):
             self.feed.take(body)
