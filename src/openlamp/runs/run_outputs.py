@@ -385,14 +385,6 @@ def seed_summary(run: MissionReplay) -> dict[str, Any]:
     }
 
 
-_FRAMES = {
-    "world": "the world's: a gate put it there",
-    "map": "the map's: it started in it, or agreeing closures tied its frame to the map's",
-    "own": "its own: no gate, and no agreeing closures tied it to the map's frame",
-}
-"""What each ``frame`` of a robot's summary entry means."""
-
-
 def _frames_of(base: BaseStationLamp, robots: Mapping[str, RobotLamp]) -> dict[str, tuple[str, bool]]:
     """Each robot's frame at the end, ``world`` (a gate's), ``map`` (without a gate: the frame of the
     robot with the first prefix, or tied to it) or ``own`` (never tied to the map's), and whether the
