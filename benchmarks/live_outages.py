@@ -20,11 +20,9 @@ import gzip
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import textwrap
 import time
 from collections import Counter
 from pathlib import Path
@@ -34,30 +32,7 @@ import numpy as np
 
 from common import console, option
 from openlamp.core.keys import make_key
-
-# A robot's relay: a Zenoh router listening on its own endpoint, linked to the base's.
-RELAY = textwrap.dedent(
-    """
-    import json, signal, sys, threading, zenoh
-    config = zenoh.Config()
-    config.insert_json5("mode", '"router"')
-    config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-    config.insert_json5("connect/endpoints", json.dumps([sys.argv[2]]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(config)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    done.wait(3600)
-    session.close()
-    """
-)
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+from openlamp.runtime.zenoh_router import free_local_port
 
 
 def lamp(*args: str) -> list[str]:
@@ -298,8 +273,8 @@ def run_outages(argv: list[str]) -> None:
     )
     rng = np.random.default_rng(seed)
     outages = {name: schedule(rng, span, count, length) for name in names}
-    base_at = f"tcp/127.0.0.1:{free_port()}"
-    relay_at = {name: f"tcp/127.0.0.1:{free_port()}" for name in names}
+    base_at = f"tcp/127.0.0.1:{free_local_port()}"
+    relay_at = {name: f"tcp/127.0.0.1:{free_local_port()}" for name in names}
     children = Children(folder)
     live = folder / "live"
     try:
@@ -308,7 +283,10 @@ def run_outages(argv: list[str]) -> None:
             lamp("base", "--listen", base_at, "-o", str(live), "--workers", "0", "--robots", ",".join(names)),
         )
         relays = {
-            name: children.start(f"relay-{name}", [sys.executable, "-c", RELAY, relay_at[name], base_at])
+            name: children.start(
+                f"relay-{name}",
+                [sys.executable, "-m", "openlamp.runtime.zenoh_router", relay_at[name], base_at],
+            )
             for name in names
         }
         with ZenohLink("bench", connect=[base_at]) as watcher:
@@ -360,7 +338,8 @@ def run_outages(argv: list[str]) -> None:
                     relays[name].wait(timeout=10)
                 else:
                     relays[name] = children.start(
-                        f"relay-{name}", [sys.executable, "-c", RELAY, relay_at[name], base_at]
+                        f"relay-{name}",
+                        [sys.executable, "-m", "openlamp.runtime.zenoh_router", relay_at[name], base_at],
                     )
                 console.print(f"  {time.monotonic() - started:6.1f} s: {name}'s link {what}")
             codes = {name: robot.wait(timeout=900) for name, robot in robots.items()}

@@ -14,10 +14,8 @@ import gzip
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import textwrap
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,32 +32,10 @@ from openlamp.core.messages import ManualLoopClosure, OperatorCommand, RobotPose
 from openlamp.errors import ConfigError
 from openlamp.io import wire
 from openlamp.runtime.zenoh_link import ZenohLink, pose_key, stream_key
+from openlamp.runtime.zenoh_router import free_local_port
 
 ROBOTS = ("alpha", "bravo", "charlie")
 NAMES = ",".join(ROBOTS)
-
-# A Zenoh router between the robots and the base: the one path between them, killed to cut the link.
-ROUTER = textwrap.dedent(
-    """
-    import json, signal, sys, threading, zenoh
-    config = zenoh.Config()
-    config.insert_json5("mode", '"router"')
-    config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(config)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    done.wait(600)
-    session.close()
-    """
-)
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class Processes:
@@ -75,7 +51,7 @@ class Processes:
 
     def router(self, name: str, endpoint: str) -> subprocess.Popen[bytes]:
         """Start a Zenoh router listening on ``endpoint``."""
-        return self.start(name, [sys.executable, "-c", ROUTER, endpoint])
+        return self.start(name, [sys.executable, "-m", "openlamp.runtime.zenoh_router", endpoint])
 
     def start(self, name: str, command: list[str]) -> subprocess.Popen[bytes]:
         log = (self.folder / f"{name}.log").open("ab")
@@ -178,7 +154,7 @@ def stop_base(base: subprocess.Popen[bytes]) -> int:
 def test_three_robots_through_a_live_base_give_lamp_run_s_graph(
     three_robots_50s_bag: Path, reference: Path, procs: Processes, tmp_path: Path
 ) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     out = tmp_path / "live"
     base = procs.lamp(
         "base", "base", "--listen", endpoint, "-o", str(out), "--workers", "0", "--robots", NAMES
@@ -229,7 +205,7 @@ def test_three_robots_through_a_live_base_give_lamp_run_s_graph(
 def test_router_outages_and_killed_processes_lose_nothing(
     three_robots_50s_bag: Path, reference: Path, procs: Processes, tmp_path: Path
 ) -> None:
-    router_at = f"tcp/127.0.0.1:{free_port()}"
+    router_at = f"tcp/127.0.0.1:{free_local_port()}"
     out = tmp_path / "live"
     base_args = ["base", "--connect", router_at, "-o", str(out), "--workers", "0", "--robots", NAMES]
     router = procs.router("router", router_at)
@@ -276,7 +252,7 @@ def test_router_outages_and_killed_processes_lose_nothing(
 def test_a_robot_with_no_base_exits_1_with_its_unacked_count(
     three_robots_50s_bag: Path, procs: Processes, tmp_path: Path
 ) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     args = robot_args(three_robots_50s_bag, "charlie", endpoint, tmp_path / "outbox", 1000)
     args[args.index("--timeout") + 1] = "1"
     robot = procs.lamp("charlie", *args)
@@ -321,7 +297,7 @@ def test_operator_words_become_messages() -> None:
 
 
 def test_an_operator_with_no_base_says_so_in_one_line() -> None:
-    port = free_port()
+    port = free_local_port()
     result = CliRunner().invoke(
         app, ["operator", "ignore", "bravo", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1"]
     )
@@ -331,7 +307,8 @@ def test_an_operator_with_no_base_says_so_in_one_line() -> None:
 
 def test_a_snapshot_needs_an_absolute_folder_in_one_line() -> None:
     result = CliRunner().invoke(
-        app, ["operator", "snapshot", "here", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "1"]
+        app,
+        ["operator", "snapshot", "here", "--connect", f"tcp/127.0.0.1:{free_local_port()}", "--timeout", "1"],
     )
     assert result.exit_code == 1
     assert "absolute path" in result.output and len(result.output.strip().splitlines()) == 1

@@ -6,7 +6,6 @@ come off the link (no robot processes: the base's own loop is what is checked).
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,16 +21,10 @@ from openlamp.nodes.outputs import StepOutput
 from openlamp.runtime.live_base import LiveBase
 from openlamp.runtime.replay import MissionReplay, read_messages, replay_robots
 from openlamp.runtime.zenoh_link import ZenohLink, stream_key
+from openlamp.runtime.zenoh_router import free_local_port
 
 Items = dict[str, list[tuple[GraphUpdate | KeyedScan, bytes]]]
 STEP_S = 0.1  # the base's step, in mission seconds: short, so the wall-clock pace shows in tenths
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +58,7 @@ def registry(names: list[str]) -> RobotRegistry:
 @pytest.fixture
 def link() -> Iterator[ZenohLink]:
     """The base's link, listening on loopback (nothing else on it)."""
-    with ZenohLink("base", listen=[f"tcp/127.0.0.1:{free_port()}"]) as opened:
+    with ZenohLink("base", listen=[f"tcp/127.0.0.1:{free_local_port()}"]) as opened:
         yield opened
 
 

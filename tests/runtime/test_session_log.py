@@ -22,16 +22,7 @@ from openlamp.runtime.session_log import SessionLog
 SRC = Path(__file__).resolve().parents[2] / "src"
 
 
-@pytest.fixture(autouse=True)
-def syncs(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Count fsyncs instead of waiting for the disk (seconds over a suite on a shared machine).
-
-    What the unit tests check does not depend on the disk's cache; the kill -9 tests run their
-    children with the real fsync all the same.
-    """
-    calls: list[int] = []
-    monkeypatch.setattr(os, "fsync", calls.append)
-    return calls
+pytestmark = pytest.mark.usefixtures("syncs")
 
 
 def item(robot: str, seq: int) -> bytes:

@@ -11,7 +11,6 @@ import datetime
 import ipaddress
 import json
 import shutil
-import socket
 import statistics
 import subprocess
 import threading
@@ -41,6 +40,7 @@ from openlamp.runtime.zenoh_access import (  # noqa: E402
     endpoints,
     read_credentials,
 )
+from openlamp.runtime.zenoh_router import free_local_port  # noqa: E402
 
 # ---- certificates ---------------------------------------------------------------------------------
 
@@ -141,13 +141,6 @@ def _tls(pki: Pki, pair: tuple[Path, Path] | None, mutual: bool = True) -> LinkS
 
 
 # ---- configs and sessions -------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def session_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None) -> Any:
@@ -409,7 +402,7 @@ def test_a_users_own_zenoh_config_file_passes_through_and_is_checked(pki: Pki, t
 def test_base_and_robot_with_certificates_of_the_ca_exchange_messages_over_tls(
     pki: Pki, sessions: list[Any]
 ) -> None:
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
     base = open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
     robot = open_session(sessions, secured("client", _tls(pki, pki.robot), connect=[endpoint]))
     at_base, at_robot = Inbox(), Inbox()
@@ -446,7 +439,7 @@ def intruders(pki: Pki, endpoint: str) -> dict[str, dict[str, Any]]:
 
 
 def test_a_peer_without_credentials_is_refused(pki: Pki, sessions: list[Any]) -> None:
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
     base = open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
     inbox = Inbox()
     _subscriber = base.declare_subscriber("openlamp/**", inbox)
@@ -461,7 +454,7 @@ def test_a_peer_without_credentials_is_refused(pki: Pki, sessions: list[Any]) ->
     zids = {}
     for number, (name, values) in enumerate(ways.items()):
         config = raw(
-            session_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint]), values
+            session_config("peer", listen=[f"tcp/127.0.0.1:{free_local_port()}"], connect=[endpoint]), values
         )
         intruder = open_session(sessions, config)
         zids[str(intruder.info.zid())] = name
@@ -489,7 +482,7 @@ def test_with_user_password_a_wrong_password_delivers_nothing_and_the_right_one_
         base_tls = TlsFiles(ca=pki.ca, certificate=pki.base[0], private_key=pki.base[1], mutual=False)
         robot_tls = TlsFiles(ca=pki.ca, mutual=False)
     scheme = "tcp" if base_tls is None else "tls"
-    endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+    endpoint = f"{scheme}/127.0.0.1:{free_local_port()}"
     base_security = LinkSecurity(tls=base_tls, auth=UserPassword(dictionary=users))
     base = open_session(sessions, secured("peer", base_security, listen=[endpoint]))
     inbox = Inbox()
@@ -509,7 +502,7 @@ def test_with_user_password_a_wrong_password_delivers_nothing_and_the_right_one_
     }
     if robot_tls is not None:
         liar_values["transport/link/tls/root_ca_certificate"] = str(pki.ca)
-    liar_config = session_config("peer", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint])
+    liar_config = session_config("peer", listen=[f"tcp/127.0.0.1:{free_local_port()}"], connect=[endpoint])
     liar = open_session(sessions, raw(liar_config, liar_values))
     good = open_session(sessions, robot(right))
     publishers = {b"wrong": liar.declare_publisher(STREAM), b"right": good.declare_publisher(STREAM)}
@@ -520,7 +513,7 @@ def test_with_user_password_a_wrong_password_delivers_nothing_and_the_right_one_
 
 
 def test_a_refused_connection_gives_up_within_a_second(pki: Pki, sessions: list[Any], tmp_path: Path) -> None:
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
     open_session(sessions, secured("peer", _tls(pki, pki.base), listen=[endpoint]))
     ways = intruders(pki, endpoint)
     times = {
@@ -593,7 +586,7 @@ def test_the_docs_script_and_the_mtls_example_make_a_working_fleet(
     _make_certificates(tmp_path / "fleet", "base", "a")
     _make_certificates(tmp_path / "elsewhere", "base", "intruder")  # another fleet: another CA
     assert (tmp_path / "fleet" / "a" / "node-key.pem").stat().st_mode & 0o077 == 0
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
     base_file = _install(tmp_path, "base", tmp_path / "fleet", "mtls.yaml")
     base = open_session(sessions, secured("peer", LinkSecurity.load(base_file), listen=[endpoint]))
     inbox = Inbox()
@@ -620,7 +613,7 @@ def test_the_tls_and_password_examples_make_a_working_fleet(
     _secret(base_file.parent / "users.txt", "a:9q4IUz0cEe0hN6m2r6yTn4bQ\n")
     robot_file = _install(tmp_path, "a", certificates, "robot_tls_password.yaml")
     _secret(robot_file.parent / "robot.credentials", "a:9q4IUz0cEe0hN6m2r6yTn4bQ\n")
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
     base = open_session(sessions, secured("peer", LinkSecurity.load(base_file), listen=[endpoint]))
     inbox = Inbox()
     _subscriber = base.declare_subscriber(STREAM, inbox)

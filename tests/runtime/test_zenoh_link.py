@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import textwrap
@@ -13,14 +12,7 @@ import pytest
 
 from openlamp.errors import ConfigError
 from openlamp.runtime.zenoh_link import ZenohLink, ack_key, stream_key, zenoh_config
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
+from openlamp.runtime.zenoh_router import free_local_port
 
 # A robot-like process: connects, publishes 20 items on its stream, waits for the echo on its ack key.
 ECHO_CLIENT = textwrap.dedent(
@@ -48,7 +40,7 @@ ECHO_CLIENT = textwrap.dedent(
 
 
 def test_two_processes_exchange_bytes_and_see_each_other() -> None:
-    port = free_port()
+    port = free_local_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     with ZenohLink("base", listen=[endpoint]) as base:
         base.subscribe("openlamp/*/stream")
@@ -78,7 +70,7 @@ def test_two_processes_exchange_bytes_and_see_each_other() -> None:
 
 
 def test_publishing_with_no_peer_never_blocks() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     with ZenohLink("lonely", listen=[endpoint]) as link:
         started = time.monotonic()
         for _ in range(200):
@@ -99,7 +91,7 @@ def test_a_bad_endpoint_is_a_config_error() -> None:
 
 
 def test_a_client_started_before_its_peer_links_once_the_peer_is_up() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     with ZenohLink("early", connect=[endpoint], retry_s=0.1) as early:
         assert not early.is_open
         early.subscribe(ack_key("early"))
@@ -127,7 +119,7 @@ def test_with_user_password_authentication_a_peer_without_credentials_is_refused
         (tmp_path / f"{name}.json5").write_text(
             f"{{ transport: {{ auth: {{ usrpwd: {{ {usrpwd} }} }} }} }}\n"
         )
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     with ZenohLink("base", listen=[endpoint], config_file=str(tmp_path / "base.json5")) as base:
         base.subscribe("openlamp/*/stream")
         peers = {
@@ -161,4 +153,4 @@ def test_the_security_file_is_applied_and_checked_before_the_link_opens(tmp_path
     security = tmp_path / "security.yaml"
     security.write_text("tls:\n  ca: missing-ca.pem\n")
     with pytest.raises(ConfigError):  # a TLS set-up with no CA file, next to a plain tcp/ endpoint
-        ZenohLink("base", listen=[f"tcp/127.0.0.1:{free_port()}"], security=security)
+        ZenohLink("base", listen=[f"tcp/127.0.0.1:{free_local_port()}"], security=security)
