@@ -42,13 +42,13 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import chi2 as chi2_dist
 
 from openlamp.backend.clique import IncrementalClique
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import Edge, EdgeKind, PoseGraph
 from openlamp.core.keys import format_key, is_landmark
+from openlamp.core.noise import chi2_quantile
 
 log = logging.getLogger(__name__)
 
@@ -177,7 +177,7 @@ class PairwiseConsistency:
         self.config = config or PcmConfig()
         self._planar = (graph.pose_dim or 3) == 2
         self._k = 3 if self._planar else 6
-        self._chi2 = float(chi2_dist.ppf(self.config.confidence, self._k))
+        self._chi2 = chi2_quantile(self.config.confidence, self._k)
         self._threshold = self._chi2
         self._noise_scale = float("nan")
         self._chains: list[_Chain] = []
@@ -552,7 +552,7 @@ class PairwiseConsistency:
             median = grown
         for group in self._groups.values():
             self._admit_agreeing(group)
-        self._noise_scale = median / float(chi2_dist.median(self._k))
+        self._noise_scale = median / chi2_quantile(0.5, self._k)
         log.info("pcm auto: noise scale %.3g, threshold %.3g", self._noise_scale, self._threshold)
 
     def _metric_core(self, group: _Group) -> tuple[int, ...]:

@@ -42,7 +42,6 @@ from typing import Literal
 import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import chi2
 
 from openlamp.backend.deep_stack import deep_stack
 from openlamp.backend.factors import build_problem, edge_factor
@@ -52,6 +51,7 @@ from openlamp.backend.pcm import CANDIDATE_KINDS, PcmConfig, PcmResult, run_pcm
 from openlamp.backend.solvers import Progress, SolverConfig, SolveResult, lm_params, run_lm
 from openlamp.core.geometry import FloatArray
 from openlamp.core.graph import EdgeKind, PoseGraph
+from openlamp.core.noise import chi2_quantile
 from openlamp.errors import SolverError
 
 log = logging.getLogger(__name__)
@@ -227,7 +227,7 @@ _SOLE_LEVERAGE = 1.0 - 1e-6
 @functools.lru_cache(maxsize=64)
 def tls_limit(probability: float, dim: int) -> float:
     """GNC's inlier threshold on a factor's error: half the chi-square quantile (GTSAM's 0.5 error)."""
-    return 0.5 * float(chi2.ppf(probability, dim))
+    return 0.5 * chi2_quantile(probability, dim)
 
 
 def warm_solve(

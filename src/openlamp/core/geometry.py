@@ -10,7 +10,6 @@ from typing import TypeAlias
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from openlamp.errors import DataError
 
@@ -31,6 +30,8 @@ def pose3_from_xyz_quat(values: ArrayLike) -> gtsam.Pose3:
 
 def pose_yaml(T: ArrayLike) -> dict[str, list[float]]:
     """A 4x4 pose as the plain lists files carry: ``xyz`` and ``quat_wxyz`` (scipy's sign)."""
+    from scipy.spatial.transform import Rotation  # here: its import costs every command 0.3 s
+
     matrix = np.asarray(T, dtype=float)
     x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
     return {"xyz": [float(v) for v in matrix[:3, 3]], "quat_wxyz": [float(w), float(x), float(y), float(z)]}
@@ -38,6 +39,8 @@ def pose_yaml(T: ArrayLike) -> dict[str, list[float]]:
 
 def pose3_to_xyz_quat(pose: gtsam.Pose3) -> FloatArray:
     """Return ``(x, y, z, qw, qx, qy, qz)`` of a Pose3, with ``qw >= 0``."""
+    from scipy.spatial.transform import Rotation
+
     x, y, z, w = Rotation.from_matrix(np.asarray(pose.rotation().matrix(), dtype=float)).as_quat()
     wxyz: FloatArray = np.array([w, x, y, z], dtype=np.float64)
     if wxyz[0] < 0:

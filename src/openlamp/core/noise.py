@@ -20,6 +20,17 @@ from openlamp.errors import DataError
 _SE3_G2O_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 
 
+def chi2_quantile(probability: float, dof: int) -> float:
+    """The chi-square quantile of ``probability`` with ``dof`` degrees of freedom.
+
+    The same numbers as ``scipy.stats.chi2.ppf`` (its own formula), without importing scipy.stats,
+    which costs every command half a second of start-up.
+    """
+    from scipy.special import gammaincinv
+
+    return 2.0 * float(gammaincinv(0.5 * dof, probability))
+
+
 def _sigmas(value: float | Sequence[float], n: int, what: str) -> FloatArray:
     arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):

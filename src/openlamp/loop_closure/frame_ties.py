@@ -42,12 +42,12 @@ from typing import Generic, TypeVar
 import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import chi2
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_from_matrix, pose_to_matrix
 from openlamp.core.graph import EdgeKind, Estimate, PoseGraph
 from openlamp.core.keys import is_landmark, key_index, key_prefix, make_key
+from openlamp.core.noise import chi2_quantile
 from openlamp.loop_closure.frames import FrameGroups
 
 log = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ class FrameTies(Generic[P]):
         self.config = config or FrameTieConfig()
         self._held: dict[tuple[str, str], list[HeldClosure[P]]] = {}
         self._anchors: dict[str, set[int]] = {}  # nodes of closures handed on after a tie, per robot
-        self._threshold = float(chi2.ppf(self.config.confidence, 6))
+        self._threshold = chi2_quantile(self.config.confidence, 6)
         self._chains: dict[str, _Chain] = {}
         self._serials = 0
         # Squared distances of pairs' cycles by their serials: odometry alone, so they never change.
