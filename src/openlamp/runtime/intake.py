@@ -108,6 +108,10 @@ class Intake:
             self.counts[reason] += 1
         return reason
 
+    def knows(self, robot: str) -> bool:
+        """Whether the settings name ``robot`` (a stream the base takes at all)."""
+        return robot in self._prefixes
+
     def note(self, envelope: Envelope) -> None:
         """Take in what an item admitted before tells (stamps, keys, nodes) without checking it again:
         a restarted base replaying its session log does this, so later checks hold as before."""
@@ -204,6 +208,30 @@ class Intake:
             if reason is not None:
                 out[reason] += count
         return out
+
+
+def content_reason(envelope: Envelope, limits: IntakeLimits | None = None) -> str | None:
+    """Why every base refuses ``envelope`` whatever it holds (None: no such reason): a body not of its
+    kind or not the sender's, a stream item without a seq, NaN or infinity, a scan not ``(N, 3)`` or
+    over ``limits.max_scan_points``. A robot runs it on its own items before giving them a seq."""
+    limits = limits or IntakeLimits()
+    kind, body = envelope.kind, envelope.body
+    if kind not in _ROBOT_KINDS | _OPERATOR_KINDS:
+        return "unexpected_kind"
+    if not isinstance(body, BODY_TYPES[kind]):
+        return "schema"
+    if kind in _ROBOT_KINDS and (
+        getattr(body, "robot", None) != envelope.robot or (envelope.seq > 0) != (kind in _STREAM_KINDS)
+    ):
+        return "schema"
+    if not _finite(body):
+        return "non_finite"
+    if isinstance(body, KeyedScan):
+        if np.ndim(body.points) != 2 or np.shape(body.points)[1] != 3:
+            return "schema"
+        if len(body.points) > limits.max_scan_points:
+            return "oversized_scan"
+    return None
 
 
 def hand_to_base(envelope: Envelope, base: BaseStationLamp) -> bool:
@@ -324,4 +352,4 @@ def describe(counts: Mapping[str, int]) -> str:
     return ", ".join(f"{reason} {count}" for reason, count in Counter(counts).most_common() if count)
 
 
-__all__ = ["INTAKE_REASONS", "Intake", "IntakeLimits", "describe", "hand_to_base"]
+__all__ = ["INTAKE_REASONS", "Intake", "IntakeLimits", "content_reason", "describe", "hand_to_base"]

@@ -51,6 +51,13 @@ from openlamp.nodes.config import BaseConfig
 from openlamp.runtime.intake import Intake
 from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
 from openlamp.runtime.session_log import SessionLog
+from openlamp.runtime.stream_refusals import (
+    FILLING_REASONS,
+    RefusalMemory,
+    read_refused,
+    refused_record,
+    stand_in_for,
+)
 from openlamp.runtime.zenoh_link import OPERATOR_KEY, SNAPSHOT_KEY, STATUS_KEY, ZenohLink, ack_key
 
 log = logging.getLogger(__name__)
@@ -76,6 +83,8 @@ class RobotView:
     acked: int = 0
     items: int = 0
     scans: int = 0
+    refused_items: int = 0
+    """Sequenced items taken as refused (runtime.stream_refusals): acknowledged, never merged."""
     last_node: str = ""
     last_heard: float = 0.0
     """time.monotonic() of the last sample from the robot (0: none yet)."""
@@ -128,6 +137,7 @@ class LiveBase:
         self.writes = 0
         self._next_write = -math.inf
         self.intake = Intake(robots)
+        self.refusals = RefusalMemory()
         self.stats = BaseStats()
         self.robots: dict[str, RobotView] = {}
         self.feed = BaseFeed(config, base_step_s, None, self._on_step, workers)
@@ -179,6 +189,8 @@ class LiveBase:
 
     def _readmit(self, payload: bytes) -> None:
         """Let the intake see again an item it admitted before the restart (it remembers keys and stamps)."""
+        if read_refused(payload) is not None:
+            return  # refused then: the intake kept nothing of it
         reason = self.intake.admit(wire.decode(payload), self.base)
         if reason is not None:  # judged against a later state than when it came: it was admitted then
             self.intake.counts[reason] -= 1
@@ -290,8 +302,9 @@ class LiveBase:
         if envelope.robot != parts[1]:
             self.stats.refused["wrong_key"] += 1  # a robot speaks on its own keys only
             return None
-        if self.intake.admit(envelope, self.base) is not None:
-            return None  # counted by the intake
+        reason = self.intake.admit(envelope, self.base)
+        if reason is not None:  # counted by the intake
+            return self._refused(envelope, data, reason) if parts[2] == "stream" else None
         if parts[2] == "pose":
             self._pose(envelope)
             return None
@@ -301,21 +314,43 @@ class LiveBase:
         if envelope.kind not in STREAM_KINDS or envelope.seq < 1:
             self.stats.refused["not_sequenced"] += 1
             return None
-        robot = envelope.robot
+        return self._log_item(envelope.robot, envelope.seq, data)
+
+    def _refused(self, envelope: wire.Envelope, data: bytes, reason: str) -> str | None:
+        """A refused stream item: taken as refused (logged, acked, never merged) once its robot has sent
+        the same bytes again, so that it does not hold up the robot's stream (runtime.stream_refusals)."""
+        robot, seq = envelope.robot, envelope.seq
+        if reason not in FILLING_REASONS or envelope.kind not in STREAM_KINDS or seq < 1:
+            return None
+        if not self.intake.knows(robot) or not self.refusals.again(robot, seq, data):
+            return None
+        report = log.warning if not any(v.refused_items for v in self.robots.values()) else log.debug
+        report("%s item %d refused (%s), sent again: taken as refused and acknowledged", robot, seq, reason)
+        return self._log_item(robot, seq, refused_record(reason, data, stand_in_for(envelope)))
+
+    def _log_item(self, robot: str, seq: int, data: bytes) -> str:
+        """Log one item of ``robot``'s stream and deliver what it makes deliverable; the robot to ack."""
         view = self._view(robot)
         view.last_heard = time.monotonic()
-        view.heard_upto = max(view.heard_upto, envelope.seq)
-        for seq, payload in self.session.accept(robot, envelope.seq, data):
-            self._deliver(robot, seq, payload)
+        view.heard_upto = max(view.heard_upto, seq)
+        for logged, payload in self.session.accept(robot, seq, data):
+            self._deliver(robot, logged, payload)
         view.acked = self.session.acked_upto(robot)
         return robot
 
     def _deliver(self, robot: str, seq: int, payload: bytes) -> None:
         """Hand one logged item, in its robot's seq order, to the base station."""
-        body = wire.decode(payload).body
         view = self._view(robot)
         view.items += 1
         self._fresh = True
+        refused = read_refused(payload)
+        if refused is not None:
+            view.refused_items += 1
+            stand_in = wire.decode(refused.stand_in).body if refused.stand_in else None
+            if isinstance(stand_in, GraphUpdate):  # emptied: the robot's later updates follow on from it
+                self.feed.take(stand_in)
+            return
+        body = wire.decode(payload).body
         self.report.messages[robot] += 1
         if isinstance(body, GraphUpdate | KeyedScan):
             self.feed.take(body)
@@ -429,6 +464,7 @@ class LiveBase:
                 "backlog": max(view.heard_upto - view.acked, 0),
                 "items": view.items,
                 "keyed_scans": view.scans,
+                "refused_items": view.refused_items,
                 "linked": self.link.alive(name),
                 "heard_s_ago": None if not view.last_heard else round(now - view.last_heard, 1),
                 "position": view.position,

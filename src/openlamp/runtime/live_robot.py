@@ -13,14 +13,20 @@ Restarted on the same outbox, the robot runs its node again from the start at fu
 publishing, until it has made as many items as the outbox has seqs, then goes on at the real-time
 rate: the node is deterministic, so it makes the same items again (the outbox's copies are
 sent).
+
+Before an item gets a seq it is checked as every base checks it (``runtime.stream_refusals.vet``):
+what a base would refuse for its content is counted and logged here and never sent (a graph update
+goes as its emptied stand-in, so the base's chain of updates goes on), so a refused item never
+holds up the stream.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from threading import Event
 from typing import Protocol, TypeVar
 
@@ -35,8 +41,10 @@ from openlamp.io.lamp_format import is_lamp_bag
 from openlamp.io.ros import bag_robots, topic_map
 from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.robot import StepOutput
+from openlamp.runtime.intake import IntakeLimits
 from openlamp.runtime.outbox import Outbox
 from openlamp.runtime.replay import FOLDER_SOURCES, MessageSource, read_messages, replay_robots
+from openlamp.runtime.stream_refusals import vet
 from openlamp.runtime.zenoh_link import ZenohLink, ack_key, pose_key, stream_key
 
 log = logging.getLogger(__name__)
@@ -105,6 +113,8 @@ class RobotLinkStats:
     published: int = 0
     resent: int = 0
     acks: int = 0
+    refused: Counter[str] = field(default_factory=Counter)
+    """Items refused on board by reason (runtime.stream_refusals.vet): never sent as they were made."""
 
 
 class LiveRobot:
@@ -119,8 +129,10 @@ class LiveRobot:
         resend_s: float = 3.0,
         window: int = 64,
         stop: Event | None = None,
+        limits: IntakeLimits | None = None,
     ) -> None:
-        """Send as ``name``; ``window``: the most unacked items sent again at once."""
+        """Send as ``name``; ``window``: the most unacked items sent again at once; ``limits``: the
+        base's, which the robot's items are checked against before they get a seq."""
         self.name = name
         self.link = link
         self.outbox = outbox
@@ -129,6 +141,7 @@ class LiveRobot:
         self.window = window
         self.stop = stop or Event()
         self.stats = RobotLinkStats()
+        self.limits = limits
         self._sent_at: dict[int, float] = {}  # unacked seq -> when last sent (the payloads stay on disk)
         self._skip = outbox.next_seq - 1  # what an earlier run of this robot already made
         self._base_alive = False
@@ -195,18 +208,34 @@ class LiveRobot:
             self.link.publish(pose_key(self.name), wire.encode(out.pose, self.name))
 
     def send(self, item: GraphUpdate | KeyedScan | LoopSeed) -> bool:
-        """Append ``item`` to the outbox and publish it; False when a run before a restart made it."""
-        self.stats.made += 1
-        seq = self.stats.made
+        """Check ``item``, append it to the outbox and publish it; False when it was refused on board
+        (and not even a stand-in goes) or a run before a restart made it."""
+        seq = self.stats.made + 1
+        vetted = vet(item, self.name, seq, self.limits)  # before the skip: a restart refuses the same
+        if vetted.reason is not None:
+            self._refused(item, seq, vetted.reason, vetted.payload is not None)
+        if vetted.payload is None:
+            return False
+        self.stats.made = seq
         if seq <= self._skip:  # made before a restart: in the outbox already, or acked
             self.stats.skipped += 1
             return False
-        payload = wire.encode(item, self.name, seq)
+        payload = vetted.payload
         assigned = self.outbox.append(payload)
         if assigned != seq:
             raise DataError(f"{self.name}: the outbox gave seq {assigned} to item {seq}")
         self._publish(seq, payload)
         return True
+
+    def _refused(self, item: object, seq: int, reason: str, stand_in: bool) -> None:
+        """Count and log an item a base would refuse for its content."""
+        self.stats.refused[reason] += 1
+        # A warning for the first of each reason, so that a robot whose every scan is bad does not
+        # flood its log; the counts keep the rest.
+        report = log.warning if self.stats.refused[reason] == 1 else log.debug
+        what = "sent emptied in its place" if stand_in else "not sent"
+        kind = type(item).__name__
+        report("%s: a %s refused on board (%s), %s (item %d)", self.name, kind, reason, what, seq)
 
     def _publish(self, seq: int, payload: bytes) -> None:
         self.link.publish(stream_key(self.name), payload)
