@@ -34,10 +34,12 @@ from openlamp.runtime.zenoh_access import (  # noqa: E402
     LinkSecurity,
     TlsFiles,
     UserPassword,
+    access_control,
     apply_security,
     check_config,
     describe,
     endpoints,
+    identity_field,
     read_credentials,
 )
 from openlamp.runtime.zenoh_router import free_local_port  # noqa: E402
@@ -622,3 +624,167 @@ def test_the_tls_and_password_examples_make_a_working_fleet(
     assert inbox.starting(b"a")
     _secret(robot_file.parent / "robot.credentials", "a:not-the-password\n")
     refused(secured("client", LinkSecurity.load(robot_file), connect=[endpoint]))
+
+
+# ---- access control at the base: each robot's keys from its own certificate only -----------------
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A security file for the base, robots alpha and bravo and an operator, certificates of one CA
+    named after them (the base's file names the operator)."""
+    folder = tmp_path_factory.mktemp("fleet")
+    ca_key, ca_cert = _ca("openlamp fleet CA")
+    ca = _write_cert(folder / "ca.pem", ca_cert)
+    files = {}
+    for name in ("base", "alpha", "bravo", "operator"):
+        key, cert = _leaf(name, ca_key, ca_cert)
+        pem, key_pem = _write_cert(folder / f"{name}.pem", cert), _write_key(folder / f"{name}-key.pem", key)
+        files[name] = folder / f"{name}.yaml"
+        files[name].write_text(
+            f"tls:\n  ca: {ca}\n  certificate: {pem}\n  private_key: {key_pem}\noperators: [operator]\n"
+        )
+    return files
+
+
+def test_the_base_s_access_control_gives_each_robot_its_own_keys_only() -> None:
+    acl = access_control(["alpha", "bravo"], ["operator"])
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    granted = {
+        subject: sorted(key for rule_id in policy["rules"] for key in rules[rule_id]["key_exprs"])
+        for policy in acl["policies"]
+        for subject in policy["subjects"]
+        if all(rules[r]["flows"] == ["ingress"] and rules[r]["messages"] == ["put"] for r in policy["rules"])
+    }
+    assert granted == {
+        "peer alpha": ["openlamp/alpha/**"],
+        "peer bravo": ["openlamp/bravo/**"],
+        "peer operator": ["openlamp/operator", "openlamp/snapshot"],
+    }
+    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]}["peer alpha"] == ["alpha"]
+    assert access_control(["alpha"], field="usernames")["subjects"] == [
+        {"id": "peer alpha", "usernames": ["alpha"]}
+    ]
+    for bad in ([], ["al/pha"], ["*"]):
+        with pytest.raises(ConfigError, match="access control"):
+            access_control(bad)
+
+
+def test_the_access_control_goes_in_only_where_peers_can_be_told_apart(
+    fleet: dict[str, Path], tmp_path: Path
+) -> None:
+    listen = {"listen": ["tls/127.0.0.1:7447"]}
+    config = session_config("peer", **listen)
+    assert apply_security(config, fleet["base"], robots=["alpha"]) == []
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+    config = session_config("peer", **listen)
+    apply_security(config, fleet["base"])  # a robot's or an operator's link: no rules of the base
+    assert not json.loads(config.get_json("access_control/enabled"))
+    one_way = LinkSecurity.load(fleet["base"])
+    one_way = one_way.model_copy(update={"tls": one_way.tls.model_copy(update={"mutual": False})})  # type: ignore[union-attr]
+    config = session_config("peer", **listen)
+    warnings = apply_security(config, one_way, robots=["alpha"])
+    assert any("any peer with access may publish as any robot" in w for w in warnings)
+    assert not json.loads(config.get_json("access_control/enabled"))
+    config = session_config("peer", listen=["tcp/127.0.0.1:7447"])
+    assert apply_security(config, None, robots=["alpha"]) == [] and not json.loads(
+        config.get_json("access_control/enabled")
+    )
+    own = tmp_path / "own.json5"
+    own.write_text('{ access_control: { enabled: true, default_permission: "allow" } }')
+    config = raw(zenoh.Config.from_file(str(own)), {"mode": "peer", "listen/endpoints": listen["listen"]})
+    warnings = apply_security(config, fleet["base"], robots=["alpha"])
+    assert any("its own access_control" in w for w in warnings)
+    assert json.loads(config.get_json("access_control/default_permission")) == "allow"
+    assert identity_field(LinkSecurity(auth=UserPassword(dictionary=tmp_path / "users.txt"))) == "usernames"
+
+
+def _base_status(link: Any, seconds: float = 15) -> dict[str, Any]:
+    """The base's next status (published every second), after those already queued."""
+    from openlamp.io import wire
+    from openlamp.runtime.zenoh_link import STATUS_KEY
+
+    while link.receive() is not None:
+        pass
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        got = link.receive(0.5)
+        if got is not None and got[0] == STATUS_KEY:
+            return wire.decode(got[1]).body  # type: ignore[no-any-return]
+    raise AssertionError("no status from the base")
+
+
+def test_a_robot_s_certificate_cannot_publish_as_another_robot_or_the_operator(
+    fleet: dict[str, Path], tmp_path: Path
+) -> None:
+    import os
+    import signal
+    import sys
+
+    import gtsam
+    import numpy as np
+
+    from openlamp.core.graph import IncrementalGraph, Node
+    from openlamp.core.keys import make_key
+    from openlamp.core.messages import GraphUpdate, OperatorCommand
+    from openlamp.io import wire
+    from openlamp.runtime.zenoh_link import OPERATOR_KEY, STATUS_KEY, ZenohLink, ack_key, stream_key
+
+    def update(robot: str, prefix: str) -> bytes:
+        node = Node(make_key(prefix, 0), gtsam.Pose3(gtsam.Rot3(), np.zeros(3)), 5.0)
+        return wire.encode(GraphUpdate(robot, 5.0, IncrementalGraph(0, 1, (node,), ())), robot, 1)
+
+    endpoint = f"tls/127.0.0.1:{free_local_port()}"
+    log = (tmp_path / "base.log").open("wb")
+    base = subprocess.Popen(
+        [sys.executable, "-m", "openlamp", "base", "--listen", endpoint, "-o", str(tmp_path / "out"),
+         "--workers", "0", "--robots", "alpha,bravo", "--security", str(fleet["base"])],
+        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    log.close()
+    try:
+        with (
+            ZenohLink("alpha", connect=[endpoint], security=fleet["alpha"]) as alpha,
+            ZenohLink("operator", connect=[endpoint], security=fleet["operator"]) as operator,
+        ):
+            alpha.subscribe(ack_key("alpha"))
+            alpha.subscribe(STATUS_KEY)
+            assert wait_for(lambda: alpha.alive("base") and operator.alive("base"), 60), (
+                tmp_path / "base.log"
+            ).read_text()
+            ignore = OperatorCommand(1.0, "ignore_robot", robot="bravo")
+
+            def acked() -> bool:
+                alpha.publish(stream_key("alpha"), update("alpha", "a"))  # its own stream
+                alpha.publish(stream_key("bravo"), update("bravo", "b"))  # posing as bravo
+                alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))  # posing as the operator
+                got = alpha.receive(0.2)
+                while got is not None:
+                    if got[0] == ack_key("alpha") and wire.decode(got[1]).body.upto == 1:  # type: ignore[union-attr]
+                        return True
+                    got = alpha.receive()
+                return False
+
+            assert wait_for(acked, 30), (tmp_path / "base.log").read_text()
+            for _ in range(10):  # more of both after alpha's own item was taken
+                alpha.publish(stream_key("bravo"), update("bravo", "b"))
+                alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))
+                time.sleep(0.05)
+            status = _base_status(alpha)
+            assert set(status["robots"]) == {"alpha"} and status["robots"]["alpha"]["acked"] == 1
+            assert status["refused"] == {} and status["operator_commands"] == 0  # nothing reached the intake
+            command = OperatorCommand(2.0, "ignore_robot", robot="bravo")
+            assert wait_for(
+                lambda: (
+                    operator.publish(OPERATOR_KEY, wire.encode(command, "")) is None
+                    and _base_status(alpha, 2)["operator_commands"] == 1
+                ),
+                30,
+            )
+        base.send_signal(signal.SIGTERM)
+        assert base.wait(timeout=120) == 0, (tmp_path / "base.log").read_text()
+    finally:
+        if base.poll() is None:
+            base.kill()
+            base.wait(timeout=10)

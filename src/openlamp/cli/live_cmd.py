@@ -163,7 +163,14 @@ def base(
         config = None if zenoh_config is None else str(zenoh_config)
         with (
             stop_on_signals() as stop,
-            ZenohLink("base", listen or [], connect or [], config_file=config, security=security) as link,
+            ZenohLink(
+                "base",
+                listen or [],
+                connect or [],
+                config_file=config,
+                security=security,
+                robots=list(registry),
+            ) as link,
         ):
             live = LiveBase(
                 settings.base,

@@ -10,6 +10,14 @@ endpoint next to a TLS set-up (a peer could reach the process without a certific
 ``ConfigError``s; a private key anyone may read, or user/password over a plain link, are warnings.
 Zenoh itself then refuses a peer without credentials during the handshake, before any sample flows.
 
+Credentials say who may join, not what a member may say: on a shared CA any robot's certificate
+could publish as another robot. So the base's session also gets Zenoh's access control
+(``access_control``, built from the robots the base takes and the security file's ``operators``
+and ``relays``): it takes puts on ``openlamp/NAME/**`` only from the peer whose certificate's common
+name (mutual TLS) or user name (user/password) is NAME, operator commands and snapshot requests only
+from an operator, and nothing from anyone else; the rest is denied at the link, before it reaches
+the process.
+
 The keys written are zenoh 1.x's (checked on 1.10.2): ``transport/link/tls/{root_ca_certificate,
 listen_certificate, listen_private_key, connect_certificate, connect_private_key, enable_mtls,
 verify_name_on_connect}`` and ``transport/auth/usrpwd/{user, password, dictionary_file}`` (zenoh 0.x
@@ -21,7 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import stat
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +95,12 @@ class LinkSecurity(BaseModel):
 
     tls: TlsFiles | None = None
     auth: UserPassword | None = None
+    operators: tuple[str, ...] = ()
+    """Who may send the base operator commands and snapshot requests: certificate common names
+    (mutual TLS) or user names (user/password alone). Read by the base only."""
+    relays: tuple[str, ...] = ()
+    """Routers between robots and base (their common or user names): the base takes every put they
+    forward, so each must enforce the per-robot rule itself (docs/live_security.md)."""
 
     @classmethod
     def load(cls, path: str | Path) -> LinkSecurity:
@@ -115,16 +129,19 @@ class LinkSecurity(BaseModel):
         auth = self.auth and self.auth.model_copy(
             update={name: fix(getattr(self.auth, name)) for name in ("credentials", "dictionary")}
         )
-        return LinkSecurity(tls=tls, auth=auth)
+        return self.model_copy(update={"tls": tls, "auth": auth})
 
 
-def apply_security(config: Any, security: LinkSecurity | str | Path | None) -> list[str]:
+def apply_security(
+    config: Any, security: LinkSecurity | str | Path | None, robots: Sequence[str] | None = None
+) -> list[str]:
     """Write ``security`` (or the security file it names) into the zenoh.Config ``config``; check the result.
 
     Call it last, once the mode and the endpoints are in ``config``: the checks read them back. With
-    ``security`` None it writes nothing and still checks what a ``--zenoh-config`` file set up. Raises
-    ConfigError (one line) for what would leave the link open or make zenoh fail; returns the warnings,
-    each also logged.
+    ``security`` None it writes nothing and still checks what a ``--zenoh-config`` file set up.
+    ``robots`` (the base's): also the access control that takes each robot's keys only from its own
+    credentials (``access_control``), when the security identifies peers. Raises ConfigError (one
+    line) for what would leave the link open or make zenoh fail; returns the warnings, each also logged.
     """
     if security is not None and not isinstance(security, LinkSecurity):
         security = LinkSecurity.load(security)
@@ -134,6 +151,8 @@ def apply_security(config: Any, security: LinkSecurity | str | Path | None) -> l
     if security.auth is not None:
         _write_auth(config, security.auth)
     warnings = check_config(config, security)
+    if robots is not None:
+        warnings += _write_access(config, security, robots)
     for warning in warnings:
         log.warning("%s", warning)
     return warnings
@@ -170,6 +189,97 @@ def _write_auth(config: Any, auth: UserPassword) -> None:
         _insert(config, f"{USRPWD}/password", password)
     if auth.dictionary is not None:
         _insert(config, f"{USRPWD}/dictionary_file", str(auth.dictionary))
+
+
+def identity_field(security: LinkSecurity) -> str | None:
+    """How the base tells its peers apart: ``cert_common_names`` with mutual TLS, ``usernames`` with a
+    user/password dictionary alone, None when it cannot (no credentials, or TLS without mutual)."""
+    if security.tls is not None and security.tls.mutual:
+        return "cert_common_names"
+    if security.auth is not None and security.auth.dictionary is not None:
+        return "usernames"
+    return None
+
+
+def access_control(
+    robots: Sequence[str],
+    operators: Sequence[str] = (),
+    relays: Sequence[str] = (),
+    field: str = "cert_common_names",
+) -> dict[str, Any]:
+    """Zenoh's ``access_control`` for the base's session: everything denied but what each peer needs.
+
+    Every named peer (robot, operator, relay) may declare subscribers and liveliness tokens and
+    subscribers on ``openlamp/**`` and receive the base's puts (acks, status); robot NAME may put on
+    ``openlamp/NAME/**`` only; an operator on the operator and snapshot keys; a relay anywhere under
+    ``openlamp/``. ``field`` names the credential the names are (``identity_field``).
+    """
+    from openlamp.runtime.zenoh_link import OPERATOR_KEY, SNAPSHOT_KEY
+
+    names = list(dict.fromkeys([*robots, *operators, *relays]))
+    if not names:
+        raise ConfigError("access control needs at least one robot, operator or relay name")
+    for name in names:
+        if not name or any(c in name for c in "/*$#?"):
+            raise ConfigError(f"access control: {name!r} cannot be a robot's, operator's or relay's name")
+
+    def rule(rule_id: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+        return {
+            "id": rule_id,
+            "permission": "allow",
+            "flows": [flow],
+            "messages": messages,
+            "key_exprs": keys,
+        }
+
+    declare = ["declare_subscriber", "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+    rules = [
+        rule("declarations in", "ingress", declare, ["openlamp/**"]),
+        rule("declarations out", "egress", declare, ["openlamp/**"]),
+        rule("base puts out", "egress", ["put"], ["openlamp/**"]),
+        rule("operator puts", "ingress", ["put"], [OPERATOR_KEY, SNAPSHOT_KEY]),
+        rule("relay puts", "ingress", ["put"], ["openlamp/**"]),
+    ]
+    subjects = [{"id": f"peer {name}", field: [name]} for name in names]
+    policies = [
+        {
+            "rules": ["declarations in", "declarations out", "base puts out"],
+            "subjects": [f"peer {n}" for n in names],
+        }
+    ]
+    for name in dict.fromkeys(robots):
+        rules.append(rule(f"robot {name} puts", "ingress", ["put"], [f"openlamp/{name}/**"]))
+        policies.append({"rules": [f"robot {name} puts"], "subjects": [f"peer {name}"]})
+    if operators:
+        policies.append(
+            {"rules": ["operator puts"], "subjects": [f"peer {n}" for n in dict.fromkeys(operators)]}
+        )
+    if relays:
+        policies.append({"rules": ["relay puts"], "subjects": [f"peer {n}" for n in dict.fromkeys(relays)]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _write_access(config: Any, security: LinkSecurity, robots: Sequence[str]) -> list[str]:
+    """The base's access control, unless the peers cannot be told apart or the user set up their own."""
+    if _get(config, "access_control/enabled"):
+        return [
+            "the Zenoh configuration has its own access_control: openlamp's per-robot rules are not added"
+        ]
+    field = identity_field(security)
+    if field is None:
+        if security.tls is None and security.auth is None:
+            return []  # no security at all: nothing to tell peers apart by (docs/live_security.md)
+        return [
+            "TLS without mutual authentication names no peer: any peer with access may publish as any robot"
+        ]
+    _insert(config, "access_control", access_control(robots, security.operators, security.relays, field))
+    return []
 
 
 def read_credentials(path: Path) -> tuple[str, str]:
@@ -380,11 +490,13 @@ __all__ = [
     "LinkSecurity",
     "TlsFiles",
     "UserPassword",
+    "access_control",
     "apply_security",
     "check_config",
     "check_dictionary",
     "describe",
     "endpoints",
+    "identity_field",
     "protocol",
     "read_credentials",
 ]

@@ -68,9 +68,11 @@ def zenoh_config(
     mode: Mode | None = None,
     config_file: str | None = None,
     security: LinkSecurity | str | Path | None = None,
+    robots: Sequence[str] | None = None,
 ) -> Any:
     """A zenoh.Config: ``config_file`` (Zenoh's own JSON5), the mode and endpoints over it, then the
-    security file over those (``runtime.zenoh_access.apply_security``: TLS, user/password), checked."""
+    security file over those (``runtime.zenoh_access.apply_security``: TLS, user/password, and for
+    the base, given its ``robots``, the access control that takes each robot's keys from it alone)."""
     import zenoh
 
     from openlamp.runtime.zenoh_access import apply_security
@@ -88,7 +90,7 @@ def zenoh_config(
         config.insert_json5("scouting/multicast/enabled", "false")
     except (zenoh.ZError, OSError, ValueError) as err:
         raise ConfigError(f"bad Zenoh configuration: {err}") from None
-    apply_security(config, security)
+    apply_security(config, security, robots)
     return config
 
 
@@ -111,9 +113,11 @@ class ZenohLink:
         inbox_size: int = 100_000,
         retry_s: float = 0.5,
         security: LinkSecurity | str | Path | None = None,
+        robots: Sequence[str] | None = None,
     ) -> None:
         """Open a session as ``name`` (its liveliness token is ``openlamp/alive/<name>``), secured by
-        ``security`` (a LinkSecurity or its file; docs/live_security.md)."""
+        ``security`` (a LinkSecurity or its file; docs/live_security.md); ``robots``: the base's, whose
+        keys its session then takes from their own credentials only."""
         self.name = name
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(inbox_size)
         self.dropped = 0
@@ -127,7 +131,7 @@ class ZenohLink:
         self._closed = threading.Event()
         self._where = ", ".join([*listen, *connect])
         chosen = mode or default_mode(listen, connect)
-        self._config = zenoh_config(listen, connect, chosen, config_file, security)
+        self._config = zenoh_config(listen, connect, chosen, config_file, security, robots)
         if not self._try_open(retry=chosen == "client"):
             log.info("%s: %s does not answer yet; trying again every %g s", name, self._where, retry_s)
             threading.Thread(target=self._keep_trying, args=(retry_s,), daemon=True).start()
