@@ -14,3 +14,7 @@ tls:
   mutual: false
 auth:
   dictionary: users.txt
+# Read by the base only: who may send operator commands and snapshot requests (the certificate's
+# common name, or the user name in users.txt). Each robot may publish only on its own keys, the
+# robot whose certificate (or user) is named as in lamp base --robots (docs/live_security.md).
+operators: [operator]

@@ -18,3 +18,7 @@ tls:
   mutual: true
   # A robot checks that the base's certificate names the address it dials (its subjectAltName).
   verify_name: true
+# Read by the base only: who may send operator commands and snapshot requests (the certificate's
+# common name, or the user name in users.txt). Each robot may publish only on its own keys, the
+# robot whose certificate (or user) is named as in lamp base --robots (docs/live_security.md).
+operators: [operator]

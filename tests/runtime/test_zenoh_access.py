@@ -637,12 +637,13 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     ca_key, ca_cert = _ca("openlamp fleet CA")
     ca = _write_cert(folder / "ca.pem", ca_cert)
     files = {}
-    for name in ("base", "alpha", "bravo", "operator"):
+    for name in ("base", "alpha", "bravo", "operator", "router"):
         key, cert = _leaf(name, ca_key, ca_cert)
         pem, key_pem = _write_cert(folder / f"{name}.pem", cert), _write_key(folder / f"{name}-key.pem", key)
         files[name] = folder / f"{name}.yaml"
         files[name].write_text(
             f"tls:\n  ca: {ca}\n  certificate: {pem}\n  private_key: {key_pem}\noperators: [operator]\n"
+            + ("relays: [router]\n" if name == "base" else "")
         )
     return files
 
@@ -788,3 +789,38 @@ def test_a_robot_s_certificate_cannot_publish_as_another_robot_or_the_operator(
         if base.poll() is None:
             base.kill()
             base.wait(timeout=10)
+
+
+def test_behind_a_router_with_the_example_s_rules_a_robot_still_publishes_only_as_itself(
+    fleet: dict[str, Path], sessions: list[Any]
+) -> None:
+    from openlamp.runtime.zenoh_link import ZenohLink
+
+    text = (EXAMPLES / "router_access_control.json5").read_text()
+    example = json.loads(text[text.index("{") :])["access_control"]
+    # The example is what the code makes.
+    assert example == access_control(["a", "b", "c"], ["operator"], ["base"])
+    at_router = f"tls/127.0.0.1:{free_local_port()}"
+    config = secured("router", LinkSecurity.load(fleet["router"]), listen=[at_router])
+    config.insert_json5(
+        "access_control", json.dumps(access_control(["alpha", "bravo"], ["operator"], ["base"]))
+    )
+    open_session(sessions, config)
+    listen = [f"tls/127.0.0.1:{free_local_port()}"]
+    with (
+        ZenohLink("base", listen, [at_router], security=fleet["base"], robots=["alpha", "bravo"]) as base,
+        ZenohLink("alpha", connect=[at_router], security=fleet["alpha"]) as alpha,
+    ):
+        base.subscribe("openlamp/*/stream")
+        assert wait_for(lambda: alpha.alive("base"), 20)
+        heard: list[tuple[str, bytes]] = []
+
+        def heard_enough() -> bool:
+            alpha.publish("openlamp/alpha/stream", b"alpha's own")
+            alpha.publish("openlamp/bravo/stream", b"as bravo")
+            while (got := base.receive()) is not None:
+                heard.append(got)
+            return len(heard) >= 10
+
+        assert wait_for(heard_enough, 20)
+        assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
