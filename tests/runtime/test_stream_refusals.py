@@ -221,7 +221,9 @@ def test_an_item_refused_for_the_base_s_state_is_taken_when_sent_again_and_the_r
         again.close()
 
 
-def test_settings_refusals_never_fill_a_seq(items: list[Item], base_link: ZenohLink, tmp_path: Path) -> None:
+def test_settings_and_clock_refusals_never_fill_a_seq(
+    items: list[Item], base_link: ZenohLink, tmp_path: Path
+) -> None:
     wrong = GraphUpdate(ROBOT, 1.0, IncrementalGraph(0, 1, (Node(make_key("b", 0), gtsam.Pose3(), 1.0),), ()))
     live = live_base(tmp_path / "base", base_link)
     try:
@@ -229,6 +231,12 @@ def test_settings_refusals_never_fill_a_seq(items: list[Item], base_link: ZenohL
             assert live.take(stream_key(ROBOT), wire.encode(wrong, ROBOT, 1)) is None
         assert live.session.acked_upto(ROBOT) == 0  # the item waits for settings that name its prefix
         assert live.status()["refused"]["wrong_prefix"] == 3
+        assert live.take(stream_key(ROBOT), wire.encode(items[0], ROBOT, 1)) == ROBOT
+        late = items[1].stamp + 1e6  # a clock jump: every later item would be as far ahead
+        jumped = replace(items[1], stamp=late)
+        for _ in range(3):
+            live.take(stream_key(ROBOT), wire.encode(jumped, ROBOT, 2))
+        assert live.session.acked_upto(ROBOT) == 1 and live.status()["refused"]["future"] == 3
     finally:
         live.close()
 
@@ -298,14 +306,13 @@ def test_a_robot_with_bad_items_and_a_forger_get_everything_else_acked_and_merge
             for item in bad[:10]:
                 robot.send(item)
             assert _wait(lambda: box.acked_upto == 10, 60, robot), (tmp_path / "base.log").read_text()
-            # The forger names alpha and the seqs the robot has not used yet: a node far in the future
-            # (refused for the base's state) once, and a node of another prefix (refused by its settings)
-            # again and again.
-            late = bad[9].stamp + 1e6
-            far = GraphUpdate(
-                ROBOT, late, IncrementalGraph(0, 1, (Node(make_key("a", 900), gtsam.Pose3(), late),), ())
-            )
-            forger.publish(stream_key(ROBOT), wire.encode(far, ROBOT, 11))
+            # The forger names alpha and the seqs the robot has not used yet: a node alpha sent, at
+            # another stamp (refused for the base's state: a conflict) once, and a node of another
+            # prefix (refused by its settings) again and again.
+            sent = next(i for i in bad if isinstance(i, GraphUpdate) and i.increment.nodes).increment.nodes[0]
+            moved = Node(sent.key, sent.estimate, (sent.stamp or 0.0) + 1.0)
+            clash = GraphUpdate(ROBOT, bad[9].stamp, IncrementalGraph(0, 1, (moved,), ()))
+            forger.publish(stream_key(ROBOT), wire.encode(clash, ROBOT, 11))
             here = bad[9].stamp
             other = GraphUpdate(
                 ROBOT, here, IncrementalGraph(0, 1, (Node(make_key("b", 0), gtsam.Pose3(), here),), ())
@@ -320,7 +327,7 @@ def test_a_robot_with_bad_items_and_a_forger_get_everything_else_acked_and_merge
             assert robot.stats.refused == {"non_finite": 2}
             assert robot.stats.made == len(items) - 1  # the scan got no seq; the update went emptied
             status = _status(forger)
-            assert status["refused"].get("future") == 1 and status["refused"].get("wrong_prefix") == 3
+            assert status["refused"].get("conflict") == 1 and status["refused"].get("wrong_prefix") == 3
             assert status["robots"][ROBOT]["refused_items"] == 0 and status["robots"][ROBOT]["backlog"] == 0
         base.send_signal(signal.SIGTERM)
         assert base.wait(timeout=180) == 0, (tmp_path / "base.log").read_text()

@@ -12,14 +12,16 @@ robot would send it again for ever. Two rules keep the stream moving:
   on; the rest of the graph is the same minus that update's part). A genuine robot therefore never
   sends what a base refuses for its content.
 - **On the base** (``RefusalMemory``): a sequenced item refused for what depends on the base's state
-  (a conflicting node, a stamp or key too far ahead, a seed naming a robot the base does not take,
-  or content under other limits than the robot's) is taken as refused, logged in the session log as
-  a ``refused_record`` and acknowledged, only when the same bytes are refused a second time for the
-  same robot and seq: the robot sends an unacknowledged item again, byte for byte. One forged
-  envelope naming a robot and a real seq is only remembered; the real item, other bytes, is then
-  judged on its own and logged when it passes. Refusals that say the base's settings are wrong (a
-  key of another prefix) or that cannot name a stream (an unknown sender, bytes that do not decode)
-  never fill a seq: the items wait in the robot's outbox until the settings are fixed.
+  (a conflicting node, a seed naming a robot the base does not take, or content under other limits
+  than the robot's) is taken as refused, logged in the session log as a ``refused_record`` and
+  acknowledged, only when the same bytes are refused a second time for the same robot and seq: the
+  robot sends an unacknowledged item again, byte for byte. One forged envelope naming a robot and a
+  real seq is only remembered; the real item, other bytes, is then judged on its own and logged
+  when it passes. Refusals that say the base's settings are wrong (a key of another prefix), that a
+  robot's clock or keys jumped (``future``: every later item would be as far ahead, so taking them
+  as refused would drop the rest of its mission) or that cannot name a stream (an unknown sender,
+  bytes that do not decode) never fill a seq: the items wait in the robot's outbox, seen in the
+  status, until the cause is fixed.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from openlamp.runtime.intake import IntakeLimits, content_reason
 
 StreamItem = GraphUpdate | KeyedScan | LoopSeed
 
-FILLING_REASONS = frozenset({"conflict", "future", "unknown_robot", "non_finite", "schema", "oversized_scan"})
+FILLING_REASONS = frozenset({"conflict", "unknown_robot", "non_finite", "schema", "oversized_scan"})
 """Intake refusals of a known robot's sequenced item that, seen twice byte for byte, fill its seq."""
 
 MAGIC = b"OLREFUSD"
