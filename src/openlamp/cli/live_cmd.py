@@ -15,13 +15,14 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from openlamp.cli.app import QuietOpt, console, fail
+from openlamp.cli.app import QuietOpt, console, fail, warn
 from openlamp.cli.run_cmd import ProfileOpt, SetOpt, SettingsOpt, settings_from_options
 from openlamp.errors import ConfigError, OpenLampError
 
 if TYPE_CHECKING:
     from openlamp.core.keys import RobotRegistry
     from openlamp.runtime.replay import MissionReplay
+    from openlamp.viz.live import LiveView
 
 ListenOpt = Annotated[
     list[str] | None,
@@ -109,6 +110,32 @@ def robot_registry(text: str) -> RobotRegistry:
     return registry
 
 
+@contextmanager
+def open_view(target: str | None) -> Iterator[LiveView | None]:
+    """The rerun live view ``--view`` asks for: into a .rrd file, or to a viewer at host:port or a URL;
+    closed at the end (a viewer that never answered is a warning then: the outputs are written)."""
+    if target is None:
+        yield None
+        return
+    from openlamp.viz.live import LiveView
+
+    url = target if "://" in target else f"rerun+http://{target}/proxy"
+    try:
+        if target.endswith(".rrd"):
+            view = LiveView("save", Path(target), application_id="openlamp base")
+        else:
+            view = LiveView("connect", url=url, application_id="openlamp base")
+    except RuntimeError as err:  # rerun's own refusal of an address
+        raise ConfigError(f"--view {target}: {err}") from None
+    try:
+        yield view
+    finally:
+        try:
+            view.close()
+        except RuntimeError as err:
+            warn(f"the live view {target}: {err}")
+
+
 def base(
     output: Annotated[
         Path, typer.Option("--output", "-o", help="Folder for the results and the session log.")
@@ -139,6 +166,16 @@ def base(
             "solve); the last solve and a snapshot are always written.",
         ),
     ] = None,
+    view: Annotated[
+        str | None,
+        typer.Option(
+            "--view",
+            metavar="ADDR|FILE.rrd",
+            help="A rerun live view: each robot's pose now and its trail, the solved trajectories, loop "
+            "closures and map, sent to a viewer at ADDR (host:port, or a rerun+http:// URL) or saved to "
+            "FILE.rrd.",
+        ),
+    ] = None,
     profile: ProfileOpt = None,
     settings_file: SettingsOpt = None,
     sets: SetOpt = None,
@@ -162,6 +199,7 @@ def base(
         write_settings(settings, output / FILENAME)
         config = None if zenoh_config is None else str(zenoh_config)
         with (
+            open_view(view) as viewer,
             stop_on_signals() as stop,
             ZenohLink(
                 "base",
@@ -181,6 +219,7 @@ def base(
                 workers,
                 snapshot=_snapshot,
                 write_period_s=DEFAULT_WRITE_PERIOD_S if write_period is None else write_period,
+                view=viewer,
             )
             try:
                 if not quiet:

@@ -32,7 +32,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from threading import Event
-from typing import Any
+from typing import Any, Protocol
 
 from openlamp.core.keys import Robot, format_key, is_landmark
 from openlamp.core.messages import (
@@ -73,6 +73,16 @@ Writer = Callable[[MissionReplay, bool], None]
 """Writes a run's outputs (``final``: the last time, with the report's figures)."""
 SnapshotWriter = Callable[[MissionReplay, Path], None]
 """Writes a run's outputs into the folder given (a snapshot's)."""
+
+
+class View(Protocol):
+    """A live view of the base (``viz.live.LiveView``): told every base step and every robot pose."""
+
+    def __call__(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
+        """Log what one base step changed (trajectories after a merge or a solve)."""
+
+    def log_robot_pose(self, robot: str, stamp: float, xyz: Any) -> None:
+        """Log where ``robot`` says it is now."""
 
 
 @dataclass
@@ -119,17 +129,20 @@ class LiveBase:
         cadence_s: float = 0.2,
         snapshot: SnapshotWriter | None = None,
         write_period_s: float = DEFAULT_WRITE_PERIOD_S,
+        view: View | None = None,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
         replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
         operator's snapshot asks for (None: they are refused); ``write`` runs after a solve, at most
-        every ``write_period_s`` wall seconds (0: after every solve)."""
+        every ``write_period_s`` wall seconds (0: after every solve); ``view`` is told every step and
+        every robot pose (``lamp base --view``)."""
         if not math.isfinite(write_period_s) or write_period_s < 0:
             raise OpenLampError(f"the write period must be 0 or more seconds, not {write_period_s}")
         self.folder = folder
         self.link = link
         self.write = write
         self.snapshot_writer = snapshot
+        self.view = view
         self.cadence_s = cadence_s
         self.write_period_s = write_period_s
         self.write_s = 0.0
@@ -278,8 +291,10 @@ class LiveBase:
         self.feed.tick(self._clock)
         self._clock_wall = time.monotonic()  # counted from the step's end: a long catch-up is no wait
 
-    def _on_step(self, _stamp: float, _base: BaseStationLamp, out: BaseOutput) -> None:
+    def _on_step(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
         self._solved = self._solved or out.solved
+        if self.view is not None:
+            self.view(stamp, base, out)
 
     # ------------------------------------------------------------------- input
     def take(self, key: str, data: bytes) -> str | None:
@@ -376,6 +391,8 @@ class LiveBase:
         view.last_heard = time.monotonic()
         view.position = [float(v) for v in body.T_map_base[:3, 3]]
         view.pose_stamp = body.stamp
+        if self.view is not None:
+            self.view.log_robot_pose(envelope.robot, body.stamp, body.T_map_base[:3, 3])
 
     def _operator(self, data: bytes, replaying: bool = False) -> None:
         """An operator's command: logged, then given to the base station (a repeat is dropped)."""

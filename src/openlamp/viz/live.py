@@ -10,6 +10,8 @@ Entities (one per kind, so the viewer's tree toggles them):
 
 - ``world/robots/<robot>/trajectory``: the pose nodes' current estimates as one line strip;
 - ``world/robots/<robot>/position``: its latest node, labelled with the robot's name;
+- ``world/robots/<robot>/now`` and ``.../trail``: live only (``lamp base --view``), where the robot's
+  own pose messages say it is now, and the line of its last ``TRAIL_POSES`` of them;
 - ``world/loop_closures/accepted`` and ``.../rejected``: one two-point strip per closure;
 - ``world/artifacts``: one labelled point per reported artifact (class, id, sigma);
 - ``world/map``: the voxel map, one point per voxel, coloured by the robot that owns it.
@@ -24,6 +26,7 @@ import json
 import math
 import os
 import sys
+from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType, TracebackType
@@ -63,6 +66,8 @@ TAB10 = np.array(
 ACCEPTED = (0, 230, 118)
 REJECTED = (255, 45, 45)
 ARTIFACT = (255, 215, 0)
+TRAIL_POSES = 600
+"""The robot poses a live trail keeps: a minute of poses at 10 Hz."""
 
 
 def require_rerun() -> ModuleType:
@@ -159,6 +164,7 @@ class LiveView:
         self._map_state: tuple[int, int, int] | None = None
         self._artifacts_stale = False
         self._closed = False
+        self._trails: dict[str, deque[FloatArray]] = {}
 
     # ------------------------------------------------------------ listener
     def __call__(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
@@ -224,6 +230,19 @@ class LiveView:
             self.recording.log(
                 f"{where}/position", rr.Points3D(xyz[-1:], colors=[colour], radii=[0.35], labels=[robot])
             )
+
+    def log_robot_pose(self, robot: str, stamp: float, xyz: FloatArray) -> None:
+        """Log where a robot says it is now (a labelled point) and its trail of recent such poses."""
+        rr = self._rr
+        trail = self._trails.setdefault(robot, deque(maxlen=TRAIL_POSES))
+        trail.append(np.asarray(xyz, dtype=float).reshape(3))
+        self._set_time(stamp)
+        where = f"world/robots/{rr.escape_entity_path_part(robot)}"
+        colour, points = self.colour_of(robot), np.array(trail, dtype=np.float32)
+        self.recording.log(
+            f"{where}/now", rr.Points3D(points[-1:], colors=[colour], radii=[0.5], labels=[robot])
+        )
+        self.recording.log(f"{where}/trail", rr.LineStrips3D([points], colors=[colour], radii=[0.03]))
 
     def log_closures(
         self,
