@@ -199,8 +199,8 @@ def base(
         write_settings(settings, output / FILENAME)
         config = None if zenoh_config is None else str(zenoh_config)
         with (
-            open_view(view) as viewer,
             stop_on_signals() as stop,
+            open_view(view) as viewer,
             ZenohLink(
                 "base",
                 listen or [],
