@@ -309,6 +309,7 @@ def robot(
     """Run one robot live: its data at real time (or --rate times it), its outputs to the base over Zenoh
     through a durable outbox; exit 0 once the data ended and the base acknowledged everything."""
     from openlamp.runs.run_mission import open_mission
+    from openlamp.runtime.intake import describe
     from openlamp.runtime.live_robot import LiveRobot, Stopped, robot_input
     from openlamp.runtime.outbox import Outbox
     from openlamp.runtime.zenoh_link import ZenohLink
@@ -339,7 +340,8 @@ def robot(
         raise fail(err) from None
     if not quiet:
         s = live.stats
+        refused = f", {sum(s.refused.values())} refused on board ({describe(s.refused)})" if s.refused else ""
         console.print(
             f"lamp robot {name}: {s.made} items made ({s.skipped} made before a restart), {s.published} "
-            f"published ({s.resent} again), all acknowledged"
+            f"published ({s.resent} again){refused}, all acknowledged"
         )

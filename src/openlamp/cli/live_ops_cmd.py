@@ -61,7 +61,16 @@ def status_table(status: dict[str, Any]) -> Any:
     from rich.table import Table
 
     table = Table(title=f"lamp base: {status.get('nodes', 0)} nodes, {status.get('solves', 0)} solves")
-    for column in ("robot", "last node", "acked", "backlog", "link", "heard", "position (m)"):
+    for column in (
+        "robot",
+        "last node",
+        "acked",
+        "backlog",
+        "taken refused",
+        "link",
+        "heard",
+        "position (m)",
+    ):
         table.add_column(column, justify="left" if column in ("robot", "link") else "right")
     for name, robot in status.get("robots", {}).items():
         heard = robot.get("heard_s_ago")
@@ -71,6 +80,7 @@ def status_table(status: dict[str, Any]) -> Any:
             robot.get("last_node") or "-",
             str(robot.get("acked", 0)),
             str(robot.get("backlog", 0)),
+            str(robot.get("refused_items", 0)),
             "up" if robot.get("linked") else "down",
             "-" if heard is None else f"{heard:.1f} s ago",
             "-" if position is None else " ".join(f"{v:.1f}" for v in position),
