@@ -699,6 +699,12 @@ def test_the_access_control_goes_in_only_where_peers_can_be_told_apart(
     assert any("its own access_control" in w for w in warnings)
     assert json.loads(config.get_json("access_control/default_permission")) == "allow"
     assert identity_field(LinkSecurity(auth=UserPassword(dictionary=tmp_path / "users.txt"))) == "usernames"
+    no_relays = LinkSecurity.load(fleet["alpha"])  # names the operator but no relays
+    config = session_config("peer", listen=listen["listen"], connect=["tls/127.0.0.1:7448"])
+    warnings = apply_security(config, no_relays, robots=["alpha"])
+    assert any("names no relays" in w and "tls/127.0.0.1:7448" in w for w in warnings)
+    config = session_config("peer", listen=listen["listen"], connect=["tls/127.0.0.1:7448"])
+    assert apply_security(config, fleet["base"], robots=["alpha"]) == []  # the base's file names its router
 
 
 def _base_status(link: Any, seconds: float = 15) -> dict[str, Any]:

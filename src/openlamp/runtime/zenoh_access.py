@@ -279,6 +279,14 @@ def _write_access(config: Any, security: LinkSecurity, robots: Sequence[str]) ->
             "TLS without mutual authentication names no peer: any peer with access may publish as any robot"
         ]
     _insert(config, "access_control", access_control(robots, security.operators, security.relays, field))
+    connect = endpoints(config, "connect")
+    if connect and not security.relays:
+        # What the base dials is most likely a router: every put it forwards would be dropped.
+        return [
+            f"the base connects to {connect[0]} and the security file names no relays: only robots and "
+            "operators named may put on this link, so a router's forwarded items are dropped (name its "
+            "certificate in relays)"
+        ]
     return []
 
 
