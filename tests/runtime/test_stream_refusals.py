@@ -340,3 +340,23 @@ def test_a_robot_with_bad_items_and_a_forger_get_everything_else_acked_and_merge
     assert {node[0] for node in session["nodes"]} == nodes_of(items) - lost
     scans = set(json.loads((out / "live_scans.json").read_text())["keyed_scans"])
     assert scans == scans_of(items) - {items[scan_at].key} - lost  # type: ignore[union-attr]
+
+
+def test_a_robot_restarted_on_its_outbox_refuses_the_same_items_and_keeps_its_seqs(
+    items: list[Item], tmp_path: Path
+) -> None:
+    bad, _, _ = poisoned(items)
+    nowhere = f"tcp/127.0.0.1:{free_local_port()}"  # no base: every publish is dropped, the outbox keeps all
+    with Outbox(tmp_path / "outbox", ROBOT) as box, ZenohLink(ROBOT, connect=[nowhere]) as link:
+        first = LiveRobot(ROBOT, link, box)
+        for item in bad[:40]:
+            first.send(item)
+        made = first.stats.made
+        kept = box.unacked()
+    assert first.stats.refused == {"non_finite": 2} and made == 39  # 40 items, a scan with no seq
+    with Outbox(tmp_path / "outbox", ROBOT) as box, ZenohLink(ROBOT, connect=[nowhere]) as link:
+        again = LiveRobot(ROBOT, link, box)
+        for item in bad:
+            again.send(item)  # made again from the start: the same refusals, the same seqs
+        assert again.stats.skipped == made and box.unacked()[:made] == kept
+        assert again.stats.made == len(items) - 1 == box.next_seq - 1
