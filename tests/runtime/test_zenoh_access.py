@@ -830,3 +830,35 @@ def test_behind_a_router_with_the_example_s_rules_a_robot_still_publishes_only_a
 
         assert wait_for(heard_enough, 20)
         assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
+
+
+def test_with_user_names_a_robot_publishes_only_as_itself(tmp_path: Path) -> None:
+    from openlamp.runtime.zenoh_link import ZenohLink
+
+    users = tmp_path / "users.txt"
+    users.write_text("alpha:alpha-pass-8f3k2\nbravo:bravo-pass-2k9x7\n")
+    credentials = tmp_path / "alpha.credentials"
+    credentials.write_text("alpha:alpha-pass-8f3k2\n")
+    for path in (users, credentials):
+        path.chmod(0o600)
+    endpoint = f"tcp/127.0.0.1:{free_local_port()}"
+    base_security = LinkSecurity(auth=UserPassword(dictionary=users))
+    with (
+        ZenohLink("base", listen=[endpoint], security=base_security, robots=["alpha", "bravo"]) as base,
+        ZenohLink(
+            "alpha", connect=[endpoint], security=LinkSecurity(auth=UserPassword(credentials=credentials))
+        ) as alpha,
+    ):
+        base.subscribe("openlamp/*/stream")
+        assert wait_for(lambda: alpha.alive("base"), 20)
+        heard: list[tuple[str, bytes]] = []
+
+        def heard_enough() -> bool:
+            alpha.publish("openlamp/alpha/stream", b"alpha's own")
+            alpha.publish("openlamp/bravo/stream", b"as bravo")
+            while (got := base.receive()) is not None:
+                heard.append(got)
+            return len(heard) >= 10
+
+        assert wait_for(heard_enough, 20)
+        assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
