@@ -16,7 +16,7 @@ third of the run (bounded when the last third's is not above the first's); and w
 robot's items were all acknowledged.
 
     .venv/bin/python benchmarks/live.py [--robots 8] [--duration 120] [--rates 1,3] [--solve-period 1]
-        [--write-period S]
+        [--write-period S] [--inline-writes]
 
 ``--scenario outages`` (``benchmarks/live_outages.py``) runs instead a 3-robot mission through link
 outages and hostile traffic and compares its final graph with ``lamp run``'s.
@@ -26,8 +26,11 @@ the default settings solve every 30 s, which alone would make the latency about 
 verifies inline (``--workers 0``, as on a 2-core machine with the publishers beside it).
 
 ``--write-period S`` has the base write ``lamp run``'s outputs into its folder as ``lamp base`` does
-(``lamp base --write-period S``; 0: after every solve) and reports the wall seconds those writes took;
-without it the base writes nothing, so the table measures merging, verifying and solving alone.
+(``lamp base --write-period S``; 0: after every solve), in a forked child as ``lamp base`` does
+(``--inline-writes``: on the base's loop, for comparison), and reports the writes asked for and the
+loop's seconds in them, then the writes made, those superseded by a newer one while a child
+wrote, and the children's seconds; without it the base writes nothing, so the table measures
+merging, verifying and solving alone.
 """
 
 from __future__ import annotations
@@ -152,7 +155,12 @@ class SolveLog:
 
 
 def run_rate(
-    folder: Path, names: list[str], rate: float, solve_period: float, write_period: float | None
+    folder: Path,
+    names: list[str],
+    rate: float,
+    solve_period: float,
+    write_period: float | None,
+    inline_writes: bool = False,
 ) -> dict[str, Any]:
     """One run: the base here, a publisher process per robot at ``rate``; what was measured."""
     from openlamp.cli.live_cmd import output_writer
@@ -170,7 +178,15 @@ def run_rate(
             live = LiveBase(config, dict(registry), work / "base", link, lambda _run, _final: None)
         else:
             write = output_writer(work / "base")
-            live = LiveBase(config, dict(registry), work / "base", link, write, write_period_s=write_period)
+            live = LiveBase(
+                config,
+                dict(registry),
+                work / "base",
+                link,
+                write,
+                write_period_s=write_period,
+                background=False if inline_writes else None,
+            )
         solved = live.feed.listener  # the live base's own (it writes after a solve) and the log's
 
         def both(stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
@@ -214,7 +230,15 @@ def run_rate(
         live.finish()
         live.close()
     wall = time.time() - started
-    return {**summarise(work, names, log, wall), "writes": live.writes, "write_s": live.write_s}
+    stats = live.write.stats
+    return {
+        **summarise(work, names, log, wall),
+        "writes": live.writes,
+        "write_s": live.write_s,
+        "written": stats.written + stats.inline,
+        "superseded": stats.superseded,
+        "child_s": stats.seconds,
+    }
 
 
 def summarise(work: Path, names: list[str], log: SolveLog, wall: float) -> dict[str, Any]:
@@ -258,7 +282,7 @@ def main(argv: list[str]) -> None:
     names, span = json.loads((folder / "recording.json").read_text())
     rows = []
     for rate in rates:
-        result = run_rate(folder, names, rate, solve_period, write_period)
+        result = run_rate(folder, names, rate, solve_period, write_period, "--inline-writes" in argv)
         console.print(f"{rate:g}x: {result}")
         rows.append(
             [
@@ -273,13 +297,18 @@ def main(argv: list[str]) -> None:
                 "yes" if result["acked"] else "no",
                 f"{result['wall_s']:.0f} (mission {span / rate:.0f})",
                 f"{result['writes']} / {result['write_s']:.1f}" if write_period is not None else "-",
+                f"{result['written']} / {result['superseded']} / {result['child_s']:.1f}"
+                if write_period is not None
+                else "-",
             ]
         )
     writes = "no writes" if write_period is None else f"write period {write_period:g} s"
+    if write_period is not None:
+        writes += ", inline" if "--inline-writes" in argv else ", in a forked child"
     table(
         f"lamp base under {len(names)} robots (solve period {solve_period:g} s, {writes})",
         ["rate", "nodes", "p50 s", "p95 s", "max s", "base MB (peak so far)", "backlog peak first/last third",
-         "bounded", "all acked", "wall s", "writes / s"],
+         "bounded", "all acked", "wall s", "writes asked / loop s", "written / superseded / child s"],
         rows,
     )  # fmt: skip
 

@@ -6,6 +6,7 @@ come off the link (no robot processes: the base's own loop is what is checked).
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,8 +17,10 @@ from openlamp.core.keys import RobotRegistry
 from openlamp.core.messages import GraphUpdate, KeyedScan
 from openlamp.errors import OpenLampError
 from openlamp.io import wire
+from openlamp.io.files import write_text
 from openlamp.nodes.config import BaseConfig
 from openlamp.nodes.outputs import StepOutput
+from openlamp.runtime.background_writer import can_fork_writers
 from openlamp.runtime.live_base import LiveBase
 from openlamp.runtime.replay import MissionReplay, read_messages, replay_robots
 from openlamp.runtime.zenoh_link import ZenohLink, stream_key
@@ -63,14 +66,22 @@ def link() -> Iterator[ZenohLink]:
 
 
 def live_base(folder: Path, link: ZenohLink, names: list[str], writes: list[bool], period: float) -> LiveBase:
-    """A live base solving after every step, recording each write's ``final`` flag."""
+    """A live base solving after every step, recording each write's ``final`` flag (inline: a
+    forked writer's list would be the child's)."""
     config = BaseConfig(solve_period_s=STEP_S, min_solve_gap_s=0.0)
 
     def write(_run: MissionReplay, final: bool) -> None:
         writes.append(final)
 
     return LiveBase(
-        config, dict(registry(names)), folder, link, write, base_step_s=STEP_S, write_period_s=period
+        config,
+        dict(registry(names)),
+        folder,
+        link,
+        write,
+        base_step_s=STEP_S,
+        write_period_s=period,
+        background=False,
     )
 
 
@@ -149,3 +160,39 @@ def steps_in_parts(
 def test_a_negative_write_period_is_refused_in_one_line(link: ZenohLink, tmp_path: Path) -> None:
     with pytest.raises(OpenLampError, match="write period must be 0 or more"):
         live_base(tmp_path / "base", link, ["alpha"], [], -1.0)
+
+
+@pytest.mark.skipif(not can_fork_writers(), reason="forked writers need Linux")
+def test_a_slow_write_runs_beside_the_loop_and_holds_the_graph_of_its_moment(
+    items: Items, link: ZenohLink, tmp_path: Path
+) -> None:
+    name = sorted(items)[0]
+    out = tmp_path / "outputs"
+    out.mkdir()
+
+    def write(run: MissionReplay, final: bool) -> None:
+        time.sleep(0.0 if final else 2.0)  # a large map's outputs
+        nodes = sorted(k for k in run.base.travel)
+        write_text(out / ("final.json" if final else "solve.json"), json.dumps(nodes))
+
+    config = BaseConfig(solve_period_s=STEP_S, min_solve_gap_s=0.0)
+    live = LiveBase(
+        config, dict(registry([name])), tmp_path / "base", link, write, base_step_s=STEP_S, write_period_s=0.0
+    )
+    stream, fed = items[name], 0
+    try:
+        while live.base.counters.solves == 0 and fed < len(stream) // 2:  # up to the first solve
+            feed(live, name, stream[fed : fed + 5])
+            fed += 5
+            live.step()
+        first = sorted(live.base.travel)
+        assert first and live.write.busy  # the write of that solve runs in a child
+        feed(live, name, stream[fed:])
+        live.step()  # the loop merges and solves on while the child writes
+        assert len(live.base.travel) > len(first) and live.write.busy
+        live.finish()
+    finally:
+        live.close()
+    assert json.loads((out / "solve.json").read_text()) == first  # the graph as it was when asked
+    assert json.loads((out / "final.json").read_text()) == sorted(live.base.travel)
+    assert live.write.stats.written >= 1

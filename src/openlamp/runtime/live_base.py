@@ -48,6 +48,7 @@ from openlamp.errors import OpenLampError, WireError
 from openlamp.io import wire
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig
+from openlamp.runtime.background_writer import BackgroundWriter
 from openlamp.runtime.intake import Intake
 from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
 from openlamp.runtime.session_log import SessionLog
@@ -110,21 +111,24 @@ class LiveBase:
         cadence_s: float = 0.2,
         snapshot: SnapshotWriter | None = None,
         write_period_s: float = DEFAULT_WRITE_PERIOD_S,
+        background: bool | None = None,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
         replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
         operator's snapshot asks for (None: they are refused); ``write`` runs after a solve, at most
-        every ``write_period_s`` wall seconds (0: after every solve)."""
+        every ``write_period_s`` wall seconds (0: after every solve), in a forked child where
+        ``background`` (None: where the platform can fork)."""
         if not math.isfinite(write_period_s) or write_period_s < 0:
             raise OpenLampError(f"the write period must be 0 or more seconds, not {write_period_s}")
         self.folder = folder
         self.link = link
-        self.write = write
+        self.write = BackgroundWriter(write, fork=background)
         self.snapshot_writer = snapshot
         self.cadence_s = cadence_s
         self.write_period_s = write_period_s
         self.write_s = 0.0
-        """Wall seconds spent in ``write`` (all calls)."""
+        """Wall seconds the loop spent handing out writes (a fork each; the children's are
+        ``write.stats``)."""
         self.writes = 0
         self._next_write = -math.inf
         self.intake = Intake(robots)
@@ -218,6 +222,7 @@ class LiveBase:
 
     def step(self) -> None:
         """Step the base station up to the latest mission time heard; write the outputs after a solve."""
+        self.write.poll()  # a finished writer starts the write held for it
         self._tick()
         if self._solved and time.monotonic() >= self._next_write:
             self._solved = False  # a solve since is written at the first step after the period
@@ -236,7 +241,8 @@ class LiveBase:
         self._next_write = started + self.write_period_s
 
     def close(self) -> None:
-        """Stop the verification workers and release the session log."""
+        """Wait for the writer; stop the verification workers and release the session log."""
+        self.write.close()
         self.feed.close()
         self.session.close()
 
