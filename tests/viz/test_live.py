@@ -393,3 +393,22 @@ def test_lamp_run_viz_save_streams_what_the_run_writes(
     with (out / "artifacts.csv").open() as handle:
         reported = list(csv.DictReader(handle))
     assert len(rows["/world/artifacts"][-1]["positions"] or []) == len(reported)
+
+
+@needs_rerun
+def test_a_live_robots_pose_is_logged_with_its_heading_on_the_mission_timeline(tmp_path: Path) -> None:
+    path = tmp_path / "now.rrd"
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # facing +y
+    T[:3, 3] = (4.0, -2.0, 1.5)
+    with LiveView("save", path, start_s=100.0) as view:
+        view.log_now("alpha", 100.0, np.eye(4))
+        view.log_now("alpha", 102.5, T)
+    rows = read_rrd(path)
+    points, arrows = rows["/world/robots/alpha/now"], rows["/world/robots/alpha/now/heading"]
+    assert [r["time"] for r in points] == [0.0, 2.5]
+    assert points[-1]["labels"] == ["alpha (now)"]
+    assert np.allclose(points[-1]["positions"], [[4.0, -2.0, 1.5]])
+    assert np.allclose(arrows[-1]["vectors"], [[0.0, 1.0, 0.0]])
+    assert np.allclose(arrows[-1]["origins"], [T[:3, 3]])
+    assert points[-1]["colors"] == [rgba(robot_colour(0))]

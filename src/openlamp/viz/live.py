@@ -10,6 +10,8 @@ Entities (one per kind, so the viewer's tree toggles them):
 
 - ``world/robots/<robot>/trajectory``: the pose nodes' current estimates as one line strip;
 - ``world/robots/<robot>/position``: its latest node, labelled with the robot's name;
+- ``world/robots/<robot>/now``: where a live robot is now (``lamp base --viz``: its pose messages),
+  with a heading arrow;
 - ``world/loop_closures/accepted`` and ``.../rejected``: one two-point strip per closure;
 - ``world/artifacts``: one labelled point per reported artifact (class, id, sigma);
 - ``world/map``: the voxel map, one point per voxel, coloured by the robot that owns it.
@@ -262,6 +264,20 @@ class LiveView:
         colours = lut[np.clip(owners, 0, len(lut) - 1)]
         self.recording.log("world/map", self._rr.Points3D(points, colors=colours, radii=[radius]))
         return len(points)
+
+    def log_now(self, robot: str, stamp: float, T_base: FloatArray) -> None:
+        """Log where a robot is now (its live pose, in the base's frame): a labelled point and a 1 m
+        arrow along its heading, at ``stamp``."""
+        rr = self._rr
+        self._set_time(stamp)
+        where = f"world/robots/{rr.escape_entity_path_part(robot)}/now"
+        T = np.asarray(T_base, dtype=float)
+        colour = self.colour_of(robot)
+        origin = T[:3, 3].astype(np.float32)[None]
+        label = [f"{robot} (now)"]
+        self.recording.log(where, rr.Points3D(origin, colors=[colour], radii=[0.45], labels=label))
+        heading = T[:3, 0].astype(np.float32)[None]
+        self.recording.log(f"{where}/heading", rr.Arrows3D(origins=origin, vectors=heading, colors=[colour]))
 
     # ------------------------------------------------------- base station
     def _set_time(self, stamp: float) -> None:
