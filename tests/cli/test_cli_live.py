@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from openlamp.cli.live_cmd import robot_registry
 from openlamp.cli.live_ops_cmd import operator_message
 from openlamp.cli.main import app
 from openlamp.core.keys import make_key
@@ -207,7 +208,10 @@ def test_router_outages_and_killed_processes_lose_nothing(
 ) -> None:
     router_at = f"tcp/127.0.0.1:{free_local_port()}"
     out = tmp_path / "live"
-    base_args = ["base", "--connect", router_at, "-o", str(out), "--workers", "0", "--robots", NAMES]
+    settings = tmp_path / "base.yaml"  # the robots named in the settings, not on the command line
+    settings.write_text("base:\n  robots: [" + ", ".join(ROBOTS) + "]\n")
+    base_args = ["base", "--connect", router_at, "-o", str(out), "--workers", "0"]
+    base_args += ["--settings", str(settings)]
     router = procs.router("router", router_at)
     base = procs.lamp("base", *base_args)
     outbox = {name: tmp_path / f"outbox-{name}" for name in ROBOTS}
@@ -312,3 +316,28 @@ def test_a_snapshot_needs_an_absolute_folder_in_one_line() -> None:
     )
     assert result.exit_code == 1
     assert "absolute path" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_base_without_robots_says_how_to_name_them(tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["base", "--listen", "tcp/127.0.0.1:1", "-o", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "--robots alpha,bravo, or base.robots in the settings" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_the_robots_of_the_settings_and_of_the_option(tmp_path: Path) -> None:
+    named = robot_registry(None, ["alpha", "bravo=q", "charlie"])
+    prefixes = [(r.name, r.pose_prefix) for r in named.values()]
+    assert prefixes == [("alpha", "a"), ("bravo", "q"), ("charlie", "b")]
+    given = robot_registry("x,y", ["alpha"])  # the option wins over the settings
+    assert sorted(given) == ["x", "y"]
+    with pytest.raises(ConfigError, match="--robots 'alpha,alpha'"):
+        robot_registry("alpha,alpha")
+    cases = ((["alpha=7"], "one ASCII letter"), ([], "at least one robot"), (["=a"], "without a name"))
+    for bad, why in cases:
+        settings = tmp_path / "bad.yaml"
+        settings.write_text(f"base:\n  robots: {json.dumps(bad)}\n")
+        args = ["base", "--listen", "tcp/127.0.0.1:1", "-o", str(tmp_path / "out")]
+        result = CliRunner().invoke(app, [*args, "--settings", str(settings)])
+        assert result.exit_code == 1 and why in result.output, result.output
+        assert len(result.output.strip().splitlines()) == 1, result.output

@@ -17,7 +17,7 @@ import typer
 
 from openlamp.cli.app import QuietOpt, console, fail
 from openlamp.cli.run_cmd import ProfileOpt, SetOpt, SettingsOpt, settings_from_options
-from openlamp.errors import ConfigError, OpenLampError
+from openlamp.errors import ConfigError, KeyFormatError, OpenLampError
 
 if TYPE_CHECKING:
     from openlamp.core.keys import RobotRegistry
@@ -92,21 +92,22 @@ def check_live_folder(output: Path) -> bool:
     return False
 
 
-def robot_registry(text: str) -> RobotRegistry:
-    """The robots ``--robots`` names: ``alpha,bravo`` (each the next free prefix, in that order, as
-    ``lamp run`` gives a bag's robots in name order) or ``alpha=a,bravo=b`` (those prefixes)."""
-    from openlamp.core.keys import Robot, RobotRegistry
+def robot_registry(text: str | None, named: list[str] | None = None) -> RobotRegistry:
+    """The robots ``--robots`` names (``alpha,bravo``: each the next free prefix, in that order, as
+    ``lamp run`` gives a bag's robots in name order; ``alpha=a,bravo=b``: those prefixes), else those
+    the settings name (``base.robots``)."""
+    from openlamp.core.keys import RobotRegistry
 
-    registry = RobotRegistry()
-    for part in text.split(","):
-        name, _, prefix = (word.strip() for word in part.partition("="))
-        if not name:
-            raise ConfigError(f"--robots {text!r}: a robot without a name")
-        if prefix:
-            registry.add(Robot(name, prefix.lower(), prefix.upper()))
-        else:
-            registry.add_default(name)
-    return registry
+    if text is None:
+        if named is None:
+            raise ConfigError(
+                "name the robots the base takes: --robots alpha,bravo, or base.robots in the settings"
+            )
+        return RobotRegistry.from_entries(named)
+    try:
+        return RobotRegistry.from_entries(text.split(","))
+    except KeyFormatError as err:
+        raise ConfigError(f"--robots {text!r}: {err}") from None
 
 
 def base(
@@ -114,15 +115,15 @@ def base(
         Path, typer.Option("--output", "-o", help="Folder for the results and the session log.")
     ],
     robots: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--robots",
             metavar="NAME[=PREFIX],...",
             help="The robots the base takes, by name: alpha,bravo,charlie gives each the next free key "
             "prefix in that order (as lamp run does to a bag's robots in name order); alpha=a,bravo=b "
-            "names the prefixes. Any other robot is refused.",
+            "names the prefixes. Any other robot is refused. Default: the settings' base.robots.",
         ),
-    ],
+    ] = None,
     listen: ListenOpt = None,
     connect: ConnectOpt = None,
     workers: Annotated[
@@ -156,7 +157,7 @@ def base(
 
     try:
         settings = settings_from_options(profile, settings_file, sets)
-        registry = robot_registry(robots)
+        registry = robot_registry(robots, settings.base.robots)
         resumed = check_live_folder(output)
         output.mkdir(parents=True, exist_ok=True)
         write_settings(settings, output / FILENAME)

@@ -142,6 +142,21 @@ class RobotRegistry(Mapping[str, Robot]):
             return self.add(Robot(name, letter, letter.upper()))
         raise KeyFormatError("no free key prefix left for another robot")
 
+    @classmethod
+    def from_entries(cls, entries: Iterable[str]) -> RobotRegistry:
+        """Robots named ``NAME`` (the next free prefix, in order, as ``lamp run`` gives a bag's robots in
+        name order) or ``NAME=PREFIX``; raise KeyFormatError naming a bad entry."""
+        registry = cls()
+        for entry in entries:
+            name, _, prefix = (word.strip() for word in str(entry).partition("="))
+            if not name:
+                raise KeyFormatError(f"robot {entry!r}: a robot without a name")
+            if prefix:
+                registry.add(Robot(name, prefix.lower(), prefix.upper()))
+            else:
+                registry.add_default(name)
+        return registry
+
     def robot_of(self, key: int) -> Robot:
         """Return the robot that owns ``key``; raise KeyFormatError for an unknown prefix."""
         prefix = key_prefix(key)

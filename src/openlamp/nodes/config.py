@@ -20,7 +20,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from openlamp.backend.robust import RobustConfig
 from openlamp.backend.solvers import SolverConfig
 from openlamp.core.geometry import FloatArray
+from openlamp.core.keys import RobotRegistry
 from openlamp.core.ranges import AngleDeg, OffsetM
+from openlamp.errors import KeyFormatError
 from openlamp.frontend.fusion import FusionConfig
 from openlamp.frontend.scan_filter import ScanFilterConfig
 from openlamp.loop_closure.descriptors import DescriptorConfig
@@ -211,6 +213,22 @@ class BaseConfig(_RenamedSettings):
     """An artifact is reported once seen this often: a single sighting is most often a false detection."""
     experiments: BaseExperiments = BaseExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
+    robots: list[str] | None = None
+    """The robots a live base takes (``lamp base``), in order: ``NAME`` (the next free key prefix) or
+    ``NAME=PREFIX``, as ``lamp base --robots`` names them (which, given, wins). Any other is refused.
+    ``lamp run`` takes the robots its data holds."""
+
+    @field_validator("robots")
+    @classmethod
+    def _robots_named(cls, value: list[str] | None) -> list[str] | None:
+        if value is not None:
+            if not value:
+                raise ValueError("name at least one robot, or leave robots out")
+            try:
+                RobotRegistry.from_entries(value)
+            except KeyFormatError as err:
+                raise ValueError(str(err)) from None
+        return value
 
     @model_validator(mode="after")
     def _local_map_short_of_the_odometry_neighbours(self) -> BaseConfig:

@@ -71,7 +71,8 @@ class LivePositions:
             return None
         T_odom_now = lie.inverse(np.asarray(pose.T_map_odom, dtype=float)[None])[0] @ pose.T_map_base
         T_node_now = lie.inverse(anchor.T_odom_node[None])[0] @ T_odom_now
-        return np.asarray(T_base_node, dtype=float) @ T_node_now
+        placed: FloatArray = np.asarray(T_base_node, dtype=float) @ T_node_now
+        return placed
 
     def anchor_key(self, robot: str) -> int | None:
         """The key of the robot's newest merged pose node (None before its first)."""
