@@ -214,9 +214,10 @@ class BaseConfig(_RenamedSettings):
     experiments: BaseExperiments = BaseExperiments()
     """For comparisons in the benchmarks, not for tuning: switches that turn off a saving of the base."""
     robots: list[str] | None = None
-    """The robots a live base takes (``lamp base``), in order: ``NAME`` (the next free key prefix) or
-    ``NAME=PREFIX``, as ``lamp base --robots`` names them (which, given, wins). Any other is refused.
-    ``lamp run`` takes the robots its data holds."""
+    """The robots a live base takes, as ``lamp base --robots`` names them (``NAME`` or ``NAME=PREFIX``).
+
+    In order: a bare name gets the next free key prefix. Any other robot is refused; ``--robots``,
+    given, wins; ``lamp run`` takes the robots its data holds."""
 
     @field_validator("robots")
     @classmethod
