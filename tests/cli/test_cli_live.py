@@ -157,9 +157,11 @@ def test_three_robots_through_a_live_base_give_lamp_run_s_graph(
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     out = tmp_path / "live"
+    view = tmp_path / "view.rrd"
     base = procs.lamp(
-        "base", "base", "--listen", endpoint, "-o", str(out), "--workers", "0", "--robots", NAMES
-    )
+        "base", "base", "--listen", endpoint, "-o", str(out), "--workers", "0", "--robots", NAMES,
+        "--viz-save", str(view),
+    )  # fmt: skip
     robots = [
         procs.lamp(name, *robot_args(three_robots_50s_bag, name, endpoint, tmp_path / f"outbox-{name}", 50))
         for name in ROBOTS
@@ -200,6 +202,16 @@ def test_three_robots_through_a_live_base_give_lamp_run_s_graph(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rejected"].get("operator: unknown robot 'nobody'") == 1  # logged, applied, counted
     assert (out / "report").is_dir()  # the last write has the figures
+    entities = logged_entities(view)  # the live view: where each robot was, and the base's estimates
+    for name in ROBOTS:
+        assert {f"/world/robots/{name}/now", f"/world/robots/{name}/trajectory"} <= entities
+    assert "/world/loop_closures/accepted" in entities and "/world/map" in entities
+
+
+def logged_entities(path: Path) -> set[str]:
+    """The entity paths an .rrd file holds data for."""
+    chunk = pytest.importorskip("rerun.chunk", reason="this rerun has no rerun.chunk to read .rrd files")
+    return {piece.entity_path for piece in chunk.RrdReader(path).stream()}
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from threading import Event
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -145,6 +145,17 @@ def base(
     sets: SetOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     security: SecurityOpt = None,
+    viz: Annotated[
+        bool,
+        typer.Option(
+            "--viz",
+            help="Show the base live in rerun (where each robot is now, the trajectories, closures, "
+            "artifacts, map): a viewer, or OUTPUT/live.rrd without a display.",
+        ),
+    ] = False,
+    viz_save: Annotated[
+        Path | None, typer.Option("--viz-save", help="Stream to this .rrd file instead (implies --viz).")
+    ] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Run the base station live over Zenoh: the robots' streams in, lamp run's outputs after each solve.
@@ -163,6 +174,7 @@ def base(
         write_settings(settings, output / FILENAME)
         config = None if zenoh_config is None else str(zenoh_config)
         with (
+            _view(output, viz, viz_save, quiet) as view,
             stop_on_signals() as stop,
             ZenohLink("base", listen or [], connect or [], config_file=config, security=security) as link,
         ):
@@ -175,6 +187,7 @@ def base(
                 workers,
                 snapshot=_snapshot,
                 write_period_s=DEFAULT_WRITE_PERIOD_S if write_period is None else write_period,
+                view=view,
             )
             try:
                 if not quiet:
@@ -196,6 +209,21 @@ def base(
             f"lamp base: {status['nodes']} nodes from {len(status['robots'])} robots, {status['solves']} "
             f"solves, {refused} messages refused; results in {output}"
         )
+
+
+@contextmanager
+def _view(output: Path, viz: bool, save: Path | None, quiet: bool) -> Iterator[Any]:
+    """The base's live view (closed on the way out), or None without --viz."""
+    if not viz and save is None:
+        yield None
+        return
+    from openlamp.cli.view_cmd import live_view
+
+    view = live_view(output / "live.rrd", save, quiet)
+    try:
+        yield view
+    finally:
+        view.close()
 
 
 def output_writer(output: Path) -> Callable[[MissionReplay, bool], None]:

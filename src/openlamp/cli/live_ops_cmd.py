@@ -56,6 +56,14 @@ def next_status(link: Any, timeout_s: float) -> dict[str, Any]:
     raise ConfigError(f"no status from the base within {timeout_s:g} s: is lamp base running and linked?")
 
 
+def _position(position: list[float] | None, frame: str | None) -> str:
+    """A robot's position for the table, marked (own) while it is in the robot's own map frame."""
+    if position is None:
+        return "-"
+    text = " ".join(f"{v:.1f}" for v in position)
+    return text if frame == "base" else f"{text} (own)"
+
+
 def status_table(status: dict[str, Any]) -> Any:
     """The robots of a base's status as a table: last node, backlog, link, pose."""
     from rich.table import Table
@@ -73,10 +81,11 @@ def status_table(status: dict[str, Any]) -> Any:
             str(robot.get("backlog", 0)),
             "up" if robot.get("linked") else "down",
             "-" if heard is None else f"{heard:.1f} s ago",
-            "-" if position is None else " ".join(f"{v:.1f}" for v in position),
+            _position(position, robot.get("position_frame")),
         )
     refused = status.get("refused", {})
-    table.caption = "refused: " + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "none")
+    table.caption = "positions in the base's frame; (own): the robot's own, before its first node is merged\n"
+    table.caption += "refused: " + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "none")
     return table
 
 

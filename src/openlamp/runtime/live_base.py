@@ -32,8 +32,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from threading import Event
-from typing import Any
+from typing import Any, Protocol
 
+from openlamp.core.geometry import FloatArray
 from openlamp.core.keys import Robot, format_key, is_landmark
 from openlamp.core.messages import (
     Ack,
@@ -50,6 +51,7 @@ from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig
 from openlamp.runtime.background_writer import BackgroundWriter
 from openlamp.runtime.intake import Intake
+from openlamp.runtime.live_positions import LivePositions
 from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
 from openlamp.runtime.session_log import SessionLog
 from openlamp.runtime.zenoh_link import OPERATOR_KEY, SNAPSHOT_KEY, STATUS_KEY, ZenohLink, ack_key
@@ -66,6 +68,18 @@ DEFAULT_WRITE_PERIOD_S = 5.0
 Writer = Callable[[MissionReplay, bool], None]
 """Writes a run's outputs (``final``: the last time, with the report's figures)."""
 SnapshotWriter = Callable[[MissionReplay, Path], None]
+
+
+class LiveViewer(Protocol):
+    """A live view (``viz.live.LiveView``): every base step, and where each robot is now."""
+
+    def __call__(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
+        """Show what one base step changed."""
+
+    def log_now(self, robot: str, stamp: float, T_base: FloatArray) -> None:
+        """Show where a robot is now (its pose in the base's frame)."""
+
+
 """Writes a run's outputs into the folder given (a snapshot's)."""
 
 
@@ -80,7 +94,6 @@ class RobotView:
     last_node: str = ""
     last_heard: float = 0.0
     """time.monotonic() of the last sample from the robot (0: none yet)."""
-    position: list[float] | None = None
     pose_stamp: float | None = None
 
 
@@ -112,18 +125,22 @@ class LiveBase:
         snapshot: SnapshotWriter | None = None,
         write_period_s: float = DEFAULT_WRITE_PERIOD_S,
         background: bool | None = None,
+        view: LiveViewer | None = None,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
         replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
         operator's snapshot asks for (None: they are refused); ``write`` runs after a solve, at most
         every ``write_period_s`` wall seconds (0: after every solve), in a forked child where
-        ``background`` (None: where the platform can fork)."""
+        ``background`` (None: where the platform can fork); ``view`` gets every base step and
+        where each robot is now (``lamp base --viz``)."""
         if not math.isfinite(write_period_s) or write_period_s < 0:
             raise OpenLampError(f"the write period must be 0 or more seconds, not {write_period_s}")
         self.folder = folder
         self.link = link
         self.write = BackgroundWriter(write, fork=background)
         self.snapshot_writer = snapshot
+        self.view = view
+        self.positions = LivePositions()
         self.cadence_s = cadence_s
         self.write_period_s = write_period_s
         self.write_s = 0.0
@@ -272,8 +289,10 @@ class LiveBase:
         self.feed.tick(self._clock)
         self._clock_wall = time.monotonic()  # counted from the step's end: a long catch-up is no wait
 
-    def _on_step(self, _stamp: float, _base: BaseStationLamp, out: BaseOutput) -> None:
+    def _on_step(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
         self._solved = self._solved or out.solved
+        if self.view is not None:
+            self.view(stamp, base, out)
 
     # ------------------------------------------------------------------- input
     def take(self, key: str, data: bytes) -> str | None:
@@ -330,6 +349,7 @@ class LiveBase:
         if isinstance(body, KeyedScan):
             view.scans += 1
         elif isinstance(body, GraphUpdate):
+            self.positions.note_update(body)
             poses = [n.key for n in body.increment.nodes if not is_landmark(n.key)]
             if poses:
                 view.last_node = format_key(max(poses))
@@ -345,8 +365,13 @@ class LiveBase:
             return
         view = self._view(envelope.robot)
         view.last_heard = time.monotonic()
-        view.position = [float(v) for v in body.T_map_base[:3, 3]]
+        self.positions.note_pose(body)
+        if self.positions.latest(envelope.robot) is not body:
+            return  # an older pose, overtaken on the link
         view.pose_stamp = body.stamp
+        placed = self._placed(envelope.robot)
+        if placed is not None and self.view is not None:
+            self.view.log_now(envelope.robot, body.stamp, placed)
 
     def _operator(self, data: bytes, replaying: bool = False) -> None:
         """An operator's command: logged, then given to the base station (a repeat is dropped)."""
@@ -424,6 +449,20 @@ class LiveBase:
         return view
 
     # ------------------------------------------------------------------ status
+    def _placed(self, robot: str) -> FloatArray | None:
+        """Where the robot is now in the base's frame (``runtime.live_positions``), if it can tell."""
+        anchor = self.positions.anchor_key(robot)
+        return self.positions.placed(robot, None if anchor is None else self.base.pose_or_none(anchor))
+
+    def _position(self, robot: str) -> dict[str, Any]:
+        """The robot's position now, in the base's frame once its first node is merged, else its own."""
+        placed, pose = self._placed(robot), self.positions.latest(robot)
+        if placed is not None:
+            return {"position": [float(v) for v in placed[:3, 3]], "position_frame": "base"}
+        if pose is not None:
+            return {"position": [float(v) for v in pose.T_map_base[:3, 3]], "position_frame": "robot"}
+        return {"position": None, "position_frame": None}
+
     def status(self) -> dict[str, Any]:
         """What ``lamp status`` shows: per robot its link, backlog and last node; the counted refusals."""
         now = time.monotonic()
@@ -437,7 +476,7 @@ class LiveBase:
                 "keyed_scans": view.scans,
                 "linked": self.link.alive(name),
                 "heard_s_ago": None if not view.last_heard else round(now - view.last_heard, 1),
-                "position": view.position,
+                **self._position(name),
                 "pose_stamp": view.pose_stamp,
             }
         refused = Counter(self.stats.refused)
