@@ -34,14 +34,16 @@ chunk = pytest.importorskip("rerun.chunk", reason="this rerun has no rerun.chunk
 ROBOT = "alpha"
 
 
-def alpha_items(bag: Path) -> list[GraphUpdate | KeyedScan]:
-    """Robot alpha's sequenced items, as its live robot makes them."""
-    out: list[GraphUpdate | KeyedScan] = []
+def alpha_steps(bag: Path) -> list[tuple[list[GraphUpdate | KeyedScan], RobotPose | None]]:
+    """Robot alpha's sequenced items and its pose, step by step, as its live robot makes them."""
+    out: list[tuple[list[GraphUpdate | KeyedScan], RobotPose | None]] = []
 
     def listen(name: str, step: StepOutput) -> None:
         stamp = step.pose.stamp if step.pose is not None else 0.0
-        out.extend([GraphUpdate(name, stamp, step.graph)] if len(step.graph) else [])
-        out.extend(step.scans)
+        made: list[GraphUpdate | KeyedScan] = list(step.scans)
+        if len(step.graph):
+            made.insert(0, GraphUpdate(name, stamp, step.graph))
+        out.append((made, step.pose))
 
     registry = RobotRegistry()
     for name in ("alpha", "bravo", "charlie"):
@@ -64,7 +66,8 @@ def entities(path: Path) -> dict[str, list[dict[str, Any]]]:
 def test_the_base_s_view_holds_each_robot_s_pose_its_trail_and_the_solved_trajectory(
     three_robots_50s_bag: Path, tmp_path: Path
 ) -> None:
-    items = alpha_items(three_robots_50s_bag)
+    steps = alpha_steps(three_robots_50s_bag)
+    items = [item for made, _ in steps for item in made]
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     rrd = tmp_path / "view.rrd"
     log = (tmp_path / "base.log").open("wb")
@@ -80,12 +83,12 @@ def test_the_base_s_view_holds_each_robot_s_pose_its_trail_and_the_solved_trajec
             until = time.monotonic() + 60
             while not link.alive("base") and time.monotonic() < until:  # poses are not sent again
                 time.sleep(0.05)
-            for number, item in enumerate(items):
-                robot.send(item)
-                pose = np.eye(4)
-                pose[0, 3] = float(number)
-                link.publish(pose_key(ROBOT), wire.encode(RobotPose(ROBOT, item.stamp, pose, pose), ROBOT))
-                robot.service(0.01)
+            for made, pose in steps:
+                for item in made:
+                    robot.send(item)
+                if pose is not None:
+                    link.publish(pose_key(ROBOT), wire.encode(pose, ROBOT))
+                robot.service(0.002)
             assert robot.drain(90), (tmp_path / "base.log").read_text()
         base.send_signal(signal.SIGTERM)
         assert base.wait(timeout=180) == 0, (tmp_path / "base.log").read_text()
@@ -96,14 +99,19 @@ def test_the_base_s_view_holds_each_robot_s_pose_its_trail_and_the_solved_trajec
     logged = entities(rrd)
     assert "/world/robots/alpha/now" in logged, sorted(logged)
     now, trail = logged["/world/robots/alpha/now"], logged["/world/robots/alpha/trail"]
-    assert len(now) >= len(items) // 2  # a pose is best effort: most of them came
-    assert now[-1]["labels"] == [ROBOT]
+    sent = sum(pose is not None for _, pose in steps)
+    assert len(now) >= sent // 4  # best effort, and only once the robot's first node is merged
+    assert now[-1]["labels"] == [f"{ROBOT} (now)"]
     last_trail = np.array(trail[-1]["strips"][0], dtype=float).reshape(-1, 3)
     assert len(last_trail) == len(now) and np.allclose(last_trail[-1], now[-1]["positions"][0])
-    assert np.all(np.diff(last_trail[:, 0]) > 0)  # the poses in the order they came
+    assert len(logged["/world/robots/alpha/now/heading"]) == len(now)
     trajectory = logged["/world/robots/alpha/trajectory"]
     nodes = {n.key for item in items if isinstance(item, GraphUpdate) for n in item.increment.nodes}
-    assert len(trajectory) >= 2 and len(trajectory[-1]["strips"][0]) >= len(nodes) // 2
+    path = np.array(trajectory[-1]["strips"][0], dtype=float).reshape(-1, 3)
+    assert len(trajectory) >= 2 and len(path) >= len(nodes) // 2
+    # Each place is the robot's pose carried from its latest node at the base: on the base's path.
+    gaps = np.linalg.norm(last_trail[:, None] - path[None], axis=2).min(axis=1)
+    assert np.all(gaps < 2.0), gaps.max()
     assert "/world/map" in logged
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 from threading import Event
 from typing import Any, Protocol
 
+from openlamp.core.geometry import FloatArray
 from openlamp.core.keys import Robot, format_key, is_landmark
 from openlamp.core.messages import (
     Ack,
@@ -48,7 +49,9 @@ from openlamp.errors import OpenLampError, WireError
 from openlamp.io import wire
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig
+from openlamp.runtime.background_writer import BackgroundWriter
 from openlamp.runtime.intake import Intake
+from openlamp.runtime.live_positions import LivePositions
 from openlamp.runtime.replay import BaseFeed, MissionReplay, ReplayReport
 from openlamp.runtime.session_log import SessionLog
 from openlamp.runtime.stream_refusals import (
@@ -81,8 +84,8 @@ class View(Protocol):
     def __call__(self, stamp: float, base: BaseStationLamp, out: BaseOutput) -> None:
         """Log what one base step changed (trajectories after a merge or a solve)."""
 
-    def log_robot_pose(self, robot: str, stamp: float, xyz: Any) -> None:
-        """Log where ``robot`` says it is now."""
+    def log_robot_pose(self, robot: str, stamp: float, T_base: FloatArray) -> None:
+        """Log where ``robot`` is now, in the base's frame (``runtime.live_positions``)."""
 
 
 @dataclass
@@ -98,7 +101,6 @@ class RobotView:
     last_node: str = ""
     last_heard: float = 0.0
     """time.monotonic() of the last sample from the robot (0: none yet)."""
-    position: list[float] | None = None
     pose_stamp: float | None = None
 
 
@@ -129,24 +131,28 @@ class LiveBase:
         cadence_s: float = 0.2,
         snapshot: SnapshotWriter | None = None,
         write_period_s: float = DEFAULT_WRITE_PERIOD_S,
+        background: bool | None = None,
         view: View | None = None,
     ) -> None:
         """Take only the ``robots`` named (name -> Robot, its key prefixes); open (or reopen and
         replay) the session log in ``folder`` and listen on ``link``; ``snapshot`` writes what an
         operator's snapshot asks for (None: they are refused); ``write`` runs after a solve, at most
-        every ``write_period_s`` wall seconds (0: after every solve); ``view`` is told every step and
-        every robot pose (``lamp base --view``)."""
+        every ``write_period_s`` wall seconds (0: after every solve), in a forked child where
+        ``background`` (None: where the platform can fork); ``view`` is told every step and where
+        each robot is now (``lamp base --view``)."""
         if not math.isfinite(write_period_s) or write_period_s < 0:
             raise OpenLampError(f"the write period must be 0 or more seconds, not {write_period_s}")
         self.folder = folder
         self.link = link
-        self.write = write
+        self.write = BackgroundWriter(write, fork=background)
         self.snapshot_writer = snapshot
         self.view = view
+        self.positions = LivePositions()
         self.cadence_s = cadence_s
         self.write_period_s = write_period_s
         self.write_s = 0.0
-        """Wall seconds spent in ``write`` (all calls)."""
+        """Wall seconds the loop spent handing out writes (a fork each; the children's are
+        ``write.stats``)."""
         self.writes = 0
         self._next_write = -math.inf
         self.intake = Intake(robots)
@@ -243,6 +249,7 @@ class LiveBase:
 
     def step(self) -> None:
         """Step the base station up to the latest mission time heard; write the outputs after a solve."""
+        self.write.poll()  # a finished writer starts the write held for it
         self._tick()
         if self._solved and time.monotonic() >= self._next_write:
             self._solved = False  # a solve since is written at the first step after the period
@@ -261,7 +268,8 @@ class LiveBase:
         self._next_write = started + self.write_period_s
 
     def close(self) -> None:
-        """Stop the verification workers and release the session log."""
+        """Wait for the writer; stop the verification workers and release the session log."""
+        self.write.close()
         self.feed.close()
         self.session.close()
 
@@ -374,6 +382,7 @@ class LiveBase:
         if isinstance(body, KeyedScan):
             view.scans += 1
         elif isinstance(body, GraphUpdate):
+            self.positions.note_update(body)
             poses = [n.key for n in body.increment.nodes if not is_landmark(n.key)]
             if poses:
                 view.last_node = format_key(max(poses))
@@ -389,10 +398,13 @@ class LiveBase:
             return
         view = self._view(envelope.robot)
         view.last_heard = time.monotonic()
-        view.position = [float(v) for v in body.T_map_base[:3, 3]]
+        self.positions.note_pose(body)
+        if self.positions.latest(envelope.robot) is not body:
+            return  # an older pose, overtaken on the link
         view.pose_stamp = body.stamp
-        if self.view is not None:
-            self.view.log_robot_pose(envelope.robot, body.stamp, body.T_map_base[:3, 3])
+        placed = self._placed(envelope.robot)
+        if placed is not None and self.view is not None:
+            self.view.log_robot_pose(envelope.robot, body.stamp, placed)
 
     def _operator(self, data: bytes, replaying: bool = False) -> None:
         """An operator's command: logged, then given to the base station (a repeat is dropped)."""
@@ -470,6 +482,19 @@ class LiveBase:
         return view
 
     # ------------------------------------------------------------------ status
+    def _placed(self, robot: str) -> FloatArray | None:
+        """Where the robot is now in the base's frame (``runtime.live_positions``), if it can tell."""
+        return self.positions.placed(robot, self.base.pose_or_none)
+
+    def _position(self, robot: str) -> dict[str, Any]:
+        """The robot's position now, in the base's frame once its first node is merged, else its own."""
+        placed, pose = self._placed(robot), self.positions.latest(robot)
+        if placed is not None:
+            return {"position": [float(v) for v in placed[:3, 3]], "position_frame": "base"}
+        if pose is not None:
+            return {"position": [float(v) for v in pose.T_map_base[:3, 3]], "position_frame": "robot"}
+        return {"position": None, "position_frame": None}
+
     def status(self) -> dict[str, Any]:
         """What ``lamp status`` shows: per robot its link, backlog and last node; the counted refusals."""
         now = time.monotonic()
@@ -484,7 +509,7 @@ class LiveBase:
                 "refused_items": view.refused_items,
                 "linked": self.link.alive(name),
                 "heard_s_ago": None if not view.last_heard else round(now - view.last_heard, 1),
-                "position": view.position,
+                **self._position(name),
                 "pose_stamp": view.pose_stamp,
             }
         refused = Counter(self.stats.refused)

@@ -10,8 +10,9 @@ Entities (one per kind, so the viewer's tree toggles them):
 
 - ``world/robots/<robot>/trajectory``: the pose nodes' current estimates as one line strip;
 - ``world/robots/<robot>/position``: its latest node, labelled with the robot's name;
-- ``world/robots/<robot>/now`` and ``.../trail``: live only (``lamp base --view``), where the robot's
-  own pose messages say it is now, and the line of its last ``TRAIL_POSES`` of them;
+- ``world/robots/<robot>/now``, ``.../now/heading`` and ``.../trail``: live only (``lamp base --view``),
+  where the robot is now by its pose messages (placed in the base's frame), a 1 m arrow along its
+  heading, and the line of its last ``TRAIL_POSES`` such places;
 - ``world/loop_closures/accepted`` and ``.../rejected``: one two-point strip per closure;
 - ``world/artifacts``: one labelled point per reported artifact (class, id, sigma);
 - ``world/map``: the voxel map, one point per voxel, coloured by the robot that owns it.
@@ -231,19 +232,6 @@ class LiveView:
                 f"{where}/position", rr.Points3D(xyz[-1:], colors=[colour], radii=[0.35], labels=[robot])
             )
 
-    def log_robot_pose(self, robot: str, stamp: float, xyz: FloatArray) -> None:
-        """Log where a robot says it is now (a labelled point) and its trail of recent such poses."""
-        rr = self._rr
-        trail = self._trails.setdefault(robot, deque(maxlen=TRAIL_POSES))
-        trail.append(np.asarray(xyz, dtype=float).reshape(3))
-        self._set_time(stamp)
-        where = f"world/robots/{rr.escape_entity_path_part(robot)}"
-        colour, points = self.colour_of(robot), np.array(trail, dtype=np.float32)
-        self.recording.log(
-            f"{where}/now", rr.Points3D(points[-1:], colors=[colour], radii=[0.5], labels=[robot])
-        )
-        self.recording.log(f"{where}/trail", rr.LineStrips3D([points], colors=[colour], radii=[0.03]))
-
     def log_closures(
         self,
         accepted: Sequence[tuple[FloatArray, FloatArray]],
@@ -281,6 +269,24 @@ class LiveView:
         colours = lut[np.clip(owners, 0, len(lut) - 1)]
         self.recording.log("world/map", self._rr.Points3D(points, colors=colours, radii=[radius]))
         return len(points)
+
+    def log_robot_pose(self, robot: str, stamp: float, T_base: FloatArray) -> None:
+        """Log where a robot is now (its live pose, in the base's frame): a labelled point, a 1 m arrow
+        along its heading and its trail of recent such places, at ``stamp``."""
+        rr = self._rr
+        T = np.asarray(T_base, dtype=float)
+        trail = self._trails.setdefault(robot, deque(maxlen=TRAIL_POSES))
+        trail.append(T[:3, 3].copy())
+        self._set_time(stamp)
+        where = f"world/robots/{rr.escape_entity_path_part(robot)}"
+        colour, points = self.colour_of(robot), np.array(trail, dtype=np.float32)
+        now = rr.Points3D(points[-1:], colors=[colour], radii=[0.5], labels=[f"{robot} (now)"])
+        self.recording.log(f"{where}/now", now)
+        heading = T[:3, 0].astype(np.float32)[None]
+        self.recording.log(
+            f"{where}/now/heading", rr.Arrows3D(origins=points[-1:], vectors=heading, colors=[colour])
+        )
+        self.recording.log(f"{where}/trail", rr.LineStrips3D([points], colors=[colour], radii=[0.03]))
 
     # ------------------------------------------------------- base station
     def _set_time(self, stamp: float) -> None:
