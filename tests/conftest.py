@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
-from collections.abc import Callable, Mapping
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
 
@@ -26,6 +31,33 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is absent: real-data tests need the shared data folder")
     return SHARED_DATA
+
+
+@contextlib.contextmanager
+def _lamp_base(args: Sequence[str], log: Path, stop_s: float = 180.0) -> Iterator[subprocess.Popen[bytes]]:
+    """``lamp base ARGS`` as a process, its output in ``log``: stopped with SIGTERM when the block ends
+    (exit code 0 asserted, with the log), killed when the block fails."""
+    with log.open("wb") as out:
+        base = subprocess.Popen(
+            [sys.executable, "-m", "openlamp", "base", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+    try:
+        yield base
+        base.send_signal(signal.SIGTERM)
+        assert base.wait(timeout=stop_s) == 0, log.read_text()
+    finally:
+        if base.poll() is None:
+            base.kill()
+            base.wait(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def lamp_base() -> Callable[..., contextlib.AbstractContextManager[subprocess.Popen[bytes]]]:
+    """Run ``lamp base`` as a process for a block: ``with lamp_base(args, log) as base: ...``."""
+    return _lamp_base
 
 
 def _renamed_copy(

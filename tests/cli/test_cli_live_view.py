@@ -7,11 +7,10 @@ Zenoh on loopback; after SIGTERM the .rrd file is read back with rerun's chunk r
 from __future__ import annotations
 
 import importlib
-import os
-import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -64,38 +63,29 @@ def entities(path: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def test_the_base_s_view_holds_each_robot_s_pose_its_trail_and_the_solved_trajectory(
-    three_robots_50s_bag: Path, tmp_path: Path
+    three_robots_50s_bag: Path, lamp_base: Callable[..., Any], tmp_path: Path
 ) -> None:
     steps = alpha_steps(three_robots_50s_bag)
     items = [item for made, _ in steps for item in made]
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     rrd = tmp_path / "view.rrd"
-    log = (tmp_path / "base.log").open("wb")
-    base = subprocess.Popen(
-        [sys.executable, "-m", "openlamp", "base", "--listen", endpoint, "-o", str(tmp_path / "out"),
-         "--workers", "0", "--robots", ROBOT, "--view", str(rrd)],
-        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    log.close()
-    try:
-        with Outbox(tmp_path / "outbox", ROBOT) as box, ZenohLink(ROBOT, connect=[endpoint]) as link:
-            robot = LiveRobot(ROBOT, link, box, resend_s=1.0)
-            until = time.monotonic() + 60
-            while not link.alive("base") and time.monotonic() < until:  # poses are not sent again
-                time.sleep(0.05)
-            for made, pose in steps:
-                for item in made:
-                    robot.send(item)
-                if pose is not None:
-                    link.publish(pose_key(ROBOT), wire.encode(pose, ROBOT))
-                robot.service(0.002)
-            assert robot.drain(90), (tmp_path / "base.log").read_text()
-        base.send_signal(signal.SIGTERM)
-        assert base.wait(timeout=180) == 0, (tmp_path / "base.log").read_text()
-    finally:
-        if base.poll() is None:
-            base.kill()
-            base.wait(timeout=10)
+    args = ["--listen", endpoint, "-o", str(tmp_path / "out"), "--workers", "0", "--robots", ROBOT]
+    with (
+        lamp_base([*args, "--view", str(rrd)], tmp_path / "base.log"),
+        Outbox(tmp_path / "outbox", ROBOT) as box,
+        ZenohLink(ROBOT, connect=[endpoint]) as link,
+    ):
+        robot = LiveRobot(ROBOT, link, box, resend_s=1.0)
+        until = time.monotonic() + 60
+        while not link.alive("base") and time.monotonic() < until:  # poses are not sent again
+            time.sleep(0.05)
+        for made, pose in steps:
+            for item in made:
+                robot.send(item)
+            if pose is not None:
+                link.publish(pose_key(ROBOT), wire.encode(pose, ROBOT))
+            robot.service(0.002)
+        assert robot.drain(90), (tmp_path / "base.log").read_text()
     logged = entities(rrd)
     assert "/world/robots/alpha/now" in logged, sorted(logged)
     now, trail = logged["/world/robots/alpha/now"], logged["/world/robots/alpha/trail"]

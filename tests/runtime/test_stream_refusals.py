@@ -10,14 +10,11 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -268,73 +265,46 @@ def _status(link: ZenohLink) -> dict[str, object]:
 
 
 def test_a_robot_with_bad_items_and_a_forger_get_everything_else_acked_and_merged(
-    items: list[Item], tmp_path: Path
+    items: list[Item], lamp_base: Callable[..., Any], tmp_path: Path
 ) -> None:
     bad, scan_at, update_at = poisoned(items)
     endpoint = f"tcp/127.0.0.1:{free_local_port()}"
     out = tmp_path / "live"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    log = (tmp_path / "base.log").open("wb")
-    base = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "openlamp",
-            "base",
-            "--listen",
-            endpoint,
-            "-o",
-            str(out),
-            "--workers",
-            "0",
-            "--robots",
-            ROBOT,
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=env,
-    )
-    log.close()
-    try:
-        with (
-            Outbox(tmp_path / "outbox", ROBOT) as box,
-            ZenohLink(ROBOT, connect=[endpoint]) as link,
-            ZenohLink("forger", connect=[endpoint]) as forger,
-        ):
-            forger.subscribe(STATUS_KEY)
-            robot = LiveRobot(ROBOT, link, box, resend_s=1.0)
-            for item in bad[:10]:
-                robot.send(item)
-            assert _wait(lambda: box.acked_upto == 10, 60, robot), (tmp_path / "base.log").read_text()
-            # The forger names alpha and the seqs the robot has not used yet: a node alpha sent, at
-            # another stamp (refused for the base's state: a conflict) once, and a node of another
-            # prefix (refused by its settings) again and again.
-            sent = next(i for i in bad if isinstance(i, GraphUpdate) and i.increment.nodes).increment.nodes[0]
-            moved = Node(sent.key, sent.estimate, (sent.stamp or 0.0) + 1.0)
-            clash = GraphUpdate(ROBOT, bad[9].stamp, IncrementalGraph(0, 1, (moved,), ()))
-            forger.publish(stream_key(ROBOT), wire.encode(clash, ROBOT, 11))
-            here = bad[9].stamp
-            other = GraphUpdate(
-                ROBOT, here, IncrementalGraph(0, 1, (Node(make_key("b", 0), gtsam.Pose3(), here),), ())
-            )
-            for _ in range(3):
-                forger.publish(stream_key(ROBOT), wire.encode(other, ROBOT, 12))
-                robot.service(0.3)
-            for item in bad[10:]:
-                robot.send(item)
-                robot.service(0.0)
-            assert robot.drain(90), (tmp_path / "base.log").read_text()
-            assert robot.stats.refused == {"non_finite": 2}
-            assert robot.stats.made == len(items) - 1  # the scan got no seq; the update went emptied
-            status = _status(forger)
-            assert status["refused"].get("conflict") == 1 and status["refused"].get("wrong_prefix") == 3
-            assert status["robots"][ROBOT]["refused_items"] == 0 and status["robots"][ROBOT]["backlog"] == 0
-        base.send_signal(signal.SIGTERM)
-        assert base.wait(timeout=180) == 0, (tmp_path / "base.log").read_text()
-    finally:
-        if base.poll() is None:
-            base.kill()
-            base.wait(timeout=10)
+    args = ["--listen", endpoint, "-o", str(out), "--workers", "0", "--robots", ROBOT]
+    with (
+        lamp_base(args, tmp_path / "base.log"),
+        Outbox(tmp_path / "outbox", ROBOT) as box,
+        ZenohLink(ROBOT, connect=[endpoint]) as link,
+        ZenohLink("forger", connect=[endpoint]) as forger,
+    ):
+        forger.subscribe(STATUS_KEY)
+        robot = LiveRobot(ROBOT, link, box, resend_s=1.0)
+        for item in bad[:10]:
+            robot.send(item)
+        assert _wait(lambda: box.acked_upto == 10, 60, robot), (tmp_path / "base.log").read_text()
+        # The forger names alpha and the seqs the robot has not used yet: a node alpha sent, at
+        # another stamp (refused for the base's state: a conflict) once, and a node of another
+        # prefix (refused by its settings) again and again.
+        sent = next(i for i in bad if isinstance(i, GraphUpdate) and i.increment.nodes).increment.nodes[0]
+        moved = Node(sent.key, sent.estimate, (sent.stamp or 0.0) + 1.0)
+        clash = GraphUpdate(ROBOT, bad[9].stamp, IncrementalGraph(0, 1, (moved,), ()))
+        forger.publish(stream_key(ROBOT), wire.encode(clash, ROBOT, 11))
+        here = bad[9].stamp
+        other = GraphUpdate(
+            ROBOT, here, IncrementalGraph(0, 1, (Node(make_key("b", 0), gtsam.Pose3(), here),), ())
+        )
+        for _ in range(3):
+            forger.publish(stream_key(ROBOT), wire.encode(other, ROBOT, 12))
+            robot.service(0.3)
+        for item in bad[10:]:
+            robot.send(item)
+            robot.service(0.0)
+        assert robot.drain(90), (tmp_path / "base.log").read_text()
+        assert robot.stats.refused == {"non_finite": 2}
+        assert robot.stats.made == len(items) - 1  # the scan got no seq; the update went emptied
+        status = _status(forger)
+        assert status["refused"].get("conflict") == 1 and status["refused"].get("wrong_prefix") == 3
+        assert status["robots"][ROBOT]["refused_items"] == 0 and status["robots"][ROBOT]["backlog"] == 0
     session = json.loads(gzip.decompress((out / "session.json.gz").read_bytes()))
     lost = {n.key for n in items[update_at].increment.nodes}  # type: ignore[union-attr]
     assert {node[0] for node in session["nodes"]} == nodes_of(items) - lost

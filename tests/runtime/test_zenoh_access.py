@@ -723,11 +723,8 @@ def _base_status(link: Any, seconds: float = 15) -> dict[str, Any]:
 
 
 def test_a_robot_s_certificate_cannot_publish_as_another_robot_or_the_operator(
-    fleet: dict[str, Path], tmp_path: Path
+    fleet: dict[str, Path], lamp_base: Callable[..., Any], tmp_path: Path
 ) -> None:
-    import os
-    import signal
-    import sys
 
     import gtsam
     import numpy as np
@@ -743,58 +740,46 @@ def test_a_robot_s_certificate_cannot_publish_as_another_robot_or_the_operator(
         return wire.encode(GraphUpdate(robot, 5.0, IncrementalGraph(0, 1, (node,), ())), robot, 1)
 
     endpoint = f"tls/127.0.0.1:{free_local_port()}"
-    log = (tmp_path / "base.log").open("wb")
-    base = subprocess.Popen(
-        [sys.executable, "-m", "openlamp", "base", "--listen", endpoint, "-o", str(tmp_path / "out"),
-         "--workers", "0", "--robots", "alpha,bravo", "--security", str(fleet["base"])],
-        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    log.close()
-    try:
-        with (
-            ZenohLink("alpha", connect=[endpoint], security=fleet["alpha"]) as alpha,
-            ZenohLink("operator", connect=[endpoint], security=fleet["operator"]) as operator,
-        ):
-            alpha.subscribe(ack_key("alpha"))
-            alpha.subscribe(STATUS_KEY)
-            assert wait_for(lambda: alpha.alive("base") and operator.alive("base"), 60), (
-                tmp_path / "base.log"
-            ).read_text()
-            ignore = OperatorCommand(1.0, "ignore_robot", robot="bravo")
+    args = ["--listen", endpoint, "-o", str(tmp_path / "out"), "--workers", "0", "--robots", "alpha,bravo"]
+    with (
+        lamp_base([*args, "--security", str(fleet["base"])], tmp_path / "base.log", 120),
+        ZenohLink("alpha", connect=[endpoint], security=fleet["alpha"]) as alpha,
+        ZenohLink("operator", connect=[endpoint], security=fleet["operator"]) as operator,
+    ):
+        alpha.subscribe(ack_key("alpha"))
+        alpha.subscribe(STATUS_KEY)
+        assert wait_for(lambda: alpha.alive("base") and operator.alive("base"), 60), (
+            tmp_path / "base.log"
+        ).read_text()
+        ignore = OperatorCommand(1.0, "ignore_robot", robot="bravo")
 
-            def acked() -> bool:
-                alpha.publish(stream_key("alpha"), update("alpha", "a"))  # its own stream
-                alpha.publish(stream_key("bravo"), update("bravo", "b"))  # posing as bravo
-                alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))  # posing as the operator
-                got = alpha.receive(0.2)
-                while got is not None:
-                    if got[0] == ack_key("alpha") and wire.decode(got[1]).body.upto == 1:  # type: ignore[union-attr]
-                        return True
-                    got = alpha.receive()
-                return False
+        def acked() -> bool:
+            alpha.publish(stream_key("alpha"), update("alpha", "a"))  # its own stream
+            alpha.publish(stream_key("bravo"), update("bravo", "b"))  # posing as bravo
+            alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))  # posing as the operator
+            got = alpha.receive(0.2)
+            while got is not None:
+                if got[0] == ack_key("alpha") and wire.decode(got[1]).body.upto == 1:  # type: ignore[union-attr]
+                    return True
+                got = alpha.receive()
+            return False
 
-            assert wait_for(acked, 30), (tmp_path / "base.log").read_text()
-            for _ in range(10):  # more of both after alpha's own item was taken
-                alpha.publish(stream_key("bravo"), update("bravo", "b"))
-                alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))
-                time.sleep(0.05)
-            status = _base_status(alpha)
-            assert set(status["robots"]) == {"alpha"} and status["robots"]["alpha"]["acked"] == 1
-            assert status["refused"] == {} and status["operator_commands"] == 0  # nothing reached the intake
-            command = OperatorCommand(2.0, "ignore_robot", robot="bravo")
-            assert wait_for(
-                lambda: (
-                    operator.publish(OPERATOR_KEY, wire.encode(command, "")) is None
-                    and _base_status(alpha, 2)["operator_commands"] == 1
-                ),
-                30,
-            )
-        base.send_signal(signal.SIGTERM)
-        assert base.wait(timeout=120) == 0, (tmp_path / "base.log").read_text()
-    finally:
-        if base.poll() is None:
-            base.kill()
-            base.wait(timeout=10)
+        assert wait_for(acked, 30), (tmp_path / "base.log").read_text()
+        for _ in range(10):  # more of both after alpha's own item was taken
+            alpha.publish(stream_key("bravo"), update("bravo", "b"))
+            alpha.publish(OPERATOR_KEY, wire.encode(ignore, ""))
+            time.sleep(0.05)
+        status = _base_status(alpha)
+        assert set(status["robots"]) == {"alpha"} and status["robots"]["alpha"]["acked"] == 1
+        assert status["refused"] == {} and status["operator_commands"] == 0  # nothing reached the intake
+        command = OperatorCommand(2.0, "ignore_robot", robot="bravo")
+        assert wait_for(
+            lambda: (
+                operator.publish(OPERATOR_KEY, wire.encode(command, "")) is None
+                and _base_status(alpha, 2)["operator_commands"] == 1
+            ),
+            30,
+        )
 
 
 def test_behind_a_router_with_the_example_s_rules_a_robot_still_publishes_only_as_itself(
@@ -819,17 +804,7 @@ def test_behind_a_router_with_the_example_s_rules_a_robot_still_publishes_only_a
     ):
         base.subscribe("openlamp/*/stream")
         assert wait_for(lambda: alpha.alive("base"), 20)
-        heard: list[tuple[str, bytes]] = []
-
-        def heard_enough() -> bool:
-            alpha.publish("openlamp/alpha/stream", b"alpha's own")
-            alpha.publish("openlamp/bravo/stream", b"as bravo")
-            while (got := base.receive()) is not None:
-                heard.append(got)
-            return len(heard) >= 10
-
-        assert wait_for(heard_enough, 20)
-        assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
+        assert_heard_only_as_itself(base, alpha)
 
 
 def test_with_user_names_a_robot_publishes_only_as_itself(tmp_path: Path) -> None:
@@ -851,14 +826,19 @@ def test_with_user_names_a_robot_publishes_only_as_itself(tmp_path: Path) -> Non
     ):
         base.subscribe("openlamp/*/stream")
         assert wait_for(lambda: alpha.alive("base"), 20)
-        heard: list[tuple[str, bytes]] = []
+        assert_heard_only_as_itself(base, alpha)
 
-        def heard_enough() -> bool:
-            alpha.publish("openlamp/alpha/stream", b"alpha's own")
-            alpha.publish("openlamp/bravo/stream", b"as bravo")
-            while (got := base.receive()) is not None:
-                heard.append(got)
-            return len(heard) >= 10
 
-        assert wait_for(heard_enough, 20)
-        assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
+def assert_heard_only_as_itself(base: Any, alpha: Any) -> None:
+    """Alpha publishes on its own stream and on bravo's: the base hears its own items only."""
+    heard: list[tuple[str, bytes]] = []
+
+    def heard_enough() -> bool:
+        alpha.publish("openlamp/alpha/stream", b"alpha's own")
+        alpha.publish("openlamp/bravo/stream", b"as bravo")
+        while (got := base.receive()) is not None:
+            heard.append(got)
+        return len(heard) >= 10
+
+    assert wait_for(heard_enough, 20)
+    assert set(heard) == {("openlamp/alpha/stream", b"alpha's own")}
