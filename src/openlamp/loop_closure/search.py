@@ -30,8 +30,10 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from openlamp.core.geometry import FloatArray
+from openlamp.core.graph import Edge
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.errors import DataError
+from openlamp.loop_closure.evidence import SharedEvidence
 
 Cell = tuple[int, int, int]
 _NEIGHBOUR_OFFSETS: tuple[Cell, ...] = tuple(
@@ -48,6 +50,10 @@ class SearchConfig(BaseModel):
     """A stored node is a candidate when it lies this close to the new node in the current estimate."""
     reclose_distance_m: float = Field(15.0, ge=0.0, le=100_000.0)
     """Travel of the querying robot after a closure with a robot before it looks for another one."""
+    shared_evidence_m: float = Field(15.0, ge=0.0, le=100_000.0)
+    """Closures of one robot pair within this travel of each other on both robots share their
+    evidence: ``weigh`` divides a closure's information by one plus the number already accepted
+    there (``loop_closure.evidence``; 0: every closure counts in full)."""
     skip_recent_m: float = Field(20.0, ge=0.0, le=100_000.0)
     """Nodes of the same robot closer than this in travel are odometry neighbours, not candidates."""
     max_candidates: int = Field(5, ge=1, le=10_000)
@@ -160,6 +166,7 @@ class CandidateSearch:
     def __init__(self, config: SearchConfig | None = None) -> None:
         self.config = config or SearchConfig()
         self.reclosing = ReclosingMatrix(self.config.reclose_distance_m)
+        self.evidence = SharedEvidence(self.config.shared_evidence_m)
         self.distance_evaluations = 0
         """Stored nodes whose distance to a query was computed, summed over all queries (cost)."""
         self._cell_m = self.config.search_radius_m
@@ -328,10 +335,24 @@ class CandidateSearch:
         return accepted or (degenerate and self.config.degenerate_settles)
 
     def record_closure(self, key: int, other_key: int) -> None:
-        """Record in ``self.reclosing`` a closure between two stored nodes (their stored travel)."""
+        """Record a closure between two stored nodes (their stored travel) in ``self.reclosing`` and
+        ``self.evidence``."""
+        self.hold_back(key, other_key)
+        self.evidence.record(key, other_key, self.travelled(key), self.travelled(other_key))
+
+    def hold_back(self, key: int, other_key: int) -> None:
+        """Record in ``self.reclosing`` only a verdict that settles a place without closing it."""
         self.reclosing.record(
             key_prefix(key), key_prefix(other_key), self.travelled(key), self.travelled(other_key)
         )
+
+    def weigh(self, edge: Edge) -> Edge:
+        """A closure edge between two stored nodes with its information shared with the closures of its
+        robot pair near it (``shared_evidence_m``); an edge of an unstored node is kept as it is."""
+        a, b = edge.keys
+        if a not in self._slot or b not in self._slot:
+            return edge
+        return self.evidence.weigh(edge, self.travelled(a), self.travelled(b))
 
     def _share_view(self, seen: NDArray[np.bool_], slots: NDArray[np.int64]) -> FloatArray:
         """Share of the narrower view that the query's and each slot's views have in common."""

@@ -142,7 +142,7 @@ class BaseConfig(_RenamedSettings):
     }
     """Old names (dotted paths) of settings that were renamed or moved, and their new ones."""
 
-    search: SearchConfig = SearchConfig(max_candidates=3)
+    search: SearchConfig = SearchConfig(max_candidates=3, reclose_distance_m=7.5)
     """The base station's search for loop-closure candidates between and within the robots."""
     intra_robot: bool = True
     """Also search closures within each robot (the base has every robot's scans)."""
