@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from openlamp.core.geometry import pose_from_matrix, pose_to_matrix
-from openlamp.core.graph import EdgeKind
+from openlamp.core.graph import Edge, EdgeKind
 from openlamp.core.keys import format_key, key_prefix
 from openlamp.core.messages import GraphUpdate, ManualLoopClosure, OperatorCommand
 from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
 from openlamp.eval.truth_scores import closure_error, truth_at
+from openlamp.loop_closure.evidence import SharedEvidence
 from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
@@ -145,6 +146,31 @@ def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     counts, default = settling.closure_counts(), base.closure_counts()
     assert counts.get("accepted_inter", 0) <= default["accepted_inter"]
     assert not _false_closures(settling, mission)
+
+
+def test_closures_of_a_pair_close_together_share_their_evidence_in_the_graph(
+    recorded: Recorded, mission: Mission, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    weighed: list[tuple[Edge, Edge, int]] = []
+    weigh = SharedEvidence.weigh
+
+    def spy(self: SharedEvidence, edge: Edge, travelled_a: float, travelled_b: float) -> Edge:
+        out = weigh(self, edge, travelled_a, travelled_b)
+        weighed.append((edge, out, self.neighbours(*edge.keys, travelled_a, travelled_b)))
+        return out
+
+    monkeypatch.setattr(SharedEvidence, "weigh", spy)
+    station = BaseStationLamp()
+    _feed(station, recorded.outputs)
+    made = {r.edge_id for r in station.closures if r.accepted and r.proposed_by.startswith("base")}
+    assert len(weighed) == len(made)
+    shared = [(before, n) for before, _, n in weighed if n > 0]
+    # Of the base's 4 closures on this mission, 2 fall within 15 m of an earlier one of their pair.
+    assert weighed and 0 < len(shared) < len(weighed), [n for *_, n in weighed]
+    in_graph = {station.graph.edge(eid).identity: station.graph.edge(eid) for eid in made}
+    for before, n in shared:
+        np.testing.assert_allclose(in_graph[before.identity].information, before.information / (1 + n))
+    assert not _false_closures(station, mission)
 
 
 def test_the_fused_trajectories_are_no_worse_than_odometry(

@@ -348,9 +348,10 @@ class CandidateSearch:
 
     def weigh(self, edge: Edge) -> Edge:
         """A closure edge between two stored nodes with its information shared with the closures of its
-        robot pair near it (``shared_evidence_m``); an edge of an unstored node is kept as it is."""
+        robot pair near it (``shared_evidence_m``). An operator's closure (source ``manual``) and an
+        edge of an unstored node are kept as they are: the operator's word is not a registration's."""
         a, b = edge.keys
-        if a not in self._slot or b not in self._slot:
+        if edge.source == "manual" or a not in self._slot or b not in self._slot:
             return edge
         return self.evidence.weigh(edge, self.travelled(a), self.travelled(b))
 

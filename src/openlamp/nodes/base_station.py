@@ -477,7 +477,7 @@ class BaseStationLamp:
         if record.refused_pose is None:  # a held closure's record is in the list already
             self.closures.append(record)
         record.accepted, record.reason, record.refused_pose = True, "accepted", None
-        record.edge_id = self.graph.add_edge(edge if record.how == "manual" else self.search.weigh(edge))
+        record.edge_id = self.graph.add_edge(self.search.weigh(edge))
         if record.edge_id is not None:
             self._record_of_edge[record.edge_id] = record
         self.search.record_closure(record.key, record.other_key)
