@@ -18,7 +18,6 @@ from openlamp.core.records import Trajectory
 from openlamp.eval.metrics import ate
 from openlamp.eval.truth_scores import closure_error, truth_at
 from openlamp.loop_closure.evidence import SharedEvidence
-from openlamp.loop_closure.search import SearchConfig
 from openlamp.mapping.voxel_map import render_full
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, BaseExperiments
@@ -130,7 +129,9 @@ def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
 def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     base: BaseStationLamp, recorded: Recorded, mission: Mission
 ) -> None:
-    settling = BaseStationLamp(BaseConfig(search=SearchConfig(max_candidates=3, degenerate_settles=True)))
+    settling = BaseStationLamp(
+        BaseConfig(search=BaseConfig().search.model_copy(update={"degenerate_settles": True}))
+    )
     _feed(settling, recorded.outputs)
     refused = [r for r in base.closures if not r.accepted and "degenerate" in r.reason]
     assert refused, "the mission has no corridor refusal: the option is not exercised"
@@ -142,7 +143,7 @@ def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     assert not reclosing.allows(a, b, settling.travel[first.key])
     # ... and the closures it accepts are still true. It costs closures: in these smooth tunnels the
     # places the robots share are mostly corridors, and the next 15 m after a refusal may hold the
-    # junction where a registration would have held (on this mission it finds no inter-robot one).
+    # junction where a registration would have held.
     counts, default = settling.closure_counts(), base.closure_counts()
     assert counts.get("accepted_inter", 0) <= default["accepted_inter"]
     assert not _false_closures(settling, mission)
