@@ -51,10 +51,11 @@ class SearchConfig(BaseModel):
     reclose_distance_m: float = Field(15.0, ge=0.0, le=100_000.0)
     """Travel of the querying robot after a closure with a robot before it looks for another one."""
     shared_evidence_m: float = Field(15.0, ge=0.0, le=100_000.0)
-    """Closures of one robot pair within this travel of each other on both robots share their
-    evidence: ``weigh`` divides a closure's information by one plus the number already accepted
-    there (``loop_closure.evidence``; 0: every closure counts in full). The base station weighs
-    its closures; a robot, whose reclosing distance is this long, does not."""
+    """Closures of one robot pair within this travel of each other on both robots share their evidence.
+
+    ``weigh`` divides a closure's information by one plus the number already accepted there
+    (``loop_closure.evidence``; 0: every closure counts in full). The base station weighs its
+    closures; a robot, whose reclosing distance is this long, does not."""
     skip_recent_m: float = Field(20.0, ge=0.0, le=100_000.0)
     """Nodes of the same robot closer than this in travel are odometry neighbours, not candidates."""
     max_candidates: int = Field(5, ge=1, le=10_000)
