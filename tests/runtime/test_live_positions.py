@@ -23,11 +23,11 @@ def stream(three_robots_50s_bag: Path) -> Stream:
     """Every robot's graph updates and poses, in the order its node made them."""
     out: Stream = []
 
-    def listen(name: str, step: StepOutput) -> None:
-        if step.pose is not None:
-            out.append((name, step.pose))
+    def listen(name: str, step: StepOutput) -> None:  # the update before the pose, as a robot sends
         if len(step.graph):
             out.append((name, GraphUpdate(name, step.pose.stamp if step.pose else 0.0, step.graph)))
+        if step.pose is not None:
+            out.append((name, step.pose))
 
     registry = RobotRegistry()
     for name in ("alpha", "bravo", "charlie"):
@@ -48,27 +48,27 @@ def test_a_pose_is_carried_from_the_latest_node_into_the_base_frame(stream: Stre
     G = _turn(37.0, (120.0, -40.0, 3.0))
     positions = LivePositions()
     sent: dict[int, np.ndarray] = {}  # each node's pose in its robot's map frame, as sent
-    odom_at_anchor: dict[str, np.ndarray] = {}
+    stamp_of: dict[int, float] = {}
+    settled: dict[int, np.ndarray] = {}  # the correction of the first pose after each node's update
     checked = 0
     for robot, item in stream:
         if isinstance(item, GraphUpdate):
             positions.note_update(item)
             for node in item.increment.nodes:
                 if not is_landmark(node.key):
-                    sent[node.key] = pose_to_matrix(node.estimate)
-            latest = positions.latest(robot)
-            if latest is not None:
-                odom_at_anchor[robot] = latest.T_map_odom
+                    sent[node.key], stamp_of[node.key] = pose_to_matrix(node.estimate), node.stamp
             continue
         positions.note_pose(item)
         key = positions.anchor_key(robot)
         if key is None:
             assert positions.placed(robot, lambda _key: np.eye(4)) is None  # no node yet: nowhere to go
             continue
+        if key not in settled and item.stamp >= stamp_of[key]:
+            settled[key] = item.T_map_odom
         placed = positions.placed(robot, lambda k: G @ sent[k])
-        assert placed is not None
-        if np.allclose(item.T_map_odom, odom_at_anchor.get(robot, np.eye(4))):
+        if key in settled and np.allclose(item.T_map_odom, settled[key]):
             # No correction on board since the node: the pose is exactly where the base frame puts it.
+            assert placed is not None
             np.testing.assert_allclose(placed, G @ item.T_map_base, atol=1e-9)
             checked += 1
     assert checked > 100 and len({r for r, _ in stream}) == 3

@@ -148,6 +148,7 @@ class LiveBase:
         self.snapshot_writer = snapshot
         self.view = view
         self.positions = LivePositions()
+        self._shown_pose: dict[str, float] = {}  # the stamp of each robot's pose shown last
         self.cadence_s = cadence_s
         self.write_period_s = write_period_s
         self.write_s = 0.0
@@ -303,6 +304,9 @@ class LiveBase:
         self._solved = self._solved or out.solved
         if self.view is not None:
             self.view(stamp, base, out)
+            if out.merged_nodes:
+                for robot in list(self.robots):
+                    self._show_pose(robot)  # a pose that came before its robot's first merged node
 
     # ------------------------------------------------------------------- input
     def take(self, key: str, data: bytes) -> str | None:
@@ -402,9 +406,17 @@ class LiveBase:
         if self.positions.latest(envelope.robot) is not body:
             return  # an older pose, overtaken on the link
         view.pose_stamp = body.stamp
-        placed = self._placed(envelope.robot)
-        if placed is not None and self.view is not None:
-            self.view.log_robot_pose(envelope.robot, body.stamp, placed)
+        self._show_pose(envelope.robot)
+
+    def _show_pose(self, robot: str) -> None:
+        """Show the robot's newest pose in the live view, once, as soon as it can be placed."""
+        pose = self.positions.latest(robot)
+        if self.view is None or pose is None or self._shown_pose.get(robot) == pose.stamp:
+            return
+        placed = self._placed(robot)
+        if placed is not None:
+            self.view.log_robot_pose(robot, pose.stamp, placed)
+            self._shown_pose[robot] = pose.stamp
 
     def _operator(self, data: bytes, replaying: bool = False) -> None:
         """An operator's command: logged, then given to the base station (a repeat is dropped)."""

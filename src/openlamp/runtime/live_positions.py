@@ -4,7 +4,9 @@ A robot's pose (``RobotPose``) is in the robot's own map frame, which is the bas
 started at the fiducial gate; the base's estimates of the robot's nodes are in the base's frame.
 So the pose is carried over by the robot's odometry since its latest merged node: the node's
 pose in the robot's odometry frame (its map pose in the graph update, less the map-to-odom
-correction the robot had then, from its latest pose message), the robot's odometry pose now (from
+correction the robot had then: that of its first pose message to arrive after the update and be
+stamped at or after the node, since a robot sends a step's update before that step's pose, and the
+node that starts a robot at the gate moves the correction), the robot's odometry pose now (from
 this pose message), and the base's estimate of the node (the newest node the base has merged: one
 just delivered waits for the base's next step). A correction the robot made between the
 node and its next pose message (a solve on board) is missed until its next node: a live view's
@@ -13,6 +15,7 @@ error, never the graph's.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,10 +31,19 @@ _ANCHORS = 64
 """A robot's newest nodes kept as anchors: far more than the base ever lags behind its deliveries."""
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Anchor:
     key: int
-    T_odom_node: FloatArray
+    stamp: float
+    T_map_node: FloatArray
+    T_odom_node: FloatArray | None = None
+    """None until a pose stamped at or after the node gives the correction the node was made with."""
+
+    def settle(self, pose: RobotPose) -> None:
+        """Take the correction of ``pose`` if it is the first one at or after the node."""
+        if self.T_odom_node is None and pose.stamp >= self.stamp:
+            T_map_odom = np.asarray(pose.T_map_odom, dtype=float)
+            self.T_odom_node = lie.inverse(T_map_odom[None])[0] @ self.T_map_node
 
 
 class LivePositions:
@@ -40,7 +52,6 @@ class LivePositions:
     def __init__(self) -> None:
         """Know nothing yet."""
         self._anchors: dict[str, deque[_Anchor]] = {}
-        self._map_odom: dict[str, FloatArray] = {}
         self._poses: dict[str, RobotPose] = {}
 
     def note_update(self, update: GraphUpdate) -> None:
@@ -52,9 +63,8 @@ class LivePositions:
         anchors = self._anchors.setdefault(update.robot, deque(maxlen=_ANCHORS))
         if anchors and key_index(anchors[-1].key) >= key_index(newest.key):
             return  # a resend, or an update of older nodes
-        T_map_node = pose_to_matrix(newest.estimate)  # type: ignore[arg-type]
-        T_map_odom = self._map_odom.get(update.robot, np.eye(4))
-        anchors.append(_Anchor(newest.key, lie.inverse(T_map_odom[None])[0] @ T_map_node))
+        stamp = -math.inf if newest.stamp is None else float(newest.stamp)
+        anchors.append(_Anchor(newest.key, stamp, pose_to_matrix(newest.estimate)))  # type: ignore[arg-type]
 
     def note_pose(self, pose: RobotPose) -> None:
         """Take a robot's pose message (the newest by stamp is kept)."""
@@ -62,7 +72,8 @@ class LivePositions:
         if held is not None and held.stamp > pose.stamp:
             return
         self._poses[pose.robot] = pose
-        self._map_odom[pose.robot] = np.asarray(pose.T_map_odom, dtype=float)
+        for anchor in self._anchors.get(pose.robot, ()):
+            anchor.settle(pose)
 
     def latest(self, robot: str) -> RobotPose | None:
         """The robot's newest pose message, as it came (its own map frame)."""
@@ -75,8 +86,8 @@ class LivePositions:
         if pose is None:
             return None
         for anchor in reversed(self._anchors.get(robot, ())):
-            T_base_node = estimate(anchor.key)
-            if T_base_node is not None:
+            T_base_node = None if anchor.T_odom_node is None else estimate(anchor.key)
+            if T_base_node is not None and anchor.T_odom_node is not None:
                 break
         else:
             return None
