@@ -19,11 +19,17 @@ from openlamp.runtime.background_writer import BackgroundWriter, can_fork_writer
 pytestmark = pytest.mark.skipif(not can_fork_writers(), reason="forked writers need Linux")
 
 
-def _writer(folder: Path, delay_s: float = 0.0) -> BackgroundWriter[dict[str, list[int]]]:
-    """A writer of the state (a dict with a growing list) into folder/state.json, slowly if asked."""
+def _writer(
+    folder: Path, delay_s: float = 0.0, release: Path | None = None
+) -> BackgroundWriter[dict[str, list[int]]]:
+    """A writer of the state (a dict with a growing list) into folder/state.json, slowly if asked
+    (``delay_s``, or until the file ``release`` exists)."""
 
     def write(state: dict[str, list[int]], final: bool) -> None:
         time.sleep(delay_s)
+        until = time.monotonic() + 60
+        while release is not None and not release.exists() and time.monotonic() < until:
+            time.sleep(0.02)
         if state.get("fail"):
             raise OSError("the disk is full")
         write_text(folder / "state.json", json.dumps({"nodes": state["nodes"], "final": final}))
@@ -36,24 +42,33 @@ def _read(folder: Path) -> dict[str, object]:
 
 
 def test_a_child_writes_the_state_as_it_was_when_asked_while_the_parent_goes_on(tmp_path: Path) -> None:
-    writer = _writer(tmp_path, delay_s=0.3)
+    release = tmp_path / "release"
+
+    def write(state: dict[str, list[int]], final: bool) -> None:
+        until = time.monotonic() + 60
+        while not release.exists() and time.monotonic() < until:  # a write that takes its time
+            time.sleep(0.02)
+        write_text(tmp_path / "state.json", json.dumps({"nodes": state["nodes"], "final": final}))
+
+    writer = BackgroundWriter(write)
     state = {"nodes": [1, 2, 3]}
-    started = time.monotonic()
     writer(state, False)
-    asked_s = time.monotonic() - started
-    state["nodes"].append(4)  # the base goes on changing its graph while the child writes
+    assert writer.busy  # the parent is back while the child still writes
+    state["nodes"].append(4)  # the base goes on changing its graph meanwhile
+    release.touch()
     writer.wait()
-    assert asked_s < 0.2  # the parent did not wait for the 0.3 s write
     assert _read(tmp_path) == {"nodes": [1, 2, 3], "final": False}
     assert writer.stats.written == 1 and writer.stats.failed == 0
 
 
 def test_writes_asked_while_busy_are_held_and_only_the_newest_is_written(tmp_path: Path) -> None:
-    writer = _writer(tmp_path, delay_s=0.3)
+    release = tmp_path / "release"
+    writer = _writer(tmp_path, release=release)
     writer({"nodes": [1]}, False)
     writer({"nodes": [1, 2]}, False)  # held
     writer({"nodes": [1, 2, 3]}, False)  # supersedes the held one
     assert writer.busy
+    release.touch()
     deadline = time.monotonic() + 10
     while writer.stats.written < 2 and time.monotonic() < deadline:
         writer.poll()  # the base's loop: starts the held write once the first child is done

@@ -170,8 +170,12 @@ def test_a_slow_write_runs_beside_the_loop_and_holds_the_graph_of_its_moment(
     out = tmp_path / "outputs"
     out.mkdir()
 
+    release = tmp_path / "release"  # a large map's outputs: the child writes once the test lets it
+
     def write(run: MissionReplay, final: bool) -> None:
-        time.sleep(0.0 if final else 2.0)  # a large map's outputs
+        until = time.monotonic() + 60
+        while not final and not release.exists() and time.monotonic() < until:
+            time.sleep(0.02)
         nodes = sorted(k for k in run.base.travel)
         write_text(out / ("final.json" if final else "solve.json"), json.dumps(nodes))
 
@@ -190,6 +194,7 @@ def test_a_slow_write_runs_beside_the_loop_and_holds_the_graph_of_its_moment(
         feed(live, name, stream[fed:])
         live.step()  # the loop merges and solves on while the child writes
         assert len(live.base.travel) > len(first) and live.write.busy
+        release.touch()
         live.finish()
     finally:
         live.close()
