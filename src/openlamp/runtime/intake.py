@@ -118,26 +118,16 @@ class Intake:
         self._remember(envelope)
 
     def _judge(self, envelope: Envelope, base: BaseStationLamp) -> str | None:
-        kind, body = envelope.kind, envelope.body
-        if kind not in _ROBOT_KINDS | _OPERATOR_KINDS:
-            return "unexpected_kind"  # acks and status go out of the base, never in
-        if not isinstance(body, BODY_TYPES[kind]):
-            return "schema"
-        if kind in _OPERATOR_KINDS:
-            return None if _finite(body) else "non_finite"
+        reason = _kind_reason(envelope)
+        if reason is not None or envelope.kind in _OPERATOR_KINDS:
+            return reason or _body_reason(envelope)
         if envelope.robot not in self._prefixes:
             return "unknown_robot"
-        if getattr(body, "robot", None) != envelope.robot or (envelope.seq > 0) != (kind in _STREAM_KINDS):
-            return "schema"  # a stream item has its seq, a pose none, and the body is the sender's
-        if not _finite(body):
-            return "non_finite"
-        return self._judge_robot(envelope.robot, body, base)
+        return _body_reason(envelope) or self._judge_robot(envelope.robot, envelope.body, base)
 
     def _judge_robot(self, robot: str, body: object, base: BaseStationLamp) -> str | None:
         if isinstance(body, LoopSeed) and body.other_robot not in self._prefixes:
             return "unknown_robot"
-        if isinstance(body, KeyedScan) and (np.ndim(body.points) != 2 or np.shape(body.points)[1] != 3):
-            return "schema"
         keys = _keys_of(body)
         if any(key_prefix(k) not in self._prefixes[robot] for k in keys):
             return "wrong_prefix"
@@ -145,9 +135,7 @@ class Intake:
             return "future"
         if isinstance(body, GraphUpdate) and self._conflicts(body.increment, base):
             return "conflict"
-        if isinstance(body, KeyedScan) and len(body.points) > self.limits.max_scan_points:
-            return "oversized_scan"
-        return None
+        return _size_reason(body, self.limits)
 
     def _ahead(self, robot: str, stamps: Iterable[float]) -> bool:
         newest = self._newest.get(robot, max(self._newest.values(), default=None))
@@ -214,23 +202,39 @@ def content_reason(envelope: Envelope, limits: IntakeLimits | None = None) -> st
     """Why every base refuses ``envelope`` whatever it holds (None: no such reason): a body not of its
     kind or not the sender's, a stream item without a seq, NaN or infinity, a scan not ``(N, 3)`` or
     over ``limits.max_scan_points``. A robot runs it on its own items before giving them a seq."""
-    limits = limits or IntakeLimits()
-    kind, body = envelope.kind, envelope.body
-    if kind not in _ROBOT_KINDS | _OPERATOR_KINDS:
+    return (
+        _kind_reason(envelope)
+        or _body_reason(envelope)
+        or _size_reason(envelope.body, limits or IntakeLimits())
+    )
+
+
+def _kind_reason(envelope: Envelope) -> str | None:
+    """A kind the base never takes in (acks and status go out of it), or a body not of its kind."""
+    if envelope.kind not in _ROBOT_KINDS | _OPERATOR_KINDS:
         return "unexpected_kind"
-    if not isinstance(body, BODY_TYPES[kind]):
-        return "schema"
-    if kind in _ROBOT_KINDS and (
-        getattr(body, "robot", None) != envelope.robot or (envelope.seq > 0) != (kind in _STREAM_KINDS)
-    ):
-        return "schema"
+    return None if isinstance(envelope.body, BODY_TYPES[envelope.kind]) else "schema"
+
+
+def _body_reason(envelope: Envelope) -> str | None:
+    """A body of its kind that is not the sender's, lacks (or has) a seq, holds NaN or infinity, or is
+    a scan that is no ``(N, 3)`` array."""
+    kind, body = envelope.kind, envelope.body
+    if kind in _OPERATOR_KINDS:
+        return None if _finite(body) else "non_finite"
+    if getattr(body, "robot", None) != envelope.robot or (envelope.seq > 0) != (kind in _STREAM_KINDS):
+        return "schema"  # a stream item has its seq, a pose none, and the body is the sender's
     if not _finite(body):
         return "non_finite"
-    if isinstance(body, KeyedScan):
-        if np.ndim(body.points) != 2 or np.shape(body.points)[1] != 3:
-            return "schema"
-        if len(body.points) > limits.max_scan_points:
-            return "oversized_scan"
+    if isinstance(body, KeyedScan) and (np.ndim(body.points) != 2 or np.shape(body.points)[1] != 3):
+        return "schema"
+    return None
+
+
+def _size_reason(body: object, limits: IntakeLimits) -> str | None:
+    """A keyed scan of more points than the limit."""
+    if isinstance(body, KeyedScan) and len(body.points) > limits.max_scan_points:
+        return "oversized_scan"
     return None
 
 

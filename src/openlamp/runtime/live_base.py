@@ -101,7 +101,6 @@ class RobotView:
     last_node: str = ""
     last_heard: float = 0.0
     """time.monotonic() of the last sample from the robot (0: none yet)."""
-    pose_stamp: float | None = None
 
 
 @dataclass
@@ -405,7 +404,6 @@ class LiveBase:
         self.positions.note_pose(body)
         if self.positions.latest(envelope.robot) is not body:
             return  # an older pose, overtaken on the link
-        view.pose_stamp = body.stamp
         self._show_pose(envelope.robot)
 
     def _show_pose(self, robot: str) -> None:
@@ -501,11 +499,10 @@ class LiveBase:
     def _position(self, robot: str) -> dict[str, Any]:
         """The robot's position now, in the base's frame once its first node is merged, else its own."""
         placed, pose = self._placed(robot), self.positions.latest(robot)
-        if placed is not None:
-            return {"position": [float(v) for v in placed[:3, 3]], "position_frame": "base"}
-        if pose is not None:
-            return {"position": [float(v) for v in pose.T_map_base[:3, 3]], "position_frame": "robot"}
-        return {"position": None, "position_frame": None}
+        if pose is None:
+            return {"position": None, "position_frame": None, "pose_stamp": None}
+        T, frame = (pose.T_map_base, "robot") if placed is None else (placed, "base")
+        return {"position": [float(v) for v in T[:3, 3]], "position_frame": frame, "pose_stamp": pose.stamp}
 
     def status(self) -> dict[str, Any]:
         """What ``lamp status`` shows: per robot its link, backlog and last node; the counted refusals."""
@@ -522,7 +519,6 @@ class LiveBase:
                 "linked": self.link.alive(name),
                 "heard_s_ago": None if not view.last_heard else round(now - view.last_heard, 1),
                 **self._position(name),
-                "pose_stamp": view.pose_stamp,
             }
         refused = Counter(self.stats.refused)
         refused.update(self.intake.refusals(self.base))
