@@ -307,12 +307,41 @@ class BagReport:
 
 def bag_topics(path: BagPaths) -> dict[str, tuple[str, int]]:
     """Return each topic of a ROS 1 or ROS 2 bag with its type and message count."""
-    with open_bags(path) as reader:
-        out: dict[str, tuple[str, int]] = {}
-        for c in reader.connections:
-            _, count = out.get(c.topic, (c.msgtype, 0))
-            out[c.topic] = (c.msgtype, count + c.msgcount)
-        return out
+    # A command asks this of one bag several times (what it is, its robots, its settings), and each
+    # opening parsed its metadata and message definitions again: a tenth of a second per ask.
+    signature = _bag_signature(path)
+    found = _TOPICS_SEEN.get(signature) if signature is not None else None
+    if found is None:
+        with open_bags(path) as reader:
+            found = {}
+            for c in reader.connections:
+                _, count = found.get(c.topic, (c.msgtype, 0))
+                found[c.topic] = (c.msgtype, count + c.msgcount)
+        if signature is not None:
+            if len(_TOPICS_SEEN) >= 8:
+                _TOPICS_SEEN.pop(next(iter(_TOPICS_SEEN)))
+            _TOPICS_SEEN[signature] = found
+    return dict(found)
+
+
+_TOPICS_SEEN: dict[tuple[object, ...], dict[str, tuple[str, int]]] = {}
+"""``bag_topics`` of the last bags read, by ``_bag_signature``."""
+
+
+def _bag_signature(path: BagPaths) -> tuple[object, ...] | None:
+    """What identifies the bags' present content: each file's path, size and change time (None: unknown).
+
+    A rosbag2 folder's files are all in it (its metadata and storage files)."""
+    try:
+        parts: list[object] = []
+        for bag in bags_in(path):
+            files = sorted(bag.path.iterdir()) if bag.path.is_dir() else [bag.path]
+            for file in files:
+                stat = file.stat()
+                parts.append((str(file.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns))
+        return tuple(parts)
+    except (OSError, DataError):
+        return None
 
 
 _ROS1_CUT = " (a ROS 1 bag keeps its index at its end, and no whole chunk was found before the damage)"

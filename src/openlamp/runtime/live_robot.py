@@ -200,8 +200,8 @@ class LiveRobot:
             items.append(GraphUpdate(self.name, stamp if stamp is not None else 0.0, out.graph))
         items.extend(out.scans)
         items.extend(out.seeds)  # seeds naming another robot's place: the base verifies them
-        for item in items:
-            self.send(item)
+        if items:
+            self.send_all(items)
         now = time.monotonic()
         if out.pose is not None and now - self._last_pose >= 0.1 and self.stats.made >= self._skip:
             self._last_pose = now
@@ -210,22 +210,39 @@ class LiveRobot:
     def send(self, item: GraphUpdate | KeyedScan | LoopSeed) -> bool:
         """Check ``item``, append it to the outbox and publish it; False when it was refused on board
         (and not even a stand-in goes) or a run before a restart made it."""
-        seq = self.stats.made + 1
-        vetted = vet(item, self.name, seq, self.limits)  # before the skip: a restart refuses the same
-        if vetted.reason is not None:
-            self._refused(item, seq, vetted.reason, vetted.payload is not None)
-        if vetted.payload is None:
-            return False
-        self.stats.made = seq
-        if seq <= self._skip:  # made before a restart: in the outbox already, or acked
-            self.stats.skipped += 1
-            return False
-        payload = vetted.payload
-        assigned = self.outbox.append(payload)
-        if assigned != seq:
-            raise DataError(f"{self.name}: the outbox gave seq {assigned} to item {seq}")
-        self._publish(seq, payload)
-        return True
+        return self.send_all([item])[0]
+
+    def send_all(self, items: list[GraphUpdate | KeyedScan | LoopSeed]) -> list[bool]:
+        """``send`` of several items in order, the ones kept appended to the outbox with one sync.
+
+        A step makes a graph update and a keyed scan together: one fsync for both halved the robot's
+        waits on the disk. Every item is still on the disk before any of them is published.
+        """
+        kept: list[tuple[int, bytes]] = []
+        sent = []
+        for item in items:
+            seq = self.stats.made + 1
+            vetted = vet(item, self.name, seq, self.limits)  # before the skip: a restart refuses the same
+            if vetted.reason is not None:
+                self._refused(item, seq, vetted.reason, vetted.payload is not None)
+            if vetted.payload is None:
+                sent.append(False)
+                continue
+            self.stats.made = seq
+            if seq <= self._skip:  # made before a restart: in the outbox already, or acked
+                self.stats.skipped += 1
+                sent.append(False)
+                continue
+            kept.append((seq, vetted.payload))
+            sent.append(True)
+        if kept:
+            assigned = self.outbox.append_many([payload for _, payload in kept])
+            for (seq, _), given in zip(kept, assigned, strict=True):
+                if given != seq:
+                    raise DataError(f"{self.name}: the outbox gave seq {given} to item {seq}")
+            for seq, payload in kept:
+                self._publish(seq, payload)
+        return sent
 
     def _refused(self, item: object, seq: int, reason: str, stand_in: bool) -> None:
         """Count and log an item a base would refuse for its content."""
