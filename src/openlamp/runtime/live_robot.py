@@ -22,6 +22,7 @@ holds up the stream.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections import Counter
@@ -90,13 +91,18 @@ def robot_input(source: MessageSource, name: str, topics: Mapping[str, str] | No
         names = bag_robots(source, rename)
     if name not in names:
         raise DataError(f"no robot {name!r} in {_where(source)}: it has {', '.join(names)}")
-    first = next(iter(read_messages(source, names, None, rename, warn=False)), None)
+    # The robot's own stream starts with the mission's first message when it is the only robot:
+    # one opening of the bag rather than two.
+    alone = names == [name]
+    stream = iter(read_messages(source, names, None, rename, warn=alone))
+    first = next(stream, None)
     if first is None:
         raise DataError(f"{_where(source)}: no message of any robot could be read")
     registry = RobotRegistry()
     for one in names:  # every robot process gives each robot the prefix lamp run would
         registry.add_default(one)
-    return RobotInput(read_messages(source, [name], None, rename), first.stamp, registry)
+    messages = itertools.chain([first], stream) if alone else read_messages(source, [name], None, rename)
+    return RobotInput(messages, first.stamp, registry)
 
 
 def _where(source: MessageSource) -> str:
