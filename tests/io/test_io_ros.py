@@ -219,6 +219,24 @@ def test_bag_topics_lists_every_topic_with_its_type_and_count(bag: Path, message
     assert sum(count for _, count in topics.values()) == len(messages)
 
 
+def test_bag_topics_opens_a_bag_once_until_its_files_change(
+    tmp_path: Path, messages: list[SensorMessage], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import openlamp.io.ros as ros
+
+    path = write(tmp_path / "bag", messages)
+    opened: list[object] = []
+    real_open = ros.open_bags
+    monkeypatch.setattr(ros, "open_bags", lambda *a, **k: opened.append(a) or real_open(*a, **k))
+    first = bag_topics(path)
+    first["/alpha/imu"] = ("changed by the caller", 0)  # a caller's copy: the remembered one stays
+    again = bag_topics(path)
+    assert len(opened) == 1 and again["/alpha/imu"] == ("sensor_msgs/msg/Imu", 40)
+    shutil.rmtree(path)
+    write(path, [m for m in messages if not isinstance(m, Imu)])  # the same path, another bag
+    assert "/alpha/imu" not in bag_topics(path) and len(opened) == 2
+
+
 def test_covariance_to_ros_puts_translation_first_and_from_ros_inverts_it() -> None:
     gtsam = np.array([[1.0 + 10 * i + j for j in range(6)] for i in range(6)])  # entry (i, j) = 1 + 10 i + j
     ros = covariance_to_ros(gtsam)

@@ -330,3 +330,29 @@ def test_a_robot_restarted_on_its_outbox_refuses_the_same_items_and_keeps_its_se
             again.send(item)  # made again from the start: the same refusals, the same seqs
         assert again.stats.skipped == made and box.unacked()[:made] == kept
         assert again.stats.made == len(items) - 1 == box.next_seq - 1
+
+
+def test_a_steps_items_sent_together_go_as_sent_one_by_one_with_one_sync_a_batch(
+    items: list[Item], tmp_path: Path
+) -> None:
+    bad, _, _ = poisoned(items)
+    nowhere = f"tcp/127.0.0.1:{free_local_port()}"  # no base: the outboxes keep everything
+    with Outbox(tmp_path / "one", ROBOT) as box, ZenohLink(ROBOT, connect=[nowhere]) as link:
+        singly = LiveRobot(ROBOT, link, box)
+        for item in bad:
+            singly.send(item)
+        expected = box.unacked()
+    with Outbox(tmp_path / "batched", ROBOT) as box, ZenohLink(ROBOT, connect=[nowhere]) as link:
+        before = LiveRobot(ROBOT, link, box)
+        before.send_all(bad[:5])  # a restart's skip then ends inside the second batch of three
+    with Outbox(tmp_path / "batched", ROBOT) as box, ZenohLink(ROBOT, connect=[nowhere]) as link:
+        batched = LiveRobot(ROBOT, link, box)
+        appended: list[int] = []
+        append_many = box.append_many
+        box.append_many = lambda payloads: appended.append(len(payloads)) or append_many(payloads)  # type: ignore[method-assign]
+        kept = [batched.send_all(bad[i : i + 3]) for i in range(0, len(bad), 3)]
+        assert box.unacked() == expected
+    assert batched.stats.made == singly.stats.made and batched.stats.refused == singly.stats.refused
+    assert batched.stats.skipped == before.stats.made > 0
+    assert appended == [sum(flags) for flags in kept if any(flags)]  # one append (one sync) a batch
+    assert sum(appended) == singly.stats.made - before.stats.made

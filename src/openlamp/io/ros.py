@@ -329,16 +329,20 @@ _TOPICS_SEEN: dict[tuple[object, ...], dict[str, tuple[str, int]]] = {}
 
 
 def _bag_signature(path: BagPaths) -> tuple[object, ...] | None:
-    """What identifies the bags' present content: each file's path, size and change time (None: unknown).
+    """The bags' files as they are now: path, inode, size and change times of each (None: unknown).
 
-    A rosbag2 folder's files are all in it (its metadata and storage files)."""
+    A rosbag2 folder's files are all in it (its metadata and storage files). A file rewritten in
+    place to the same size within the file system's clock tick would look the same: bags are not
+    edited so, they are written whole."""
     try:
         parts: list[object] = []
         for bag in bags_in(path):
             files = sorted(bag.path.iterdir()) if bag.path.is_dir() else [bag.path]
             for file in files:
                 stat = file.stat()
-                parts.append((str(file.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns))
+                parts.append(
+                    (str(file.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+                )
         return tuple(parts)
     except (OSError, DataError):
         return None
