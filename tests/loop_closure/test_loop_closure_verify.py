@@ -261,3 +261,21 @@ def test_where_gicp_finds_the_offset_along_a_smooth_corridor_it_is_kept() -> Non
     assert np.linalg.norm(result.T_target_source[:3, 3] - true[:3, 3]) < 0.05
     unchecked = verify(*scans, guess, GicpConfig(slide_m=None))
     np.testing.assert_array_equal(unchecked.T_target_source, result.T_target_source)
+
+
+def test_a_scans_spacing_is_the_median_nearest_other_distance_that_scipys_index_gives(real_pair) -> None:
+    import small_gicp
+    from scipy.spatial import cKDTree
+
+    from openlamp.loop_closure.verify import _spacing
+
+    def scipys(points: np.ndarray) -> float:
+        return float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+
+    blob = np.random.default_rng(3).normal(size=(2000, 3)) * [4.0, 2.0, 0.5]
+    for scan in (*real_pair[:2], prepare_scan(blob), prepare_scan(_corridor_scan(0.0))):
+        assert scan.spacing_m == scipys(scan.points) > 0.0
+    # Points given twice (a downsampled scan has none): a twin is its point's nearest other, at 0 m.
+    for points in (blob, np.vstack([blob, blob[:1500]])):
+        assert _spacing(points, small_gicp.KdTree(points)) == scipys(points)
+    assert prepare_scan(np.zeros((20, 3))).spacing_m == 0.0  # one point left: no spacing to speak of

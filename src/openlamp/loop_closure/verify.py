@@ -242,8 +242,20 @@ def prepare_scan(
     normals = np.asarray(cloud.normals())[:, :3].copy()
     kept = np.asarray(cloud.points())[:, :3].copy()
     index = cKDTree(kept)
-    spacing = float(np.median(index.query(kept, k=2)[0][:, 1])) if len(kept) > 1 else 0.0
+    spacing = _spacing(kept, tree) if len(kept) > 1 else 0.0
     return PreparedScan(cloud, tree, kept, normals, index, spacing, pts, local_map=local_map)
+
+
+def _spacing(points: FloatArray, tree: Any) -> float:
+    """The median distance from a point to its nearest other point, by small_gicp's k-d tree of them.
+
+    small_gicp's tree is there already (a k=2 query of the scipy index cost as much as building
+    it); each neighbour's distance is then taken as scipy's k-d tree takes it (the squares summed x,
+    y then z), so the spacing is the one that index gives (``tests/loop_closure``)."""
+    found, _ = tree.batch_knn_search(points, 2)
+    # The first hit is the point itself, or a twin of it: either way the second is the nearest other.
+    d = points[np.asarray(found[:, 1], dtype=np.intp)] - points
+    return float(np.median(np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])))
 
 
 def verify(
