@@ -119,7 +119,9 @@ def angular_spacing(points: FloatArray, sample: int = 1000) -> float:
         return 0.0
     chosen = np.unique(np.linspace(0, len(pts) - 1, min(len(pts), sample)).astype(np.intp))
     ranges = np.sqrt((pts[chosen] ** 2).sum(axis=1))
-    tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+    # A whole sweep for a thousand queries: larger leaves build a tenth faster; the distances found
+    # are the same whatever the tree's shape.
+    tree = cKDTree(pts, balanced_tree=False, compact_nodes=False, leafsize=64)
     nearest = tree.query(pts[chosen], k=[2])[0][:, 0]
     usable = np.isfinite(nearest) & (ranges > 0)
     return float(np.median(nearest[usable] / ranges[usable])) if usable.any() else 0.0
