@@ -617,6 +617,27 @@ def test_an_organised_cloud_with_padded_rows_is_read_right(tmp_path: Path) -> No
     np.testing.assert_array_equal(back.points, points.reshape(-1, 3))
 
 
+def test_double_coordinates_are_rounded_to_float32_and_rows_with_a_nan_dropped_with_their_fields(
+    tmp_path: Path,
+) -> None:
+    layout = np.dtype({"names": ["x", "y", "z", "intensity"], "formats": ["<f8"] * 3 + ["<u2"]})
+    rng = np.random.default_rng(9)
+    cloud = np.zeros(500, dtype=layout)
+    for axis in "xyz":
+        cloud[axis] = rng.uniform(-30.0, 30.0, len(cloud))
+    cloud["intensity"] = np.arange(len(cloud))
+    cloud["x"][::7], cloud["z"][3::11] = np.nan, np.inf
+    fields = [("x", 0, 8), ("y", 8, 8), ("z", 16, 8), ("intensity", 24, 4)]
+    msg = _cloud_msg(typestore(), fields, cloud, 1, len(cloud) * layout.itemsize)
+    path = _ros_bag(tmp_path / "bag", [("/alpha/points", "sensor_msgs/msg/PointCloud2", msg, 1)])
+    (back,) = read_bag(path)
+    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float32)
+    keep = np.isfinite(points).all(axis=1)
+    assert back.points.dtype == np.float32 and back.points.tobytes() == points[keep].tobytes()
+    np.testing.assert_array_equal(back.intensity, cloud["intensity"][keep].astype(np.float32))
+    assert len(back.ring) == len(back.time_s) == keep.sum() < len(cloud)
+
+
 def test_a_bag_closed_by_an_error_keeps_what_was_written_and_empty_clouds_survive(tmp_path: Path) -> None:
     empty = PointCloud(
         "alpha",

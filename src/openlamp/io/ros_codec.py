@@ -484,19 +484,28 @@ def _decode_cloud(robot: str, stamp: float, msg: Any) -> PointCloud:
     needed = (msg.height - 1) * row_step + msg.width * msg.point_step if msg.height else 0
     if data.size < needed:
         raise DataError(f"a PointCloud2 on /{robot} holds {data.size} bytes for {count} points")
-    # Rows of an organised cloud may be padded: read each row from its own start.
-    rows = [
-        data[h * row_step : h * row_step + msg.width * msg.point_step].tobytes() for h in range(msg.height)
-    ]
-    cloud = np.frombuffer(b"".join(rows), dtype=dtype)
-    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float32)
+    if msg.height <= 1 or row_step == msg.width * msg.point_step:  # no padding: the rows as they lie
+        cloud = np.frombuffer(data[: count * msg.point_step].tobytes(), dtype=dtype)
+    else:  # rows of an organised cloud may be padded: read each row from its own start
+        rows = [
+            data[h * row_step : h * row_step + msg.width * msg.point_step].tobytes()
+            for h in range(msg.height)
+        ]
+        cloud = np.frombuffer(b"".join(rows), dtype=dtype)
+    points = np.empty((count, 3), np.float32)
+    for column, axis in enumerate("xyz"):  # into their place once, whatever the fields' types
+        points[:, column] = cloud[axis]
     intensity = (
         cloud["intensity"].astype(np.float32) if "intensity" in wanted else np.zeros(count, np.float32)
     )
     rings = [n for n in _RING_FIELDS if n in wanted]
     ring = cloud[rings[0]].astype(np.uint16) if rings else np.zeros(count, np.uint16)
     time = _point_times(cloud, wanted, stamp, count)
-    keep = np.all(np.isfinite(points), axis=1)  # drivers mark missing returns with NaN
+    # Drivers mark missing returns with NaN. Column by column: a reduction across each row of three
+    # was most of the decoding.
+    keep = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+    if keep.all():
+        return PointCloud(robot, stamp, points, intensity, ring, time)
     return PointCloud(robot, stamp, points[keep], intensity[keep], ring[keep], time[keep])
 
 
