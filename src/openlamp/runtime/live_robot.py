@@ -171,6 +171,7 @@ class LiveRobot:
             lambda _stamp: self.service(0.0),
             data.start,
             data.registry,
+            solve_at_end=False,  # its result would stay on board: the base solves the graph itself
         )
 
     def drain(self, timeout_s: float | None = None) -> bool:

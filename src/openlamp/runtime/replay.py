@@ -64,12 +64,15 @@ def replay_robots(
     progress: Callable[[float], None] | None = None,
     start: float | None = None,
     registry: RobotRegistry | None = None,
+    solve_at_end: bool = True,
 ) -> tuple[dict[str, RobotLamp], ReplayReport]:
     """Run one RobotLamp per robot over ``messages``; robots not named are created when first heard.
 
     The robots step every ``step_s`` from ``start`` (default: the first message's stamp), so that
     several replays of parts of one mission step on the same clock. A robot already in ``registry``
     keeps its key prefix there (so do they across such replays); others get the next free one.
+    ``solve_at_end`` False leaves out the last on-board solve after the last outputs: a live robot
+    sends nothing after them, so only the nodes' own outputs (``lamp run``'s) would hold it.
     """
     registry = registry if registry is not None else RobotRegistry()
     # A robot with clouds but no odometry of its own gets openlamp's lidar odometry (one log line).
@@ -99,7 +102,7 @@ def replay_robots(
         next_step = _step_until(nodes, message.stamp, next_step, step_s, listener, progress)
         node.handle(message)
         report.messages[message.robot] += 1
-    _finish_robots(nodes, listener)
+    _finish_robots(nodes, listener, solve_at_end)
     report.wall_s = time.perf_counter() - started
     report.span_s = 0.0 if first is None else last - first
     report.end_s = 0.0 if first is None else last
@@ -126,13 +129,14 @@ def _step_until(
     return next_step
 
 
-def _finish_robots(nodes: dict[str, RobotLamp], listener: Listener | None) -> None:
-    """Process what each robot still holds, hand out its last outputs, and solve on board a last time."""
+def _finish_robots(nodes: dict[str, RobotLamp], listener: Listener | None, solve: bool = True) -> None:
+    """Process what each robot still holds, hand out its last outputs, and (``solve``) solve on board a
+    last time."""
     for name, robot in nodes.items():
         out = robot.finish()
         if listener is not None:
             listener(name, out)
-        if robot.config.optimize_on_board:
+        if solve and robot.config.optimize_on_board:
             # Warm, as every solve before it: a cold GNC was a tenth of a robot's time.
             robot.solve(warm=True)
 
