@@ -356,3 +356,27 @@ def test_a_steps_items_sent_together_go_as_sent_one_by_one_with_one_sync_a_batch
     assert batched.stats.skipped == before.stats.made > 0
     assert appended == [sum(flags) for flags in kept if any(flags)]  # one append (one sync) a batch
     assert sum(appended) == singly.stats.made - before.stats.made
+
+
+def test_a_robot_behind_its_pace_makes_the_same_items_with_fewer_outbox_syncs(
+    three_robots_50s_bag: Path, tmp_path: Path
+) -> None:
+    from openlamp.runtime.live_robot import robot_input
+
+    nowhere = f"tcp/127.0.0.1:{free_local_port()}"  # no base: the outbox keeps everything
+    kept: dict[float, list[tuple[int, bytes]]] = {}
+    appends: dict[float, int] = {}
+    for batch_s in (0.0, 1e9):  # each step's items at once; held (but for the end) while behind
+        with (
+            Outbox(tmp_path / f"outbox-{batch_s}", ROBOT) as box,
+            ZenohLink(ROBOT, connect=[nowhere]) as link,
+        ):
+            # At a billion times real time the 50 s mission is due within 50 ns: always behind.
+            robot = LiveRobot(ROBOT, link, box, rate=1e9, batch_s=batch_s)
+            append_many = box.append_many
+            calls: list[int] = []
+            box.append_many = lambda p, calls=calls, f=append_many: calls.append(len(p)) or f(p)  # type: ignore[method-assign]
+            robot.run(robot_input(three_robots_50s_bag, ROBOT))
+            kept[batch_s], appends[batch_s] = box.unacked(), len(calls)
+    assert kept[0.0] == kept[1e9] and len(kept[0.0]) > 50
+    assert appends[1e9] < appends[0.0] / 10

@@ -4,10 +4,11 @@ The node is the replay's (``runtime.replay.replay_robots``, the same reader, the
 key prefixes as ``lamp run`` gives the robot), so the robot stays a pure state machine; this module
 only paces its messages on the monotonic clock and looks after the link between two messages. Every
 sequenced output (graph updates, keyed scans) is appended to the durable outbox before it is
-published; the base's acks drop items from it; what stays unacked is sent again when the base's
-liveliness token comes back and every ``resend_s`` while unacked, a window at a time. Publishing
-never waits for the link, so a dead link never holds up the sensor loop. The current pose goes out
-best effort, ten times a second at most.
+published (while the robot is behind its pace, the items of up to ``batch_s`` of steps go in
+together, with one sync); the base's acks drop items from it; what stays unacked is sent again
+when the base's liveliness token comes back and every ``resend_s`` while unacked, a window at a
+time. Publishing never waits for the link, so a dead link never holds up the sensor loop. The
+current pose goes out best effort, ten times a second at most.
 
 Restarted on the same outbox, the robot runs its node again from the start at full speed, without
 publishing, until it has made as many items as the outbox has seqs, then goes on at the real-time
@@ -136,9 +137,11 @@ class LiveRobot:
         window: int = 64,
         stop: Event | None = None,
         limits: IntakeLimits | None = None,
+        batch_s: float = 0.1,
     ) -> None:
         """Send as ``name``; ``window``: the most unacked items sent again at once; ``limits``: the
-        base's, which the robot's items are checked against before they get a seq."""
+        base's, which the robot's items are checked against before they get a seq; ``batch_s``: the
+        longest a step's items wait for the next steps' while the robot is behind its pace."""
         self.name = name
         self.link = link
         self.outbox = outbox
@@ -153,6 +156,9 @@ class LiveRobot:
         self._base_alive = False
         self._progress = -np.inf  # when an ack last moved the acked seq on (or the base came back)
         self._last_pose = -np.inf
+        self.batch_s = batch_s
+        self._held: list[GraphUpdate | KeyedScan | LoopSeed] = []  # made, not yet in the outbox
+        self._held_since = np.inf
         link.subscribe(ack_key(name))
 
     @property
@@ -162,20 +168,32 @@ class LiveRobot:
 
     def run(self, data: RobotInput, config: RobotConfig | None = None, step_s: float = 0.1) -> None:
         """Run the robot over its data, paced, sending as it goes (Stopped when asked to stop)."""
-        replay_robots(
-            self.paced(data.messages),
-            [self.name],
-            config,
-            step_s,
-            self._listen,
-            lambda _stamp: self.service(0.0),
-            data.start,
-            data.registry,
-            solve_at_end=False,  # its result would stay on board: the base solves the graph itself
-        )
+        try:
+            replay_robots(
+                self.paced(data.messages),
+                [self.name],
+                config,
+                step_s,
+                self._listen,
+                lambda _stamp: self.service(0.0),
+                data.start,
+                data.registry,
+                solve_at_end=False,  # its result would stay on board: the base solves the graph itself
+            )
+        except Stopped:
+            self.flush()  # what was made is as good as sent: a restart would only make it again
+            raise
+        self.flush()
+
+    def flush(self) -> None:
+        """Send the items held back while the robot was behind its pace (``batch_s``)."""
+        if self._held:
+            held, self._held, self._held_since = self._held, [], np.inf
+            self.send_all(held)
 
     def drain(self, timeout_s: float | None = None) -> bool:
         """After the data: serve the link until every item is acked (True) or ``timeout_s`` passes."""
+        self.flush()
         until = np.inf if timeout_s is None else time.monotonic() + timeout_s
         while self.outbox.backlog and time.monotonic() < until and not self.stop.is_set():
             self.service(0.1)
@@ -195,6 +213,8 @@ class LiveRobot:
                 origin = (time.monotonic(), message.stamp)
             else:
                 due = origin[0] + (message.stamp - origin[1]) / self.rate
+                if due > time.monotonic():
+                    self.flush()  # on time again: nothing waits for the next steps
                 while (wait := due - time.monotonic()) > 0:
                     self.service(min(wait, 0.05))
             yield message
@@ -207,9 +227,17 @@ class LiveRobot:
             items.append(GraphUpdate(self.name, stamp if stamp is not None else 0.0, out.graph))
         items.extend(out.scans)
         items.extend(out.seeds)  # seeds naming another robot's place: the base verifies them
-        if items:
-            self.send_all(items)
         now = time.monotonic()
+        if items and self.batch_s > 0.0 and self.stats.made >= self._skip:
+            # Behind its pace (catching up, a --rate above what the node keeps up with), a step's
+            # items wait for the next steps' up to batch_s: one outbox sync for all of them. Each
+            # sync is milliseconds on the disk; at real time the pace flushes them every step.
+            self._held.extend(items)
+            self._held_since = min(self._held_since, now)
+            if now - self._held_since >= self.batch_s:
+                self.flush()
+        elif items:
+            self.send_all(items)
         if out.pose is not None and now - self._last_pose >= 0.1 and self.stats.made >= self._skip:
             self._last_pose = now
             self.link.publish(pose_key(self.name), wire.encode(out.pose, self.name))
