@@ -234,10 +234,10 @@ class LiveRobot:
             # sync is milliseconds on the disk; at real time the pace flushes them every step.
             self._held.extend(items)
             self._held_since = min(self._held_since, now)
-            if now - self._held_since >= self.batch_s:
-                self.flush()
         elif items:
             self.send_all(items)
+        if now - self._held_since >= self.batch_s:  # checked at every step, with items or without
+            self.flush()
         if out.pose is not None and now - self._last_pose >= 0.1 and self.stats.made >= self._skip:
             self._last_pose = now
             self.link.publish(pose_key(self.name), wire.encode(out.pose, self.name))
