@@ -72,22 +72,20 @@ class BackgroundWriter(Generic[State]):
         self.stats = WriterStats()
         self._child: int | None = None
         self._started = 0.0
-        self._held: State | None = None
-        self._holding = False
+        self._held: tuple[State] | None = None  # the write waiting (in a tuple: a state may be None)
 
     def __call__(self, state: State, final: bool) -> None:
         """Write ``state``: the final write inline (after the child), any other in a child."""
         if final or not self.fork:
             self.wait()
-            self._holding, self._held = False, None
             self._write(state, final)
             self.stats.inline += 1
             return
         self.poll()
         if self._child is not None:
-            if self._holding:
+            if self._held is not None:
                 self.stats.superseded += 1
-            self._held, self._holding = state, True
+            self._held = (state,)
             return
         self._start(state)
 
@@ -113,13 +111,13 @@ class BackgroundWriter(Generic[State]):
                 self._kill()
             return
         self._finished(status)
-        if self._holding:
-            state, self._held, self._holding = self._held, None, False
-            self._start(state)  # type: ignore[arg-type]
+        if self._held is not None:
+            (state,), self._held = self._held, None
+            self._start(state)
 
     def wait(self) -> None:
         """Wait for the child writing now (killed at its timeout); a held write is dropped."""
-        self._holding, self._held = False, None
+        self._held = None
         while self._child is not None:
             self.poll()
             if self._child is not None:
