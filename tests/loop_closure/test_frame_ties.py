@@ -147,6 +147,33 @@ def test_look_alike_closures_from_one_place_are_one_piece_of_evidence() -> None:
     assert loose.tie(world.graph, world.travel, _untied) is not None
 
 
+def test_only_closures_fitted_both_ways_tie_the_frames_and_local_map_fits_join_after() -> None:
+    # Three look-alike places that agree, each accepted against a local map only (the source's way):
+    # held, however many, until closures whose two scans fit each other both ways make the tie.
+    world = World()
+    ties: FrameTies[str] = FrameTies()
+    for i, j in [(20, 40), (30, 50), (40, 55)]:
+        one_way = world.closure(i, j, LOOK_ALIKE)
+        one_way.two_way = False
+        ties.hold(one_way)
+    assert ties.tie(world.graph, world.travel, _untied) is None
+    whys = [why for _, why in ties.unconfirmed(world.graph, world.travel)]
+    assert whys == ["frame tie: unconfirmed, 0 of 3 distinct places agree"] * 3
+    # True local-map fits do not tie either; two-way ones do, and the local-map ones that agree join.
+    for i, j in [(14, 9), (33, 28)]:
+        one_way = world.closure(i, j)
+        one_way.two_way = False
+        ties.hold(one_way)
+    assert ties.tie(world.graph, world.travel, _untied) is None
+    for i, j in [(12, 7), (30, 25), (45, 40)]:
+        ties.hold(world.closure(i, j))
+    tie = ties.tie(world.graph, world.travel, _untied)
+    assert tie is not None
+    assert sorted(h.payload for h in tie.members) == ["a12-b7", "a30-b25", "a45-b40"]
+    assert sorted(h.payload for h in tie.agreeing) == ["a14-b9", "a33-b28"]
+    assert sorted(h.payload for h in ties.held()) == ["a20-b40", "a30-b50", "a40-b55"]
+
+
 def test_a_tie_moves_the_joined_robot_and_refuses_the_closures_that_disagree() -> None:
     world = World()
     ties: FrameTies[str] = FrameTies()
@@ -248,9 +275,11 @@ def _base_with(world: World) -> BaseStationLamp:
     return base
 
 
-def _verified(base: BaseStationLamp, closure: HeldClosure[str]) -> bool:
+def _verified(base: BaseStationLamp, closure: HeldClosure[str], local_map: bool = False) -> bool:
     job = VerificationJob(closure.key, closure.other_key, "base:descriptor", np.eye(4))
-    verdict = Verification(True, "accepted", closure.T_other_key, closure.covariance, 0.9, 0.02, 12)
+    verdict = Verification(
+        True, "accepted", closure.T_other_key, closure.covariance, 0.9, 0.02, 12, local_map=local_map
+    )
     return base.take_verification(job, verdict)
 
 
@@ -282,3 +311,22 @@ def test_the_base_holds_a_look_alike_pair_and_ties_the_frames_on_true_closures()
     alpha_error = np.linalg.norm(base.trajectory("alpha")[1][:, :3, 3] - alpha[:, :3, 3], axis=1)
     bravo_error = np.linalg.norm(base.trajectory("bravo")[1][:, :3, 3] - truth[:, :3, 3], axis=1)
     assert bravo_error.max() < alpha_error.max() + 0.3
+
+
+def test_the_base_ties_no_frame_on_closures_accepted_against_local_maps_only() -> None:
+    world = World()
+    base = _base_with(world)
+    b_before = base.trajectory("bravo")[1]
+    for i, j in [(20, 40), (30, 50), (40, 55)]:  # a look-alike stretch, each fit against a local map
+        assert not _verified(base, world.closure(i, j, LOOK_ALIKE), local_map=True)
+    assert len(base.graph.edge_ids(EdgeKind.LOOP_CLOSURE)) == 0
+    np.testing.assert_array_equal(base.trajectory("bravo")[1], b_before)
+    for i, j in [(12, 7), (30, 25), (45, 40)]:
+        _verified(base, world.closure(i, j))
+    records = {(format_key(r.other_key), format_key(r.key)): r for r in base.closures}
+    assert sorted(k for k, r in records.items() if r.accepted) == [
+        ("a12", "b7"),
+        ("a30", "b25"),
+        ("a45", "b40"),
+    ]
+    assert all(records[k].reason.startswith("frame tie: disagrees") for k in [("a20", "b40"), ("a30", "b50")])

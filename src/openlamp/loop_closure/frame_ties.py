@@ -30,6 +30,16 @@ Measured on a ``--split 3`` of a simulated sequence in KITTI layout (issue 23): 
 agreeing places no false closure got in and kitti1 tied to kitti0; with two, two look-alike matches
 30 m off tied kitti2 wrongly (11 false closures accepted); with three but no separation, three
 closures from one look-alike place did (6 false).
+
+Only closures whose scans fit each other both ways may tie frames (``HeldClosure.two_way``). A
+closure accepted against the target's local map (its fit with the target's own scan having failed)
+was judged the source's way only: it says the source's scan lies somewhere on a map several scans
+wide, a test a look-alike stretch of corridor passes far more easily than a second scan does. Such
+closures still join a tie once made, when they agree with it. Measured on the same split with the
+fine-map-first odometry: a look-alike stretch 30 m and 96 deg off tied kitti2 on one two-way fit
+(overlap 0.66, residual 0.555 against 0.556 allowed) and two local-map fits (overlaps 0.85 and 0.88,
+residuals 0.48 to 0.50), and 11 false closures followed; the true tie of kitti0 and kitti1 rested
+on three two-way fits (overlaps 0.86 to 0.91, residuals 0.38 to 0.42).
 """
 
 from __future__ import annotations
@@ -92,6 +102,9 @@ class HeldClosure(Generic[P]):
     T_other_key: FloatArray
     covariance: FloatArray
     payload: P
+    two_way: bool = True
+    """Its fit was judged both ways (the two scans onto each other); False: the source's way only,
+    against the target's local map. Only two-way closures may tie frames."""
     serial: int = field(default=-1, compare=False)
     """Its number in the order held (set by ``FrameTies.hold``)."""
 
@@ -170,14 +183,16 @@ class FrameTies(Generic[P]):
         ]
 
     def counts(self, closure: HeldClosure[P], graph: PoseGraph, travel: Mapping[int, float]) -> int:
-        """How many distinct places of its pair agree with ``closure`` (itself included), for its record."""
+        """How many distinct places of its pair agree with ``closure`` (itself included when two-way) by
+        two-way closures, the ones that may tie frames, for its record."""
         pair = _pair(closure.key, closure.other_key)
         held = self._held.get(pair, [])
         if closure not in held:
             return 0
         agree = self._agreement(pair, held, graph) & self._distinct(pair, held, travel)
         i = held.index(closure)
-        return 1 + len(_max_clique([j for j in range(len(held)) if j != i and agree[i, j]], agree))
+        others = [j for j, h in enumerate(held) if j != i and h.two_way and agree[i, j]]
+        return int(closure.two_way) + len(_max_clique(others, agree))
 
     # -------------------------------------------------------------- decide
     def settle(
@@ -226,7 +241,7 @@ class FrameTies(Generic[P]):
                 continue
             agree = self._agreement(pair, held, graph)
             distinct = self._distinct(pair, held, travel)
-            clique = _max_clique(list(range(len(held))), agree & distinct)
+            clique = _max_clique([i for i, h in enumerate(held) if h.two_way], agree & distinct)
             if len(clique) < self.config.min_agreeing:
                 continue
             members = [held[i] for i in clique]

@@ -467,7 +467,8 @@ class BaseStationLamp:
             T, cov = (np.array(m, dtype=float) for m in (result.T_target_source, result.covariance))
             record.accepted, record.refused_pose, record.reason = False, T, HELD
             self.closures.append(record)
-            self._tie_frames(self.ties.hold(HeldClosure(key, other, T, cov, (record, edge))))
+            held = HeldClosure(key, other, T, cov, (record, edge), two_way=not result.local_map)
+            self._tie_frames(self.ties.hold(held))
             return False
         self._accept(record, edge)
         return True
