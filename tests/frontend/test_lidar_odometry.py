@@ -149,6 +149,25 @@ def test_drift_stays_within_what_lidar_odometries_reach(
     assert not source.odometry.rejected
 
 
+def test_the_fine_map_alone_holds_a_steady_drive_and_a_jolt_within_its_reach(
+    room: World, drive: tuple[Trajectory, list[Imu | PointCloud]]
+) -> None:
+    # On a steady drive the prediction is good: the fine map alone registers almost every sweep.
+    _, messages = drive
+    steady = _run(messages)
+    assert steady.odometry.coarse_registrations <= 2, steady.odometry.coarse_registrations
+    # A robot at rest that jumps forward (a jolt) by 0.8 of the fine map's reach (three sweep voxels)
+    # in a sweep: the constant-velocity guess is off by all of it, and the track must hold.
+    assert steady.odometry.voxel_m is not None
+    speed = 0.8 * 3.0 * steady.odometry.voxel_m * LIDAR.rate_hz
+    jolt = _trajectory(2.0, lambda s: speed * float(1.0 <= s < 1.2), lambda s: 0.0, x0=-10.0)
+    source = _run(_stream(room, jolt, 2.0, seed=3))
+    error_m, heading_deg, travelled = _errors(source, jolt)
+    assert travelled > 1.5
+    assert error_m < 0.01 * travelled + source.odometry.voxel_m, (error_m, travelled)
+    assert heading_deg < 1.0
+
+
 def test_deskewing_measurably_helps_on_sweeps_with_motion(room: World) -> None:
     # Fast and turning (3 m/s, 60 deg/s): each sweep's end is 0.3 m and 6 deg from its start. The
     # robot starts at rest (the first sweep, the map's first, has no motion to undo) and speeds up.
@@ -184,7 +203,8 @@ def test_covariance_is_positive_definite_and_grows_in_a_smooth_corridor(
     in_room = _run(messages[: len(messages) // 2]).estimates[1:]
     corridor = _corridor()
     truth = _trajectory(1.5, lambda s: 1.0, lambda s: 0.0, x0=0.0)
-    in_corridor = _run(_stream(corridor, truth, 1.5)).estimates[1:]
+    corridor_source = _run(_stream(corridor, truth, 1.5))
+    in_corridor = corridor_source.estimates[1:]
     for estimate in in_room + in_corridor:
         assert np.all(np.linalg.eigvalsh(estimate.covariance) > 0.0)
     # Along x (the corridor's axis), against across it (y): scale-free, so the two scenes' residual
@@ -197,6 +217,10 @@ def test_covariance_is_positive_definite_and_grows_in_a_smooth_corridor(
     weak = [e.weak_directions for e in in_corridor if len(e.weak_directions)]
     assert len(weak) > len(in_corridor) // 2
     assert all(abs(w[0][0]) > 0.9 for w in weak)
+    # A sweep after a degenerate one is registered to the coarse map first: its larger voxels hold more
+    # of the corridor's ends and bends than the fine map's.
+    after_weak = sum(len(e.weak_directions) > 0 for e in corridor_source.estimates[1:-1])
+    assert corridor_source.odometry.coarse_registrations >= after_weak
 
 
 def test_bad_input_is_a_counted_rejection(drive: tuple[Trajectory, list[Imu | PointCloud]]) -> None:

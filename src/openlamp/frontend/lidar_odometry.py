@@ -12,10 +12,11 @@ map), at the sensor's rate. The steps of one sweep:
    start (its stamp) under a constant twist over the sweep (the gyro's mean rate and the predicted
    velocity). A sweep whose registration corrected the prediction by more than its voxel is deskewed
    again with the registered motion and registered again (the fine stage, from the first result).
-3. **Registration** of the deskewed, voxelised sweep to the map from the predicted pose, with a
-   correspondence distance that adapts to how wrong the recent predictions were (the idea of
-   KISS-ICP: three sigmas of the recent model error, where a model error is the largest displacement
-   the prediction's error makes on a point of the sweep), never below the sweep's voxel.
+3. **Registration** of the deskewed, voxelised sweep to the fine map from the predicted pose; where
+   that fails, or the scene was degenerate, first to a coarse map with a correspondence distance that
+   adapts to how wrong the recent predictions were (the idea of KISS-ICP: three sigmas of the recent
+   model error, where a model error is the largest displacement the prediction's error makes on a
+   point of the sweep), never below the fine map's voxel.
 4. **Covariance** from the registration's Hessian (see ``registration_covariance``) and **failure
    signs**: the registration did not converge, too small a share of the sweep found a correspondence,
    or directions that the surfaces leave unconstrained (a smooth corridor's axis). The fusion gets a
@@ -42,6 +43,12 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
 from openlamp.core.messages import Imu, Odometry, PointCloud, SensorMessage
 from openlamp.errors import DataError
+from openlamp.frontend.registration_covariance import (
+    plane_hessian,
+    registration_covariance,
+    sampled_planes,
+    weak_translation_directions,
+)
 
 # Voxel search bounds: below a millimetre voxels stop merging returns; above 100 m nothing is left.
 _MIN_VOXEL_M, _MAX_VOXEL_M = 1e-3, 100.0
@@ -168,76 +175,6 @@ def model_error_m(T_error: FloatArray, max_range_m: float) -> float:
     return float(np.linalg.norm(T_error[:3, 3])) + 2.0 * max_range_m * math.sin(0.5 * angle)
 
 
-_PLANE_NEIGHBOURS = 40
-"""Neighbours of a plane: enough to reach past a far point's own scan line, whose few nearest
-neighbours lie on one line and leave its "normal" free to point anywhere across the line (along a
-corridor, too), faking information there."""
-
-
-def sampled_planes(points: FloatArray, count: int, tree: Any = None) -> tuple[FloatArray, FloatArray]:
-    """An even sample of ``count`` of the points and each one's plane normal (its neighbourhood's
-    direction of least spread). ``tree``: small_gicp's KdTree of exactly these points, if built."""
-    pts = np.asarray(points, dtype=float)
-    finite = np.isfinite(pts).all(axis=1)
-    if not finite.all():
-        pts, tree = pts[finite], None
-    k = min(_PLANE_NEIGHBOURS, len(pts))
-    if k < 3:
-        return pts, np.zeros_like(pts)
-    chosen = np.unique(np.linspace(0, len(pts) - 1, min(count, len(pts))).astype(np.intp))
-    if tree is None:
-        from scipy.spatial import cKDTree
-
-        _, neighbours = cKDTree(pts).query(pts[chosen], k)
-    else:
-        neighbours, _ = tree.batch_knn_search(pts[chosen], k)
-        neighbours = neighbours.astype(np.intp)
-    around = pts[neighbours]
-    around -= around.mean(axis=1, keepdims=True)
-    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", around, around))
-    return pts[chosen], np.asarray(vectors[:, :, 0], dtype=float)
-
-
-def plane_hessian(points: FloatArray, normals: FloatArray) -> FloatArray:
-    """The point-to-plane Gauss-Newton Hessian ``sum J^T J`` (6x6, GTSAM order, local frame) of points
-    on planes with these normals: each residual is a point's distance along its normal."""
-    J = np.concatenate([np.cross(points, normals), normals], axis=1)
-    return np.asarray(J.T @ J, dtype=float)
-
-
-def registration_covariance(hessian: FloatArray, error: float, inliers: int, correlated: float) -> FloatArray:
-    """The 6x6 covariance (GTSAM order, local frame) of a registered pose, from a point-to-plane Hessian.
-
-    ``hessian`` is ``plane_hessian`` of the sweep's points; ``error`` is small_gicp's final error, half
-    the summed Mahalanobis squares of its correspondences, whose shape covariances are flattened to
-    unit planes of thickness 1e-3 (so a residual along the normal is weighed by 1 / 2e-3). The residual
-    variance along the normals is then at most ``2e-3 * 2 error / (inliers - 6)`` (the a-posteriori
-    variance factor; at most, since the error also holds in-plane parts), and the covariance is that
-    over the Hessian. Sweep points that share a map voxel share that voxel's error, so their evidence
-    is counted ``correlated`` times over (the sweep points a map voxel holds): the covariance is
-    multiplied by it. It leaves out the map's own error (the sweeps before): it is the pose's
-    uncertainty given the map. A direction that few surfaces face has little information, so its
-    variance is large: the covariance grows as the scene degenerates.
-    """
-    H = 0.5 * (np.asarray(hessian, dtype=float) + np.asarray(hessian, dtype=float).T)
-    variance = max(2e-3 * 2.0 * error / max(inliers - 6, 1), 1e-12)
-    values, vectors = np.linalg.eigh(H)
-    # A numerically singular direction gets the largest eigenvalue over 1e12: finite, and huge.
-    values = np.maximum(values, max(float(values[-1]), 1e-12) * 1e-12)
-    cov = (vectors / values) @ vectors.T * variance * correlated
-    return np.asarray(0.5 * (cov + cov.T), dtype=float)
-
-
-def weak_translation_directions(normals: FloatArray, min_share: float) -> FloatArray:
-    """Unit translation directions that less than ``min_share`` of the surface faces ((k, 3)): the
-    eigenvectors of the normals' scatter whose eigenvalue, over the point count, is below it."""
-    n = np.asarray(normals, dtype=float)
-    if len(n) == 0:
-        return np.eye(3)
-    values, vectors = np.linalg.eigh(n.T @ n / len(n))
-    return np.asarray(vectors[:, values < min_share].T, dtype=float)
-
-
 class LidarOdometry:
     """Sweeps and IMU readings of one robot in, one estimate per accepted sweep out (a state machine).
 
@@ -259,6 +196,9 @@ class LidarOdometry:
         self._model_errors: list[float] = []
         self._imu_stamps: list[float] = []
         self._imu_gyro: list[FloatArray] = []
+        self._degenerate = False  # whether the last registered sweep left a direction unconstrained
+        self.coarse_registrations = 0
+        """Sweeps registered to the coarse map first (a failed fine registration, or a degenerate scene)."""
 
     @property
     def model_errors(self) -> tuple[float, ...]:
@@ -344,7 +284,7 @@ class LidarOdometry:
             maps.append(voxel_map)
         self._maps = (maps[0], maps[1])
         source, _ = self._fine(voxel_means(points, np.zeros(len(points)), self.voxel_m)[0])
-        self._insert(self._coarse(source), source, np.eye(4))
+        self._insert(source, np.eye(4))
         self._frames.append(_Frame(stamp, np.eye(4)))
         return LidarOdometryEstimate(
             stamp, np.eye(4), np.zeros((6, 6)), True, source.size(), source.size(), self.threshold_m,
@@ -406,9 +346,10 @@ class LidarOdometry:
             registered = lie.inverse(previous.pose[None])[0] @ T
             twist = _twist(registered, dt, rate)
             deskewed = deskew_constant_twist(means, mean_times, twist)
-            result, coarse, source = self._align(deskewed, T, threshold, coarse_stage=False)
+            result, coarse, source = self._align(deskewed, T, threshold, coarse_stage=False, tree=source[1])
             T = _finite_or(result.T_target_source, predicted)
         estimate = self._estimate(stamp, T, result, source, threshold, (points, times, twist))
+        self._degenerate = len(estimate.weak_directions) > 0
         correction = float(np.linalg.norm((lie.inverse(predicted[None])[0] @ T)[:3, 3]))
         if correction > self.config.map_voxels**2 * self.voxel_m:
             # The registration moved the sweep farther than the coarse map's voxel, the farthest a
@@ -420,7 +361,7 @@ class LidarOdometry:
         if estimate.healthy(self.config.min_inlier_share):
             # A failed registration's error says nothing of the prediction's.
             self._model_errors.append(error)
-            self._insert(coarse if coarse is not None else self._coarse(source[0]), source[0], T)
+            self._insert(source[0], T, coarse)
         else:
             # A failed registration may have gone anywhere; the prediction has not (and the next one
             # is made from this pose).
@@ -429,13 +370,14 @@ class LidarOdometry:
         self._frames = [*self._frames[-1:], _Frame(stamp, T)]
         return estimate
 
-    def _fine(self, means: FloatArray) -> tuple[Any, Any]:
+    def _fine(self, means: FloatArray, tree: Any = None) -> tuple[Any, Any]:
         """The sweep's deskewed voxel means for the fine map, with each one's shape covariance, and
-        their KdTree (kept for the covariance's planes)."""
+        their KdTree (kept for the covariance's planes). ``tree``: the KdTree of the same means deskewed
+        otherwise, whose neighbours are theirs to within the deskew's change (the same points, in order)."""
         import small_gicp
 
         fine = small_gicp.PointCloud(means)
-        tree = small_gicp.KdTree(fine)
+        tree = small_gicp.KdTree(fine) if tree is None else tree
         small_gicp.estimate_covariances(fine, tree, num_neighbors=self.config.neighbours)
         return fine, tree
 
@@ -449,46 +391,80 @@ class LidarOdometry:
         small_gicp.estimate_covariances(coarse, num_neighbors=self.config.neighbours)
         return coarse
 
-    def _insert(self, coarse: Any, fine: Any, T: FloatArray) -> None:
+    def _insert(self, fine: Any, T: FloatArray, coarse: Any = None) -> None:
+        """Add the registered sweep to both maps (``coarse``: its coarse cloud, if the registration
+        made one)."""
         assert self._maps is not None
-        self._maps[0].insert(coarse, T)
+        # The coarse map keeps coarse clouds, whose shapes span a coarse voxel: filled with the fine
+        # sweep's shapes instead, it held a smooth corridor worse (the Mid-360's tunnel drift 21 to 61 %).
+        self._maps[0].insert(coarse if coarse is not None else self._coarse(fine), T)
         self._maps[1].insert(fine, T)
 
     def _align(
-        self, deskewed: FloatArray, initial: FloatArray, threshold: float, coarse_stage: bool = True
+        self,
+        deskewed: FloatArray,
+        initial: FloatArray,
+        threshold: float,
+        coarse_stage: bool = True,
+        tree: Any = None,
     ) -> tuple[Any, Any, tuple[Any, Any]]:
-        """Register coarse to fine: the coarse map catches a prediction off by up to its voxel (with the
-        adaptive distance), the fine map refines; the fine result, the coarse sweep (None without the
-        coarse stage) and the fine sweep with its KdTree."""
+        """Register to the fine map, coarse to fine where needed; the fine result, the coarse sweep (None
+        when the coarse stage did not run) and the fine sweep with its KdTree.
+
+        The fine map's registration starts from the prediction, which holds within the fine map's
+        reach (three sweep voxels) unless the robot jolts. The coarse map, which catches a prediction
+        off by up to its voxel (with the adaptive distance), gives the fine stage its start only when
+        that registration failed (too few correspondences, or no convergence), and first in a degenerate
+        stretch (the last sweep left a direction unconstrained): there the fine map alone let a sweep
+        slide along a smooth corridor farther (``benchmarks/odometry.py``, the Mid-360 in the tunnels).
+        Everywhere else the coarse stage first pulled good predictions towards coarse voxel means.
+        """
         import small_gicp
 
         assert self.voxel_m is not None and self._maps is not None
-        fine, tree = self._fine(deskewed)
+        fine, tree = self._fine(deskewed, tree)
         fine_reach = self.config.map_voxels * self.voxel_m
-        start, coarse = initial, None
-        if coarse_stage:
+        result = None if coarse_stage and self._degenerate else self._fine_align(fine, initial)
+        coarse = None
+        if coarse_stage and (result is None or not self._settled(result, fine)):
+            start = initial
+            self.coarse_registrations += 1
             coarse = self._coarse(fine)
-        # A coarse sweep of a few points (a sparse or near-empty sweep) is no registration: small_gicp
-        # says so on stderr; the fine stage alone starts from the prediction then.
-        if coarse is not None and coarse.size() >= 2 * self.config.neighbours:
-            first = small_gicp.align(
-                self._maps[0],
-                coarse,
-                init_T_target_source=initial,
-                max_correspondence_distance=min(threshold, self.config.map_voxels * fine_reach),
-                max_iterations=self.config.max_iterations,
-            )
-            start = np.asarray(first.T_target_source, dtype=float)
-            if not np.isfinite(start).all():
-                start = initial
-        result = small_gicp.align(
+            # A coarse sweep of a few points (a sparse or near-empty sweep) is no registration: small_gicp
+            # says so on stderr; the fine stage alone starts from the prediction then.
+            if coarse.size() >= 2 * self.config.neighbours:
+                first = small_gicp.align(
+                    self._maps[0],
+                    coarse,
+                    init_T_target_source=initial,
+                    max_correspondence_distance=min(threshold, self.config.map_voxels * fine_reach),
+                    max_iterations=self.config.max_iterations,
+                )
+                start = np.asarray(first.T_target_source, dtype=float)
+                if not np.isfinite(start).all():
+                    start = initial
+            if result is None or start is not initial:
+                result = self._fine_align(fine, start)
+        assert result is not None
+        return result, coarse, (fine, tree)
+
+    def _fine_align(self, fine: Any, start: FloatArray) -> Any:
+        """The fine map's registration of the fine sweep from ``start``."""
+        import small_gicp
+
+        assert self.voxel_m is not None and self._maps is not None
+        return small_gicp.align(
             self._maps[1],
             fine,
             init_T_target_source=start,
-            max_correspondence_distance=fine_reach,
+            max_correspondence_distance=self.config.map_voxels * self.voxel_m,
             max_iterations=self.config.max_iterations,
         )
-        return result, coarse, (fine, tree)
+
+    def _settled(self, result: Any, fine: Any) -> bool:
+        """Whether a fine registration from the prediction converged on enough of the sweep."""
+        share = int(result.num_inliers) / max(int(fine.size()), 1)
+        return bool(result.converged) and share >= self.config.min_inlier_share
 
     def _estimate(
         self,
