@@ -203,7 +203,13 @@ class RobotLamp:
             self.counters.rejected[f"{kind}: before the first odometry"] += 1
             return
         self._order += 1
-        bisect.insort(self._pending, (float(message.stamp), self._order, message), key=lambda p: (p[0], p[1]))
+        # A sweep waits until the fused odometry covers its last firing, not its first: its deskew
+        # interpolates the odometry over the whole sweep, and clamps past the end of what is known.
+        ready = float(message.stamp)
+        if isinstance(message, PointCloud) and len(message.time_s):
+            last = float(np.max(message.time_s))
+            ready += last if np.isfinite(last) and last > 0.0 else 0.0
+        bisect.insort(self._pending, (ready, self._order, message), key=lambda p: (p[0], p[1]))
 
     # ------------------------------------------------------------------ step
     def step(self, now: float) -> StepOutput:
@@ -217,6 +223,11 @@ class RobotLamp:
         while self._pending and self._pending[0][0] <= fused_until:
             _, _, message = self._pending.pop(0)
             self._dispatch(message)
+        if now == np.inf:  # the last sweeps: no odometry will come past them, deskewed as far as it goes
+            last = sorted((p for p in self._pending if p[2].stamp <= fused_until), key=lambda p: p[1])
+            self._pending = [p for p in self._pending if p[2].stamp > fused_until]
+            for _, _, message in last:
+                self._dispatch(message)
         if self.config.optimize_on_board and fused_until > -np.inf:
             due = self._solve_due and fused_until - self._last_solve >= self.config.solve_period_s
             if self._needs_solve or due:
