@@ -22,8 +22,15 @@ Then the real KITTI keyframes (``../shared/data/real_sensors/kitti07_keyframes``
 pair's relative pose is compared with ``graph.txt``'s (translation error in percent of the pair's
 distance, rotation error in degrees). Skipped when the shared data is absent.
 
+Then, with ``--mission ROBOTS``, a full-rate mission of that many robots (the default lidar, the same
+world, duration and seed) through robots and base station twice, in this process as ``lamp run``
+replays a bag (``runtime.replay.replay_mission``): once as simulated, once with its odometry topics
+removed, so that openlamp's own odometry drives every robot. For each: the base's loop closures (true,
+and false: more than 1 m or 5 deg off the truth), each robot's ATE of the base's trajectory, and the
+wall seconds.
+
     .venv/bin/python benchmarks/odometry.py [--lidars vlp16,os1-64] [--duration 60] [--seed 2]
-                                            [--world tunnels|mine]
+                                            [--world tunnels|mine] [--mission 2]
 
 The procedural tunnels' entrance corridor, which every robot drives first, is smooth on purpose (a
 lidar odometry slips there and the fusion must catch it): ``--world mine`` starts in the real mine.
@@ -40,9 +47,14 @@ import numpy as np
 
 from common import DATA, console, table
 from openlamp.core import lie
-from openlamp.core.messages import Imu, PointCloud
-from openlamp.eval.metrics import segment_drift_percent
+from openlamp.core.geometry import pose_to_matrix
+from openlamp.core.graph import EdgeKind
+from openlamp.core.messages import Imu, Odometry, PointCloud
+from openlamp.core.records import Trajectory
+from openlamp.eval.metrics import ate, segment_drift_percent
+from openlamp.eval.truth_scores import closure_errors
 from openlamp.frontend.lidar_odometry import LidarOdometry, LidarOdometrySource
+from openlamp.runtime.replay import replay_mission
 from openlamp.sim.lidar import LIDAR_MODELS
 from openlamp.sim.mission import MissionConfig, simulate_mission
 from openlamp.sim.world_loader import load_world
@@ -200,6 +212,40 @@ def kitti_rows() -> list[list[str]] | None:
     return rows
 
 
+def mission_rows(robots: int, duration_s: float, seed: int, world: str) -> list[list[str]]:
+    """One full-rate mission with and without its odometry topics: closures and ATE at the base."""
+    config = MissionConfig(world=world, robots=robots, duration_s=duration_s, seed=seed, full_rate=True)
+    mission = simulate_mission(config, load_world(world, config.tunnels, seed))
+    messages = list(mission.messages(workers=0))
+    truths = {name: robot.trajectory for name, robot in mission.robots.items()}
+    rows = []
+    for label, stream in (
+        ("the simulator's odometry", messages),
+        ("no odometry topic: openlamp's own", [m for m in messages if not isinstance(m, Odometry)]),
+    ):
+        start = time.perf_counter()
+        replay = replay_mission(stream)
+        seconds = time.perf_counter() - start
+        base, stamp_of, robot_of, ates = replay.base, {}, {}, []
+        for name, node in replay.robots.items():
+            stamps, poses = base.trajectory(name)
+            for key, stamp in zip(node.node_keys(), stamps, strict=True):
+                stamp_of[key], robot_of[key] = float(stamp), name
+            ates.append(ate(Trajectory(stamps, poses), truths[name], align="none", max_diff_s=0.06).rmse)
+        closures = []
+        for edge_id in base.graph.edge_ids(EdgeKind.LOOP_CLOSURE):
+            edge = base.graph.edge(edge_id)
+            if all(key in stamp_of for key in edge.keys):
+                closures.append((edge.keys[0], edge.keys[1], pose_to_matrix(edge.measurement)))  # type: ignore[arg-type]
+        errors = closure_errors(
+            closures, stamp_of.__getitem__, lambda key, robot_of=robot_of: truths[robot_of[key]]
+        )
+        false = sum(1 for e in errors if e is not None and e.is_false())
+        per_robot = " / ".join(f"{a:.2f}" for a in ates)
+        rows.append([label, str(len(closures) - false), str(false), per_robot, f"{seconds:.0f}"])
+    return rows
+
+
 def main() -> None:
     """Measure and print both tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -209,19 +255,30 @@ def main() -> None:
     parser.add_argument(
         "--world", default="tunnels", help="tunnels (their entrance corridor is smooth) or mine"
     )
+    parser.add_argument(
+        "--mission", type=int, default=0, help="robots of a mission run with and without odometry"
+    )
     args = parser.parse_args()
-    lidars = [name for name in args.lidars.split(",") if name]
+    lidars = [name for name in args.lidars.split(",") if name and name != "none"]
     unknown = [name for name in lidars if name not in LIDAR_MODELS]
     if unknown:
         parser.error(f"unknown lidars {unknown}: the models are {', '.join(LIDAR_MODELS)}")
     rows = simulated_rows(lidars, args.duration, args.seed, args.world)
-    table(
-        f"lidar odometry on full-rate simulated missions ({args.world}, {args.duration:g} s, "
-        f"seed {args.seed}); drift: KITTI relative translation error over 10/20/50 m segments",
-        ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
-         "cpu fps ours", "cpu fps kiss", "ratio", "our failure signs (sweeps)"],
-        rows,
-    )  # fmt: skip
+    if rows:
+        table(
+            f"lidar odometry on full-rate simulated missions ({args.world}, {args.duration:g} s, "
+            f"seed {args.seed}); drift: KITTI relative translation error over 10/20/50 m segments",
+            ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
+             "cpu fps ours", "cpu fps kiss", "ratio", "our failure signs (sweeps)"],
+            rows,
+        )  # fmt: skip
+    if args.mission:
+        table(
+            f"a {args.mission}-robot full-rate mission ({args.world}, {args.duration:g} s, seed {args.seed}) "
+            "with and without its odometry topics: the base station's closures and ATE",
+            ["odometry", "closures true", "false", "ATE m per robot", "wall s"],
+            mission_rows(args.mission, args.duration, args.seed, args.world),
+        )
     kitti = kitti_rows()
     if kitti is None:
         console.print(f"[yellow]no shared data at {DATA}: the KITTI keyframes are skipped[/]")
