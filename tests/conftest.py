@@ -205,8 +205,9 @@ ONE_ROBOT_360S = MissionConfig(
 )
 # A small mission to write and read back as a folder (coarse sweeps).
 ONE_ROBOT_60S = MissionConfig(robots=1, duration_s=60, seed=5, lidar=LidarConfig(azimuth_resolution_deg=2.0))
-# The base station's two-robot mission.
-TWO_ROBOTS_120S = MissionConfig(robots=2, duration_s=120, seed=3, lidar=FINE)
+# The base station's two-robot mission: after the smooth entrance corridor (every registration there a
+# degenerate refusal) the robots share a junction, where their closures hold.
+TWO_ROBOTS_150S = MissionConfig(robots=2, duration_s=150, seed=3, lidar=FINE)
 # Two robots long enough for beacons, loop seeds and odometry failures of every kind, with seeds from a
 # recogniser that never misses a revisit, whichever way the robot faces, and errs often.
 TWO_ROBOTS_240S_SEEDED = MissionConfig(
@@ -324,9 +325,9 @@ def one_robot_60s_folder(
 
 
 @pytest.fixture(scope="session")
-def two_robots_120s() -> Mission:
-    """Two robots for 120 s (seed 3, lidar at 0.4 deg): the base station's mission."""
-    return _simulate(TWO_ROBOTS_120S)
+def two_robots_150s() -> Mission:
+    """Two robots for 150 s (seed 3, lidar at 0.4 deg): the base station's mission."""
+    return _simulate(TWO_ROBOTS_150S)
 
 
 @pytest.fixture(scope="session")

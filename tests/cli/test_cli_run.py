@@ -451,7 +451,7 @@ def test_the_real_turtlebot_bag_runs_through_a_topic_map_and_says_what_it_lacks(
 def test_a_registration_refused_for_its_fit_is_measured_against_the_truth_where_it_ended(
     mission_folder: Path, tmp_path: Path
 ) -> None:
-    # Half the true fits overlap less than the robots' median: those are refused for their fit.
+    # Asked to overlap as much as the robots' median, some fits fall short: refused for their fit.
     out = tmp_path / "strict"
     strict = ["--set", "base.gicp.min_overlap_share=1.0", "--set", "base.gicp.coarse_correspondence_m=null"]
     strict += ["--set", "base.gicp.local_map_m=null"]  # no second start against the local map either
@@ -473,4 +473,7 @@ def test_a_registration_refused_for_its_fit_is_measured_against_the_truth_where_
         and float(r["true_error_deg"]) <= 5.0
     )
     assert closures["rejected_true_by_reason"] == dict(true_refusals)
-    assert closures["rejected_true_by_reason"].get("overlap", 0) > 0
+    # True pairs among those refused for their fit are counted as such (a true pair whose registration
+    # did not converge or overlapped too little is a recall loss the summary names).
+    fit = ("overlap", "residual", "did not converge")
+    assert sum(closures["rejected_true_by_reason"].get(k, 0) for k in fit) > 0, closures

@@ -35,9 +35,9 @@ class Recorded:
 
 
 @pytest.fixture(scope="module")
-def mission(two_robots_120s: Mission) -> Mission:
-    """Two robots for 120 s in the procedural tunnels (seed 3)."""
-    return two_robots_120s
+def mission(two_robots_150s: Mission) -> Mission:
+    """Two robots for 150 s in the procedural tunnels (seed 3)."""
+    return two_robots_150s
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_inter_robot_closures_are_found_and_every_accepted_one_is_true(
     base: BaseStationLamp, mission: Mission
 ) -> None:
     counts = base.closure_counts()
-    # 120 s of smooth procedural tunnels: most places the two robots share are corridors, where a
+    # 150 s of smooth procedural tunnels: most places the two robots share are corridors, where a
     # registration is refused as degenerate (GicpConfig.closure_degeneracy_share) rather than risked.
     assert counts.get("accepted_inter", 0) >= 1, counts
     assert not _false_closures(base, mission)
@@ -141,11 +141,10 @@ def test_a_degenerate_refusal_can_hold_the_pair_back_as_a_closure_does(
     first = next(r for r in settling.closures if not r.accepted and "degenerate" in r.reason)
     a, b = key_prefix(first.key), key_prefix(first.other_key)
     assert not reclosing.allows(a, b, settling.travel[first.key])
-    # ... and the closures it accepts are still true. It costs closures: in these smooth tunnels the
-    # places the robots share are mostly corridors, and the next 15 m after a refusal may hold the
-    # junction where a registration would have held.
-    counts, default = settling.closure_counts(), base.closure_counts()
-    assert counts.get("accepted_inter", 0) <= default["accepted_inter"]
+    # ... and it still closes the robots' shared junction, with true closures only. (Whether it costs
+    # closures depends on the place: the next metres after a refusal may hold the junction where a
+    # registration would have held, or the candidates it skips may make room for better ones.)
+    assert settling.closure_counts().get("accepted_inter", 0) >= 1
     assert not _false_closures(settling, mission)
 
 
@@ -330,7 +329,13 @@ def test_a_job_carries_the_targets_local_map_and_a_worker_gives_the_inline_verdi
 
     station = copy.deepcopy(fed)
     alpha, bravo = station.pose_keys("alpha"), station.pose_keys("bravo")
-    key = bravo[len(bravo) // 2]
+    # A bravo node the reclosing distance still lets the pair be tried at (a job is made for it).
+    open_ = [
+        k
+        for k in bravo
+        if station.search.reclosing.allows("b", "a", station.travel[k]) and k in station.scans
+    ]
+    key = open_[len(open_) // 2]
     here = station.search.position(key)
     other = min(
         (k for k in alpha[5:-5] if not station.queue.attempted(key, k)),

@@ -178,8 +178,8 @@ class BaseStationLamp:
         gap_ok = now - self._last_solve >= self.config.min_solve_gap_s
         periodic = self._new_data and now - self._last_solve >= self.config.solve_period_s
         if (self._needs_solve and gap_ok) or periodic:
-            moved = self.solve()
-            solved = True
+            solves, moved = self.counters.solves, self.solve()
+            solved = self.counters.solves > solves  # a graph too small, or a failed solve: none
         return BaseOutput(
             len(self.graph) - nodes_before,
             len(self.graph.edges) - edges_before,
