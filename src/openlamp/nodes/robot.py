@@ -74,6 +74,7 @@ from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.odometry_calibration import OdometryCalibration
 from openlamp.nodes.outputs import LoopClosureRecord, StepOutput
 from openlamp.nodes.robot_context import RobotContext
+from openlamp.nodes.robot_solve import OneRobot, SolveJob, SolveResult, apply_result, make_job
 from openlamp.nodes.solve import GraphSolver
 
 log = logging.getLogger(__name__)
@@ -151,7 +152,7 @@ class RobotLamp:
             self.config.association,
             keep_pcm=self.config.experiments.incremental_pcm,
             failures=self.counters.rejected,
-            robot_of=self._robot_of,
+            robot_of=OneRobot(robot.name),
         )
         """The on-board solve: verdicts, kept PCM and artifact aliases carried between solves."""
         self._landmarks: dict[str, list[int]] = {}  # class -> landmark keys, in the order they came
@@ -172,9 +173,11 @@ class RobotLamp:
         self._version = 0
         self._new_scans: list[KeyedScan] = []
         self._new_seeds: list[LoopSeed] = []  # seeds naming another robot's place, for the base station
-        self._needs_solve = False
-        self._solve_due = False
+        self._needs_solve = self._solve_due = False
         self._last_solve = -np.inf
+        self._solve_wanted = False  # a solve is due, to be offered as a job (``inline_solve`` False)
+        self._jobs = 0
+        self._job_out: int | None = None  # the seq of the job whose result the robot waits for
 
     # ----------------------------------------------------------------- input
     def handle(self, message: SensorMessage) -> None:
@@ -217,10 +220,14 @@ class RobotLamp:
         while self._pending and self._pending[0][0] <= fused_until:
             _, _, message = self._pending.pop(0)
             self._dispatch(message)
-        if self.config.optimize_on_board and fused_until > -np.inf:
+        waiting = self._solve_wanted or self._job_out is not None
+        if self.config.optimize_on_board and fused_until > -np.inf and not waiting:
             due = self._solve_due and fused_until - self._last_solve >= self.config.solve_period_s
             if self._needs_solve or due:
-                self._solve()
+                if self.config.inline_solve:
+                    self._solve()
+                else:
+                    self._solve_wanted = True
                 self._last_solve = fused_until
         diff = self.graph.diff(self._version)
         self._version = self.graph.version
@@ -492,10 +499,6 @@ class RobotLamp:
         """T_node_t: where the base is at ``stamp`` seen from ``node`` (fused odometry)."""
         return np.asarray(lie.inverse(node.T_odom[None])[0] @ self.odom_at(stamp))
 
-    def _robot_of(self, key: int) -> str:
-        """Every key of this graph is this robot's (a bound method, so the node still pickles)."""
-        return self.robot.name
-
     def node_poses(self) -> list[tuple[int, float, FloatArray]]:
         """Each pose node's key, stamp and fused odometry pose T_odom_base, in the order they were made."""
         return [(n.key, n.stamp, n.T_odom.copy()) for n in self._nodes]
@@ -574,9 +577,40 @@ class RobotLamp:
         """Optimise the graph now, whatever happened since: GNC from a cold start, or ``warm``."""
         self._solve(warm=warm)
 
+    def solve_job(self) -> SolveJob | None:
+        """The due solve as a self-contained job (None: none due, or one is out); see ``robot_solve``."""
+        if not self._solve_wanted or self._job_out is not None:
+            return None
+        self._solve_wanted = self._needs_solve = self._solve_due = False
+        if len(self.graph) < 3:
+            return None
+        self._jobs += 1
+        self._job_out = self._jobs
+        last = self._nodes[-1]
+        return make_job(self._jobs, self.graph, self.solver, last.key, last.T_odom)
+
+    def take_solve(self, job: SolveJob, result: SolveResult) -> bool:
+        """Take a job's result back between steps; False when it changed nothing (failed, or stale)."""
+        if job.seq != self._job_out or result.seq != job.seq:
+            self.counters.rejected["solve result: not the job the robot waits for"] += 1
+            return False
+        self._job_out = None
+        self.counters.rejected.update(result.failures)
+        if result.estimates is None:
+            return False  # the solve failed (counted): the estimate stays, as inline
+        self._T_map_odom = apply_result(job, result, self.graph, self.solver, self._T_map_odom)
+        self._solved()
+        return True
+
+    def drop_solve(self, job: SolveJob, why: str) -> None:
+        """Give up a job that will bring no result (its worker failed): counted, the estimate stays."""
+        if job.seq == self._job_out:
+            self._job_out = None
+        self.counters.rejected[f"solve job failed: {why}"] += 1
+
     def _solve(self, warm: bool = True) -> None:
-        self._needs_solve = False
-        self._solve_due = False
+        self._needs_solve = self._solve_due = self._solve_wanted = False
+        self._job_out = None  # a result still out would be older than this solve
         if len(self.graph) < 3:
             return
         # The aliases decided after the last solve; a robot's graph is small, so every solve takes
@@ -584,13 +618,18 @@ class RobotLamp:
         solver = self.solver
         if solver.solve(self.graph, solver.aliases, warm=warm, recheck=True) is None:
             return  # logged and counted by the solver; the estimate stays
+        last = self._nodes[-1]
+        self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
+        self._solved()
+
+    def _solved(self) -> None:
+        """After a solve (inline or taken back): the closures' verdicts, the search poses, the aliases."""
+        solver = self.solver
         rejected = solver.rejected_edges
         for record in self.loop_closures:
             if record.edge_id is not None and record.edge_id in rejected:
                 record.accepted = False
                 record.reason = f"robust back-end: {rejected[record.edge_id]}"
-        last = self._nodes[-1]
-        self._T_map_odom = self._pose(last.key) @ lie.inverse(last.T_odom[None])[0]
         self.search.update_poses({n.key: self._pose(n.key) for n in self._nodes})
         if self.config.experiments.revise_artifacts:
             aliases = solver.associate(self.graph)

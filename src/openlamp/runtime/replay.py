@@ -29,8 +29,9 @@ from openlamp.io.scan_folder import ScanFolder
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
 from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
+from openlamp.nodes.robot_solve import run_solve
 from openlamp.runtime.own_odometry import with_own_lidar_odometry
-from openlamp.runtime.workers import WorkerVerifier
+from openlamp.runtime.workers import WorkerSolver, WorkerVerifier
 
 Listener = Callable[[str, StepOutput], None]
 BaseListener = Callable[[float, BaseStationLamp, BaseOutput], None]
@@ -65,6 +66,7 @@ def replay_robots(
     start: float | None = None,
     registry: RobotRegistry | None = None,
     solve_at_end: bool = True,
+    solves: WorkerSolver | None = None,
 ) -> tuple[dict[str, RobotLamp], ReplayReport]:
     """Run one RobotLamp per robot over ``messages``; robots not named are created when first heard.
 
@@ -73,6 +75,8 @@ def replay_robots(
     keeps its key prefix there (so do they across such replays); others get the next free one.
     ``solve_at_end`` False leaves out the last on-board solve after the last outputs: a live robot
     sends nothing after them, so only the nodes' own outputs (``lamp run``'s) would hold it.
+    ``solves`` runs the on-board solves of robots made with ``inline_solve`` False in its worker
+    (without it, such a robot's jobs are solved here as they come: deterministic, as inline).
     """
     registry = registry if registry is not None else RobotRegistry()
     # A robot with clouds but no odometry of its own gets openlamp's lidar odometry (one log line).
@@ -99,10 +103,10 @@ def replay_robots(
         if first is None:
             first = message.stamp
             next_step = (message.stamp if start is None else start) + step_s
-        next_step = _step_until(nodes, message.stamp, next_step, step_s, listener, progress)
+        next_step = _step_until(nodes, message.stamp, next_step, step_s, listener, progress, solves)
         node.handle(message)
         report.messages[message.robot] += 1
-    _finish_robots(nodes, listener, solve_at_end)
+    _finish_robots(nodes, listener, solve_at_end, solves)
     report.wall_s = time.perf_counter() - started
     report.span_s = 0.0 if first is None else last - first
     report.end_s = 0.0 if first is None else last
@@ -116,11 +120,16 @@ def _step_until(
     step_s: float,
     listener: Listener | None,
     progress: Callable[[float], None] | None,
+    solves: WorkerSolver | None = None,
 ) -> float:
     """Step every robot at each tick of the clock up to ``stamp``; return the next tick."""
     while stamp >= next_step:
         for name, robot in nodes.items():
-            out = robot.step(next_step)
+            if solves is not None:
+                out = solves.step(name, robot, next_step)
+            else:
+                out = robot.step(next_step)
+                _solve_here(robot)
             if listener is not None:
                 listener(name, out)
         if progress is not None:
@@ -129,11 +138,27 @@ def _step_until(
     return next_step
 
 
-def _finish_robots(nodes: dict[str, RobotLamp], listener: Listener | None, solve: bool = True) -> None:
+def _solve_here(robot: RobotLamp) -> None:
+    """The solve a robot offers as a job (``inline_solve`` False), solved in this process at once."""
+    job = robot.solve_job()
+    if job is not None:
+        robot.take_solve(job, run_solve(job))
+
+
+def _finish_robots(
+    nodes: dict[str, RobotLamp],
+    listener: Listener | None,
+    solve: bool = True,
+    solves: WorkerSolver | None = None,
+) -> None:
     """Process what each robot still holds, hand out its last outputs, and (``solve``) solve on board a
     last time."""
     for name, robot in nodes.items():
-        out = robot.finish()
+        if solves is not None:
+            out = solves.finish(name, robot)
+        else:
+            out = robot.finish()
+            _solve_here(robot)
         if listener is not None:
             listener(name, out)
         if solve and robot.config.optimize_on_board:

@@ -1,4 +1,4 @@
-"""Real-time mode: the base station's registrations run in worker processes.
+"""Real-time mode: the base station's registrations, and the robots' solves, run in worker processes.
 
 The base station stays a pure state machine. Each step this executor hands back the verdicts
 that have finished, steps the base, and submits new jobs for the free worker slots, so the verifier
@@ -6,17 +6,24 @@ never holds up the merge and the solves. The budget adapts to the load by itself
 taken off the queue when a worker is free, and a full queue makes the base shrink its search
 radius. Results arrive when they are done, so two runs need not give the same graph; replay mode
 (``inline_verification``) is the deterministic one.
+
+A robot's on-board solves go the same way (``WorkerSolver``, one worker process): each step the
+result that has finished is taken back, the robot steps, and the solve it offers goes out, so a slow
+solve never holds up its sensor loop (``nodes.robot_solve`` says how a late result is applied).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import signal
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, wait
 
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
 from openlamp.nodes.base_station import BaseOutput, BaseStationLamp
+from openlamp.nodes.robot import RobotLamp, StepOutput
+from openlamp.nodes.robot_solve import SolveJob, SolveResult, run_solve
 
 
 class WorkerVerifier:
@@ -90,6 +97,76 @@ class WorkerVerifier:
                 self.base.counters.rejected[f"{job.how}: worker failed: {type(err).__name__}"] += 1
                 continue
             self.base.take_verification(job, result)
+
+
+class WorkerSolver:
+    """Steps robots (``inline_solve`` False) whose solves run in one worker process, one job per robot out."""
+
+    def __init__(self, run: Callable[[SolveJob], SolveResult] = run_solve) -> None:
+        """Start the worker; it runs ``run`` on each job (a picklable function: ``run_solve``)."""
+        self._run = run
+        # Spawned and deaf to Ctrl-C, as WorkerVerifier's.
+        self._pool = ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
+        )
+        self._pending: dict[str, tuple[RobotLamp, SolveJob, Future[SolveResult]]] = {}
+        self.submitted = 0
+        self.taken = 0
+        """Results the robots took back (solved or failed in the solver)."""
+        self.failed = 0
+        """Jobs whose worker raised: the robot kept its estimate."""
+
+    def step(self, name: str, robot: RobotLamp, now: float) -> StepOutput:
+        """Take ``robot``'s finished result, step it, and send out the solve it offers."""
+        if robot.config.inline_solve:
+            raise ValueError(f"{name} solves inline: make it with inline_solve=False")
+        self._collect(name, block=False)
+        out = robot.step(now)
+        self._submit(name, robot)
+        return out
+
+    def finish(self, name: str, robot: RobotLamp) -> StepOutput:
+        """Wait for ``robot``'s solve, let it finish, and wait for the solve its last data made due."""
+        self._collect(name, block=True)
+        out = robot.finish()
+        self._submit(name, robot)
+        self._collect(name, block=True)
+        return out
+
+    def close(self) -> None:
+        """Stop the worker process."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> WorkerSolver:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def _submit(self, name: str, robot: RobotLamp) -> None:
+        if name in self._pending:
+            return
+        job = robot.solve_job()
+        if job is not None:
+            self._pending[name] = (robot, job, self._pool.submit(self._run, job))
+            self.submitted += 1
+
+    def _collect(self, name: str, block: bool) -> None:
+        pending = self._pending.get(name)
+        if pending is None:
+            return
+        robot, job, future = pending
+        if not block and not future.done():
+            return
+        del self._pending[name]
+        try:
+            result = future.result()
+        except Exception as err:  # a crashed worker: count the job, keep the robot running
+            self.failed += 1
+            robot.drop_solve(job, f"worker failed: {type(err).__name__}")
+            return
+        self.taken += 1
+        robot.take_solve(job, result)
 
 
 def _ignore_interrupt() -> None:
