@@ -18,6 +18,7 @@ import multiprocessing
 import signal
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 
 from openlamp.loop_closure.verification_job import VerificationJob, run_verification
 from openlamp.loop_closure.verify import Verification
@@ -105,10 +106,7 @@ class WorkerSolver:
     def __init__(self, run: Callable[[SolveJob], SolveResult] = run_solve) -> None:
         """Start the worker; it runs ``run`` on each job (a picklable function: ``run_solve``)."""
         self._run = run
-        # Spawned and deaf to Ctrl-C, as WorkerVerifier's.
-        self._pool = ProcessPoolExecutor(
-            1, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
-        )
+        self._pool = _solve_pool()
         self._pending: dict[str, tuple[RobotLamp, SolveJob, Future[SolveResult]]] = {}
         self.submitted = 0
         self.taken = 0
@@ -147,9 +145,17 @@ class WorkerSolver:
         if name in self._pending:
             return
         job = robot.solve_job()
-        if job is not None:
-            self._pending[name] = (robot, job, self._pool.submit(self._run, job))
-            self.submitted += 1
+        if job is None:
+            return
+        try:
+            future = self._pool.submit(self._run, job)
+        except BrokenProcessPool:  # the worker died under an earlier job: a new one for the next
+            self._pool = _solve_pool()
+            self.failed += 1
+            robot.drop_solve(job, "worker process died")
+            return
+        self._pending[name] = (robot, job, future)
+        self.submitted += 1
 
     def _collect(self, name: str, block: bool) -> None:
         pending = self._pending.get(name)
@@ -161,12 +167,22 @@ class WorkerSolver:
         del self._pending[name]
         try:
             result = future.result()
-        except Exception as err:  # a crashed worker: count the job, keep the robot running
+        except Exception as err:  # a crashed job: count it, keep the robot running
+            if isinstance(err, BrokenProcessPool):
+                self._pool.shutdown(wait=False)
+                self._pool = _solve_pool()
             self.failed += 1
             robot.drop_solve(job, f"worker failed: {type(err).__name__}")
             return
         self.taken += 1
         robot.take_solve(job, result)
+
+
+def _solve_pool() -> ProcessPoolExecutor:
+    """The robots' one solve worker: spawned and deaf to Ctrl-C, as WorkerVerifier's."""
+    return ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
+    )
 
 
 def _ignore_interrupt() -> None:
