@@ -300,6 +300,14 @@ def robot(
     resend: Annotated[
         float, typer.Option("--resend", min=0.1, help="Seconds before an unacked item is sent again.")
     ] = 3.0,
+    solve_worker: Annotated[
+        bool,
+        typer.Option(
+            "--solve-worker",
+            help="Solve the robot's graph in a worker process, so a slow solve never holds up the sensor "
+            "loop (its results come in when done: the run is no longer repeatable).",
+        ),
+    ] = False,
     profile: ProfileOpt = None,
     settings_file: SettingsOpt = None,
     sets: SetOpt = None,
@@ -330,7 +338,7 @@ def robot(
             if not quiet:
                 console.print(f"lamp robot {name}: outbox {folder}, {live.unacked} items unacked from before")
             try:
-                live.run(data, settings.robot)
+                live.run(data, settings.robot, solve_worker=solve_worker)
             except Stopped:
                 raise OpenLampError(
                     f"{name}: stopped before its data ended; {live.unacked} items unacked, kept in {folder}"
@@ -342,6 +350,8 @@ def robot(
     if not quiet:
         s = live.stats
         refused = f", {sum(s.refused.values())} refused on board ({describe(s.refused)})" if s.refused else ""
+        if solve_worker:
+            refused += f", {live.solves[0]} solves in the worker ({live.solves[1]} failed)"
         console.print(
             f"lamp robot {name}: {s.made} items made ({s.skipped} made before a restart), {s.published} "
             f"published ({s.resent} again){refused}, all acknowledged"

@@ -47,6 +47,7 @@ from openlamp.runtime.intake import IntakeLimits
 from openlamp.runtime.outbox import Outbox
 from openlamp.runtime.replay import FOLDER_SOURCES, MessageSource, read_messages, replay_robots
 from openlamp.runtime.stream_refusals import vet
+from openlamp.runtime.workers import WorkerSolver
 from openlamp.runtime.zenoh_link import ZenohLink, ack_key, pose_key, stream_key
 
 log = logging.getLogger(__name__)
@@ -159,6 +160,8 @@ class LiveRobot:
         self.batch_s = batch_s
         self._held: list[GraphUpdate | KeyedScan | LoopSeed] = []  # made, not yet in the outbox
         self._held_since = np.inf
+        self.solves = (0, 0)
+        """Solve jobs sent to the worker, and those that failed there (``run``'s ``solve_worker``)."""
         link.subscribe(ack_key(name))
 
     @property
@@ -166,8 +169,23 @@ class LiveRobot:
         """Items the base has not acknowledged."""
         return self.outbox.backlog
 
-    def run(self, data: RobotInput, config: RobotConfig | None = None, step_s: float = 0.1) -> None:
-        """Run the robot over its data, paced, sending as it goes (Stopped when asked to stop)."""
+    def run(
+        self,
+        data: RobotInput,
+        config: RobotConfig | None = None,
+        step_s: float = 0.1,
+        solve_worker: bool = False,
+    ) -> None:
+        """Run the robot over its data, paced, sending as it goes (Stopped when asked to stop).
+
+        ``solve_worker`` runs the on-board solves in a worker process (``runtime.workers.WorkerSolver``),
+        so a slow solve never holds up the sensor loop. Its results come back when they are done, so
+        a restart's catch-up need not make the same items again: that is for a fresh outbox.
+        """
+        solves = None
+        if solve_worker:
+            config = (config or RobotConfig()).model_copy(update={"inline_solve": False})
+            solves = WorkerSolver()
         try:
             replay_robots(
                 self.paced(data.messages),
@@ -179,10 +197,15 @@ class LiveRobot:
                 data.start,
                 data.registry,
                 solve_at_end=False,  # its result would stay on board: the base solves the graph itself
+                solves=solves,
             )
         except Stopped:
             self.flush()  # what was made is as good as sent: a restart would only make it again
             raise
+        finally:
+            if solves is not None:
+                self.solves = (solves.submitted, solves.failed)
+                solves.close()
         self.flush()
 
     def flush(self) -> None:
