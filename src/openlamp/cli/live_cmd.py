@@ -350,9 +350,8 @@ def robot(
     if not quiet:
         s = live.stats
         refused = f", {sum(s.refused.values())} refused on board ({describe(s.refused)})" if s.refused else ""
-        if solve_worker:
-            refused += f", {live.solves[0]} solves in the worker ({live.solves[1]} failed)"
+        solved = f", {live.solves[0]} solves in the worker ({live.solves[1]} failed)" if solve_worker else ""
         console.print(
             f"lamp robot {name}: {s.made} items made ({s.skipped} made before a restart), {s.published} "
-            f"published ({s.resent} again){refused}, all acknowledged"
+            f"published ({s.resent} again){refused}{solved}, all acknowledged"
         )

@@ -351,8 +351,7 @@ class RobotConfig(_RenamedSettings):
     optimize_on_board: bool = True
     """Solve the robot's own graph on board (False: only the base station solves)."""
     inline_solve: bool = True
-    """Solve inside ``step`` (replay); False offers each due solve as a job (``RobotLamp.solve_job``) for
-    a worker process, whose result the robot takes back between steps (``take_solve``)."""
+    """Solve inside ``step`` (replay); False offers each due solve as a job for a worker (``solve_job``)."""
     solve_period_s: float = Field(20.0, ge=0.0, le=86_400.0)
     """New absolute information (fixes, ranges) is folded in at most this often; a closure at once."""
     fusion: FusionConfig = FusionConfig()

@@ -140,7 +140,7 @@ def apply_result(
     assert result.estimates is not None and result.pcm is not None
     graph.update_estimates(result.estimates)
     newest = pose_to_matrix(graph.estimate(job.newest))  # type: ignore[arg-type]
-    T_map_odom_new = newest @ lie.inverse(job.T_odom_newest[None])[0]
+    T_map_odom_new = np.asarray(newest @ lie.inverse(job.T_odom_newest[None])[0], dtype=float)
     C = T_map_odom_new @ lie.inverse(np.asarray(T_map_odom)[None])[0]
     moved: dict[int, Estimate] = {}
     for key in graph.keys():
