@@ -7,7 +7,9 @@ on-board solves inline (``lamp run``'s) and once in one worker process (``lamp r
 outputs (its step and the handling of the messages before it): with the solves inline a solve's
 whole time falls into one step; with the worker the loop only snapshots the graph and takes the
 result back. The table gives each run's wall time, median, 99th percentile and longest step, the
-ratios to inline, and the final accuracy (ATE against the mission's truth), which should not move.
+ratios to inline, the longest step that ran a solve in this process and the longest that did not
+(the first and the last output are left out: the start, and the end's wait for the last result),
+and the final accuracy (ATE against the mission's truth), which should not move.
 
 Run: .venv/bin/python benchmarks/robot_solve_worker.py [--seconds 300]
 """
@@ -17,7 +19,9 @@ from __future__ import annotations
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +31,7 @@ from openlamp.eval.metrics import ate
 from openlamp.io.ros import read_bag
 from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.robot import StepOutput
+from openlamp.nodes.solve import GraphSolver
 from openlamp.runtime.replay import replay_robots
 from openlamp.runtime.workers import WorkerSolver
 from openlamp.sim.lidar import LidarConfig
@@ -34,16 +39,33 @@ from openlamp.sim.mission import MissionConfig, simulate_mission
 from openlamp.sim.recording import write_mission
 from openlamp.sim.world import procedural_tunnels
 
+SOLVES_HERE = [0]
+"""Solves run in this process so far (``GraphSolver.solve`` is counted below; the worker's are not)."""
 
-def _run(bag: Path, worker: bool) -> tuple[float, np.ndarray, object, int]:
-    """Replay ``bag``; return the wall time, the step times, the robot and the worker's jobs."""
+
+def _counted(solve: Callable[..., Any]) -> Callable[..., Any]:
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        SOLVES_HERE[0] += 1
+        return solve(*args, **kwargs)
+
+    return counted
+
+
+GraphSolver.solve = _counted(GraphSolver.solve)  # type: ignore[method-assign]
+
+
+def _run(bag: Path, worker: bool) -> tuple[float, np.ndarray, np.ndarray, object, int]:
+    """Replay ``bag``; return the wall time, the step times, which steps solved here, the robot and
+    the worker's jobs. The first and last outputs are left out (the start, and the end's wait)."""
     gaps: list[float] = []
-    last = [time.perf_counter()]
+    solved: list[bool] = []
+    last = [time.perf_counter(), SOLVES_HERE[0]]
 
     def listen(_: str, out: StepOutput) -> None:
         now = time.perf_counter()
         gaps.append(now - last[0])
-        last[0] = now
+        solved.append(SOLVES_HERE[0] > last[1])
+        last[:] = [now, SOLVES_HERE[0]]
 
     start = time.perf_counter()
     if worker:
@@ -55,7 +77,7 @@ def _run(bag: Path, worker: bool) -> tuple[float, np.ndarray, object, int]:
     else:
         robots, _ = replay_robots(read_bag(bag), listener=listen)
         jobs = 0
-    return time.perf_counter() - start, np.array(gaps), robots["alpha"], jobs
+    return time.perf_counter() - start, np.array(gaps[1:-1]), np.array(solved[1:-1]), robots["alpha"], jobs
 
 
 def main(argv: list[str]) -> None:
@@ -70,9 +92,9 @@ def main(argv: list[str]) -> None:
         write_mission(mission, Path(folder), workers=0)
         bag = Path(folder) / "bag"
         runs = {name: _run(bag, name == "worker") for name in ("inline", "worker")}
-    base_wall, base_steps, _, _ = runs["inline"]
+    base_wall, base_steps, _, _, _ = runs["inline"]
     rows = []
-    for name, (wall, steps, robot, jobs) in runs.items():
+    for name, (wall, steps, solved, robot, jobs) in runs.items():
         stamps, poses = robot.node_trajectory()  # type: ignore[attr-defined]
         error = ate(Trajectory(stamps, poses), truth, align="none", max_diff_s=0.06).rmse
         longest = float(steps.max())
@@ -83,6 +105,8 @@ def main(argv: list[str]) -> None:
                 f"{np.median(steps) * 1000:.1f} ms",
                 f"{np.percentile(steps, 99) * 1000:.0f} ms",
                 f"{longest * 1000:.0f} ms ({longest / base_steps.max():.2f})",
+                f"{steps[solved].max() * 1000 if solved.any() else 0:.0f} ms ({int(solved.sum())})",
+                f"{steps[~solved].max() * 1000:.0f} ms",
                 str(robot.solves),  # type: ignore[attr-defined]
                 str(jobs),
                 f"{error:.3f} m",
@@ -91,11 +115,13 @@ def main(argv: list[str]) -> None:
     table(
         f"Robot solves inline and in a worker, {seconds:.0f} s mission",
         [
-            "solves",
+            "run",
             "wall (ratio)",
             "median step",
             "p99 step",
             "longest step (ratio)",
+            "longest solving step (steps)",
+            "longest other step",
             "solves",
             "jobs",
             "ATE",
