@@ -397,3 +397,30 @@ def test_kept_pcm_follows_a_growing_graph_and_starts_afresh_when_a_grouped_landm
     assert kept.builds == 2  # nothing changed since
     kept.decide(graph, merged, aliases, afresh=True)
     assert kept.builds == 3
+
+
+def test_a_kept_pcm_pickles_without_its_graph_and_goes_on_where_it_was() -> None:
+    import pickle
+
+    graph = PoseGraph()
+    information = np.diag([2500.0, 2500.0, 2500.0, 100.0, 100.0, 100.0])
+    pose = gtsam.Pose3()
+    graph.add_node(0, pose)
+    kept = KeptPcm()
+    for i in range(1, 40):
+        step = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([1.0, 0.0, 0.0]))
+        pose = pose.compose(step)
+        graph.add_node(i, pose)
+        graph.add_edge(Edge(EdgeKind.ODOMETRY, (i - 1, i), step, information))
+        if i > 5 and i % 3 == 0:  # a true closure back five nodes
+            back = graph.estimate(i - 5).between(pose)  # type: ignore[union-attr]
+            graph.add_edge(Edge(EdgeKind.LOOP_CLOSURE, (i - 5, i), back, information))
+        if i == 20:
+            kept.decide(graph, graph, {})
+    # A copy for a worker holds the PCM's state, not the graph it last checked (the caller's to give).
+    copied = pickle.loads(pickle.dumps(kept))
+    assert copied._pcm is not None and copied._pcm.graph is None
+    assert len(pickle.dumps(kept)) < len(pickle.dumps((kept, graph))) - len(pickle.dumps(graph)) / 2
+    # Handed the grown graph, the copy decides as the original does, without starting afresh.
+    assert copied.decide(graph, graph, {}).accepted == kept.decide(graph, graph, {}).accepted
+    assert copied.builds == kept.builds == 1

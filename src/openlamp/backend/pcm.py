@@ -188,6 +188,13 @@ class PairwiseConsistency:
         self._next_edge = 0
         self._excluded: set[int] = set()
 
+    def __getstate__(self) -> dict[str, object]:
+        """Its state without the graph it last checked: a copy for a worker process need not carry the
+        whole graph, since ``KeptPcm.decide`` sets ``graph`` before every ``update``."""
+        state = self.__dict__.copy()
+        state["graph"] = None
+        return state
+
     # ---- public ----------------------------------------------------------------------------------
     @property
     def threshold(self) -> float:
