@@ -136,7 +136,8 @@ def test_a_child_dies_with_its_parent(tmp_path: Path) -> None:
         assert parent.stdout is not None and parent.stdout.readline().strip() == "forked"
         pid_file = tmp_path / "child.pid"
         deadline = time.monotonic() + 20
-        while not pid_file.exists() and time.monotonic() < deadline:
+        # The file exists a moment before its number is in it: wait for the number.
+        while not (pid_file.exists() and pid_file.read_text().strip()) and time.monotonic() < deadline:
             time.sleep(0.05)
         child = int(pid_file.read_text())
         os.kill(parent.pid, signal.SIGKILL)
