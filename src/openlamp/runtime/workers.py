@@ -38,11 +38,7 @@ class WorkerVerifier:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.base = base
         self.in_flight = in_flight or 2 * workers
-        # Spawned, not forked: small_gicp's and GTSAM's threads do not survive a fork. Deaf to Ctrl-C,
-        # which the terminal sends the whole process group: the parent decides when they stop.
-        self._pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
-        )
+        self._pool = _spawn_pool(workers)
         self._pending: dict[Future[Verification], VerificationJob] = {}
         self.submitted = 0
         self.failed = 0
@@ -106,7 +102,7 @@ class WorkerSolver:
     def __init__(self, run: Callable[[SolveJob], SolveResult] = run_solve) -> None:
         """Start the worker; it runs ``run`` on each job (a picklable function: ``run_solve``)."""
         self._run = run
-        self._pool = _solve_pool()
+        self._pool = _spawn_pool()
         self._pending: dict[str, tuple[RobotLamp, SolveJob, Future[SolveResult]]] = {}
         self.submitted = 0
         self.taken = 0
@@ -150,7 +146,7 @@ class WorkerSolver:
         try:
             future = self._pool.submit(self._run, job)
         except BrokenProcessPool:  # the worker died under an earlier job: a new one for the next
-            self._pool = _solve_pool()
+            self._renew()
             self.failed += 1
             robot.drop_solve(job, "worker process died")
             return
@@ -169,19 +165,25 @@ class WorkerSolver:
             result = future.result()
         except Exception as err:  # a crashed job: count it, keep the robot running
             if isinstance(err, BrokenProcessPool):
-                self._pool.shutdown(wait=False)
-                self._pool = _solve_pool()
+                self._renew()
             self.failed += 1
             robot.drop_solve(job, f"worker failed: {type(err).__name__}")
             return
         self.taken += 1
         robot.take_solve(job, result)
 
+    def _renew(self) -> None:
+        """Replace a pool whose worker died."""
+        self._pool.shutdown(wait=False)
+        self._pool = _spawn_pool()
 
-def _solve_pool() -> ProcessPoolExecutor:
-    """The robots' one solve worker: spawned and deaf to Ctrl-C, as WorkerVerifier's."""
+
+def _spawn_pool(workers: int = 1) -> ProcessPoolExecutor:
+    """A pool of ``workers`` processes for either executor."""
+    # Spawned, not forked: small_gicp's and GTSAM's threads do not survive a fork. Deaf to Ctrl-C,
+    # which the terminal sends the whole process group: the parent decides when they stop.
     return ProcessPoolExecutor(
-        1, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupt
     )
 
 
