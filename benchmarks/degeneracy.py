@@ -5,7 +5,7 @@ A robot's route is planned in a world (the mine, or the tunnels) and every lidar
 into a keyed scan as a robot filters it, its normals estimated as for GICP, and its weakest direction
 judged two ways: as a share of all its normals (the test before issue 21: degenerate under 0.10), and
 as a share of the normals that could constrain that direction
-(``loop_closure.verify.translation_observability``: degenerate under ``GicpConfig``'s
+(``loop_closure.observability.translation_observability``: degenerate under ``GicpConfig``'s
 ``closure_degeneracy_share``). A lidar whose vertical field of view takes in more floor and ceiling
 has less of its normals on the walls; the second measure should not care.
 
@@ -22,7 +22,8 @@ import numpy as np
 from common import console, option, table
 from openlamp.eval.truth_scores import truth_at
 from openlamp.frontend.scan_filter import filter_scan
-from openlamp.loop_closure.verify import GicpConfig, prepare_scan, translation_observability
+from openlamp.loop_closure.observability import translation_observability
+from openlamp.loop_closure.verify import GicpConfig, prepare_scan
 from openlamp.sim.lidar import LIDAR_MODELS, simulate_scan
 from openlamp.sim.mission import MissionConfig, simulate_mission
 from openlamp.sim.world_loader import find_mine, load_world

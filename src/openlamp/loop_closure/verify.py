@@ -44,6 +44,16 @@ from openlamp.loop_closure.match_reference import (
     MatchThresholds,
 )
 from openlamp.loop_closure.match_reference import thresholds as reference_thresholds
+from openlamp.loop_closure.observability import (
+    keep_guess_about,
+    keep_guess_along,
+    placed_in_source,
+    rotation_floor,
+    rotation_observability,
+    stretch,
+    translation_observability,
+    weakness,
+)
 
 AMBIGUOUS = "ambiguous"
 """How the reason of a pair refused by the second opinion begins (and its kind in a run's summary)."""
@@ -151,6 +161,20 @@ class GicpConfig(BaseModel):
     closures were 0.1-0.37 m in simulated tunnels; with 2 cm and 0.2 deg the robust back-end rejected
     true closures as inconsistent (115 accepted of 456 on a 240 s 3-robot mission, against 143 with
     these floors, none false either way)."""
+    rotation_floor_by_axis: bool = True
+    """The rotation floor grows about axes the two scans' surfaces hold weakly (``observability``).
+
+    Where an axis holds less than ``closure_degeneracy_share`` of the rotation's lever arms, its
+    floor grows as the inverse square root of the share: a forward-looking lidar's roll about its
+    view axis. False: the same floor about every axis, as before."""
+    rotation_keeps_guess: bool = True
+    """About an axis the two scans' surfaces hold weakly, the guess's rotation is kept, by its weakness.
+
+    Weakness as the translation's: from 0 at ``closure_degeneracy_share`` of the lever arms to 1 at
+    none. GICP started from the guess wanders about such an axis on the scans' noise: a Mid-70's
+    pair in a simulated mine registered from its true pose ended 5.3 deg off about the view axis
+    (a share of 0.009), 0.4 deg with the guess kept there. The guess's roll and pitch come from
+    odometry that gravity holds. False: GICP's rotation as it is."""
     slide_m: float | None = Field(0.1, gt=0.0, le=1000.0)
     """Along a free direction, a fit putting the two sensors this close is a slide, and the guess is kept.
 
@@ -398,15 +422,21 @@ def _register_from(
     result = _align(target, source, start, config, config.max_iterations)
     T = np.asarray(result.T_target_source, dtype=float)
     values, vectors = _free_directions(target, source, T)
-    weakness = _weakness(values, config)
-    if config.slide_m is not None and weakness.any():
+    free = weakness(values, config.closure_degeneracy_share)
+    if config.slide_m is not None and free.any():
         apart = np.abs(vectors.T @ (T[:3, :3].T @ T[:3, 3]))  # the sensors' offset along each direction
-        slid = (weakness > 0) & (apart < config.slide_m)
+        slid = (free > 0) & (apart < config.slide_m)
         if slid.any():
-            T = _keep_guess_along(T, guess, vectors, slid.astype(float))
+            T = keep_guess_along(T, guess, vectors, slid.astype(float))
+    shares, axes = _free_axes(target, source, T)
+    if config.rotation_keeps_guess:
+        T = keep_guess_about(T, guess, axes, weakness(shares, config.closure_degeneracy_share))
     quality, ratio, rms = match_quality(target, source, T, config)
     covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
-    covariance[3:, 3:] += _stretch(vectors, weakness, config)
+    covariance[3:, 3:] += stretch(vectors, free, config.degenerate_sigma_m)
+    if config.rotation_floor_by_axis:
+        floor_rad = float(np.radians(config.min_sigma_deg))
+        covariance[:3, :3] += rotation_floor(shares, axes, config.closure_degeneracy_share, floor_rad)
     needed = limits.map_overlap if target.local_map else limits.min_overlap
     reason = _refusal(result.converged, quality, ratio, rms, config, limits, needed) or _implausible(
         guess, T, covariance, config, max_closure_sigma_m
@@ -589,33 +619,11 @@ def match_quality(
     return MatchQuality(overlap, min(rms / limit, 1.0), limit), ratio, rms
 
 
-def translation_observability(normals: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """How well the surfaces constrain each principal translation direction: shares and directions.
-
-    The directions are the eigenvectors of the mean normal outer product; each one's share is its
-    eigenvalue (the normals' energy along it, all of it summing to 1) over what the normals' tilt lets
-    it reach: level normals (walls) are all a level direction can get, vertical ones (floor, ceiling)
-    all the vertical can. So the share does not depend on how much floor and ceiling a lidar's
-    vertical field of view takes in: a corridor's axis has a share near 0 on a 30 deg VLP-16 and a
-    90 deg OS0-128 alike, and the wall across it near 1. The scan's z axis is taken as up.
-    """
-    n = np.asarray(normals, dtype=float)
-    n = n[np.all(np.isfinite(n), axis=1)]
-    if len(n) == 0:
-        return np.zeros(3), np.eye(3)
-    values, vectors = np.linalg.eigh(n.T @ n / len(n))
-    values = values / max(float(values.sum()), 1e-12)
-    vertical = float(np.mean(n[:, 2] ** 2) / max(float(np.mean((n**2).sum(axis=1))), 1e-12))
-    reach = (1.0 - vertical) * (1.0 - vectors[2] ** 2) + vertical * vectors[2] ** 2
-    return np.clip(values / np.maximum(reach, 1e-12), 0.0, 1.0), vectors
-
-
 def _free_directions(
     target: PreparedScan, source: PreparedScan, T: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Translation observability of the two scans' surfaces placed by ``T``, in the source frame.
 
-    The source frame because GTSAM perturbs a Pose3 on the right, so its translation tangent is there.
     Against a local map, the source's surfaces alone: the fit's information comes from the source's
     points, and the map's many metres of side wall would outweigh what the source sees across.
     """
@@ -624,32 +632,20 @@ def _free_directions(
     return translation_observability(np.vstack([target.normals @ T[:3, :3], source.normals]))
 
 
+def _free_axes(target: PreparedScan, source: PreparedScan, T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Rotation observability of the two scans' surfaces placed by ``T``, about the source's sensor."""
+    if target.local_map:
+        return rotation_observability(source.points, source.normals)
+    points, normals = placed_in_source(target.points, target.normals, T)
+    return rotation_observability(np.vstack([points, source.points]), np.vstack([normals, source.normals]))
+
+
 def _degenerate_translation(
     target: PreparedScan, source: PreparedScan, T: FloatArray, config: GicpConfig
 ) -> FloatArray:
     """Extra translation covariance along directions the two scans' surfaces leave free."""
     values, vectors = _free_directions(target, source, T)
-    return _stretch(vectors, _weakness(values, config), config)
-
-
-def _weakness(values: FloatArray, config: GicpConfig) -> FloatArray:
-    """How free each direction is, from 0 (its share of normals at the closure degeneracy share) to 1."""
-    share = config.closure_degeneracy_share
-    return np.asarray(np.clip((share - values) / share, 0.0, 1.0), dtype=float)
-
-
-def _stretch(vectors: FloatArray, weakness: FloatArray, config: GicpConfig) -> FloatArray:
-    """The extra translation covariance of directions as free as ``weakness`` says."""
-    return np.asarray((vectors * (config.degenerate_sigma_m * weakness) ** 2) @ vectors.T, dtype=float)
-
-
-def _keep_guess_along(T: FloatArray, guess: FloatArray, vectors: FloatArray, share: FloatArray) -> FloatArray:
-    """``T_target_source`` moved towards ``guess`` along source-frame ``vectors``, by ``share`` of each."""
-    R = T[:3, :3]
-    moved = vectors.T @ (R.T @ (T[:3, 3] - guess[:3, 3]))
-    out = np.array(T, dtype=float)
-    out[:3, 3] -= R @ (vectors @ (np.asarray(share, dtype=float) * moved))
-    return out
+    return stretch(vectors, weakness(values, config.closure_degeneracy_share), config.degenerate_sigma_m)
 
 
 _STEP_FLOOR = (1e-3, 1e-4)

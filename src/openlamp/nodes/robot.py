@@ -66,9 +66,9 @@ from openlamp.handlers.imu_attitude import GravityHandler, StandingStill
 from openlamp.handlers.total_station import TotalStationHandler
 from openlamp.handlers.uwb_beacons import UwbDropHandler, UwbRangeHandler, beacon_key
 from openlamp.loop_closure.match_reference import MatchQuality
+from openlamp.loop_closure.observability import translation_observability
 from openlamp.loop_closure.search import CandidateSearch, View
 from openlamp.loop_closure.store import ScanStore
-from openlamp.loop_closure.verify import translation_observability
 from openlamp.mapping.artifact_table import Artifact, LandmarkEstimate, artifact_label
 from openlamp.nodes.config import RobotConfig
 from openlamp.nodes.odometry_calibration import OdometryCalibration
