@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from openlamp.core import lie
 from openlamp.core.keys import key_index, make_key
 from openlamp.eval.truth_scores import truth_at
 from openlamp.loop_closure.store import ScanStore
@@ -189,3 +190,42 @@ def test_a_local_map_refuses_places_far_apart_laid_over_each_other(mine_scans: _
         guess[:3, 3] = rng.uniform(-2.0, 2.0, 3) * [1.0, 1.0, 0.1]
         accepted += scans.verify(a, b, guess, local_map=True).accepted
     assert accepted == 0
+
+
+def test_a_narrow_lidars_closures_keep_the_roll_its_scans_do_not_hold(mine_scans: _Scans) -> None:
+    # The Mid-70's 70 deg cone looks along the drift: its scans hold the roll about the view axis
+    # with a few hundredths of the lever arms, and GICP wanders about it. The verifier keeps the
+    # guess's rotation there and says so in the closure's covariance (``observability``).
+    scans, rng = mine_scans, np.random.default_rng(0)
+    pairs = [
+        (a, b)
+        for a in scans.keys["alpha"]
+        for b in scans.keys["bravo"]
+        if np.linalg.norm(scans.poses[a][:3, 3] - scans.poses[b][:3, 3]) < 6.0
+        and abs((_yaw(scans.poses[a]) - _yaw(scans.poses[b]) + np.pi) % (2 * np.pi) - np.pi) < np.radians(30)
+    ]
+    chosen = [pairs[i] for i in rng.choice(len(pairs), 40, replace=False)]
+    offsets = rng.uniform(-1.2, 1.2, (len(chosen), 3)) * [1.0, 1.0, 0.2]
+    default = RobotConfig().gicp
+    errors: dict[bool, list[float]] = {True: [], False: []}
+    beyond_3_sigma = {True: 0, False: 0}
+    for per_axis in (True, False):
+        scans.store.gicp = default.model_copy(
+            update={"rotation_keeps_guess": per_axis, "rotation_floor_by_axis": per_axis}
+        )
+        for (a, b), offset in zip(chosen, offsets, strict=True):
+            T = np.linalg.inv(scans.poses[a]) @ scans.poses[b]
+            guess = T.copy()
+            guess[:3, 3] += offset
+            verdict = scans.verify(a, b, guess, local_map=True)
+            if not verdict.accepted:
+                continue
+            turn = lie.so3_log((np.linalg.inv(T) @ verdict.T_target_source)[None, :3, :3])[0]
+            errors[per_axis].append(float(np.degrees(np.linalg.norm(turn))))
+            sigmas = float(np.sqrt(turn @ np.linalg.solve(verdict.covariance[:3, :3], turn)))
+            beyond_3_sigma[per_axis] += sigmas > 3.0
+    scans.store.gicp = default
+    assert len(errors[True]) >= 30 and len(errors[False]) >= 30
+    assert np.median(errors[True]) < 0.8 * np.median(errors[False]), errors
+    assert max(errors[True]) < 5.0, errors  # a false closure by the benchmarks' measure
+    assert beyond_3_sigma[True] <= beyond_3_sigma[False] / 2, beyond_3_sigma
