@@ -143,17 +143,22 @@ def _yaw(T: np.ndarray) -> float:
     return float(np.arctan2(T[1, 0], T[0, 0]))
 
 
-def test_a_local_map_closes_the_narrow_lidars_revisits_a_single_scan_cannot(mine_scans: _Scans) -> None:
-    # Both robots leave the mine's entrance the same way: pairs of their nodes within 6 m that face
-    # within 30 deg of each other (in the Mid-70's 70 deg window), from guesses 1.2 m off.
-    scans, rng = mine_scans, np.random.default_rng(0)
-    pairs = [
+def _pairs_in_view(scans: _Scans) -> list[tuple[int, int]]:
+    """The two robots' pairs of nodes within 6 m facing within 30 deg of each other (in the 70 deg window)."""
+    return [
         (a, b)
         for a in scans.keys["alpha"]
         for b in scans.keys["bravo"]
         if np.linalg.norm(scans.poses[a][:3, 3] - scans.poses[b][:3, 3]) < 6.0
         and abs((_yaw(scans.poses[a]) - _yaw(scans.poses[b]) + np.pi) % (2 * np.pi) - np.pi) < np.radians(30)
     ]
+
+
+def test_a_local_map_closes_the_narrow_lidars_revisits_a_single_scan_cannot(mine_scans: _Scans) -> None:
+    # Both robots leave the mine's entrance the same way: pairs of their nodes within 6 m that face
+    # within 30 deg of each other (in the Mid-70's 70 deg window), from guesses 1.2 m off.
+    scans, rng = mine_scans, np.random.default_rng(0)
+    pairs = _pairs_in_view(scans)
     assert len(pairs) > 100
     chosen = [pairs[i] for i in rng.choice(len(pairs), 40, replace=False)]
     accepted = {False: 0, True: 0}
@@ -197,13 +202,7 @@ def test_a_narrow_lidars_closures_keep_the_roll_its_scans_do_not_hold(mine_scans
     # with a few hundredths of the lever arms, and GICP wanders about it. The verifier keeps the
     # guess's rotation there and says so in the closure's covariance (``observability``).
     scans, rng = mine_scans, np.random.default_rng(0)
-    pairs = [
-        (a, b)
-        for a in scans.keys["alpha"]
-        for b in scans.keys["bravo"]
-        if np.linalg.norm(scans.poses[a][:3, 3] - scans.poses[b][:3, 3]) < 6.0
-        and abs((_yaw(scans.poses[a]) - _yaw(scans.poses[b]) + np.pi) % (2 * np.pi) - np.pi) < np.radians(30)
-    ]
+    pairs = _pairs_in_view(scans)
     chosen = [pairs[i] for i in rng.choice(len(pairs), 40, replace=False)]
     offsets = rng.uniform(-1.2, 1.2, (len(chosen), 3)) * [1.0, 1.0, 0.2]
     default = RobotConfig().gicp
