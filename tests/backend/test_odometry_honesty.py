@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from openlamp.backend.odometry_honesty import (
     CHI2_3_MEDIAN,
     ChainCheck,
+    _rows,
     chain_check,
     chain_checks,
     compose_chain,
@@ -405,3 +406,25 @@ def test_the_estimate_makes_the_median_nees_of_its_checks_that_of_an_honest_cova
     assert float(np.median(nees)) == pytest.approx(CHI2_3_MEDIAN, rel=1e-3)
     summary = odometry_honesty(windows).summary()
     assert summary["translation_factor"] == pytest.approx(factor) and summary["rotation_factor"] is None
+
+
+def test_closures_that_hold_their_roll_weakly_still_say_what_the_heading_drifted() -> None:
+    # A forward-looking lidar's closures keep the estimate's roll, with a sigma to say so
+    # (``loop_closure.observability``): in that direction the closure is no check of the odometry,
+    # in the two others it is, as before.
+    rng = np.random.default_rng(3)
+    robot = simulate(0.6, 3.0, seed=0)
+    loose = []
+    for check in chain_checks(robot.graph, robot.closures, robot.keys):
+        covariance = check.measured_covariance.copy()
+        sigma = 50.0 * np.sqrt(np.trace(check.chain_parts[0][:3, :3]))  # the roll: no check of it
+        covariance[0, 0] += sigma**2
+        T = check.T_measured @ exp(np.r_[rng.normal(0.0, sigma), np.zeros(5)])
+        loose.append(replace(check, T_measured=T, measured_covariance=covariance))
+    result = odometry_honesty(loose + window_checks(robot.steps))
+    assert result.rotation_factor == pytest.approx(0.6, rel=0.35)
+    assert result.rotation_pairs == len(loose)
+    assert result.translation_factor == pytest.approx(3.0, rel=0.35)
+    # Asked to be informative in every direction, no closure would be.
+    every = replace(_rows(loose).rotation(), by_direction=False)
+    assert not every.informative(0.6, 1.0).any()

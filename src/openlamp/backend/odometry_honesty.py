@@ -28,7 +28,11 @@ How, and why so:
   are iterated from factor 1 until they agree. Counting every check instead, a closure stretched
   along a corridor (5 m of sigma) or a long loop dominated by its lever arm sits below the median
   whatever the factor and drags it down: loop closures then gave translation factors of 0.01 to 0.16
-  on simulated robots whose truth said 1.8 to 6.7.
+  on simulated robots whose truth said 1.8 to 6.7. The rotation is judged direction by direction: a
+  closure that keeps its guess's roll (a lidar looking along a round drift holds it weakly, and says
+  so in its covariance) still checks the heading and the pitch, its NEES over those directions taken
+  as the chi-square(3) value of the same quantile. The translation stays all or nothing: its
+  closures are informative across the track, where the odometry errs least.
 - **Loop closures mostly for the rotation, windows of consecutive registrations for the translation.**
   The slow translation errors of the simulated odometry (what makes 20 m of travel 1.5 to 8 times
   worse than its sigmas say) are along the track: scale drift, wheel over-run, lidar slip. On a route
@@ -383,38 +387,80 @@ class OdometryHonesty:
 
 @dataclass(frozen=True)
 class _Block:
-    """One block (rotation or translation) of every check: errors, the odometry's parts, the measurement's."""
+    """One block (rotation or translation) of every check: errors, the odometry's parts, the measurement's.
+
+    ``by_direction``: a check is judged on the directions where it is informative (the rotation's:
+    a closure that holds its roll weakly still says what the heading drifted), not only where it is
+    so in every direction (the translation's, whose closures are informative across the track while
+    the odometry's errors lie along it).
+    """
 
     error: FloatArray  # (n, 3)
     own: FloatArray  # (n, 3, 3): the odometry's covariance of this block, at factor 1
     cross: FloatArray  # (n, 3, 3): times the factor (the rotation-translation cross part)
     lever: FloatArray  # (n, 3, 3): the scaled rotation's lever arm, which the factor does not change
     measured: FloatArray  # (n, 3, 3)
+    by_direction: bool = False
 
     def chain(self, factor: float) -> FloatArray:
         """The chain's covariance of this block with the odometry's sigmas of this block times ``factor``."""
         out: FloatArray = factor * factor * self.own + factor * self.cross + self.lever
         return out
 
-    def informative(self, factor: float, ratio: float) -> np.ndarray:
-        """Checks whose own scaled part is at least ``ratio`` times the rest in every direction.
+    def _whitened(self, factor: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Each check's odometry part in the rest's whitened frame: its eigenvalues, eigenvectors, and
+        the whitening (``rest^-1/2``); the rest is the measurement's covariance and, for the
+        translation, the rotation's lever arm."""
+        rest = factor * self.cross + self.lever + self.measured
+        values, vectors = np.linalg.eigh(0.5 * (rest + np.swapaxes(rest, 1, 2)))
+        inverse_sqrt = np.where(values > 1e-300, 1.0 / np.sqrt(np.maximum(values, 1e-300)), 0.0)
+        whiten = np.einsum("nij,nj,nkj->nik", vectors, inverse_sqrt, vectors)
+        own = whiten @ (factor * factor * self.own) @ whiten
+        ratios, axes = np.linalg.eigh(0.5 * (own + np.swapaxes(own, 1, 2)))
+        return ratios, axes, whiten
 
-        The rest is the measurement's covariance and, for the translation, the rotation's lever arm:
-        where either dominates, the NEES hardly depends on the factor.
+    def held(self, factor: float, ratio: float) -> np.ndarray:
+        """(n, 3): which of each check's whitened directions its own scaled part holds ``ratio`` times
+        the rest (the directions are the same at every factor for a block without a cross part)."""
+        ratios, _, _ = self._whitened(factor)
+        return np.asarray(ratios >= ratio * (1.0 - 1e-9), dtype=bool)
+
+    def informative(self, factor: float, ratio: float) -> np.ndarray:
+        """Checks whose own scaled part is at least ``ratio`` times the rest: in every direction, or
+        (``by_direction``) in at least one.
+
+        Where the rest dominates a direction, the NEES there hardly depends on the factor.
         """
         own = factor * factor * self.own
-        rest = factor * self.cross + self.lever + self.measured
         scale = np.maximum(np.trace(own, axis1=1, axis2=2), 1e-300)[:, None, None]
-        lowest = np.linalg.eigvalsh((own - ratio * rest) / scale)[:, 0]
         # a direction the chain claims nothing of (a block it does not carry) cannot be judged
         definite = np.linalg.eigvalsh(own / scale)[:, 0] > 1e-12
-        return np.asarray((lowest >= -1e-12) & definite, dtype=bool)
+        held = self.held(factor, ratio)
+        some = held.any(axis=1) if self.by_direction else held.all(axis=1)
+        return np.asarray(some & definite, dtype=bool)
 
-    def median_nees(self, factor: float, use: np.ndarray) -> float:
-        """The median NEES of the checks in ``use`` with the odometry's sigmas times ``factor``."""
+    def median_nees(self, factor: float, use: np.ndarray, held: np.ndarray | None = None) -> float:
+        """The median NEES of the checks in ``use`` with the odometry's sigmas times ``factor``.
+
+        With ``held`` (``by_direction``: the directions chosen at the selection's factor, (n, 3)),
+        each check's NEES over those directions, as the chi-square(3) value of the same quantile (so
+        that one median compares checks of 1, 2 and 3 directions).
+        """
         S = self.chain(factor)[use] + self.measured[use]
         e = self.error[use]
-        return float(np.median(np.einsum("na,na->n", e, np.linalg.solve(S, e[..., None])[..., 0])))
+        if held is None:
+            return float(np.median(np.einsum("na,na->n", e, np.linalg.solve(S, e[..., None])[..., 0])))
+        ratios, axes, whiten = (part[use] for part in self._whitened(factor))
+        chosen = held[use]
+        # In the whitened frame the rest is the identity: along eigenvector k the total is ratio_k + 1.
+        along = np.einsum("nik,ni->nk", axes, np.einsum("nij,nj->ni", whiten, e))
+        nees = np.where(chosen, along**2 / (ratios + 1.0), 0.0).sum(axis=1)
+        medians = np.array([_CHI2_MEDIANS[k] for k in chosen.sum(axis=1)])
+        return float(np.median(nees * (CHI2_3_MEDIAN / medians)))
+
+
+_CHI2_MEDIANS = {0: 1.0, 1: 0.4549, 2: 1.3863, 3: CHI2_3_MEDIAN}
+"""The chi-square medians of 1, 2 and 3 degrees of freedom (0: a check with none is never used)."""
 
 
 @dataclass(frozen=True)
@@ -430,7 +476,8 @@ class _Rows:
     def rotation(self) -> _Block:
         """The rotation block (the chain's rotation covariance does not depend on the translation)."""
         zero = np.zeros((len(self.parts), 3, 3))
-        return _Block(self.rotation_error, self.parts[:, 0, :3, :3], zero, zero, self.measured[:, :3, :3])
+        rotation = self.parts[:, 0, :3, :3]
+        return _Block(self.rotation_error, rotation, zero, zero, self.measured[:, :3, :3], by_direction=True)
 
     def translation(self, rotation_factor: float) -> _Block:
         """The translation block, with ``rotation_factor`` on the rotation's lever arm."""
@@ -471,16 +518,16 @@ def _usable(check: ChainCheck) -> bool:
     return all(is_positive_semidefinite(0.5 * (c + c.T)) for c in (parts.sum(axis=0), measured))
 
 
-def _solve(block: _Block, use: np.ndarray) -> float:
+def _solve(block: _Block, use: np.ndarray, held: np.ndarray | None) -> float:
     """The factor that brings the median NEES of ``use`` to the chi-square(3) median (bisection in log)."""
     lo, hi = np.log(_FACTOR_RANGE[0]), np.log(_FACTOR_RANGE[1])
-    if block.median_nees(float(np.exp(lo)), use) <= CHI2_3_MEDIAN:
+    if block.median_nees(float(np.exp(lo)), use, held) <= CHI2_3_MEDIAN:
         return float(np.exp(lo))
-    if block.median_nees(float(np.exp(hi)), use) >= CHI2_3_MEDIAN:
+    if block.median_nees(float(np.exp(hi)), use, held) >= CHI2_3_MEDIAN:
         return float(np.exp(hi))
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if block.median_nees(float(np.exp(mid)), use) > CHI2_3_MEDIAN:
+        if block.median_nees(float(np.exp(mid)), use, held) > CHI2_3_MEDIAN:
             lo = mid
         else:
             hi = mid
@@ -504,7 +551,8 @@ def _factor(block: _Block, min_pairs: int, ratio: float) -> tuple[float | None, 
                 return None, 0
             factor = min(2.0 * factor, _FACTOR_RANGE[1])
             continue
-        new = _solve(block, use)
+        held = block.held(factor, ratio) if block.by_direction else None
+        new = _solve(block, use, held)
         selection = use.tobytes()
         converged = abs(np.log(new / factor)) < 1e-4
         factor = new
