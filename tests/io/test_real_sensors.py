@@ -26,10 +26,12 @@ from scipy.spatial import cKDTree
 
 from openlamp.core import lie
 from openlamp.core.geometry import FloatArray
-from openlamp.core.messages import PointCloud
+from openlamp.core.messages import Odometry, PointCloud
 from openlamp.frontend.scan_filter import ScanFilterConfig, angular_spacing, deskew, filter_scan
 from openlamp.io.pointcloud import ScanReport, read_pcd, read_ply, read_scan, xyz
 from openlamp.io.ros import BagReport, read_bag
+from openlamp.nodes.config import RobotConfig
+from openlamp.runtime.replay import replay_robots
 
 KITTI07 = Path("real_sensors", "kitti07_keyframes")
 NEWER = Path("real_sensors", "newer_college06")
@@ -552,3 +554,42 @@ def test_deskew_along_the_sweeps_own_motion_reproduces_the_deskewed_sweeps_to_mi
         # The motion it found turns as the constant velocity did (the same sense and about the same size).
         turned = lie.rotation_angle((np.linalg.inv(T0) @ knots[-1])[None])[0]
         assert np.radians(2.0) < turned < np.radians(12.0)
+
+
+@pytest.mark.slow
+def test_a_robot_deskews_a_real_sweep_with_its_point_times_into_its_keyed_scan(shared_data: Path) -> None:
+    # The real OS1-64 sweeps through a robot: each with an odometry that follows its own motion (the
+    # knots above, at 100 Hz, still before and after), and nothing else. The keyed scan is the sweep
+    # in the base frame at its start, deskewed by the robot's fused odometry (0.1 s ticks).
+    config = RobotConfig()
+    for index in range(3):
+        raw, deskewed, times = _newer_sweep(shared_data, index)
+        T0 = _start_frame(raw, deskewed, times)
+        stamps, knots = _knot_trajectory(raw, deskewed, times, T0)
+        covariance = np.diag([1e-6] * 3 + [1e-4] * 3)
+        messages: list[Any] = []
+        for t in np.arange(-1.0, 1.2, 0.01):
+            pose = lie.interpolate(stamps, knots, np.array([np.clip(t, 0.0, stamps[-1])]))[0]
+            messages.append(Odometry("newer", STAMP + t, "lidar", pose, covariance))
+        n = len(raw)
+        cloud = PointCloud(
+            "newer",
+            STAMP,
+            raw.astype(np.float32),
+            np.zeros(n, np.float32),
+            np.zeros(n, np.uint16),
+            times.astype(np.float32),
+        )
+        messages.append(cloud)
+        messages.sort(key=lambda m: m.stamp)
+        robot = replay_robots(iter(messages), config=config)[0]["newer"]
+        (key,) = robot.scans.keys()
+        assert robot.node_trajectory()[0][0] == pytest.approx(STAMP)
+        at_start = _transform(np.linalg.inv(T0), deskewed)  # the real deskewed sweep, in its start frame
+        keyed = _median_gap(robot.scans.points(key), at_start)
+        # The measure: the filter's own voxel means of the real deskewed sweeps lie 0.12 to 0.13 m
+        # (median) from their points, of the raw sweeps 0.31 to 0.90 m. Measured: the keyed scans 0.14
+        # to 0.16 m (the fused odometry's 0.1 s ticks follow the sweep's motion less closely).
+        ideal = _median_gap(filter_scan(at_start, config.scan_filter), at_start)
+        raw_gap = _median_gap(filter_scan(raw, config.scan_filter), at_start)
+        assert keyed < ideal + 0.05 and keyed < 0.6 * raw_gap, (index, keyed, ideal, raw_gap)
