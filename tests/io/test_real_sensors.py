@@ -425,16 +425,17 @@ STAMP = 1_500_000_000.0
 
 def _deskewed_by_openlamp(raw: FloatArray, times: FloatArray, T_start_point_at: object) -> FloatArray:
     """openlamp's deskew of the raw sweep, ``T_start_point_at(offsets)`` giving each offset's pose."""
-    n = len(raw)
-    cloud = PointCloud(
-        "newer",
-        STAMP,
-        raw.astype(np.float32),
-        np.zeros(n, np.float32),
-        np.zeros(n, np.uint16),
-        times.astype(np.float32),
-    )
+    cloud = _newer_cloud(raw, times)
     return deskew(cloud, lambda stamps: T_start_point_at(stamps - STAMP))  # type: ignore[operator]
+
+
+def _newer_cloud(raw: FloatArray, times: FloatArray) -> PointCloud:
+    """A raw sweep and its point times as the point cloud a driver gives, stamped at ``STAMP``."""
+    n = len(raw)
+    zeros = np.zeros(n, np.float32)
+    return PointCloud(
+        "newer", STAMP, raw.astype(np.float32), zeros, np.zeros(n, np.uint16), times.astype(np.float32)
+    )
 
 
 def test_the_deskewed_newer_college_sweeps_are_in_the_frame_of_the_sweep_start(shared_data: Path) -> None:
@@ -571,16 +572,7 @@ def test_a_robot_deskews_a_real_sweep_with_its_point_times_into_its_keyed_scan(s
         for t in np.arange(-1.0, 1.2, 0.01):
             pose = lie.interpolate(stamps, knots, np.array([np.clip(t, 0.0, stamps[-1])]))[0]
             messages.append(Odometry("newer", STAMP + t, "lidar", pose, covariance))
-        n = len(raw)
-        cloud = PointCloud(
-            "newer",
-            STAMP,
-            raw.astype(np.float32),
-            np.zeros(n, np.float32),
-            np.zeros(n, np.uint16),
-            times.astype(np.float32),
-        )
-        messages.append(cloud)
+        messages.append(_newer_cloud(raw, times))
         messages.sort(key=lambda m: m.stamp)
         robot = replay_robots(iter(messages), config=config)[0]["newer"]
         (key,) = robot.scans.keys()

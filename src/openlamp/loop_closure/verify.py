@@ -17,7 +17,9 @@ themselves do not constrain (the weak eigenvectors of the sum of normal outer pr
 extra variance: such a closure still fixes the other directions but stays stretchy along the
 corridor. Where GICP has slid along such a direction until the two sensors meet (the scene laid
 onto itself), the closure keeps the guess's translation there: the scans say nothing about it, and
-the guess is the estimate's.
+the guess is the estimate's. A rotation axis the surfaces hold weakly (a forward-looking lidar's view
+axis in a round drift) is treated alike: the guess's rotation kept about it by its weakness, and the
+rotation floor grown there (``observability``).
 
 Nor does one registration see a scene that fits itself twice: in a stretch of mine that repeats
 every few metres, GICP started from a drifted estimate settles a period off and passes every test
