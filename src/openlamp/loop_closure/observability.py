@@ -115,6 +115,17 @@ def keep_guess_about(T: FloatArray, guess: FloatArray, axes: FloatArray, share: 
     return out
 
 
+def guess_kept(covariance: FloatArray, axes: FloatArray, share: FloatArray) -> FloatArray:
+    """The extra rotation covariance of a closure that kept ``share`` of its guess about ``axes``.
+
+    What is kept is the estimate's own, not a measurement: the closure's information about such an
+    axis is what is left of the registration's, ``(1 - share)`` of it in sigma, so that neither the
+    back-end nor the odometry's calibration counts the estimate twice."""
+    kept = np.clip(np.asarray(share, dtype=float), 0.0, 0.99)
+    along = np.einsum("ik,ij,jk->k", axes, covariance, axes)
+    return np.asarray((axes * (along * (1.0 / (1.0 - kept) ** 2 - 1.0))) @ axes.T, dtype=float)
+
+
 def _finite_rows(a: FloatArray) -> FloatArray:
     """The rows of ``a`` with no NaN or infinity."""
     return a[np.all(np.isfinite(a), axis=1)]

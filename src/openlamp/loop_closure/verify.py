@@ -47,6 +47,7 @@ from openlamp.loop_closure.match_reference import (
 )
 from openlamp.loop_closure.match_reference import thresholds as reference_thresholds
 from openlamp.loop_closure.observability import (
+    guess_kept,
     keep_guess_about,
     keep_guess_along,
     placed_in_source,
@@ -439,6 +440,10 @@ def _register_from(
     if config.rotation_floor_by_axis:
         floor_rad = float(np.radians(config.min_sigma_deg))
         covariance[:3, :3] += rotation_floor(shares, axes, config.closure_degeneracy_share, floor_rad)
+    if config.rotation_keeps_guess:
+        covariance[:3, :3] += guess_kept(
+            covariance[:3, :3], axes, weakness(shares, config.closure_degeneracy_share)
+        )
     needed = limits.map_overlap if target.local_map else limits.min_overlap
     reason = _refusal(result.converged, quality, ratio, rms, config, limits, needed) or _implausible(
         guess, T, covariance, config, max_closure_sigma_m
