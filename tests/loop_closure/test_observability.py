@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from openlamp.loop_closure.observability import (
+    guess_kept,
     placed_in_source,
     rotation_floor,
     rotation_observability,
@@ -84,3 +85,13 @@ def test_the_target_placed_in_the_source_frame_is_the_inverse_transform() -> Non
     in_source, turned = placed_in_source(points, normals, T)
     assert in_source == pytest.approx(np.array([[1.0, 0.0, 0.0]]))
     assert turned == pytest.approx(np.array([[1.0, 0.0, 0.0]]))
+
+
+def test_a_kept_guess_leaves_only_what_is_left_of_the_registrations_information() -> None:
+    covariance = np.diag(np.radians([1.0, 0.5, 0.5]) ** 2)
+    axes = np.eye(3)
+    assert np.allclose(guess_kept(covariance, axes, np.zeros(3)), 0.0)
+    total = covariance + guess_kept(covariance, axes, np.array([0.9, 0.0, 0.0]))
+    assert np.degrees(np.sqrt(np.diag(total))) == pytest.approx([10.0, 0.5, 0.5])  # 1 / (1 - 0.9)
+    fully = covariance + guess_kept(covariance, axes, np.array([1.0, 0.0, 0.0]))
+    assert np.degrees(np.sqrt(fully[0, 0])) == pytest.approx(100.0)  # capped: never infinite
