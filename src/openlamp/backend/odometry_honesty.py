@@ -76,7 +76,7 @@ from openlamp.core import lie
 from openlamp.core.geometry import FloatArray, pose_to_matrix
 from openlamp.core.graph import EdgeKind, PoseGraph
 from openlamp.core.keys import is_landmark, key_index, key_prefix
-from openlamp.core.noise import covariance_from_information, is_positive_semidefinite
+from openlamp.core.noise import chi2_quantile, covariance_from_information, is_positive_semidefinite
 from openlamp.errors import DataError, GraphError
 
 log = logging.getLogger(__name__)
@@ -425,9 +425,9 @@ class _Block:
         ratios, _, _ = self._whitened(factor)
         return np.asarray(ratios >= ratio * (1.0 - 1e-9), dtype=bool)
 
-    def informative(self, factor: float, ratio: float) -> np.ndarray:
+    def informative(self, factor: float, ratio: float, held: np.ndarray | None = None) -> np.ndarray:
         """Checks whose own scaled part is at least ``ratio`` times the rest: in every direction, or
-        (``by_direction``) in at least one.
+        (``by_direction``) in at least one; ``held``: the directions' verdicts, when already known.
 
         Where the rest dominates a direction, the NEES there hardly depends on the factor.
         """
@@ -435,7 +435,7 @@ class _Block:
         scale = np.maximum(np.trace(own, axis1=1, axis2=2), 1e-300)[:, None, None]
         # a direction the chain claims nothing of (a block it does not carry) cannot be judged
         definite = np.linalg.eigvalsh(own / scale)[:, 0] > 1e-12
-        held = self.held(factor, ratio)
+        held = self.held(factor, ratio) if held is None else held
         some = held.any(axis=1) if self.by_direction else held.all(axis=1)
         return np.asarray(some & definite, dtype=bool)
 
@@ -459,7 +459,7 @@ class _Block:
         return float(np.median(nees * (CHI2_3_MEDIAN / medians)))
 
 
-_CHI2_MEDIANS = {0: 1.0, 1: 0.4549, 2: 1.3863, 3: CHI2_3_MEDIAN}
+_CHI2_MEDIANS = {0: 1.0, 1: chi2_quantile(0.5, 1), 2: chi2_quantile(0.5, 2), 3: CHI2_3_MEDIAN}
 """The chi-square medians of 1, 2 and 3 degrees of freedom (0: a check with none is never used)."""
 
 
@@ -545,14 +545,14 @@ def _factor(block: _Block, min_pairs: int, ratio: float) -> tuple[float | None, 
     factor = 1.0
     seen: set[bytes] = set()
     for _ in range(60):
-        use = block.informative(factor, ratio)
+        held = block.held(factor, ratio)
+        use = block.informative(factor, ratio, held)
         if not use.any():
             if factor >= _FACTOR_RANGE[1]:
                 return None, 0
             factor = min(2.0 * factor, _FACTOR_RANGE[1])
             continue
-        held = block.held(factor, ratio) if block.by_direction else None
-        new = _solve(block, use, held)
+        new = _solve(block, use, held if block.by_direction else None)
         selection = use.tobytes()
         converged = abs(np.log(new / factor)) < 1e-4
         factor = new

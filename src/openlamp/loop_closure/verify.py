@@ -431,9 +431,11 @@ def _register_from(
         slid = (free > 0) & (apart < config.slide_m)
         if slid.any():
             T = keep_guess_along(T, guess, vectors, slid.astype(float))
-    shares, axes = _free_axes(target, source, T)
+    if config.rotation_keeps_guess or config.rotation_floor_by_axis:
+        shares, axes = _free_axes(target, source, T)
+        loose = weakness(shares, config.closure_degeneracy_share)
     if config.rotation_keeps_guess:
-        T = keep_guess_about(T, guess, axes, weakness(shares, config.closure_degeneracy_share))
+        T = keep_guess_about(T, guess, axes, loose)
     quality, ratio, rms = match_quality(target, source, T, config)
     covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
     covariance[3:, 3:] += stretch(vectors, free, config.degenerate_sigma_m)
@@ -441,9 +443,7 @@ def _register_from(
         floor_rad = float(np.radians(config.min_sigma_deg))
         covariance[:3, :3] += rotation_floor(shares, axes, config.closure_degeneracy_share, floor_rad)
     if config.rotation_keeps_guess:
-        covariance[:3, :3] += guess_kept(
-            covariance[:3, :3], axes, weakness(shares, config.closure_degeneracy_share)
-        )
+        covariance[:3, :3] += guess_kept(covariance[:3, :3], axes, loose)
     needed = limits.map_overlap if target.local_map else limits.min_overlap
     reason = _refusal(result.converged, quality, ratio, rms, config, limits, needed) or _implausible(
         guess, T, covariance, config, max_closure_sigma_m
@@ -636,7 +636,8 @@ def _free_directions(
     """
     if target.local_map:
         return translation_observability(source.normals)
-    return translation_observability(np.vstack([target.normals @ T[:3, :3], source.normals]))
+    _, normals = placed_in_source(target.points, target.normals, T)
+    return translation_observability(np.vstack([normals, source.normals]))
 
 
 def _free_axes(target: PreparedScan, source: PreparedScan, T: FloatArray) -> tuple[FloatArray, FloatArray]:
