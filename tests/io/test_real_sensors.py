@@ -32,6 +32,7 @@ from openlamp.io.pointcloud import ScanReport, read_pcd, read_ply, read_scan, xy
 from openlamp.io.ros import BagReport, read_bag
 from openlamp.nodes.config import RobotConfig
 from openlamp.runtime.replay import replay_robots
+from openlamp.runtime.untimed_sweeps import with_sweep_times
 
 KITTI07 = Path("real_sensors", "kitti07_keyframes")
 NEWER = Path("real_sensors", "newer_college06")
@@ -558,10 +559,15 @@ def test_deskew_along_the_sweeps_own_motion_reproduces_the_deskewed_sweeps_to_mi
 
 
 @pytest.mark.slow
-def test_a_robot_deskews_a_real_sweep_with_its_point_times_into_its_keyed_scan(shared_data: Path) -> None:
+@pytest.mark.parametrize("timed_by", ["driver", "azimuth"])
+def test_a_robot_deskews_a_real_sweep_with_its_point_times_into_its_keyed_scan(
+    shared_data: Path, timed_by: str
+) -> None:
     # The real OS1-64 sweeps through a robot: each with an odometry that follows its own motion (the
     # knots above, at 100 Hz, still before and after), and nothing else. The keyed scan is the sweep
-    # in the base frame at its start, deskewed by the robot's fused odometry (0.1 s ticks).
+    # in the base frame at its start, deskewed by the robot's fused odometry (0.1 s ticks). "azimuth":
+    # the sweep as a driver without a time field gives it, its times read from its azimuths over the
+    # sweep's duration as a user sets it (one cloud has no rate to read it from).
     config = RobotConfig()
     for index in range(3):
         raw, deskewed, times = _newer_sweep(shared_data, index)
@@ -572,9 +578,10 @@ def test_a_robot_deskews_a_real_sweep_with_its_point_times_into_its_keyed_scan(s
         for t in np.arange(-1.0, 1.2, 0.01):
             pose = lie.interpolate(stamps, knots, np.array([np.clip(t, 0.0, stamps[-1])]))[0]
             messages.append(Odometry("newer", STAMP + t, "lidar", pose, covariance))
-        messages.append(_newer_cloud(raw, times))
+        messages.append(_newer_cloud(raw, times if timed_by == "driver" else np.zeros_like(times)))
         messages.sort(key=lambda m: m.stamp)
-        robot = replay_robots(iter(messages), config=config)[0]["newer"]
+        stream = iter(messages) if timed_by == "driver" else with_sweep_times(messages, 0.1)
+        robot = replay_robots(stream, config=config)[0]["newer"]
         (key,) = robot.scans.keys()
         assert robot.node_trajectory()[0][0] == pytest.approx(STAMP)
         at_start = _transform(np.linalg.inv(T0), deskewed)  # the real deskewed sweep, in its start frame

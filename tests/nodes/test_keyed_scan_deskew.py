@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from openlamp.core.messages import PointCloud
 from openlamp.frontend.scan_filter import filter_scan
 from openlamp.nodes.robot import RobotLamp
 from openlamp.runtime.replay import replay_robots
+from openlamp.runtime.untimed_sweeps import with_sweep_times
 from openlamp.sim.lidar import lidar_model
 from openlamp.sim.mission import Mission, MissionConfig, simulate_mission
 from openlamp.sim.world import TunnelConfig, World, procedural_tunnels
@@ -44,8 +47,9 @@ def _off_the_walls_m(world: World, origin: np.ndarray, points: np.ndarray) -> np
     return np.asarray(np.abs(hit - ranges))
 
 
-def test_a_keyed_scan_taken_while_turning_lies_on_the_walls(mission: Mission, world: World) -> None:
-    robot: RobotLamp = replay_robots(mission.messages(workers=0))[0]["alpha"]
+def _off_walls(mission: Mission, world: World, robot: RobotLamp) -> tuple[float, float]:
+    """How far the keyed scans of the five nodes whose sweep turned most lie off the walls (median, m),
+    and the same sweeps filtered as a keyed scan is but not deskewed."""
     sweeps = {m.stamp: m for m in mission.messages(workers=0) if isinstance(m, PointCloud)}
     keys, stamps = robot.node_keys(), robot.node_trajectory()[0]
     turns = np.array([_turn_during_sweep_deg(mission, sweeps[s]) for s in stamps])
@@ -63,7 +67,24 @@ def test_a_keyed_scan_taken_while_turning_lies_on_the_walls(mission: Mission, wo
         raw = measured @ T[:3, :3].T + T[:3, 3]
         off.append(_off_the_walls_m(world, T[:3, 3], keyed))
         raw_off.append(_off_the_walls_m(world, T[:3, 3], raw))
-    keyed_m, raw_m = float(np.median(np.concatenate(off))), float(np.median(np.concatenate(raw_off)))
+    return float(np.median(np.concatenate(off))), float(np.median(np.concatenate(raw_off)))
+
+
+def test_a_keyed_scan_taken_while_turning_lies_on_the_walls(mission: Mission, world: World) -> None:
+    robot: RobotLamp = replay_robots(mission.messages(workers=0))[0]["alpha"]
+    keyed_m, raw_m = _off_walls(mission, world, robot)
     # The same sweeps not deskewed are the measure: a keyed scan deskewed over its whole sweep lies
     # far closer (a sweep deskewed only up to its first firing is that sweep, and does not).
+    assert keyed_m < 0.2 * raw_m, (keyed_m, raw_m)
+
+
+def test_sweeps_without_point_times_are_deskewed_by_their_azimuth(mission: Mission, world: World) -> None:
+    # As a driver without a time field gives them; the mission keeps one sweep a node, so its clouds'
+    # rate is not the sweep's: the duration is set, as a user of such a bag sets it.
+    untimed = (
+        replace(m, time_s=np.zeros_like(m.time_s)) if isinstance(m, PointCloud) else m
+        for m in mission.messages(workers=0)
+    )
+    robot: RobotLamp = replay_robots(with_sweep_times(untimed, 0.1))[0]["alpha"]
+    keyed_m, raw_m = _off_walls(mission, world, robot)
     assert keyed_m < 0.2 * raw_m, (keyed_m, raw_m)

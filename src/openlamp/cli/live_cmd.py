@@ -327,7 +327,7 @@ def robot(
     try:
         settings = settings_from_options(profile, settings_file, sets)
         files = open_mission(mission, settings.topics)
-        data = robot_input(files.bag, name, settings.topics)
+        data = robot_input(files.bag, name, settings.topics, settings.robot.sweep_period_s)
         config = None if zenoh_config is None else str(zenoh_config)
         with (
             stop_on_signals() as stop,

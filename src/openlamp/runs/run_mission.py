@@ -161,7 +161,9 @@ def replay_robots_alone(
 ) -> ReplayedRobots:
     """Replay every robot of a mission alone, with no base station."""
     report = BagReport()
-    messages = read_messages(mission.bag, report=report, topics=settings.topics)
+    messages = read_messages(
+        mission.bag, report=report, topics=settings.topics, sweep_period_s=settings.robot.sweep_period_s
+    )
     robots, replay = replay_robots(messages, config=settings.robot, progress=progress)
     return ReplayedRobots(robots, replay, mission.truth, report)
 

@@ -81,8 +81,14 @@ class RobotInput:
     registry: RobotRegistry
 
 
-def robot_input(source: MessageSource, name: str, topics: Mapping[str, str] | None = None) -> RobotInput:
-    """The messages of robot ``name`` and the clock and prefixes ``lamp run`` would give it."""
+def robot_input(
+    source: MessageSource,
+    name: str,
+    topics: Mapping[str, str] | None = None,
+    sweep_period_s: float | None = None,
+) -> RobotInput:
+    """The messages of robot ``name`` and the clock and prefixes ``lamp run`` would give it
+    (``sweep_period_s`` as ``RobotConfig.sweep_period_s``)."""
     rename = topic_map(topics)
     if isinstance(source, FOLDER_SOURCES):
         names = list(source.robots)
@@ -96,14 +102,18 @@ def robot_input(source: MessageSource, name: str, topics: Mapping[str, str] | No
     # The robot's own stream starts with the mission's first message when it is the only robot:
     # one opening of the bag rather than two.
     alone = names == [name]
-    stream = iter(read_messages(source, names, None, rename, warn=alone))
+    stream = iter(read_messages(source, names, None, rename, alone, sweep_period_s))
     first = next(stream, None)
     if first is None:
         raise DataError(f"{_where(source)}: no message of any robot could be read")
     registry = RobotRegistry()
     for one in names:  # every robot process gives each robot the prefix lamp run would
         registry.add_default(one)
-    messages = itertools.chain([first], stream) if alone else read_messages(source, [name], None, rename)
+    messages = (
+        itertools.chain([first], stream)
+        if alone
+        else read_messages(source, [name], None, rename, sweep_period_s=sweep_period_s)
+    )
     return RobotInput(messages, first.stamp, registry)
 
 

@@ -31,6 +31,7 @@ from openlamp.nodes.config import BaseConfig, RobotConfig
 from openlamp.nodes.robot import RobotLamp, StepOutput
 from openlamp.nodes.robot_solve import run_solve
 from openlamp.runtime.own_odometry import with_own_lidar_odometry
+from openlamp.runtime.untimed_sweeps import with_sweep_times
 from openlamp.runtime.workers import WorkerSolver, WorkerVerifier
 
 Listener = Callable[[str, StepOutput], None]
@@ -303,11 +304,21 @@ def read_messages(
     report: BagReport | None = None,
     topics: Mapping[str, str] | None = None,
     warn: bool = True,
+    sweep_period_s: float | None = None,
 ) -> Iterable[SensorMessage]:
-    """The messages of ``robots`` (default: all) in stamp order, from a bag or a KITTI sequence."""
+    """The messages of ``robots`` (default: all) in stamp order, from a bag or a KITTI sequence.
+
+    A bag's clouds without per-point times get them from their azimuth where they can
+    (``runtime.untimed_sweeps``; ``sweep_period_s`` as ``RobotConfig.sweep_period_s``).
+    """
     if isinstance(source, FOLDER_SOURCES):
         return source.messages(robots)
-    return read_bag(source, robots, report, topics, warn=warn)
+    return with_sweep_times(read_bag(source, robots, report, topics, warn=warn), sweep_period_s)
+
+
+def _period(config: RobotConfig | None) -> float | None:
+    """The sweep duration the robots' settings give (None: read from the clouds' rate)."""
+    return None if config is None else config.sweep_period_s
 
 
 def _robot_process(
@@ -331,7 +342,8 @@ def _robot_process(
 
     try:
         nodes, report = replay_robots(
-            read_messages(path, robots, bag_report, topics, warn=False),  # the parent's first read warns
+            # The parent's first read warns.
+            read_messages(path, robots, bag_report, topics, False, _period(config)),
             robots,
             config,
             step_s,
@@ -384,7 +396,7 @@ def replay_bag(
     names = path.robots if isinstance(path, FOLDER_SOURCES) else bag_robots(path, rename)
     if processes <= 0:
         return replay_mission(
-            read_messages(path, None, bag_report, rename),
+            read_messages(path, None, bag_report, rename, sweep_period_s=_period(config)),
             names,
             config,
             base_config,

@@ -1,0 +1,95 @@
+"""Firing times for a spinning lidar's sweep whose driver gives none: the head's azimuth is its clock.
+
+A keyed scan is deskewed from each point's firing time (``PointCloud.time_s``). Some drivers, and
+many converted recordings, carry x, y, z and intensity only; a sweep taken while turning then keeps
+its turn (a 1 rad/s turn over a 0.1 s sweep is 5.7 deg between its first and last firing). A spinning
+lidar fires its columns at a constant rate while its head turns once, so a point's azimuth about the
+spin axis says when it fired, as LOAM and its successors read it: its angle from the first firing,
+taken in the direction the head turns, over a full turn, times the sweep's duration.
+
+What the points must show for that to hold, all from the cloud itself: they are listed in firing
+order (drivers list a sweep column by column, or ring by ring, each ring in firing order), so the
+azimuth advances steadily one way along the list and turns at least once round; and they cover the
+full circle. A cloud that does not (a solid-state lidar's pattern, a cloud sorted or filtered in
+another order, a narrow field of view) gets no times, and the caller says so.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from openlamp.core.geometry import FloatArray
+
+MIN_POINTS = 1000
+"""A sweep with fewer valid points is not judged (too few to tell a spin from noise)."""
+MIN_RANGE_M = 0.3
+"""Points closer than this to the spin axis have no azimuth to speak of (and a zero point is none)."""
+STEP_RAD = math.radians(10.0)
+"""Consecutive points this close in azimuth are one step of the head's turn (larger steps are a new
+ring, a gap, or noise, and do not count towards the turn)."""
+MIN_TURNS = 0.75
+"""Along the list the small steps must add up to this many turns of the head, one way."""
+SECTORS = 36
+MIN_COVERED = 0.75
+"""The share of the circle's ``SECTORS`` sectors a spinning lidar's sweep covers at least."""
+MAX_WRAPS = 0.01
+"""At most this share of consecutive points may jump by more than half a sweep in time: a ring's
+end and the next ring's start do once a ring, a cloud in another order does all the time."""
+
+
+def azimuth_times(points: FloatArray, duration_s: float) -> npt.NDArray[np.float32] | None:
+    """Each point's firing time after the sweep's first (s, float32) from its azimuth about the
+    sensor's z axis, for a spinning lidar's sweep in firing order; None when the cloud is not one.
+
+    ``points`` are in the sensor's frame, in the order the cloud lists them; ``duration_s`` is one
+    turn of the head. Points without a finite position or on the axis get time 0.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 2 or duration_s <= 0.0 or not math.isfinite(duration_s):
+        return None
+    x, y = pts[:, 0], pts[:, 1]
+    valid = np.isfinite(x) & np.isfinite(y) & (x * x + y * y > MIN_RANGE_M**2)
+    if pts.shape[1] > 2:
+        valid &= np.isfinite(pts[:, 2])
+    count = int(valid.sum())
+    if count < MIN_POINTS:
+        return None
+    azimuth = np.arctan2(y[valid], x[valid])
+    steps = np.mod(np.diff(azimuth) + math.pi, 2.0 * math.pi) - math.pi
+    turned = float(steps[np.abs(steps) < STEP_RAD].sum())
+    turns = abs(turned) / (2.0 * math.pi)
+    if turns < MIN_TURNS:
+        return None
+    direction = 1.0 if turned > 0.0 else -1.0
+    share = np.mod(direction * (azimuth - azimuth[0]), 2.0 * math.pi) / (2.0 * math.pi)
+    share = _unwrapped_ends(share, max(1, round(turns)))
+    if np.unique(np.minimum((share * SECTORS).astype(np.int64), SECTORS - 1)).size < MIN_COVERED * SECTORS:
+        return None
+    if float(np.mean(np.abs(np.diff(share)) > 0.5)) > MAX_WRAPS:
+        return None
+    times = np.zeros(len(pts), dtype=np.float32)
+    times[valid] = (share * duration_s).astype(np.float32)
+    return times
+
+
+def _unwrapped_ends(share: FloatArray, runs: int) -> FloatArray:
+    """``share`` with the points of a sweep's first column read as its start, and of its last as its end.
+
+    A column's beams fire together but point a few degrees apart in azimuth (an Ouster's by up to
+    about 3 deg), so some of the first column lie just behind the first point listed and read as the
+    sweep's very end, and an overrun past a full turn reads as its start. Each is told by its
+    neighbours in the list (a window of an eighth of a ring's run): a point among early ones is early.
+    """
+    window = max(8, len(share) // (8 * runs))
+    early = np.concatenate(([0], np.cumsum(share < 0.5)))
+    half = window // 2
+    index = np.arange(len(share))
+    lo, hi = np.maximum(index - half, 0), np.minimum(index + half + 1, len(share))
+    early_share = (early[hi] - early[lo]) / (hi - lo)
+    out = share.copy()
+    out[(share >= 0.5) & (early_share > 0.5)] = 0.0
+    out[(share < 0.5) & (early_share < 0.5)] = 1.0
+    return out

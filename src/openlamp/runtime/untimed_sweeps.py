@@ -1,0 +1,114 @@
+"""Point clouds read from a bag without per-point times get them from their azimuth, when they can.
+
+A robot deskews each keyed scan from its points' firing times; a driver that writes x, y, z and
+intensity only (or a time field of zeros) leaves a sweep taken while turning smeared by its turn.
+Such a sweep, if it is a spinning lidar's in firing order, gets its times from its azimuths
+(``frontend.firing_times``) over one sweep's duration: ``RobotConfig.sweep_period_s``, or else the
+time between the robot's clouds when they come fast enough to be every sweep (a bag thinned to a
+sweep a second holds no clue to how long one lasted). One log line a robot says what was done, and
+why not when it could not be. Clouds that carry times pass untouched, as do folder sources (KITTI's
+scans are deskewed already; a scan folder's are not sweeps in firing order).
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from openlamp.core.messages import PointCloud, SensorMessage
+from openlamp.frontend.firing_times import azimuth_times
+
+log = logging.getLogger(__name__)
+
+MAX_SWEEP_S = 0.25
+"""Clouds further apart than this are not every sweep (spinning lidars turn at 5 to 20 Hz): their
+spacing says nothing of a sweep's duration."""
+RATE_SAMPLES = 9
+"""The duration read from the clouds is the median of this many last gaps (a dropped sweep is one)."""
+
+
+@dataclass
+class _Robot:
+    """One robot's clouds so far: their recent gaps, and what was said about them."""
+
+    last: float | None = None
+    gaps: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    said: set[str] = field(default_factory=set)
+
+
+def with_sweep_times(
+    messages: Iterable[SensorMessage], sweep_period_s: float | None = None
+) -> Iterator[SensorMessage]:
+    """The messages, with firing times from the azimuth for each cloud that has none and can get them.
+
+    ``sweep_period_s``: one sweep's duration (s); None reads it from the clouds' rate; 0 leaves every
+    cloud as it is.
+    """
+    if sweep_period_s is not None and sweep_period_s <= 0.0:
+        yield from messages
+        return
+    robots: dict[str, _Robot] = {}
+    for message in messages:
+        if isinstance(message, PointCloud):
+            robot = robots.setdefault(message.robot, _Robot())
+            message = _timed(message, robot, sweep_period_s)
+        yield message
+
+
+def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud:
+    """The cloud with firing times from its azimuth, or as it is (and why, once a robot)."""
+    if robot.last is not None and cloud.stamp > robot.last:
+        robot.gaps.append(cloud.stamp - robot.last)
+    robot.last = cloud.stamp
+    times = np.asarray(cloud.time_s)
+    if len(times) and np.any(times != 0.0):
+        return cloud  # the driver gave them
+    duration = period
+    if duration is None:
+        if not robot.gaps:
+            return cloud  # the first cloud: nothing to read a duration from yet
+        duration = statistics.median(robot.gaps)
+        if duration > MAX_SWEEP_S:
+            _say(
+                robot,
+                "slow",
+                logging.WARNING,
+                "%s: its point clouds have no point times and come %.2f s apart, more than a sweep "
+                "lasts: they are not deskewed (set robot.sweep_period_s to the lidar's sweep time)",
+                cloud.robot,
+                duration,
+            )
+            return cloud
+    found = azimuth_times(np.asarray(cloud.points), duration)
+    if found is None:
+        _say(
+            robot,
+            "shape",
+            logging.WARNING,
+            "%s: a point cloud without point times is not a spinning lidar's sweep in firing order "
+            "(a full circle, its azimuth advancing along the list): not deskewed",
+            cloud.robot,
+        )
+        return cloud
+    _say(
+        robot,
+        "timed",
+        logging.INFO,
+        "%s: its point clouds have no point times: each point's is read from its azimuth "
+        "(a spinning lidar, %.3f s a sweep)",
+        cloud.robot,
+        duration,
+    )
+    return replace(cloud, time_s=found)
+
+
+def _say(robot: _Robot, what: str, level: int, text: str, *args: object) -> None:
+    """Log ``text`` the first time this robot's clouds give reason ``what``."""
+    if what not in robot.said:
+        robot.said.add(what)
+        log.log(level, text, *args)
