@@ -96,3 +96,19 @@ def test_a_bag_without_point_times_is_read_with_them(vlp16: list[PointCloud], tm
     assert not any(
         np.any(m.time_s) for m in read_messages(bag, sweep_period_s=0.0) if isinstance(m, PointCloud)
     )
+
+
+def test_an_empty_sweep_passes_without_a_word(caplog: pytest.LogCaptureFixture) -> None:
+    empty = PointCloud(
+        "alpha",
+        1.0,
+        np.zeros((0, 3), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.uint16),
+        np.zeros(0, np.float32),
+    )
+    later = replace(empty, stamp=1.1)
+    with caplog.at_level(logging.INFO, logger="openlamp.runtime.untimed_sweeps"):
+        out = list(with_sweep_times([empty, later]))
+    assert out[0] is empty and out[1] is later
+    assert not [r for r in caplog.records if r.name == "openlamp.runtime.untimed_sweeps"]

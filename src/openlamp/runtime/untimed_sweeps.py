@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from openlamp.core.messages import PointCloud, SensorMessage
-from openlamp.frontend.firing_times import azimuth_times
+from openlamp.frontend.firing_times import MIN_POINTS, azimuth_times
 
 log = logging.getLogger(__name__)
 
@@ -66,8 +66,8 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
         robot.gaps.append(cloud.stamp - robot.last)
     robot.last = cloud.stamp
     times = np.asarray(cloud.time_s)
-    if len(times) and np.any(times != 0.0):
-        return cloud  # the driver gave them
+    if len(times) < MIN_POINTS or np.any(times != 0.0):
+        return cloud  # the driver gave them, or too few points to read them from (an empty sweep)
     duration = period
     if duration is None:
         if not robot.gaps:
