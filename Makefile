@@ -60,6 +60,7 @@ bench: $(STAMP) ## Every benchmark (prints ratios against baselines run in the s
 	$(BIN)/python benchmarks/replay.py --quick
 	$(BIN)/python benchmarks/verification.py --lidars vlp16,os1-64,mid360
 	$(BIN)/python benchmarks/sensors.py --quick
+	$(BIN)/python benchmarks/untimed.py --robots 1 --duration 60
 	$(BIN)/python benchmarks/degeneracy.py --poses 60
 	$(BIN)/python benchmarks/large_graph.py --quick
 
