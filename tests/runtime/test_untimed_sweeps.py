@@ -15,6 +15,7 @@ import pytest
 
 from openlamp.core.messages import Odometry, PointCloud
 from openlamp.io.ros import BagWriter
+from openlamp.runs.settings import suggest_settings
 from openlamp.runtime.replay import read_messages
 from openlamp.runtime.untimed_sweeps import with_sweep_times
 from openlamp.sim.lidar import lidar_model, simulate_scan, sweep_poses
@@ -112,3 +113,20 @@ def test_an_empty_sweep_passes_without_a_word(caplog: pytest.LogCaptureFixture) 
         out = list(with_sweep_times([empty, later]))
     assert out[0] is empty and out[1] is later
     assert not [r for r in caplog.records if r.name == "openlamp.runtime.untimed_sweeps"]
+
+
+def test_lamp_settings_and_inspect_say_what_a_run_will_do_about_the_point_times(
+    vlp16: list[PointCloud], tmp_path: Path
+) -> None:
+    notes = {}
+    for name, clouds in (("untimed", _untimed(vlp16)), ("timed", vlp16)):
+        bag = tmp_path / name
+        with BagWriter(bag) as writer:
+            for cloud in clouds:
+                writer.write(cloud)
+        notes[name] = [n for n in suggest_settings(bag, "alpha")[1] if "point times" in n]
+    assert notes["timed"] == []
+    assert (
+        len(notes["untimed"]) == 1
+        and "read from its azimuth (a spinning lidar, 0.100 s a sweep)" in (notes["untimed"][0])
+    ), notes

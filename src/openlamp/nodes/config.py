@@ -282,10 +282,11 @@ class RobotConfig(_RenamedSettings):
     keyed_scan_max_sweeps: int = Field(8, ge=1, le=1000)
     """At most this many sweeps make one keyed scan (1: each keyed scan is its node's sweep alone)."""
     sweep_period_s: float | None = Field(None, ge=0.0, le=10.0)
-    """How long one lidar sweep lasts (s), for point clouds read from a bag without per-point times: a
-    spinning lidar's sweep then gets them from its points' azimuths, to be deskewed (``runtime.
-    untimed_sweeps``). None reads it from the clouds' rate when they come at most 0.25 s apart (every
-    sweep); 0 never gives times (sweeps deskewed already)."""
+    """How long one lidar sweep lasts (s), for a bag's point clouds that carry no per-point times.
+
+    A spinning lidar's sweep then gets them from its points' azimuths, to be deskewed
+    (``runtime.untimed_sweeps``). None reads it from the clouds' rate when they come at most 0.25 s
+    apart (every sweep); 0 never gives times (sweeps deskewed already)."""
     artifact_gate_m: float = Field(3.0, gt=0.0, le=10_000.0)
     """A detection within this distance of a landmark of the same class is that landmark."""
     max_closure_sigma_m: float | None = Field(0.5, gt=0.0, le=10_000.0)

@@ -431,7 +431,22 @@ def suggest_settings(
             value = [*T[:3, 3], *rpy] if key == "lidar_mount" else list(rpy)
             mounts[key] = tuple(round(float(v), 6) for v in value)
             notes.append(f"robot.{key} from /tf_static: {base} to {frame}")
+    if any(kind == "sensor_msgs/msg/PointCloud2" for kind, _ in bag_topics(path).values()):
+        note = _point_times(path, topics, chosen.robot.sweep_period_s)
+        notes += [note] if note else []
     return chosen.changed(robot=mounts, topics=topics), notes
+
+
+def _point_times(path: BagPaths, topics: dict[str, str], sweep_period_s: float | None) -> str | None:
+    """What a run would do about the point times of the bag's first clouds (None: they carry them)."""
+    import itertools
+
+    from openlamp.core.messages import PointCloud
+    from openlamp.io.ros import read_bag
+    from openlamp.runtime.untimed_sweeps import RATE_SAMPLES, point_time_note
+
+    clouds = (m for m in read_bag(path, topics=topics, warn=False) if isinstance(m, PointCloud))
+    return point_time_note(itertools.islice(clouds, RATE_SAMPLES + 1), sweep_period_s)
 
 
 def old_flag_sets(

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import numpy.typing as npt
 
 from openlamp.core.messages import PointCloud, SensorMessage
 from openlamp.frontend.firing_times import MIN_POINTS, azimuth_times
@@ -65,50 +66,76 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
     if robot.last is not None and cloud.stamp > robot.last:
         robot.gaps.append(cloud.stamp - robot.last)
     robot.last = cloud.stamp
-    times = np.asarray(cloud.time_s)
-    if len(times) < MIN_POINTS or np.any(times != 0.0):
-        return cloud  # the driver gave them, or too few points to read them from (an empty sweep)
-    duration = period
-    if duration is None:
-        if not robot.gaps:
-            return cloud  # the first cloud: nothing to read a duration from yet
-        duration = statistics.median(robot.gaps)
-        if duration > MAX_SWEEP_S:
-            _say(
-                robot,
-                "slow",
-                logging.WARNING,
-                "%s: its point clouds have no point times and come %.2f s apart, more than a sweep "
-                "lasts: they are not deskewed (set robot.sweep_period_s to the lidar's sweep time)",
-                cloud.robot,
-                duration,
-            )
-            return cloud
-    found = azimuth_times(np.asarray(cloud.points), duration)
-    if found is None:
+    found, why, duration = _decided(cloud, list(robot.gaps), period)
+    if why is not None:
         _say(
             robot,
-            "shape",
-            logging.WARNING,
-            "%s: a point cloud without point times is not a spinning lidar's sweep in firing order "
-            "(a full circle, its azimuth advancing along the list): not deskewed",
-            cloud.robot,
+            why,
+            logging.INFO if found is not None else logging.WARNING,
+            _words(why, cloud.robot, duration),
         )
-        return cloud
-    _say(
-        robot,
-        "timed",
-        logging.INFO,
-        "%s: its point clouds have no point times: each point's is read from its azimuth "
-        "(a spinning lidar, %.3f s a sweep)",
-        cloud.robot,
-        duration,
+    return cloud if found is None else replace(cloud, time_s=found)
+
+
+def _decided(
+    cloud: PointCloud, gaps: list[float], period: float | None
+) -> tuple[npt.NDArray[np.float32] | None, str | None, float]:
+    """Times for ``cloud`` (None: it keeps its own), the reason to say (None: nothing to say), the
+    duration used: the one rule of the stream and of ``point_time_note``."""
+    times = np.asarray(cloud.time_s)
+    if len(times) < MIN_POINTS or np.any(times != 0.0):
+        return None, None, 0.0  # the driver gave them, or too few points to read them from (an empty sweep)
+    duration = period
+    if duration is None:
+        if not gaps:
+            return None, None, 0.0  # the first cloud: nothing to read a duration from yet
+        duration = statistics.median(gaps)
+        if duration > MAX_SWEEP_S:
+            return None, "slow", duration
+    found = azimuth_times(np.asarray(cloud.points), duration)
+    return found, "timed" if found is not None else "shape", duration
+
+
+def _words(why: str, robot: str, duration: float) -> str:
+    """The one line that says what was done about a robot's untimed clouds, and why."""
+    if why == "slow":
+        return (
+            f"{robot}: its point clouds have no point times and come {duration:.2f} s apart, more than a "
+            "sweep lasts: they are not deskewed (set robot.sweep_period_s to the lidar's sweep time)"
+        )
+    if why == "shape":
+        return (
+            f"{robot}: a point cloud without point times is not a spinning lidar's sweep in firing order "
+            "(a full circle, its azimuth advancing along the list): not deskewed"
+        )
+    return (
+        f"{robot}: its point clouds have no point times: each point's is read from its azimuth "
+        f"(a spinning lidar, {duration:.3f} s a sweep)"
     )
-    return replace(cloud, time_s=found)
 
 
-def _say(robot: _Robot, what: str, level: int, text: str, *args: object) -> None:
+def point_time_note(clouds: Iterable[PointCloud], sweep_period_s: float | None = None) -> str | None:
+    """What a run would do about the point times of one robot's first clouds, in one line (None: they
+    carry their own, or are too few to say)."""
+    if sweep_period_s is not None and sweep_period_s <= 0.0:
+        return None
+    gaps: list[float] = []
+    last: float | None = None
+    said = None
+    for cloud in clouds:
+        if len(cloud.time_s) >= MIN_POINTS and np.any(np.asarray(cloud.time_s) != 0.0):
+            return None  # times of its own
+        if last is not None and cloud.stamp > last:
+            gaps.append(cloud.stamp - last)
+        last = cloud.stamp
+        _, why, duration = _decided(cloud, gaps, sweep_period_s)
+        if why is not None:
+            said = _words(why, cloud.robot, duration)
+    return said
+
+
+def _say(robot: _Robot, what: str, level: int, text: str) -> None:
     """Log ``text`` the first time this robot's clouds give reason ``what``."""
     if what not in robot.said:
         robot.said.add(what)
-        log.log(level, text, *args)
+        log.log(level, "%s", text)
