@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from openlamp.frontend.firing_times import azimuth_times
+from openlamp.frontend.firing_times import azimuth_times, full_sweep_start
 from openlamp.io.pointcloud import read_scan, xyz
 from openlamp.sim.lidar import (
     LIDAR_MODELS,
@@ -107,3 +107,28 @@ def test_every_simulated_model_is_timed_by_its_azimuth_or_refused(
     # The simulator's beams of a column share its azimuth and its lists go ring by ring: the list's
     # order is read for what it is (one turn a ring) and the times are the true ones.
     assert np.percentile(error, 99) < 0.01, name
+
+
+def test_a_sweep_whose_first_firings_met_nothing_is_timed_from_where_full_sweeps_start(
+    sweeps: dict[str, LidarScan],
+) -> None:
+    sweep = sweeps["vlp16"]
+    points, truth = np.asarray(sweep.points), np.asarray(sweep.time_s)
+    duration = float(truth.max())
+    start = full_sweep_start(points)
+    assert start is not None
+    # Its first fifth met nothing (a portal, an open cavern): its first return is not its first firing.
+    late = truth > 0.2 * duration
+    alone = azimuth_times(points[late], duration)
+    assert alone is not None and np.median(np.abs(alone - truth[late])) > 0.15 * duration
+    assert full_sweep_start(points[late]) is None  # nor does it say where sweeps start
+    timed = azimuth_times(points[late], duration, start)
+    assert timed is not None and np.percentile(np.abs(timed - truth[late]), 99) < 0.01 * duration
+    # Half the circle, from where sweeps start: timed; alone it is not a sweep of the whole circle.
+    half = (truth > 0.3 * duration) & (truth < 0.8 * duration)
+    assert azimuth_times(points[half], duration) is None
+    timed = azimuth_times(points[half], duration, start)
+    assert timed is not None and np.percentile(np.abs(timed - truth[half]), 99) < 0.01 * duration
+    # A full sweep that starts at its first point keeps it, however the usual start is given.
+    near = azimuth_times(points, duration, start + 0.05)
+    assert near is not None and np.percentile(np.abs(near - truth), 99) < 0.01 * duration

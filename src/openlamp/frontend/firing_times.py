@@ -11,12 +11,16 @@ What the points must show for that to hold, all from the cloud itself: they are 
 order (drivers list a sweep column by column, or ring by ring, each ring in firing order), so the
 azimuth advances steadily one way along the list and turns at least once round; and they cover the
 full circle. A cloud that does not (a solid-state lidar's pattern, a cloud sorted or filtered in
-another order, a narrow field of view) gets no times, and the caller says so.
+another order, a narrow field of view) gets no times, and the caller says so. A sweep starts at its
+first point, unless that lies well past where the lidar's full sweeps start (``start_rad``): then
+its first firings met nothing (a portal, an open cavern) and it starts where they do, and it may see
+only part of the circle.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -38,41 +42,95 @@ MIN_COVERED = 0.75
 MAX_WRAPS = 0.01
 """At most this share of consecutive points may jump by more than half a sweep in time: a ring's
 end and the next ring's start do once a ring, a cloud in another order does all the time."""
+FULL = 0.95
+"""A sweep that covers this share of the circle starts at its first point, most likely: such sweeps
+tell where a lidar's sweeps start."""
+START_SLACK_RAD = math.radians(10.0)
+"""A sweep whose first point lies further than this past where the lidar's sweeps start (the way
+its head turns) started with no return (an open sector): it is timed from the usual start."""
 
 
-def azimuth_times(points: FloatArray, duration_s: float) -> npt.NDArray[np.float32] | None:
-    """Each point's firing time after the sweep's first (s, float32) from its azimuth about the
-    sensor's z axis, for a spinning lidar's sweep in firing order; None when the cloud is not one.
+@dataclass(frozen=True)
+class Spin:
+    """What a cloud's list says of a spinning head: its valid points' azimuths (rad, in list order),
+    the way the head turns (+1 counter-clockwise seen from above, -1 clockwise) and how many turns
+    the list's small steps add up to."""
 
-    ``points`` are in the sensor's frame, in the order the cloud lists them; ``duration_s`` is one
-    turn of the head. Points without a finite position or on the axis get time 0.
-    """
+    valid: npt.NDArray[np.bool_]
+    azimuth: FloatArray
+    direction: float
+    turns: float
+
+    @property
+    def first(self) -> float:
+        """The azimuth of the first point listed."""
+        return float(self.azimuth[0])
+
+    def share(self, start: float) -> FloatArray:
+        """Each valid point's share of a turn past ``start``, the way the head turns, in [0, 1)."""
+        return np.asarray(np.mod(self.direction * (self.azimuth - start), 2.0 * math.pi) / (2.0 * math.pi))
+
+    def covered(self, start: float) -> float:
+        """The share of the circle's sectors that hold points."""
+        sectors = np.minimum((self.share(start) * SECTORS).astype(np.int64), SECTORS - 1)
+        return float(np.unique(sectors).size / SECTORS)
+
+    def past(self, start: float) -> float:
+        """How far the first point lies past ``start`` the way the head turns (rad, in (-pi, pi])."""
+        return float(np.mod(self.direction * (self.first - start) + math.pi, 2.0 * math.pi) - math.pi)
+
+
+def spin_of(points: FloatArray) -> Spin | None:
+    """The cloud's spin as its list shows it, or None (too few points with an azimuth)."""
     pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] < 2 or duration_s <= 0.0 or not math.isfinite(duration_s):
+    if pts.ndim != 2 or pts.shape[1] < 2:
         return None
     x, y = pts[:, 0], pts[:, 1]
     valid = np.isfinite(x) & np.isfinite(y) & (x * x + y * y > MIN_RANGE_M**2)
     if pts.shape[1] > 2:
         valid &= np.isfinite(pts[:, 2])
-    count = int(valid.sum())
-    if count < MIN_POINTS:
+    if int(valid.sum()) < MIN_POINTS:
         return None
     azimuth = np.arctan2(y[valid], x[valid])
     steps = np.mod(np.diff(azimuth) + math.pi, 2.0 * math.pi) - math.pi
     turned = float(steps[np.abs(steps) < STEP_RAD].sum())
-    turns = abs(turned) / (2.0 * math.pi)
-    if turns < MIN_TURNS:
+    return Spin(np.asarray(valid), azimuth, 1.0 if turned > 0.0 else -1.0, abs(turned) / (2.0 * math.pi))
+
+
+def azimuth_times(
+    points: FloatArray, duration_s: float, start_rad: float | None = None
+) -> npt.NDArray[np.float32] | None:
+    """Each point's firing time after the sweep's first (s, float32) from its azimuth about the
+    sensor's z axis, for a spinning lidar's sweep in firing order; None when the cloud is not one.
+
+    ``points`` are in the sensor's frame, in the order the cloud lists them; ``duration_s`` is one
+    turn of the head; ``start_rad`` is where this lidar's full sweeps start (see the module).
+    Points without a finite position or on the axis get time 0.
+    """
+    spin = spin_of(points)
+    if spin is None or duration_s <= 0.0 or not math.isfinite(duration_s):
         return None
-    direction = 1.0 if turned > 0.0 else -1.0
-    share = np.mod(direction * (azimuth - azimuth[0]), 2.0 * math.pi) / (2.0 * math.pi)
-    share = _unwrapped_ends(share, max(1, round(turns)))
-    if np.unique(np.minimum((share * SECTORS).astype(np.int64), SECTORS - 1)).size < MIN_COVERED * SECTORS:
+    start, partial = spin.first, False
+    if start_rad is not None and spin.past(start_rad) > START_SLACK_RAD:
+        start, partial = start_rad, True
+    covered = spin.covered(start)
+    # A sweep of part of the circle advances through that part only.
+    if spin.turns < MIN_TURNS * (covered if partial else 1.0) or (not partial and covered < MIN_COVERED):
         return None
+    share = _unwrapped_ends(spin.share(start), max(1, round(spin.turns)))
     if float(np.mean(np.abs(np.diff(share)) > 0.5)) > MAX_WRAPS:
         return None
-    times = np.zeros(len(pts), dtype=np.float32)
-    times[valid] = (share * duration_s).astype(np.float32)
+    times = np.zeros(len(spin.valid), dtype=np.float32)
+    times[spin.valid] = (share * duration_s).astype(np.float32)
     return times
+
+
+def full_sweep_start(points: FloatArray) -> float | None:
+    """Where the sweep started (rad), if it is a full one that says so (``FULL``): its first point."""
+    spin = spin_of(points)
+    if spin is None or spin.covered(spin.first) < FULL:
+        return None
+    return spin.first
 
 
 def _unwrapped_ends(share: FloatArray, runs: int) -> FloatArray:

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from openlamp.core.messages import PointCloud, SensorMessage
-from openlamp.frontend.firing_times import MIN_POINTS, azimuth_times
+from openlamp.frontend.firing_times import MIN_POINTS, azimuth_times, full_sweep_start
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,8 @@ class _Robot:
 
     last: float | None = None
     gaps: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    starts: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    """Where its last full sweeps started (the azimuth of their first point, rad: ``full_sweep_start``)."""
     said: set[str] = field(default_factory=set)
 
 
@@ -66,7 +68,7 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
     if robot.last is not None and cloud.stamp > robot.last:
         robot.gaps.append(cloud.stamp - robot.last)
     robot.last = cloud.stamp
-    found, why, duration = _decided(cloud, list(robot.gaps), period)
+    found, why, duration = _decided(cloud, list(robot.gaps), period, robot.starts)
     if why is not None:
         _say(
             robot,
@@ -78,10 +80,13 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
 
 
 def _decided(
-    cloud: PointCloud, gaps: list[float], period: float | None
+    cloud: PointCloud, gaps: list[float], period: float | None, starts: deque[float]
 ) -> tuple[npt.NDArray[np.float32] | None, str | None, float]:
     """Times for ``cloud`` (None: it keeps its own), the reason to say (None: nothing to say), the
-    duration used: the one rule of the stream and of ``point_time_note``."""
+    duration used: the one rule of the stream and of ``point_time_note``.
+
+    A full sweep starts at its first point, which joins ``starts``; a sweep of part of the circle
+    starts where the last full ones did (its first return need not be its first firing)."""
     times = np.asarray(cloud.time_s)
     if len(times) < MIN_POINTS or np.any(times != 0.0):
         return None, None, 0.0  # the driver gave them, or too few points to read them from (an empty sweep)
@@ -92,7 +97,12 @@ def _decided(
         duration = statistics.median(gaps)
         if duration > MAX_SWEEP_S:
             return None, "slow", duration
-    found = azimuth_times(np.asarray(cloud.points), duration)
+    points = np.asarray(cloud.points)
+    usual = float(np.angle(np.mean(np.exp(1j * np.asarray(starts))))) if starts else None
+    found = azimuth_times(points, duration, usual)
+    start = full_sweep_start(points) if found is not None else None
+    if start is not None:
+        starts.append(start)
     return found, "timed" if found is not None else "shape", duration
 
 
@@ -120,6 +130,7 @@ def point_time_note(clouds: Iterable[PointCloud], sweep_period_s: float | None =
     if sweep_period_s is not None and sweep_period_s <= 0.0:
         return None
     gaps: list[float] = []
+    starts: deque[float] = deque(maxlen=RATE_SAMPLES)
     last: float | None = None
     said = None
     for cloud in clouds:
@@ -128,7 +139,7 @@ def point_time_note(clouds: Iterable[PointCloud], sweep_period_s: float | None =
         if last is not None and cloud.stamp > last:
             gaps.append(cloud.stamp - last)
         last = cloud.stamp
-        _, why, duration = _decided(cloud, gaps, sweep_period_s)
+        _, why, duration = _decided(cloud, gaps, sweep_period_s, starts)
         if why is not None:
             said = _words(why, cloud.robot, duration)
     return said
