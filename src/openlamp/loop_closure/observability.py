@@ -44,22 +44,57 @@ def rotation_observability(points: FloatArray, normals: FloatArray) -> tuple[Flo
     """How well the surfaces constrain each principal rotation axis through the sensor: shares and axes.
 
     A rotation by a small angle about axis ``a`` moves a point off its surface by ``a . (p x n)``
-    times the angle, so the axes are the eigenvectors of the mean outer product of ``p x n`` and each
-    one's share is its eigenvalue over their sum. The points are scaled by their RMS range first: the
-    shares compare the axes of one scene and do not depend on its size. A scene seen all around
-    holds every axis alike (about a third each); a forward-looking lidar's cone in a round drift
-    holds its view axis with a hundredth.
+    times the angle, and a translation ``t`` by ``t . n``. What holds a rotation is what the
+    translation cannot take up: the lever arms' information with the translation solved out (its
+    Schur complement), whose eigenvectors are the axes. Each one's share is its eigenvalue over the
+    lever arms' total about the sensor. The points are scaled by their RMS range first: the shares
+    compare the axes of one scene and do not depend on its size. A scene seen all around holds every
+    axis alike (about a third each); a forward-looking lidar's cone in a round drift holds its view
+    axis with a hundredth, and a small patch of wall a few metres ahead holds a tilt little, though
+    its lever arms about the sensor are long: a tilt there is mostly a shift of the patch (a Mid-70's
+    false closure in a simulated mine had 0.38 of them about its pitch axis, 0.09 with the shift
+    solved out, and ended 4.7 deg off about it).
     """
+    arms, n, _ = _lever_arms(points, normals)
+    if len(arms) == 0:
+        return np.zeros(3), np.eye(3)
+    H_rr, H_rt = arms.T @ arms / len(arms), arms.T @ n / len(arms)
+    held = H_rr + H_rt @ _shift_per_turn(n, H_rt)
+    values, vectors = np.linalg.eigh(0.5 * (held + held.T))
+    return np.clip(values / max(float(np.trace(H_rr)), 1e-12), 0.0, 1.0), vectors
+
+
+def rotation_follows(points: FloatArray, normals: FloatArray) -> FloatArray:
+    """The translation (m) that best goes with a unit rotation through the sensor: ``follows @ turn``.
+
+    The one that keeps the points on their surfaces best (``rotation_observability``), in the frame
+    of the points; zero where the surfaces hold nothing."""
+    arms, n, scale = _lever_arms(points, normals)
+    if len(arms) == 0:
+        return np.zeros((3, 3))
+    return scale * _shift_per_turn(n, arms.T @ n / len(arms))
+
+
+def _lever_arms(points: FloatArray, normals: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    """The finite rows' lever arms ``p x n`` (``p`` over its RMS range), their normals, and that range."""
     p = np.asarray(points, dtype=float)
     n = np.asarray(normals, dtype=float)
     finite = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(n), axis=1)
     p, n = p[finite], n[finite]
     if len(p) == 0:
-        return np.zeros(3), np.eye(3)
-    scale = float(np.sqrt(np.mean((p**2).sum(axis=1))))
-    arms = np.cross(p / max(scale, 1e-12), n)
-    values, vectors = np.linalg.eigh(arms.T @ arms / len(arms))
-    return np.clip(values / max(float(values.sum()), 1e-12), 0.0, 1.0), vectors
+        return np.zeros((0, 3)), np.zeros((0, 3)), 0.0
+    scale = max(float(np.sqrt(np.mean((p**2).sum(axis=1)))), 1e-12)
+    return np.cross(p / scale, n), n, scale
+
+
+def _shift_per_turn(normals: FloatArray, H_rt: FloatArray) -> FloatArray:
+    """The scaled translation that best undoes a unit rotation's move off the surfaces (3 x 3).
+
+    A translation direction the normals hardly reach (a corridor's axis) takes no part: the
+    translation's own test handles it, and its near-zero information would turn noise into metres."""
+    values, vectors = np.linalg.eigh(normals.T @ normals / len(normals))
+    inverse = np.where(values > 1e-3 * max(float(values.max()), 1e-12), 1.0 / np.maximum(values, 1e-300), 0.0)
+    return np.asarray(-((vectors * inverse) @ vectors.T) @ H_rt.T, dtype=float)
 
 
 def placed_in_source(
@@ -104,14 +139,21 @@ def keep_guess_along(T: FloatArray, guess: FloatArray, vectors: FloatArray, shar
     return out
 
 
-def keep_guess_about(T: FloatArray, guess: FloatArray, axes: FloatArray, share: FloatArray) -> FloatArray:
+def keep_guess_about(
+    T: FloatArray, guess: FloatArray, axes: FloatArray, share: FloatArray, follows: FloatArray | None = None
+) -> FloatArray:
     """``T_target_source`` turned towards ``guess`` about source-frame ``axes`` through the sensor, by
-    ``share`` of each (the sensor's place, ``T``'s translation, stays)."""
+    ``share`` of each; with ``follows`` (``rotation_follows``) the sensor's place moves with the turn
+    as the surfaces want it to, otherwise it stays (``T``'s translation)."""
     R_guess = np.asarray(guess[:3, :3], dtype=float)
     turn = lie.so3_log((R_guess.T @ T[:3, :3])[None])[0]  # T = guess * exp(turn): in the source frame
     turn = turn - axes @ (np.asarray(share, dtype=float) * (axes.T @ turn))
     out = np.array(T, dtype=float)
     out[:3, :3] = R_guess @ lie.so3_exp(turn[None])[0]
+    if follows is not None:
+        # GICP's translation went with its rotation: what is undone of the one is undone of the other.
+        undone = lie.so3_log((T[:3, :3].T @ out[:3, :3])[None])[0]
+        out[:3, 3] = T[:3, 3] + T[:3, :3] @ (np.asarray(follows, dtype=float) @ undone)
     return out
 
 

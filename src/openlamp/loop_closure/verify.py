@@ -52,6 +52,7 @@ from openlamp.loop_closure.observability import (
     keep_guess_along,
     placed_in_source,
     rotation_floor,
+    rotation_follows,
     rotation_observability,
     stretch,
     translation_observability,
@@ -432,10 +433,11 @@ def _register_from(
         if slid.any():
             T = keep_guess_along(T, guess, vectors, slid.astype(float))
     if config.rotation_keeps_guess or config.rotation_floor_by_axis:
-        shares, axes = _free_axes(target, source, T)
+        surfaces = _rotation_surfaces(target, source, T)
+        shares, axes = rotation_observability(*surfaces)
         loose = weakness(shares, config.closure_degeneracy_share)
     if config.rotation_keeps_guess:
-        T = keep_guess_about(T, guess, axes, loose)
+        T = keep_guess_about(T, guess, axes, loose, rotation_follows(*surfaces))
     quality, ratio, rms = match_quality(target, source, T, config)
     covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
     covariance[3:, 3:] += stretch(vectors, free, config.degenerate_sigma_m)
@@ -640,12 +642,16 @@ def _free_directions(
     return translation_observability(np.vstack([normals, source.normals]))
 
 
-def _free_axes(target: PreparedScan, source: PreparedScan, T: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Rotation observability of the two scans' surfaces placed by ``T``, about the source's sensor."""
+def _rotation_surfaces(
+    target: PreparedScan, source: PreparedScan, T: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The points and normals that hold the pair's rotation, placed by ``T`` about the source's sensor.
+
+    Against a local map, the source's alone (as ``_free_directions``)."""
     if target.local_map:
-        return rotation_observability(source.points, source.normals)
+        return source.points, source.normals
     points, normals = placed_in_source(target.points, target.normals, T)
-    return rotation_observability(np.vstack([points, source.points]), np.vstack([normals, source.normals]))
+    return np.vstack([points, source.points]), np.vstack([normals, source.normals])
 
 
 def _degenerate_translation(
