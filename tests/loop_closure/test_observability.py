@@ -5,10 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from openlamp.core import lie
 from openlamp.loop_closure.observability import (
     guess_kept,
+    keep_guess_about,
     placed_in_source,
     rotation_floor,
+    rotation_follows,
     rotation_observability,
     translation_observability,
 )
@@ -41,9 +44,11 @@ def _room(rng: np.random.Generator) -> tuple:
 def test_a_round_drift_seen_along_its_axis_leaves_the_roll_free() -> None:
     points, normals = _tube_in_a_cone(np.random.default_rng(0))
     shares, axes = rotation_observability(points, normals)
-    assert shares.sum() == pytest.approx(1.0)
     assert shares[0] < 1e-6 and abs(axes[0, 0]) > 0.999  # about x, the view axis: nothing
-    assert shares[1] > 0.4  # pitch and yaw: the walls ahead swing across the view
+    # A tilt of a round drift is a shift of it but for the walls' spread in depth: half the variance
+    # of x over the mean of its square is what is left of pitch's and yaw's lever arms each.
+    x = points[:, 0]
+    assert shares[1:] == pytest.approx(np.full(2, x.var() / (2.0 * np.mean(x**2))), rel=0.05)
 
 
 def test_a_floor_gives_the_roll_back_in_part_and_a_room_holds_every_axis() -> None:
@@ -95,3 +100,46 @@ def test_a_kept_guess_leaves_only_what_is_left_of_the_registrations_information(
     assert np.degrees(np.sqrt(np.diag(total))) == pytest.approx([10.0, 0.5, 0.5])  # 1 / (1 - 0.9)
     fully = covariance + guess_kept(covariance, axes, np.array([1.0, 0.0, 0.0]))
     assert np.degrees(np.sqrt(fully[0, 0])) == pytest.approx(100.0)  # capped: never infinite
+
+
+def _wall_ahead(rng: np.random.Generator) -> tuple:
+    """A 1.5 m wide, 1 m high patch of wall 2 m ahead of the sensor, 1.5 m above it: points, normals."""
+    points = np.c_[np.full(3000, 2.0), rng.uniform(-0.75, 0.75, 3000), rng.uniform(1.0, 2.0, 3000)]
+    return points, np.tile([-1.0, 0.0, 0.0], (3000, 1))
+
+
+def test_a_small_patch_ahead_holds_a_tilt_little_though_its_lever_arms_are_long() -> None:
+    # Tilting the sensor about y moves the patch along x as a shift would, 1.5 m above the axis: what
+    # tells the two apart is the patch's own height, 1 m, not its distance (a Mid-70's false
+    # closure in a simulated mine: 0.38 of the lever arms about pitch, 0.09 with the shift solved out).
+    points, normals = _wall_ahead(np.random.default_rng(3))
+    shares, axes = rotation_observability(points, normals)
+    z = points[:, 2]
+    about_sensor = np.mean(z**2) / np.mean(z**2 + points[:, 1] ** 2)  # pitch's share, shift held fixed
+    assert about_sensor > 0.6
+    pitch = int(np.argmax(np.abs(axes[1])))
+    assert shares[pitch] == pytest.approx(z.var() / np.mean(z**2 + points[:, 1] ** 2), rel=0.05)
+    assert shares[pitch] < 0.125 < about_sensor
+
+
+def test_the_sensor_moves_back_with_a_turn_the_kept_guess_undoes() -> None:
+    # GICP tilted the patch by 5 deg about y and shifted it back onto itself along x: a fit as good
+    # as the truth. Keeping the guess's pitch undoes the tilt; the shift goes with it, and the
+    # points land on the wall again.
+    points, normals = _wall_ahead(np.random.default_rng(4))
+    follows = rotation_follows(points, normals)
+    tilted = np.eye(4)
+    tilted[:3, :3] = lie.so3_exp(np.radians([[0.0, 5.0, 0.0]]))[0]
+    tilted[0, 3] = 2.0 - (points @ tilted[:3, :3].T)[:, 0].mean()  # the shift that puts it back on x = 2
+
+    def off_the_wall(T: np.ndarray) -> float:
+        return float(np.abs((points @ T[:3, :3].T + T[:3, 3])[:, 0] - 2.0).mean())
+
+    assert off_the_wall(tilted) < 0.05
+    kept = keep_guess_about(tilted, np.eye(4), np.eye(3), np.array([0.0, 1.0, 0.0]), follows)
+    assert kept[:3, :3] == pytest.approx(np.eye(3), abs=1e-9)
+    # To first order: the 2 m x (1 - cos 5 deg) = 8 mm of the turn's second order stays (along the wall
+    # the sensor is free).
+    assert abs(kept[0, 3]) < 0.01 and off_the_wall(kept) < 0.01
+    stayed = keep_guess_about(tilted, np.eye(4), np.eye(3), np.array([0.0, 1.0, 0.0]))
+    assert off_the_wall(stayed) > 0.1  # without it the shift stays, and the wall lies 13 cm off
