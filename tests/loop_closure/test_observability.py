@@ -5,13 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from openlamp.core import lie
 from openlamp.loop_closure.observability import (
     guess_kept,
-    keep_guess_about,
     placed_in_source,
     rotation_floor,
-    rotation_follows,
     rotation_observability,
     translation_observability,
 )
@@ -120,26 +117,3 @@ def test_a_small_patch_ahead_holds_a_tilt_little_though_its_lever_arms_are_long(
     pitch = int(np.argmax(np.abs(axes[1])))
     assert shares[pitch] == pytest.approx(z.var() / np.mean(z**2 + points[:, 1] ** 2), rel=0.05)
     assert shares[pitch] < 0.125 < about_sensor
-
-
-def test_the_sensor_moves_back_with_a_turn_the_kept_guess_undoes() -> None:
-    # GICP tilted the patch by 5 deg about y and shifted it back onto itself along x: a fit as good
-    # as the truth. Keeping the guess's pitch undoes the tilt; the shift goes with it, and the
-    # points land on the wall again.
-    points, normals = _wall_ahead(np.random.default_rng(4))
-    follows = rotation_follows(points, normals)
-    tilted = np.eye(4)
-    tilted[:3, :3] = lie.so3_exp(np.radians([[0.0, 5.0, 0.0]]))[0]
-    tilted[0, 3] = 2.0 - (points @ tilted[:3, :3].T)[:, 0].mean()  # the shift that puts it back on x = 2
-
-    def off_the_wall(T: np.ndarray) -> float:
-        return float(np.abs((points @ T[:3, :3].T + T[:3, 3])[:, 0] - 2.0).mean())
-
-    assert off_the_wall(tilted) < 0.05
-    kept = keep_guess_about(tilted, np.eye(4), np.eye(3), np.array([0.0, 1.0, 0.0]), follows)
-    assert kept[:3, :3] == pytest.approx(np.eye(3), abs=1e-9)
-    # To first order: the 2 m x (1 - cos 5 deg) = 8 mm of the turn's second order stays (along the wall
-    # the sensor is free).
-    assert abs(kept[0, 3]) < 0.01 and off_the_wall(kept) < 0.01
-    stayed = keep_guess_about(tilted, np.eye(4), np.eye(3), np.array([0.0, 1.0, 0.0]))
-    assert off_the_wall(stayed) > 0.1  # without it the shift stays, and the wall lies 13 cm off

@@ -64,17 +64,6 @@ def rotation_observability(points: FloatArray, normals: FloatArray) -> tuple[Flo
     return np.clip(values / max(float(np.trace(H_rr)), 1e-12), 0.0, 1.0), vectors
 
 
-def rotation_follows(points: FloatArray, normals: FloatArray) -> FloatArray:
-    """The translation (m) that best goes with a unit rotation through the sensor: ``follows @ turn``.
-
-    The one that keeps the points on their surfaces best (``rotation_observability``), in the frame
-    of the points; zero where the surfaces hold nothing."""
-    arms, n, scale = _lever_arms(points, normals)
-    if len(arms) == 0:
-        return np.zeros((3, 3))
-    return scale * _shift_per_turn(n, arms.T @ n / len(arms))
-
-
 def _lever_arms(points: FloatArray, normals: FloatArray) -> tuple[FloatArray, FloatArray, float]:
     """The finite rows' lever arms ``p x n`` (``p`` over its RMS range), their normals, and that range."""
     p = np.asarray(points, dtype=float)
@@ -139,21 +128,14 @@ def keep_guess_along(T: FloatArray, guess: FloatArray, vectors: FloatArray, shar
     return out
 
 
-def keep_guess_about(
-    T: FloatArray, guess: FloatArray, axes: FloatArray, share: FloatArray, follows: FloatArray | None = None
-) -> FloatArray:
+def keep_guess_about(T: FloatArray, guess: FloatArray, axes: FloatArray, share: FloatArray) -> FloatArray:
     """``T_target_source`` turned towards ``guess`` about source-frame ``axes`` through the sensor, by
-    ``share`` of each; with ``follows`` (``rotation_follows``) the sensor's place moves with the turn
-    as the surfaces want it to, otherwise it stays (``T``'s translation)."""
+    ``share`` of each (the sensor's place, ``T``'s translation, stays)."""
     R_guess = np.asarray(guess[:3, :3], dtype=float)
     turn = lie.so3_log((R_guess.T @ T[:3, :3])[None])[0]  # T = guess * exp(turn): in the source frame
     turn = turn - axes @ (np.asarray(share, dtype=float) * (axes.T @ turn))
     out = np.array(T, dtype=float)
     out[:3, :3] = R_guess @ lie.so3_exp(turn[None])[0]
-    if follows is not None:
-        # GICP's translation went with its rotation: what is undone of the one is undone of the other.
-        undone = lie.so3_log((T[:3, :3].T @ out[:3, :3])[None])[0]
-        out[:3, 3] = T[:3, 3] + T[:3, :3] @ (np.asarray(follows, dtype=float) @ undone)
     return out
 
 

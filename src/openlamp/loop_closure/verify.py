@@ -52,7 +52,6 @@ from openlamp.loop_closure.observability import (
     keep_guess_along,
     placed_in_source,
     rotation_floor,
-    rotation_follows,
     rotation_observability,
     stretch,
     translation_observability,
@@ -437,7 +436,7 @@ def _register_from(
         shares, axes = rotation_observability(*surfaces)
         loose = weakness(shares, config.closure_degeneracy_share)
     if config.rotation_keeps_guess:
-        T = keep_guess_about(T, guess, axes, loose, rotation_follows(*surfaces))
+        T = keep_guess_about(T, guess, axes, loose)
     quality, ratio, rms = match_quality(target, source, T, config)
     covariance = _covariance(np.asarray(result.H, dtype=float), config.min_sigma_deg, config.min_sigma_m)
     covariance[3:, 3:] += stretch(vectors, free, config.degenerate_sigma_m)
