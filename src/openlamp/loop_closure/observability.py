@@ -55,7 +55,7 @@ def rotation_observability(points: FloatArray, normals: FloatArray) -> tuple[Flo
     false closure in a simulated mine had 0.38 of them about its pitch axis, 0.09 with the shift
     solved out, and ended 4.7 deg off about it).
     """
-    arms, n, _ = _lever_arms(points, normals)
+    arms, n = _lever_arms(points, normals)
     if len(arms) == 0:
         return np.zeros(3), np.eye(3)
     H_rr, H_rt = arms.T @ arms / len(arms), arms.T @ n / len(arms)
@@ -64,16 +64,16 @@ def rotation_observability(points: FloatArray, normals: FloatArray) -> tuple[Flo
     return np.clip(values / max(float(np.trace(H_rr)), 1e-12), 0.0, 1.0), vectors
 
 
-def _lever_arms(points: FloatArray, normals: FloatArray) -> tuple[FloatArray, FloatArray, float]:
-    """The finite rows' lever arms ``p x n`` (``p`` over its RMS range), their normals, and that range."""
+def _lever_arms(points: FloatArray, normals: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The finite rows' lever arms ``p x n`` (``p`` over its RMS range) and their normals."""
     p = np.asarray(points, dtype=float)
     n = np.asarray(normals, dtype=float)
     finite = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(n), axis=1)
     p, n = p[finite], n[finite]
     if len(p) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3)), 0.0
+        return np.zeros((0, 3)), np.zeros((0, 3))
     scale = max(float(np.sqrt(np.mean((p**2).sum(axis=1)))), 1e-12)
-    return np.cross(p / scale, n), n, scale
+    return np.cross(p / scale, n), n
 
 
 def _shift_per_turn(normals: FloatArray, H_rt: FloatArray) -> FloatArray:

@@ -432,8 +432,7 @@ def _register_from(
         if slid.any():
             T = keep_guess_along(T, guess, vectors, slid.astype(float))
     if config.rotation_keeps_guess or config.rotation_floor_by_axis:
-        surfaces = _rotation_surfaces(target, source, T)
-        shares, axes = rotation_observability(*surfaces)
+        shares, axes = _free_axes(target, source, T)
         loose = weakness(shares, config.closure_degeneracy_share)
     if config.rotation_keeps_guess:
         T = keep_guess_about(T, guess, axes, loose)
@@ -641,16 +640,12 @@ def _free_directions(
     return translation_observability(np.vstack([normals, source.normals]))
 
 
-def _rotation_surfaces(
-    target: PreparedScan, source: PreparedScan, T: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """The points and normals that hold the pair's rotation, placed by ``T`` about the source's sensor.
-
-    Against a local map, the source's alone (as ``_free_directions``)."""
+def _free_axes(target: PreparedScan, source: PreparedScan, T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Rotation observability of the two scans' surfaces placed by ``T``, about the source's sensor."""
     if target.local_map:
-        return source.points, source.normals
+        return rotation_observability(source.points, source.normals)
     points, normals = placed_in_source(target.points, target.normals, T)
-    return np.vstack([points, source.points]), np.vstack([normals, source.normals])
+    return rotation_observability(np.vstack([points, source.points]), np.vstack([normals, source.normals]))
 
 
 def _degenerate_translation(
