@@ -51,9 +51,7 @@ def rotation_observability(points: FloatArray, normals: FloatArray) -> tuple[Flo
     compare the axes of one scene and do not depend on its size. A scene seen all around holds every
     axis alike (about a third each); a forward-looking lidar's cone in a round drift holds its view
     axis with a hundredth, and a small patch of wall a few metres ahead holds a tilt little, though
-    its lever arms about the sensor are long: a tilt there is mostly a shift of the patch (a Mid-70's
-    false closure in a simulated mine had 0.38 of them about its pitch axis, 0.09 with the shift
-    solved out, and ended 4.7 deg off about it).
+    its lever arms about the sensor are long: a tilt there is mostly a shift of the patch.
     """
     arms, n = _lever_arms(points, normals)
     if len(arms) == 0:
