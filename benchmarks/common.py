@@ -137,3 +137,32 @@ def describe_robot_config(config: Any) -> str:
         f"the robots: odometry sigmas x{config.odometry_sigma_scale:g} "
         f"(rotation x{config.rotation_sigma_scale:g}), {refusal}, degenerate refusals {settle} a place"
     )
+
+
+def simulate_folder(
+    world: str,
+    lidar: str,
+    robots: int,
+    duration: float,
+    seed: int,
+    folder: Path,
+    full_rate: bool | None = None,
+) -> None:
+    """Write a mission as ``lamp simulate --world W --lidar L --robots N --duration S --seed K`` does
+    (``full_rate``: every sweep, as ``--full-rate``; None: the lidar's own default)."""
+    from openlamp.runs.run_mission import mission_config, simulated_mission
+    from openlamp.sim.mission import MissionConfig
+    from openlamp.sim.recording import write_mission
+
+    chosen = mission_config(
+        MissionConfig(),
+        robots=robots,
+        seed=seed,
+        world=world,
+        full_rate=full_rate,
+        lidar=lidar,
+        distance=None,
+        duration=duration,
+        gate_error_deg=None,
+    )
+    write_mission(simulated_mission(chosen), folder)

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from common import console, option, table, timed
+from common import console, option, simulate_folder, table, timed
 from openlamp.cli.run_cmd import full_run, settings_from_options
 from openlamp.core.keys import key_index, key_prefix, parse_key
 from openlamp.errors import OpenLampError
@@ -68,11 +68,8 @@ from openlamp.io.ros_codec import typestore
 from openlamp.io.session import FILENAME as SESSION_FILE
 from openlamp.io.session import read_session
 from openlamp.loop_closure.search import SearchConfig
-from openlamp.runs.run_mission import mission_config, simulated_mission
 from openlamp.runs.run_outputs import reason_kind
 from openlamp.sim.lidar import LIDAR_MODELS, horizontal_fov_deg, lidar_model
-from openlamp.sim.mission import MissionConfig
-from openlamp.sim.recording import write_mission
 from openlamp.sim.world_loader import find_mine
 
 REFERENCE = "vlp16"
@@ -81,22 +78,6 @@ QUICK_OTHER = "os1-64"
 """The second lidar of ``--quick`` (the first other model when this one is gone)."""
 RECALL_WINDOW = 3
 """A closure recalls the revisits within this many nodes of its ends."""
-
-
-def simulate(world: str, lidar: str, robots: int, duration: float, seed: int, folder: Path) -> None:
-    """Write a mission as ``lamp simulate --world W --lidar L --robots N --duration S --seed K`` does."""
-    chosen = mission_config(
-        MissionConfig(),
-        robots=robots,
-        seed=seed,
-        world=world,
-        full_rate=None,
-        lidar=lidar,
-        distance=None,
-        duration=duration,
-        gate_error_deg=None,
-    )
-    write_mission(simulated_mission(chosen), folder)
 
 
 def points_per_sweep(bag: Path) -> float:
@@ -287,7 +268,7 @@ def verdicts(results: dict[tuple[str, str], dict[str, Any]]) -> list[list[str]]:
 def measure(world: str, lidar: str, folder: Path, robots: int, duration: float, seed: int) -> dict[str, Any]:
     """Simulate one mission, run it with lamp run's defaults, and gather what the table shows."""
     mission, run = folder / "mission", folder / "run"
-    _, simulate_s = timed(simulate, world, lidar, robots, duration, seed, mission)
+    _, simulate_s = timed(simulate_folder, world, lidar, robots, duration, seed, mission)
     settings = settings_from_options(None, None, None)
     summary, run_s = timed(full_run, mission, run, True, settings)
     return scored(lidar, folder, summary, simulate_s, run_s)

@@ -28,29 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from common import console, option, table, timed
+from common import console, option, simulate_folder, table, timed
 from openlamp.cli.run_cmd import full_run, settings_from_options
 from openlamp.core.messages import PointCloud
 from openlamp.io.ros import BagWriter, read_bag
-from openlamp.runs.run_mission import mission_config, simulated_mission
-from openlamp.sim.mission import MissionConfig
-from openlamp.sim.recording import write_mission
-
-
-def simulate(world: str, lidar: str, robots: int, duration: float, seed: int, folder: Path) -> None:
-    """Write a full-rate mission as ``lamp simulate --full-rate`` does."""
-    chosen = mission_config(
-        MissionConfig(),
-        robots=robots,
-        seed=seed,
-        world=world,
-        full_rate=True,
-        lidar=lidar,
-        distance=None,
-        duration=duration,
-        gate_error_deg=None,
-    )
-    write_mission(simulated_mission(chosen), folder)
 
 
 def untimed_copy(mission: Path, copy: Path) -> int:
@@ -108,7 +89,7 @@ def main(argv: list[str]) -> None:
     with tempfile.TemporaryDirectory(prefix="openlamp-untimed-") as temporary:
         folder = Path(keep or temporary)
         timed_mission, untimed_mission = folder / "mission", folder / "untimed"
-        _, simulate_s = timed(simulate, world, lidar, robots, duration, seed, timed_mission)
+        _, simulate_s = timed(simulate_folder, world, lidar, robots, duration, seed, timed_mission, True)
         clouds = untimed_copy(timed_mission, untimed_mission)
         console.print(f"{world}, {lidar}: simulated in {simulate_s:.0f} s; {clouds:,} clouds copied untimed")
         runs = [
