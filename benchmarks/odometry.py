@@ -31,6 +31,11 @@ wall seconds.
 
     .venv/bin/python benchmarks/odometry.py [--lidars vlp16,os1-64] [--duration 60] [--seed 2]
                                             [--world tunnels|mine] [--mission 2]
+                                            [--times given|azimuth|none]
+
+``--times azimuth`` zeroes every sweep's point times and reads them back from the azimuth, as a bag
+without them is read (``runtime.untimed_sweeps``), for both odometries; ``--times none`` zeroes them
+(KISS-ICP then does not deskew).
 
 The procedural tunnels' entrance corridor, which every robot drives first, is smooth on purpose (a
 lidar odometry slips there and the fusion must catch it): ``--world mine`` starts in the real mine.
@@ -41,7 +46,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -55,6 +60,7 @@ from openlamp.eval.metrics import ate, segment_drift_percent
 from openlamp.eval.truth_scores import closure_errors
 from openlamp.frontend.lidar_odometry import LidarOdometry, LidarOdometrySource
 from openlamp.runtime.replay import replay_mission
+from openlamp.runtime.untimed_sweeps import with_sweep_times
 from openlamp.sim.lidar import LIDAR_MODELS
 from openlamp.sim.mission import MissionConfig, simulate_mission
 from openlamp.sim.world_loader import load_world
@@ -129,15 +135,31 @@ def drift(result: Result, truth: object) -> float:
     return segment_drift_percent(result.poses, ref, SEGMENTS_M, step=10)
 
 
-def simulated_rows(lidars: list[str], duration_s: float, seed: int, world: str) -> list[list[str]]:
+def with_times(messages: list[Imu | PointCloud], times: str) -> list[Imu | PointCloud]:
+    """The messages with their sweeps' point times as given, zeroed and read from the azimuth as a bag
+    without them is read (``runtime.untimed_sweeps``), or zeroed."""
+    if times == "given":
+        return messages
+    zeroed: list[Imu | PointCloud] = [
+        replace(m, time_s=np.zeros_like(m.time_s)) if isinstance(m, PointCloud) else m for m in messages
+    ]
+    if times == "none":
+        return zeroed
+    return [m for m in with_sweep_times(zeroed) if isinstance(m, Imu | PointCloud)]
+
+
+def simulated_rows(
+    lidars: list[str], duration_s: float, seed: int, world: str, times: str = "given"
+) -> list[list[str]]:
     """One row per lidar: drift and fps of both odometries and their ratios."""
     rows = []
     for name in lidars:
         console.print(f"simulating {name} in {world} ({duration_s:g} s, full rate)")
         messages, truth = simulated(name, duration_s, seed, world)
+        messages = with_times(messages, times)
         sweeps = [m for m in messages if isinstance(m, PointCloud)]
         ours, source = run_openlamp(messages)
-        kiss = run_kiss(sweeps)
+        kiss = run_kiss(sweeps, deskew=times != "none")
         travelled = float(
             np.sum(np.linalg.norm(np.diff(truth.positions, axis=0), axis=1))  # type: ignore[attr-defined]
         )
@@ -258,16 +280,23 @@ def main() -> None:
     parser.add_argument(
         "--mission", type=int, default=0, help="robots of a mission run with and without odometry"
     )
+    parser.add_argument(
+        "--times",
+        default="given",
+        choices=["given", "azimuth", "none"],
+        help="the sweeps' point times: the simulator's, zeroed and read from the azimuth, or zeroed",
+    )
     args = parser.parse_args()
     lidars = [name for name in args.lidars.split(",") if name and name != "none"]
     unknown = [name for name in lidars if name not in LIDAR_MODELS]
     if unknown:
         parser.error(f"unknown lidars {unknown}: the models are {', '.join(LIDAR_MODELS)}")
-    rows = simulated_rows(lidars, args.duration, args.seed, args.world)
+    rows = simulated_rows(lidars, args.duration, args.seed, args.world, args.times)
     if rows:
         table(
             f"lidar odometry on full-rate simulated missions ({args.world}, {args.duration:g} s, "
-            f"seed {args.seed}); drift: KITTI relative translation error over 10/20/50 m segments",
+            f"seed {args.seed}, point times {args.times}); drift: KITTI relative translation error over "
+            "10/20/50 m segments",
             ["lidar", "sweeps", "m", "drift % ours", "drift % kiss", "ratio", "fps ours", "fps kiss", "ratio",
              "cpu fps ours", "cpu fps kiss", "ratio", "our failure signs (sweeps)"],
             rows,
