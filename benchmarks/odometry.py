@@ -145,7 +145,10 @@ def with_times(messages: list[Imu | PointCloud], times: str) -> list[Imu | Point
     ]
     if times == "none":
         return zeroed
-    return [m for m in with_sweep_times(zeroed) if isinstance(m, Imu | PointCloud)]
+    # The first sweep has no rate to read a duration from, and stays untimed: it is left out (KISS-ICP's
+    # deskew of all-zero times aborts the process).
+    timed = [m for m in with_sweep_times(zeroed) if isinstance(m, Imu | PointCloud)]
+    return [m for m in timed if not isinstance(m, PointCloud) or np.any(m.time_s)]
 
 
 def simulated_rows(
