@@ -130,3 +130,16 @@ def test_lamp_settings_and_inspect_say_what_a_run_will_do_about_the_point_times(
         len(notes["untimed"]) == 1
         and "read from its azimuth (a spinning lidar, 0.100 s a sweep)" in (notes["untimed"][0])
     ), notes
+
+
+def test_a_robot_whose_few_sweeps_cannot_be_timed_is_told_how_many(
+    vlp16: list[PointCloud], caplog: pytest.LogCaptureFixture
+) -> None:
+    untimed = _untimed(vlp16)
+    shuffled = untimed[3].points[np.random.default_rng(0).permutation(len(untimed[3].points))]
+    untimed[3] = replace(untimed[3], points=shuffled)  # listed in no firing order
+    with caplog.at_level(logging.INFO, logger="openlamp.runtime.untimed_sweeps"):
+        out = list(with_sweep_times(untimed))
+    assert [bool(np.any(c.time_s)) for c in out] == [False, True, True, False, True, True]
+    lines = [r.getMessage() for r in caplog.records if r.name == "openlamp.runtime.untimed_sweeps"]
+    assert any("4 of its 5 sweeps without point times were timed" in line for line in lines), lines

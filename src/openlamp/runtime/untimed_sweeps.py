@@ -40,6 +40,9 @@ class _Robot:
     last: float | None = None
     gaps: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
     starts: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    timed: int = 0
+    left: int = 0
+    """Sweeps without point times that got them, and those of a timed robot's that could not."""
     """Where its last full sweeps started (the azimuth of their first point, rad: ``full_sweep_start``)."""
     said: set[str] = field(default_factory=set)
 
@@ -61,6 +64,16 @@ def with_sweep_times(
             robot = robots.setdefault(message.robot, _Robot())
             message = _timed(message, robot, sweep_period_s)
         yield message
+    for name, robot in sorted(robots.items()):
+        if robot.timed and robot.left:
+            log.warning(
+                "%s: %d of its %d sweeps without point times were timed by their azimuth; %d could not "
+                "be (too little of a turn, or not in firing order) and were not deskewed",
+                name,
+                robot.timed,
+                robot.timed + robot.left,
+                robot.left,
+            )
 
 
 def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud:
@@ -76,6 +89,10 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
             logging.INFO if found is not None else logging.WARNING,
             _words(why, cloud.robot, duration),
         )
+    if why == "timed":
+        robot.timed += 1
+    elif why == "shape":
+        robot.left += 1
     return cloud if found is None else replace(cloud, time_s=found)
 
 
