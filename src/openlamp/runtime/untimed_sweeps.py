@@ -6,8 +6,9 @@ Such a sweep, if it is a spinning lidar's in firing order, gets its times from i
 (``frontend.firing_times``) over one sweep's duration: ``RobotConfig.sweep_period_s``, or else the
 time between the robot's clouds when they come fast enough to be every sweep (a bag thinned to a
 sweep a second holds no clue to how long one lasted). One log line a robot says what was done, and
-why not when it could not be. Clouds that carry times pass untouched, as do folder sources (KITTI's
-scans are deskewed already; a scan folder's are not sweeps in firing order).
+why not when it could not be, and one at the end how many sweeps could not be timed. Clouds that
+carry times pass untouched, as do folder sources (KITTI's scans are deskewed already; a scan
+folder's are not sweeps in firing order).
 """
 
 from __future__ import annotations
@@ -40,10 +41,10 @@ class _Robot:
     last: float | None = None
     gaps: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
     starts: deque[float] = field(default_factory=lambda: deque(maxlen=RATE_SAMPLES))
+    """Where its last full sweeps started (the azimuth of their first point, rad: ``full_sweep_start``)."""
     timed: int = 0
     left: int = 0
     """Sweeps without point times that got them, and those of a timed robot's that could not."""
-    """Where its last full sweeps started (the azimuth of their first point, rad: ``full_sweep_start``)."""
     said: set[str] = field(default_factory=set)
 
 
