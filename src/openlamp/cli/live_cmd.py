@@ -7,6 +7,7 @@ reads the options, opens the link, installs the SIGTERM handler and says what ha
 from __future__ import annotations
 
 import signal
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -355,3 +356,17 @@ def robot(
             f"lamp robot {name}: {s.made} items made ({s.skipped} made before a restart), {s.published} "
             f"published ({s.resent} again){refused}{solved}, all acknowledged"
         )
+    _exit_done()
+
+
+def _exit_done() -> None:
+    """Leave now, everything written, closed and acknowledged: past the interpreter's shutdown, where a
+    native thread still taking the GIL aborts the process ("FATAL: exception not rethrown", seen under
+    load after the Zenoh session was closed)."""
+    import logging
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(0)
