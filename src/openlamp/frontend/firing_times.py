@@ -75,6 +75,11 @@ class Spin:
         sectors = np.minimum((self.share(start) * SECTORS).astype(np.int64), SECTORS - 1)
         return float(np.unique(sectors).size / SECTORS)
 
+    @property
+    def full_start(self) -> float | None:
+        """Where the sweep started (rad) if it covers the circle (``FULL``): its first point; else None."""
+        return self.first if self.covered(self.first) >= FULL else None
+
     def past(self, start: float) -> float:
         """How far the first point lies past ``start`` the way the head turns (rad, in (-pi, pi])."""
         return float(np.mod(self.direction * (self.first - start) + math.pi, 2.0 * math.pi) - math.pi)
@@ -107,7 +112,13 @@ def azimuth_times(
     turn of the head; ``start_rad`` is where this lidar's full sweeps start (see the module).
     Points without a finite position or on the axis get time 0.
     """
-    spin = spin_of(points)
+    return spin_times(spin_of(points), duration_s, start_rad)
+
+
+def spin_times(
+    spin: Spin | None, duration_s: float, start_rad: float | None = None
+) -> npt.NDArray[np.float32] | None:
+    """``azimuth_times`` of a cloud whose spin is already read (``spin_of``)."""
     if spin is None or duration_s <= 0.0 or not math.isfinite(duration_s):
         return None
     start, partial = spin.first, False
@@ -128,9 +139,7 @@ def azimuth_times(
 def full_sweep_start(points: FloatArray) -> float | None:
     """Where the sweep started (rad), if it is a full one that says so (``FULL``): its first point."""
     spin = spin_of(points)
-    if spin is None or spin.covered(spin.first) < FULL:
-        return None
-    return spin.first
+    return None if spin is None else spin.full_start
 
 
 def _unwrapped_ends(share: FloatArray, runs: int) -> FloatArray:

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from openlamp.core.messages import PointCloud, SensorMessage
-from openlamp.frontend.firing_times import MIN_POINTS, azimuth_times, full_sweep_start
+from openlamp.frontend.firing_times import MIN_POINTS, spin_of, spin_times
 
 log = logging.getLogger(__name__)
 
@@ -79,10 +79,7 @@ def with_sweep_times(
 
 def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud:
     """The cloud with firing times from its azimuth, or as it is (and why, once a robot)."""
-    if robot.last is not None and cloud.stamp > robot.last:
-        robot.gaps.append(cloud.stamp - robot.last)
-    robot.last = cloud.stamp
-    found, why, duration = _decided(cloud, list(robot.gaps), period, robot.starts)
+    found, why, duration = _step(cloud, robot, period)
     if why is not None:
         _say(
             robot,
@@ -95,6 +92,16 @@ def _timed(cloud: PointCloud, robot: _Robot, period: float | None) -> PointCloud
     elif why == "shape":
         robot.left += 1
     return cloud if found is None else replace(cloud, time_s=found)
+
+
+def _step(
+    cloud: PointCloud, robot: _Robot, period: float | None
+) -> tuple[npt.NDArray[np.float32] | None, str | None, float]:
+    """The robot's clouds' gap to this one noted, then ``_decided`` for it."""
+    if robot.last is not None and cloud.stamp > robot.last:
+        robot.gaps.append(cloud.stamp - robot.last)
+    robot.last = cloud.stamp
+    return _decided(cloud, list(robot.gaps), period, robot.starts)
 
 
 def _decided(
@@ -115,10 +122,10 @@ def _decided(
         duration = statistics.median(gaps)
         if duration > MAX_SWEEP_S:
             return None, "slow", duration
-    points = np.asarray(cloud.points)
+    spin = spin_of(np.asarray(cloud.points))
     usual = float(np.angle(np.mean(np.exp(1j * np.asarray(starts))))) if starts else None
-    found = azimuth_times(points, duration, usual)
-    start = full_sweep_start(points) if found is not None else None
+    found = spin_times(spin, duration, usual)
+    start = spin.full_start if found is not None and spin is not None else None
     if start is not None:
         starts.append(start)
     return found, "timed" if found is not None else "shape", duration
@@ -147,17 +154,12 @@ def point_time_note(clouds: Iterable[PointCloud], sweep_period_s: float | None =
     carry their own, or are too few to say)."""
     if sweep_period_s is not None and sweep_period_s <= 0.0:
         return None
-    gaps: list[float] = []
-    starts: deque[float] = deque(maxlen=RATE_SAMPLES)
-    last: float | None = None
+    robot = _Robot()
     said = None
     for cloud in clouds:
         if len(cloud.time_s) >= MIN_POINTS and np.any(np.asarray(cloud.time_s) != 0.0):
             return None  # times of its own
-        if last is not None and cloud.stamp > last:
-            gaps.append(cloud.stamp - last)
-        last = cloud.stamp
-        _, why, duration = _decided(cloud, gaps, sweep_period_s, starts)
+        _, why, duration = _step(cloud, robot, sweep_period_s)
         if why is not None:
             said = _words(why, cloud.robot, duration)
     return said
